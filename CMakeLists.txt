@@ -1,0 +1,70 @@
+# gcq: Grid-like Code Quantization in C++ on LibTorch.
+# One library (libgcq), one command-line program (gcq), one test binary, benchmarks.
+cmake_minimum_required(VERSION 3.18)
+project(gcq LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+
+# ccache with precompiled headers needs these sloppiness settings.
+find_program(GCQ_CCACHE ccache)
+if(GCQ_CCACHE)
+  set(CMAKE_CXX_COMPILER_LAUNCHER ${CMAKE_COMMAND} -E env
+      CCACHE_SLOPPINESS=pch_defines,time_macros,include_file_mtime,include_file_ctime
+      ${GCQ_CCACHE})
+endif()
+
+find_package(Torch REQUIRED)
+find_package(PNG REQUIRED)
+find_package(nlohmann_json REQUIRED)
+find_package(CLI11 REQUIRED)
+find_package(Threads REQUIRED)
+
+add_library(gcq
+  src/common.cpp
+  src/io.cpp
+  src/config.cpp
+  src/cann.cpp
+  src/codebook.cpp
+  src/quantizer.cpp
+)
+target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
+target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG Threads::Threads)
+target_compile_options(gcq PUBLIC ${TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
+target_precompile_headers(gcq PUBLIC include/gcq/pch.h)
+
+add_executable(gcq_cli apps/gcq.cpp)
+set_target_properties(gcq_cli PROPERTIES OUTPUT_NAME gcq)
+target_link_libraries(gcq_cli PRIVATE gcq CLI11::CLI11)
+target_precompile_headers(gcq_cli REUSE_FROM gcq)
+
+option(GCQ_BUILD_TESTS "Build the test suite" ON)
+if(GCQ_BUILD_TESTS)
+  enable_testing()
+  find_package(GTest REQUIRED)
+  add_executable(gcq_tests
+    tests/test_cann.cpp
+    tests/test_quantizer.cpp
+    tests/test_io.cpp
+  )
+  target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
+  target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)
+  target_precompile_headers(gcq_tests REUSE_FROM gcq)
+  target_compile_definitions(gcq_tests PRIVATE
+    GCQ_CLI_PATH="$<TARGET_FILE:gcq_cli>" GCQ_SOURCE_DIR="${CMAKE_CURRENT_SOURCE_DIR}")
+  add_dependencies(gcq_tests gcq_cli)
+  include(GoogleTest)
+  gtest_discover_tests(gcq_tests DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+endif()
+
+option(GCQ_BUILD_BENCH "Build the benchmarks" ON)
+if(GCQ_BUILD_BENCH)
+  add_executable(bench_quantizer bench/bench_quantizer.cpp)
+  target_include_directories(bench_quantizer PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
+  target_link_libraries(bench_quantizer PRIVATE gcq)
+  target_precompile_headers(bench_quantizer REUSE_FROM gcq)
+endif()

@@ -1,0 +1,157 @@
+// gcq: the one command-line program. Only this file parses argv; every subcommand is a thin
+// call into the library. Options of the config schema become flags (--cann.n 32) on every
+// subcommand; the resolved config is written next to every output.
+#include <CLI/CLI.hpp>
+
+#include <iostream>
+#include <map>
+
+#include "gcq/cann.h"
+#include "gcq/codebook.h"
+#include "gcq/common.h"
+#include "gcq/config.h"
+#include "gcq/io.h"
+#include "gcq/quantizer.h"
+
+namespace {
+
+using gcq::Json;
+
+// Flags shared by all subcommands: --config, --threads and one flag per schema option.
+struct ConfigFlags {
+  std::string config_file;
+  int threads = 0;
+  std::map<std::string, std::string> values;
+  std::map<std::string, CLI::Option*> flags;
+
+  void add_to(CLI::App* sub) {
+    sub->add_option("--config", config_file, "JSON config file; its values override the defaults")
+        ->check(CLI::ExistingFile);
+    sub->add_option("--threads", threads, "CPU threads (default: GCQ_THREADS or all cores)");
+    for (const auto& o : gcq::schema().options())
+      flags[o.key] = sub->add_option("--" + o.key, values[o.key], o.help + " [default: " + o.value.dump() + "]")
+                         ->group("Config options");
+  }
+
+  // defaults <- config file <- flags
+  Json resolve() const {
+    const auto& s = gcq::schema();
+    Json cfg = s.defaults();
+    if (!config_file.empty()) s.merge(cfg, gcq::load_json(config_file), config_file);
+    std::vector<std::pair<std::string, std::string>> given;
+    for (const auto& [key, opt] : flags)
+      if (opt->count() > 0) given.emplace_back(key, values.at(key));
+    s.apply(cfg, given, "command line");
+    gcq::setup_threads(threads);
+    return cfg;
+  }
+};
+
+int run_codebook(const Json& cfg, const std::string& out) {
+  gcq::Codebook cb(gcq::codebook_config(cfg));
+  gcq::save_npy(out, cb.codes());
+  std::cout << "codebook: K = " << cb.size() << " codes of D = " << cb.dim() << " neurons (N = " << cb.n()
+            << ", resolution " << cfg["codebook"]["resolution"] << ", amplitude " << cfg["codebook"]["amplitude"]
+            << "), peak " << cb.codes().max().item<double>() << " -> " << out << "\n";
+  return 0;
+}
+
+int run_quantize(const Json& cfg, const std::string& latents_path, const std::string& actions_path,
+                 const std::string& out_dir) {
+  auto latents = gcq::load_npy(latents_path);
+  GCQ_CHECK(latents.dim() == 4, "gcq quantize",
+            latents_path << ": latents must be (B, T, M, D), got " << gcq::shape_str(latents.sizes()));
+  GCQ_CHECK(latents.is_floating_point(), "gcq quantize",
+            latents_path << ": latents must be float32 or float64, got " << gcq::dtype_str(latents.scalar_type()));
+  latents = latents.to(torch::kFloat32);
+  const int64_t B = latents.size(0), T = latents.size(1), M = latents.size(2);
+  torch::Tensor actions;
+  if (actions_path.empty()) {
+    GCQ_CHECK(T == 1, "gcq quantize", "--actions is required for sequences (T = " << T << " in " << latents_path << ")");
+    actions = torch::zeros({B, 0}, torch::kInt64);
+  } else {
+    actions = gcq::load_npy(actions_path);
+    GCQ_CHECK(actions.dim() == 2 && actions.size(0) == B && actions.size(1) == T - 1, "gcq quantize",
+              actions_path << ": actions must be (B, T-1) = (" << B << ", " << T - 1 << ") to match " << latents_path
+                           << ", got " << gcq::shape_str(actions.sizes()));
+    GCQ_CHECK(!actions.is_floating_point(), "gcq quantize",
+              actions_path << ": actions must be integer ids, got " << gcq::dtype_str(actions.scalar_type()));
+  }
+  gcq::GcqQuantizer q(gcq::Codebook(gcq::codebook_config(cfg)), gcq::action_map(cfg, M), gcq::quantizer_options(cfg));
+  gcq::QuantizerOutput out;
+  {
+    torch::NoGradGuard no_grad;
+    out = q.forward(latents, actions);
+  }
+  gcq::make_dirs(out_dir);
+  gcq::save_npy(out_dir + "/indices.npy", out.indices);
+  gcq::save_npy(out_dir + "/quantized.npy", out.quantized);
+  gcq::save_npy(out_dir + "/codes.npy", out.codes);
+  const auto usage = gcq::code_usage(out.indices, q.codebook().size());
+  Json summary = {{"latents", latents_path},
+                  {"actions", actions_path},
+                  {"shape", {B, T, M, latents.size(3)}},
+                  {"codes", q.codebook().size()},
+                  {"commitment", out.commitment.item<double>()},
+                  {"codes_used", usage.used},
+                  {"perplexity", usage.perplexity},
+                  {"matcher", cfg["quantizer"]["matcher"] == "auto"
+                                  ? gcq::auto_matcher(q.codebook(), q.shifts(actions))
+                                  : cfg["quantizer"]["matcher"].get<std::string>()}};
+  gcq::save_json(out_dir + "/summary.json", summary);
+  gcq::save_json(out_dir + "/config.json", cfg);
+  std::cout << "quantized " << B << " clips of " << T << " frames x " << M << " modules: commitment "
+            << summary["commitment"] << ", " << usage.used << "/" << q.codebook().size() << " codes used, perplexity "
+            << usage.perplexity << " -> " << out_dir << "/{indices,quantized,codes}.npy\n";
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"gcq: Grid-like Code Quantization (CANN bump codebooks, action-conditioned quantization)"};
+  app.require_subcommand(1);
+
+  ConfigFlags cann_flags, codebook_flags, quantize_flags;
+
+  auto* cann = app.add_subcommand("cann", "simulate the CANN and write PNG images of its bump dynamics");
+  cann_flags.add_to(cann);
+  gcq::CannDemoOptions demo;
+  cann->add_option("--out", demo.out_dir, "output folder")->capture_default_str();
+  cann->add_option("--seed", demo.seed, "random seed")->capture_default_str();
+  cann->add_option("--input-steps", demo.input_steps, "steps with the noisy transient input")->capture_default_str();
+  cann->add_option("--settle-steps", demo.settle_steps, "steps of free dynamics afterwards")->capture_default_str();
+  cann->add_option("--noise", demo.noise, "input noise relative to the input peak")->capture_default_str();
+  cann->add_option("--walk-steps", demo.walk_steps, "steps of the moving-bump run")->capture_default_str();
+
+  auto* codebook = app.add_subcommand("codebook", "write the K x D bump codebook of a configuration as .npy");
+  codebook_flags.add_to(codebook);
+  std::string codebook_out = "codebook.npy";
+  codebook->add_option("--out", codebook_out, "output .npy file")->capture_default_str();
+
+  auto* quantize = app.add_subcommand("quantize", "quantize latents (B,T,M,D) .npy with actions (B,T-1) .npy");
+  quantize_flags.add_to(quantize);
+  std::string latents_path, actions_path, quantize_out = "out/quantize";
+  quantize->add_option("--latents", latents_path, "latents .npy, float (B, T, M, D)")->required();
+  quantize->add_option("--actions", actions_path, "actions .npy, integer ids (B, T-1); optional when T = 1");
+  quantize->add_option("--out", quantize_out, "output folder")->capture_default_str();
+
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    return app.exit(e);
+  }
+  try {
+    if (*cann) {
+      demo.cann = gcq::cann_config(cann_flags.resolve());
+      std::cout << gcq::cann_demo(demo);
+      return 0;
+    }
+    if (*codebook) return run_codebook(codebook_flags.resolve(), codebook_out);
+    if (*quantize) return run_quantize(quantize_flags.resolve(), latents_path, actions_path, quantize_out);
+  } catch (const std::exception& e) {
+    std::cerr << "gcq: error: " << e.what() << "\n";
+    return 1;
+  }
+  return 0;
+}

@@ -1,0 +1,47 @@
+// Shared basics: the error type, checks that name the operation, shape strings,
+// atomic file writes and thread setup. No tensor math lives here.
+#pragma once
+#include <torch/torch.h>
+
+#include <functional>
+#include <sstream>
+#include <stdexcept>
+#include <string>
+
+namespace gcq {
+
+// Every user-facing failure is a gcq::Error whose message starts with "[operation]".
+class Error : public std::runtime_error {
+ public:
+  explicit Error(const std::string& msg) : std::runtime_error(msg) {}
+};
+
+[[noreturn]] void fail(const std::string& op, const std::string& msg);
+
+// GCQ_CHECK(cond, "gcq::op", "expected X, got " << y);
+#define GCQ_CHECK(cond, op, stream_expr)             \
+  do {                                               \
+    if (!(cond)) {                                   \
+      std::ostringstream gcq_check_os_;              \
+      gcq_check_os_ << stream_expr;                  \
+      ::gcq::fail((op), gcq_check_os_.str());        \
+    }                                                \
+  } while (0)
+
+// "(2, 3, 4)"
+std::string shape_str(torch::IntArrayRef sizes);
+std::string dtype_str(torch::ScalarType t);
+
+// Writes `path` by writing `path.tmp.<pid>` first and renaming it over `path`, so a
+// reader never sees a half-written file and an interrupted write leaves the old one.
+void atomic_write(const std::string& path, const std::function<void(std::ostream&)>& write);
+// Same, for writers that need a file name (libpng, gnuplot): `write(tmp_path)`.
+void atomic_write_file(const std::string& path, const std::function<void(const std::string&)>& write);
+
+// Creates a directory and its parents; fails with the path when that is impossible.
+void make_dirs(const std::string& path);
+
+// Sets LibTorch's intra-op threads: n > 0 as given, else GCQ_THREADS or all cores.
+int setup_threads(int n = 0);
+
+}  // namespace gcq

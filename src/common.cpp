@@ -1,0 +1,74 @@
+// Errors, shape strings, atomic writes and thread setup.
+#include "gcq/common.h"
+
+#include <unistd.h>
+
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <thread>
+
+namespace gcq {
+
+void fail(const std::string& op, const std::string& msg) { throw Error("[" + op + "] " + msg); }
+
+std::string shape_str(torch::IntArrayRef sizes) {
+  std::ostringstream os;
+  os << "(";
+  for (size_t i = 0; i < sizes.size(); ++i) os << (i ? ", " : "") << sizes[i];
+  os << ")";
+  return os.str();
+}
+
+std::string dtype_str(torch::ScalarType t) { return c10::toString(t); }
+
+static std::string tmp_name(const std::string& path) {
+  return path + ".tmp." + std::to_string(::getpid());
+}
+
+void atomic_write_file(const std::string& path, const std::function<void(const std::string&)>& write) {
+  const std::string tmp = tmp_name(path);
+  try {
+    write(tmp);
+  } catch (...) {
+    std::remove(tmp.c_str());
+    throw;
+  }
+  std::error_code ec;
+  std::filesystem::rename(tmp, path, ec);
+  if (ec) {
+    std::remove(tmp.c_str());
+    fail("gcq::atomic_write", path + ": cannot rename the temporary file into place: " + ec.message());
+  }
+}
+
+void atomic_write(const std::string& path, const std::function<void(std::ostream&)>& write) {
+  atomic_write_file(path, [&](const std::string& tmp) {
+    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
+    GCQ_CHECK(f.good(), "gcq::atomic_write", path << ": cannot open for writing");
+    write(f);
+    f.flush();
+    GCQ_CHECK(f.good(), "gcq::atomic_write", path << ": write failed (disk full?)");
+  });
+}
+
+void make_dirs(const std::string& path) {
+  if (path.empty()) return;
+  std::error_code ec;
+  std::filesystem::create_directories(path, ec);
+  GCQ_CHECK(!ec && std::filesystem::is_directory(path), "gcq::make_dirs",
+            path << ": cannot create directory" << (ec ? ": " + ec.message() : std::string()));
+}
+
+int setup_threads(int n) {
+  if (n <= 0) {
+    const char* env = std::getenv("GCQ_THREADS");
+    if (env && *env) n = std::atoi(env);
+  }
+  if (n <= 0) n = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  at::set_num_threads(n);
+  return n;
+}
+
+}  // namespace gcq

@@ -1,0 +1,215 @@
+// The option schema and its typed views. New subsystems add their options in schema().
+#include "gcq/config.h"
+
+#include <cmath>
+#include <limits>
+
+#include "gcq/common.h"
+
+namespace gcq {
+
+namespace {
+
+std::vector<std::string> split_key(const std::string& key) {
+  std::vector<std::string> parts;
+  size_t p = 0;
+  while (true) {
+    size_t e = key.find('.', p);
+    parts.push_back(key.substr(p, e == std::string::npos ? std::string::npos : e - p));
+    if (e == std::string::npos) break;
+    p = e + 1;
+  }
+  return parts;
+}
+
+Json* slot(Json& root, const std::string& key) {
+  Json* cur = &root;
+  for (const auto& part : split_key(key)) {
+    if (!cur->is_object()) *cur = Json::object();
+    cur = &(*cur)[part];
+  }
+  return cur;
+}
+
+}  // namespace
+
+std::function<std::string(const Json&)> int_in(int64_t lo, int64_t hi) {
+  return [lo, hi](const Json& v) -> std::string {
+    if (v.is_number_integer() && v.get<int64_t>() >= lo && v.get<int64_t>() <= hi) return "";
+    return "an integer in [" + std::to_string(lo) + ", " + std::to_string(hi) + "]";
+  };
+}
+
+std::function<std::string(const Json&)> number_in(double lo, double hi, bool open_lo) {
+  return [lo, hi, open_lo](const Json& v) -> std::string {
+    if (v.is_number()) {
+      const double x = v.get<double>();
+      if (std::isfinite(x) && (open_lo ? x > lo : x >= lo) && x <= hi) return "";
+    }
+    std::ostringstream os;
+    os << "a number in " << (open_lo ? "(" : "[") << lo << ", " << hi << "]";
+    return os.str();
+  };
+}
+
+std::function<std::string(const Json&)> one_of(std::vector<std::string> choices) {
+  return [choices](const Json& v) -> std::string {
+    if (v.is_string())
+      for (const auto& c : choices)
+        if (v.get<std::string>() == c) return "";
+    std::string s = "one of";
+    for (const auto& c : choices) s += " '" + c + "'";
+    return s;
+  };
+}
+
+void Schema::add(std::string key, Json value, std::string help, std::function<std::string(const Json&)> check) {
+  options_.push_back({std::move(key), std::move(value), std::move(help), std::move(check)});
+}
+
+const OptionSpec* Schema::find(const std::string& key) const {
+  for (const auto& o : options_)
+    if (o.key == key) return &o;
+  return nullptr;
+}
+
+Json Schema::defaults() const {
+  Json root = Json::object();
+  for (const auto& o : options_) *slot(root, o.key) = o.value;
+  return root;
+}
+
+void Schema::merge(Json& base, const Json& overlay, const std::string& source) const {
+  GCQ_CHECK(overlay.is_object(), "gcq::config", source << ": expected a JSON object at the top level, got " << overlay.type_name());
+  std::function<void(const Json&, const std::string&)> walk = [&](const Json& node, const std::string& prefix) {
+    for (auto it = node.begin(); it != node.end(); ++it) {
+      const std::string key = prefix.empty() ? it.key() : prefix + "." + it.key();
+      if (const OptionSpec* o = find(key)) {
+        const std::string bad = o->check ? o->check(it.value()) : "";
+        GCQ_CHECK(bad.empty(), "gcq::config", source << ": " << key << " must be " << bad << ", got " << it.value().dump());
+        *slot(base, key) = it.value();
+      } else if (it.value().is_object()) {
+        bool known_prefix = false;
+        for (const auto& opt : options_) known_prefix |= opt.key.rfind(key + ".", 0) == 0;
+        GCQ_CHECK(known_prefix, "gcq::config", source << ": unknown option '" << key << "'");
+        walk(it.value(), key);
+      } else {
+        fail("gcq::config", source + ": unknown option '" + key + "' (gcq --help lists the options)");
+      }
+    }
+  };
+  walk(overlay, "");
+}
+
+void Schema::apply(Json& base, const std::vector<std::pair<std::string, std::string>>& overrides,
+                   const std::string& source) const {
+  for (const auto& [key, text] : overrides) {
+    const OptionSpec* o = find(key);
+    GCQ_CHECK(o, "gcq::config", source << ": unknown option '" << key << "'");
+    Json v = Json::parse(text, nullptr, /*allow_exceptions=*/false);
+    if (v.is_discarded()) v = text;
+    // Strings that look like numbers stay strings where the option is a string.
+    if (o->value.is_string() && !v.is_string()) v = text;
+    const std::string bad = o->check ? o->check(v) : "";
+    GCQ_CHECK(bad.empty(), "gcq::config", source << ": --" << key << " must be " << bad << ", got '" << text << "'");
+    *slot(base, key) = v;
+  }
+}
+
+void Schema::check_all(const Json& cfg, const std::string& source) const {
+  Json copy = defaults();
+  merge(copy, cfg, source);
+}
+
+const Json& config_at(const Json& cfg, const std::string& key) {
+  const Json* cur = &cfg;
+  for (const auto& part : split_key(key)) {
+    GCQ_CHECK(cur->is_object() && cur->contains(part), "gcq::config", "missing option '" << key << "'");
+    cur = &(*cur)[part];
+  }
+  return *cur;
+}
+
+const Schema& schema() {
+  static const Schema s = [] {
+    Schema s;
+    const double inf = std::numeric_limits<double>::infinity();
+    // CANN (method §2)
+    s.add("cann.n", 16, "neurons per torus axis N (a code has D = N^2 neurons)", int_in(2, 256));
+    s.add("cann.tau", 1.0, "CANN time constant tau", number_in(0, inf, true));
+    s.add("cann.a", 0.5, "bump width a (radians)", number_in(0, M_PI, true));
+    s.add("cann.J", 4.0, "recurrent strength J", number_in(0, inf, true));
+    s.add("cann.k", 0.0, "global inhibition k; 0 derives it from cann.inhibition", number_in(0, inf));
+    s.add("cann.inhibition", 0.5, "32 pi a^2 k / (J^2 rho) when k is derived; a bump needs (0, 1]",
+          number_in(0, 1, true));
+    s.add("cann.dt", 0.05, "Euler time step of the dynamics", number_in(0, inf, true));
+    // Codebook (method §3)
+    s.add("codebook.resolution", 1, "r: K = (r N)^2 bump centres (r > 1: centres between neurons)", int_in(1, 16));
+    s.add("codebook.amplitude", "peak", "code scale: 'peak' (bump peak = codebook.peak) or 'cann' (Eq. 4's A)",
+          one_of({"peak", "cann"}));
+    s.add("codebook.peak", 1.0, "bump peak when codebook.amplitude = peak", number_in(0, inf, true));
+    // Action map (method §3)
+    s.add("actions.groups", 4, "action groups G (modules of a group move together)", int_in(1, 12));
+    s.add("actions.layout", "blocks",
+          "module-to-group layout: 'blocks', 'interleave' or a list of group ids (-1 = static), one per module",
+          [](const Json& v) -> std::string {
+            if (v.is_string() && (v == "blocks" || v == "interleave")) return "";
+            if (v.is_array()) {
+              for (const auto& x : v)
+                if (!x.is_number_integer()) return "'blocks', 'interleave' or a list of integers";
+              return "";
+            }
+            return "'blocks', 'interleave' or a list of integers";
+          });
+    s.add("actions.static", 0, "with layout blocks/interleave: the first S modules are static", int_in(0, 1 << 20));
+    s.add("actions.table", "product",
+          "action id -> moves: 'product' (base-5 digits per group) or a list of move lists "
+          "(stay, +theta, -theta, +phi, -phi), one list per action, one move per group",
+          [](const Json& v) -> std::string {
+            if ((v.is_string() && v == "product") || v.is_array()) return "";
+            return "'product' or a list of move lists";
+          });
+    s.add("actions.step", 1, "lattice steps per move (Delta)", int_in(1, 1024));
+    // Quantizer (method §4)
+    s.add("quantizer.matcher", "auto", "matching implementation: auto, dense, separable, rolled-dense, rolled-separable, gather",
+          one_of({"auto", "dense", "separable", "rolled-dense", "rolled-separable", "gather"}));
+    return s;
+  }();
+  return s;
+}
+
+CannConfig cann_config(const Json& cfg) {
+  CannConfig c;
+  c.n = config_at(cfg, "cann.n").get<int64_t>();
+  c.tau = config_at(cfg, "cann.tau").get<double>();
+  c.a = config_at(cfg, "cann.a").get<double>();
+  c.J = config_at(cfg, "cann.J").get<double>();
+  c.k = config_at(cfg, "cann.k").get<double>();
+  c.inhibition = config_at(cfg, "cann.inhibition").get<double>();
+  c.dt = config_at(cfg, "cann.dt").get<double>();
+  return c;
+}
+
+CodebookConfig codebook_config(const Json& cfg) {
+  CodebookConfig c;
+  c.cann = cann_config(cfg);
+  c.resolution = config_at(cfg, "codebook.resolution").get<int64_t>();
+  c.amplitude = config_at(cfg, "codebook.amplitude").get<std::string>();
+  c.peak = config_at(cfg, "codebook.peak").get<double>();
+  return c;
+}
+
+ActionMap action_map(const Json& cfg, int64_t num_modules) {
+  Json j = config_at(cfg, "actions");
+  // "static" is only meaningful with a named layout; drop the default 0 for explicit lists.
+  if (j["layout"].is_array() && j["static"] == 0) j.erase("static");
+  return action_map_from_json(j, num_modules);
+}
+
+QuantizerOptions quantizer_options(const Json& cfg) {
+  QuantizerOptions q;
+  q.matcher = config_at(cfg, "quantizer.matcher").get<std::string>();
+  return q;
+}
+
+}  // namespace gcq

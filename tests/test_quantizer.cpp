@@ -1,0 +1,354 @@
+// Codebook, action maps and the GCQ quantizer against the loop references in reference.h.
+#include <gtest/gtest.h>
+
+#include "gcq/codebook.h"
+#include "gcq/common.h"
+#include "gcq/config.h"
+#include "gcq/quantizer.h"
+#include "reference.h"
+
+using namespace gcq;
+
+namespace {
+
+CodebookConfig cb_config(int64_t n, int64_t r = 1) {
+  CodebookConfig c;
+  c.cann.n = n;
+  c.resolution = r;
+  return c;
+}
+
+ActionMap blocks_map(int64_t M, int64_t G, int64_t S = 0, int64_t step = 1) {
+  return action_map_from_json({{"groups", G}, {"layout", "blocks"}, {"static", S}, {"step", step}}, M);
+}
+
+// Random actions (B, T-1) and their shifts under `map`.
+torch::Tensor random_actions(const ActionMap& map, int64_t B, int64_t T) {
+  return torch::randint(map.num_actions(), {B, T - 1}, torch::kInt64);
+}
+
+// Latents that are exactly code trajectories of `base` (B, M), plus optional noise.
+torch::Tensor trajectories(const Codebook& cb, const torch::Tensor& base, const torch::Tensor& shifts, double noise = 0) {
+  auto idx = trajectory_indices(cb, base, shifts);  // (B, T, M)
+  auto s = cb.codes().index_select(0, idx.reshape({-1})).view({idx.size(0), idx.size(1), idx.size(2), cb.dim()});
+  return noise > 0 ? s + noise * torch::randn_like(s) : s.clone();
+}
+
+template <class F>
+std::string error_of(F&& f) {
+  try {
+    f();
+  } catch (const Error& e) {
+    return e.what();
+  }
+  return "";
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------- codebook
+
+TEST(Codebook, ShapesAndPeaks) {
+  Codebook cb(cb_config(8));
+  EXPECT_EQ(cb.size(), 64);
+  EXPECT_EQ(cb.dim(), 64);
+  EXPECT_FALSE(cb.codes().requires_grad());
+  // With r = 1 code k peaks at neuron k with the configured peak.
+  auto peak_pos = cb.codes().argmax(1);
+  EXPECT_TRUE(torch::equal(peak_pos, torch::arange(64)));
+  EXPECT_NEAR(cb.codes().max().item<double>(), 1.0, 1e-6);
+}
+
+TEST(Codebook, SubNeuronCentres) {
+  Codebook cb(cb_config(6, 2));
+  EXPECT_EQ(cb.size(), 144);
+  EXPECT_EQ(cb.side(), 12);
+  // Code (2i, 2j) sits on neuron (i, j); code (2i+1, 2j) halfway between two neurons, whose
+  // values are then equal.
+  auto c = cb.codes().view({12, 12, 6, 6});
+  EXPECT_EQ(c[4][6].argmax().item<int64_t>(), 2 * 6 + 3);
+  EXPECT_NEAR(c[5][6][2][3].item<double>(), c[5][6][3][3].item<double>(), 1e-6);
+  EXPECT_LT(c[5][6].max().item<double>(), 1.0);
+}
+
+TEST(Codebook, ShiftIsATorusRoll) {
+  for (int64_t r : {1, 2}) {
+    Codebook cb(cb_config(8, r));
+    const int64_t k = 5 * cb.side() + 7;
+    // r lattice steps along theta = one neuron along theta, with wrap-around.
+    auto moved = cb.codes()[cb.shifted(k, r, 0)].view({8, 8});
+    auto rolled = cb.codes()[k].view({8, 8}).roll({1}, {0});
+    EXPECT_TRUE(torch::allclose(moved, rolled, 1e-6, 1e-6)) << "r = " << r;
+    EXPECT_EQ(cb.shifted(k, cb.side(), -cb.side()), k);
+    EXPECT_EQ(cb.shifted(cb.side() - 1, 0, 1), 0);  // wrap along phi
+  }
+}
+
+TEST(Codebook, NormsAndFactors) {
+  Codebook cb(cb_config(8, 2));
+  EXPECT_TRUE(torch::allclose(cb.norms(), cb.codes().pow(2).sum(1), 1e-5, 1e-6));
+  auto rebuilt = (cb.axis_theta().view({16, 1, 8, 1}) * cb.axis_phi().view({1, 16, 1, 8})).reshape({256, 64});
+  EXPECT_TRUE(torch::allclose(rebuilt, cb.codes(), 1e-6, 1e-7));
+}
+
+TEST(Codebook, CannAmplitude) {
+  auto c = cb_config(16);
+  c.amplitude = "cann";
+  Codebook cb(c);
+  EXPECT_NEAR(cb.codes().max().item<double>(), bump_amplitude(c.cann), 1e-6 * bump_amplitude(c.cann));
+  c.cann.k = 100.0;  // far above the critical inhibition: no bump
+  EXPECT_THROW(Codebook{c}, Error);
+}
+
+// ---------------------------------------------------------------------------- action maps
+
+TEST(ActionMap, ProductTableIsBaseFive) {
+  auto map = blocks_map(8, 2);
+  EXPECT_EQ(map.num_actions(), 25);
+  EXPECT_EQ(map.moves[7][0], Move::kMinusTheta);  // 7 = 2 + 1 * 5
+  EXPECT_EQ(map.moves[7][1], Move::kPlusTheta);
+  EXPECT_EQ(map.module_group, (std::vector<int64_t>{0, 0, 0, 0, 1, 1, 1, 1}));
+}
+
+TEST(ActionMap, CumulativeShifts) {
+  // One group: stay, up (+theta), down, right (+phi), left; two static modules first.
+  Json j = {{"groups", 1}, {"static", 2}, {"table", {{"stay"}, {"+theta"}, {"-theta"}, {"+phi"}, {"-phi"}}}};
+  auto map = action_map_from_json(j, 3);
+  auto actions = torch::tensor({1, 1, 4, 2}, torch::kInt64).view({1, 4});
+  auto sh = map.cumulative_shifts(actions, 8);  // (1, 5, 3, 2)
+  ASSERT_EQ(sh.sizes(), (std::vector<int64_t>{1, 5, 3, 2}));
+  auto moving = sh.select(2, 2);
+  EXPECT_TRUE(torch::equal(moving.select(0, 0), torch::tensor({0, 0, 1, 0, 2, 0, 2, 7, 1, 7}).view({5, 2})));
+  EXPECT_EQ(sh.select(2, 0).abs().sum().item<int64_t>(), 0);  // static modules never move
+}
+
+TEST(ActionMap, ValidationErrors) {
+  EXPECT_NE(error_of([] { action_map_from_json({{"groups", 1}, {"table", {{"stay"}, {"stay"}}}}, 2); }).find("injective"),
+            std::string::npos);
+  EXPECT_NE(error_of([] { action_map_from_json({{"groups", 2}, {"table", {{"stay"}}}}, 2); }).find("one per group"),
+            std::string::npos);
+  EXPECT_NE(error_of([] { action_map_from_json({{"groups", 1}, {"table", {{"north"}}}}, 2); }).find("unknown move 'north'"),
+            std::string::npos);
+  EXPECT_NE(error_of([] { action_map_from_json({{"groups", 3}}, 4); }).find("split evenly"), std::string::npos);
+  EXPECT_NE(error_of([] { action_map_from_json({{"groups", 1}, {"layout", {0, 2}}}, 2); }).find("group 2"),
+            std::string::npos);
+  EXPECT_NE(error_of([] { action_map_from_json({{"groups", 1}, {"colour", 2}}, 2); }).find("unknown key actions.colour"),
+            std::string::npos);
+  auto map = blocks_map(4, 1);
+  auto msg = error_of([&] { map.cumulative_shifts(torch::tensor({0, 1, 2, 9}, torch::kInt64).view({2, 2}), 8); });
+  EXPECT_NE(msg.find("action id 9 at sample 1, step 1"), std::string::npos) << msg;
+}
+
+// ---------------------------------------------------------------------------- shift-sum
+
+TEST(ShiftSum, KernelAndGatherMatchLoops) {
+  torch::manual_seed(1);
+  for (int64_t S : {1, 3, 8}) {
+    auto x = torch::randn({2, 5, 3, S, S});
+    auto sh = torch::randint(S, {2, 5, 3, 2}, torch::kInt64);
+    auto ref = reference::shift_sum(x, sh);
+    EXPECT_TRUE(torch::allclose(shift_sum(x, sh).to(torch::kFloat64), ref, 1e-5, 1e-5)) << "S = " << S;
+    EXPECT_TRUE(torch::allclose(shift_sum_gather(x, sh).to(torch::kFloat64), ref, 1e-5, 1e-5)) << "S = " << S;
+  }
+}
+
+// ---------------------------------------------------------------------------- matching
+
+struct MatchCase {
+  int64_t n, r, B, T, M, G, step;
+  double noise;  // < 0: pure random latents, else trajectories + noise
+};
+
+// Conformance: every matcher that supports a case equals the loop reference exactly.
+TEST(Match, EveryMatcherEqualsReference) {
+  const std::vector<MatchCase> cases = {
+      {4, 1, 3, 1, 4, 2, 1, -1},  // T = 1: per-frame quantization
+      {6, 1, 2, 5, 4, 2, 1, -1},   // random latents
+      {8, 1, 2, 7, 6, 3, 1, 0.3},  // noisy trajectories, wrap-around from long walks
+      {8, 1, 2, 9, 4, 1, 3, 0.5},  // step 3
+      {5, 2, 2, 6, 4, 2, 1, 0.3},  // sub-neuron centres, half-neuron moves (rolled unsupported)
+      {5, 2, 2, 6, 4, 2, 2, 0.3},  // sub-neuron centres, whole-neuron moves
+  };
+  torch::manual_seed(7);
+  int checked = 0;
+  for (const auto& c : cases) {
+    Codebook cb(cb_config(c.n, c.r));
+    auto map = blocks_map(c.M, c.G, 0, c.step);
+    auto shifts = map.cumulative_shifts(random_actions(map, c.B, c.T), cb.side());
+    auto base = torch::randint(cb.size(), {c.B, c.M}, torch::kInt64);
+    auto latents = c.noise < 0 ? torch::randn({c.B, c.T, c.M, cb.dim()}) : trajectories(cb, base, shifts, c.noise);
+    auto ref = reference::match(cb, latents, shifts);
+    for (const auto& name : matcher_names()) {
+      if (!matcher_supports(name, cb, shifts)) {
+        EXPECT_TRUE(name.rfind("rolled", 0) == 0 && c.r > 1 && c.step % c.r != 0) << name;
+        continue;
+      }
+      EXPECT_TRUE(torch::equal(match(cb, latents, shifts, name), ref)) << name << " n=" << c.n << " r=" << c.r
+                                                                       << " T=" << c.T << " step=" << c.step;
+      ++checked;
+    }
+    EXPECT_TRUE(torch::equal(match(cb, latents, shifts, "auto"), ref));
+  }
+  EXPECT_EQ(checked, 5 * 5 + 3);
+}
+
+TEST(Match, ExactTrajectoryIsRecoveredAndReproduced) {
+  torch::manual_seed(3);
+  Codebook cb(cb_config(8));
+  auto map = blocks_map(6, 2);
+  auto actions = random_actions(map, 4, 12);
+  auto shifts = map.cumulative_shifts(actions, cb.side());
+  auto base = torch::randint(cb.size(), {4, 6}, torch::kInt64);
+  auto latents = trajectories(cb, base, shifts);
+  GcqQuantizer q(cb, map);
+  auto out = q.forward(latents, actions);
+  EXPECT_TRUE(torch::equal(out.indices, base));
+  EXPECT_TRUE(torch::equal(out.quantized, latents));
+  EXPECT_EQ(out.commitment.item<double>(), 0.0);
+}
+
+TEST(Match, OffsettingAllShiftsOffsetsTheIndices) {
+  // Adding a constant c to every D_t turns candidate i's trajectory into that of i + c, so the
+  // winner moves by -c: the cognitive map is equivariant.
+  torch::manual_seed(4);
+  for (int64_t r : {1, 2}) {
+    Codebook cb(cb_config(6, r));
+    auto map = blocks_map(4, 2);
+    auto shifts = map.cumulative_shifts(random_actions(map, 3, 5), cb.side());
+    auto latents = torch::randn({3, 5, 4, cb.dim()});
+    auto k = match(cb, latents, shifts);
+    const int64_t ct = 2, cp = cb.side() - 1;
+    auto offset = torch::tensor({ct, cp}, torch::kInt64).view({1, 1, 1, 2});
+    auto k2 = match(cb, latents, (shifts + offset).remainder(cb.side()));
+    auto expect = k.clone();
+    for (int64_t i = 0; i < expect.numel(); ++i)
+      expect.view({-1})[i] = cb.shifted(k.view({-1})[i].item<int64_t>(), -ct, -cp);
+    EXPECT_TRUE(torch::equal(k2, expect)) << "r = " << r;
+  }
+}
+
+TEST(Match, TiesGoToTheLowestIndex) {
+  // Integer codes make every distance exact; the clip lies halfway between the trajectories of
+  // bases i and j, equally far from both and farther from every other.
+  const int64_t n = 4, side = 4;
+  auto codes = 2 * torch::eye(16);
+  Codebook cb(codes, n, side);
+  auto map = blocks_map(2, 1);
+  auto actions = torch::tensor({1, 3, 3, 2}, torch::kInt64).view({1, 4});
+  auto shifts = map.cumulative_shifts(actions, side);
+  auto bi = torch::tensor({{9, 2}}, torch::kInt64), bj = torch::tensor({{3, 14}}, torch::kInt64);
+  auto latents = 0.5 * (trajectories(cb, bi, shifts) + trajectories(cb, bj, shifts));
+  auto expect = torch::tensor({{3, 2}}, torch::kInt64);
+  EXPECT_TRUE(torch::equal(reference::match(cb, latents, shifts), expect));
+  for (const auto& name : matcher_names())
+    if (matcher_supports(name, cb, shifts)) EXPECT_TRUE(torch::equal(match(cb, latents, shifts, name), expect)) << name;
+  // Zero latents tie every candidate of a bump codebook: all matchers pick code 0.
+  Codebook bumps(cb_config(6));
+  auto zeros = torch::zeros({1, 5, 2, 36});
+  auto sh = map.cumulative_shifts(torch::tensor({1, 2, 3, 4}, torch::kInt64).view({1, 4}), 6);
+  for (const auto& name : matcher_names())
+    EXPECT_EQ(match(bumps, zeros, sh, name).abs().sum().item<int64_t>(), 0) << name;
+}
+
+TEST(Match, StaticCaseIsNearestCode) {
+  torch::manual_seed(5);
+  Codebook cb(cb_config(6, 2));
+  auto s = torch::randn({4, 1, 3, 36});
+  auto shifts = torch::zeros({4, 1, 3, 2}, torch::kInt64);
+  auto nearest = torch::cdist(s.view({12, 36}).to(torch::kFloat64), cb.codes().to(torch::kFloat64)).argmin(1).view({4, 3});
+  EXPECT_TRUE(torch::equal(match(cb, s, shifts), nearest));
+}
+
+TEST(Match, LargeBatchChunksGiveTheSameAnswer) {
+  // More than one chunk of the working set (16M floats) on the non-rolled path.
+  torch::manual_seed(6);
+  Codebook cb(cb_config(16));
+  auto map = blocks_map(64, 4);
+  auto actions = random_actions(map, 70, 16);
+  auto shifts = map.cumulative_shifts(actions, 16);
+  auto latents = torch::randn({70, 16, 64, 256});
+  auto a = match(cb, latents, shifts, "dense");
+  auto b = match(cb, latents, shifts, "rolled-dense");
+  auto c = match(cb, latents.narrow(0, 0, 1), shifts.narrow(0, 0, 1), "dense");
+  EXPECT_TRUE(torch::equal(a, b));
+  EXPECT_TRUE(torch::equal(a.narrow(0, 0, 1), c));
+}
+
+// ---------------------------------------------------------------------------- straight-through
+
+TEST(Quantizer, GradientsOnlyThroughStraightThroughAndCommitment) {
+  torch::manual_seed(8);
+  Codebook cb(cb_config(6));
+  auto map = blocks_map(4, 2);
+  GcqQuantizer q(cb, map);
+  auto actions = random_actions(map, 3, 6);
+  auto s = torch::randn({3, 6, 4, 36}, torch::requires_grad());
+  auto g = torch::randn({3, 6, 4, 36});
+  const double beta = 0.25;
+  auto out = q.forward(s, actions);
+  (out.quantized * g).sum().add(out.commitment * beta).backward();
+  // By hand: d/ds [<q, g> + beta mean((s - sg[q])^2)] = g + 2 beta (s - q) / numel.
+  auto qv = out.quantized.detach();
+  auto expect = g + 2 * beta * (s.detach() - qv) / static_cast<double>(s.numel());
+  EXPECT_TRUE(torch::allclose(s.grad(), expect, 1e-6, 1e-7));
+  // Same as the plain autograd formulation s + sg[q - s].
+  auto s2 = s.detach().clone().requires_grad_(true);
+  auto q2 = s2 + (qv - s2).detach();
+  auto c2 = (s2 - qv).pow(2).mean();
+  (q2 * g).sum().add(c2 * beta).backward();
+  EXPECT_TRUE(torch::allclose(s.grad(), s2.grad(), 1e-6, 1e-7));
+  EXPECT_NEAR(out.commitment.item<double>(), c2.item<double>(), 1e-6);
+  EXPECT_TRUE(torch::equal(qv, cb.codes().index_select(0, out.codes.view({-1})).view(s.sizes())));
+}
+
+TEST(Quantizer, LearnableCodesTakeTheAutogradRoute) {
+  torch::manual_seed(9);
+  Codebook fixed(cb_config(6));
+  auto learn = Codebook(fixed.codes().clone().requires_grad_(true), 6, 6);
+  auto map = blocks_map(2, 1);
+  auto actions = random_actions(map, 2, 4);
+  auto s = torch::randn({2, 4, 2, 36});
+  auto a = GcqQuantizer(fixed, map).forward(s, actions);
+  auto b = GcqQuantizer(learn, map).forward(s, actions);
+  EXPECT_TRUE(torch::equal(a.indices, b.indices));
+  EXPECT_TRUE(torch::allclose(a.quantized, b.quantized, 1e-5, 1e-6));  // s + (q - s) rounds
+  EXPECT_NEAR(a.commitment.item<double>(), b.commitment.item<double>(), 1e-6);
+}
+
+// ---------------------------------------------------------------------------- bad input
+
+TEST(Quantizer, BadInputNamesTheProblem) {
+  Codebook cb(cb_config(6));
+  auto map = blocks_map(4, 2);
+  GcqQuantizer q(cb, map);
+  auto actions = torch::zeros({2, 3}, torch::kInt64);
+  EXPECT_NE(error_of([&] { q.forward(torch::randn({2, 4, 36}), actions); }).find("(B, T, M, D)"), std::string::npos);
+  EXPECT_NE(error_of([&] { q.forward(torch::randn({2, 4, 4, 35}), actions); }).find("D = 35"), std::string::npos);
+  EXPECT_NE(error_of([&] { q.forward(torch::randn({2, 4, 3, 36}), actions); }).find("M = 3"), std::string::npos);
+  EXPECT_NE(error_of([&] { q.forward(torch::randn({2, 4, 4, 36}), torch::zeros({2, 2}, torch::kInt64)); })
+                .find("(B, T-1) = (2, 3)"),
+            std::string::npos);
+  auto nan = torch::randn({2, 4, 4, 36});
+  nan[1][2][3][5] = std::numeric_limits<float>::quiet_NaN();
+  auto msg = error_of([&] { q.forward(nan, actions); });
+  EXPECT_NE(msg.find("NaN or Inf (first at sample 1, frame 2, module 3)"), std::string::npos) << msg;
+  EXPECT_NE(error_of([&] { q.forward(torch::randn({2, 4, 4, 36}), torch::full({2, 3}, 25, torch::kInt64)); })
+                .find("action id 25"),
+            std::string::npos);
+  auto bad_shifts = torch::full({2, 4, 4, 2}, 6, torch::kInt64);
+  EXPECT_NE(error_of([&] { match(cb, torch::randn({2, 4, 4, 36}), bad_shifts); }).find("reduced modulo"),
+            std::string::npos);
+  Codebook explicit_codes(torch::eye(36), 6, 6);
+  EXPECT_NE(error_of([&] { match(explicit_codes, torch::randn({2, 4, 4, 36}), torch::zeros({2, 4, 4, 2}, torch::kInt64),
+                                 "rolled-dense"); })
+                .find("cannot match"),
+            std::string::npos);
+  EXPECT_THROW(GcqQuantizer(cb, map, QuantizerOptions{"fft"}), Error);
+}
+
+TEST(CodeUsage, CountsAndPerplexity) {
+  auto u = code_usage(torch::tensor({0, 0, 1, 1}, torch::kInt64), 4);
+  EXPECT_EQ(u.used, 2);
+  EXPECT_NEAR(u.perplexity, 2.0, 1e-9);
+  EXPECT_EQ(u.counts[1].item<int64_t>(), 2);
+}
