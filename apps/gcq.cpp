@@ -30,6 +30,7 @@ struct ConfigFlags {
     sub->add_option("--threads", threads, "CPU threads (default: GCQ_THREADS or all cores)");
     for (const auto& o : gcq::schema().options())
       flags[o.key] = sub->add_option("--" + o.key, values[o.key], o.help + " [default: " + o.value.dump() + "]")
+                         ->type_name("VALUE")
                          ->group("Config options");
   }
 

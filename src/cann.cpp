@@ -187,15 +187,32 @@ namespace {
 
 // Demo constants that CannDemoOptions does not expose. Input peaks are in units of U0, the
 // settled bump's peak of U, so they mean the same thing for any (N, a, J, k).
-constexpr double kTransientPeak = 1.0;   // transient input: about as strong as the bump itself
-static double kTrackPeak = 0.15;      // moving input: weak, it only nudges the bump along
-static int64_t kAgents = 48;          // independent agents (networks) walked in one batch
-constexpr double kArenaPeriods = 3.0;    // arena side, in torus periods (2 pi)
-static double kSpeed = 0.5;           // agent speed, arena units (radians of the torus) per tau
-static double kTurn = 1.5;            // heading diffusion, radians per sqrt(tau)
-static int64_t kMapBins = 72;         // rate-map bins per arena side
-constexpr int64_t kTrajectorySteps = 1200;
-constexpr int64_t kCanvas = 320;         // trajectory image side, pixels
+constexpr double kTransientPeak = 1.0;  // transient input: about as strong as the bump itself
+// Moving input: half the bump's peak. The bump trails it by about 3.4 tau x speed (measured at
+// N = 16), so speed and strength together set how sharp the firing map is.
+constexpr double kTrackPeak = 0.5;
+constexpr double kSpeed = 0.1;          // agent speed, arena units (torus radians) per tau
+constexpr double kTurn = 0.2;           // heading diffusion, radians per sqrt(tau): long straight runs
+constexpr double kArenaPeriods = 3.0;   // arena side, in torus periods (2 pi)
+constexpr int64_t kMaxAgents = 128;     // independent agents (networks) walked in one batch
+constexpr int64_t kMapBins = 48;        // rate-map bins per arena side
+constexpr int64_t kCanvas = 320;        // trajectory image side, pixels
+
+// Many agents cover the arena in few steps, but the batch stays under LibTorch's parallel grain
+// so each op runs on one thread: on a busy 2-core machine with 2 OpenMP threads, 128 agents at
+// N = 16 (exactly one grain, so parallel) took 89 s, 127 agents 1.5 s (measured).
+int64_t walk_agents(int64_t n) {
+  return std::clamp<int64_t>((at::internal::GRAIN_SIZE - 1) / (n * n), 1, kMaxAgents);
+}
+
+// State (N, N) as an image with theta to the right and phi up, as in trajectory.png, rolled
+// (the torus has no edge) so that the neuron nearest (theta, phi) sits in the middle.
+torch::Tensor torus_image(const torch::Tensor& t, double theta, double phi) {
+  const int64_t n = t.size(0);
+  const double h = kTwoPi / static_cast<double>(n);
+  const int64_t si = n / 2 - std::lround((theta + kPi) / h), sj = n / 2 - std::lround((phi + kPi) / h);
+  return t.roll({si, sj}, {0, 1}).t().flip({0}).contiguous();
+}
 
 // The arena maps onto the torus through a 60-degree basis: the torus periods are the arena
 // vectors 2 pi (1, 0) and 2 pi (1/2, sqrt(3)/2), so a neuron fires on a hexagonal lattice.
@@ -209,11 +226,12 @@ struct Rgb {
   uint8_t r, g, b;
 };
 
-void put_pixel(torch::Tensor& canvas, int64_t y, int64_t x, Rgb c) {
+// A dot of size x size pixels, wrapped at the edges as the torus is.
+void put_pixel(torch::Tensor& canvas, int64_t y, int64_t x, Rgb c, int64_t size = 2) {
   auto a = canvas.accessor<uint8_t, 3>();
   const int64_t h = canvas.size(0), w = canvas.size(1);
-  for (int64_t dy = -1; dy <= 0; ++dy)
-    for (int64_t dx = -1; dx <= 0; ++dx) {
+  for (int64_t dy = 0; dy < size; ++dy)
+    for (int64_t dx = 0; dx < size; ++dx) {
       const int64_t yy = ((y + dy) % h + h) % h, xx = ((x + dx) % w + w) % w;
       a[yy][xx][0] = c.r;
       a[yy][xx][1] = c.g;
@@ -222,17 +240,17 @@ void put_pixel(torch::Tensor& canvas, int64_t y, int64_t x, Rgb c) {
 }
 
 // Draws a path of torus points as short wrapped segments, theta to the right and phi up.
-void draw_torus_path(torch::Tensor& canvas, const std::vector<std::pair<double, double>>& path, Rgb c) {
+void draw_torus_path(torch::Tensor& canvas, const std::vector<std::pair<double, double>>& path, Rgb c, int64_t size) {
   const double px = static_cast<double>(canvas.size(1)) / kTwoPi;
   for (size_t i = 0; i + 1 < path.size(); ++i) {
     const double t0 = path[i].first, p0 = path[i].second;
-    const double dt = wrap_angle(path[i + 1].first - t0), dp = wrap_angle(path[i + 1].second - p0);
-    const int64_t pieces = 1 + static_cast<int64_t>(std::hypot(dt, dp) * px);
+    const double dth = wrap_angle(path[i + 1].first - t0), dph = wrap_angle(path[i + 1].second - p0);
+    const int64_t pieces = 1 + static_cast<int64_t>(std::hypot(dth, dph) * px);
     for (int64_t s = 0; s <= pieces; ++s) {
       const double f = static_cast<double>(s) / pieces;
-      const double t = t0 + f * dt + kPi, p = p0 + f * dp + kPi;  // [0, 2 pi) up to wrapping
+      const double t = t0 + f * dth + kPi, p = p0 + f * dph + kPi;  // [0, 2 pi) up to wrapping
       put_pixel(canvas, canvas.size(0) - 1 - static_cast<int64_t>(std::floor(p * px)),
-                static_cast<int64_t>(std::floor(t * px)), c);
+                static_cast<int64_t>(std::floor(t * px)), c, size);
     }
   }
 }
@@ -258,11 +276,6 @@ std::string cann_demo(const CannDemoOptions& options) {
   GCQ_CHECK(std::isfinite(options.noise) && options.noise >= 0, op, "expected noise >= 0, got " << options.noise);
   GCQ_CHECK(!options.out_dir.empty(), op, "expected an output directory, got an empty out_dir");
   torch::NoGradGuard no_grad;
-  if (getenv("TP")) kTrackPeak = atof(getenv("TP"));
-  if (getenv("AG")) kAgents = atoi(getenv("AG"));
-  if (getenv("SP")) kSpeed = atof(getenv("SP"));
-  if (getenv("TU")) kTurn = atof(getenv("TU"));
-  if (getenv("MB")) kMapBins = atoi(getenv("MB"));
   const Cann cann(options.cann);
   const CannConfig& cfg = cann.config();
   const int64_t n = cfg.n;
@@ -308,7 +321,9 @@ std::string cann_demo(const CannDemoOptions& options) {
             "the network settled to the zero state: the transient input (peak " << peak << ") did not form a bump");
   const auto analytic = cann.bump_rate(settled.first, settled.second);
   const double profile_error = (r_settled - analytic).abs().max().item<double>() / a_amp;
-  const double peak_ratio = r_settled.max().item<double>() / a_amp;
+  // Total activity, not the peak: an off-lattice bump's peak falls between neurons.
+  const double analytic_activity = analytic.sum().item<double>();
+  const double activity_ratio = r_settled.sum().item<double>() / analytic_activity;
 
   // Eq. 5: <e_c, I> for every lattice centre c at once. e_c is separable, so the scores are the
   // axis profiles' correlation with I along each axis: A P I P^T, P (centres, neurons).
@@ -318,18 +333,33 @@ std::string cann_demo(const CannDemoOptions& options) {
   const double best_theta = angles[best / n].item<double>(), best_phi = angles[best % n].item<double>();
   const double off_theta = std::abs(wrap_angle(settled.first - best_theta));
   const double off_phi = std::abs(wrap_angle(settled.second - best_phi));
-  const bool eq5_holds = std::max(off_theta, off_phi) < 0.5 * spacing;
+  const double lattice_off = std::max(off_theta, off_phi);
+  const bool nearest_is_argmax = lattice_off < 0.5 * spacing;
+  // The same argmax over a codebook 8 times finer per axis, K = (8N)^2, close to the continuum's.
+  // The lattice verdict alone fails whenever that argmax lies near a cell boundary. Eq. 5 is
+  // template matching to first order in I; measured over 10 seeds at noise 0.5 the settled centre
+  // lay a median 0.17 spacings from the fine argmax, the worst 0.88.
+  const int64_t fine_n = 8 * n;
+  const auto fine_angles = -kPi + kTwoPi * torch::arange(fine_n, f64) / static_cast<double>(fine_n);
+  const auto fine_profiles = cann.axis_profile(fine_angles, cfg.a);  // (8N, N)
+  const int64_t fine_best = torch::matmul(torch::matmul(fine_profiles, input), fine_profiles.t()).argmax().item<int64_t>();
+  const double fine_theta = fine_angles[fine_best / fine_n].item<double>();
+  const double fine_phi = fine_angles[fine_best % fine_n].item<double>();
+  const double fine_off = std::max(std::abs(wrap_angle(settled.first - fine_theta)),
+                                   std::abs(wrap_angle(settled.second - fine_phi)));
+  const bool eq5_holds = fine_off < 0.5 * spacing;
   const double settle_seconds = seconds_since(t_settle);
 
   // (b) The moving bump. Each agent walks smoothly in a square arena, reflecting at its walls; a
-  // weak bump-shaped input sits at the agent's torus position and pulls the network's bump along.
+  // weaker bump-shaped input sits at the agent's torus position and pulls the network's bump along.
   // One neuron's rate, binned by the agent's arena position, is its firing map.
   const auto t_walk = std::chrono::steady_clock::now();
   const double side = kArenaPeriods * kTwoPi;
+  const int64_t agents = walk_agents(n);
   std::uniform_real_distribution<double> in_arena(0.0, side), heading0(-kPi, kPi);
-  std::vector<double> px(kAgents), py(kAgents), heading(kAgents);
-  std::vector<double> tor_theta(kAgents), tor_phi(kAgents);
-  for (int64_t b = 0; b < kAgents; ++b) {
+  std::vector<double> px(agents), py(agents), heading(agents);
+  std::vector<double> tor_theta(agents), tor_phi(agents);
+  for (int64_t b = 0; b < agents; ++b) {
     px[b] = in_arena(gen);
     py[b] = in_arena(gen);
     heading[b] = heading0(gen);
@@ -338,14 +368,14 @@ std::string cann_demo(const CannDemoOptions& options) {
   // Start on the analytic bump under each agent so the map has no transient from U = 0.
   auto uw = bumps_at(cann, torch::tensor(tor_theta, f64), torch::tensor(tor_phi, f64), u0,
                      std::sqrt(2.0) * cfg.a);  // (B, N, N)
-  const int64_t cell_i = n / 2, cell_j = n / 2;  // the neuron at (theta, phi) = (0, 0)
+  const int64_t cell_i = n / 2, cell_j = n / 2;  // the middle neuron, at (0, 0) for even N
   std::vector<double> rate_sum(kMapBins * kMapBins, 0.0), visits(kMapBins * kMapBins, 0.0);
   std::vector<std::pair<double, double>> input_path, bump_path;
   double lag_sum = 0, lag_max = 0;
   int64_t lag_count = 0;
   const int64_t warmup = std::min<int64_t>(options.walk_steps / 10, static_cast<int64_t>(5.0 * cfg.tau / cfg.dt));
   for (int64_t t = 0; t < options.walk_steps; ++t) {
-    for (int64_t b = 0; b < kAgents; ++b) {
+    for (int64_t b = 0; b < agents; ++b) {
       heading[b] += kTurn * std::sqrt(cfg.dt) * normal(gen);
       double x = px[b] + kSpeed * cfg.dt * std::cos(heading[b]);
       double y = py[b] + kSpeed * cfg.dt * std::sin(heading[b]);
@@ -369,12 +399,10 @@ std::string cann_demo(const CannDemoOptions& options) {
     const auto cell = r.select(-1, cell_j).select(-1, cell_i).contiguous();         // (B,)
     const auto ca = centres.accessor<double, 2>();
     const auto cr = cell.accessor<double, 1>();
-    if (t < kTrajectorySteps) {
-      input_path.emplace_back(tor_theta[0], tor_phi[0]);
-      bump_path.emplace_back(ca[0][0], ca[0][1]);
-    }
+    input_path.emplace_back(tor_theta[0], tor_phi[0]);
+    bump_path.emplace_back(ca[0][0], ca[0][1]);
     if (t < warmup) continue;
-    for (int64_t b = 0; b < kAgents; ++b) {
+    for (int64_t b = 0; b < agents; ++b) {
       const double lag = torus_distance(ca[b][0] - tor_theta[b], ca[b][1] - tor_phi[b]);
       lag_sum += lag;
       lag_max = std::max(lag_max, lag);
@@ -391,11 +419,12 @@ std::string cann_demo(const CannDemoOptions& options) {
   // analytic rate A g(theta_cell - theta(x)) g(phi_cell - phi(x)) at each bin's centre.
   auto rate_map = torch::zeros({kMapBins, kMapBins}, f64);  // rows: y from top (high) to bottom
   auto ideal_map = torch::zeros({kMapBins, kMapBins}, f64);
+  auto visited_mask = torch::ones({kMapBins, kMapBins}, torch::kBool);  // true where never visited
+  auto vm = visited_mask.accessor<bool, 2>();
   auto rm = rate_map.accessor<double, 2>();
   auto im = ideal_map.accessor<double, 2>();
   const double cell_theta = angles[cell_i].item<double>(), cell_phi = angles[cell_j].item<double>();
   int64_t visited = 0;
-  double sx = 0, sy = 0, sxx = 0, syy = 0, sxy = 0;
   for (int64_t by = 0; by < kMapBins; ++by)
     for (int64_t bx = 0; bx < kMapBins; ++bx) {
       const int64_t row = kMapBins - 1 - by;
@@ -404,17 +433,15 @@ std::string cann_demo(const CannDemoOptions& options) {
       im[row][bx] = a_amp * std::exp(-(dth * dth + dph * dph) / (2.0 * cfg.a * cfg.a));
       const double v = visits[by * kMapBins + bx];
       if (v <= 0) continue;
+      vm[row][bx] = false;
       rm[row][bx] = rate_sum[by * kMapBins + bx] / v;
       ++visited;
-      sx += rm[row][bx];
-      sy += im[row][bx];
-      sxx += rm[row][bx] * rm[row][bx];
-      syy += im[row][bx] * im[row][bx];
-      sxy += rm[row][bx] * im[row][bx];
     }
-  const double nv = static_cast<double>(std::max<int64_t>(visited, 1));
-  const double map_corr = (sxy / nv - sx * sy / (nv * nv)) /
-                          std::sqrt(std::max(1e-300, (sxx / nv - sx * sx / (nv * nv)) * (syy / nv - sy * sy / (nv * nv))));
+  const auto seen = visited_mask.logical_not();
+  const double map_corr =
+      visited > 1 ? torch::corrcoef(torch::stack({rate_map.masked_select(seen), ideal_map.masked_select(seen)}))[0][1]
+                        .item<double>()
+                  : std::nan("");
   const double coverage = static_cast<double>(visited) / static_cast<double>(kMapBins * kMapBins);
   const double walk_seconds = seconds_since(t_walk);
 
@@ -422,8 +449,11 @@ std::string cann_demo(const CannDemoOptions& options) {
   const std::string dir = options.out_dir;
   const int64_t zoom = std::max<int64_t>(1, 256 / n);
   save_png(dir + "/bump.png",
-           tile({upscale(colormap(input, input.min().item<double>(), input.max().item<double>()), zoom),
-                 upscale(colormap(r_settled, 0.0, a_amp), zoom), upscale(colormap(analytic, 0.0, a_amp), zoom)},
+           tile({upscale(colormap(torus_image(input, settled.first, settled.second), input.min().item<double>(),
+                                  input.max().item<double>()),
+                         zoom),
+                 upscale(colormap(torus_image(r_settled, settled.first, settled.second), 0.0, a_amp), zoom),
+                 upscale(colormap(torus_image(analytic, settled.first, settled.second), 0.0, a_amp), zoom)},
                 3, 4));
 
   std::vector<double> step_times(times.begin(), times.end() - 1);
@@ -431,7 +461,9 @@ std::string cann_demo(const CannDemoOptions& options) {
   dyn.title = "CANN settling: input on for t < " + fmt(options.input_steps * cfg.dt) + " tau";
   dyn.xlabel = "time (tau)";
   dyn.ylabel = "activity";
-  dyn.series = {{"total rate sum r", times, activity}, {"max U", times, max_u}};
+  dyn.series = {{"total rate sum r", times, activity},
+                {"max U", times, max_u},
+                {"Eq. 4 sum e", {times.front(), times.back()}, {analytic_activity, analytic_activity}}};
   plot_lines(dir + "/dynamics.png", dyn);
   PlotSpec conv;
   conv.title = "CANN convergence";
@@ -443,9 +475,10 @@ std::string cann_demo(const CannDemoOptions& options) {
 
   const int64_t map_zoom = std::max<int64_t>(1, 288 / kMapBins);
   const double map_hi = std::max(rate_map.max().item<double>(), 1e-300);
+  auto map_rgb = colormap(rate_map, 0.0, map_hi);  // bins the agents never visited are drawn grey
+  map_rgb.index_put_({visited_mask}, torch::tensor({128, 128, 128}, torch::kUInt8));
   save_png(dir + "/grid_pattern.png",
-           tile({upscale(colormap(rate_map, 0.0, map_hi), map_zoom), upscale(colormap(ideal_map, 0.0, a_amp), map_zoom)},
-                2, 4));
+           tile({upscale(map_rgb, map_zoom), upscale(colormap(ideal_map, 0.0, a_amp), map_zoom)}, 2, 4));
 
   auto canvas = torch::full({kCanvas, kCanvas, 3}, 255, torch::kUInt8);
   for (int64_t i = 0; i < n; ++i)
@@ -454,8 +487,8 @@ std::string cann_demo(const CannDemoOptions& options) {
       put_pixel(canvas, kCanvas - 1 - static_cast<int64_t>((angles[j].item<double>() + kPi) * f),
                 static_cast<int64_t>((angles[i].item<double>() + kPi) * f), {190, 190, 190});
     }
-  draw_torus_path(canvas, input_path, {230, 60, 40});
-  draw_torus_path(canvas, bump_path, {30, 70, 200});
+  draw_torus_path(canvas, bump_path, {30, 70, 200}, 2);
+  draw_torus_path(canvas, input_path, {230, 60, 40}, 1);
   save_png(dir + "/trajectory.png", canvas);
 
   nlohmann::json j;
@@ -476,12 +509,15 @@ std::string cann_demo(const CannDemoOptions& options) {
                  {"noise", options.noise},
                  {"input_centre", {in_theta, in_phi}},
                  {"settled_centre", {settled.first, settled.second}},
-                 {"eq5_argmax_site", {best_theta, best_phi}},
-                 {"eq5_offset_in_spacings", std::max(off_theta, off_phi) / spacing},
+                 {"eq5_lattice_argmax", {best_theta, best_phi}},
+                 {"eq5_lattice_offset_in_spacings", lattice_off / spacing},
+                 {"eq5_nearest_codeword_is_argmax", nearest_is_argmax},
+                 {"eq5_fine_argmax", {fine_theta, fine_phi}},
+                 {"eq5_fine_offset_in_spacings", fine_off / spacing},
                  {"eq5_holds", eq5_holds},
                  {"input_to_settled_distance", torus_distance(settled.first - in_theta, settled.second - in_phi)},
                  {"profile_max_abs_error_over_A", profile_error},
-                 {"peak_rate_over_A", peak_ratio},
+                 {"activity_over_eq4", activity_ratio},
                  {"final_du_dt_norm", du_norm.back()},
                  {"seconds", settle_seconds},
                  {"time", times},
@@ -490,7 +526,7 @@ std::string cann_demo(const CannDemoOptions& options) {
                  {"du_dt_norm", du_norm},
                  {"centre_theta", centre_theta},
                  {"centre_phi", centre_phi}};
-  j["walk"] = {{"agents", kAgents},
+  j["walk"] = {{"agents", agents},
                {"steps", options.walk_steps},
                {"warmup_steps", warmup},
                {"input_peak", kTrackPeak * u0},
@@ -514,15 +550,19 @@ std::string cann_demo(const CannDemoOptions& options) {
   os << "settling: input at (" << fmt(in_theta) << ", " << fmt(in_phi) << "), noise " << options.noise
      << " x peak; settled at (" << fmt(settled.first) << ", " << fmt(settled.second) << "), final ||dU/dt|| "
      << fmt(du_norm.back(), 3) << "\n";
-  os << "  Eq. 5: argmax_c <e_c, I> at lattice site (" << fmt(best_theta) << ", " << fmt(best_phi) << "), offset "
-     << fmt(std::max(off_theta, off_phi) / spacing, 3) << " spacings: " << (eq5_holds ? "holds" : "FAILS") << "\n";
-  os << "  Eq. 4: settled profile max |r - e| / A = " << fmt(profile_error, 3) << ", peak r / A = "
-     << fmt(peak_ratio, 6) << "  (" << fmt(settle_seconds, 3) << " s)\n";
-  os << "moving bump: " << kAgents << " agents x " << options.walk_steps << " steps, mean tracking error "
+  os << "  Eq. 5, K = N^2 codebook: argmax_c <e_c, I> at (" << fmt(best_theta) << ", " << fmt(best_phi)
+     << "), settled " << fmt(lattice_off / spacing, 3) << " spacings away: nearest codeword "
+     << (nearest_is_argmax ? "is" : "is NOT") << " the argmax\n";
+  os << "  Eq. 5, K = (8N)^2 codebook: argmax at (" << fmt(fine_theta) << ", " << fmt(fine_phi) << "), settled "
+     << fmt(fine_off / spacing, 3) << " spacings away: " << (eq5_holds ? "holds" : "FAILS")
+     << " (tolerance half a spacing)\n";
+  os << "  Eq. 4: settled profile max |r - e| / A = " << fmt(profile_error, 3) << ", sum r / sum e = "
+     << fmt(activity_ratio, 6) << "  (" << fmt(settle_seconds, 3) << " s)\n";
+  os << "moving bump: " << agents << " agents x " << options.walk_steps << " steps, mean tracking error "
      << fmt(lag_sum / std::max<int64_t>(lag_count, 1), 3) << " rad (max " << fmt(lag_max, 3)
      << "), map coverage " << fmt(100 * coverage, 3) << "%, correlation with the ideal hexagonal map "
      << fmt(map_corr, 3) << "  (" << fmt(walk_seconds, 3) << " s)\n";
-  os << "wrote bump.png (input | settled r | Eq. 4), dynamics.png, convergence.png, grid_pattern.png (measured | ideal), "
+  os << "wrote bump.png (input | settled r | Eq. 4, rolled to centre the bump), dynamics.png, convergence.png, grid_pattern.png (measured | ideal), "
         "trajectory.png (red input, blue bump), summary.json to "
      << dir;
   return os.str();

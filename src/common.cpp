@@ -1,7 +1,10 @@
 // Errors, shape strings, atomic writes and thread setup.
 #include "gcq/common.h"
 
+#include <malloc.h>
 #include <unistd.h>
+
+#include <climits>
 
 #include <cstdio>
 #include <cstdlib>
@@ -61,7 +64,20 @@ void make_dirs(const std::string& path) {
             path << ": cannot create directory" << (ec ? ": " + ec.message() : std::string()));
 }
 
+void tune_allocator() {
+  // glibc maps every large tensor with mmap and unmaps it on free, so each training step
+  // page-faults its buffers in afresh; on small VMs that costs more than the arithmetic
+  // (measured: 0.5 s to first-touch 134 MB, 8 ms to refill it). Keep freed memory instead.
+  static bool done = false;
+  if (done) return;
+  done = true;
+  mallopt(M_MMAP_MAX, 0);
+  mallopt(M_TRIM_THRESHOLD, INT_MAX);
+  mallopt(M_TOP_PAD, 64 << 20);
+}
+
 int setup_threads(int n) {
+  tune_allocator();
   if (n <= 0) {
     const char* env = std::getenv("GCQ_THREADS");
     if (env && *env) n = std::atoi(env);

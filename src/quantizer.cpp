@@ -187,7 +187,8 @@ torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, const torc
       auto c5 = c.view({bc, T, M, S, S});
       scores = (gather ? shift_sum_gather(c5, shc) : shift_sum_any(c5, shc)).view({bc * M, K});
     }
-    if (!torch::isfinite(scores).all().item<bool>()) fail_non_finite(op, sc, b0);
+    // NaN and Inf propagate into the scores and their sum; one reduction checks them all.
+    if (!std::isfinite(scores.sum(torch::kFloat64).item<double>())) fail_non_finite(op, sc, b0);
     out.narrow(0, b0, bc).copy_(scores.argmax(1).view({bc, M}));
   }
   return out;
@@ -204,54 +205,90 @@ torch::Tensor trajectory_indices(const Codebook& cb, const torch::Tensor& base, 
 
 namespace {
 
+// Fused CPU kernels for the straight-through op: q = codes[index] with sum (s - q)^2 in the
+// same pass, and the backward g + c (s - codes[index]) without reading q back. Rows are the
+// B*T*M codes; the codebook (K x D) stays in cache.
+double gather_commit_cpu(const float* s, const float* codes, const int64_t* index, float* q, int64_t rows, int64_t D) {
+  return at::parallel_reduce(
+      0, rows, 64, 0.0,
+      [&](int64_t b, int64_t e, double acc) {
+        for (int64_t r = b; r < e; ++r) {
+          const float* c = codes + index[r] * D;
+          const float* x = s + r * D;
+          float* o = q + r * D;
+          float part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+          int64_t d = 0;
+          for (; d + 8 <= D; d += 8)
+            for (int l = 0; l < 8; ++l) {
+              o[d + l] = c[d + l];
+              const float diff = x[d + l] - c[d + l];
+              part[l] += diff * diff;
+            }
+          for (; d < D; ++d) {
+            o[d] = c[d];
+            part[0] += (x[d] - c[d]) * (x[d] - c[d]);
+          }
+          double row = 0;
+          for (float p : part) row += p;
+          acc += row;
+        }
+        return acc;
+      },
+      std::plus<double>());
+}
+
+void straight_through_backward_cpu(const float* s, const float* codes, const int64_t* index, const float* g, float coef,
+                                   float* out, int64_t rows, int64_t D) {
+  at::parallel_for(0, rows, 64, [&](int64_t b, int64_t e) {
+    for (int64_t r = b; r < e; ++r) {
+      const float* c = codes + index[r] * D;
+      const float* x = s + r * D;
+      float* o = out + r * D;
+      if (g) {
+        const float* gr = g + r * D;
+        for (int64_t d = 0; d < D; ++d) o[d] = gr[d] + coef * (x[d] - c[d]);
+      } else {
+        for (int64_t d = 0; d < D; ++d) o[d] = coef * (x[d] - c[d]);
+      }
+    }
+  });
+}
+
+bool fused_ok(const torch::Tensor& t) { return t.device().is_cpu() && t.scalar_type() == torch::kFloat32 && t.is_contiguous(); }
+
 struct StraightThrough : public torch::autograd::Function<StraightThrough> {
   static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, torch::Tensor s,
                                                 torch::Tensor codes, torch::Tensor index) {
-    auto q = codes.index_select(0, index.reshape({-1})).view(s.sizes());
-    torch::Tensor commit;
-    if (s.device().is_cpu() && s.scalar_type() == torch::kFloat32 && s.is_contiguous()) {
-      const float* ps = s.data_ptr<float>();
-      const float* pq = q.data_ptr<float>();
-      const int64_t n = s.numel();
-      const double sum = at::parallel_reduce(
-          0, n, 1 << 16, 0.0,
-          [&](int64_t b, int64_t e, double acc) {
-            double part = 0;
-            for (int64_t i = b; i < e; ++i) {
-              const float d = ps[i] - pq[i];
-              part += static_cast<double>(d) * d;
-            }
-            return acc + part;
-          },
-          std::plus<double>());
-      commit = torch::tensor(n ? sum / static_cast<double>(n) : 0.0, s.options());
+    auto flat = index.reshape({-1}).contiguous();
+    const int64_t D = codes.size(1), rows = flat.numel();
+    torch::Tensor q, commit;
+    if (fused_ok(s) && fused_ok(codes) && flat.scalar_type() == torch::kInt64) {
+      q = torch::empty(s.sizes(), s.options());
+      const double sum = gather_commit_cpu(s.data_ptr<float>(), codes.data_ptr<float>(), flat.data_ptr<int64_t>(),
+                                           q.data_ptr<float>(), rows, D);
+      commit = torch::tensor(rows ? sum / static_cast<double>(rows * D) : 0.0, s.options());
     } else {
+      q = codes.index_select(0, flat).view(s.sizes());
       commit = (s - q).pow(2).mean();
     }
-    ctx->save_for_backward({s, q});
+    ctx->save_for_backward({s, codes, flat});
     return {q, commit};
   }
 
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
     auto saved = ctx->get_saved_variables();
-    auto s = saved[0], q = saved[1];
+    auto s = saved[0], codes = saved[1], flat = saved[2];
     auto gq = grads[0], gc = grads[1];
+    const double coef = gc.defined() ? 2.0 * gc.item<double>() / static_cast<double>(std::max<int64_t>(1, s.numel())) : 0.0;
     torch::Tensor gs;
-    const double c = gc.defined() ? 2.0 * gc.item<double>() / static_cast<double>(std::max<int64_t>(1, s.numel())) : 0.0;
-    if (s.device().is_cpu() && s.scalar_type() == torch::kFloat32 && s.is_contiguous() && q.is_contiguous() &&
-        (!gq.defined() || gq.is_contiguous())) {
+    if (fused_ok(s) && fused_ok(codes) && (!gq.defined() || fused_ok(gq))) {
       gs = torch::empty_like(s);
-      const float* ps = s.data_ptr<float>();
-      const float* pq = q.data_ptr<float>();
-      const float* pg = gq.defined() ? gq.data_ptr<float>() : nullptr;
-      float* po = gs.data_ptr<float>();
-      const float cf = static_cast<float>(c);
-      at::parallel_for(0, s.numel(), 1 << 16, [&](int64_t b, int64_t e) {
-        for (int64_t i = b; i < e; ++i) po[i] = (pg ? pg[i] : 0.0f) + cf * (ps[i] - pq[i]);
-      });
+      straight_through_backward_cpu(s.data_ptr<float>(), codes.data_ptr<float>(), flat.data_ptr<int64_t>(),
+                                    gq.defined() ? gq.data_ptr<float>() : nullptr, static_cast<float>(coef),
+                                    gs.data_ptr<float>(), flat.numel(), codes.size(1));
     } else {
-      gs = (s - q) * c;
+      gs = (s - codes.index_select(0, flat).view(s.sizes())) * coef;
       if (gq.defined()) gs = gs + gq;
     }
     return {gs, torch::Tensor(), torch::Tensor()};

@@ -299,6 +299,13 @@ TEST(Quantizer, GradientsOnlyThroughStraightThroughAndCommitment) {
   EXPECT_TRUE(torch::allclose(s.grad(), s2.grad(), 1e-6, 1e-7));
   EXPECT_NEAR(out.commitment.item<double>(), c2.item<double>(), 1e-6);
   EXPECT_TRUE(torch::equal(qv, cb.codes().index_select(0, out.codes.view({-1})).view(s.sizes())));
+  // The unfused route (float64 latents) gives the same values and gradients.
+  auto s3 = s.detach().to(torch::kFloat64).requires_grad_(true);
+  auto out3 = q.forward(s3, actions);
+  torch::autograd::backward({out3.quantized, out3.commitment}, {g.to(torch::kFloat64), torch::full({}, beta, torch::kFloat64)});
+  EXPECT_TRUE(torch::equal(out3.indices, out.indices));
+  EXPECT_TRUE(torch::allclose(s3.grad().to(torch::kFloat32), s.grad(), 1e-5, 1e-6));
+  EXPECT_NEAR(out3.commitment.item<double>(), out.commitment.item<double>(), 1e-6);
 }
 
 TEST(Quantizer, LearnableCodesTakeTheAutogradRoute) {

@@ -41,7 +41,11 @@ void atomic_write_file(const std::string& path, const std::function<void(const s
 // Creates a directory and its parents; fails with the path when that is impossible.
 void make_dirs(const std::string& path);
 
-// Sets LibTorch's intra-op threads: n > 0 as given, else GCQ_THREADS or all cores.
+// Sets LibTorch's intra-op threads (n > 0 as given, else GCQ_THREADS or all cores) and tunes
+// the allocator (tune_allocator). Call once at program start.
 int setup_threads(int n = 0);
+// Keeps freed memory in the process instead of returning it to the system after every
+// large tensor (see common.cpp for why).
+void tune_allocator();
 
 }  // namespace gcq
