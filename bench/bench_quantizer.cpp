@@ -119,7 +119,7 @@ Result run_case(const std::string& method, const Shape& sh, int reps, int thread
   const int64_t peak = peak_rss_bytes() - rss0;
   // Warm-up until the heap has grown to its steady size (see tune_allocator): a step that
   // extends the heap pays page faults that later steps do not.
-  for (int w = 0; w < 3; ++w) step();
+  for (int w = 0; w < (reps > 3 ? 3 : 1); ++w) step();
   std::vector<double> times;
   for (int r = 0; r < reps; ++r) {
     auto t0 = std::chrono::steady_clock::now();
@@ -189,7 +189,7 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
-  const std::pair<Shape, int> small = {{32, 16, 256, 4, 16}, 7}, large = {{1, 16, 256, 4, 64}, 3};
+  const std::pair<Shape, int> small = {{32, 16, 256, 4, 16}, 7}, large = {{1, 16, 256, 4, 64}, 2};
   std::vector<std::pair<Shape, int>> shapes = {small, large};
   if (only_small) shapes = {small};
   if (only_large) shapes = {large};
@@ -202,6 +202,7 @@ int main(int argc, char** argv) {
     std::printf("%-18s %10s %10s %10s %9s %9s  %s\n", "method", "ms", "peak MB", "work MB", "speedup", "mem ratio", "check");
     Result base;
     for (const auto& m : methods) {
+      if (m == "expanded-glibc" && sh.n >= 64) continue;  // 13 GB and minutes a step: once is enough
       Result r = run_forked(m, sh, reps, threads);
       if (m == "expanded") base = r;
       all_ok &= r.ok;

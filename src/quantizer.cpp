@@ -171,7 +171,8 @@ torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, const torc
   auto sh = shifts.to(s.device());
   if (rolled) sh = sh.div(S / N, "floor");  // whole neurons
   // Bound the working set (the correlation maps) to about 64 MiB by chunking the batch.
-  const int64_t per_sample = rolled ? M * (D + K) : T * M * K;
+  // The separable correlation holds about four maps of that size at once (two transposes).
+  const int64_t per_sample = (rolled ? M * (D + K) : T * M * K) * (separable ? 4 : 1);
   const int64_t chunk = std::max<int64_t>(1, (int64_t{16} << 20) / std::max<int64_t>(1, per_sample));
   auto out = torch::empty({B, M}, torch::TensorOptions().dtype(torch::kInt64).device(s.device()));
   for (int64_t b0 = 0; b0 < B; b0 += chunk) {

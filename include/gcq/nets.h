@@ -1,0 +1,81 @@
+// Frame encoders and decoders (method §5): an encoder maps frames (N, C, H, W) in [0, 1] to
+// M codes of D neurons (N, M, D); a decoder maps (N, M, D) back to frames. They work frame
+// by frame (world models fold time into N). Three backbones, chosen by name: "vit" (the
+// default, best in the paper), "resnet" (ResNet + fully connected layer) and "hybrid"
+// (ResNet stem + ViT). Every code sees the whole image (an action can change all of it).
+// Left out: per-code-group factorisation, non-square images, dropout.
+#pragma once
+#include <torch/torch.h>
+
+#include <string>
+#include <vector>
+
+namespace gcq {
+
+// Sizes of a backbone. One struct for all three; each backbone reads what it needs.
+struct BackboneConfig {
+  std::string name = "vit";  // one of backbone_names()
+  int64_t image = 32;        // H = W, pixels
+  int64_t channels = 3;      // C
+  int64_t codes = 16;        // M codes per frame
+  int64_t code_dim = 64;     // D neurons per code
+  // Transformer ("vit", "hybrid").
+  int64_t width = 128;       // token width
+  int64_t depth = 4;         // transformer blocks, in the encoder and again in the decoder
+  int64_t heads = 4;         // attention heads; width % heads == 0
+  int64_t patch = 4;         // vit: patch side; hybrid: the conv stem's downsampling (a power of 2)
+  int64_t mlp_ratio = 4;     // MLP hidden width = mlp_ratio * width
+  // Convolutions ("resnet", "hybrid").
+  int64_t base_channels = 32;  // channels of the first stage; stage s has base * 2^s
+  int64_t stages = 3;          // resnet: stride-2 stages (feature map image / 2^stages)
+  int64_t res_blocks = 1;      // residual blocks per stage (the first one resamples)
+};
+
+// Registered backbones, the default first: {"vit", "resnet", "hybrid"}.
+const std::vector<std::string>& backbone_names();
+// Throws gcq::Error naming the offending option ("[gcq::backbone] patch = 5 must divide image = 32").
+void check_backbone_config(const BackboneConfig& config);
+
+// Base of every encoder. forward validates the input and calls the backbone's encode.
+class EncoderImpl : public torch::nn::Module {
+ public:
+  explicit EncoderImpl(BackboneConfig config) : config_(std::move(config)) {}
+  // x (N, C, H, W) float in [0, 1] -> (N, M, D) unconstrained latents.
+  torch::Tensor forward(const torch::Tensor& x);
+  const BackboneConfig& config() const { return config_; }
+
+ protected:
+  virtual torch::Tensor encode(const torch::Tensor& x) = 0;
+
+ private:
+  BackboneConfig config_;
+};
+TORCH_MODULE(Encoder);
+
+// Base of every decoder. The backbone produces logits; forward passes them through a
+// sigmoid, so frames are in [0, 1]. logits() is there for losses that want them (BCE).
+class DecoderImpl : public torch::nn::Module {
+ public:
+  explicit DecoderImpl(BackboneConfig config) : config_(std::move(config)) {}
+  // z (N, M, D) -> (N, C, H, W) in [0, 1].
+  torch::Tensor forward(const torch::Tensor& z);
+  // z (N, M, D) -> (N, C, H, W) pre-sigmoid.
+  torch::Tensor logits(const torch::Tensor& z);
+  const BackboneConfig& config() const { return config_; }
+
+ protected:
+  virtual torch::Tensor decode_logits(const torch::Tensor& z) = 0;
+
+ private:
+  BackboneConfig config_;
+};
+TORCH_MODULE(Decoder);
+
+// Builds the backbone config.name names (after check_backbone_config).
+Encoder make_encoder(const BackboneConfig& config);
+Decoder make_decoder(const BackboneConfig& config);
+
+// Number of scalars in the module's parameters, its submodules' included.
+int64_t parameter_count(const torch::nn::Module& module);
+
+}  // namespace gcq

@@ -1,0 +1,244 @@
+// Encoders and decoders: one conformance test over every registered backbone (shapes,
+// output range, gradients, global context, overfitting a tiny batch, input errors), plus
+// config errors and parameter counts.
+#include <gtest/gtest.h>
+
+#include "gcq/common.h"
+#include "gcq/nets.h"
+
+using namespace gcq;
+
+namespace {
+
+template <class F>
+std::string error_of(F&& f) {
+  try {
+    f();
+  } catch (const Error& e) {
+    return e.what();
+  }
+  return "";
+}
+
+// Small enough that every check below runs in well under a second per backbone.
+BackboneConfig tiny(const std::string& name, int64_t image = 16, int64_t codes = 4, int64_t code_dim = 8) {
+  BackboneConfig c;
+  c.name = name;
+  c.image = image;
+  c.codes = codes;
+  c.code_dim = code_dim;
+  c.width = 32;
+  c.depth = 1;
+  c.heads = 2;
+  c.patch = 4;
+  c.mlp_ratio = 2;
+  c.base_channels = 8;
+  c.stages = 2;
+  return c;
+}
+
+// Random frames of 4 x 4 blocks: structure a small net can memorise in a few steps.
+torch::Tensor blocky_frames(int64_t n, int64_t c, int64_t image) {
+  auto low = torch::rand({n, c, 4, 4});
+  return low.repeat_interleave(image / 4, 2).repeat_interleave(image / 4, 3);
+}
+
+}  // namespace
+
+TEST(Nets, Registry) {
+  const auto& names = backbone_names();
+  ASSERT_EQ(names.size(), 3u);
+  EXPECT_EQ(names[0], "vit");  // the default
+  EXPECT_EQ(BackboneConfig().name, names[0]);
+}
+
+TEST(Nets, Conformance) {
+  torch::manual_seed(0);
+  for (const auto& name : backbone_names()) {
+    SCOPED_TRACE(name);
+
+    // Shapes, including 64 x 64, one channel and a single code; and the defaults.
+    std::vector<BackboneConfig> shapes = {tiny(name), tiny(name, 64, 8, 16), tiny(name, 32, 1, 9)};
+    shapes[2].channels = 1;
+    BackboneConfig defaults;
+    defaults.name = name;
+    shapes.push_back(defaults);
+    defaults.image = 64;
+    shapes.push_back(defaults);
+    for (const auto& c : shapes) {
+      SCOPED_TRACE("image " + std::to_string(c.image) + " codes " + std::to_string(c.codes) + " code_dim " +
+                   std::to_string(c.code_dim));
+      auto enc = make_encoder(c);
+      auto dec = make_decoder(c);
+      torch::NoGradGuard no_grad;
+      auto z = enc(torch::rand({2, c.channels, c.image, c.image}));
+      EXPECT_EQ(z.sizes(), torch::IntArrayRef({2, c.codes, c.code_dim}));
+      auto y = dec(z);
+      EXPECT_EQ(y.sizes(), torch::IntArrayRef({2, c.channels, c.image, c.image}));
+      EXPECT_EQ(enc->config().name, name);
+    }
+
+    const auto c = tiny(name);
+    auto enc = make_encoder(c);
+    auto dec = make_decoder(c);
+
+    // Decoder output is sigmoid(logits), in [0, 1] even for large codes.
+    {
+      torch::NoGradGuard no_grad;
+      auto z = 10 * torch::randn({3, c.codes, c.code_dim});
+      auto y = dec(z);
+      EXPECT_GE(y.min().item<double>(), 0.0);
+      EXPECT_LE(y.max().item<double>(), 1.0);
+      EXPECT_TRUE(torch::allclose(y, torch::sigmoid(dec->logits(z))));
+    }
+
+    // Gradients reach every parameter of both networks.
+    {
+      auto x = torch::rand({3, c.channels, c.image, c.image});
+      auto loss = (dec(enc(x)) - torch::rand_like(x)).pow(2).mean();
+      loss.backward();
+      for (auto* m : {static_cast<torch::nn::Module*>(enc.get()), static_cast<torch::nn::Module*>(dec.get())}) {
+        for (const auto& p : m->named_parameters()) {
+          SCOPED_TRACE(p.key());
+          ASSERT_TRUE(p.value().grad().defined());
+          EXPECT_GT(p.value().grad().abs().max().item<double>(), 0.0);
+        }
+      }
+      enc->zero_grad();
+      dec->zero_grad();
+    }
+
+    // Global context: changing the top-left patch changes every code.
+    {
+      torch::NoGradGuard no_grad;
+      auto x = torch::rand({1, c.channels, c.image, c.image});
+      auto x2 = x.clone();
+      x2.slice(2, 0, c.patch).slice(3, 0, c.patch).fill_(1.0).sub_(x.slice(2, 0, c.patch).slice(3, 0, c.patch));
+      auto diff = (enc(x) - enc(x2)).abs().amax(-1)[0];  // (M,)
+      for (int64_t m = 0; m < c.codes; ++m) EXPECT_GT(diff[m].item<double>(), 1e-6) << "code " << m;
+    }
+
+    // A few Adam steps on 4 images reduce the reconstruction error well below its start.
+    {
+      auto x = blocky_frames(4, c.channels, c.image);
+      std::vector<torch::Tensor> params = enc->parameters();
+      for (const auto& p : dec->parameters()) params.push_back(p);
+      torch::optim::Adam opt(params, torch::optim::AdamOptions(3e-3));
+      double first = 0, last = 0;
+      for (int step = 0; step < 60; ++step) {
+        auto loss = (dec(enc(x)) - x).pow(2).mean();
+        opt.zero_grad();
+        loss.backward();
+        opt.step();
+        (step == 0 ? first : last) = loss.item<double>();
+      }
+      // A constant image would leave about 3/4 of the start (the frames' variance).
+      EXPECT_LT(last, 0.5 * first) << "first " << first << " last " << last;
+      std::printf("%s overfit %g -> %g\n", name.c_str(), first, last);
+    }
+
+    // Bad inputs name what was expected and what arrived.
+    {
+      auto e = error_of([&] { enc(torch::rand({2, 1, 16, 16})); });
+      EXPECT_NE(e.find("expected frames (N, 3, 16, 16)"), std::string::npos) << e;
+      EXPECT_NE(e.find("got (2, 1, 16, 16)"), std::string::npos) << e;
+      EXPECT_NE(e.find(name + " encoder"), std::string::npos) << e;
+      e = error_of([&] { enc(torch::rand({3, 16, 16})); });
+      EXPECT_NE(e.find("got (3, 16, 16)"), std::string::npos) << e;
+      e = error_of([&] { enc(torch::rand({2, 3, 32, 32})); });
+      EXPECT_NE(e.find("got (2, 3, 32, 32)"), std::string::npos) << e;
+      e = error_of([&] { enc(torch::zeros({2, 3, 16, 16}, torch::kUInt8)); });
+      EXPECT_NE(e.find("floating-point"), std::string::npos) << e;
+      e = error_of([&] { dec(torch::rand({2, 5, 8})); });
+      EXPECT_NE(e.find("expected codes (N, M, D) = (N, 4, 8), got (2, 5, 8)"), std::string::npos) << e;
+      EXPECT_NE(e.find(name + " decoder"), std::string::npos) << e;
+      e = error_of([&] { dec(torch::rand({4, 8})); });
+      EXPECT_NE(e.find("got (4, 8)"), std::string::npos) << e;
+      e = error_of([&] { dec->logits(torch::rand({2, 4, 7})); });
+      EXPECT_NE(e.find("got (2, 4, 7)"), std::string::npos) << e;
+    }
+  }
+}
+
+TEST(Nets, BadConfigs) {
+  auto expect_error = [](BackboneConfig c, std::vector<std::string> words) {
+    auto e = error_of([&] { make_encoder(c); });
+    for (const auto& w : words) EXPECT_NE(e.find(w), std::string::npos) << "missing '" << w << "' in: " << e;
+    EXPECT_EQ(error_of([&] { make_decoder(c); }), e);
+  };
+  BackboneConfig c;
+  c.name = "vqgan";
+  expect_error(c, {"[gcq::backbone]", "unknown backbone", "'vqgan'", "vit, resnet, hybrid"});
+  c = BackboneConfig();
+  c.patch = 5;
+  expect_error(c, {"patch = 5", "image = 32"});
+  c = BackboneConfig();
+  c.width = 30;
+  expect_error(c, {"width = 30", "heads = 4"});
+  c = BackboneConfig();
+  c.codes = 0;
+  expect_error(c, {"codes must be >= 1, got 0"});
+  c.codes = 4;
+  c.code_dim = -1;
+  expect_error(c, {"code_dim must be >= 1, got -1"});
+  c = BackboneConfig();
+  c.depth = 0;
+  expect_error(c, {"depth must be >= 1"});
+  c = tiny("resnet", 20);
+  c.stages = 3;
+  expect_error(c, {"resnet", "image = 20", "2^stages"});
+  c.image = 16;
+  c.base_channels = 0;
+  expect_error(c, {"base_channels must be >= 1"});
+  c = tiny("hybrid", 24);
+  c.patch = 3;
+  expect_error(c, {"hybrid", "patch = 3", "power of 2"});
+  // A resnet ignores the transformer's options.
+  c = tiny("resnet");
+  c.width = 30;
+  c.patch = 5;
+  EXPECT_NO_THROW(make_encoder(c));
+}
+
+TEST(Nets, ParameterCount) {
+  EXPECT_EQ(parameter_count(*torch::nn::Linear(3, 5)), 3 * 5 + 5);
+  // The smallest ViT encoder, counted by hand.
+  BackboneConfig c;
+  c.image = 4;
+  c.channels = 1;
+  c.patch = 2;
+  c.width = 4;
+  c.heads = 1;
+  c.depth = 1;
+  c.mlp_ratio = 1;
+  c.codes = 1;
+  c.code_dim = 2;
+  const int64_t embed = 1 * 2 * 2 * 4 + 4;  // conv weight (W, C, p, p) + bias = 20
+  const int64_t pos = 4 * 4, queries = 1 * 4;
+  const int64_t block = 8 /*ln1*/ + (4 * 12 + 12) /*qkv*/ + (4 * 4 + 4) /*proj*/ + 8 /*ln2*/ + (4 * 4 + 4) /*fc1*/ +
+                        (4 * 4 + 4) /*fc2*/;  // 136
+  const int64_t final_ln = 8, head = 4 * 2 + 2;
+  EXPECT_EQ(parameter_count(*make_encoder(c)), embed + pos + queries + block + final_ln + head);  // 194
+  // The default ViT is small enough for a CPU: about 1-3 M parameters for encoder + decoder.
+  const int64_t n = parameter_count(*make_encoder(BackboneConfig())) + parameter_count(*make_decoder(BackboneConfig()));
+  EXPECT_GT(n, 1000000);
+  EXPECT_LT(n, 3000000);
+}
+
+TEST(Nets, RegistersAsSubmodule) {
+  // A world model holds the encoder and decoder as ordinary submodules.
+  struct Model : torch::nn::Module {
+    Model() {
+      auto c = tiny("hybrid");
+      enc = register_module("encoder", make_encoder(c));
+      dec = register_module("decoder", make_decoder(c));
+    }
+    Encoder enc{nullptr};
+    Decoder dec{nullptr};
+  };
+  Model m;
+  EXPECT_EQ(parameter_count(m), parameter_count(*m.enc) + parameter_count(*m.dec));
+  EXPECT_EQ(m.named_parameters().contains("encoder.readout.queries"), true);
+  torch::NoGradGuard no_grad;
+  EXPECT_EQ(m.dec(m.enc(torch::rand({2, 3, 16, 16}))).sizes(), torch::IntArrayRef({2, 3, 16, 16}));
+}
