@@ -340,9 +340,17 @@ QuantizerOutput GcqQuantizer::forward(const torch::Tensor& latents, const torch:
   return forward_shifts(latents, shifts(actions).to(latents.device()));
 }
 
-QuantizerOutput GcqQuantizer::forward_shifts(const torch::Tensor& latents, const torch::Tensor& shifts) const {
+QuantizerOutput GcqQuantizer::forward_shifts(const torch::Tensor& latents, const torch::Tensor& shifts,
+                                             int64_t context) const {
   QuantizerOutput out;
-  out.indices = match(codebook_, latents, shifts, options_.matcher);
+  const int64_t T = latents.dim() == 4 ? latents.size(1) : 0;
+  GCQ_CHECK(context >= 0 && context <= T, "gcq::GcqQuantizer::forward_shifts",
+            "context must be in [0, T] = [0, " << T << "] frames (0 = all), got " << context);
+  if (context > 0 && context < T) {
+    out.indices = match(codebook_, latents.narrow(1, 0, context), shifts.narrow(1, 0, context), options_.matcher);
+  } else {
+    out.indices = match(codebook_, latents, shifts, options_.matcher);
+  }
   out.codes = trajectory_indices(codebook_, out.indices, shifts);
   const auto& codes = codebook_.codes();
   if (codes.requires_grad()) {

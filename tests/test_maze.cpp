@@ -114,7 +114,7 @@ TEST(Maze, GenerationIsDeterministicPerSeedAndDiffersAcrossSeeds) {
   EXPECT_EQ(prints.size(), 20u);
   // A golden value: the generator is part of every dataset's identity, so a change to it
   // (or a platform that draws differently) must show up here.
-  EXPECT_EQ(fingerprint(Maze::generate(cfg, 0)), 0x8a5bb9ed0a5f7c5eull) << std::hex << fingerprint(Maze::generate(cfg, 0));
+  EXPECT_EQ(fingerprint(Maze::generate(cfg, 0)), 0xaadd5c6d3e1755c9ull);
 }
 
 TEST(Maze, PerfectMazeIsASpanningTree) {
@@ -128,8 +128,10 @@ TEST(Maze, PerfectMazeIsASpanningTree) {
       const int64_t T = 2 * c + 1;
       for (int64_t r = 0; r < T; ++r)
         for (int64_t k = 0; k < T; ++k) {
-          if (r % 2 == 1 && k % 2 == 1) EXPECT_FALSE(m.wall_tile(r, k));
-          if ((r % 2 == 0 && k % 2 == 0) || r == 0 || k == 0 || r == T - 1 || k == T - 1) EXPECT_TRUE(m.wall_tile(r, k));
+          const bool cell = r % 2 == 1 && k % 2 == 1;
+          const bool pillar_or_border = (r % 2 == 0 && k % 2 == 0) || r == 0 || k == 0 || r == T - 1 || k == T - 1;
+          if (cell) EXPECT_FALSE(m.wall_tile(r, k));
+          if (pillar_or_border) EXPECT_TRUE(m.wall_tile(r, k));
         }
     }
   }

@@ -207,6 +207,26 @@ TEST(Match, ExactTrajectoryIsRecoveredAndReproduced) {
   EXPECT_EQ(out.commitment.item<double>(), 0.0);
 }
 
+TEST(Quantizer, ContextPrefixPredictsByShifting) {
+  // Matching on the first L frames of a clean trajectory and shifting on reproduces the
+  // remaining frames, even when those frames' latents are noise.
+  torch::manual_seed(10);
+  Codebook cb(cb_config(8));
+  auto map = blocks_map(4, 2);
+  GcqQuantizer q(cb, map);
+  auto actions = random_actions(map, 3, 10);
+  auto shifts = q.shifts(actions);
+  auto base = torch::randint(cb.size(), {3, 4}, torch::kInt64);
+  auto clean = trajectories(cb, base, shifts);
+  auto latents = clean.clone();
+  latents.narrow(1, 4, 6).copy_(torch::randn({3, 6, 4, 64}));
+  auto out = q.forward_shifts(latents, shifts, 4);
+  EXPECT_TRUE(torch::equal(out.indices, base));
+  EXPECT_TRUE(torch::equal(out.quantized, clean));
+  EXPECT_TRUE(torch::equal(out.indices, reference::match(cb, latents.narrow(1, 0, 4), shifts.narrow(1, 0, 4))));
+  EXPECT_THROW(q.forward_shifts(latents, shifts, 11), Error);
+}
+
 TEST(Match, OffsettingAllShiftsOffsetsTheIndices) {
   // Adding a constant c to every D_t turns candidate i's trajectory into that of i + c, so the
   // winner moves by -c: the cognitive map is equivariant.

@@ -65,8 +65,10 @@ class GcqQuantizer {
 
   // latents (B, T, M, D), actions (B, T-1) dataset ids.
   QuantizerOutput forward(const torch::Tensor& latents, const torch::Tensor& actions) const;
-  // Same with shifts (B, T, M, 2) already computed.
-  QuantizerOutput forward_shifts(const torch::Tensor& latents, const torch::Tensor& shifts) const;
+  // Same with shifts (B, T, M, 2) already computed. With context > 0, only the first
+  // `context` frames are matched and the bumps are shifted on for the rest (prediction, and
+  // prefix-matching training); the output still covers all T frames.
+  QuantizerOutput forward_shifts(const torch::Tensor& latents, const torch::Tensor& shifts, int64_t context = 0) const;
 
   const Codebook& codebook() const { return codebook_; }
   const ActionMap& action_map() const { return map_; }
