@@ -31,6 +31,7 @@ add_library(gcq
   src/cann.cpp
   src/codebook.cpp
   src/quantizer.cpp
+  src/checkpoint.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG Threads::Threads)
@@ -50,6 +51,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_cann.cpp
     tests/test_quantizer.cpp
     tests/test_io.cpp
+    tests/test_checkpoint.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

@@ -76,19 +76,31 @@ void fill_tile(uint8_t* image, const MazeGeometry& g, int64_t tile_row, int64_t 
   }
 }
 
-// Frames (..., H, W, 3) as contiguous float32 in [0, 1], plus the number of frames.
-torch::Tensor frames_as_float(const char* op, const char* name, const torch::Tensor& frames, const MazeGeometry& g) {
+// Frames (..., H, W, 3) as a contiguous uint8 or float32 tensor; the metrics read the
+// pixels in place (channel() scales and clamps), so a batch is never copied to float.
+torch::Tensor frames_checked(const char* op, const char* name, const torch::Tensor& frames, const MazeGeometry& g) {
   GCQ_CHECK(frames.dim() >= 3 && frames.size(-1) == 3 && frames.size(-2) == g.image && frames.size(-3) == g.image, op,
             name << ": expected frames (..., " << g.image << ", " << g.image << ", 3), got "
                  << shape_str(frames.sizes()));
   auto t = frames.detach().to(torch::kCPU);
-  if (t.scalar_type() == torch::kUInt8) return (t.to(torch::kFloat32) / 255.0f).contiguous();
+  if (t.scalar_type() == torch::kUInt8) return t.contiguous();
   GCQ_CHECK(t.is_floating_point(), op, name << ": expected uint8 or float frames, got " << dtype_str(t.scalar_type()));
-  return t.to(torch::kFloat32).nan_to_num(0.0).clamp(0, 1).contiguous();
+  return t.to(torch::kFloat32).contiguous();
 }
 
-Location locate_raw(const float* frame, Rgb colour, const MazeGeometry& g) {
-  const float target[3] = {colour.r / 255.0f, colour.g / 255.0f, colour.b / 255.0f};
+inline float channel(uint8_t v) { return static_cast<float>(v) * (1.0f / 255.0f); }
+inline float channel(float v) { return v >= 0.0f ? (v <= 1.0f ? v : 1.0f) : 0.0f; }  // NaN -> 0
+
+// Calls f(pointer to the first pixel) with the tensor's element type.
+template <class F>
+auto with_pixels(const torch::Tensor& t, F&& f) {
+  if (t.scalar_type() == torch::kUInt8) return f(t.data_ptr<uint8_t>());
+  return f(t.data_ptr<float>());
+}
+
+template <class T>
+Location locate_raw(const T* frame, Rgb colour, const MazeGeometry& g) {
+  const float target[3] = {channel(colour.r), channel(colour.g), channel(colour.b)};
   Location best;
   double best_mean = std::numeric_limits<double>::infinity(), best_min = 0;
   for (int64_t r = 0; r < g.cells; ++r)
@@ -96,9 +108,9 @@ Location locate_raw(const float* frame, Rgb colour, const MazeGeometry& g) {
       const int64_t y0 = g.tile_origin(2 * r + 1), x0 = g.tile_origin(2 * c + 1);
       double sum = 0, mn = std::numeric_limits<double>::infinity();
       for (int64_t y = y0; y < y0 + g.pixels; ++y) {
-        const float* px = frame + (y * g.image + x0) * 3;
+        const T* px = frame + (y * g.image + x0) * 3;
         for (int64_t x = 0; x < g.pixels; ++x, px += 3) {
-          const float d0 = px[0] - target[0], d1 = px[1] - target[1], d2 = px[2] - target[2];
+          const float d0 = channel(px[0]) - target[0], d1 = channel(px[1]) - target[1], d2 = channel(px[2]) - target[2];
           const double d = std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
           sum += d;
           mn = std::min(mn, d);
@@ -113,13 +125,17 @@ Location locate_raw(const float* frame, Rgb colour, const MazeGeometry& g) {
 }
 
 // Index of the nearest palette colour: 0 floor, 1 wall, 2 agent, 3 goal.
-int nearest_palette(const float* px) {
-  static const Rgb palette[4] = {kMazeFloor, kMazeWall, kMazeAgent, kMazeGoal};
+template <class T>
+int nearest_palette(const T* px) {
+  static const float palette[4][3] = {{channel(kMazeFloor.r), channel(kMazeFloor.g), channel(kMazeFloor.b)},
+                                      {channel(kMazeWall.r), channel(kMazeWall.g), channel(kMazeWall.b)},
+                                      {channel(kMazeAgent.r), channel(kMazeAgent.g), channel(kMazeAgent.b)},
+                                      {channel(kMazeGoal.r), channel(kMazeGoal.g), channel(kMazeGoal.b)}};
+  const float p0 = channel(px[0]), p1 = channel(px[1]), p2 = channel(px[2]);
   int best = 0;
   float best_d = std::numeric_limits<float>::infinity();
   for (int i = 0; i < 4; ++i) {
-    const float d0 = px[0] - palette[i].r / 255.0f, d1 = px[1] - palette[i].g / 255.0f,
-                d2 = px[2] - palette[i].b / 255.0f;
+    const float d0 = p0 - palette[i][0], d1 = p1 - palette[i][1], d2 = p2 - palette[i][2];
     const float d = d0 * d0 + d1 * d1 + d2 * d2;
     if (d < best_d) best_d = d, best = i;
   }
@@ -419,7 +435,7 @@ void check_maze_dataset_config(const MazeDatasetConfig& config) {
                 << config.seed_offset);
 }
 
-nlohmann::json to_json(const MazeDatasetConfig& c) {
+nlohmann::json maze_dataset_config_to_json(const MazeDatasetConfig& c) {
   return {{"maze", {{"cells", c.maze.cells}, {"image", c.maze.image}, {"loops", c.maze.loops}}},
           {"mazes", c.mazes},
           {"seed_offset", c.seed_offset},
@@ -552,7 +568,7 @@ void save_maze_dataset(const std::string& dir, const MazeDataset& ds) {
   const nlohmann::json meta = {
       {"format", kFormatName},
       {"version", kFormatVersion},
-      {"config", to_json(ds.config)},
+      {"config", maze_dataset_config_to_json(ds.config)},
       {"episodes", ds.episodes()},
       {"frames", ds.steps()},
       {"image", ds.config.maze.image},
@@ -570,7 +586,7 @@ MazeDataset load_maze_dataset(const std::string& dir) {
             meta_path << ": missing; " << dir << " is not a maze dataset folder or its save was interrupted: "
                       << regenerate);
   const auto meta = load_json(meta_path);
-  GCQ_CHECK(meta.is_object() && meta.value("format", "") == kFormatName, op,
+  GCQ_CHECK(meta.is_object() && meta.contains("format") && meta["format"] == kFormatName, op,
             meta_path << ": not a maze dataset description (expected \"format\": \"" << kFormatName << "\")");
   GCQ_CHECK(meta.contains("version") && meta["version"] == kFormatVersion, op,
             meta_path << ": format version " << (meta.contains("version") ? meta["version"].dump() : "missing")
@@ -579,7 +595,10 @@ MazeDataset load_maze_dataset(const std::string& dir) {
   MazeDataset ds;
   ds.config = maze_dataset_config_from_json(meta["config"], meta_path);
   const int64_t E = ds.config.mazes * ds.config.episodes_per_maze;
-  GCQ_CHECK(meta.value("episodes", int64_t(-1)) == E && meta.value("frames", int64_t(-1)) == ds.config.steps, op,
+  auto count = [&](const char* key) {
+    return meta.contains(key) && meta[key].is_number_integer() ? meta[key].get<int64_t>() : int64_t(-1);
+  };
+  GCQ_CHECK(count("episodes") == E && count("frames") == ds.config.steps, op,
             meta_path << ": 'episodes' and 'frames' are " << meta.value("episodes", nlohmann::json()).dump() << " and "
                       << meta.value("frames", nlohmann::json()).dump() << ", but its config gives " << E << " and "
                       << ds.config.steps);
@@ -598,22 +617,23 @@ MazeDataset load_maze_dataset(const std::string& dir) {
 Location locate_colour(const torch::Tensor& frame, Rgb colour, const MazeGeometry& geometry) {
   const char* op = "gcq::locate_colour";
   GCQ_CHECK(frame.dim() == 3, op, "expected one frame (H, W, 3), got " << shape_str(frame.sizes()));
-  const auto f = frames_as_float(op, "frame", frame, geometry);
-  return locate_raw(f.data_ptr<float>(), colour, geometry);
+  const auto f = frames_checked(op, "frame", frame, geometry);
+  return with_pixels(f, [&](const auto* p) { return locate_raw(p, colour, geometry); });
 }
 
 torch::Tensor locate_cells(const torch::Tensor& frames, Rgb colour, const MazeGeometry& geometry) {
-  const auto f = frames_as_float("gcq::locate_cells", "frames", frames, geometry);
+  const auto f = frames_checked("gcq::locate_cells", "frames", frames, geometry);
   const int64_t frame_size = geometry.image * geometry.image * 3, n = f.numel() / frame_size;
   std::vector<int64_t> shape(frames.sizes().begin(), frames.sizes().end() - 3);
   shape.push_back(2);
   auto out = torch::empty(shape, torch::kInt64);
   int64_t* o = out.data_ptr<int64_t>();
-  const float* base = f.data_ptr<float>();
-  for (int64_t i = 0; i < n; ++i) {
-    const Location loc = locate_raw(base + i * frame_size, colour, geometry);
-    o[2 * i] = loc.cell.row, o[2 * i + 1] = loc.cell.col;
-  }
+  with_pixels(f, [&](const auto* base) {
+    for (int64_t i = 0; i < n; ++i) {
+      const Location loc = locate_raw(base + i * frame_size, colour, geometry);
+      o[2 * i] = loc.cell.row, o[2 * i + 1] = loc.cell.col;
+    }
+  });
   return out;
 }
 
@@ -635,23 +655,25 @@ double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth
   const char* op = "gcq::wall_pixel_error";
   GCQ_CHECK(decoded.sizes() == truth.sizes(), op,
             "decoded " << shape_str(decoded.sizes()) << " and truth " << shape_str(truth.sizes()) << " differ in shape");
-  const auto d = frames_as_float(op, "decoded", decoded, geometry);
-  const auto t = frames_as_float(op, "truth", truth, geometry);
+  const auto d = frames_checked(op, "decoded", decoded, geometry);
+  const auto t = frames_checked(op, "truth", truth, geometry);
   const MazeGeometry& g = geometry;
   const int64_t frame_size = g.image * g.image * 3, n = d.numel() / frame_size;
   const int64_t lo = g.offset, hi = g.offset + g.tiles * g.pixels;
-  const float* dp = d.data_ptr<float>();
-  const float* tp = t.data_ptr<float>();
   int64_t wrong = 0, counted = 0;
-  for (int64_t i = 0; i < n; ++i)
-    for (int64_t y = lo; y < hi; ++y)
-      for (int64_t x = lo; x < hi; ++x) {
-        const int64_t at = i * frame_size + (y * g.image + x) * 3;
-        const int truth_class = nearest_palette(tp + at);
-        if (truth_class > 1) continue;  // agent or goal
-        ++counted;
-        wrong += (nearest_palette(dp + at) == 1) != (truth_class == 1);
-      }
+  with_pixels(d, [&](const auto* dp) {
+    with_pixels(t, [&](const auto* tp) {
+      for (int64_t i = 0; i < n; ++i)
+        for (int64_t y = lo; y < hi; ++y)
+          for (int64_t x = lo; x < hi; ++x) {
+            const int64_t at = i * frame_size + (y * g.image + x) * 3;
+            const int truth_class = nearest_palette(tp + at);
+            if (truth_class > 1) continue;  // agent or goal
+            ++counted;
+            wrong += (nearest_palette(dp + at) == 1) != (truth_class == 1);
+          }
+    });
+  });
   return counted ? static_cast<double>(wrong) / static_cast<double>(counted) : 0.0;
 }
 

@@ -130,8 +130,12 @@ TEST(Maze, PerfectMazeIsASpanningTree) {
         for (int64_t k = 0; k < T; ++k) {
           const bool cell = r % 2 == 1 && k % 2 == 1;
           const bool pillar_or_border = (r % 2 == 0 && k % 2 == 0) || r == 0 || k == 0 || r == T - 1 || k == T - 1;
-          if (cell) EXPECT_FALSE(m.wall_tile(r, k));
-          if (pillar_or_border) EXPECT_TRUE(m.wall_tile(r, k));
+          if (cell) {
+            EXPECT_FALSE(m.wall_tile(r, k));
+          }
+          if (pillar_or_border) {
+            EXPECT_TRUE(m.wall_tile(r, k));
+          }
         }
     }
   }
@@ -325,7 +329,7 @@ TEST(MazeDataset, SaveLoadRoundTrip) {
                         "meta.json"})
     EXPECT_TRUE(fs::exists(dir + "/" + f)) << f;
   const auto back = load_maze_dataset(dir);
-  EXPECT_EQ(to_json(back.config), to_json(cfg));
+  EXPECT_EQ(maze_dataset_config_to_json(back.config), maze_dataset_config_to_json(cfg));
   EXPECT_TRUE(torch::equal(back.frames, ds.frames));
   EXPECT_TRUE(torch::equal(back.actions, ds.actions));
   EXPECT_TRUE(torch::equal(back.intended, ds.intended));
@@ -383,7 +387,7 @@ TEST(MazeDataset, BadConfigsNameTheOption) {
   e = error_of([&] { generate_maze_dataset(cfg); });
   EXPECT_NE(e.find("data.steps"), std::string::npos) << e;
 
-  auto j = to_json(small_dataset());
+  auto j = maze_dataset_config_to_json(small_dataset());
   j["maze"]["colour"] = "red";
   e = error_of([&] { maze_dataset_config_from_json(j, "x.json"); });
   EXPECT_NE(e.find("x.json: unknown key 'config.maze.colour'"), std::string::npos) << e;

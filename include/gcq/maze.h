@@ -2,23 +2,6 @@
 // top-down RGB renderer, a step environment, offline random-walk datasets saved as .npy
 // folders, and the object-level metrics read from (decoded) frames: where the agent is,
 // and how many wall pixels are wrong. Left out: partial views, textures, moving goals.
-//
-// Geometry. A maze of c x c cells is a grid of (2c+1) x (2c+1) tiles: cell (r, c) is tile
-// (2r+1, 2c+1), the tiles between cells are walls or passages, the border is wall. It is
-// drawn at `image` x `image` pixels with p = floor(image / (2c+1)) pixels per tile,
-// centred; the leftover margin is floor-coloured. Rows go down the image, columns right.
-//
-// Colours (RGB): floor (0, 0, 0) black, wall (96, 112, 176) grey-blue, agent (230, 40, 40)
-// red, goal (40, 200, 70) green. The agent and the goal fill one cell tile each; the agent
-// is drawn over the goal when they share a cell.
-//
-// Actions: 0 stay, 1 up (row - 1), 2 down (row + 1), 3 left (col - 1), 4 right (col + 1).
-// A move into a wall leaves the agent where it is and its *effective* action is 0 (stay);
-// datasets record effective actions in `actions` and the policy's choices in `intended`.
-//
-// Determinism: everything random is drawn from std::mt19937_64 (fully specified by the
-// standard) through gcq's own bounded draws, never std::*_distribution (implementation-
-// defined), so a seed gives the same maze and episodes on every platform.
 #pragma once
 #include <torch/torch.h>
 
@@ -30,9 +13,19 @@
 
 namespace gcq {
 
+// Determinism: everything random is drawn from std::mt19937_64 (fully specified by the
+// standard) through gcq's own bounded draws, never std::*_distribution (implementation-
+// defined), so a seed gives the same maze and episodes on every platform.
+
+// Actions: 0 stay, 1 up (row - 1), 2 down (row + 1), 3 left (col - 1), 4 right (col + 1).
+// A move into a wall leaves the agent where it is and its *effective* action is 0 (stay);
+// datasets record effective actions in `actions` and the policy's choices in `intended`.
+
 constexpr int kMazeActions = 5;  // A
 extern const char* const kMazeActionNames[kMazeActions];  // "stay", "up", "down", "left", "right"
 
+// Colours: floor black, walls grey-blue, agent red, goal green. The agent and the goal
+// fill one cell tile each; the agent is drawn over the goal when they share a cell.
 struct Rgb {
   uint8_t r, g, b;
 };
@@ -63,7 +56,11 @@ inline bool operator!=(const Cell& a, const Cell& b) { return !(a == b); }
 // The cell one move away, ignoring walls (and the grid's edge).
 Cell neighbour(Cell from, int action);
 
-// Where tiles land in the image; the same for every maze of one MazeConfig.
+// A maze of c x c cells is a grid of (2c+1) x (2c+1) tiles: cell (r, c) is tile (2r+1, 2c+1),
+// the tiles between cells are walls or passages, the border is wall. It is drawn at
+// image x image pixels, p = floor(image / (2c+1)) pixels per tile, centred; the leftover
+// margin is floor-coloured. Rows go down the image, columns right. The geometry is the same
+// for every maze of one MazeConfig.
 struct MazeGeometry {
   int64_t cells = 0;   // c
   int64_t tiles = 0;   // 2c + 1
@@ -158,7 +155,7 @@ struct MazeDatasetConfig {
   uint64_t seed = 0;              // data.seed: episode placement and policy
 };
 void check_maze_dataset_config(const MazeDatasetConfig& config);
-nlohmann::json to_json(const MazeDatasetConfig& config);
+nlohmann::json maze_dataset_config_to_json(const MazeDatasetConfig& config);
 // Unknown or missing keys and bad values are errors naming `source` and the key.
 MazeDatasetConfig maze_dataset_config_from_json(const nlohmann::json& j, const std::string& source);
 uint64_t maze_episode_seed(uint64_t dataset_seed, uint64_t maze_seed, int64_t episode);
