@@ -32,6 +32,7 @@ add_library(gcq
   src/codebook.cpp
   src/quantizer.cpp
   src/checkpoint.cpp
+  src/maze.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG Threads::Threads)
@@ -52,6 +53,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_quantizer.cpp
     tests/test_io.cpp
     tests/test_checkpoint.cpp
+    tests/test_maze.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

@@ -11,6 +11,7 @@
 #include "gcq/common.h"
 #include "gcq/config.h"
 #include "gcq/io.h"
+#include "gcq/maze.h"
 #include "gcq/quantizer.h"
 
 namespace {
@@ -137,6 +138,18 @@ int main(int argc, char** argv) {
   quantize->add_option("--actions", actions_path, "actions .npy, integer ids (B, T-1); optional when T = 1");
   quantize->add_option("--out", quantize_out, "output folder")->capture_default_str();
 
+  auto* preview = app.add_subcommand("maze-preview", "write a PNG grid of random-walk episodes in built-in mazes");
+  gcq::MazeDatasetConfig preview_cfg;
+  std::string preview_out = "out/maze_preview.png";
+  int64_t preview_episodes = 4, preview_frames = 12;
+  preview->add_option("--out", preview_out, "output PNG")->capture_default_str();
+  preview->add_option("--cells", preview_cfg.maze.cells, "maze size in cells")->capture_default_str();
+  preview->add_option("--image", preview_cfg.maze.image, "image side in pixels")->capture_default_str();
+  preview->add_option("--loops", preview_cfg.maze.loops, "fraction of extra inner walls removed")->capture_default_str();
+  preview->add_option("--seed-offset", preview_cfg.seed_offset, "first maze seed")->capture_default_str();
+  preview->add_option("--episodes", preview_episodes, "episodes (rows)")->capture_default_str();
+  preview->add_option("--frames", preview_frames, "frames per episode (columns)")->capture_default_str();
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -146,6 +159,11 @@ int main(int argc, char** argv) {
     if (*cann) {
       demo.cann = gcq::cann_config(cann_flags.resolve());
       std::cout << gcq::cann_demo(demo);
+      return 0;
+    }
+    if (*preview) {
+      gcq::setup_threads(0);
+      std::cout << gcq::maze_preview(preview_cfg, preview_out, preview_episodes, preview_frames) << "\n";
       return 0;
     }
     if (*codebook) return run_codebook(codebook_flags.resolve(), codebook_out);

@@ -142,11 +142,26 @@ int nearest_palette(const T* px) {
   return best;
 }
 
+// numpy's names, which is what a user inspecting the .npy files sees.
+std::string dtype_name(torch::ScalarType t) {
+  switch (t) {
+    case torch::kUInt8: return "uint8";
+    case torch::kInt8: return "int8";
+    case torch::kInt16: return "int16";
+    case torch::kInt32: return "int32";
+    case torch::kInt64: return "int64";
+    case torch::kFloat32: return "float32";
+    case torch::kFloat64: return "float64";
+    case torch::kBool: return "bool";
+    default: return dtype_str(t);
+  }
+}
+
 void expect_array(const char* op, const std::string& name, const torch::Tensor& t, torch::ScalarType dtype,
                   const std::vector<int64_t>& shape, const std::string& why) {
   GCQ_CHECK(t.defined(), op, name << ": missing (undefined tensor)");
   GCQ_CHECK(t.scalar_type() == dtype, op,
-            name << ": dtype " << dtype_str(t.scalar_type()) << ", expected " << dtype_str(dtype));
+            name << ": dtype " << dtype_name(t.scalar_type()) << ", expected " << dtype_name(dtype));
   GCQ_CHECK(t.sizes() == torch::IntArrayRef(shape), op,
             name << ": shape " << shape_str(t.sizes()) << ", expected " << shape_str(shape) << " " << why);
 }

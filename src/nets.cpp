@@ -42,8 +42,11 @@ struct AttentionImpl : torch::nn::Module {
   }
   torch::Tensor forward(const torch::Tensor& x) {  // (N, T, W)
     const int64_t N = x.size(0), T = x.size(1), W = x.size(2), dh = W / heads;
-    auto qkv_ = qkv(x).view({N, T, 3, heads, dh}).permute({2, 0, 3, 1, 4});  // (3, N, h, T, dh)
-    auto q = qkv_[0], k = qkv_[1], v = qkv_[2];
+    // chunk, not select: select's backward writes each gradient into a zeroed full-size copy.
+    auto parts = qkv(x).chunk(3, -1);  // 3 x (N, T, W)
+    auto q = parts[0].view({N, T, heads, dh}).transpose(1, 2);  // (N, h, T, dh)
+    auto k = parts[1].view({N, T, heads, dh}).transpose(1, 2);
+    auto v = parts[2].view({N, T, heads, dh}).transpose(1, 2);
     auto att = torch::softmax(torch::matmul(q, k.transpose(-2, -1)) * (1.0 / std::sqrt(double(dh))), -1);  // (N, h, T, T)
     auto out = torch::matmul(att, v).transpose(1, 2).reshape({N, T, W});  // (N, T, W)
     return proj(out);

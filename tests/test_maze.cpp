@@ -353,7 +353,7 @@ TEST(MazeDataset, LoadErrorsNameTheFile) {
   save_npy(dir + "/goals.npy", ds.goals);
   save_npy(dir + "/positions.npy", ds.positions.to(torch::kInt32));
   e = error_of([&] { load_maze_dataset(dir); });
-  EXPECT_NE(e.find("positions.npy: dtype Int, expected Long"), std::string::npos) << e;
+  EXPECT_NE(e.find("positions.npy: dtype int32, expected int64"), std::string::npos) << e;
 
   save_npy(dir + "/positions.npy", ds.positions);
   EXPECT_EQ(error_of([&] { load_maze_dataset(dir); }), "");

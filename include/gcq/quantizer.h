@@ -72,6 +72,7 @@ class GcqQuantizer {
 
   const Codebook& codebook() const { return codebook_; }
   const ActionMap& action_map() const { return map_; }
+  const QuantizerOptions& options() const { return options_; }
   torch::Tensor shifts(const torch::Tensor& actions) const { return map_.cumulative_shifts(actions, codebook_.side()); }
 
  private:

@@ -1,0 +1,75 @@
+// The GCQ world model: encoder -> GCQ quantizer -> decoder, and prediction by shifting.
+#include "gcq/world_model.h"
+
+#include "gcq/common.h"
+
+namespace gcq {
+
+GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook codebook, ActionMap map,
+                                     QuantizerOptions options)
+    : quantizer_(std::move(codebook), std::move(map), std::move(options)) {
+  const char* op = "gcq::GcqWorldModel";
+  GCQ_CHECK(backbone.codes == quantizer_.action_map().num_modules(), op,
+            "the backbone makes " << backbone.codes << " codes per frame, the action map has "
+                                  << quantizer_.action_map().num_modules() << " modules");
+  GCQ_CHECK(backbone.code_dim == quantizer_.codebook().dim(), op,
+            "the backbone's codes have " << backbone.code_dim << " neurons, the codebook's D = N^2 = "
+                                         << quantizer_.codebook().dim());
+  encoder_ = register_module("encoder", make_encoder(backbone));
+  decoder_ = register_module("decoder", make_decoder(backbone));
+}
+
+torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
+  GCQ_CHECK(frames.dim() == 5, "gcq::GcqWorldModel::encode",
+            "frames must be (B, T, C, H, W), got " << shape_str(frames.sizes()));
+  const int64_t B = frames.size(0), T = frames.size(1);
+  auto z = encoder_->forward(frames.flatten(0, 1));  // (B*T, M, D)
+  return z.view({B, T, z.size(1), z.size(2)});
+}
+
+WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context) {
+  WorldModelOutput out;
+  GCQ_CHECK(frames.dim() == 5 && actions.dim() == 2 && actions.size(0) == frames.size(0) &&
+                actions.size(1) == frames.size(1) - 1,
+            "gcq::GcqWorldModel::forward",
+            "frames must be (B, T, C, H, W) and actions (B, T-1); got " << shape_str(frames.sizes()) << " and "
+                                                                       << shape_str(actions.sizes()));
+  out.latents = encode(frames);
+  const auto shifts = quantizer_.shifts(actions);
+  out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context);
+  const int64_t B = frames.size(0), T = frames.size(1);
+  auto x = decoder_->forward(out.quant.quantized.flatten(0, 1));  // (B*T, C, H, W)
+  out.frames = x.view({B, T, x.size(1), x.size(2), x.size(3)});
+  return out;
+}
+
+torch::Tensor GcqWorldModelImpl::decode_codes(const torch::Tensor& codes) {
+  GCQ_CHECK(codes.dim() == 3, "gcq::GcqWorldModel::decode_codes", "codes must be (B, T, M), got " << shape_str(codes.sizes()));
+  const auto& cb = quantizer_.codebook().codes();
+  const int64_t B = codes.size(0), T = codes.size(1), M = codes.size(2);
+  auto z = cb.to(codes.device()).index_select(0, codes.reshape({-1})).view({B * T, M, cb.size(1)});
+  auto x = decoder_->forward(z);
+  return x.view({B, T, x.size(1), x.size(2), x.size(3)});
+}
+
+torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                                         const torch::Tensor& future_actions) {
+  const char* op = "gcq::GcqWorldModel::predict";
+  GCQ_CHECK(context_frames.dim() == 5 && context_frames.size(1) >= 1, op,
+            "context frames must be (B, L, C, H, W) with L >= 1, got " << shape_str(context_frames.sizes()));
+  const int64_t B = context_frames.size(0), L = context_frames.size(1);
+  GCQ_CHECK(context_actions.dim() == 2 && context_actions.size(0) == B && context_actions.size(1) == L - 1, op,
+            "context actions must be (B, L-1) = (" << B << ", " << L - 1 << "), got " << shape_str(context_actions.sizes()));
+  GCQ_CHECK(future_actions.dim() == 2 && future_actions.size(0) == B && future_actions.size(1) >= 1, op,
+            "future actions must be (B, H) with H >= 1, got " << shape_str(future_actions.sizes()));
+  const int64_t H = future_actions.size(1);
+  auto all_actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1);  // (B, L+H-1)
+  auto shifts = quantizer_.shifts(all_actions);                                                           // (B, L+H, M, 2)
+  auto latents = encode(context_frames);
+  auto base = match(quantizer_.codebook(), latents, shifts.narrow(1, 0, L).to(latents.device()),
+                    quantizer_.options().matcher);
+  auto codes = trajectory_indices(quantizer_.codebook(), base, shifts.narrow(1, L, H).to(base.device()));  // (B, H, M)
+  return decode_codes(codes);
+}
+
+}  // namespace gcq

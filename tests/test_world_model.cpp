@@ -1,0 +1,85 @@
+// The GCQ world model: shapes, gradients through the straight-through path, and prediction
+// by shifting agreeing with context-prefix matching.
+#include <gtest/gtest.h>
+
+#include "gcq/common.h"
+#include "gcq/world_model.h"
+
+using namespace gcq;
+
+namespace {
+
+GcqWorldModel tiny_model(const std::string& backbone = "vit") {
+  BackboneConfig b;
+  b.name = backbone;
+  b.image = 16;
+  b.codes = 4;
+  b.code_dim = 16;  // N = 4
+  b.width = 32;
+  b.depth = 1;
+  b.heads = 2;
+  b.patch = 4;
+  b.base_channels = 8;
+  b.stages = 2;
+  CodebookConfig c;
+  c.cann.n = 4;
+  Json j = {{"groups", 1}, {"static", 2}, {"table", {{"stay"}, {"-theta"}, {"+theta"}, {"-phi"}, {"+phi"}}}};
+  return GcqWorldModel(b, Codebook(c), action_map_from_json(j, 4));
+}
+
+}  // namespace
+
+TEST(WorldModel, ForwardShapesAndGradients) {
+  torch::manual_seed(0);
+  for (const auto& name : backbone_names()) {
+    auto model = tiny_model(name);
+    auto frames = torch::rand({2, 5, 3, 16, 16});
+    auto actions = torch::randint(5, {2, 4}, torch::kInt64);
+    auto out = model->forward(frames, actions);
+    EXPECT_EQ(out.frames.sizes(), frames.sizes()) << name;
+    EXPECT_EQ(out.quant.indices.sizes(), (std::vector<int64_t>{2, 4})) << name;
+    auto loss = (out.frames - frames).pow(2).mean() + 0.25 * out.quant.commitment;
+    loss.backward();
+    int64_t with_grad = 0, total = 0;
+    for (const auto& p : model->encoder()->parameters()) {
+      ++total;
+      with_grad += p.grad().defined() && p.grad().abs().sum().item<double>() > 0;
+    }
+    EXPECT_GT(with_grad, total / 2) << name << ": the encoder must learn through the straight-through path";
+  }
+}
+
+TEST(WorldModel, PredictEqualsContextMatching) {
+  torch::manual_seed(1);
+  auto model = tiny_model();
+  torch::NoGradGuard no_grad;
+  auto frames = torch::rand({2, 7, 3, 16, 16});
+  auto actions = torch::randint(5, {2, 6}, torch::kInt64);
+  auto full = model->forward(frames, actions, 3);  // match on 3 frames, predict 4
+  auto pred = model->predict(frames.narrow(1, 0, 3), actions.narrow(1, 0, 2), actions.narrow(1, 2, 4));
+  EXPECT_EQ(pred.sizes(), (std::vector<int64_t>{2, 4, 3, 16, 16}));
+  EXPECT_TRUE(torch::allclose(pred, full.frames.narrow(1, 3, 4), 1e-5, 1e-6));
+  // The static modules (0, 1) keep one code over the whole horizon.
+  auto codes = full.quant.codes;
+  EXPECT_TRUE(torch::equal(codes.select(2, 0), codes.select(2, 0).narrow(1, 0, 1).expand({2, 7})));
+}
+
+TEST(WorldModel, MismatchedSizesAreErrors) {
+  BackboneConfig b;
+  b.image = 16;
+  b.codes = 3;
+  b.code_dim = 16;
+  b.width = 32;
+  b.heads = 2;
+  CodebookConfig c;
+  c.cann.n = 4;
+  auto map = action_map_from_json({{"groups", 1}}, 4);
+  try {
+    GcqWorldModel m(b, Codebook(c), map);
+    FAIL() << "expected an error";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("3 codes per frame, the action map has 4 modules"), std::string::npos) << e.what();
+  }
+  auto model = tiny_model();
+  EXPECT_THROW(model->forward(torch::rand({2, 5, 3, 16, 16}), torch::zeros({2, 5}, torch::kInt64)), Error);
+}
