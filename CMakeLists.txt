@@ -33,6 +33,10 @@ add_library(gcq
   src/quantizer.cpp
   src/checkpoint.cpp
   src/maze.cpp
+  src/nets.cpp
+  src/metrics.cpp
+  src/world_model.cpp
+  src/train.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG Threads::Threads)
@@ -54,6 +58,8 @@ if(GCQ_BUILD_TESTS)
     tests/test_io.cpp
     tests/test_checkpoint.cpp
     tests/test_maze.cpp
+    tests/test_nets.cpp
+    tests/test_world_model.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

@@ -13,6 +13,7 @@
 #include "gcq/io.h"
 #include "gcq/maze.h"
 #include "gcq/quantizer.h"
+#include "gcq/train.h"
 
 namespace {
 
@@ -150,6 +151,31 @@ int main(int argc, char** argv) {
   preview->add_option("--episodes", preview_episodes, "episodes (rows)")->capture_default_str();
   preview->add_option("--frames", preview_frames, "frames per episode (columns)")->capture_default_str();
 
+  ConfigFlags train_flags, eval_flags;
+  std::string run_dir = "runs/maze";
+  bool resume = false;
+  auto* train = app.add_subcommand("train", "train the GCQ world model on the built-in maze into a run folder");
+  train_flags.add_to(train);
+  train->add_option("--run", run_dir, "run folder (config, checkpoint, metrics)")->capture_default_str();
+  train->add_flag("--resume", resume, "continue the run folder's checkpoint");
+
+  auto* eval = app.add_subcommand("eval", "evaluate a trained run: PSNR/SSIM/agent accuracy per horizon step");
+  eval_flags.add_to(eval);
+  std::string eval_out;
+  eval->add_option("--run", run_dir, "run folder")->capture_default_str();
+  eval->add_option("--out", eval_out, "output folder (default: RUN/eval)");
+
+  auto* predict = app.add_subcommand("predict", "write PNG strips: context | prediction | ground truth");
+  std::string predict_out;
+  int64_t predict_episodes = 4, predict_context = 8, predict_horizon = 16;
+  bool predict_unseen = false;
+  predict->add_option("--run", run_dir, "run folder")->capture_default_str();
+  predict->add_option("--out", predict_out, "output folder (default: RUN/predict)");
+  predict->add_option("--episodes", predict_episodes, "episodes")->capture_default_str();
+  predict->add_option("--context", predict_context, "context frames L")->capture_default_str();
+  predict->add_option("--horizon", predict_horizon, "predicted frames H (at most 16 are drawn)")->capture_default_str();
+  predict->add_flag("--unseen", predict_unseen, "use unseen mazes instead of held-out episodes of training mazes");
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -159,6 +185,38 @@ int main(int argc, char** argv) {
     if (*cann) {
       demo.cann = gcq::cann_config(cann_flags.resolve());
       std::cout << gcq::cann_demo(demo);
+      return 0;
+    }
+    if (*train) {
+      const auto cfg = train_flags.resolve();
+      const auto r = gcq::train_world_model(cfg, run_dir, resume);
+      std::cout << "trained " << r.step << " steps in " << r.seconds << " s: loss " << r.loss << ", PSNR " << r.psnr
+                << " dB (training batch) -> " << run_dir << "\n";
+      return 0;
+    }
+    if (*eval) {
+      // Only eval.* options may change what is evaluated; the model comes from the run.
+      const auto given = eval_flags.resolve();
+      gcq::Json overrides = {{"eval", given["eval"]}};
+      const auto m = gcq::evaluate_world_model(run_dir, eval_out.empty() ? run_dir + "/eval" : eval_out, overrides);
+      for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+        const auto& s = m[set];
+        std::cout << set << ": PSNRr " << s["psnr_r"] << " dB, agent accuracy in context " << s["agent_accuracy_r"];
+        for (const char* h : {"at_1", "at_32", "at_128"})
+          if (s.contains(h))
+            std::cout << " | H=" << std::string(h).substr(3) << ": PSNRp " << s[h]["psnr_p"] << " dB, agent "
+                      << s[h]["agent_accuracy_p"];
+        std::cout << "\n";
+      }
+      std::cout << "(PSNR: " << m["psnr"].get<std::string>() << ") -> "
+                << (eval_out.empty() ? run_dir + "/eval" : eval_out) << "/metrics.json\n";
+      return 0;
+    }
+    if (*predict) {
+      gcq::setup_threads(0);
+      std::cout << gcq::predict_strips(run_dir, predict_out.empty() ? run_dir + "/predict" : predict_out,
+                                       predict_episodes, predict_context, predict_horizon, predict_unseen)
+                << "\n";
       return 0;
     }
     if (*preview) {

@@ -173,6 +173,44 @@ const Schema& schema() {
     // Quantizer (method §4)
     s.add("quantizer.matcher", "auto", "matching implementation: auto, dense, separable, rolled-dense, rolled-separable, gather",
           one_of({"auto", "dense", "separable", "rolled-dense", "rolled-separable", "gather"}));
+    // The maze world model (train / eval / predict)
+    auto boolean = [](const Json& v) -> std::string { return v.is_boolean() ? "" : "true or false"; };
+    s.add("data.cells", 7, "maze size in cells", int_in(3, 64));
+    s.add("data.image", 32, "frame side in pixels", int_in(8, 512));
+    s.add("data.loops", 0.0, "fraction of extra inner walls removed (0 = perfect maze)", number_in(0, 1));
+    s.add("data.mazes", 200, "training mazes (seeds 0 ..)", int_in(1, 1000));
+    s.add("data.episodes_per_maze", 8, "random-walk episodes per training maze", int_in(1, 100000));
+    s.add("data.steps", 48, "frames per training episode", int_in(2, 100000));
+    s.add("data.stay_prob", 0.1, "random walk: probability of staying", number_in(0, 1));
+    s.add("data.momentum", 0.5, "random walk: probability of repeating the last move", number_in(0, 1));
+    s.add("data.seed", 0, "seed of episode placement and walks", int_in(0, 1 << 30));
+    s.add("model.backbone", "vit", "frame encoder/decoder: vit, resnet or hybrid", one_of({"vit", "resnet", "hybrid"}));
+    s.add("model.static_modules", 12, "modules that never move (they carry the maze)", int_in(0, 4096));
+    s.add("model.moving_modules", 4, "modules that move with the agent", int_in(1, 4096));
+    s.add("model.width", 128, "transformer width", int_in(8, 4096));
+    s.add("model.depth", 3, "transformer blocks in the encoder and in the decoder", int_in(1, 64));
+    s.add("model.heads", 4, "attention heads", int_in(1, 64));
+    s.add("model.patch", 4, "ViT patch side (hybrid: conv stem downsampling)", int_in(1, 64));
+    s.add("model.mlp_ratio", 2, "transformer MLP width / width", int_in(1, 16));
+    s.add("model.base_channels", 32, "resnet/hybrid: channels of the first stage", int_in(4, 1024));
+    s.add("model.stages", 3, "resnet: stride-2 stages", int_in(1, 8));
+    s.add("train.steps", 800, "optimizer steps", int_in(1, 100000000));
+    s.add("train.batch", 16, "clips per step", int_in(1, 4096));
+    s.add("train.clip", 8, "frames per clip", int_in(2, 4096));
+    s.add("train.lr", 1e-3, "peak learning rate (Adam)", number_in(0, 1, true));
+    s.add("train.min_lr_ratio", 0.1, "final learning rate / peak (cosine schedule)", number_in(0, 1));
+    s.add("train.warmup", 50, "linear warm-up steps", int_in(0, 100000000));
+    s.add("train.grad_clip", 1.0, "gradient norm clip", number_in(0, inf, true));
+    s.add("train.beta", 0.25, "commitment weight beta (Eq. 10)", number_in(0, inf));
+    s.add("train.change_weight", 20.0, "extra reconstruction weight on pixels that change within a clip", number_in(0, inf));
+    s.add("train.prefix", true, "match on a random prefix of each clip, reconstruct all frames", boolean);
+    s.add("train.seed", 0, "seed of initialisation and clip sampling", int_in(0, 1 << 30));
+    s.add("train.log_every", 10, "steps between metrics lines", int_in(1, 1000000));
+    s.add("train.checkpoint_every", 100, "steps between checkpoints", int_in(1, 100000000));
+    s.add("eval.context", 8, "context frames L matched before predicting", int_in(1, 100000));
+    s.add("eval.horizon", 128, "predicted frames H", int_in(1, 100000));
+    s.add("eval.episodes", 32, "episodes per evaluation set", int_in(1, 100000));
+    s.add("eval.batch", 8, "episodes per evaluation batch", int_in(1, 4096));
     return s;
   }();
   return s;

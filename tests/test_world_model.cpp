@@ -23,7 +23,7 @@ GcqWorldModel tiny_model(const std::string& backbone = "vit") {
   b.stages = 2;
   CodebookConfig c;
   c.cann.n = 4;
-  Json j = {{"groups", 1}, {"static", 2}, {"table", {{"stay"}, {"-theta"}, {"+theta"}, {"-phi"}, {"+phi"}}}};
+  nlohmann::json j = {{"groups", 1}, {"static", 2}, {"table", {{"stay"}, {"-theta"}, {"+theta"}, {"-phi"}, {"+phi"}}}};
   return GcqWorldModel(b, Codebook(c), action_map_from_json(j, 4));
 }
 

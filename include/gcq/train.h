@@ -1,0 +1,50 @@
+// Training and evaluating the GCQ world model on the built-in maze (the project's main job).
+// A run folder holds config.json (the resolved config), checkpoint.pt (model, optimizer,
+// step, RNG; written atomically), metrics.jsonl (one line per logged step) and samples.
+// Left out: other datasets and the two-stage baselines (later issues).
+#pragma once
+#include <torch/torch.h>
+
+#include <string>
+
+#include "gcq/config.h"
+#include "gcq/maze.h"
+#include "gcq/world_model.h"
+
+namespace gcq {
+
+// The maze's action map for the world model: the first model.static_modules modules never
+// move, the model.moving_modules others move with the agent (row -> theta, column -> phi).
+ActionMap maze_action_map(const Json& cfg);
+BackboneConfig backbone_config(const Json& cfg);
+GcqWorldModel build_world_model(const Json& cfg);
+
+// Datasets of a config: training episodes, new episodes of the training mazes, and unseen
+// mazes (seeds from kMazeUnseenSeedBegin); `steps` frames each (0: data.steps).
+MazeDatasetConfig train_data_config(const Json& cfg);
+MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps);
+
+struct TrainSummary {
+  int64_t step = 0;
+  double loss = 0, psnr = 0;  // last logged values
+  double seconds = 0;
+};
+
+// Trains into run_dir. With resume, continues from run_dir/checkpoint.pt (its config must
+// match cfg); without it, a run_dir that already holds a checkpoint is an error. stop_at > 0
+// stops after that step (as an interruption would), leaving a checkpoint.
+TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at = 0);
+
+// Loads the run's config and checkpoint (errors name the file).
+GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out = nullptr);
+
+// Evaluates prediction on held-out episodes of training mazes and on unseen mazes: PSNR (per
+// image, range 1), SSIM, agent accuracy and wall-pixel error per horizon step; codebook usage.
+// Writes metrics.json, psnr_horizon.png and agent_horizon.png into out_dir; returns the metrics.
+Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides);
+
+// Writes PNG strips (context | prediction | ground truth) of a few held-out episodes.
+std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
+                           int64_t horizon, bool unseen);
+
+}  // namespace gcq
