@@ -60,6 +60,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_maze.cpp
     tests/test_nets.cpp
     tests/test_world_model.cpp
+    tests/test_train.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

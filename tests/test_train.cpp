@@ -1,0 +1,97 @@
+// Training runs on a tiny maze: an interrupted and resumed run equals an uninterrupted one,
+// evaluation and prediction write their files, and bad run folders give clear errors.
+#include <gtest/gtest.h>
+
+#include <filesystem>
+
+#include "gcq/checkpoint.h"
+#include "gcq/common.h"
+#include "gcq/io.h"
+#include "gcq/train.h"
+
+using namespace gcq;
+namespace fs = std::filesystem;
+
+namespace {
+
+Json tiny_config() {
+  Json cfg = schema().defaults();
+  Json over = {{"cann", {{"n", 4}}},
+               {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
+               {"model", {{"static_modules", 2}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
+               {"train", {{"steps", 6}, {"batch", 2}, {"clip", 4}, {"log_every", 1}, {"warmup", 2}}},
+               {"eval", {{"context", 3}, {"horizon", 4}, {"episodes", 3}, {"batch", 2}}}};
+  schema().merge(cfg, over, "test");
+  return cfg;
+}
+
+std::string tmp(const std::string& name) {
+  auto p = fs::temp_directory_path() / ("gcq_train_" + name + "_" + std::to_string(::getpid()));
+  fs::remove_all(p);
+  return p.string();
+}
+
+template <class F>
+std::string error_of(F&& f) {
+  try {
+    f();
+  } catch (const Error& e) {
+    return e.what();
+  }
+  return "";
+}
+
+}  // namespace
+
+TEST(Train, ResumeGivesTheSameRunAsNoInterruption) {
+  const auto cfg = tiny_config();
+  const auto a = tmp("a"), b = tmp("b");
+  train_world_model(cfg, a, false);
+  train_world_model(cfg, b, false, 3);  // interrupted after step 3
+  EXPECT_EQ(MetricsLog(b + "/metrics.jsonl").read().size(), 3u);
+  train_world_model(cfg, b, true);
+  auto ma = build_world_model(cfg), mb = build_world_model(cfg);
+  EXPECT_EQ(load_checkpoint(a + "/checkpoint.pt", *ma, nullptr).step, 6);
+  EXPECT_EQ(load_checkpoint(b + "/checkpoint.pt", *mb, nullptr).step, 6);
+  auto pa = ma->parameters(), pb = mb->parameters();
+  ASSERT_EQ(pa.size(), pb.size());
+  for (size_t i = 0; i < pa.size(); ++i) EXPECT_TRUE(torch::equal(pa[i], pb[i])) << "parameter " << i;
+  auto la = MetricsLog(a + "/metrics.jsonl").read(), lb = MetricsLog(b + "/metrics.jsonl").read();
+  ASSERT_EQ(la.size(), lb.size());
+  for (size_t i = 0; i < la.size(); ++i) EXPECT_EQ(la[i]["loss"], lb[i]["loss"]) << "step " << i + 1;
+  fs::remove_all(a);
+  fs::remove_all(b);
+}
+
+TEST(Train, EvaluateAndPredictWriteTheirFiles) {
+  const auto cfg = tiny_config();
+  const auto run = tmp("eval");
+  train_world_model(cfg, run, false);
+  auto m = evaluate_world_model(run, run + "/eval", Json::object());
+  for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+    ASSERT_TRUE(m.contains(set)) << set;
+    EXPECT_EQ(m[set]["psnr_p"].size(), 4u);
+    EXPECT_GT(m[set]["psnr_r"].get<double>(), 0.0);
+    EXPECT_GE(m[set]["agent_accuracy_p"][0].get<double>(), 0.0);
+  }
+  EXPECT_TRUE(fs::exists(run + "/eval/metrics.json"));
+  EXPECT_TRUE(fs::exists(run + "/eval/psnr_horizon.png"));
+  predict_strips(run, run + "/predict", 2, 3, 4, true);
+  auto strip = load_png(run + "/predict/predict_unseen.png");
+  EXPECT_GT(strip.size(1), strip.size(0));
+  fs::remove_all(run);
+}
+
+TEST(Train, BadRunFoldersAreClearErrors) {
+  auto cfg = tiny_config();
+  const auto run = tmp("bad");
+  train_world_model(cfg, run, false, 1);
+  EXPECT_NE(error_of([&] { train_world_model(cfg, run, false); }).find("already holds a checkpoint"), std::string::npos);
+  auto other = cfg;
+  other["model"]["width"] = 32;
+  auto msg = error_of([&] { train_world_model(other, run, true); });
+  EXPECT_NE(msg.find("model.width: 16 vs 32"), std::string::npos) << msg;
+  EXPECT_NE(error_of([&] { load_world_model(run + "/nothing"); }).find("no checkpoint"), std::string::npos);
+  EXPECT_NE(error_of([&] { train_world_model(cfg, tmp("empty"), true); }).find("no checkpoint to resume"), std::string::npos);
+  fs::remove_all(run);
+}
