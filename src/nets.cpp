@@ -352,29 +352,33 @@ struct Backbone {
   std::function<Decoder(const BackboneConfig&)> decoder;
 };
 
+template <class T>
+Encoder encoder_of(const BackboneConfig& c) { return Encoder(std::shared_ptr<EncoderImpl>(std::make_shared<T>(c))); }
+template <class T>
+Decoder decoder_of(const BackboneConfig& c) { return Decoder(std::shared_ptr<DecoderImpl>(std::make_shared<T>(c))); }
+
+void check_vit(const BackboneConfig& c) { check_transformer(c); }
+
+void check_resnet(const BackboneConfig& c) {
+  check_conv(c);
+  check_positive("stages", c.stages);
+  GCQ_CHECK(c.stages < 31 && c.image % (int64_t(1) << c.stages) == 0, kOp,
+            "resnet: image = " << c.image << " must be divisible by 2^stages (stages = " << c.stages << ")");
+}
+
+void check_hybrid(const BackboneConfig& c) {
+  check_transformer(c);
+  check_conv(c);
+  GCQ_CHECK(is_power_of_two(c.patch), kOp,
+            "hybrid: patch = " << c.patch << " (the conv stem's downsampling) must be a power of 2");
+}
+
+// The default first.
 const std::vector<Backbone>& registry() {
   static const std::vector<Backbone> r = {
-      {"vit", [](const BackboneConfig& c) { check_transformer(c); },
-       [](const BackboneConfig& c) { return Encoder(std::shared_ptr<EncoderImpl>(std::make_shared<VitEncoderImpl>(c))); },
-       [](const BackboneConfig& c) { return Decoder(std::shared_ptr<DecoderImpl>(std::make_shared<VitDecoderImpl>(c))); }},
-      {"resnet",
-       [](const BackboneConfig& c) {
-         check_conv(c);
-         check_positive("stages", c.stages);
-         GCQ_CHECK(c.stages < 31 && c.image % (int64_t(1) << c.stages) == 0, kOp,
-                   "resnet: image = " << c.image << " must be divisible by 2^stages (stages = " << c.stages << ")");
-       },
-       [](const BackboneConfig& c) { return Encoder(std::shared_ptr<EncoderImpl>(std::make_shared<ResnetEncoderImpl>(c))); },
-       [](const BackboneConfig& c) { return Decoder(std::shared_ptr<DecoderImpl>(std::make_shared<ResnetDecoderImpl>(c))); }},
-      {"hybrid",
-       [](const BackboneConfig& c) {
-         check_transformer(c);
-         check_conv(c);
-         GCQ_CHECK(is_power_of_two(c.patch), kOp,
-                   "hybrid: patch = " << c.patch << " (the conv stem's downsampling) must be a power of 2");
-       },
-       [](const BackboneConfig& c) { return Encoder(std::shared_ptr<EncoderImpl>(std::make_shared<HybridEncoderImpl>(c))); },
-       [](const BackboneConfig& c) { return Decoder(std::shared_ptr<DecoderImpl>(std::make_shared<HybridDecoderImpl>(c))); }},
+      {"vit", check_vit, encoder_of<VitEncoderImpl>, decoder_of<VitDecoderImpl>},
+      {"resnet", check_resnet, encoder_of<ResnetEncoderImpl>, decoder_of<ResnetDecoderImpl>},
+      {"hybrid", check_hybrid, encoder_of<HybridEncoderImpl>, decoder_of<HybridDecoderImpl>},
   };
   return r;
 }

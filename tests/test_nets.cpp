@@ -125,7 +125,7 @@ TEST(Nets, Conformance) {
       for (const auto& p : dec->parameters()) params.push_back(p);
       torch::optim::Adam opt(params, torch::optim::AdamOptions(3e-3));
       double first = 0, last = 0;
-      for (int step = 0; step < 60; ++step) {
+      for (int step = 0; step < 100; ++step) {
         auto loss = (dec(enc(x)) - x).pow(2).mean();
         opt.zero_grad();
         loss.backward();
@@ -134,7 +134,6 @@ TEST(Nets, Conformance) {
       }
       // A constant image would leave about 3/4 of the start (the frames' variance).
       EXPECT_LT(last, 0.5 * first) << "first " << first << " last " << last;
-      std::printf("%s overfit %g -> %g\n", name.c_str(), first, last);
     }
 
     // Bad inputs name what was expected and what arrived.

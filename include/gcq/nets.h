@@ -19,12 +19,14 @@ struct BackboneConfig {
   int64_t channels = 3;      // C
   int64_t codes = 16;        // M codes per frame
   int64_t code_dim = 64;     // D neurons per code
-  // Transformer ("vit", "hybrid").
+  // Transformer ("vit", "hybrid"). The defaults are sized for CPU training: the cost is
+  // about parameters x tokens, and patch 8 with a 2x MLP is 3.5x cheaper than patch 4 with
+  // a 4x MLP (1.1 M parameters for encoder + decoder at 32 x 32, M = 16, D = 64).
   int64_t width = 128;       // token width
   int64_t depth = 4;         // transformer blocks, in the encoder and again in the decoder
   int64_t heads = 4;         // attention heads; width % heads == 0
-  int64_t patch = 4;         // vit: patch side; hybrid: the conv stem's downsampling (a power of 2)
-  int64_t mlp_ratio = 4;     // MLP hidden width = mlp_ratio * width
+  int64_t patch = 8;         // vit: patch side; hybrid: the conv stem's downsampling (a power of 2)
+  int64_t mlp_ratio = 2;     // MLP hidden width = mlp_ratio * width
   // Convolutions ("resnet", "hybrid").
   int64_t base_channels = 32;  // channels of the first stage; stage s has base * 2^s
   int64_t stages = 3;          // resnet: stride-2 stages (feature map image / 2^stages)
