@@ -7,8 +7,11 @@
 
 #include "gcq/checkpoint.h"
 #include "gcq/common.h"
+#include "test_util.h"
 
 using namespace gcq;
+using gcq::test::error_of;
+using gcq::test::temp_dir;
 namespace fs = std::filesystem;
 
 namespace {
@@ -38,16 +41,6 @@ void train(Net& net, torch::optim::Adam& opt, int steps) {
 
 std::string tmp(const std::string& name) {
   return (fs::temp_directory_path() / ("gcq_ckpt_" + name + "_" + std::to_string(::getpid()))).string();
-}
-
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
 }
 
 }  // namespace

@@ -9,32 +9,18 @@
 #include "gcq/common.h"
 #include "gcq/config.h"
 #include "gcq/io.h"
+#include "test_util.h"
 
 using namespace gcq;
+using gcq::test::error_of;
+using gcq::test::temp_dir;
 namespace fs = std::filesystem;
 
 namespace {
 
-std::string temp_dir(const std::string& name) {
-  auto p = fs::temp_directory_path() / ("gcq_test_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(p);
-  fs::create_directories(p);
-  return p.string();
-}
-
 void write_bytes(const std::string& path, const std::string& bytes) {
   std::ofstream f(path, std::ios::binary);
   f << bytes;
-}
-
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
 }
 
 struct Run {

@@ -8,28 +8,14 @@
 #include "gcq/common.h"
 #include "gcq/io.h"
 #include "gcq/maze.h"
+#include "test_util.h"
 
 using namespace gcq;
+using gcq::test::error_of;
+using gcq::test::temp_dir;
 namespace fs = std::filesystem;
 
 namespace {
-
-std::string temp_dir(const std::string& name) {
-  auto p = fs::temp_directory_path() / ("gcq_test_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(p);
-  fs::create_directories(p);
-  return p.string();
-}
-
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
-}
 
 MazeConfig maze_config(int64_t cells, int64_t image = 32, double loops = 0.0) {
   MazeConfig c;

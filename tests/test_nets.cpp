@@ -5,20 +5,13 @@
 
 #include "gcq/common.h"
 #include "gcq/nets.h"
+#include "test_util.h"
 
 using namespace gcq;
+using gcq::test::error_of;
+using gcq::test::temp_dir;
 
 namespace {
-
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
-}
 
 // Small enough that every check below runs in well under a second per backbone.
 BackboneConfig tiny(const std::string& name, int64_t image = 16, int64_t codes = 4, int64_t code_dim = 8) {

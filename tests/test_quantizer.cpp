@@ -6,8 +6,11 @@
 #include "gcq/config.h"
 #include "gcq/quantizer.h"
 #include "reference.h"
+#include "test_util.h"
 
 using namespace gcq;
+using gcq::test::error_of;
+using gcq::test::temp_dir;
 
 namespace {
 
@@ -32,16 +35,6 @@ torch::Tensor trajectories(const Codebook& cb, const torch::Tensor& base, const 
   auto idx = trajectory_indices(cb, base, shifts);  // (B, T, M)
   auto s = cb.codes().index_select(0, idx.reshape({-1})).view({idx.size(0), idx.size(1), idx.size(2), cb.dim()});
   return noise > 0 ? s + noise * torch::randn_like(s) : s.clone();
-}
-
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
 }
 
 }  // namespace

@@ -8,8 +8,11 @@
 #include "gcq/common.h"
 #include "gcq/io.h"
 #include "gcq/train.h"
+#include "test_util.h"
 
 using namespace gcq;
+using gcq::test::error_of;
+using gcq::test::temp_dir;
 namespace fs = std::filesystem;
 
 namespace {
@@ -29,16 +32,6 @@ std::string tmp(const std::string& name) {
   auto p = fs::temp_directory_path() / ("gcq_train_" + name + "_" + std::to_string(::getpid()));
   fs::remove_all(p);
   return p.string();
-}
-
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
 }
 
 }  // namespace
