@@ -185,7 +185,7 @@ const Schema& schema() {
     s.add("data.momentum", 0.5, "random walk: probability of repeating the last move", number_in(0, 1));
     s.add("data.seed", 0, "seed of episode placement and walks", int_in(0, 1 << 30));
     s.add("model.backbone", "vit", "frame encoder/decoder: vit, resnet or hybrid", one_of({"vit", "resnet", "hybrid"}));
-    s.add("model.static_modules", 12, "modules that never move (they carry the maze)", int_in(0, 4096));
+    s.add("model.static_modules", 60, "modules that never move (they carry the maze layout)", int_in(0, 4096));
     s.add("model.moving_modules", 4, "modules that move with the agent", int_in(1, 4096));
     s.add("model.width", 128, "transformer width", int_in(8, 4096));
     s.add("model.depth", 3, "transformer blocks in the encoder and in the decoder", int_in(1, 64));
@@ -194,7 +194,7 @@ const Schema& schema() {
     s.add("model.mlp_ratio", 2, "transformer MLP width / width", int_in(1, 16));
     s.add("model.base_channels", 32, "resnet/hybrid: channels of the first stage", int_in(4, 1024));
     s.add("model.stages", 3, "resnet: stride-2 stages", int_in(1, 8));
-    s.add("train.steps", 800, "optimizer steps", int_in(1, 100000000));
+    s.add("train.steps", 400, "optimizer steps", int_in(1, 100000000));
     s.add("train.batch", 16, "clips per step", int_in(1, 4096));
     s.add("train.clip", 8, "frames per clip", int_in(2, 4096));
     s.add("train.lr", 1e-3, "peak learning rate (Adam)", number_in(0, 1, true));
