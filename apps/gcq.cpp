@@ -201,13 +201,15 @@ int main(int argc, char** argv) {
       const auto m = gcq::evaluate_world_model(run_dir, eval_out.empty() ? run_dir + "/eval" : eval_out, overrides);
       for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
         const auto& s = m[set];
-        std::cout << set << ": PSNRr " << s["psnr_r"] << " dB, agent accuracy in context " << s["agent_accuracy_r"];
+        std::printf("%s: PSNRr %.2f dB, agent accuracy in context %.1f%%", set, s["psnr_r"].get<double>(),
+                    100 * s["agent_accuracy_r"].get<double>());
         for (const char* h : {"at_1", "at_32", "at_128"})
           if (s.contains(h))
-            std::cout << " | H=" << std::string(h).substr(3) << ": PSNRp " << s[h]["psnr_p"] << " dB, agent "
-                      << s[h]["agent_accuracy_p"];
-        std::cout << "\n";
+            std::printf(" | H=%s: PSNRp %.2f dB, agent %.1f%%", h + 3, s[h]["psnr_p"].get<double>(),
+                        100 * s[h]["agent_accuracy_p"].get<double>());
+        std::printf("\n");
       }
+      std::fflush(stdout);
       std::cout << "(PSNR: " << m["psnr"].get<std::string>() << ") -> "
                 << (eval_out.empty() ? run_dir + "/eval" : eval_out) << "/metrics.json\n";
       return 0;
