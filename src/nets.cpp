@@ -33,34 +33,6 @@ std::vector<int64_t> stage_channels(const BackboneConfig& c, int64_t stages) {
 
 torch::Tensor small_normal(torch::IntArrayRef sizes) { return torch::randn(sizes) * 0.02; }
 
-// 2-D sine-cosine position codes (1, side^2, width), unit scale: a quarter of the channels
-// each for sin/cos of the row and of the column at geometric frequencies (as in MAE).
-torch::Tensor sincos_2d(int64_t side, int64_t width) {
-  const int64_t q = width / 4;
-  auto pos = torch::arange(side, torch::kFloat);
-  auto freq = torch::pow(10000.0, -torch::arange(q, torch::kFloat) / std::max<int64_t>(q, 1));  // (q,)
-  auto a = pos.unsqueeze(1) * freq.unsqueeze(0);  // (side, q)
-  auto row = torch::cat({a.sin(), a.cos()}, 1).unsqueeze(1).expand({side, side, 2 * q});  // (side, side, 2q)
-  auto col = torch::cat({a.sin(), a.cos()}, 1).unsqueeze(0).expand({side, side, 2 * q});
-  auto pe = torch::zeros({side, side, width});
-  pe.slice(2, 0, 4 * q).copy_(torch::cat({row, col}, 2));
-  return pe.reshape({1, side * side, width});
-}
-
-torch::Tensor pos_init(int64_t tokens, int64_t width) {
-  const char* m = std::getenv("POS");
-  const int64_t side = int64_t(std::lround(std::sqrt(double(tokens))));
-  if (m && std::string(m) == "sincos") return sincos_2d(side, width);
-  if (m && std::string(m) == "sincos+") return sincos_2d(side, width) + small_normal({1, tokens, width});
-  if (m && std::string(m) == "unit") return torch::randn({1, tokens, width});
-  return small_normal({1, tokens, width});
-}
-torch::Tensor query_init(int64_t n, int64_t width) {
-  const char* m = std::getenv("QUERY");
-  if (m && std::string(m) == "unit") return torch::randn({1, n, width});
-  return small_normal({1, n, width});
-}
-
 // ------------------------------------------------------------------------------ transformer
 
 struct AttentionImpl : torch::nn::Module {
@@ -124,8 +96,8 @@ TORCH_MODULE(Transformer);
 // every code sees the whole image; the code tokens are projected to D.
 struct CodeReadoutImpl : torch::nn::Module {
   CodeReadoutImpl(int64_t tokens, const BackboneConfig& c) {
-    pos = register_parameter("pos", pos_init(tokens, c.width));
-    queries = register_parameter("queries", query_init(c.codes, c.width));
+    pos = register_parameter("pos", small_normal({1, tokens, c.width}));
+    queries = register_parameter("queries", small_normal({1, c.codes, c.width}));
     transformer = register_module("transformer", Transformer(c));
     head = register_module("head", torch::nn::Linear(c.width, c.code_dim));
   }
@@ -148,8 +120,8 @@ TORCH_MODULE(CodeReadout);
 struct CodeWriteInImpl : torch::nn::Module {
   CodeWriteInImpl(int64_t tokens, const BackboneConfig& c) {
     in = register_module("in", torch::nn::Linear(c.code_dim, c.width));
-    code_pos = register_parameter("code_pos", query_init(c.codes, c.width));
-    queries = register_parameter("queries", pos_init(tokens, c.width));
+    code_pos = register_parameter("code_pos", small_normal({1, c.codes, c.width}));
+    queries = register_parameter("queries", small_normal({1, tokens, c.width}));
     transformer = register_module("transformer", Transformer(c));
   }
   torch::Tensor forward(const torch::Tensor& z) {  // (N, M, D)
