@@ -14,8 +14,6 @@ namespace gcq {
 
 namespace {
 
-namespace F = torch::nn::functional;
-
 bool is_power_of_two(int64_t v) { return v > 0 && (v & (v - 1)) == 0; }
 
 int64_t log2_int(int64_t v) {
@@ -31,7 +29,7 @@ std::vector<int64_t> stage_channels(const BackboneConfig& c, int64_t stages) {
   return ch;
 }
 
-torch::Tensor small_normal(torch::IntArrayRef sizes) { return torch::randn(sizes) * 0.02; }
+torch::Tensor normal(torch::IntArrayRef sizes, double std) { return torch::randn(sizes) * std; }
 
 // ------------------------------------------------------------------------------ transformer
 
@@ -92,12 +90,20 @@ struct TransformerImpl : torch::nn::Module {
 };
 TORCH_MODULE(Transformer);
 
+// Learned token embeddings (positions, queries) start at `embed_std`. The usual 0.02 is far
+// below the content tokens (about 0.25), so attention starts uniform, every code is the same
+// average of the image and the ViT sits at the per-image mean colour for hundreds of steps;
+// at unit scale it leaves it at once (synthetic rectangles, 32 x 32, 150 s of Adam 1e-3,
+// one intra-op thread: 19.5 dB against 14.4 dB; ResNet 20.3 dB). The hybrid's normalised
+// conv tokens train better with 0.02 (13.2 against 11.7 dB after 60 s at lr 3e-4).
+constexpr double kVitEmbedStd = 1.0, kHybridEmbedStd = 0.02;
+
 // Encoder side: P image tokens (+ positions) and M learned code queries attend jointly, so
 // every code sees the whole image; the code tokens are projected to D.
 struct CodeReadoutImpl : torch::nn::Module {
-  CodeReadoutImpl(int64_t tokens, const BackboneConfig& c) {
-    pos = register_parameter("pos", small_normal({1, tokens, c.width}));
-    queries = register_parameter("queries", small_normal({1, c.codes, c.width}));
+  CodeReadoutImpl(int64_t tokens, const BackboneConfig& c, double embed_std) {
+    pos = register_parameter("pos", normal({1, tokens, c.width}, embed_std));
+    queries = register_parameter("queries", normal({1, c.codes, c.width}, embed_std));
     transformer = register_module("transformer", Transformer(c));
     head = register_module("head", torch::nn::Linear(c.width, c.code_dim));
   }
@@ -118,10 +124,10 @@ TORCH_MODULE(CodeReadout);
 // patch queries attend jointly; returns the patch tokens. A learned query per position is
 // already a positional embedding, so there is no separate one.
 struct CodeWriteInImpl : torch::nn::Module {
-  CodeWriteInImpl(int64_t tokens, const BackboneConfig& c) {
+  CodeWriteInImpl(int64_t tokens, const BackboneConfig& c, double embed_std) {
     in = register_module("in", torch::nn::Linear(c.code_dim, c.width));
-    code_pos = register_parameter("code_pos", small_normal({1, c.codes, c.width}));
-    queries = register_parameter("queries", small_normal({1, tokens, c.width}));
+    code_pos = register_parameter("code_pos", normal({1, c.codes, c.width}, embed_std));
+    queries = register_parameter("queries", normal({1, tokens, c.width}, embed_std));
     transformer = register_module("transformer", Transformer(c));
   }
   torch::Tensor forward(const torch::Tensor& z) {  // (N, M, D)
@@ -210,7 +216,7 @@ struct VitEncoderImpl : EncoderImpl {
   explicit VitEncoderImpl(const BackboneConfig& c) : EncoderImpl(c) {
     const int64_t side = c.image / c.patch;
     embed = register_module("embed", torch::nn::Conv2d(torch::nn::Conv2dOptions(c.channels, c.width, c.patch).stride(c.patch)));
-    readout = register_module("readout", CodeReadout(side * side, c));
+    readout = register_module("readout", CodeReadout(side * side, c, kVitEmbedStd));
   }
   torch::Tensor encode(const torch::Tensor& x) override {  // (N, C, H, W)
     return readout(map_to_tokens(embed(x)));  // (N, P, W) -> (N, M, D)
@@ -222,7 +228,7 @@ struct VitEncoderImpl : EncoderImpl {
 struct VitDecoderImpl : DecoderImpl {
   explicit VitDecoderImpl(const BackboneConfig& c) : DecoderImpl(c) {
     const int64_t side = c.image / c.patch;
-    write_in = register_module("write_in", CodeWriteIn(side * side, c));
+    write_in = register_module("write_in", CodeWriteIn(side * side, c, kVitEmbedStd));
     head = register_module("head", torch::nn::Linear(c.width, c.patch * c.patch * c.channels));
   }
   torch::Tensor decode_logits(const torch::Tensor& z) override {  // (N, M, D)
@@ -285,7 +291,7 @@ struct HybridEncoderImpl : EncoderImpl {
     const int64_t side = c.image / c.patch;
     down = register_module("down", conv_down(c, ch));
     embed = register_module("embed", conv(ch.empty() ? c.base_channels : ch.back(), c.width, 1));
-    readout = register_module("readout", CodeReadout(side * side, c));
+    readout = register_module("readout", CodeReadout(side * side, c, kHybridEmbedStd));
   }
   torch::Tensor encode(const torch::Tensor& x) override {  // (N, C, H, W)
     return readout(map_to_tokens(embed(down->forward(x))));  // (N, P, W) -> (N, M, D)
@@ -299,7 +305,7 @@ struct HybridDecoderImpl : DecoderImpl {
   explicit HybridDecoderImpl(const BackboneConfig& c) : DecoderImpl(c) {
     const auto ch = stage_channels(c, log2_int(c.patch));
     const int64_t side = c.image / c.patch;
-    write_in = register_module("write_in", CodeWriteIn(side * side, c));
+    write_in = register_module("write_in", CodeWriteIn(side * side, c, kHybridEmbedStd));
     unembed = register_module("unembed", torch::nn::Linear(c.width, ch.empty() ? c.base_channels : ch.back()));
     up = register_module("up", conv_up(c, ch));
   }
