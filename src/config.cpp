@@ -185,8 +185,9 @@ const Schema& schema() {
     s.add("data.momentum", 0.5, "random walk: probability of repeating the last move", number_in(0, 1));
     s.add("data.seed", 0, "seed of episode placement and walks", int_in(0, 1 << 30));
     s.add("model.backbone", "vit", "frame encoder/decoder: vit, resnet or hybrid", one_of({"vit", "resnet", "hybrid"}));
-    s.add("model.static_modules", 60, "modules that never move (they carry the maze layout)", int_in(0, 4096));
+    s.add("model.static_modules", 64, "modules that never move (they carry the maze layout; vit: one per patch)", int_in(0, 4096));
     s.add("model.moving_modules", 4, "modules that move with the agent", int_in(1, 4096));
+    s.add("model.latent_norm", true, "normalise latents over the batch to the codebook's statistics before matching", boolean);
     s.add("model.width", 128, "transformer width", int_in(8, 4096));
     s.add("model.depth", 3, "transformer blocks in the encoder and in the decoder", int_in(1, 64));
     s.add("model.heads", 4, "attention heads", int_in(1, 64));

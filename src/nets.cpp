@@ -1,6 +1,6 @@
 // The three backbones behind Encoder/Decoder and their registry. Shared pieces: a pre-LN
-// transformer, the code read-out (patch tokens + M code queries -> M codes) and write-in
-// (M codes + patch queries -> patch tokens), and pre-activation residual blocks with
+// transformer, the code read-out (patch tokens [+ code queries] -> M codes) and write-in
+// (M codes [+ patch queries] -> patch tokens), and pre-activation residual blocks with
 // GroupNorm (batches mix frames of one clip, which BatchNorm would couple).
 #include "gcq/nets.h"
 
@@ -97,46 +97,84 @@ TORCH_MODULE(Transformer);
 // one intra-op thread: 19.5 dB against 14.4 dB; ResNet 20.3 dB). The hybrid's normalised
 // conv tokens train better with 0.02 (13.2 against 11.7 dB after 60 s at lr 3e-4).
 constexpr double kVitEmbedStd = 1.0, kHybridEmbedStd = 0.02;
+// Patch-aligned codes carry content, so their positions start small, as in a plain ViT.
+constexpr double kAlignedPosStd = 0.02;
 
-// Encoder side: P image tokens (+ positions) and M learned code queries attend jointly, so
-// every code sees the whole image; the code tokens are projected to D.
+// Encoder side. With M >= P codes (patch-aligned, the default layout), the first P codes
+// are read from the patch tokens themselves, as in ViT-VQGAN: code p describes patch p and
+// its neighbourhood, which is how a layout is learned fast. Each of the other M - P codes
+// (the moving modules) is a spatial read-out: a per-patch map (one linear score per patch
+// token) taken through a learned P x D matrix, so where something is in the image becomes
+// where the bump is, along a direct linear path. With M < P, all M codes come from learned
+// queries that attend jointly with the patch tokens. Every code sees the whole image.
 struct CodeReadoutImpl : torch::nn::Module {
-  CodeReadoutImpl(int64_t tokens, const BackboneConfig& c, double embed_std) {
-    pos = register_parameter("pos", normal({1, tokens, c.width}, embed_std));
-    queries = register_parameter("queries", normal({1, c.codes, c.width}, embed_std));
+  CodeReadoutImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
+      : aligned(c.codes >= tokens), extra(c.codes >= tokens ? c.codes - tokens : c.codes) {
+    pos = register_parameter("pos", normal({1, tokens, c.width}, aligned ? kAlignedPosStd : embed_std));
+    if (!aligned) queries = register_parameter("queries", normal({1, extra, c.width}, embed_std));
+    if (aligned && extra > 0) {
+      spot = register_module("spot", torch::nn::Linear(c.width, extra));
+      to_code = register_parameter("to_code", normal({extra, tokens, c.code_dim}, 1.0 / std::sqrt(double(tokens))));
+    }
     transformer = register_module("transformer", Transformer(c));
     head = register_module("head", torch::nn::Linear(c.width, c.code_dim));
   }
   torch::Tensor forward(const torch::Tensor& tokens) {  // (N, P, W)
     const int64_t N = tokens.size(0), P = tokens.size(1);
-    auto x = torch::cat({tokens + pos, queries.expand({N, -1, -1})}, 1);  // (N, P + M, W)
-    x = transformer(x);
-    return head(x.slice(1, P));  // (N, M, D)
+    if (!aligned) {
+      auto x = transformer(torch::cat({tokens + pos, queries.expand({N, -1, -1})}, 1));  // (N, P + M, W)
+      return head(x.slice(1, P));                                                        // (N, M, D)
+    }
+    auto x = transformer(tokens + pos);  // (N, P, W)
+    auto codes = head(x);                // (N, P, D)
+    if (extra == 0) return codes;
+    auto spatial = torch::einsum("npe,epd->ned", {spot(x), to_code});  // (N, M - P, D)
+    return torch::cat({codes, spatial}, 1);                               // (N, M, D)
   }
-  torch::Tensor pos, queries;
+  bool aligned;
+  int64_t extra;
+  torch::Tensor pos, queries, to_code;
+  torch::nn::Linear spot{nullptr};
   Transformer transformer{nullptr};
   torch::nn::Linear head{nullptr};
 };
 TORCH_MODULE(CodeReadout);
 
-// Decoder side: M code tokens (projected from D, plus a learned per-code embedding, since
-// the projection is shared and attention alone cannot tell codes apart) and P learned
-// patch queries attend jointly; returns the patch tokens. A learned query per position is
-// already a positional embedding, so there is no separate one.
+// Decoder side, the mirror image. Code tokens are projected from D (one shared projection)
+// plus a learned per-code embedding, since attention alone cannot tell codes apart. With
+// M >= P, the first P code tokens are the patch tokens (their embedding is the position);
+// each other code is written in spatially: a learned D x P matrix turns its bump into a
+// per-patch map, and each patch token gets that map's value times a learned vector. With
+// M < P, P learned patch queries attend jointly with the M code tokens (a learned query per
+// position is already a positional embedding). Returns the P patch tokens.
 struct CodeWriteInImpl : torch::nn::Module {
-  CodeWriteInImpl(int64_t tokens, const BackboneConfig& c, double embed_std) {
+  CodeWriteInImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
+      : aligned(c.codes >= tokens), patches(tokens), extra(c.codes >= tokens ? c.codes - tokens : 0) {
     in = register_module("in", torch::nn::Linear(c.code_dim, c.width));
-    code_pos = register_parameter("code_pos", normal({1, c.codes, c.width}, embed_std));
-    queries = register_parameter("queries", normal({1, tokens, c.width}, embed_std));
+    const int64_t embedded = aligned ? tokens : c.codes;
+    code_pos = register_parameter("code_pos", normal({1, embedded, c.width}, aligned ? kAlignedPosStd : embed_std));
+    if (!aligned) queries = register_parameter("queries", normal({1, tokens, c.width}, embed_std));
+    if (extra > 0) {
+      to_map = register_parameter("to_map", normal({extra, c.code_dim, tokens}, 1.0 / std::sqrt(double(c.code_dim))));
+      place = register_module("place", torch::nn::Linear(extra, c.width));
+    }
     transformer = register_module("transformer", Transformer(c));
   }
   torch::Tensor forward(const torch::Tensor& z) {  // (N, M, D)
     const int64_t N = z.size(0), M = z.size(1);
-    auto x = torch::cat({in(z) + code_pos, queries.expand({N, -1, -1})}, 1);  // (N, M + P, W)
-    return transformer(x).slice(1, M);  // (N, P, W)
+    if (!aligned) {
+      auto x = torch::cat({in(z) + code_pos, queries.expand({N, -1, -1})}, 1);  // (N, M + P, W)
+      return transformer(x).slice(1, M);                                         // (N, P, W)
+    }
+    auto x = in(z.slice(1, 0, patches)) + code_pos;  // (N, P, W)
+    if (extra > 0) x = x + place(torch::einsum("ned,edp->npe", {z.slice(1, patches), to_map}));
+    return transformer(x);  // (N, P, W)
   }
+  bool aligned;
+  int64_t patches, extra;
   torch::nn::Linear in{nullptr};
-  torch::Tensor code_pos, queries;
+  torch::Tensor code_pos, queries, to_map;
+  torch::nn::Linear place{nullptr};
   Transformer transformer{nullptr};
 };
 TORCH_MODULE(CodeWriteIn);

@@ -39,6 +39,17 @@ torch::Tensor to_hwc(const torch::Tensor& f) {
   return f.permute(perm).contiguous();
 }
 
+// Up to 4 clips of the last training batch: ground truth row, then reconstruction row.
+void write_samples(const std::string& path, const torch::Tensor& x, const torch::Tensor& y) {
+  const int64_t clips = std::min<int64_t>(4, x.size(0)), T = x.size(1);
+  const int64_t scale = std::max<int64_t>(1, 64 / x.size(-1));
+  std::vector<torch::Tensor> tiles;
+  for (int64_t b = 0; b < clips; ++b)
+    for (const auto* src : {&x, &y})
+      for (int64_t t = 0; t < T; ++t) tiles.push_back(upscale(to_hwc((*src)[b][t]), scale));
+  save_png(path, tile(tiles, T, 2));
+}
+
 double lr_at(const Json& cfg, int64_t step) {
   const double lr = getd(cfg, "train.lr"), floor = lr * getd(cfg, "train.min_lr_ratio");
   const int64_t warm = geti(cfg, "train.warmup"), total = geti(cfg, "train.steps");
@@ -73,7 +84,8 @@ BackboneConfig backbone_config(const Json& cfg) {
 }
 
 GcqWorldModel build_world_model(const Json& cfg) {
-  return GcqWorldModel(backbone_config(cfg), Codebook(codebook_config(cfg)), maze_action_map(cfg), quantizer_options(cfg));
+  return GcqWorldModel(backbone_config(cfg), Codebook(codebook_config(cfg)), maze_action_map(cfg), quantizer_options(cfg),
+                       config_at(cfg, "model.latent_norm").get<bool>());
 }
 
 MazeDatasetConfig train_data_config(const Json& cfg) {
@@ -183,7 +195,10 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       bar.update(step, stats, static_cast<double>(B));
     }
     const bool stop = stop_at > 0 && step >= stop_at;
-    if (step % ckpt_every == 0 || step == steps || stop) save_checkpoint(ckpt, *model, &opt, {step, cfg, {}});
+    if (step % ckpt_every == 0 || step == steps || stop) {
+      save_checkpoint(ckpt, *model, &opt, {step, cfg, {}});
+      write_samples(run_dir + "/samples.png", x, out.frames.detach());
+    }
     if (stop) break;
   }
   bar.finish();

@@ -5,8 +5,31 @@
 
 namespace gcq {
 
+LatentNormImpl::LatentNormImpl(int64_t modules, const torch::Tensor& codes, double momentum) : momentum_(momentum) {
+  const int64_t D = codes.size(1);
+  running_mean_ = register_buffer("running_mean", torch::zeros({modules, D}));
+  running_var_ = register_buffer("running_var", torch::ones({modules, D}));
+  code_mean_ = register_buffer("code_mean", codes.mean(0).to(torch::kFloat32));
+  code_std_ = register_buffer("code_std", codes.std(0, /*unbiased=*/false).to(torch::kFloat32));
+}
+
+torch::Tensor LatentNormImpl::forward(const torch::Tensor& s) {
+  torch::Tensor mean, var;
+  if (is_training() && s.size(0) > 1) {
+    mean = s.mean(0);
+    var = s.var(0, /*unbiased=*/false);
+    torch::NoGradGuard no_grad;
+    running_mean_.mul_(1 - momentum_).add_(mean.detach(), momentum_);
+    running_var_.mul_(1 - momentum_).add_(var.detach(), momentum_);
+  } else {
+    mean = running_mean_;
+    var = running_var_;
+  }
+  return (s - mean) * torch::rsqrt(var + 1e-5) * code_std_ + code_mean_;
+}
+
 GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook codebook, ActionMap map,
-                                     QuantizerOptions options)
+                                     QuantizerOptions options, bool latent_norm)
     : quantizer_(std::move(codebook), std::move(map), std::move(options)) {
   const char* op = "gcq::GcqWorldModel";
   GCQ_CHECK(backbone.codes == quantizer_.action_map().num_modules(), op,
@@ -17,6 +40,7 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
                                          << quantizer_.codebook().dim());
   encoder_ = register_module("encoder", make_encoder(backbone));
   decoder_ = register_module("decoder", make_decoder(backbone));
+  if (latent_norm) norm_ = register_module("latent_norm", LatentNorm(backbone.codes, quantizer_.codebook().codes()));
 }
 
 torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
@@ -24,6 +48,7 @@ torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
             "frames must be (B, T, C, H, W), got " << shape_str(frames.sizes()));
   const int64_t B = frames.size(0), T = frames.size(1);
   auto z = encoder_->forward(frames.flatten(0, 1));  // (B*T, M, D)
+  if (norm_) z = norm_->forward(z);
   return z.view({B, T, z.size(1), z.size(2)});
 }
 

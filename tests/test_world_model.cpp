@@ -2,6 +2,8 @@
 // by shifting agreeing with context-prefix matching.
 #include <gtest/gtest.h>
 
+#include <cmath>
+
 #include "gcq/common.h"
 #include "gcq/world_model.h"
 
@@ -52,6 +54,7 @@ TEST(WorldModel, ForwardShapesAndGradients) {
 TEST(WorldModel, PredictEqualsContextMatching) {
   torch::manual_seed(1);
   auto model = tiny_model();
+  model->eval();  // LatentNorm uses its running statistics, so encoding does not depend on the batch
   torch::NoGradGuard no_grad;
   auto frames = torch::rand({2, 7, 3, 16, 16});
   auto actions = torch::randint(5, {2, 6}, torch::kInt64);
@@ -82,4 +85,42 @@ TEST(WorldModel, MismatchedSizesAreErrors) {
   }
   auto model = tiny_model();
   EXPECT_THROW(model->forward(torch::rand({2, 5, 3, 16, 16}), torch::zeros({2, 5}, torch::kInt64)), Error);
+}
+
+// LatentNorm against the formula written out neuron by neuron.
+TEST(WorldModel, LatentNormMatchesReferenceAndUsesRunningStatsInEval) {
+  torch::manual_seed(0);
+  CodebookConfig c;
+  c.cann.n = 4;
+  Codebook cb(c);
+  const auto codes = cb.codes().to(torch::kFloat32);  // (K, D)
+  const int64_t M = 3, D = codes.size(1), N = 7;
+  LatentNorm norm(M, codes, /*momentum=*/0.5);
+  auto s = torch::randn({N, M, D}) * 3 + 2;
+  norm->train();
+  auto y = norm->forward(s);
+  auto ref = torch::empty_like(s);
+  for (int64_t m = 0; m < M; ++m)
+    for (int64_t d = 0; d < D; ++d) {
+      double mean = 0, var = 0, cm = 0, cv = 0;
+      for (int64_t n = 0; n < N; ++n) mean += s[n][m][d].item<double>() / N;
+      for (int64_t n = 0; n < N; ++n) var += std::pow(s[n][m][d].item<double>() - mean, 2) / N;
+      const int64_t K = codes.size(0);
+      for (int64_t k = 0; k < K; ++k) cm += codes[k][d].item<double>() / K;
+      for (int64_t k = 0; k < K; ++k) cv += std::pow(codes[k][d].item<double>() - cm, 2) / K;
+      for (int64_t n = 0; n < N; ++n)
+        ref[n][m][d] = (s[n][m][d].item<double>() - mean) / std::sqrt(var + 1e-5) * std::sqrt(cv) + cm;
+    }
+  EXPECT_TRUE(torch::allclose(y, ref, 1e-4, 1e-5));
+  // Running statistics moved halfway from (0, 1) to the batch's; eval mode uses them.
+  norm->eval();
+  auto mean = s.mean(0), var = s.var(0, false);
+  auto rm = 0.5 * mean, rv = 0.5 + 0.5 * var;
+  auto expect = (s - rm) / torch::sqrt(rv + 1e-5) * codes.std(0, false) + codes.mean(0);
+  EXPECT_TRUE(torch::allclose(norm->forward(s), expect, 1e-4, 1e-5));
+  // Gradients reach the input.
+  norm->train();
+  auto x = s.clone().requires_grad_(true);
+  norm->forward(x).pow(2).sum().backward();
+  EXPECT_TRUE(x.grad().defined() && x.grad().abs().sum().item<double>() > 0);
 }

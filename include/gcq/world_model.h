@@ -11,25 +11,51 @@
 
 namespace gcq {
 
+// Normalises each neuron of each code of the encoder's output over the batch (running
+// statistics in eval mode), then gives it the codebook's per-neuron mean and spread. Why:
+// the bump codes are fixed, so nothing pulls the codes toward the latents as a learned VQ
+// codebook would. At initialisation all frames of a dataset like the maze share most of
+// their latent, so every frame matches the same bump of each module; the decoder then sees
+// one input and learns the mean image, and the straight-through gradient alone moves the
+// matches out of that state only after hundreds of steps. Centring removes the shared part,
+// so the matches spread over the codebook from the first step (maze, ViT, 75 steps of Adam
+// 1e-3 on single frames: 20.4 dB with it, 16.2 dB and one code per module without it).
+// The same idea as the affine re-parameterisation of codebooks (Huh et al., 2023), applied
+// to the latents because the codes must stay bumps.
+class LatentNormImpl : public torch::nn::Module {
+ public:
+  LatentNormImpl(int64_t modules, const torch::Tensor& codes, double momentum = 0.05);
+  // (N, M, D) -> (N, M, D)
+  torch::Tensor forward(const torch::Tensor& s);
+
+ private:
+  double momentum_;
+  torch::Tensor running_mean_, running_var_, code_mean_, code_std_;
+};
+TORCH_MODULE(LatentNorm);
+
 struct WorldModelOutput {
   torch::Tensor frames;     // (B, T, C, H, W) decoded, in [0, 1]
-  torch::Tensor latents;    // (B, T, M, D) encoder output s
+  torch::Tensor latents;    // (B, T, M, D) the latents s the quantizer matched (after LatentNorm)
   QuantizerOutput quant;    // quantized (B, T, M, D), indices (B, M), codes (B, T, M), commitment
 };
 
 class GcqWorldModelImpl : public torch::nn::Module {
  public:
   // backbone.codes must equal the action map's modules and backbone.code_dim the codebook's D.
-  GcqWorldModelImpl(const BackboneConfig& backbone, Codebook codebook, ActionMap map, QuantizerOptions options = {});
+  // latent_norm: put a LatentNorm between the encoder and the quantizer.
+  GcqWorldModelImpl(const BackboneConfig& backbone, Codebook codebook, ActionMap map, QuantizerOptions options = {},
+                    bool latent_norm = true);
 
   // frames (B, T, C, H, W) in [0, 1], actions (B, T-1). context > 0 matches only the first
   // `context` frames and predicts the rest by shifting.
   WorldModelOutput forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context = 0);
-  // Latents of frames (B, T, C, H, W) -> (B, T, M, D).
+  // Latents of frames (B, T, C, H, W) -> (B, T, M, D), as the quantizer sees them.
   torch::Tensor encode(const torch::Tensor& frames);
   // Frames of per-frame code indices (B, T, M) -> (B, T, C, H, W).
   torch::Tensor decode_codes(const torch::Tensor& codes);
   // From L context frames and their L-1 actions, the H frames after `future` actions (B, H).
+  // Call it in eval mode: in training mode LatentNorm normalises over this batch.
   torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
                         const torch::Tensor& future_actions);
 
@@ -40,6 +66,7 @@ class GcqWorldModelImpl : public torch::nn::Module {
  private:
   Encoder encoder_{nullptr};
   Decoder decoder_{nullptr};
+  LatentNorm norm_{nullptr};
   GcqQuantizer quantizer_;
 };
 TORCH_MODULE(GcqWorldModel);
