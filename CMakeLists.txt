@@ -36,6 +36,7 @@ add_library(gcq
   src/nets.cpp
   src/metrics.cpp
   src/world_model.cpp
+  src/planning.cpp
   src/train.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
@@ -61,6 +62,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_nets.cpp
     tests/test_world_model.cpp
     tests/test_train.cpp
+    tests/test_planning.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

@@ -5,6 +5,7 @@
 
 #include <iostream>
 #include <map>
+#include <sstream>
 
 #include "gcq/cann.h"
 #include "gcq/codebook.h"
@@ -12,6 +13,7 @@
 #include "gcq/config.h"
 #include "gcq/io.h"
 #include "gcq/maze.h"
+#include "gcq/planning.h"
 #include "gcq/quantizer.h"
 #include "gcq/train.h"
 
@@ -176,6 +178,23 @@ int main(int argc, char** argv) {
   predict->add_option("--horizon", predict_horizon, "predicted frames H (at most 16 are drawn)")->capture_default_str();
   predict->add_flag("--unseen", predict_unseen, "use unseen mazes instead of held-out episodes of training mazes");
 
+  auto* plan = app.add_subcommand("plan", "planning evaluation: reach goal observations in training and unseen mazes");
+  std::string plan_out, plan_planners = "greedy,lrta";
+  int64_t plan_pairs = 100, plan_max_steps = 200;
+  plan->add_option("--run", run_dir, "run folder")->capture_default_str();
+  plan->add_option("--out", plan_out, "output folder (default: RUN/plan)");
+  plan->add_option("--pairs", plan_pairs, "start/goal pairs per maze set")->capture_default_str();
+  plan->add_option("--planner", plan_planners, "comma-separated planners: greedy (Eq. 11), lrta (ours)")
+      ->capture_default_str();
+  plan->add_option("--max-steps", plan_max_steps, "step budget per episode")->capture_default_str();
+
+  auto* inverse = app.add_subcommand("inverse", "inverse model: recover actions from observation sequences; action transfer");
+  std::string inverse_out;
+  int64_t inverse_episodes = 32;
+  inverse->add_option("--run", run_dir, "run folder")->capture_default_str();
+  inverse->add_option("--out", inverse_out, "output folder (default: RUN/inverse)");
+  inverse->add_option("--episodes", inverse_episodes, "held-out episodes per maze set")->capture_default_str();
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -219,6 +238,37 @@ int main(int argc, char** argv) {
       std::cout << gcq::predict_strips(run_dir, predict_out.empty() ? run_dir + "/predict" : predict_out,
                                        predict_episodes, predict_context, predict_horizon, predict_unseen)
                 << "\n";
+      return 0;
+    }
+    if (*plan) {
+      gcq::setup_threads(0);
+      std::vector<std::string> planners;
+      std::stringstream ss(plan_planners);
+      for (std::string p; std::getline(ss, p, ',');)
+        if (!p.empty()) planners.push_back(p);
+      const auto out = plan_out.empty() ? run_dir + "/plan" : plan_out;
+      const auto m = gcq::evaluate_planning(run_dir, out, plan_pairs, planners, plan_max_steps);
+      for (const char* set : {"training_mazes", "unseen_mazes"})
+        for (const auto& p : planners) {
+          const auto& r = m[set][p];
+          std::printf("%s, %s: %lld/%lld reached, path %.2fx shortest (mean over successes), %lld within 1.5x, %.1f ms/step\n",
+                      set, p.c_str(), static_cast<long long>(r["success"].get<int64_t>()),
+                      static_cast<long long>(plan_pairs), r["mean_path_ratio"].is_number() ? r["mean_path_ratio"].get<double>() : NAN,
+                      static_cast<long long>(r["within_1_5x"].get<int64_t>()), 1e3 * r["seconds_per_step"].get<double>());
+        }
+      std::fflush(stdout);
+      std::cout << "-> " << out << "/metrics.json and routes_*.png\n";
+      return 0;
+    }
+    if (*inverse) {
+      gcq::setup_threads(0);
+      const auto out = inverse_out.empty() ? run_dir + "/inverse" : inverse_out;
+      const auto m = gcq::evaluate_inverse(run_dir, out, inverse_episodes);
+      for (const char* set : {"heldout_episodes", "unseen_mazes"})
+        std::printf("%s: actions recovered %.1f%% (moves only %.1f%%)\n", set, 100 * m[set]["accuracy"].get<double>(),
+                    100 * m[set]["accuracy_moves"].get<double>());
+      std::fflush(stdout);
+      std::cout << "-> " << out << "/metrics.json and transfer_*.png\n";
       return 0;
     }
     if (*preview) {

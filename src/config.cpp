@@ -188,6 +188,7 @@ const Schema& schema() {
     s.add("model.static_modules", 64, "modules that never move (they carry the maze layout; vit: one per patch)", int_in(0, 4096));
     s.add("model.moving_modules", 4, "modules that move with the agent", int_in(1, 4096));
     s.add("model.latent_norm", true, "normalise latents over the batch to the codebook's statistics before matching", boolean);
+    s.add("model.spatial_init", true, "start moving codes' read-out as patch (i, j) -> torus site (i, j)", boolean);
     s.add("model.width", 128, "transformer width", int_in(8, 4096));
     s.add("model.depth", 3, "transformer blocks in the encoder and in the decoder", int_in(1, 64));
     s.add("model.heads", 4, "attention heads", int_in(1, 64));

@@ -131,6 +131,12 @@ struct CodeReadoutImpl : torch::nn::Module {
     auto spatial = torch::einsum("npe,epd->ned", {spot(x), to_code});  // (N, M - P, D)
     return torch::cat({codes, spatial}, 1);                               // (N, M, D)
   }
+  // Every spatial code starts as placement (P, D): a score at patch p adds placement[p].
+  void start_as(const torch::Tensor& placement) {
+    torch::NoGradGuard no_grad;
+    if (to_code.defined()) to_code.copy_(placement.unsqueeze(0).expand_as(to_code));
+  }
+  int64_t spatial() const { return aligned && extra > 0 ? pos.size(1) : 0; }
   bool aligned;
   int64_t extra;
   torch::Tensor pos, queries, to_code;
@@ -169,6 +175,15 @@ struct CodeWriteInImpl : torch::nn::Module {
     auto x = in(z.slice(1, 0, patches)) + code_pos;  // (N, P, W)
     if (extra > 0) x = x + place(torch::einsum("ned,edp->npe", {z.slice(1, patches), to_map}));
     return transformer(x);  // (N, P, W)
+  }
+  // Every spatial code starts as the transpose of placement (P, D), normalised so that the
+  // code placement[p] gives 1 at patch p.
+  void start_as(const torch::Tensor& placement) {
+    torch::NoGradGuard no_grad;
+    if (to_map.defined()) {
+      auto t = placement.t() / placement.pow(2).sum(1).mean();  // (D, P)
+      to_map.copy_(t.unsqueeze(0).expand_as(to_map));
+    }
   }
   bool aligned;
   int64_t patches, extra;
@@ -259,6 +274,8 @@ struct VitEncoderImpl : EncoderImpl {
   torch::Tensor encode(const torch::Tensor& x) override {  // (N, C, H, W)
     return readout(map_to_tokens(embed(x)));  // (N, P, W) -> (N, M, D)
   }
+  int64_t spatial_patches() const override { return readout->spatial(); }
+  void place_spatial_codes(const torch::Tensor& placement) override { readout->start_as(placement); }
   torch::nn::Conv2d embed{nullptr};
   CodeReadout readout{nullptr};
 };
@@ -275,6 +292,7 @@ struct VitDecoderImpl : DecoderImpl {
     auto pix = head(write_in(z));  // (N, P, C p p), channel-major per patch
     return torch::pixel_shuffle(tokens_to_map(pix, side), c.patch);  // (N, C, H, W)
   }
+  void place_spatial_codes(const torch::Tensor& placement) override { write_in->start_as(placement); }
   CodeWriteIn write_in{nullptr};
   torch::nn::Linear head{nullptr};
 };
@@ -334,6 +352,8 @@ struct HybridEncoderImpl : EncoderImpl {
   torch::Tensor encode(const torch::Tensor& x) override {  // (N, C, H, W)
     return readout(map_to_tokens(embed(down->forward(x))));  // (N, P, W) -> (N, M, D)
   }
+  int64_t spatial_patches() const override { return readout->spatial(); }
+  void place_spatial_codes(const torch::Tensor& placement) override { readout->start_as(placement); }
   torch::nn::Sequential down{nullptr};
   torch::nn::Conv2d embed{nullptr};
   CodeReadout readout{nullptr};
@@ -352,6 +372,7 @@ struct HybridDecoderImpl : DecoderImpl {
     auto f = tokens_to_map(unembed(write_in(z)), c.image / c.patch);  // (N, c_top, h, w)
     return up->forward(f);  // (N, C, H, W)
   }
+  void place_spatial_codes(const torch::Tensor& placement) override { write_in->start_as(placement); }
   CodeWriteIn write_in{nullptr};
   torch::nn::Linear unembed{nullptr};
   torch::nn::Sequential up{nullptr};

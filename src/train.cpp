@@ -85,7 +85,8 @@ BackboneConfig backbone_config(const Json& cfg) {
 
 GcqWorldModel build_world_model(const Json& cfg) {
   return GcqWorldModel(backbone_config(cfg), Codebook(codebook_config(cfg)), maze_action_map(cfg), quantizer_options(cfg),
-                       config_at(cfg, "model.latent_norm").get<bool>());
+                       WorldModelOptions{config_at(cfg, "model.latent_norm").get<bool>(),
+                                         config_at(cfg, "model.spatial_init").get<bool>()});
 }
 
 MazeDatasetConfig train_data_config(const Json& cfg) {
@@ -157,6 +158,12 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
             << " episodes of " << L << " frames, " << steps << " steps of " << B << " clips x " << T << " frames"
             << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string()) << "\n";
 
+  // Clips for the LatentNorm statistics saved with each checkpoint: fixed (no RNG drawn, so
+  // a resumed run sees the same random stream), spread over the episodes.
+  const int64_t calib_clips = std::min<int64_t>(E, 16 * B);
+  const auto calib_ep = torch::linspace(0, E - 1, calib_clips).to(torch::kInt64);
+  const auto calib = to_chw(data.frames.index_select(0, calib_ep).narrow(1, 0, T));
+
   model->train();
   TrainSummary summary;
   ProgressBar bar(steps, step);
@@ -196,6 +203,8 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     }
     const bool stop = stop_at > 0 && step >= stop_at;
     if (step % ckpt_every == 0 || step == steps || stop) {
+      model->calibrate(calib, std::max<int64_t>(B, 2));
+      model->train();
       save_checkpoint(ckpt, *model, &opt, {step, cfg, {}});
       write_samples(run_dir + "/samples.png", x, out.frames.detach());
     }

@@ -1,6 +1,8 @@
 // The GCQ world model: encoder -> GCQ quantizer -> decoder, and prediction by shifting.
 #include "gcq/world_model.h"
 
+#include <cmath>
+
 #include "gcq/common.h"
 
 namespace gcq {
@@ -19,8 +21,9 @@ torch::Tensor LatentNormImpl::forward(const torch::Tensor& s) {
     mean = s.mean(0);
     var = s.var(0, /*unbiased=*/false);
     torch::NoGradGuard no_grad;
-    running_mean_.mul_(1 - momentum_).add_(mean.detach(), momentum_);
-    running_var_.mul_(1 - momentum_).add_(var.detach(), momentum_);
+    const double m = calibrating_ >= 0 ? 1.0 / static_cast<double>(++calibrating_) : momentum_;
+    running_mean_.mul_(1 - m).add_(mean.detach(), m);
+    running_var_.mul_(1 - m).add_(var.detach(), m);
   } else {
     mean = running_mean_;
     var = running_var_;
@@ -28,8 +31,24 @@ torch::Tensor LatentNormImpl::forward(const torch::Tensor& s) {
   return (s - mean) * torch::rsqrt(var + 1e-5) * code_std_ + code_mean_;
 }
 
+void LatentNormImpl::begin_calibration() { calibrating_ = 0; }
+void LatentNormImpl::end_calibration() { calibrating_ = -1; }
+
+void GcqWorldModelImpl::calibrate(const torch::Tensor& frames, int64_t batch) {
+  GCQ_CHECK(frames.dim() == 5 && batch >= 2, "gcq::GcqWorldModel::calibrate",
+            "frames must be (B, T, C, H, W) and batch >= 2, got " << shape_str(frames.sizes()) << " and " << batch);
+  if (norm_) {
+    torch::NoGradGuard no_grad;
+    train();
+    norm_->begin_calibration();
+    for (int64_t b0 = 0; b0 + batch <= frames.size(0); b0 += batch) encode(frames.narrow(0, b0, batch));
+    norm_->end_calibration();
+  }
+  eval();
+}
+
 GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook codebook, ActionMap map,
-                                     QuantizerOptions options, bool latent_norm)
+                                     QuantizerOptions options, WorldModelOptions model_options)
     : quantizer_(std::move(codebook), std::move(map), std::move(options)) {
   const char* op = "gcq::GcqWorldModel";
   GCQ_CHECK(backbone.codes == quantizer_.action_map().num_modules(), op,
@@ -40,7 +59,20 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
                                          << quantizer_.codebook().dim());
   encoder_ = register_module("encoder", make_encoder(backbone));
   decoder_ = register_module("decoder", make_decoder(backbone));
-  if (latent_norm) norm_ = register_module("latent_norm", LatentNorm(backbone.codes, quantizer_.codebook().codes()));
+  if (model_options.latent_norm)
+    norm_ = register_module("latent_norm", LatentNorm(backbone.codes, quantizer_.codebook().codes()));
+  const int64_t P = encoder_->spatial_patches(), grid = static_cast<int64_t>(std::lround(std::sqrt(double(P))));
+  const auto& cb = quantizer_.codebook();
+  const int64_t r = cb.side() / cb.n();
+  if (model_options.spatial_init && P > 0 && grid * grid == P && grid * r <= cb.side()) {
+    auto codes = cb.codes().to(torch::kFloat32);
+    auto idx = torch::empty({P}, torch::kInt64);
+    for (int64_t i = 0; i < grid; ++i)
+      for (int64_t j = 0; j < grid; ++j) idx[i * grid + j] = (i * r) * cb.side() + j * r;
+    auto placement = codes.index_select(0, idx);  // (P, D)
+    encoder_->place_spatial_codes(placement);
+    decoder_->place_spatial_codes(placement);
+  }
 }
 
 torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {

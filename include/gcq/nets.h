@@ -45,6 +45,12 @@ class EncoderImpl : public torch::nn::Module {
   // x (N, C, H, W) float in [0, 1] -> (N, M, D) unconstrained latents.
   torch::Tensor forward(const torch::Tensor& x);
   const BackboneConfig& config() const { return config_; }
+  // Backbones with spatial codes (vit and hybrid with M > P patches: codes P.. are read out
+  // of a per-patch map) return P; others 0.
+  virtual int64_t spatial_patches() const { return 0; }
+  // Starts the spatial codes' read-out as placement (P, D), the code each patch maps to
+  // (a no-op for backbones without spatial codes).
+  virtual void place_spatial_codes(const torch::Tensor& placement) {}
 
  protected:
   virtual torch::Tensor encode(const torch::Tensor& x) = 0;
@@ -64,6 +70,9 @@ class DecoderImpl : public torch::nn::Module {
   // z (N, M, D) -> (N, C, H, W) pre-sigmoid.
   torch::Tensor logits(const torch::Tensor& z);
   const BackboneConfig& config() const { return config_; }
+  // The decoder's mirror of EncoderImpl::place_spatial_codes: the spatial codes' write-in
+  // starts as the transpose of placement (P, D).
+  virtual void place_spatial_codes(const torch::Tensor& placement) {}
 
  protected:
   virtual torch::Tensor decode_logits(const torch::Tensor& z) = 0;

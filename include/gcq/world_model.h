@@ -24,15 +24,33 @@ namespace gcq {
 // to the latents because the codes must stay bumps.
 class LatentNormImpl : public torch::nn::Module {
  public:
-  LatentNormImpl(int64_t modules, const torch::Tensor& codes, double momentum = 0.05);
+  LatentNormImpl(int64_t modules, const torch::Tensor& codes, double momentum = 0.1);
   // (N, M, D) -> (N, M, D)
   torch::Tensor forward(const torch::Tensor& s);
+  // Between these two calls, training-mode forwards accumulate the plain average of the
+  // batch statistics instead of the running one: with a fixed encoder, a pass over the data
+  // gives the population statistics eval mode needs. (The running average lags an encoder
+  // that is still changing; measured: eval PSNR 19.4 dB against 24.3 dB in training mode.)
+  void begin_calibration();
+  void end_calibration();
 
  private:
   double momentum_;
+  int64_t calibrating_ = -1;  // batches averaged so far; -1 when not calibrating
   torch::Tensor running_mean_, running_var_, code_mean_, code_std_;
 };
 TORCH_MODULE(LatentNorm);
+
+struct WorldModelOptions {
+  bool latent_norm = true;  // a LatentNorm between the encoder and the quantizer
+  // With spatial codes (nets.h), start their read-out and write-in as the map that puts
+  // patch (i, j) of the patch grid at lattice site (i, j) of the torus (r (i, j) with
+  // codebook resolution r), so a translation by one patch moves the bump by one move: the
+  // action-equivariance the quantizer asks for holds at initialisation. Meant for data where
+  // one move translates what moves by one patch (the maze's default: 4-pixel cells, patch
+  // 4); skipped when the patch grid does not fit on the torus.
+  bool spatial_init = true;
+};
 
 struct WorldModelOutput {
   torch::Tensor frames;     // (B, T, C, H, W) decoded, in [0, 1]
@@ -43,9 +61,8 @@ struct WorldModelOutput {
 class GcqWorldModelImpl : public torch::nn::Module {
  public:
   // backbone.codes must equal the action map's modules and backbone.code_dim the codebook's D.
-  // latent_norm: put a LatentNorm between the encoder and the quantizer.
   GcqWorldModelImpl(const BackboneConfig& backbone, Codebook codebook, ActionMap map, QuantizerOptions options = {},
-                    bool latent_norm = true);
+                    WorldModelOptions model_options = {});
 
   // frames (B, T, C, H, W) in [0, 1], actions (B, T-1). context > 0 matches only the first
   // `context` frames and predicts the rest by shifting.
@@ -58,6 +75,10 @@ class GcqWorldModelImpl : public torch::nn::Module {
   // Call it in eval mode: in training mode LatentNorm normalises over this batch.
   torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
                         const torch::Tensor& future_actions);
+
+  // Recomputes the LatentNorm's statistics from frames (B, T, C, H, W), in chunks of
+  // `batch` clips (a no-op without LatentNorm). Leaves the model in eval mode.
+  void calibrate(const torch::Tensor& frames, int64_t batch);
 
   const GcqQuantizer& quantizer() const { return quantizer_; }
   Encoder encoder() const { return encoder_; }

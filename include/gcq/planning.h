@@ -1,0 +1,75 @@
+// Goal-directed planning and inverse modeling on the cognitive map (method §6). Both read
+// the codes of single frames: each observation is encoded and quantized on its own, and the
+// codes of the moving modules say where the agent is on the torus.
+//
+// Planners:
+//  - "greedy", the paper's Eq. 11: take the composite action whose moves bring the current
+//    codes closest to the goal's (goal ⊖ current); stop when no action does (∅).
+//  - "lrta", ours: Learning Real-Time A* (Korf, 1990) on the code torus. It keeps a cost-to-go
+//    estimate h per code state, initialised to the torus distance to the goal codes, and the
+//    moves known to be blocked. Each step looks at the neighbours the codebook predicts for
+//    each action (shift the codes, no decoding), takes the one with the least 1 + h, and
+//    raises h of the current state to that value. A move after which the codes did not
+//    change is recorded as blocked (a wall). Work per step is one encoding plus a look at
+//    A neighbours: constant in the distance to the goal and in the maze size. Raising h
+//    fills dead ends, so unlike the greedy step it gets out of them and reaches goals
+//    behind walls. It knows only its observations, the codebook's predicted moves and
+//    which moves left its codes unchanged.
+#pragma once
+#include <torch/torch.h>
+
+#include <functional>
+#include <string>
+#include <vector>
+
+#include "gcq/config.h"
+#include "gcq/maze.h"
+#include "gcq/world_model.h"
+
+namespace gcq {
+
+// Codes (N, M) of frames (N, H, W, 3) uint8, each matched on its own (eval mode).
+torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames);
+
+// Torus L1 distance between two code states, over the given modules, in moves.
+double code_distance(const Codebook& codebook, const ActionMap& map, const std::vector<int64_t>& a,
+                     const std::vector<int64_t>& b, const std::vector<int64_t>& modules);
+
+struct PlanEpisode {
+  bool success = false;         // the agent stopped on the goal cell
+  int64_t steps = 0;            // actions executed (blocked ones included)
+  int64_t shortest = 0;         // BFS distance from start to goal on the true maze
+  double seconds_per_step = 0;  // encoding + decision, mean over steps
+  std::vector<Cell> route;      // cells visited, start first
+};
+
+struct PlanOptions {
+  std::string planner = "lrta";  // "greedy" or "lrta"
+  int64_t max_steps = 200;
+};
+
+// Runs one episode in env from its current state toward `goal_observation` (H, W, 3) uint8,
+// reading codes with the world model (frame_codes).
+PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& env, const torch::Tensor& goal_observation,
+                         const PlanOptions& options);
+// The same with any reader of codes: observations (N, H, W, 3) -> codes (N, M).
+using CodeReader = std::function<torch::Tensor(const torch::Tensor&)>;
+PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const ActionMap& map, MazeEnv& env,
+                         const torch::Tensor& goal_observation, const PlanOptions& options);
+
+// The planning evaluation of `gcq plan`: `pairs` start/goal pairs in training mazes and as
+// many in unseen mazes, for each planner; writes metrics.json and route PNGs into out_dir.
+Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
+                       const std::vector<std::string>& planners, int64_t max_steps);
+
+// The inverse-model evaluation of `gcq inverse`: recovers the actions between neighbouring
+// frames of held-out episodes from their codes; accuracy and the confusion of moves, and
+// PNG strips of action transfer. Writes metrics.json into out_dir.
+Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, int64_t episodes);
+
+// Actions (T-1) between neighbouring per-frame codes (T, M): the action whose moves of the
+// moving modules best explain each displacement (repeated ⊖ until ∅; a displacement of more
+// than one move yields the first move).
+torch::Tensor recover_actions(const Codebook& codebook, const ActionMap& map, const torch::Tensor& codes);
+
+}  // namespace gcq

@@ -1,0 +1,323 @@
+// Planning (greedy Eq. 11 and LRTA* on the code torus) and inverse modeling.
+#include "gcq/planning.h"
+
+#include <chrono>
+#include <cmath>
+#include <map>
+#include <set>
+
+#include "gcq/common.h"
+#include "gcq/io.h"
+#include "gcq/train.h"
+
+namespace gcq {
+
+namespace {
+
+using CodeState = std::vector<int64_t>;  // codes of the moving modules
+
+std::vector<int64_t> moving_modules(const ActionMap& map) {
+  std::vector<int64_t> m;
+  for (int64_t i = 0; i < map.num_modules(); ++i)
+    if (map.module_group[i] >= 0) m.push_back(i);
+  return m;
+}
+
+// Lattice steps one move covers, to express torus distances in moves.
+int64_t move_length(const ActionMap& map) { return map.step; }
+
+int64_t wrap_delta(int64_t d, int64_t side) {
+  d = ((d % side) + side) % side;
+  return d > side / 2 ? d - side : d;
+}
+
+CodeState state_of(const torch::Tensor& codes, const std::vector<int64_t>& modules) {  // codes (M)
+  CodeState s;
+  for (int64_t m : modules) s.push_back(codes[m].item<int64_t>());
+  return s;
+}
+
+// Codes after action a, as the codebook predicts them (shifting, no decoding).
+CodeState after(const Codebook& cb, const torch::Tensor& disp, const CodeState& s, const std::vector<int64_t>& modules,
+                int64_t a) {
+  CodeState n(s.size());
+  auto d = disp.accessor<int64_t, 3>();
+  for (size_t i = 0; i < s.size(); ++i) n[i] = cb.shifted(s[i], d[a][modules[i]][0], d[a][modules[i]][1]);
+  return n;
+}
+
+int64_t stay_action(const torch::Tensor& disp) {
+  for (int64_t a = 0; a < disp.size(0); ++a)
+    if (disp[a].abs().sum().item<int64_t>() == 0) return a;
+  fail("gcq plan", "the action map has no action that leaves every module in place (stay)");
+}
+
+double state_distance(const Codebook& cb, const ActionMap& map, const CodeState& a, const CodeState& b) {
+  double d = 0;
+  const int64_t side = cb.side();
+  for (size_t i = 0; i < a.size(); ++i) {
+    d += std::abs(wrap_delta(a[i] / side - b[i] / side, side)) + std::abs(wrap_delta(a[i] % side - b[i] % side, side));
+  }
+  return a.empty() ? 0.0 : d / static_cast<double>(a.size()) / static_cast<double>(move_length(map));
+}
+
+torch::Tensor to_float_chw(const torch::Tensor& hwc_u8) {  // (N, H, W, 3) -> (N, 1, 3, H, W)
+  return hwc_u8.permute({0, 3, 1, 2}).to(torch::kFloat32).div(255.0).unsqueeze(1).contiguous();
+}
+
+}  // namespace
+
+torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
+  const auto& c = model->encoder()->config();
+  GCQ_CHECK(frames.dim() == 4 && frames.size(1) == c.image && frames.size(2) == c.image && frames.size(3) == c.channels,
+            "gcq::frame_codes",
+            "expected observations (N, " << c.image << ", " << c.image << ", " << c.channels << "), got "
+                                         << shape_str(frames.sizes()));
+  torch::NoGradGuard no_grad;
+  model->eval();
+  auto x = frames.scalar_type() == torch::kUInt8 ? to_float_chw(frames)
+                                                 : frames.permute({0, 3, 1, 2}).unsqueeze(1).contiguous();
+  auto latents = model->encode(x);  // (N, 1, M, D)
+  auto shifts = torch::zeros({x.size(0), 1, latents.size(2), 2}, torch::kInt64);
+  return match(model->quantizer().codebook(), latents, shifts, model->quantizer().options().matcher);  // (N, M)
+}
+
+double code_distance(const Codebook& codebook, const ActionMap& map, const std::vector<int64_t>& a,
+                     const std::vector<int64_t>& b, const std::vector<int64_t>& modules) {
+  CodeState sa, sb;
+  for (int64_t m : modules) sa.push_back(a.at(m)), sb.push_back(b.at(m));
+  return state_distance(codebook, map, sa, sb);
+}
+
+PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& env, const torch::Tensor& goal_observation,
+                         const PlanOptions& options) {
+  CodeReader read = [&](const torch::Tensor& frames) { return frame_codes(model, frames); };
+  return plan_episode(read, model->quantizer().codebook(), map, env, goal_observation, options);
+}
+
+PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const ActionMap& map, MazeEnv& env,
+                         const torch::Tensor& goal_observation, const PlanOptions& options) {
+  const char* op = "gcq plan";
+  GCQ_CHECK(options.planner == "greedy" || options.planner == "lrta", op,
+            "planner must be 'greedy' or 'lrta', got '" << options.planner << "'");
+  GCQ_CHECK(options.max_steps >= 1, op, "max_steps must be >= 1, got " << options.max_steps);
+  const auto modules = moving_modules(map);
+  GCQ_CHECK(!modules.empty(), op, "the action map has no moving modules: nothing to plan with");
+  const auto disp = map.displacements();
+  const int64_t A = map.num_actions(), stay = stay_action(disp);
+
+  PlanEpisode ep;
+  ep.shortest = env.maze().distance(env.agent(), env.goal());
+  ep.route.push_back(env.agent());
+  const CodeState goal = state_of(read(goal_observation.unsqueeze(0))[0], modules);
+  std::map<CodeState, double> h;                    // LRTA* cost-to-go estimates
+  std::map<CodeState, std::set<int64_t>> blocked;   // moves that left the codes unchanged
+  auto h_of = [&](const CodeState& s) {
+    auto it = h.find(s);
+    return it != h.end() ? it->second : state_distance(cb, map, s, goal);
+  };
+  double seconds = 0;
+  int64_t decisions = 0;
+  torch::Tensor obs = env.observation();
+  for (int64_t t = 0; t < options.max_steps; ++t) {
+    const auto t0 = std::chrono::steady_clock::now();
+    const CodeState cur = state_of(read(obs.unsqueeze(0))[0], modules);
+    int64_t action = stay;
+    if (options.planner == "greedy") {  // Eq. 11: argmin over actions of the distance after the move
+      double best = state_distance(cb, map, cur, goal);
+      for (int64_t a = 0; a < A; ++a) {
+        const double d = state_distance(cb, map, after(cb, disp, cur, modules, a), goal);
+        if (d < best - 1e-9) best = d, action = a;
+      }
+    } else if (state_distance(cb, map, cur, goal) > 1e-9) {
+      double best = INFINITY, best_d = INFINITY;
+      const auto& known = blocked[cur];
+      for (int64_t a = 0; a < A; ++a) {
+        if (a == stay || known.count(a)) continue;
+        const auto next = after(cb, disp, cur, modules, a);
+        const double f = 1.0 + h_of(next), d = state_distance(cb, map, next, goal);
+        if (f < best - 1e-9 || (std::abs(f - best) <= 1e-9 && d < best_d)) best = f, best_d = d, action = a;
+      }
+      if (action != stay) h[cur] = std::max(h_of(cur), best);
+    }
+    seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    ++decisions;
+    if (action == stay) break;  // the planner's own stop: ∅
+    auto r = env.step(static_cast<int>(action));
+    obs = r.observation;
+    ++ep.steps;
+    ep.route.push_back(env.agent());
+    if (options.planner == "lrta") {
+      const CodeState now = state_of(read(obs.unsqueeze(0))[0], modules);
+      if (now == cur) blocked[cur].insert(action);
+    }
+  }
+  ep.success = env.agent() == env.goal();
+  ep.seconds_per_step = decisions > 0 ? seconds / static_cast<double>(decisions) : 0.0;
+  return ep;
+}
+
+torch::Tensor recover_actions(const Codebook& codebook, const ActionMap& map, const torch::Tensor& codes) {
+  GCQ_CHECK(codes.dim() == 2 && codes.size(1) == map.num_modules(), "gcq::recover_actions",
+            "codes must be (T, M = " << map.num_modules() << "), got " << shape_str(codes.sizes()));
+  const auto modules = moving_modules(map);
+  const auto disp = map.displacements();
+  const int64_t T = codes.size(0), A = map.num_actions(), stay = stay_action(disp);
+  auto out = torch::zeros({std::max<int64_t>(T - 1, 0)}, torch::kInt64);
+  for (int64_t t = 0; t + 1 < T; ++t) {
+    const CodeState a = state_of(codes[t], modules), b = state_of(codes[t + 1], modules);
+    // goal ⊖ current: the action whose moves bring a closest to b (stay when none helps).
+    int64_t best_a = stay;
+    double best = state_distance(codebook, map, a, b);
+    for (int64_t k = 0; k < A; ++k) {
+      const double d = state_distance(codebook, map, after(codebook, disp, a, modules, k), b);
+      if (d < best - 1e-9) best = d, best_a = k;
+    }
+    out[t] = best_a;
+  }
+  return out;
+}
+
+namespace {
+
+// The maze at the start with the route painted over the floor (yellow), the passages
+// between consecutive cells included; start (red agent) and goal (green) stay visible.
+torch::Tensor draw_route(MazeEnv& env, Cell start, const std::vector<Cell>& route) {
+  const Cell now = env.agent();
+  env.set_agent(start);
+  auto img = env.observation().clone();  // (H, W, 3) uint8
+  env.set_agent(now);
+  const auto& g = env.maze().geometry();
+  auto paint = [&](int64_t tr, int64_t tc) {
+    for (int64_t y = 0; y < g.pixels; ++y)
+      for (int64_t x = 0; x < g.pixels; ++x) {
+        auto px = img[g.tile_origin(tr) + y][g.tile_origin(tc) + x];
+        if (px.sum().item<int64_t>() == 0) px.copy_(torch::tensor({250, 210, 40}, torch::kUInt8));
+      }
+  };
+  for (size_t i = 0; i < route.size(); ++i) {
+    paint(2 * route[i].row + 1, 2 * route[i].col + 1);
+    if (i > 0) paint(route[i - 1].row + route[i].row + 1, route[i - 1].col + route[i].col + 1);
+  }
+  return img;
+}
+
+}  // namespace
+
+Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
+                       const std::vector<std::string>& planners, int64_t max_steps) {
+  const char* op = "gcq plan";
+  GCQ_CHECK(pairs >= 1, op, "--pairs must be >= 1, got " << pairs);
+  Json cfg;
+  auto model = load_world_model(run_dir, &cfg);
+  const auto map = maze_action_map(cfg);
+  const auto dcfg = train_data_config(cfg);
+  make_dirs(out_dir);
+  Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps},
+                  {"path_ratio", "steps taken / BFS shortest path, over successful episodes"}};
+  MazeEnv env(dcfg.maze);
+  for (bool unseen : {false, true}) {
+    const std::string set = unseen ? "unseen_mazes" : "training_mazes";
+    Json set_json;
+    for (const auto& planner : planners) {
+      int64_t ok = 0, within = 0;
+      double ratio_sum = 0, secs = 0;
+      std::vector<torch::Tensor> pictures;
+      for (int64_t i = 0; i < pairs; ++i) {
+        const uint64_t maze_seed = unseen ? kMazeUnseenSeedBegin + i : static_cast<uint64_t>(i % dcfg.mazes);
+        env.reset(maze_seed, 0x5eedULL * 1000003ULL + static_cast<uint64_t>(i));
+        const Cell start = env.agent();
+        env.set_agent(env.goal());
+        auto goal_obs = env.observation();
+        env.set_agent(start);
+        auto ep = plan_episode(model, map, env, goal_obs, {planner, max_steps});
+        secs += ep.seconds_per_step;
+        if (ep.success) {
+          ++ok;
+          const double ratio = ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
+          ratio_sum += ratio;
+          within += ratio <= 1.5 ? 1 : 0;
+        }
+        if (pictures.size() < 16) pictures.push_back(upscale(draw_route(env, start, ep.route), 4));
+      }
+      const std::string png = out_dir + "/routes_" + set + "_" + planner + ".png";
+      save_png(png, tile(pictures, 8, 2));
+      set_json[planner] = {{"success", ok},
+                           {"success_rate", double(ok) / double(pairs)},
+                           {"mean_path_ratio", ok > 0 ? ratio_sum / double(ok) : std::nan("")},
+                           {"within_1_5x", within},
+                           {"seconds_per_step", secs / double(pairs)},
+                           {"routes_png", png}};
+    }
+    metrics[set] = set_json;
+  }
+  save_json(out_dir + "/metrics.json", metrics);
+  return metrics;
+}
+
+Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, int64_t episodes) {
+  const char* op = "gcq inverse";
+  GCQ_CHECK(episodes >= 2, op, "--episodes must be >= 2 (one sequence gives the actions, another receives them), got "
+                                   << episodes);
+  Json cfg;
+  auto model = load_world_model(run_dir, &cfg);
+  torch::NoGradGuard no_grad;
+  const auto map = maze_action_map(cfg);
+  const auto& cb = model->quantizer().codebook();
+  make_dirs(out_dir);
+  Json metrics = {{"run", run_dir}, {"actions", {"stay", "up", "down", "left", "right"}},
+                  {"confusion", "rows: true effective action, columns: recovered"}};
+  for (bool unseen : {false, true}) {
+    auto d = heldout_data_config(cfg, unseen, 0);
+    d.mazes = unseen ? episodes : std::min<int64_t>(episodes, d.mazes);
+    d.episodes_per_maze = unseen ? 1 : (episodes + d.mazes - 1) / d.mazes;
+    const auto data = generate_maze_dataset(d);
+    const int64_t E = std::min<int64_t>(episodes, data.episodes()), A = map.num_actions();
+    auto confusion = torch::zeros({A, A}, torch::kInt64);
+    std::vector<torch::Tensor> recovered;
+    for (int64_t e = 0; e < E; ++e) {
+      auto codes = frame_codes(model, data.frames[e]);
+      auto r = recover_actions(cb, map, codes);
+      recovered.push_back(r);
+      auto truth = data.actions[e];
+      for (int64_t t = 0; t < r.size(0); ++t) confusion[truth[t].item<int64_t>()][r[t].item<int64_t>()] += 1;
+    }
+    const double correct = confusion.diagonal().sum().item<double>(), total = confusion.sum().item<double>();
+    const double moves_total = confusion.slice(0, 1).sum().item<double>();
+    const double moves_correct = confusion.diagonal().slice(0, 1).sum().item<double>();
+    Json conf = Json::array();
+    for (int64_t i = 0; i < A; ++i) {
+      Json row = Json::array();
+      for (int64_t j = 0; j < A; ++j) row.push_back(confusion[i][j].item<int64_t>());
+      conf.push_back(row);
+    }
+    const std::string set = unseen ? "unseen_mazes" : "heldout_episodes";
+    // Action transfer: the actions recovered from episode e drive the first frame of e + 1.
+    std::vector<torch::Tensor> tiles;
+    const int64_t shown = std::min<int64_t>(16, data.steps()), strips = std::min<int64_t>(4, E - 1);
+    for (int64_t e = 0; e < strips; ++e) {
+      auto target0 = data.frames[e + 1].narrow(0, 0, 1);
+      auto base = frame_codes(model, target0);  // (1, M)
+      auto acts = recovered[e].narrow(0, 0, shown - 1).unsqueeze(0);
+      auto shifts = map.cumulative_shifts(acts, cb.side());  // (1, shown, M, 2)
+      auto codes = trajectory_indices(cb, base, shifts);      // (1, shown, M)
+      auto frames = model->decode_codes(codes)[0];            // (shown, 3, H, W)
+      for (int64_t t = 0; t < shown; ++t) tiles.push_back(upscale(data.frames[e][t], 2));
+      for (int64_t t = 0; t < shown; ++t) tiles.push_back(upscale(frames[t].permute({1, 2, 0}).contiguous(), 2));
+    }
+    std::string png;
+    if (!tiles.empty()) {
+      png = out_dir + "/transfer_" + set + ".png";
+      save_png(png, tile(tiles, shown, 2));
+    }
+    metrics[set] = {{"episodes", E},
+                    {"accuracy", total > 0 ? correct / total : std::nan("")},
+                    {"accuracy_moves", moves_total > 0 ? moves_correct / moves_total : std::nan("")},
+                    {"confusion", conf},
+                    {"transfer_png", png}};
+  }
+  save_json(out_dir + "/metrics.json", metrics);
+  return metrics;
+}
+
+}  // namespace gcq
