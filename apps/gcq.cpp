@@ -141,6 +141,12 @@ int main(int argc, char** argv) {
   quantize->add_option("--actions", actions_path, "actions .npy, integer ids (B, T-1); optional when T = 1");
   quantize->add_option("--out", quantize_out, "output folder")->capture_default_str();
 
+  auto* dataset_cmd = app.add_subcommand("maze-dataset", "write the config's training episodes as a dataset folder");
+  ConfigFlags dataset_flags;
+  dataset_flags.add_to(dataset_cmd);
+  std::string dataset_out = "data/maze";
+  dataset_cmd->add_option("--out", dataset_out, "output folder")->capture_default_str();
+
   auto* preview = app.add_subcommand("maze-preview", "write a PNG grid of random-walk episodes in built-in mazes");
   gcq::MazeDatasetConfig preview_cfg;
   std::string preview_out = "out/maze_preview.png";
@@ -269,6 +275,15 @@ int main(int argc, char** argv) {
                     100 * m[set]["accuracy_moves"].get<double>());
       std::fflush(stdout);
       std::cout << "-> " << out << "/metrics.json and transfer_*.png\n";
+      return 0;
+    }
+    if (*dataset_cmd) {
+      const auto cfg = dataset_flags.resolve();
+      GCQ_CHECK(gcq::config_at(cfg, "data.dir").get<std::string>().empty(), "gcq maze-dataset",
+                "--data.dir reads a dataset; this command writes one (use --out)");
+      const auto data = gcq::generate_maze_dataset(gcq::train_data_config(cfg));
+      gcq::save_maze_dataset(dataset_out, data);
+      std::cout << "wrote " << data.episodes() << " episodes of " << data.steps() << " frames -> " << dataset_out << "\n";
       return 0;
     }
     if (*preview) {

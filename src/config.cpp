@@ -175,6 +175,8 @@ const Schema& schema() {
           one_of({"auto", "dense", "separable", "rolled-dense", "rolled-separable", "gather"}));
     // The maze world model (train / eval / predict)
     auto boolean = [](const Json& v) -> std::string { return v.is_boolean() ? "" : "true or false"; };
+    s.add("data.dir", "", "train on a saved dataset folder (gcq maze-dataset) instead of generating one",
+          [](const Json& v) -> std::string { return v.is_string() ? "" : "a folder path (string)"; });
     s.add("data.cells", 7, "maze size in cells", int_in(3, 64));
     s.add("data.image", 32, "frame side in pixels", int_in(8, 512));
     s.add("data.loops", 0.0, "fraction of extra inner walls removed (0 = perfect maze)", number_in(0, 1));

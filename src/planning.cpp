@@ -118,10 +118,10 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   };
   double seconds = 0;
   int64_t decisions = 0;
-  torch::Tensor obs = env.observation();
+  // One encoding per observation: the codes read after a step are the next step's start.
+  auto t0 = std::chrono::steady_clock::now();
+  CodeState cur = state_of(read(env.observation().unsqueeze(0))[0], modules);
   for (int64_t t = 0; t < options.max_steps; ++t) {
-    const auto t0 = std::chrono::steady_clock::now();
-    const CodeState cur = state_of(read(obs.unsqueeze(0))[0], modules);
     int64_t action = stay;
     if (options.planner == "greedy") {  // Eq. 11: argmin over actions of the distance after the move
       double best = state_distance(cb, map, cur, goal);
@@ -130,27 +130,32 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
         if (d < best - 1e-9) best = d, action = a;
       }
     } else if (state_distance(cb, map, cur, goal) > 1e-9) {
+      auto& known = blocked[cur];
+      if (static_cast<int64_t>(known.size()) >= A - 1) known.clear();  // every move "blocked": a misread; forget
       double best = INFINITY, best_d = INFINITY;
-      const auto& known = blocked[cur];
       for (int64_t a = 0; a < A; ++a) {
         if (a == stay || known.count(a)) continue;
         const auto next = after(cb, disp, cur, modules, a);
         const double f = 1.0 + h_of(next), d = state_distance(cb, map, next, goal);
         if (f < best - 1e-9 || (std::abs(f - best) <= 1e-9 && d < best_d)) best = f, best_d = d, action = a;
       }
-      if (action != stay) h[cur] = std::max(h_of(cur), best);
+      h[cur] = std::max(h_of(cur), best);
     }
-    seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    ++decisions;
-    if (action == stay) break;  // the planner's own stop: ∅
+    if (action == stay) {  // the planner's own stop: ∅
+      seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      ++decisions;
+      break;
+    }
     auto r = env.step(static_cast<int>(action));
-    obs = r.observation;
     ++ep.steps;
     ep.route.push_back(env.agent());
-    if (options.planner == "lrta") {
-      const CodeState now = state_of(read(obs.unsqueeze(0))[0], modules);
-      if (now == cur) blocked[cur].insert(action);
-    }
+    const CodeState now = state_of(read(r.observation.unsqueeze(0))[0], modules);
+    if (options.planner == "lrta" && now == cur) blocked[cur].insert(action);
+    cur = now;
+    const auto t1 = std::chrono::steady_clock::now();
+    seconds += std::chrono::duration<double>(t1 - t0).count();
+    ++decisions;
+    t0 = t1;
   }
   ep.success = env.agent() == env.goal();
   ep.seconds_per_step = decisions > 0 ? seconds / static_cast<double>(decisions) : 0.0;

@@ -120,6 +120,18 @@ MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_
   return d;
 }
 
+MazeDataset training_dataset(const Json& cfg) {
+  const auto dir = config_at(cfg, "data.dir").get<std::string>();
+  if (dir.empty()) return generate_maze_dataset(train_data_config(cfg));
+  auto data = load_maze_dataset(dir);  // errors name the file
+  const auto want = train_data_config(cfg).maze;
+  GCQ_CHECK(data.config.maze.cells == want.cells && data.config.maze.image == want.image, "gcq train",
+            dir << ": the dataset has " << data.config.maze.cells << "x" << data.config.maze.cells << "-cell mazes at "
+                << data.config.maze.image << " px, the config asks for data.cells = " << want.cells
+                << " and data.image = " << want.image);
+  return data;
+}
+
 TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
   const char* op = "gcq train";
   make_dirs(run_dir);
@@ -146,7 +158,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     std::remove((run_dir + "/metrics.jsonl").c_str());
   }
 
-  const auto data = generate_maze_dataset(train_data_config(cfg));
+  const auto data = training_dataset(cfg);
   const int64_t steps = geti(cfg, "train.steps"), B = geti(cfg, "train.batch"), T = geti(cfg, "train.clip");
   const int64_t E = data.episodes(), L = data.steps();
   GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");

@@ -7,6 +7,7 @@
 #include "gcq/checkpoint.h"
 #include "gcq/common.h"
 #include "gcq/io.h"
+#include "gcq/planning.h"
 #include "gcq/train.h"
 #include "test_util.h"
 
@@ -87,4 +88,48 @@ TEST(Train, BadRunFoldersAreClearErrors) {
   EXPECT_NE(error_of([&] { load_world_model(run + "/nothing"); }).find("no checkpoint"), std::string::npos);
   EXPECT_NE(error_of([&] { train_world_model(cfg, tmp("empty"), true); }).find("no checkpoint to resume"), std::string::npos);
   fs::remove_all(run);
+}
+
+TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
+  const auto cfg = tiny_config();
+  const auto run = tmp("plan");
+  train_world_model(cfg, run, false);
+  auto p = evaluate_planning(run, run + "/plan", 3, {"greedy", "lrta"}, 6);
+  for (const char* set : {"training_mazes", "unseen_mazes"})
+    for (const char* planner : {"greedy", "lrta"}) {
+      const auto& r = p[set][planner];
+      EXPECT_GE(r["success"].get<int64_t>(), 0);
+      EXPECT_LE(r["success"].get<int64_t>(), 3);
+      EXPECT_GT(r["seconds_per_step"].get<double>(), 0.0);
+      EXPECT_TRUE(fs::exists(r["routes_png"].get<std::string>()));
+    }
+  auto inv = evaluate_inverse(run, run + "/inverse", 3);
+  for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+    const auto& conf = inv[set]["confusion"];
+    ASSERT_EQ(conf.size(), 5u);
+    int64_t total = 0;
+    for (const auto& row : conf)
+      for (const auto& v : row) total += v.get<int64_t>();
+    EXPECT_EQ(total, 3 * (10 - 1)) << set;  // every transition of 3 episodes of 10 frames
+    EXPECT_TRUE(fs::exists(inv[set]["transfer_png"].get<std::string>()));
+  }
+  EXPECT_NE(error_of([&] { evaluate_planning(run + "/nothing", run + "/p2", 3, {"lrta"}, 5); }).find("no checkpoint"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { evaluate_inverse(run, run + "/i2", 1); }).find("--episodes must be >= 2"), std::string::npos);
+  fs::remove_all(run);
+}
+
+TEST(Train, DatasetFolderIsUsedAndCheckedAgainstTheConfig) {
+  auto cfg = tiny_config();
+  const auto dir = tmp("dataset");
+  const auto data = generate_maze_dataset(train_data_config(cfg));
+  save_maze_dataset(dir, data);
+  cfg["data"]["dir"] = dir;
+  EXPECT_TRUE(torch::equal(training_dataset(cfg).frames, data.frames));
+  auto other = cfg;
+  other["data"]["cells"] = 4;
+  EXPECT_NE(error_of([&] { training_dataset(other); }).find("the dataset has 3x3-cell mazes at 16 px"), std::string::npos);
+  fs::remove(dir + "/frames.npy");
+  EXPECT_NE(error_of([&] { training_dataset(cfg); }).find("frames.npy"), std::string::npos);
+  fs::remove_all(dir);
 }

@@ -39,7 +39,7 @@ struct PlanEpisode {
   bool success = false;         // the agent stopped on the goal cell
   int64_t steps = 0;            // actions executed (blocked ones included)
   int64_t shortest = 0;         // BFS distance from start to goal on the true maze
-  double seconds_per_step = 0;  // encoding + decision, mean over steps
+  double seconds_per_step = 0;  // encoding + decision + environment step, mean over steps
   std::vector<Cell> route;      // cells visited, start first
 };
 

@@ -24,6 +24,10 @@ GcqWorldModel build_world_model(const Json& cfg);
 MazeDatasetConfig train_data_config(const Json& cfg);
 MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps);
 
+// The training episodes: loaded from data.dir when set (its maze size and image size must
+// match the config), else generated from data.*.
+MazeDataset training_dataset(const Json& cfg);
+
 struct TrainSummary {
   int64_t step = 0;
   double loss = 0, psnr = 0;  // last logged values

@@ -1,0 +1,99 @@
+// Time per planning step against the distance to the goal and the maze size, for the
+// greedy step (Eq. 11) and LRTA* on the code torus. Two timings per case: the whole step
+// with the world model reading the observation (encoder + matching; an untrained default
+// model, which costs the same as a trained one), and the planner's own decision with an
+// oracle reader of codes (so the model's cost does not hide how the decision scales).
+// Usage: bench_planning [--threads N] [--episodes E]
+#include <chrono>
+#include <cstring>
+#include <iostream>
+#include <map>
+
+#include "gcq/common.h"
+#include "gcq/planning.h"
+#include "gcq/train.h"
+
+using namespace gcq;
+
+namespace {
+
+// The agent's true cell on the torus (see tests/test_planning.cpp).
+CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap& map) {
+  return [&env, &cb, &map](const torch::Tensor& frames) {
+    auto out = torch::zeros({frames.size(0), map.num_modules()}, torch::kInt64);
+    for (int64_t i = 0; i < frames.size(0); ++i) {
+      const auto loc = locate_colour(frames[i], kMazeAgent, env.maze().geometry());
+      for (int64_t m = 0; m < map.num_modules(); ++m)
+        if (map.module_group[m] >= 0) out[i][m] = (loc.cell.row + 1) * cb.side() + (loc.cell.col + 1);
+    }
+    return out;
+  };
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  int threads = 0;
+  int64_t episodes = 12;
+  for (int i = 1; i < argc; ++i) {
+    if (!std::strcmp(argv[i], "--threads") && i + 1 < argc) threads = std::atoi(argv[++i]);
+    else if (!std::strcmp(argv[i], "--episodes") && i + 1 < argc) episodes = std::atoll(argv[++i]);
+    else {
+      std::cerr << "usage: bench_planning [--threads N] [--episodes E]\n";
+      return 2;
+    }
+  }
+  setup_threads(threads);
+  Json cfg = schema().defaults();
+  torch::manual_seed(0);
+  auto model = build_world_model(cfg);
+  model->eval();
+  const auto map = maze_action_map(cfg);
+  const auto& cb = model->quantizer().codebook();
+  std::cout << "planning step time (ms), " << episodes << " episodes per maze size, budget 40 steps\n";
+  std::cout << "cells | distance | greedy+model | lrta+model | greedy decision | lrta decision\n";
+  for (int64_t cells : {5, 7, 9, 11}) {
+    MazeConfig mc;
+    mc.cells = cells;
+    mc.image = 32;
+    MazeEnv env(mc);
+    const auto read = oracle(env, cb, map);
+    // Buckets of BFS distance: short (<= cells), long (> cells).
+    std::map<std::string, std::vector<double>> sums;
+    std::map<std::string, int64_t> counts;
+    for (int64_t e = 0; e < episodes; ++e) {
+      env.reset(5000 + e, 17 + e);
+      const Cell start = env.agent();
+      env.set_agent(env.goal());
+      auto goal_obs = env.observation();
+      const std::string bucket = env.maze().distance(start, env.goal()) <= cells ? "short" : "long";
+      std::vector<double> t;
+      for (const char* p : {"greedy", "lrta"}) {
+        env.set_agent(start);
+        t.push_back(plan_episode(model, map, env, goal_obs, {p, 40}).seconds_per_step);
+      }
+      for (const char* p : {"greedy", "lrta"}) {
+        env.set_agent(start);
+        // Oracle decisions are microseconds: repeat the episode to time them.
+        const auto t0 = std::chrono::steady_clock::now();
+        int64_t steps = 0;
+        for (int rep = 0; rep < 20; ++rep) {
+          env.set_agent(start);
+          steps += std::max<int64_t>(1, plan_episode(read, cb, map, env, goal_obs, {p, 40}).steps);
+        }
+        t.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / double(steps));
+      }
+      auto& s = sums[bucket];
+      s.resize(4, 0.0);
+      for (int k = 0; k < 4; ++k) s[k] += t[k];
+      ++counts[bucket];
+    }
+    for (const auto& [bucket, s] : sums) {
+      const double n = static_cast<double>(counts[bucket]);
+      std::printf("%5lld | %-8s | %12.2f | %10.2f | %15.4f | %13.4f\n", static_cast<long long>(cells), bucket.c_str(),
+                  1e3 * s[0] / n, 1e3 * s[1] / n, 1e3 * s[2] / n, 1e3 * s[3] / n);
+    }
+  }
+  std::cout << "(oracle decisions include rendering the observation and locating the agent by colour)\n";
+  return 0;
+}
