@@ -201,6 +201,10 @@ int main(int argc, char** argv) {
   inverse->add_option("--out", inverse_out, "output folder (default: RUN/inverse)");
   inverse->add_option("--episodes", inverse_episodes, "held-out episodes per maze set")->capture_default_str();
 
+  int threads = 0;  // for the subcommands without config flags
+  for (auto* sub : {predict, plan, inverse, preview})
+    sub->add_option("--threads", threads, "CPU threads (default: GCQ_THREADS or all cores)");
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -240,14 +244,14 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*predict) {
-      gcq::setup_threads(0);
+      gcq::setup_threads(threads);
       std::cout << gcq::predict_strips(run_dir, predict_out.empty() ? run_dir + "/predict" : predict_out,
                                        predict_episodes, predict_context, predict_horizon, predict_unseen)
                 << "\n";
       return 0;
     }
     if (*plan) {
-      gcq::setup_threads(0);
+      gcq::setup_threads(threads);
       std::vector<std::string> planners;
       std::stringstream ss(plan_planners);
       for (std::string p; std::getline(ss, p, ',');)
@@ -267,7 +271,7 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*inverse) {
-      gcq::setup_threads(0);
+      gcq::setup_threads(threads);
       const auto out = inverse_out.empty() ? run_dir + "/inverse" : inverse_out;
       const auto m = gcq::evaluate_inverse(run_dir, out, inverse_episodes);
       for (const char* set : {"heldout_episodes", "unseen_mazes"})
@@ -287,7 +291,7 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*preview) {
-      gcq::setup_threads(0);
+      gcq::setup_threads(threads);
       std::cout << gcq::maze_preview(preview_cfg, preview_out, preview_episodes, preview_frames) << "\n";
       return 0;
     }
