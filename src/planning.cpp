@@ -65,6 +65,35 @@ torch::Tensor to_float_chw(const torch::Tensor& hwc_u8) {  // (N, H, W, 3) -> (N
   return hwc_u8.permute({0, 3, 1, 2}).to(torch::kFloat32).div(255.0).unsqueeze(1).contiguous();
 }
 
+// First action of a shortest route from cur to goal on the code states reachable by the
+// actions' shifts, with the moves known to be blocked removed and every other move assumed
+// open (planning under the free-space assumption). Breadth-first, at most kMaxStates states:
+// the torus of one action group has side^2 of them, so the work per step is bounded by the
+// codebook, not by the maze or the distance. stay when the goal is not reachable (or is cur).
+constexpr size_t kMaxStates = 1 << 16;
+int64_t map_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& disp, const std::vector<int64_t>& modules,
+                 const CodeState& cur, const CodeState& goal, std::map<CodeState, std::set<int64_t>>& blocked,
+                 int64_t stay) {
+  if (cur == goal) return stay;
+  std::map<CodeState, int64_t> first;  // state -> first action of the route that reached it
+  std::vector<CodeState> frontier = {cur};
+  first[cur] = stay;
+  for (size_t head = 0; head < frontier.size() && first.size() < kMaxStates; ++head) {
+    const CodeState u = frontier[head];
+    const auto bu = blocked.find(u);
+    for (int64_t a = 0; a < map.num_actions(); ++a) {
+      if (a == stay || (bu != blocked.end() && bu->second.count(a))) continue;
+      CodeState v = after(cb, disp, u, modules, a);
+      if (first.count(v)) continue;
+      const int64_t fa = u == cur ? a : first[u];
+      if (v == goal) return fa;
+      first[v] = fa;
+      frontier.push_back(std::move(v));
+    }
+  }
+  return stay;
+}
+
 }  // namespace
 
 torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
@@ -98,8 +127,8 @@ PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& en
 PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const ActionMap& map, MazeEnv& env,
                          const torch::Tensor& goal_observation, const PlanOptions& options) {
   const char* op = "gcq plan";
-  GCQ_CHECK(options.planner == "greedy" || options.planner == "lrta", op,
-            "planner must be 'greedy' or 'lrta', got '" << options.planner << "'");
+  GCQ_CHECK(options.planner == "greedy" || options.planner == "lrta" || options.planner == "map", op,
+            "planner must be 'greedy', 'lrta' or 'map', got '" << options.planner << "'");
   GCQ_CHECK(options.max_steps >= 1, op, "max_steps must be >= 1, got " << options.max_steps);
   const auto modules = moving_modules(map);
   GCQ_CHECK(!modules.empty(), op, "the action map has no moving modules: nothing to plan with");
@@ -109,7 +138,8 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   PlanEpisode ep;
   ep.shortest = env.maze().distance(env.agent(), env.goal());
   ep.route.push_back(env.agent());
-  const CodeState goal = state_of(read(goal_observation.unsqueeze(0))[0], modules);
+  const auto goal_codes = read(goal_observation.unsqueeze(0))[0];  // (M)
+  const CodeState goal = state_of(goal_codes, modules);
   std::map<CodeState, double> h;                    // LRTA* cost-to-go estimates
   std::map<CodeState, std::set<int64_t>> blocked;   // moves that left the codes unchanged
   auto h_of = [&](const CodeState& s) {
@@ -119,8 +149,14 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   double seconds = 0;
   int64_t decisions = 0;
   // One encoding per observation: the codes read after a step are the next step's start.
+  // greedy re-reads its position from every observation, as the paper's loop does. lrta
+  // integrates its path instead, as grid cells do: its state moves by the codebook's shift
+  // of each action whose observation changed the codes (identical frames give identical
+  // codes, so "did not change" is exact), and it has arrived when the observation's codes
+  // equal the goal observation's (again exact: the frames are the same).
   auto t0 = std::chrono::steady_clock::now();
-  CodeState cur = state_of(read(env.observation().unsqueeze(0))[0], modules);
+  auto obs_codes = read(env.observation().unsqueeze(0))[0];  // (M)
+  CodeState cur = state_of(obs_codes, modules);
   for (int64_t t = 0; t < options.max_steps; ++t) {
     int64_t action = stay;
     if (options.planner == "greedy") {  // Eq. 11: argmin over actions of the distance after the move
@@ -129,13 +165,20 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
         const double d = state_distance(cb, map, after(cb, disp, cur, modules, a), goal);
         if (d < best - 1e-9) best = d, action = a;
       }
-    } else if (state_distance(cb, map, cur, goal) > 1e-9) {
+    }
+    const bool arrived = options.planner != "greedy" && torch::equal(obs_codes, goal_codes);
+    if (options.planner == "map" && !arrived) action = map_step(cb, map, disp, modules, cur, goal, blocked, stay);
+    // lrta, and map when its route is empty although the goal's observation is not in sight
+    // (the goal state was estimated wrong): one LRTA* step explores on.
+    if (!arrived && (options.planner == "lrta" || (options.planner == "map" && action == stay))) {
       auto& known = blocked[cur];
-      if (static_cast<int64_t>(known.size()) >= A - 1) known.clear();  // every move "blocked": a misread; forget
+      if (static_cast<int64_t>(known.size()) >= A - 1) known.clear();  // boxed in: a wrong state; forget
       double best = INFINITY, best_d = INFINITY;
       for (int64_t a = 0; a < A; ++a) {
         if (a == stay || known.count(a)) continue;
         const auto next = after(cb, disp, cur, modules, a);
+        // At the goal state without the goal's observation, the goal estimate is off: keep
+        // exploring (h of the goal state is raised like any other).
         const double f = 1.0 + h_of(next), d = state_distance(cb, map, next, goal);
         if (f < best - 1e-9 || (std::abs(f - best) <= 1e-9 && d < best_d)) best = f, best_d = d, action = a;
       }
@@ -149,9 +192,14 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
     auto r = env.step(static_cast<int>(action));
     ++ep.steps;
     ep.route.push_back(env.agent());
-    const CodeState now = state_of(read(r.observation.unsqueeze(0))[0], modules);
-    if (options.planner == "lrta" && now == cur) blocked[cur].insert(action);
-    cur = now;
+    auto now_codes = read(r.observation.unsqueeze(0))[0];
+    if (options.planner != "greedy") {
+      if (torch::equal(now_codes, obs_codes)) blocked[cur].insert(action);
+      else cur = after(cb, disp, cur, modules, action);
+    } else {
+      cur = state_of(now_codes, modules);
+    }
+    obs_codes = now_codes;
     const auto t1 = std::chrono::steady_clock::now();
     seconds += std::chrono::duration<double>(t1 - t0).count();
     ++decisions;

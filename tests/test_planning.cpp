@@ -2,6 +2,8 @@
 // agent's true cell placed on the torus), so the planners themselves are what is tested.
 #include <gtest/gtest.h>
 
+#include <iostream>
+
 #include "gcq/common.h"
 #include "gcq/planning.h"
 #include "gcq/train.h"
@@ -50,17 +52,18 @@ TEST(Planning, RecoverActionsInvertsShifts) {
             std::string::npos);
 }
 
-TEST(Planning, LrtaReachesEveryGoalAndGreedyStopsAtWalls) {
+TEST(Planning, LrtaAndMapReachEveryGoalAndGreedyStopsAtWalls) {
   const Json cfg = small_config();
   const auto map = maze_action_map(cfg);
   Codebook cb(codebook_config(cfg));
   MazeConfig mc;
   MazeEnv env(mc);
   const auto read = oracle(env, cb, map);
-  int64_t lrta_ok = 0, greedy_ok = 0, greedy_blocked = 0;
+  int64_t lrta_ok = 0, greedy_ok = 0, greedy_blocked = 0, map_ok = 0;
+  double lrta_ratio = 0, map_ratio = 0;
   const int64_t pairs = 30;
   for (int64_t i = 0; i < pairs; ++i) {
-    for (const char* planner : {"lrta", "greedy"}) {
+    for (const char* planner : {"lrta", "greedy", "map"}) {
       env.reset(100 + i, 7 + i);
       const Cell start = env.agent();
       env.set_agent(env.goal());
@@ -69,10 +72,17 @@ TEST(Planning, LrtaReachesEveryGoalAndGreedyStopsAtWalls) {
       auto ep = plan_episode(read, cb, map, env, goal_obs, {planner, 400});
       EXPECT_EQ(ep.route.front(), start);
       EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps + 1));
-      if (std::string(planner) == "lrta") {
+      if (std::string(planner) == "map") {
+        map_ok += ep.success;
+        if (ep.success) {
+          EXPECT_GE(ep.steps, ep.shortest);
+          map_ratio += ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
+        }
+      } else if (std::string(planner) == "lrta") {
         lrta_ok += ep.success;
         if (ep.success) {
           EXPECT_GE(ep.steps, ep.shortest);
+          lrta_ratio += ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
         }
       } else {
         greedy_ok += ep.success;
@@ -86,6 +96,10 @@ TEST(Planning, LrtaReachesEveryGoalAndGreedyStopsAtWalls) {
     }
   }
   EXPECT_EQ(lrta_ok, pairs);
+  EXPECT_EQ(map_ok, pairs);
+  std::cout << "oracle codes, 7x7 perfect mazes: lrta " << lrta_ok << "/" << pairs << ", path "
+            << lrta_ratio / double(std::max<int64_t>(lrta_ok, 1)) << "x shortest; map " << map_ok << "/" << pairs << ", path "
+            << map_ratio / double(std::max<int64_t>(map_ok, 1)) << "x; greedy " << greedy_ok << "/" << pairs << "\n";
   EXPECT_LT(greedy_ok, pairs);  // perfect mazes put most goals behind walls
   EXPECT_EQ(greedy_ok + greedy_blocked, pairs);
 }

@@ -94,9 +94,9 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
   const auto cfg = tiny_config();
   const auto run = tmp("plan");
   train_world_model(cfg, run, false);
-  auto p = evaluate_planning(run, run + "/plan", 3, {"greedy", "lrta"}, 6);
+  auto p = evaluate_planning(run, run + "/plan", 3, {"greedy", "map", "lrta"}, 6);
   for (const char* set : {"training_mazes", "unseen_mazes"})
-    for (const char* planner : {"greedy", "lrta"}) {
+    for (const char* planner : {"greedy", "map", "lrta"}) {
       const auto& r = p[set][planner];
       EXPECT_GE(r["success"].get<int64_t>(), 0);
       EXPECT_LE(r["success"].get<int64_t>(), 3);

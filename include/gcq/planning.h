@@ -5,15 +5,24 @@
 // Planners:
 //  - "greedy", the paper's Eq. 11: take the composite action whose moves bring the current
 //    codes closest to the goal's (goal ⊖ current); stop when no action does (∅).
-//  - "lrta", ours: Learning Real-Time A* (Korf, 1990) on the code torus. It keeps a cost-to-go
+//  - "map", ours: the same path-integrated state and wall memory as lrta below, but each
+//    step takes the first move of a shortest route to the goal state over the code states
+//    the actions' shifts reach (breadth-first; walls found so far removed, every other move
+//    assumed open: planning under the free-space assumption). At most side^2 states for one
+//    action group, so the work per step is bounded by the codebook, not by the maze size or
+//    the distance. Falls back to an lrta step when its route is empty before arrival.
+//  - "lrta", ours (local): Learning Real-Time A* (Korf, 1990) on the code torus. It keeps a cost-to-go
 //    estimate h per code state, initialised to the torus distance to the goal codes, and the
 //    moves known to be blocked. Each step looks at the neighbours the codebook predicts for
 //    each action (shift the codes, no decoding), takes the one with the least 1 + h, and
-//    raises h of the current state to that value. A move after which the codes did not
-//    change is recorded as blocked (a wall). Work per step is one encoding plus a look at
-//    A neighbours: constant in the distance to the goal and in the maze size. Raising h
-//    fills dead ends, so unlike the greedy step it gets out of them and reaches goals
-//    behind walls. It knows only its observations, the codebook's predicted moves and
+//    raises h of the current state to that value. Its state is path-integrated, as grid
+//    cells do: it moves by the codebook's shift of an action when the observation's codes
+//    changed, and a move after which they did not change is recorded as blocked (a wall;
+//    identical frames give identical codes, so this test is exact). It has arrived when the
+//    observation's codes equal the goal observation's. Work per step is one encoding plus
+//    a look at A neighbours: constant in the distance to the goal and in the maze size.
+//    Raising h fills dead ends, so unlike the greedy step it gets out of them and reaches
+//    goals behind walls. It knows only its observations, the codebook's predicted moves and
 //    which moves left its codes unchanged.
 #pragma once
 #include <torch/torch.h>
@@ -44,7 +53,7 @@ struct PlanEpisode {
 };
 
 struct PlanOptions {
-  std::string planner = "lrta";  // "greedy" or "lrta"
+  std::string planner = "map";  // "greedy", "map" or "lrta"
   int64_t max_steps = 200;
 };
 
