@@ -197,6 +197,15 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
       if (torch::equal(now_codes, obs_codes)) blocked[cur].insert(action);
       else cur = after(cb, disp, cur, modules, action);
     } else {
+      // Greedy is deterministic in its observation: an unchanged frame means it would push
+      // against the same wall until the budget ends. Stop now; it is a failure either way.
+      if (torch::equal(now_codes, obs_codes)) {
+        const auto t1 = std::chrono::steady_clock::now();
+        seconds += std::chrono::duration<double>(t1 - t0).count();
+        ++decisions;
+        ep.stuck = true;
+        break;
+      }
       cur = state_of(now_codes, modules);
     }
     obs_codes = now_codes;

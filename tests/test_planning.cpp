@@ -86,9 +86,8 @@ TEST(Planning, LrtaAndMapReachEveryGoalAndGreedyStopsAtWalls) {
         }
       } else {
         greedy_ok += ep.success;
-        // The greedy step never stops early on its own: it stops at the goal or runs into a wall
-        // it keeps pushing against until the budget is spent.
-        if (!ep.success) greedy_blocked += ep.steps == 400;
+        // The greedy step stops at the goal or at a wall it would keep pushing against.
+        if (!ep.success) greedy_blocked += ep.stuck;
         if (ep.success) {
           EXPECT_EQ(ep.steps, ep.shortest);  // a straight route that was open
         }

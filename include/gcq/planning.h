@@ -46,6 +46,7 @@ double code_distance(const Codebook& codebook, const ActionMap& map, const std::
 
 struct PlanEpisode {
   bool success = false;         // the agent stopped on the goal cell
+  bool stuck = false;           // greedy: a move left the observation unchanged, so it would repeat forever
   int64_t steps = 0;            // actions executed (blocked ones included)
   int64_t shortest = 0;         // BFS distance from start to goal on the true maze
   double seconds_per_step = 0;  // encoding + decision + environment step, mean over steps
