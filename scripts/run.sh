@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Installs what gcq needs, builds it, and runs the main job: trains the GCQ world model on the
 # built-in 2D maze (runs/maze), evaluates prediction out to 128 steps on held-out episodes and
-# unseen mazes, and writes prediction strips. Idempotent: a finished run is evaluated again,
-# an interrupted one resumes. Extra arguments go to `gcq train` (e.g. --train.steps 200).
+# unseen mazes, writes prediction strips, reads actions back (inverse model) and plans to
+# goals. Idempotent: a finished run is evaluated again, an interrupted one resumes. Extra arguments go to `gcq train` (e.g. --train.steps 200).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
@@ -15,5 +15,7 @@ fi
 ./build/gcq eval --run "$run"
 ./build/gcq predict --run "$run"
 ./build/gcq predict --run "$run" --unseen
+./build/gcq inverse --run "$run"
+./build/gcq plan --run "$run" --pairs 20   # gcq plan --run runs/maze: the full 100 pairs
 ./build/gcq cann --out "$run/cann" >/dev/null
-echo "pictures: $run/eval/*.png $run/predict/*.png $run/cann/*.png"
+echo "pictures: $run/samples.png $run/eval/*.png $run/predict/*.png $run/inverse/*.png $run/plan/*.png $run/cann/*.png"

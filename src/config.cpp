@@ -198,7 +198,7 @@ const Schema& schema() {
     s.add("model.mlp_ratio", 2, "transformer MLP width / width", int_in(1, 16));
     s.add("model.base_channels", 32, "resnet/hybrid: channels of the first stage", int_in(4, 1024));
     s.add("model.stages", 3, "resnet: stride-2 stages", int_in(1, 8));
-    s.add("train.steps", 400, "optimizer steps", int_in(1, 100000000));
+    s.add("train.steps", 600, "optimizer steps", int_in(1, 100000000));
     s.add("train.batch", 16, "clips per step", int_in(1, 4096));
     s.add("train.clip", 8, "frames per clip", int_in(2, 4096));
     s.add("train.lr", 1e-3, "peak learning rate (Adam)", number_in(0, 1, true));

@@ -31,9 +31,6 @@ std::vector<int64_t> stage_channels(const BackboneConfig& c, int64_t stages) {
 
 torch::Tensor normal(torch::IntArrayRef sizes, double std) { return torch::randn(sizes) * std; }
 
-// Side of the square patch grid of P tokens.
-int64_t grid_side(int64_t P) { return static_cast<int64_t>(std::lround(std::sqrt(static_cast<double>(P)))); }
-
 // ------------------------------------------------------------------------------ transformer
 
 struct AttentionImpl : torch::nn::Module {
@@ -106,10 +103,9 @@ constexpr double kAlignedPosStd = 0.02;
 // Encoder side. With M >= P codes (patch-aligned, the default layout), the first P codes
 // are read from the patch tokens themselves, as in ViT-VQGAN: code p describes patch p and
 // its neighbourhood, which is how a layout is learned fast. Each of the other M - P codes
-// (the moving modules) is a spatial read-out: a per-patch map (a 3 x 3 convolution over the
-// grid of patch tokens, so an object that straddles patches scores as one) taken through a
-// learned P x D matrix, so where something is in the image becomes where the bump is,
-// along a direct linear path. With M < P, all M codes come from learned
+// (the moving modules) is a spatial read-out: a per-patch map (one linear score per patch
+// token) taken through a learned P x D matrix, so where something is in the image becomes
+// where the bump is, along a direct linear path. With M < P, all M codes come from learned
 // queries that attend jointly with the patch tokens. Every code sees the whole image.
 struct CodeReadoutImpl : torch::nn::Module {
   CodeReadoutImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
@@ -117,7 +113,7 @@ struct CodeReadoutImpl : torch::nn::Module {
     pos = register_parameter("pos", normal({1, tokens, c.width}, aligned ? kAlignedPosStd : embed_std));
     if (!aligned) queries = register_parameter("queries", normal({1, extra, c.width}, embed_std));
     if (aligned && extra > 0) {
-      spot = register_module("spot", torch::nn::Conv2d(torch::nn::Conv2dOptions(c.width, extra, 3).padding(1)));
+      spot = register_module("spot", torch::nn::Linear(c.width, extra));
       to_code = register_parameter("to_code", normal({extra, tokens, c.code_dim}, 1.0 / std::sqrt(double(tokens))));
     }
     transformer = register_module("transformer", Transformer(c));
@@ -132,9 +128,7 @@ struct CodeReadoutImpl : torch::nn::Module {
     auto x = transformer(tokens + pos);  // (N, P, W)
     auto codes = head(x);                // (N, P, D)
     if (extra == 0) return codes;
-    const int64_t g = grid_side(P);
-    auto maps = spot(x.transpose(1, 2).reshape({N, x.size(2), g, g})).flatten(2);  // (N, M - P, P)
-    auto spatial = torch::einsum("nep,epd->ned", {maps, to_code});                // (N, M - P, D)
+    auto spatial = torch::einsum("npe,epd->ned", {spot(x), to_code});  // (N, M - P, D)
     return torch::cat({codes, spatial}, 1);                               // (N, M, D)
   }
   // Every spatial code starts as placement (P, D): a score at patch p adds placement[p].
@@ -146,7 +140,7 @@ struct CodeReadoutImpl : torch::nn::Module {
   bool aligned;
   int64_t extra;
   torch::Tensor pos, queries, to_code;
-  torch::nn::Conv2d spot{nullptr};
+  torch::nn::Linear spot{nullptr};
   Transformer transformer{nullptr};
   torch::nn::Linear head{nullptr};
 };
@@ -156,8 +150,7 @@ TORCH_MODULE(CodeReadout);
 // plus a learned per-code embedding, since attention alone cannot tell codes apart. With
 // M >= P, the first P code tokens are the patch tokens (their embedding is the position);
 // each other code is written in spatially: a learned D x P matrix turns its bump into a
-// per-patch map, and a 3 x 3 convolution over the patch grid adds it to the patch tokens
-// (an object drawn across neighbouring patches reaches all of them). With
+// per-patch map, and each patch token gets that map's value times a learned vector. With
 // M < P, P learned patch queries attend jointly with the M code tokens (a learned query per
 // position is already a positional embedding). Returns the P patch tokens.
 struct CodeWriteInImpl : torch::nn::Module {
@@ -169,7 +162,7 @@ struct CodeWriteInImpl : torch::nn::Module {
     if (!aligned) queries = register_parameter("queries", normal({1, tokens, c.width}, embed_std));
     if (extra > 0) {
       to_map = register_parameter("to_map", normal({extra, c.code_dim, tokens}, 1.0 / std::sqrt(double(c.code_dim))));
-      place = register_module("place", torch::nn::Conv2d(torch::nn::Conv2dOptions(extra, c.width, 3).padding(1)));
+      place = register_module("place", torch::nn::Linear(extra, c.width));
     }
     transformer = register_module("transformer", Transformer(c));
   }
@@ -180,32 +173,23 @@ struct CodeWriteInImpl : torch::nn::Module {
       return transformer(x).slice(1, M);                                         // (N, P, W)
     }
     auto x = in(z.slice(1, 0, patches)) + code_pos;  // (N, P, W)
-    if (extra > 0) {
-      const int64_t g = grid_side(patches);
-      auto maps = torch::einsum("ned,edp->nep", {z.slice(1, patches), to_map});  // (N, M - P, P)
-      x = x + place(maps.reshape({N, extra, g, g})).flatten(2).transpose(1, 2);  // (N, P, W)
-    }
+    if (extra > 0) x = x + place(torch::einsum("ned,edp->npe", {z.slice(1, patches), to_map}));
     return transformer(x);  // (N, P, W)
   }
-  // Every spatial code starts as a ridge inverse of placement (P, D): the code placement[p]
-  // gives (nearly) 1 at patch p and 0 elsewhere, a sharp map although neighbouring bumps
-  // overlap (the decoder only ever sees exact codes).
+  // Every spatial code starts as the transpose of placement (P, D), normalised so that the
+  // code placement[p] gives 1 at patch p.
   void start_as(const torch::Tensor& placement) {
     torch::NoGradGuard no_grad;
     if (to_map.defined()) {
-      auto E = placement.to(torch::kFloat64);                 // (P, D)
-      auto G = torch::matmul(E, E.t());                        // (P, P)
-      const double ridge = 0.05 * G.diagonal().mean().item<double>();
-      auto I = torch::eye(G.size(0), torch::kFloat64);
-      auto t = torch::matmul(E.t(), torch::inverse(G + ridge * I));  // (D, P)
-      to_map.copy_(t.to(torch::kFloat32).unsqueeze(0).expand_as(to_map));
+      auto t = placement.t() / placement.pow(2).sum(1).mean();  // (D, P)
+      to_map.copy_(t.unsqueeze(0).expand_as(to_map));
     }
   }
   bool aligned;
   int64_t patches, extra;
   torch::nn::Linear in{nullptr};
   torch::Tensor code_pos, queries, to_map;
-  torch::nn::Conv2d place{nullptr};
+  torch::nn::Linear place{nullptr};
   Transformer transformer{nullptr};
 };
 TORCH_MODULE(CodeWriteIn);
