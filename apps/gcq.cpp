@@ -190,9 +190,14 @@ int main(int argc, char** argv) {
   plan->add_option("--run", run_dir, "run folder")->capture_default_str();
   plan->add_option("--out", plan_out, "output folder (default: RUN/plan)");
   plan->add_option("--pairs", plan_pairs, "start/goal pairs per maze set")->capture_default_str();
-  plan->add_option("--planner", plan_planners, "comma-separated planners: greedy (Eq. 11), map (ours), lrta (ours, local)")
+  auto* planner_opt = plan->add_option("--planner", plan_planners, "comma-separated planners: greedy (Eq. 11), map (ours), lrta (ours, local)")
       ->capture_default_str();
   plan->add_option("--max-steps", plan_max_steps, "step budget per episode")->capture_default_str();
+  std::string plan_goal, plan_start = "0,0";
+  uint64_t plan_seed = 0;
+  plan->add_option("--goal-image", plan_goal, "one episode instead: the goal observation (PNG, RGB, data.image pixels)");
+  plan->add_option("--start", plan_start, "with --goal-image: the agent's start cell ROW,COL")->capture_default_str();
+  plan->add_option("--maze-seed", plan_seed, "with --goal-image: the maze")->capture_default_str();
 
   auto* inverse = app.add_subcommand("inverse", "inverse model: recover actions from observation sequences; action transfer");
   std::string inverse_out;
@@ -257,6 +262,20 @@ int main(int argc, char** argv) {
       for (std::string p; std::getline(ss, p, ',');)
         if (!p.empty()) planners.push_back(p);
       const auto out = plan_out.empty() ? run_dir + "/plan" : plan_out;
+      if (!plan_goal.empty()) {
+        if (planner_opt->count() == 0) planners = {"map"};
+        GCQ_CHECK(planners.size() == 1, "gcq plan", "--goal-image runs one planner; got --planner " << plan_planners);
+        int row = -1, col = -1;
+        char comma = 0;
+        std::stringstream cs(plan_start);
+        GCQ_CHECK((cs >> row >> comma >> col) && comma == ',' && cs.peek() == EOF, "gcq plan",
+                  "--start must be ROW,COL (two integers), got '" << plan_start << "'");
+        gcq::make_dirs(out);
+        const auto r = gcq::plan_single(run_dir, out + "/route.png", plan_seed, {row, col}, plan_goal, planners[0], plan_max_steps);
+        std::cout << (r["success"].get<bool>() ? "reached the goal" : "did not reach the goal") << " in "
+                  << r["steps"] << " steps (shortest " << r["shortest"] << ") -> " << r["route_png"].get<std::string>() << "\n";
+        return 0;
+      }
       const auto m = gcq::evaluate_planning(run_dir, out, plan_pairs, planners, plan_max_steps);
       for (const char* set : {"training_mazes", "unseen_mazes"})
         for (const auto& p : planners) {

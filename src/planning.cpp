@@ -317,6 +317,35 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   return metrics;
 }
 
+Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_t maze_seed, Cell start,
+                 const std::string& goal_png, const std::string& planner, int64_t max_steps) {
+  const char* op = "gcq plan";
+  Json cfg;
+  auto model = load_world_model(run_dir, &cfg);
+  const auto map = maze_action_map(cfg);
+  const auto mc = train_data_config(cfg).maze;
+  auto goal = load_png(goal_png);  // (H, W, C) uint8; errors name the file
+  GCQ_CHECK(goal.size(2) == 3, op,
+            goal_png << ": expected an RGB image (3 channels), got " << goal.size(2) << " channel(s)");
+  GCQ_CHECK(goal.size(0) == mc.image && goal.size(1) == mc.image, op,
+            goal_png << ": expected a " << mc.image << "x" << mc.image << " observation (data.image of the run), got "
+                     << goal.size(1) << "x" << goal.size(0));
+  MazeEnv env(mc);
+  env.reset(maze_seed, 0);
+  GCQ_CHECK(env.maze().contains(start), op,
+            "--start " << start.row << "," << start.col << " is not a cell of the " << mc.cells << "x" << mc.cells
+                       << " maze (rows and columns 0.." << mc.cells - 1 << "; walls lie between cells)");
+  // Where the goal image shows the agent: only to score the run and draw the goal.
+  const auto at = locate_colour(goal, kMazeAgent, env.maze().geometry());
+  GCQ_CHECK(at.found, op, goal_png << ": no agent (red) in the goal observation: it should show the agent on the goal cell");
+  env.set_goal(at.cell);
+  env.set_agent(start);
+  auto ep = plan_episode(model, map, env, goal, {planner, max_steps});
+  save_png(out_png, upscale(draw_route(env, start, ep.route), 4));
+  return {{"success", ep.success}, {"steps", ep.steps}, {"shortest", ep.shortest},
+          {"seconds_per_step", ep.seconds_per_step}, {"route_png", out_png}};
+}
+
 Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, int64_t episodes) {
   const char* op = "gcq inverse";
   GCQ_CHECK(episodes >= 2, op, "--episodes must be >= 2 (one sequence gives the actions, another receives them), got "

@@ -116,6 +116,28 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
   EXPECT_NE(error_of([&] { evaluate_planning(run + "/nothing", run + "/p2", 3, {"lrta"}, 5); }).find("no checkpoint"),
             std::string::npos);
   EXPECT_NE(error_of([&] { evaluate_inverse(run, run + "/i2", 1); }).find("--episodes must be >= 2"), std::string::npos);
+
+  // One episode from a goal image, and its bad inputs.
+  MazeEnv env(train_data_config(cfg).maze);
+  env.reset(0, 0);
+  env.set_agent({2, 2});
+  save_png(run + "/goal.png", env.observation());
+  auto one = plan_single(run, run + "/route.png", 0, {0, 0}, run + "/goal.png", "map", 8);
+  EXPECT_LE(one["steps"].get<int64_t>(), 8);
+  EXPECT_EQ(one["shortest"].get<int64_t>(), env.maze().distance({0, 0}, {2, 2}));
+  EXPECT_TRUE(fs::exists(run + "/route.png"));
+  save_png(run + "/small.png", torch::zeros({8, 8, 3}, torch::kUInt8));
+  save_png(run + "/rgba.png", torch::zeros({16, 16, 4}, torch::kUInt8));
+  save_png(run + "/empty.png", torch::zeros({16, 16, 3}, torch::kUInt8));
+  auto bad = [&](const std::string& goal, Cell start) {
+    return error_of([&] { plan_single(run, run + "/r.png", 0, start, goal, "map", 4); });
+  };
+  EXPECT_NE(bad(run + "/small.png", {0, 0}).find("expected a 16x16 observation (data.image of the run), got 8x8"),
+            std::string::npos);
+  EXPECT_NE(bad(run + "/rgba.png", {0, 0}).find("expected an RGB image (3 channels), got 4 channel(s)"), std::string::npos);
+  EXPECT_NE(bad(run + "/empty.png", {0, 0}).find("no agent (red) in the goal observation"), std::string::npos);
+  EXPECT_NE(bad(run + "/goal.png", {3, 0}).find("--start 3,0 is not a cell of the 3x3 maze"), std::string::npos);
+  EXPECT_NE(bad(run + "/missing.png", {0, 0}).find("missing.png"), std::string::npos);
   fs::remove_all(run);
 }
 

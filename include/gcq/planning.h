@@ -72,6 +72,12 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const
 Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
                        const std::vector<std::string>& planners, int64_t max_steps);
 
+// One episode of `gcq plan --goal-image`: maze `maze_seed`, the agent at `start`, the goal
+// given as an observation (a PNG of data.image pixels, RGB, showing the agent on the goal
+// cell). Errors name the file or option. Writes the route PNG; returns success and lengths.
+Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_t maze_seed, Cell start,
+                 const std::string& goal_png, const std::string& planner, int64_t max_steps);
+
 // The inverse-model evaluation of `gcq inverse`: recovers the actions between neighbouring
 // frames of held-out episodes from their codes; accuracy and the confusion of moves, and
 // PNG strips of action transfer. Writes metrics.json into out_dir.
