@@ -65,20 +65,23 @@ torch::Tensor to_float_chw(const torch::Tensor& hwc_u8) {  // (N, H, W, 3) -> (N
   return hwc_u8.permute({0, 3, 1, 2}).to(torch::kFloat32).div(255.0).unsqueeze(1).contiguous();
 }
 
-// First action of a shortest route from cur to goal on the code states reachable by the
+// First action of a shortest route from cur toward goal on the code states reachable by the
 // actions' shifts, with the moves known to be blocked removed and every other move assumed
-// open (planning under the free-space assumption). Breadth-first, at most kMaxStates states:
-// the torus of one action group has side^2 of them, so the work per step is bounded by the
-// codebook, not by the maze or the distance. stay when the goal is not reachable (or is cur).
+// open (planning under the free-space assumption). The target is the reachable state
+// nearest the goal's codes (the goal state itself when the codes agree; when the modules'
+// readings of the goal disagree, no shift reaches it exactly). Breadth-first over at most
+// kMaxStates states: the torus of one action group has side^2 of them, so the work per step
+// is bounded by the codebook, not by the maze or the distance. stay when cur is the target.
 constexpr size_t kMaxStates = 1 << 16;
 int64_t map_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& disp, const std::vector<int64_t>& modules,
                  const CodeState& cur, const CodeState& goal, std::map<CodeState, std::set<int64_t>>& blocked,
                  int64_t stay) {
-  if (cur == goal) return stay;
   std::map<CodeState, int64_t> first;  // state -> first action of the route that reached it
   std::vector<CodeState> frontier = {cur};
   first[cur] = stay;
-  for (size_t head = 0; head < frontier.size() && first.size() < kMaxStates; ++head) {
+  int64_t best_action = stay;
+  double best = state_distance(cb, map, cur, goal);
+  for (size_t head = 0; head < frontier.size() && first.size() < kMaxStates && best > 1e-9; ++head) {
     const CodeState u = frontier[head];
     const auto bu = blocked.find(u);
     for (int64_t a = 0; a < map.num_actions(); ++a) {
@@ -86,12 +89,13 @@ int64_t map_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& 
       CodeState v = after(cb, disp, u, modules, a);
       if (first.count(v)) continue;
       const int64_t fa = u == cur ? a : first[u];
-      if (v == goal) return fa;
+      const double d = state_distance(cb, map, v, goal);
+      if (d < best - 1e-9) best = d, best_action = fa;  // breadth-first: the nearest such state wins ties
       first[v] = fa;
       frontier.push_back(std::move(v));
     }
   }
-  return stay;
+  return best_action;
 }
 
 }  // namespace
