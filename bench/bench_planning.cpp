@@ -50,6 +50,11 @@ int main(int argc, char** argv) {
   model->eval();
   const auto map = maze_action_map(cfg);
   const auto& cb = model->quantizer().codebook();
+  {  // warm up: the first encodings pay for allocation
+    MazeEnv warm(MazeConfig{});
+    warm.reset(1, 1);
+    for (int i = 0; i < 20; ++i) frame_codes(model, warm.observation().unsqueeze(0));
+  }
   std::cout << "planning step time (ms), " << episodes << " episodes per maze size, budget 40 steps\n";
   std::cout << "cells | distance | greedy+model | map+model | lrta+model | greedy decision | map decision | lrta decision\n";
   for (int64_t cells : {5, 7, 9, 11}) {
