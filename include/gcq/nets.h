@@ -3,6 +3,9 @@
 // by frame (world models fold time into N). Three backbones, chosen by name: "vit" (the
 // default, best in the paper), "resnet" (ResNet + fully connected layer) and "hybrid"
 // (ResNet stem + ViT). Every code sees the whole image (an action can change all of it).
+// Transformer backbones with M >= P codes (P patches) are patch-aligned: the first P codes
+// are the patch tokens' own, the others are spatial codes read out of (and written back to)
+// per-patch maps; with M < P all codes are learned queries.
 // Left out: per-code-group factorisation, non-square images, dropout.
 #pragma once
 #include <torch/torch.h>
