@@ -193,6 +193,8 @@ int main(int argc, char** argv) {
   auto* planner_opt = plan->add_option("--planner", plan_planners, "comma-separated planners: greedy (Eq. 11), map (ours), lrta (ours, local)")
       ->capture_default_str();
   plan->add_option("--max-steps", plan_max_steps, "step budget per episode")->capture_default_str();
+  double plan_loops = -1;
+  plan->add_option("--loops", plan_loops, "evaluate in mazes with this fraction of extra passages (default: the run's)");
   std::string plan_goal, plan_start = "0,0";
   uint64_t plan_seed = 0;
   plan->add_option("--goal-image", plan_goal, "one episode instead: the goal observation (PNG, RGB, data.image pixels)");
@@ -276,7 +278,7 @@ int main(int argc, char** argv) {
                   << r["steps"] << " steps (shortest " << r["shortest"] << ") -> " << r["route_png"].get<std::string>() << "\n";
         return 0;
       }
-      const auto m = gcq::evaluate_planning(run_dir, out, plan_pairs, planners, plan_max_steps);
+      const auto m = gcq::evaluate_planning(run_dir, out, plan_pairs, planners, plan_max_steps, plan_loops);
       for (const char* set : {"training_mazes", "unseen_mazes"})
         for (const auto& p : planners) {
           const auto& r = m[set][p];

@@ -271,15 +271,17 @@ torch::Tensor draw_route(MazeEnv& env, Cell start, const std::vector<Cell>& rout
 }  // namespace
 
 Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
-                       const std::vector<std::string>& planners, int64_t max_steps) {
+                       const std::vector<std::string>& planners, int64_t max_steps, double loops) {
   const char* op = "gcq plan";
   GCQ_CHECK(pairs >= 1, op, "--pairs must be >= 1, got " << pairs);
+  GCQ_CHECK(loops == -1 || (loops >= 0 && loops <= 1), op, "--loops must be in [0, 1], got " << loops);
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
   const auto map = maze_action_map(cfg);
-  const auto dcfg = train_data_config(cfg);
+  auto dcfg = train_data_config(cfg);
+  if (loops >= 0) dcfg.maze.loops = loops;
   make_dirs(out_dir);
-  Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps},
+  Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"loops", dcfg.maze.loops},
                   {"path_ratio", "steps taken / BFS shortest path, over successful episodes"}};
   MazeEnv env(dcfg.maze);
   for (bool unseen : {false, true}) {

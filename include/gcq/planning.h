@@ -69,8 +69,10 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const
 
 // The planning evaluation of `gcq plan`: `pairs` start/goal pairs in training mazes and as
 // many in unseen mazes, for each planner; writes metrics.json and route PNGs into out_dir.
+// loops >= 0 evaluates in mazes with that fraction of extra passages (the run's data.loops
+// otherwise; the model is the run's either way).
 Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
-                       const std::vector<std::string>& planners, int64_t max_steps);
+                       const std::vector<std::string>& planners, int64_t max_steps, double loops = -1);
 
 // One episode of `gcq plan --goal-image`: maze `maze_seed`, the agent at `start`, the goal
 // given as an observation (a PNG of data.image pixels, RGB, showing the agent on the goal
