@@ -23,9 +23,6 @@ std::vector<int64_t> moving_modules(const ActionMap& map) {
   return m;
 }
 
-// Lattice steps one move covers, to express torus distances in moves.
-int64_t move_length(const ActionMap& map) { return map.step; }
-
 int64_t wrap_delta(int64_t d, int64_t side) {
   d = ((d % side) + side) % side;
   return d > side / 2 ? d - side : d;
@@ -58,11 +55,21 @@ double state_distance(const Codebook& cb, const ActionMap& map, const CodeState&
   for (size_t i = 0; i < a.size(); ++i) {
     d += std::abs(wrap_delta(a[i] / side - b[i] / side, side)) + std::abs(wrap_delta(a[i] % side - b[i] % side, side));
   }
-  return a.empty() ? 0.0 : d / static_cast<double>(a.size()) / static_cast<double>(move_length(map));
+  return a.empty() ? 0.0 : d / static_cast<double>(a.size()) / static_cast<double>(map.step);  // in moves
 }
 
-torch::Tensor to_float_chw(const torch::Tensor& hwc_u8) {  // (N, H, W, 3) -> (N, 1, 3, H, W)
-  return hwc_u8.permute({0, 3, 1, 2}).to(torch::kFloat32).div(255.0).unsqueeze(1).contiguous();
+// goal ⊖ current (Eq. 11): the action whose shift brings `from` closest to `to`; stay when
+// none does.
+int64_t difference_action(const Codebook& cb, const ActionMap& map, const torch::Tensor& disp,
+                          const std::vector<int64_t>& modules, const CodeState& from, const CodeState& to,
+                          int64_t stay) {
+  int64_t action = stay;
+  double best = state_distance(cb, map, from, to);
+  for (int64_t a = 0; a < map.num_actions(); ++a) {
+    const double d = state_distance(cb, map, after(cb, disp, from, modules, a), to);
+    if (d < best - 1e-9) best = d, action = a;
+  }
+  return action;
 }
 
 // First action of a shortest route from cur toward goal on the code states reachable by the
@@ -108,18 +115,10 @@ torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
                                          << shape_str(frames.sizes()));
   torch::NoGradGuard no_grad;
   model->eval();
-  auto x = frames.scalar_type() == torch::kUInt8 ? to_float_chw(frames)
-                                                 : frames.permute({0, 3, 1, 2}).unsqueeze(1).contiguous();
+  auto x = (frames.scalar_type() == torch::kUInt8 ? to_chw(frames) : frames.permute({0, 3, 1, 2})).unsqueeze(1).contiguous();
   auto latents = model->encode(x);  // (N, 1, M, D)
   auto shifts = torch::zeros({x.size(0), 1, latents.size(2), 2}, torch::kInt64);
   return match(model->quantizer().codebook(), latents, shifts, model->quantizer().options().matcher);  // (N, M)
-}
-
-double code_distance(const Codebook& codebook, const ActionMap& map, const std::vector<int64_t>& a,
-                     const std::vector<int64_t>& b, const std::vector<int64_t>& modules) {
-  CodeState sa, sb;
-  for (int64_t m : modules) sa.push_back(a.at(m)), sb.push_back(b.at(m));
-  return state_distance(codebook, map, sa, sb);
 }
 
 PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& env, const torch::Tensor& goal_observation,
@@ -163,13 +162,7 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   CodeState cur = state_of(obs_codes, modules);
   for (int64_t t = 0; t < options.max_steps; ++t) {
     int64_t action = stay;
-    if (options.planner == "greedy") {  // Eq. 11: argmin over actions of the distance after the move
-      double best = state_distance(cb, map, cur, goal);
-      for (int64_t a = 0; a < A; ++a) {
-        const double d = state_distance(cb, map, after(cb, disp, cur, modules, a), goal);
-        if (d < best - 1e-9) best = d, action = a;
-      }
-    }
+    if (options.planner == "greedy") action = difference_action(cb, map, disp, modules, cur, goal, stay);
     const bool arrived = options.planner != "greedy" && torch::equal(obs_codes, goal_codes);
     if (options.planner == "map" && !arrived) action = map_step(cb, map, disp, modules, cur, goal, blocked, stay);
     // lrta, and map when its route is empty although the goal's observation is not in sight
@@ -228,18 +221,11 @@ torch::Tensor recover_actions(const Codebook& codebook, const ActionMap& map, co
             "codes must be (T, M = " << map.num_modules() << "), got " << shape_str(codes.sizes()));
   const auto modules = moving_modules(map);
   const auto disp = map.displacements();
-  const int64_t T = codes.size(0), A = map.num_actions(), stay = stay_action(disp);
+  const int64_t T = codes.size(0), stay = stay_action(disp);
   auto out = torch::zeros({std::max<int64_t>(T - 1, 0)}, torch::kInt64);
   for (int64_t t = 0; t + 1 < T; ++t) {
     const CodeState a = state_of(codes[t], modules), b = state_of(codes[t + 1], modules);
-    // goal ⊖ current: the action whose moves bring a closest to b (stay when none helps).
-    int64_t best_a = stay;
-    double best = state_distance(codebook, map, a, b);
-    for (int64_t k = 0; k < A; ++k) {
-      const double d = state_distance(codebook, map, after(codebook, disp, a, modules, k), b);
-      if (d < best - 1e-9) best = d, best_a = k;
-    }
-    out[t] = best_a;
+    out[t] = difference_action(codebook, map, disp, modules, a, b, stay);
   }
   return out;
 }

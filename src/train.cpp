@@ -22,23 +22,6 @@ const std::vector<std::string> kModelKeys = {"cann", "codebook", "model", "data.
 int64_t geti(const Json& cfg, const std::string& key) { return config_at(cfg, key).get<int64_t>(); }
 double getd(const Json& cfg, const std::string& key) { return config_at(cfg, key).get<double>(); }
 
-// (..., H, W, 3) uint8 -> (..., 3, H, W) float in [0, 1]
-torch::Tensor to_chw(const torch::Tensor& u8) {
-  const int64_t n = u8.dim();
-  std::vector<int64_t> perm;
-  for (int64_t i = 0; i < n - 3; ++i) perm.push_back(i);
-  perm.insert(perm.end(), {n - 1, n - 3, n - 2});
-  return u8.permute(perm).to(torch::kFloat32).div(255.0).contiguous();
-}
-// (..., 3, H, W) -> (..., H, W, 3)
-torch::Tensor to_hwc(const torch::Tensor& f) {
-  const int64_t n = f.dim();
-  std::vector<int64_t> perm;
-  for (int64_t i = 0; i < n - 3; ++i) perm.push_back(i);
-  perm.insert(perm.end(), {n - 2, n - 1, n - 3});
-  return f.permute(perm).contiguous();
-}
-
 // Up to 4 clips of the last training batch: ground truth row, then reconstruction row.
 void write_samples(const std::string& path, const torch::Tensor& x, const torch::Tensor& y) {
   const int64_t clips = std::min<int64_t>(4, x.size(0)), T = x.size(1);
@@ -59,6 +42,23 @@ double lr_at(const Json& cfg, int64_t step) {
 }
 
 }  // namespace
+
+// (..., H, W, 3) uint8 -> (..., 3, H, W) float in [0, 1]
+torch::Tensor to_chw(const torch::Tensor& u8) {
+  const int64_t n = u8.dim();
+  std::vector<int64_t> perm;
+  for (int64_t i = 0; i < n - 3; ++i) perm.push_back(i);
+  perm.insert(perm.end(), {n - 1, n - 3, n - 2});
+  return u8.permute(perm).to(torch::kFloat32).div(255.0).contiguous();
+}
+// (..., 3, H, W) -> (..., H, W, 3)
+torch::Tensor to_hwc(const torch::Tensor& f) {
+  const int64_t n = f.dim();
+  std::vector<int64_t> perm;
+  for (int64_t i = 0; i < n - 3; ++i) perm.push_back(i);
+  perm.insert(perm.end(), {n - 2, n - 1, n - 3});
+  return f.permute(perm).contiguous();
+}
 
 ActionMap maze_action_map(const Json& cfg) {
   Json table = Json::array();

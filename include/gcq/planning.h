@@ -40,10 +40,6 @@ namespace gcq {
 // Codes (N, M) of frames (N, H, W, 3) uint8, each matched on its own (eval mode).
 torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames);
 
-// Torus L1 distance between two code states, over the given modules, in moves.
-double code_distance(const Codebook& codebook, const ActionMap& map, const std::vector<int64_t>& a,
-                     const std::vector<int64_t>& b, const std::vector<int64_t>& modules);
-
 struct PlanEpisode {
   bool success = false;         // the agent stopped on the goal cell
   bool stuck = false;           // greedy: a move left the observation unchanged, so it would repeat forever

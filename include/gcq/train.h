@@ -13,6 +13,10 @@
 
 namespace gcq {
 
+// Frames (..., H, W, 3) uint8 -> (..., 3, H, W) float in [0, 1]; to_hwc moves channels back.
+torch::Tensor to_chw(const torch::Tensor& frames);
+torch::Tensor to_hwc(const torch::Tensor& frames);
+
 // The maze's action map for the world model: the first model.static_modules modules never
 // move, the model.moving_modules others move with the agent (row -> theta, column -> phi).
 ActionMap maze_action_map(const Json& cfg);
