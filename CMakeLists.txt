@@ -23,6 +23,7 @@ find_package(PNG REQUIRED)
 find_package(nlohmann_json REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(Threads REQUIRED)
+find_package(ZLIB REQUIRED)
 
 add_library(gcq
   src/common.cpp
@@ -35,12 +36,15 @@ add_library(gcq
   src/maze.cpp
   src/nets.cpp
   src/metrics.cpp
+  src/features.cpp
+  src/report.cpp
   src/world_model.cpp
   src/planning.cpp
   src/train.cpp
+  src/experiment.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG Threads::Threads)
+target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG ZLIB::ZLIB Threads::Threads)
 target_compile_options(gcq PUBLIC ${TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(gcq PUBLIC include/gcq/pch.h)
 
@@ -63,6 +67,9 @@ if(GCQ_BUILD_TESTS)
     tests/test_world_model.cpp
     tests/test_train.cpp
     tests/test_planning.cpp
+    tests/test_metrics.cpp
+    tests/test_features.cpp
+    tests/test_report.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

@@ -140,7 +140,7 @@ torch::Tensor ActionMap::cumulative_shifts(const torch::Tensor& actions_in, int6
     auto steps = displacements().index({actions});  // (B, T-1, M, 2)
     out.narrow(1, 1, T1).copy_(steps.cumsum(1));
   }
-  return out.remainder(side);  // remainder is non-negative for a positive divisor
+  return side > 0 ? out.remainder(side) : out;  // remainder is non-negative for a positive divisor
 }
 
 ActionMap action_map_from_json(const nlohmann::json& j, int64_t num_modules) {

@@ -191,6 +191,10 @@ const Schema& schema() {
     s.add("model.moving_modules", 4, "modules that move with the agent", int_in(1, 4096));
     s.add("model.latent_norm", true, "normalise latents over the batch to the codebook's statistics before matching", boolean);
     s.add("model.spatial_init", true, "start moving codes' read-out as patch (i, j) -> torus site (i, j)", boolean);
+    s.add("model.codes", "fixed", "ablation (Table 2): 'fixed' bump codes (the method) or 'learnable' codes (Eq. 12)",
+          one_of({"fixed", "learnable"}));
+    s.add("model.action_scale", "fixed", "ablation: 'fixed' (one move per action) or 'learnable' scale per module",
+          one_of({"fixed", "learnable"}));
     s.add("model.width", 128, "transformer width", int_in(8, 4096));
     s.add("model.depth", 3, "transformer blocks in the encoder and in the decoder", int_in(1, 64));
     s.add("model.heads", 4, "attention heads", int_in(1, 64));
@@ -207,6 +211,8 @@ const Schema& schema() {
     s.add("train.grad_clip", 1.0, "gradient norm clip", number_in(0, inf, true));
     s.add("train.beta", 0.25, "commitment weight beta (Eq. 10)", number_in(0, inf));
     s.add("train.change_weight", 20.0, "extra reconstruction weight on pixels that change within a clip", number_in(0, inf));
+    s.add("train.gamma", 1.0, "weight of the codebook term of Eq. 12 (learnable codes / action scale only)", number_in(0, inf));
+    s.add("train.action_noise", 0.0, "fraction of training action labels replaced by another random action", number_in(0, 1));
     s.add("train.prefix", true, "match on a random prefix of each clip, reconstruct all frames", boolean);
     s.add("train.seed", 0, "seed of initialisation and clip sampling", int_in(0, 1 << 30));
     s.add("train.log_every", 10, "steps between metrics lines", int_in(1, 1000000));

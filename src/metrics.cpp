@@ -11,8 +11,16 @@ namespace {
 void check_pair(const char* op, const torch::Tensor& x, const torch::Tensor& y) {
   GCQ_CHECK(x.dim() == 4 && x.sizes() == y.sizes(), op,
             "expected two (N, C, H, W) batches of one shape, got " << shape_str(x.sizes()) << " and " << shape_str(y.sizes()));
+  GCQ_CHECK(torch::isfinite(x).all().item<bool>() && torch::isfinite(y).all().item<bool>(), op,
+            "images contain NaN or Inf values (a diverged model?)");
 }
 }  // namespace
+
+double bits_per_clip(int64_t modules, int64_t codebook_size, int64_t frames, bool per_frame) {
+  GCQ_CHECK(modules >= 1 && codebook_size >= 1 && frames >= 1, "gcq::bits_per_clip",
+            "expected modules, codebook size and frames >= 1, got " << modules << ", " << codebook_size << ", " << frames);
+  return (per_frame ? frames : 1) * modules * std::log2(static_cast<double>(codebook_size));
+}
 
 torch::Tensor psnr(const torch::Tensor& x, const torch::Tensor& y) {
   check_pair("gcq::psnr", x, y);

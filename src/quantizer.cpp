@@ -358,11 +358,69 @@ QuantizerOutput GcqQuantizer::forward_shifts(const torch::Tensor& latents, const
     auto values = codes.to(latents.options()).index_select(0, out.codes.reshape({-1})).view(latents.sizes());
     out.quantized = latents + (values - latents).detach();
     out.commitment = (latents - values.detach()).pow(2).mean();
+    out.codebook_loss = (latents.detach() - values).pow(2).mean();
   } else {
     auto st = straight_through(latents, codes, out.codes);
     out.quantized = st[0];
     out.commitment = st[1];
   }
+  return out;
+}
+
+torch::Tensor fractional_shift(const torch::Tensor& x, const torch::Tensor& delta, int64_t n) {
+  const char* op = "gcq::fractional_shift";
+  GCQ_CHECK(n >= 1 && x.dim() >= 1 && x.size(-1) == n * n, op,
+            "x must be (..., N*N) with N = " << n << ", got " << shape_str(x.sizes()));
+  GCQ_CHECK(delta.dim() == x.dim() && delta.size(-1) == 2, op,
+            "delta must be (..., 2) matching x " << shape_str(x.sizes()) << ", got " << shape_str(delta.sizes()));
+  auto shape = x.sizes().vec();
+  shape.back() = n;
+  shape.push_back(n);
+  auto spec = torch::fft::rfft2(x.view(shape));  // (..., N, N/2 + 1)
+  auto opts = delta.options();
+  auto f_theta = torch::fft::fftfreq(n, opts).view({n, 1});    // cycles per neuron
+  auto f_phi = torch::fft::rfftfreq(n, opts).view({1, n / 2 + 1});
+  auto d_theta = delta.select(-1, 0).unsqueeze(-1).unsqueeze(-1), d_phi = delta.select(-1, 1).unsqueeze(-1).unsqueeze(-1);
+  auto angle = (f_theta * d_theta + f_phi * d_phi) * (-2.0 * M_PI);
+  auto phase = torch::polar(torch::ones_like(angle), angle);
+  auto shifted = torch::fft::irfft2(spec * phase, std::vector<int64_t>{n, n});
+  return shifted.reshape(x.sizes());
+}
+
+QuantizerOutput GcqQuantizer::forward_scaled(const torch::Tensor& latents, const torch::Tensor& actions,
+                                             const torch::Tensor& scale, int64_t context) const {
+  const char* op = "gcq::GcqQuantizer::forward_scaled";
+  GCQ_CHECK(codebook_.translation_invariant(), op, "a learnable action scale needs a translation-invariant (bump) codebook");
+  GCQ_CHECK(latents.dim() == 4 && latents.size(3) == codebook_.dim() && latents.size(2) == map_.num_modules(), op,
+            "latents must be (B, T, M = " << map_.num_modules() << ", D = " << codebook_.dim() << "), got "
+                                         << shape_str(latents.sizes()));
+  const int64_t B = latents.size(0), T = latents.size(1), M = latents.size(2), n = codebook_.n();
+  GCQ_CHECK(actions.dim() == 2 && actions.size(0) == B && actions.size(1) == T - 1, op,
+            "actions must be (B, T-1) = (" << B << ", " << T - 1 << "), got " << shape_str(actions.sizes()));
+  GCQ_CHECK(scale.dim() == 1 && scale.size(0) == M, op, "scale must be (M,) = (" << M << ",), got " << shape_str(scale.sizes()));
+  GCQ_CHECK(context >= 0 && context <= T, op, "context must be in [0, T] = [0, " << T << "], got " << context);
+  GCQ_CHECK(torch::isfinite(latents).all().item<bool>(), op, "latents contain NaN or Inf");
+  const int64_t L = context > 0 ? context : T;
+  const double r = static_cast<double>(codebook_.side() / n);
+  // Unreduced lattice shifts -> neurons, times the scale.
+  auto lattice = map_.cumulative_shifts(actions, 0).to(latents.device(), latents.scalar_type());  // (B, T, M, 2)
+  auto delta = lattice * (scale.to(latents.scalar_type()).view({1, 1, M, 1}) / r);
+  QuantizerOutput out;
+  {
+    torch::NoGradGuard no_grad;
+    auto back = fractional_shift(latents.narrow(1, 0, L).detach(), -delta.narrow(1, 0, L).detach(), n).sum(1);  // (B, M, D)
+    const auto& codes = codebook_.codes();
+    auto score = torch::matmul(back.flatten(0, 1), codes.detach().to(back.dtype()).t()) -
+                 0.5 * static_cast<double>(L) * codebook_.norms().to(back.dtype()).unsqueeze(0);
+    out.indices = std::get<1>(score.max(1)).view({B, M});
+    auto nearest = torch::round(delta.detach() * r).to(torch::kInt64).remainder(codebook_.side());
+    out.codes = trajectory_indices(codebook_, out.indices.cpu(), nearest.cpu()).to(latents.device());
+  }
+  auto base = codebook_.codes().to(latents.device(), latents.scalar_type()).index_select(0, out.indices.flatten());
+  auto values = fractional_shift(base.view({B, 1, M, -1}).expand({B, T, M, base.size(1)}), delta, n);
+  out.quantized = latents + (values - latents).detach();
+  out.commitment = (latents - values.detach()).pow(2).mean();
+  out.codebook_loss = (latents.detach() - values).pow(2).mean();
   return out;
 }
 

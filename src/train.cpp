@@ -86,7 +86,9 @@ BackboneConfig backbone_config(const Json& cfg) {
 GcqWorldModel build_world_model(const Json& cfg) {
   return GcqWorldModel(backbone_config(cfg), Codebook(codebook_config(cfg)), maze_action_map(cfg), quantizer_options(cfg),
                        WorldModelOptions{config_at(cfg, "model.latent_norm").get<bool>(),
-                                         config_at(cfg, "model.spatial_init").get<bool>()});
+                                         config_at(cfg, "model.spatial_init").get<bool>(),
+                                         config_at(cfg, "model.codes").get<std::string>(),
+                                         config_at(cfg, "model.action_scale").get<std::string>() == "learnable"});
 }
 
 MazeDatasetConfig train_data_config(const Json& cfg) {
@@ -163,6 +165,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   const int64_t E = data.episodes(), L = data.steps();
   GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
   const double beta = getd(cfg, "train.beta"), change_weight = getd(cfg, "train.change_weight");
+  const double gamma = getd(cfg, "train.gamma"), action_noise = getd(cfg, "train.action_noise");
   const bool prefix = config_at(cfg, "train.prefix").get<bool>();
   const int64_t log_every = geti(cfg, "train.log_every"), ckpt_every = geti(cfg, "train.checkpoint_every");
   std::cerr << "gcq train: " << parameter_count(*model->encoder()) << " encoder + " << parameter_count(*model->decoder())
@@ -179,6 +182,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   model->train();
   TrainSummary summary;
   ProgressBar bar(steps, step);
+  std::vector<torch::Tensor> window_codes;
   const auto t0 = std::chrono::steady_clock::now();
   while (step < steps) {
     const double lr = lr_at(cfg, step);
@@ -188,13 +192,21 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     auto t_idx = start.unsqueeze(1) + torch::arange(T, torch::kInt64).unsqueeze(0);  // (B, T)
     auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                    // (B, T, 3, H, W)
     auto a = data.actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)});       // (B, T-1)
+    if (action_noise > 0) {
+      // Label noise (rebuttal's experiment): a corrupted label is another action, uniformly.
+      auto flip = torch::rand(a.sizes()) < action_noise;
+      auto other = (a + torch::randint(1, kMazeActions, a.sizes(), torch::kInt64)).remainder(kMazeActions);
+      a = torch::where(flip, other, a);
+    }
     const int64_t context = prefix ? torch::randint(1, T + 1, {1}).item<int64_t>() : 0;
     auto out = model->forward(x, a, context);
+    window_codes.push_back(out.quant.indices.detach().cpu());
     // Weight pixels that change within the clip (the agent) so the decoder draws what moves.
     auto w = 1.0 + change_weight * (x - x.mean(1, true)).abs().mean(2, true);
     w = w / w.mean({1, 2, 3, 4}, true);
     auto rec = (w * (out.frames - x).pow(2)).mean();
     auto loss = rec + beta * out.quant.commitment;
+    if (out.quant.codebook_loss.defined()) loss = loss + gamma * out.quant.codebook_loss;
     opt.zero_grad();
     loss.backward();
     torch::nn::utils::clip_grad_norm_(model->parameters(), getd(cfg, "train.grad_clip"));
@@ -206,9 +218,18 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       summary.loss = loss.item<double>();
       summary.psnr = p;
       const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-      log.append({{"step", step}, {"loss", summary.loss}, {"rec", rec.item<double>()},
-                  {"commitment", out.quant.commitment.item<double>()}, {"psnr", p}, {"lr", lr}, {"context", context},
-                  {"seconds", secs}});
+      // Codebook usage over the window since the last line: distinct base codes per module.
+      const auto usage = code_usage(torch::cat(window_codes), model->quantizer().codebook().size());
+      window_codes.clear();
+      Json line = {{"step", step}, {"loss", summary.loss}, {"rec", rec.item<double>()},
+                   {"commitment", out.quant.commitment.item<double>()}, {"psnr", p}, {"lr", lr}, {"context", context},
+                   {"codes_used", usage.used}, {"code_perplexity", usage.perplexity}, {"seconds", secs}};
+      if (out.quant.codebook_loss.defined()) line["codebook_loss"] = out.quant.codebook_loss.item<double>();
+      if (model->action_scale().defined()) {
+        auto sc = model->action_scale().detach();
+        line["action_scale_moving"] = sc.narrow(0, geti(cfg, "model.static_modules"), geti(cfg, "model.moving_modules")).mean().item<double>();
+      }
+      log.append(line);
       char stats[128];
       std::snprintf(stats, sizeof stats, "loss %.4f psnr %.2f dB", summary.loss, p);
       bar.update(step, stats, static_cast<double>(B));

@@ -57,6 +57,17 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   GCQ_CHECK(backbone.code_dim == quantizer_.codebook().dim(), op,
             "the backbone's codes have " << backbone.code_dim << " neurons, the codebook's D = N^2 = "
                                          << quantizer_.codebook().dim());
+  GCQ_CHECK(model_options.codes == "fixed" || model_options.codes == "learnable", op,
+            "codes must be 'fixed' or 'learnable', got '" << model_options.codes << "'");
+  if (model_options.codes == "learnable") {
+    codes_ = register_parameter("codes", quantizer_.codebook().codes().detach().clone());
+    refresh_codebook();
+  }
+  if (model_options.learnable_scale) {
+    GCQ_CHECK(quantizer_.codebook().translation_invariant(), op,
+              "a learnable action scale needs the fixed bump codebook (it shifts bumps by fractions of a neuron)");
+    scale_ = register_parameter("action_scale", torch::ones({backbone.codes}));
+  }
   encoder_ = register_module("encoder", make_encoder(backbone));
   decoder_ = register_module("decoder", make_decoder(backbone));
   if (model_options.latent_norm)
@@ -75,6 +86,12 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   }
 }
 
+void GcqWorldModelImpl::refresh_codebook() {
+  if (!codes_.defined()) return;
+  const auto& cb = quantizer_.codebook();
+  quantizer_ = GcqQuantizer(Codebook(codes_, cb.n(), cb.side()), quantizer_.action_map(), quantizer_.options());
+}
+
 torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
   GCQ_CHECK(frames.dim() == 5, "gcq::GcqWorldModel::encode",
             "frames must be (B, T, C, H, W), got " << shape_str(frames.sizes()));
@@ -91,9 +108,14 @@ WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const t
             "gcq::GcqWorldModel::forward",
             "frames must be (B, T, C, H, W) and actions (B, T-1); got " << shape_str(frames.sizes()) << " and "
                                                                        << shape_str(actions.sizes()));
+  refresh_codebook();
   out.latents = encode(frames);
-  const auto shifts = quantizer_.shifts(actions);
-  out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context);
+  if (scale_.defined()) {
+    out.quant = quantizer_.forward_scaled(out.latents, actions, scale_, context);
+  } else {
+    const auto shifts = quantizer_.shifts(actions);
+    out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context);
+  }
   const int64_t B = frames.size(0), T = frames.size(1);
   auto x = decoder_->forward(out.quant.quantized.flatten(0, 1));  // (B*T, C, H, W)
   out.frames = x.view({B, T, x.size(1), x.size(2), x.size(3)});
@@ -121,6 +143,15 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
             "future actions must be (B, H) with H >= 1, got " << shape_str(future_actions.sizes()));
   const int64_t H = future_actions.size(1);
   auto all_actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1);  // (B, L+H-1)
+  refresh_codebook();
+  if (scale_.defined()) {
+    // Fractional shifts have no code index: shift the matched bumps and decode them directly.
+    auto latents = encode(context_frames);
+    auto padded = torch::cat({latents, torch::zeros({B, H, latents.size(2), latents.size(3)}, latents.options())}, 1);
+    auto q = quantizer_.forward_scaled(padded, all_actions.to(latents.device()), scale_, L).quantized.narrow(1, L, H);
+    auto x = decoder_->forward(q.flatten(0, 1));
+    return x.view({B, H, x.size(1), x.size(2), x.size(3)});
+  }
   auto shifts = quantizer_.shifts(all_actions);                                                           // (B, L+H, M, 2)
   auto latents = encode(context_frames);
   auto base = match(quantizer_.codebook(), latents, shifts.narrow(1, 0, L).to(latents.device()),

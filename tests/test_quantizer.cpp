@@ -335,6 +335,79 @@ TEST(Quantizer, LearnableCodesTakeTheAutogradRoute) {
   EXPECT_NEAR(a.commitment.item<double>(), b.commitment.item<double>(), 1e-6);
 }
 
+TEST(Quantizer, LearnableCodesGetTheCodebookTerm) {
+  // Eq. 12's gamma term |sg[s] - s_hat|^2 reaches the codes and not the latents.
+  torch::manual_seed(19);
+  Codebook fixed(cb_config(6));
+  auto codes = fixed.codes().clone().requires_grad_(true);
+  auto map = blocks_map(2, 1);
+  auto s = torch::randn({2, 4, 2, 36}, torch::requires_grad());
+  auto out = GcqQuantizer(Codebook(codes, 6, 6), map).forward(s, random_actions(map, 2, 4));
+  ASSERT_TRUE(out.codebook_loss.defined());
+  out.codebook_loss.backward();
+  EXPECT_GT(codes.grad().abs().sum().item<double>(), 0);
+  EXPECT_FALSE(s.grad().defined() && s.grad().abs().sum().item<double>() > 0);
+  EXPECT_FALSE(GcqQuantizer(fixed, map).forward(s, random_actions(map, 2, 4)).codebook_loss.defined());
+}
+
+TEST(FractionalShift, WholeNeuronsEqualTheCodebookShift) {
+  for (int64_t r : {1, 2}) {
+    Codebook cb(cb_config(16, r));  // a = 0.5 rad is 1.3 neurons: the bump is band-limited
+    auto codes = cb.codes();
+    for (auto [dt, dp] : std::vector<std::pair<int64_t, int64_t>>{{1, 0}, {0, -1}, {3, 5}, {-2, 7}}) {
+      auto delta = torch::tensor({double(dt), double(dp)}).to(torch::kFloat32).expand({cb.size(), 2});
+      auto moved = fractional_shift(codes, delta, 16);
+      auto idx = torch::empty({cb.size()}, torch::kInt64);
+      for (int64_t k = 0; k < cb.size(); ++k) idx[k] = cb.shifted(k, dt * r, dp * r);
+      EXPECT_TRUE(torch::allclose(moved, codes.index_select(0, idx), 1e-5, 1e-5)) << "r=" << r << " shift " << dt << "," << dp;
+    }
+    // Fractional shifts are band-limited interpolation: exact only up to the bump's energy at
+    // the Nyquist frequency (exp(-8) of its peak here).
+    // Half a neuron twice is one neuron; a half-neuron shift lands on the sub-neuron code (r = 2).
+    auto half = torch::full({cb.size(), 2}, 0.5);
+    auto twice = fractional_shift(fractional_shift(codes, half, 16), half, 16);
+    auto once = fractional_shift(codes, torch::ones({cb.size(), 2}), 16);
+    EXPECT_LT((twice - once).abs().max().item<double>(), 2e-3);
+    if (r == 2) {
+      auto idx = torch::empty({cb.size()}, torch::kInt64);
+      for (int64_t k = 0; k < cb.size(); ++k) idx[k] = cb.shifted(k, 1, 1);
+      EXPECT_LT((fractional_shift(codes, half, 16) - codes.index_select(0, idx)).abs().max().item<double>(), 2e-3);
+    }
+  }
+}
+
+TEST(Quantizer, ScaledPathAtUnitScaleEqualsTheMethod) {
+  torch::manual_seed(20);
+  Codebook cb(cb_config(8));
+  auto map = blocks_map(5, 2, 1);
+  GcqQuantizer q(cb, map);
+  auto actions = random_actions(map, 3, 9);
+  auto base = torch::randint(cb.size(), {3, 5}, torch::kInt64);
+  auto latents = trajectories(cb, base, q.shifts(actions), 0.3);
+  auto scale = torch::ones({5}, torch::requires_grad());
+  for (int64_t context : {0, 4}) {
+    auto a = q.forward_shifts(latents, q.shifts(actions), context);
+    auto b = q.forward_scaled(latents, actions, scale, context);
+    EXPECT_TRUE(torch::equal(a.indices, b.indices)) << "context " << context;
+    EXPECT_TRUE(torch::equal(a.codes, b.codes));
+    EXPECT_TRUE(torch::allclose(a.quantized, b.quantized, 1e-4, 1e-5));
+    EXPECT_NEAR(a.commitment.item<double>(), b.commitment.item<double>(), 1e-5);
+  }
+  // The scale learns through the codebook term: a clip drawn at 1.5 moves per action pulls it up.
+  auto out = q.forward_scaled(latents, actions, scale);
+  out.codebook_loss.backward();
+  ASSERT_TRUE(scale.grad().defined());
+  EXPECT_EQ(scale.grad()[0].item<double>(), 0.0);  // module 0 is static: it never moves
+  EXPECT_TRUE(torch::isfinite(scale.grad()).all().item<bool>());
+  auto target = torch::full({5}, 1.5);
+  target[0] = 1;
+  auto stretched = q.forward_scaled(latents, actions, target).quantized.detach();
+  auto s = torch::ones({5}, torch::requires_grad());
+  q.forward_scaled(stretched, actions, s).codebook_loss.backward();
+  EXPECT_LT(s.grad().narrow(0, 1, 4).sum().item<double>(), 0) << "descending the gradient must raise the scale";
+  EXPECT_THROW(q.forward_scaled(latents, actions, torch::ones({4})), Error);
+}
+
 // ---------------------------------------------------------------------------- bad input
 
 TEST(Quantizer, BadInputNamesTheProblem) {

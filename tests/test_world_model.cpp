@@ -11,7 +11,7 @@ using namespace gcq;
 
 namespace {
 
-GcqWorldModel tiny_model(const std::string& backbone = "vit") {
+GcqWorldModel tiny_model(const std::string& backbone = "vit", WorldModelOptions options = {}) {
   BackboneConfig b;
   b.name = backbone;
   b.image = 16;
@@ -26,7 +26,7 @@ GcqWorldModel tiny_model(const std::string& backbone = "vit") {
   CodebookConfig c;
   c.cann.n = 4;
   nlohmann::json j = {{"groups", 1}, {"static", 2}, {"table", {{"stay"}, {"-theta"}, {"+theta"}, {"-phi"}, {"+phi"}}}};
-  return GcqWorldModel(b, Codebook(c), action_map_from_json(j, 4));
+  return GcqWorldModel(b, Codebook(c), action_map_from_json(j, 4), QuantizerOptions{}, options);
 }
 
 }  // namespace
@@ -123,4 +123,33 @@ TEST(WorldModel, LatentNormMatchesReferenceAndUsesRunningStatsInEval) {
   auto x = s.clone().requires_grad_(true);
   norm->forward(x).pow(2).sum().backward();
   EXPECT_TRUE(x.grad().defined() && x.grad().abs().sum().item<double>() > 0);
+}
+
+TEST(WorldModel, AblationsTrainTheirParametersAndPredict) {
+  // Learnable codes and a learnable action scale (Table 2's ablations): the codebook term
+  // reaches the new parameters, and prediction still equals context-prefix matching.
+  torch::manual_seed(5);
+  WorldModelOptions learn_codes, learn_scale;
+  learn_codes.codes = "learnable";
+  learn_scale.learnable_scale = true;
+  for (const auto& opt : {learn_codes, learn_scale}) {
+    auto model = tiny_model("vit", opt);
+    const std::string what = opt.learnable_scale ? "action scale" : "codes";
+    auto p = model->named_parameters()[opt.learnable_scale ? "action_scale" : "codes"];
+    ASSERT_TRUE(p.defined()) << what;
+    auto frames = torch::rand({2, 5, 3, 16, 16});
+    auto actions = torch::randint(5, {2, 4}, torch::kInt64);
+    auto out = model->forward(frames, actions);
+    ASSERT_TRUE(out.quant.codebook_loss.defined()) << what;
+    ((out.frames - frames).pow(2).mean() + out.quant.codebook_loss).backward();
+    EXPECT_GT(p.grad().abs().sum().item<double>(), 0) << what;
+    model->eval();
+    torch::NoGradGuard no_grad;
+    auto full = model->forward(frames, actions, 3);
+    auto pred = model->predict(frames.narrow(1, 0, 3), actions.narrow(1, 0, 2), actions.narrow(1, 2, 2));
+    EXPECT_TRUE(torch::allclose(pred, full.frames.narrow(1, 3, 2), 1e-4, 1e-5)) << what;
+  }
+  WorldModelOptions bad;
+  bad.codes = "random";
+  EXPECT_THROW(tiny_model("vit", bad), Error);
 }

@@ -76,7 +76,8 @@ struct ActionMap {
   // (A, M, 2) int64: per action and module, the (theta, phi) displacement in lattice steps.
   torch::Tensor displacements() const;
   // actions (B, T-1) int64 ids -> (B, T, M, 2) int64 cumulative shifts (frame 0 unshifted),
-  // reduced modulo `side`. Ids outside [0, A) are an error naming the sample and step.
+  // reduced modulo `side` (side <= 0: not reduced, the plain sums). Ids outside [0, A) are an
+  // error naming the sample and step.
   torch::Tensor cumulative_shifts(const torch::Tensor& actions, int64_t side) const;
 };
 

@@ -1,6 +1,6 @@
 // Image metrics on frames in [0, 1]: PSNR (per-image mean, data range 1) and SSIM (Gaussian
 // window 11 x 11, sigma 1.5, K1 = 0.01, K2 = 0.03, mean over channels and the valid window).
-// Left out for now: Frechet distances and KID (a later issue).
+// Feature-distribution distances (Frechet distance, KID) live in features.h.
 #pragma once
 #include <torch/torch.h>
 
@@ -11,5 +11,11 @@ namespace gcq {
 torch::Tensor psnr(const torch::Tensor& x, const torch::Tensor& y);
 // x, y (N, C, H, W) in [0, 1] -> (N,) SSIM of each image.
 torch::Tensor ssim(const torch::Tensor& x, const torch::Tensor& y);
+// NaN or Inf pixels are an error in both (a diverged model must not report a number).
+
+// Bits to store a clip of `frames` frames given its actions: GCQ codes the whole clip with one
+// base index per module (modules * log2 K); per-frame VQ with the same M codes of K entries
+// per frame needs frames * modules * log2 K.
+double bits_per_clip(int64_t modules, int64_t codebook_size, int64_t frames, bool per_frame);
 
 }  // namespace gcq

@@ -53,6 +53,10 @@ struct QuantizerOutput {
   torch::Tensor indices;     // (B, M) base indices k_j
   torch::Tensor codes;       // (B, T, M) per-frame code indices
   torch::Tensor commitment;  // scalar: mean over elements of (s - sg[s_hat])^2 (Eq. 10 without beta)
+  // Ablations only (learnable codes, learnable action scale): mean of (sg[s] - s_hat)^2, the
+  // term gamma weighs in Eq. 12; it is what moves the codes and the scale. Undefined for
+  // fixed codes, where nothing in s_hat can learn.
+  torch::Tensor codebook_loss;
 };
 
 struct QuantizerOptions {
@@ -69,6 +73,14 @@ class GcqQuantizer {
   // `context` frames are matched and the bumps are shifted on for the rest (prediction, and
   // prefix-matching training); the output still covers all T frames.
   QuantizerOutput forward_shifts(const torch::Tensor& latents, const torch::Tensor& shifts, int64_t context = 0) const;
+  // The learnable-action-scale ablation: module m's bump moves by scale[m] moves per action
+  // instead of exactly one, a fractional translation (fractional_shift). Matching uses
+  // sum_t <s_t, shift(e_k, d_t)> = <sum_t shift(s_t, -d_t), e_k>: the latents are shifted back
+  // and correlated once with the K codes (the rolled-dense idea with fractional shifts).
+  // scale (M,) may require grad: it learns through codebook_loss. `codes` in the output are
+  // the nearest lattice codes (for usage statistics). Needs a translation-invariant codebook.
+  QuantizerOutput forward_scaled(const torch::Tensor& latents, const torch::Tensor& actions, const torch::Tensor& scale,
+                                 int64_t context = 0) const;
 
   const Codebook& codebook() const { return codebook_; }
   const ActionMap& action_map() const { return map_; }
@@ -80,6 +92,12 @@ class GcqQuantizer {
   ActionMap map_;
   QuantizerOptions options_;
 };
+
+// Translates codes on the N x N torus by a fractional number of neurons with a Fourier phase
+// shift: x (..., N*N), delta (..., 2) (theta, phi) in neurons -> (..., N*N), out(i, j) =
+// x(i - d_theta, j - d_phi) band-limited. Whole-neuron shifts equal a roll (to round-off).
+// Differentiable in x and delta.
+torch::Tensor fractional_shift(const torch::Tensor& x, const torch::Tensor& delta, int64_t n);
 
 // The straight-through output and commitment loss for given codes, as one fused autograd op:
 // returns {s_hat, mean((s - s_hat)^2)}; backward passes grad_q + 2 g_c (s - s_hat) / numel to s.

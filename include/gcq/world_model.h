@@ -50,6 +50,13 @@ struct WorldModelOptions {
   // one move translates what moves by one patch (the maze's default: 4-pixel cells, patch
   // 4); skipped when the patch grid does not fit on the torus.
   bool spatial_init = true;
+  // Ablations of method §3 (Table 2). codes = "learnable": the K codes become parameters,
+  // initialised to the bumps, trained by the codebook term of Eq. 12 (gamma |sg[s] - s_hat|^2);
+  // actions still move the code index. learnable_scale: each module's bump moves by a learned
+  // multiple of one move per action (GcqQuantizer::forward_scaled). Fixed codes and whole
+  // moves are the method.
+  std::string codes = "fixed";
+  bool learnable_scale = false;
 };
 
 struct WorldModelOutput {
@@ -81,6 +88,8 @@ class GcqWorldModelImpl : public torch::nn::Module {
   void calibrate(const torch::Tensor& frames, int64_t batch);
 
   const GcqQuantizer& quantizer() const { return quantizer_; }
+  // The learned action scale (M,), or an undefined tensor when the scale is fixed.
+  const torch::Tensor& action_scale() const { return scale_; }
   Encoder encoder() const { return encoder_; }
   Decoder decoder() const { return decoder_; }
 
@@ -89,6 +98,11 @@ class GcqWorldModelImpl : public torch::nn::Module {
   Decoder decoder_{nullptr};
   LatentNorm norm_{nullptr};
   GcqQuantizer quantizer_;
+  torch::Tensor codes_, scale_;  // ablation parameters (undefined for the method)
+
+  // Rebuilds the quantizer's codebook around the learnable codes, so its cached norms
+  // follow the optimizer's updates.
+  void refresh_codebook();
 };
 TORCH_MODULE(GcqWorldModel);
 
