@@ -12,6 +12,8 @@ packages=(
   libcli11-dev nlohmann-json3-dev            # command line, configs
   libpng-dev zlib1g-dev                      # images
   gnuplot-nox                                # plots
+  chromium fonts-dejavu-core                 # the HTML report test renders in headless Chromium
+  dataset-fashion-mnist                      # training data of the FD-gcqnet feature network
 )
 
 missing=()
