@@ -221,6 +221,19 @@ const Schema& schema() {
     s.add("eval.horizon", 128, "predicted frames H", int_in(1, 100000));
     s.add("eval.episodes", 32, "episodes per evaluation set", int_in(1, 100000));
     s.add("eval.batch", 8, "episodes per evaluation batch", int_in(1, 4096));
+    s.add("eval.fd", true, "measure feature distances (FD-gcqnet; FID with eval.inception)", boolean);
+    s.add("eval.fd_episodes", 256, "episodes (samples per horizon) for the feature distances", int_in(2, 1000000));
+    s.add("eval.fd_horizons", Json::array({1, 2, 4, 8, 16, 32}), "prediction steps at which feature distances are measured",
+          [](const Json& v) -> std::string {
+            if (!v.is_array() || v.empty()) return "a non-empty list of positive integers";
+            for (const auto& x : v)
+              if (!x.is_number_integer() || x.get<int64_t>() < 1) return "a non-empty list of positive integers";
+            return "";
+          });
+    s.add("eval.featnet", "", "gcqnet-v1 weights (gcq featnet); empty: the cached default, trained on first use",
+          [](const Json& v) -> std::string { return v.is_string() ? "" : "a file path (string)"; });
+    s.add("eval.inception", "", "pytorch-fid InceptionV3 weights for real FID (see features.h); empty: none",
+          [](const Json& v) -> std::string { return v.is_string() ? "" : "a file path (string)"; });
     return s;
   }();
   return s;

@@ -7,8 +7,10 @@
 
 #include "gcq/checkpoint.h"
 #include "gcq/common.h"
+#include "gcq/features.h"
 #include "gcq/io.h"
 #include "gcq/metrics.h"
+#include "gcq/report.h"
 
 namespace gcq {
 
@@ -106,9 +108,9 @@ MazeDatasetConfig train_data_config(const Json& cfg) {
   return d;
 }
 
-MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps) {
+MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps, int64_t episodes) {
   MazeDatasetConfig d = train_data_config(cfg);
-  const int64_t E = geti(cfg, "eval.episodes");
+  const int64_t E = episodes > 0 ? episodes : geti(cfg, "eval.episodes");
   d.steps = steps > 0 ? steps : d.steps;
   d.seed = d.seed + 7919;  // other placements and walks than the training episodes
   if (unseen_mazes) {
@@ -261,6 +263,146 @@ GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out) {
   return model;
 }
 
+std::string default_featnet_path() {
+  std::string dir;
+  if (const char* c = std::getenv("GCQ_CACHE"); c && *c) {
+    dir = c;
+  } else if (const char* x = std::getenv("XDG_CACHE_HOME"); x && *x) {
+    dir = std::string(x) + "/gcq";
+  } else if (const char* h = std::getenv("HOME"); h && *h) {
+    dir = std::string(h) + "/.cache/gcq";
+  } else {
+    dir = ".gcq-cache";
+  }
+  return dir + "/gcqnet-v1.pt";
+}
+
+std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Json& cfg) {
+  std::vector<std::unique_ptr<FeatureExtractor>> out;
+  std::string featnet = config_at(cfg, "eval.featnet").get<std::string>();
+  if (featnet.empty()) {
+    featnet = default_featnet_path();
+    if (!file_exists(featnet)) {
+      std::cerr << "gcq eval: training the FD-gcqnet feature network once into " << featnet
+                << " (Fashion-MNIST, a few minutes; set eval.featnet to use another file)\n";
+      make_dirs(featnet.substr(0, featnet.find_last_of('/')));
+      const auto rep = train_gcqnet(featnet, GcqNetTrainOptions{});
+      std::cerr << "gcq eval: gcqnet-v1 test accuracy " << fmt(100 * rep.test_accuracy, 1) << "%, checksum " << rep.checksum
+                << "\n";
+    }
+  }
+  out.push_back(load_gcqnet(featnet));
+  const auto inception = config_at(cfg, "eval.inception").get<std::string>();
+  if (!inception.empty()) out.push_back(load_inception(inception));
+  return out;
+}
+
+namespace {
+
+// Frechet distances (and KID) of predicted frames at the given horizons against the true
+// frames, from eval.fd_episodes episodes, with the real-vs-real floor: the same distance
+// between the true frames and as many true frames of other episodes (same distribution).
+Json fd_metrics(GcqWorldModel& model, const Json& cfg, bool unseen, const std::vector<int64_t>& horizons,
+                const std::vector<std::unique_ptr<FeatureExtractor>>& nets) {
+  const int64_t L = geti(cfg, "eval.context"), batch = geti(cfg, "eval.batch"), E = geti(cfg, "eval.fd_episodes");
+  const int64_t H = *std::max_element(horizons.begin(), horizons.end());
+  auto dcfg = heldout_data_config(cfg, unseen, L + H, E);
+  const auto data = generate_maze_dataset(dcfg);
+  auto fcfg = dcfg;  // other episodes of the same distribution
+  fcfg.seed += 104729;
+  if (unseen) fcfg.seed_offset += E;
+  const auto other = generate_maze_dataset(fcfg);
+  const int64_t n = std::min({E, data.episodes(), other.episodes()});
+  const int64_t K = static_cast<int64_t>(horizons.size());
+  std::vector<std::vector<torch::Tensor>> pred(K), truth(K), real(K);
+  std::vector<torch::Tensor> rec0, truth0, real0;
+  for (int64_t e0 = 0; e0 < n; e0 += batch) {
+    const int64_t b = std::min(batch, n - e0);
+    auto frames = to_chw(data.frames.narrow(0, e0, b));
+    auto actions = data.actions.narrow(0, e0, b);
+    auto others = to_chw(other.frames.narrow(0, e0, b));
+    auto ctx = frames.narrow(1, 0, L);
+    rec0.push_back(model->forward(ctx, actions.narrow(1, 0, L - 1)).frames.select(1, 0));
+    truth0.push_back(frames.select(1, 0));
+    real0.push_back(others.select(1, 0));
+    auto p = model->predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));
+    for (int64_t k = 0; k < K; ++k) {
+      const int64_t h = horizons[k];
+      pred[k].push_back(p.select(1, h - 1));
+      truth[k].push_back(frames.select(1, L + h - 1));
+      real[k].push_back(others.select(1, L + h - 1));
+    }
+  }
+  Json out = Json::object();
+  for (const auto& net : nets) {
+    auto feats = [&](const std::vector<torch::Tensor>& xs) { return net->features(torch::cat(xs)); };
+    Json m = {{"features", net->name()}, {"label", net->fd_label()}, {"samples", n}, {"horizons", horizons}};
+    std::vector<double> fd_p, floor_p, kid_p, kid_p_std;
+    for (int64_t k = 0; k < K; ++k) {
+      auto ft = feats(truth[k]);
+      const auto st = feature_stats(ft);
+      fd_p.push_back(frechet_distance(feature_stats(feats(pred[k])), st));
+      floor_p.push_back(frechet_distance(feature_stats(feats(real[k])), st));
+      const auto kid = kernel_inception_distance(feats(pred[k]), ft, 20, std::max<int64_t>(2, n / 2), 0);
+      kid_p.push_back(kid.mean);
+      kid_p_std.push_back(kid.std);
+    }
+    auto ft0 = feats(truth0);
+    m["fd_p"] = fd_p;
+    m["floor_p"] = floor_p;
+    m["kid_p"] = kid_p;
+    m["kid_p_std"] = kid_p_std;
+    m["fd_r"] = frechet_distance(feats(rec0), ft0);
+    m["floor_r"] = frechet_distance(feats(real0), ft0);
+    out[net->name()] = m;
+  }
+  return out;
+}
+
+// The run's training curves (metrics.jsonl) as plots; returns the PNGs written.
+std::vector<std::pair<std::string, std::string>> training_plots(const std::string& run_dir, const std::string& out_dir) {
+  std::vector<std::pair<std::string, std::string>> pngs;
+  const std::string path = run_dir + "/metrics.jsonl";
+  if (!file_exists(path)) return pngs;
+  const auto rows = MetricsLog(path).read();
+  PlotSeries psnr_s{"training batch PSNR", {}, {}}, used_s{"distinct base codes (all modules) since the last line", {}, {}};
+  for (const auto& r : rows) {
+    const double st = r.value("step", 0.0);
+    psnr_s.x.push_back(st), psnr_s.y.push_back(r.value("psnr", std::nan("")));
+    if (r.contains("codes_used")) used_s.x.push_back(st), used_s.y.push_back(r["codes_used"].get<double>());
+  }
+  if (psnr_s.x.size() >= 2) {
+    plot_lines(out_dir + "/train_psnr.png", {"Training curve", "step", "PSNR (dB)", {psnr_s}});
+    pngs.emplace_back(out_dir + "/train_psnr.png", "Training curve: PSNR of the training batch");
+  }
+  if (used_s.x.size() >= 2) {
+    plot_lines(out_dir + "/train_code_usage.png", {"Codebook usage during training", "step", "codes", {used_s}});
+    pngs.emplace_back(out_dir + "/train_code_usage.png", "Codebook usage over each logging window");
+  }
+  return pngs;
+}
+
+// The matched bumps of the moving modules over one held-out episode: one row per module,
+// one column per frame (context then prediction), each bump drawn as its N x N activity.
+void bump_image(GcqWorldModel& model, const Json& cfg, const MazeDataset& data, int64_t L, const std::string& path) {
+  const int64_t S = geti(cfg, "model.static_modules"), Mv = geti(cfg, "model.moving_modules"), n = geti(cfg, "cann.n");
+  const int64_t T = std::min<int64_t>(data.steps(), L + 8);
+  auto frames = to_chw(data.frames.narrow(0, 0, 1).narrow(1, 0, T));
+  auto actions = data.actions.narrow(0, 0, 1).narrow(1, 0, T - 1);
+  auto q = model->forward(frames, actions, L).quant.quantized;  // (1, T, M, D)
+  std::vector<torch::Tensor> tiles;
+  const int64_t scale = std::max<int64_t>(1, 48 / n);
+  for (int64_t m = 0; m < std::min<int64_t>(Mv, 4); ++m)
+    for (int64_t t = 0; t < T; ++t) {
+      auto code = q[0][t][S + m].view({n, n});
+      tiles.push_back(upscale(colormap(code, 0, std::max(1e-6, code.max().item<double>())), scale));
+    }
+  for (int64_t t = 0; t < T; ++t) tiles.push_back(upscale(to_rgb8(to_hwc(frames[0][t])), scale * n / frames.size(-1)));
+  save_png(path, tile(tiles, T, 2));
+}
+
+}  // namespace
+
 Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides) {
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
@@ -332,9 +474,98 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
     psnr_plot.series.push_back({name, xs, p_h});
     agent_plot.series.push_back({name, xs, a_h});
   }
+  // Feature distances per horizon, with the real-vs-real floor.
+  std::vector<int64_t> fd_h;
+  for (const auto& h : config_at(cfg, "eval.fd_horizons")) {
+    const int64_t v = h.get<int64_t>();
+    if (v <= H) fd_h.push_back(v);
+  }
+  const bool fd = config_at(cfg, "eval.fd").get<bool>() && !fd_h.empty();
+  std::vector<std::pair<std::string, std::string>> fd_pngs;
+  if (fd) {
+    const auto nets = eval_feature_extractors(cfg);
+    for (const auto& net : nets) {
+      PlotSpec plot{net->fd_label() + " of predictions against horizon", "prediction step", net->fd_label(), {}};
+      for (bool unseen : {false, true}) {
+        const std::string name = unseen ? "unseen_mazes" : "heldout_episodes";
+        auto m = fd_metrics(model, cfg, unseen, fd_h, nets);
+        for (auto& [k, v] : m.items()) metrics[name]["fd"][k] = v;
+        std::vector<double> xs(fd_h.begin(), fd_h.end());
+        const auto& mine = metrics[name]["fd"][net->name()];
+        plot.series.push_back({name, xs, mine["fd_p"].get<std::vector<double>>()});
+        plot.series.push_back({name + " real-vs-real floor", xs, mine["floor_p"].get<std::vector<double>>()});
+      }
+      const std::string png = out_dir + "/fd_horizon_" + net->name() + ".png";
+      plot_lines(png, plot);
+      fd_pngs.emplace_back(png, plot.title + " (floor: true frames against true frames of other episodes)");
+      if (nets.size() > 1) break;  // both nets were measured in fd_metrics; plot each once
+    }
+  }
+  // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
+  const int64_t M = geti(cfg, "model.static_modules") + geti(cfg, "model.moving_modules");
+  const int64_t Kc = model->quantizer().codebook().size();
+  metrics["bits_per_clip"] = {{"frames", L + H},
+                              {"gcq", bits_per_clip(M, Kc, L + H, false)},
+                              {"per_frame_vq", bits_per_clip(M, Kc, L + H, true)},
+                              {"note", "M log2 K per clip given the actions, against T M log2 K for per-frame VQ with the same M codes of K entries"}};
   save_json(out_dir + "/metrics.json", metrics);
   plot_lines(out_dir + "/psnr_horizon.png", psnr_plot);
   plot_lines(out_dir + "/agent_horizon.png", agent_plot);
+
+  // The report: tables, plots, prediction strips, bump images, training curves.
+  HtmlReport report("gcq eval: " + run_dir);
+  report.paragraph("PSNR is the mean over images of the per-image PSNR (data range 1). SSIM: Gaussian window 11x11, "
+                   "sigma 1.5, K1 = 0.01, K2 = 0.03. Context L = " + std::to_string(L) + " frames, horizon H = " +
+                   std::to_string(H) + ".");
+  Table summary = {{"set", "episodes", "PSNRr (dB)", "SSIMr", "agent acc. r", "PSNRp H=1", "PSNRp H=" + std::to_string(H),
+                    "agent acc. H=1", "agent acc. H=" + std::to_string(H), "codes used", "perplexity"}};
+  for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+    const auto& m = metrics[name];
+    const auto& p = m["psnr_p"];
+    const auto& a = m["agent_accuracy_p"];
+    summary.push_back({name, std::to_string(m["episodes"].get<int64_t>()), fmt(m["psnr_r"]), fmt(m["ssim_r"], 3),
+                       fmt(100 * m["agent_accuracy_r"].get<double>(), 1) + "%", fmt(p[0]), fmt(p[H - 1]),
+                       fmt(100 * a[0].get<double>(), 1) + "%", fmt(100 * a[H - 1].get<double>(), 1) + "%",
+                       std::to_string(m["codes_used"].get<int64_t>()), fmt(m["code_perplexity"], 1)});
+  }
+  report.heading("Reconstruction and prediction");
+  report.table(summary);
+  if (fd) {
+    report.heading("Feature distances");
+    report.paragraph("FD-gcqnet is the Frechet distance on the project's own gcqnet-v1 features (Fashion-MNIST-trained; "
+                     "see features.h). It is not FID and must not be compared with published FIDs. The floor is the "
+                     "distance between true frames and true frames of other episodes, with as many samples.");
+    for (const char* name : {"heldout_episodes", "unseen_mazes"})
+      for (auto& [net, m] : metrics[name]["fd"].items()) {
+        Table t = {{"horizon", m["label"].get<std::string>() + " p", "floor", "KID p (x1000)"}};
+        for (size_t k = 0; k < fd_h.size(); ++k)
+          t.push_back({std::to_string(fd_h[k]), fmt(m["fd_p"][k], 3), fmt(m["floor_p"][k], 3),
+                       fmt(1000 * m["kid_p"][k].get<double>(), 2) + " +- " + fmt(1000 * m["kid_p_std"][k].get<double>(), 2)});
+        t.push_back({"reconstruction", fmt(m["fd_r"], 3), fmt(m["floor_r"], 3), ""});
+        report.table(t, std::string(name) + ", " + net + ", " + std::to_string(m["samples"].get<int64_t>()) + " samples");
+      }
+    for (const auto& [png, cap] : fd_pngs) report.image(png, cap);
+  }
+  report.heading("Curves");
+  report.image(out_dir + "/psnr_horizon.png", "Prediction PSNR against horizon");
+  report.image(out_dir + "/agent_horizon.png", "Fraction of predicted frames with the agent in the right cell");
+  report.heading("Bits per clip");
+  report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},
+                {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});
+  report.heading("Predictions and bumps");
+  predict_strips(run_dir, out_dir, 4, L, std::min<int64_t>(H, 16), false);
+  report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
+  {
+    const auto data = generate_maze_dataset(heldout_data_config(cfg, false, L + 8, 1));
+    bump_image(model, cfg, data, L, out_dir + "/bumps.png");
+    report.image(out_dir + "/bumps.png", "Matched CANN bumps of the moving modules (rows), frame by frame (columns; the first " +
+                                             std::to_string(L) + " matched, the rest shifted by the actions), above the frames");
+  }
+  const auto curves = training_plots(run_dir, out_dir);
+  if (!curves.empty()) report.heading("Training");
+  for (const auto& [png, cap] : curves) report.image(png, cap);
+  report.json(metrics, "metrics.json");
+  report.write(out_dir + "/report.html");
   return metrics;
 }
 

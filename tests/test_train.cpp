@@ -6,6 +6,7 @@
 
 #include "gcq/checkpoint.h"
 #include "gcq/common.h"
+#include "gcq/features.h"
 #include "gcq/io.h"
 #include "gcq/planning.h"
 #include "gcq/train.h"
@@ -61,14 +62,30 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
   const auto cfg = tiny_config();
   const auto run = tmp("eval");
   train_world_model(cfg, run, false);
-  auto m = evaluate_world_model(run, run + "/eval", Json::object());
+  // A gcqnet trained on 256 images for one epoch: enough for the plumbing, not for meaning.
+  GcqNetTrainOptions fo;
+  fo.limit = 256;
+  fo.epochs = 1;
+  train_gcqnet(run + "/gcqnet.pt", fo);
+  Json over = {{"eval", {{"fd_episodes", 8}, {"fd_horizons", {1, 2, 4, 64}}, {"featnet", run + "/gcqnet.pt"}}}};
+  auto m = evaluate_world_model(run, run + "/eval", over);
   for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
     ASSERT_TRUE(m.contains(set)) << set;
     EXPECT_EQ(m[set]["psnr_p"].size(), 4u);
     EXPECT_GT(m[set]["psnr_r"].get<double>(), 0.0);
     EXPECT_GE(m[set]["agent_accuracy_p"][0].get<double>(), 0.0);
   }
+  const auto& fd = m["unseen_mazes"]["fd"]["gcqnet-v1"];
+  EXPECT_EQ(fd["label"], "FD-gcqnet");
+  EXPECT_EQ(fd["horizons"], Json::array({1, 2, 4}));  // 64 > eval.horizon is dropped
+  EXPECT_EQ(fd["fd_p"].size(), 3u);
+  EXPECT_EQ(fd["floor_p"].size(), 3u);
+  EXPECT_GE(fd["fd_r"].get<double>(), 0.0);
+  EXPECT_DOUBLE_EQ(m["bits_per_clip"]["per_frame_vq"].get<double>(), 7 * m["bits_per_clip"]["gcq"].get<double>());
   EXPECT_TRUE(fs::exists(run + "/eval/metrics.json"));
+  EXPECT_TRUE(fs::exists(run + "/eval/report.html"));
+  EXPECT_TRUE(fs::exists(run + "/eval/bumps.png"));
+  EXPECT_TRUE(fs::exists(run + "/eval/train_psnr.png"));
   EXPECT_TRUE(fs::exists(run + "/eval/psnr_horizon.png"));
   predict_strips(run, run + "/predict", 2, 3, 4, true);
   auto strip = load_png(run + "/predict/predict_unseen.png");

@@ -5,9 +5,12 @@
 #pragma once
 #include <torch/torch.h>
 
+#include <memory>
 #include <string>
+#include <vector>
 
 #include "gcq/config.h"
+#include "gcq/features.h"
 #include "gcq/maze.h"
 #include "gcq/world_model.h"
 
@@ -24,9 +27,10 @@ BackboneConfig backbone_config(const Json& cfg);
 GcqWorldModel build_world_model(const Json& cfg);
 
 // Datasets of a config: training episodes, new episodes of the training mazes, and unseen
-// mazes (seeds from kMazeUnseenSeedBegin); `steps` frames each (0: data.steps).
+// mazes (seeds from kMazeUnseenSeedBegin); `steps` frames each (0: data.steps), `episodes`
+// episodes (0: eval.episodes).
 MazeDatasetConfig train_data_config(const Json& cfg);
-MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps);
+MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps, int64_t episodes = 0);
 
 // The training episodes: loaded from data.dir when set (its maze size and image size must
 // match the config), else generated from data.*.
@@ -47,9 +51,18 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
 GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out = nullptr);
 
 // Evaluates prediction on held-out episodes of training mazes and on unseen mazes: PSNR (per
-// image, range 1), SSIM, agent accuracy and wall-pixel error per horizon step; codebook usage.
-// Writes metrics.json, psnr_horizon.png and agent_horizon.png into out_dir; returns the metrics.
+// image, range 1), SSIM, agent accuracy and wall-pixel error per horizon step; codebook usage;
+// with eval.fd, FD-gcqnet (and FID with eval.inception) and KID at eval.fd_horizons with the
+// real-vs-real floor; bits per clip. Writes metrics.json, report.html (self-contained) and its
+// PNGs into out_dir; returns the metrics.
 Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides);
+
+// The gcqnet-v1 weights used when eval.featnet is empty: $GCQ_CACHE/gcqnet-v1.pt, else
+// $XDG_CACHE_HOME/gcq/..., else ~/.cache/gcq/... (trained there on first use).
+std::string default_featnet_path();
+// gcqnet (eval.featnet, or the default file, trained when missing), then Inception when
+// eval.inception names a weights file.
+std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Json& cfg);
 
 // Writes PNG strips (context | prediction | ground truth) of a few held-out episodes.
 std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
