@@ -11,6 +11,8 @@
 #include "gcq/codebook.h"
 #include "gcq/common.h"
 #include "gcq/config.h"
+#include "gcq/experiment.h"
+#include "gcq/features.h"
 #include "gcq/io.h"
 #include "gcq/maze.h"
 #include "gcq/planning.h"
@@ -38,10 +40,10 @@ struct ConfigFlags {
                          ->group("Config options");
   }
 
-  // defaults <- config file <- flags
-  Json resolve() const {
+  // base (the defaults unless given) <- config file <- flags
+  Json resolve(Json base = nullptr) const {
     const auto& s = gcq::schema();
-    Json cfg = s.defaults();
+    Json cfg = base.is_null() ? s.defaults() : std::move(base);
     if (!config_file.empty()) s.merge(cfg, gcq::load_json(config_file), config_file);
     std::vector<std::pair<std::string, std::string>> given;
     for (const auto& [key, opt] : flags)
@@ -208,8 +210,25 @@ int main(int argc, char** argv) {
   inverse->add_option("--out", inverse_out, "output folder (default: RUN/inverse)");
   inverse->add_option("--episodes", inverse_episodes, "held-out episodes per maze set")->capture_default_str();
 
+  auto* experiment = app.add_subcommand("experiment", "run one of the paper's GCQ experiments: tables next to the paper's, report.html");
+  ConfigFlags experiment_flags;
+  experiment_flags.add_to(experiment);
+  gcq::ExperimentOptions ex;
+  experiment->add_option("name", ex.name, "codes | init-length | pred-length | action-noise | scaling")->required();
+  experiment->add_option("--preset", ex.preset, "quick (<= 30 min on 2 cores) or full")->capture_default_str();
+  experiment->add_option("--out", ex.out_dir, "output folder (default: runs/experiments/NAME-PRESET)");
+  experiment->add_option("--run", ex.run_dir, "init-length, pred-length: evaluate this trained run instead of training one");
+
+  auto* featnet = app.add_subcommand("featnet", "train the gcqnet-v1 feature network behind FD-gcqnet (Fashion-MNIST)");
+  std::string featnet_out = gcq::default_featnet_path();
+  gcq::GcqNetTrainOptions featnet_opt;
+  featnet->add_option("--out", featnet_out, "weights file")->capture_default_str();
+  featnet->add_option("--epochs", featnet_opt.epochs, "epochs over the 60k training images")->capture_default_str();
+  featnet->add_option("--seed", featnet_opt.seed, "seed")->capture_default_str();
+  featnet->add_option("--data", featnet_opt.data_dir, "Fashion-MNIST folder (Debian's dataset-fashion-mnist)")->capture_default_str();
+
   int threads = 0;  // for the subcommands without config flags
-  for (auto* sub : {predict, plan, inverse, preview})
+  for (auto* sub : {predict, plan, inverse, preview, featnet})
     sub->add_option("--threads", threads, "CPU threads (default: GCQ_THREADS or all cores)");
 
   try {
@@ -300,6 +319,20 @@ int main(int argc, char** argv) {
                     100 * m[set]["accuracy_moves"].get<double>());
       std::fflush(stdout);
       std::cout << "-> " << out << "/metrics.json and transfer_*.png\n";
+      return 0;
+    }
+    if (*experiment) {
+      const auto cfg = experiment_flags.resolve(gcq::experiment_base_config(ex.name, ex.preset));
+      gcq::run_experiment(ex, cfg);
+      return 0;
+    }
+    if (*featnet) {
+      gcq::setup_threads(threads);
+      const auto slash = featnet_out.find_last_of('/');
+      if (slash != std::string::npos && slash > 0) gcq::make_dirs(featnet_out.substr(0, slash));
+      const auto r = gcq::train_gcqnet(featnet_out, featnet_opt);
+      std::printf("gcqnet-v1: test accuracy %.2f%% (Fashion-MNIST t10k), %.0f s, checksum %s -> %s\n", 100 * r.test_accuracy,
+                  r.seconds, r.checksum.c_str(), featnet_out.c_str());
       return 0;
     }
     if (*dataset_cmd) {

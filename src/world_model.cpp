@@ -71,12 +71,12 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   encoder_ = register_module("encoder", make_encoder(backbone));
   decoder_ = register_module("decoder", make_decoder(backbone));
   if (model_options.latent_norm)
-    norm_ = register_module("latent_norm", LatentNorm(backbone.codes, quantizer_.codebook().codes()));
+    norm_ = register_module("latent_norm", LatentNorm(backbone.codes, quantizer_.codebook().codes().detach()));
   const int64_t P = encoder_->spatial_patches(), grid = static_cast<int64_t>(std::lround(std::sqrt(double(P))));
   const auto& cb = quantizer_.codebook();
   const int64_t r = cb.side() / cb.n();
   if (model_options.spatial_init && P > 0 && grid * grid == P && grid * r <= cb.side()) {
-    auto codes = cb.codes().to(torch::kFloat32);
+    auto codes = cb.codes().detach().to(torch::kFloat32);
     auto idx = torch::empty({P}, torch::kInt64);
     for (int64_t i = 0; i < grid; ++i)
       for (int64_t j = 0; j < grid; ++j) idx[i * grid + j] = (i * r) * cb.side() + j * r;

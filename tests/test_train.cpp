@@ -3,9 +3,12 @@
 #include <gtest/gtest.h>
 
 #include <filesystem>
+#include <fstream>
+#include <iterator>
 
 #include "gcq/checkpoint.h"
 #include "gcq/common.h"
+#include "gcq/experiment.h"
 #include "gcq/features.h"
 #include "gcq/io.h"
 #include "gcq/planning.h"
@@ -28,6 +31,11 @@ Json tiny_config() {
                {"eval", {{"context", 3}, {"horizon", 4}, {"episodes", 3}, {"batch", 2}}}};
   schema().merge(cfg, over, "test");
   return cfg;
+}
+
+std::string load_text(const std::string& path) {
+  std::ifstream f(path);
+  return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
 }
 
 std::string tmp(const std::string& name) {
@@ -171,4 +179,45 @@ TEST(Train, DatasetFolderIsUsedAndCheckedAgainstTheConfig) {
   fs::remove(dir + "/frames.npy");
   EXPECT_NE(error_of([&] { training_dataset(cfg); }).find("frames.npy"), std::string::npos);
   fs::remove_all(dir);
+}
+
+TEST(Experiment, VariantsTrainEvaluateAndResume) {
+  // Tiny runs of two experiments: every variant gets a row, the tables and the report are
+  // written, and a second call reuses the finished runs and evaluations instead of redoing them.
+  const auto out = tmp("experiment");
+  fs::create_directories(out);
+  GcqNetTrainOptions fo;
+  fo.limit = 256;
+  fo.epochs = 1;
+  train_gcqnet(out + "/gcqnet.pt", fo);
+  auto cfg = experiment_base_config("codes", "quick");
+  schema().merge(cfg, tiny_config(), "test");
+  cfg["eval"]["fd_episodes"] = 8;
+  cfg["eval"]["fd_horizons"] = {1, 4};
+  cfg["eval"]["featnet"] = out + "/gcqnet.pt";
+  ExperimentOptions ex{"codes", "quick", out + "/codes", ""};
+  auto r = run_experiment(ex, cfg);
+  for (const char* v : {"fixed", "learnable-codes", "learnable-scale"}) {
+    ASSERT_TRUE(r["variants"].contains(v)) << v;
+    EXPECT_GT(r["variants"][v]["heldout_episodes"]["psnr_p_mean"].get<double>(), 0) << v;
+    EXPECT_TRUE(r["variants"][v]["heldout_episodes"].contains("fd_p_mean")) << v;
+  }
+  EXPECT_TRUE(r["variants"]["learnable-scale"].contains("learned_action_scale"));
+  for (const char* f : {"results.md", "results.json", "report.html"}) EXPECT_TRUE(fs::exists(out + "/codes/" + f)) << f;
+  const auto md = load_text(out + "/codes/results.md");
+  EXPECT_NE(md.find("learnable codes (Eq. 12)"), std::string::npos);
+  EXPECT_NE(md.find("The paper's figures"), std::string::npos);
+  EXPECT_NE(md.find("43.41"), std::string::npos);
+  const auto stamp = fs::last_write_time(out + "/codes/fixed/eval/metrics.json");
+  run_experiment(ex, cfg);  // resumes: nothing to train or evaluate again
+  EXPECT_EQ(fs::last_write_time(out + "/codes/fixed/eval/metrics.json"), stamp);
+
+  ExperimentOptions pl{"pred-length", "quick", out + "/pred", out + "/codes/fixed"};
+  auto p = run_experiment(pl, cfg);
+  EXPECT_TRUE(p["variants"].contains("h1"));
+  EXPECT_TRUE(p["variants"].contains("h4"));
+  EXPECT_TRUE(p["variants"]["h4"]["unseen_mazes"].contains("fd_p"));
+  EXPECT_NE(error_of([&] { experiment_base_config("nope", "quick"); }).find("unknown experiment 'nope'"), std::string::npos);
+  EXPECT_NE(error_of([&] { experiment_base_config("codes", "huge"); }).find("quick or full"), std::string::npos);
+  fs::remove_all(out);
 }

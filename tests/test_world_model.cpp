@@ -139,10 +139,12 @@ TEST(WorldModel, AblationsTrainTheirParametersAndPredict) {
     ASSERT_TRUE(p.defined()) << what;
     auto frames = torch::rand({2, 5, 3, 16, 16});
     auto actions = torch::randint(5, {2, 4}, torch::kInt64);
-    auto out = model->forward(frames, actions);
-    ASSERT_TRUE(out.quant.codebook_loss.defined()) << what;
-    ((out.frames - frames).pow(2).mean() + out.quant.codebook_loss).backward();
-    EXPECT_GT(p.grad().abs().sum().item<double>(), 0) << what;
+    for (int step = 0; step < 2; ++step) {  // a second step must not reuse the first one's graph
+      auto out = model->forward(frames, actions);
+      ASSERT_TRUE(out.quant.codebook_loss.defined()) << what;
+      ((out.frames - frames).pow(2).mean() + out.quant.codebook_loss).backward();
+      EXPECT_GT(p.grad().abs().sum().item<double>(), 0) << what;
+    }
     model->eval();
     torch::NoGradGuard no_grad;
     auto full = model->forward(frames, actions, 3);
