@@ -236,6 +236,15 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
      << "Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's FIDs), with the "
      << "real-vs-real floor.\n\n";
   std::vector<PlotSpec> plots;
+  Table held, unseen;  // our rows, per evaluation set
+  auto emit_tables = [&] {
+    md << "## Ours: held-out episodes of training mazes\n\n" << markdown_table(held) << "\n## Ours: unseen mazes\n\n"
+       << markdown_table(unseen);
+    report.heading("Held-out episodes of training mazes");
+    report.table(held);
+    report.heading("Unseen mazes");
+    report.table(unseen);
+  };
 
   if (opt.name == "init-length" || opt.name == "pred-length") {
     std::string run = opt.run_dir;
@@ -248,7 +257,6 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
     results["run"] = run;
     results["parameters"] = run_parameters(run);
     Json eval_cfg = cfg["eval"];
-    Table held, unseen;
     PlotSpec psnr_plot{"Prediction PSNR", ex.axis, "PSNR (dB)", {}}, fd_plot{"FD-gcqnet of predictions", ex.axis, "FD-gcqnet", {}};
     if (opt.name == "init-length") {
       held = unseen = Table{{"context frames L", "PSNRp mean 1.." + std::to_string(H) + " (dB)", "SSIMp mean",
@@ -313,12 +321,7 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
     }
     plots = {psnr_plot, fd_plot};
     md << "Model: " << run << " (" << results["parameters"].get<int64_t>() << " parameters).\n\n";
-    md << "## Ours: held-out episodes of training mazes\n\n" << markdown_table(held) << "\n## Ours: unseen mazes\n\n"
-       << markdown_table(unseen);
-    report.heading("Held-out episodes of training mazes");
-    report.table(held);
-    report.heading("Unseen mazes");
-    report.table(unseen);
+    emit_tables();
   } else {
     // One trained model per variant.
     PlotSpec curves{"Training curves", "step", "training batch PSNR (dB)", {}};
@@ -357,14 +360,9 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
       results["variants"][v.id] = r;
     }
     plots.push_back(curves);
-    auto held = variant_table(vs, results, "heldout_episodes", ex.axis, H);
-    auto unseen = variant_table(vs, results, "unseen_mazes", ex.axis, H);
-    md << "## Ours: held-out episodes of training mazes\n\n" << markdown_table(held) << "\n## Ours: unseen mazes\n\n"
-       << markdown_table(unseen);
-    report.heading("Held-out episodes of training mazes");
-    report.table(held);
-    report.heading("Unseen mazes");
-    report.table(unseen);
+    held = variant_table(vs, results, "heldout_episodes", ex.axis, H);
+    unseen = variant_table(vs, results, "unseen_mazes", ex.axis, H);
+    emit_tables();
     if (opt.name == "codes") {
       for (const auto& v : vs)
         if (results["variants"][v.id].contains("learned_action_scale"))

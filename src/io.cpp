@@ -327,7 +327,7 @@ void plot_lines(const std::string& png_path, const PlotSpec& spec) {
     }
     {
       std::ofstream g(script);
-      g << "set terminal pngcairo size " << spec.width << "," << spec.height << " font 'sans,11'\n";
+      g << "set terminal pngcairo noenhanced size " << spec.width << "," << spec.height << " font 'sans,11'\n";  // labels verbatim (no _ subscripts)
       g << "set output " << gp_quote(tmp) << "\n";
       g << "set title " << gp_quote(spec.title) << "\n";
       g << "set xlabel " << gp_quote(spec.xlabel) << "\nset ylabel " << gp_quote(spec.ylabel) << "\n";

@@ -3,6 +3,7 @@
 
 #include <chrono>
 #include <cmath>
+#include <numeric>
 #include <iostream>
 
 #include "gcq/checkpoint.h"
@@ -391,13 +392,14 @@ void bump_image(GcqWorldModel& model, const Json& cfg, const MazeDataset& data, 
   auto actions = data.actions.narrow(0, 0, 1).narrow(1, 0, T - 1);
   auto q = model->forward(frames, actions, L).quant.quantized;  // (1, T, M, D)
   std::vector<torch::Tensor> tiles;
-  const int64_t scale = std::max<int64_t>(1, 48 / n);
+  // Bumps and frames share one tile size: a multiple of both sides, at least 48 pixels.
+  const int64_t img = frames.size(-1), common = std::lcm(n, img), side = common * ((48 + common - 1) / common);
   for (int64_t m = 0; m < std::min<int64_t>(Mv, 4); ++m)
     for (int64_t t = 0; t < T; ++t) {
       auto code = q[0][t][S + m].view({n, n});
-      tiles.push_back(upscale(colormap(code, 0, std::max(1e-6, code.max().item<double>())), scale));
+      tiles.push_back(upscale(colormap(code, 0, std::max(1e-6, code.max().item<double>())), side / n));
     }
-  for (int64_t t = 0; t < T; ++t) tiles.push_back(upscale(to_rgb8(to_hwc(frames[0][t])), scale * n / frames.size(-1)));
+  for (int64_t t = 0; t < T; ++t) tiles.push_back(upscale(to_rgb8(to_hwc(frames[0][t])), side / img));
   save_png(path, tile(tiles, T, 2));
 }
 
