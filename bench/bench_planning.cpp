@@ -12,23 +12,14 @@
 #include "gcq/common.h"
 #include "gcq/planning.h"
 #include "gcq/train.h"
+#include "oracle.h"
 
 using namespace gcq;
 
 namespace {
 
-// The agent's true cell on the torus (see tests/test_planning.cpp).
-CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap& map) {
-  return [&env, &cb, &map](const torch::Tensor& frames) {
-    auto out = torch::zeros({frames.size(0), map.num_modules()}, torch::kInt64);
-    for (int64_t i = 0; i < frames.size(0); ++i) {
-      const auto loc = locate_colour(frames[i], kMazeAgent, env.maze().geometry());
-      for (int64_t m = 0; m < map.num_modules(); ++m)
-        if (map.module_group[m] >= 0) out[i][m] = (loc.cell.row + 1) * cb.side() + (loc.cell.col + 1);
-    }
-    return out;
-  };
-}
+// The agent's true cell on the torus, at (row + 1, col + 1).
+CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap& map) { return test::oracle(env, cb, map, 1, 1); }
 
 }  // namespace
 

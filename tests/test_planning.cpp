@@ -7,6 +7,7 @@
 #include "gcq/common.h"
 #include "gcq/planning.h"
 #include "gcq/train.h"
+#include "oracle.h"
 #include "test_util.h"
 
 using namespace gcq;
@@ -21,21 +22,8 @@ Json small_config() {
   return cfg;
 }
 
-// Codes of the agent's cell: moving module m sits at (row + 3 + m, col + 2) on the torus
-// (rows along theta, columns along phi, as the maze action map moves them); static codes 0.
-CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap& map) {
-  return [&env, &cb, &map](const torch::Tensor& frames) {
-    auto out = torch::zeros({frames.size(0), map.num_modules()}, torch::kInt64);
-    const auto geom = env.maze().geometry();
-    for (int64_t i = 0; i < frames.size(0); ++i) {
-      const auto loc = locate_colour(frames[i], kMazeAgent, geom);
-      for (int64_t m = 0; m < map.num_modules(); ++m)
-        if (map.module_group[m] >= 0)
-          out[i][m] = (loc.cell.row + 3 + m) * cb.side() + (loc.cell.col + 2);
-    }
-    return out;
-  };
-}
+// Codes of the agent's cell: moving module m at (row + 3 + m, col + 2) on the torus.
+CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap& map) { return test::oracle(env, cb, map, 3, 2, 1); }
 
 }  // namespace
 
