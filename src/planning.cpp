@@ -8,6 +8,7 @@
 
 #include "gcq/common.h"
 #include "gcq/io.h"
+#include "gcq/report.h"
 #include "gcq/train.h"
 
 namespace gcq {
@@ -306,6 +307,25 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
     metrics[set] = set_json;
   }
   save_json(out_dir + "/metrics.json", metrics);
+  HtmlReport report("gcq plan: " + run_dir);
+  report.paragraph(std::to_string(pairs) + " start/goal pairs per set, step budget " + std::to_string(max_steps) +
+                   ", maze loops " + fmt(dcfg.maze.loops, 2) + ". Path ratio: steps taken (blocked attempts included) over "
+                   "the BFS shortest path, mean over successful episodes. greedy is the paper's Eq. 11; map and lrta are ours.");
+  Table t = {{"set", "planner", "reached", "path ratio", "within 1.5x", "ms per step"}};
+  for (const char* set : {"training_mazes", "unseen_mazes"})
+    for (const auto& planner : planners) {
+      const auto& r = metrics[set][planner];
+      t.push_back({set, planner, std::to_string(r["success"].get<int64_t>()) + "/" + std::to_string(pairs),
+                   r["mean_path_ratio"].is_number() ? fmt(r["mean_path_ratio"].get<double>()) : "n/a",
+                   std::to_string(r["within_1_5x"].get<int64_t>()), fmt(1e3 * r["seconds_per_step"].get<double>(), 1)});
+    }
+  report.table(t);
+  for (const char* set : {"training_mazes", "unseen_mazes"})
+    for (const auto& planner : planners)
+      report.image(metrics[set][planner]["routes_png"].get<std::string>(),
+                   std::string(set) + ", " + planner + ": routes (yellow) of the first 16 pairs");
+  report.json(metrics, "metrics.json");
+  report.write(out_dir + "/report.html");
   return metrics;
 }
 
@@ -400,6 +420,27 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
                     {"transfer_png", png}};
   }
   save_json(out_dir + "/metrics.json", metrics);
+  HtmlReport report("gcq inverse: " + run_dir);
+  report.paragraph("Actions recovered between neighbouring frames (repeated goal-minus-current steps until none helps), "
+                   "against the effective actions (a blocked move is 'stay').");
+  for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+    const auto& m = metrics[set];
+    report.heading(set);
+    report.table({{"episodes", "accuracy", "accuracy on moves"},
+                  {std::to_string(m["episodes"].get<int64_t>()), fmt(100 * m["accuracy"].get<double>(), 1) + "%",
+                   fmt(100 * m["accuracy_moves"].get<double>(), 1) + "%"}});
+    Table c = {{"true \\ recovered"}};
+    for (int64_t j = 0; j < kMazeActions; ++j) c[0].push_back(kMazeActionNames[j]);
+    for (int64_t i = 0; i < kMazeActions; ++i) {
+      c.push_back({kMazeActionNames[i]});
+      for (int64_t j = 0; j < kMazeActions; ++j) c.back().push_back(std::to_string(m["confusion"][i][j].get<int64_t>()));
+    }
+    report.table(c, "confusion of actions");
+    if (!m["transfer_png"].get<std::string>().empty())
+      report.image(m["transfer_png"].get<std::string>(), "action transfer: given sequence (top) | transferred sequence (bottom)");
+  }
+  report.json(metrics, "metrics.json");
+  report.write(out_dir + "/report.html");
   return metrics;
 }
 

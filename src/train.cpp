@@ -355,6 +355,9 @@ Json fd_metrics(GcqWorldModel& model, const Json& cfg, bool unseen, const std::v
     m["kid_p_std"] = kid_p_std;
     m["fd_r"] = frechet_distance(feats(rec0), ft0);
     m["floor_r"] = frechet_distance(feats(real0), ft0);
+    // The other end of the scale: uniform noise images against the true frames.
+    torch::manual_seed(0);
+    m["noise"] = frechet_distance(net->features(torch::rand_like(torch::cat(truth0))), ft0);
     out[net->name()] = m;
   }
   return out;
@@ -421,6 +424,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   const auto geom = maze_geometry(train_data_config(cfg).maze);
   PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
   PlotSpec agent_plot{"Agent in the right cell against horizon", "prediction step", "fraction of frames", {}};
+  PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
   for (bool unseen : {false, true}) {
     const auto data = generate_maze_dataset(heldout_data_config(cfg, unseen, L + H));
     const int64_t E = std::min<int64_t>(data.episodes(), geti(cfg, "eval.episodes"));
@@ -475,6 +479,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
     for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
     psnr_plot.series.push_back({name, xs, p_h});
     agent_plot.series.push_back({name, xs, a_h});
+    ssim_plot.series.push_back({name, xs, s_h});
   }
   // Feature distances per horizon, with the real-vs-real floor.
   std::vector<int64_t> fd_h;
@@ -513,6 +518,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   save_json(out_dir + "/metrics.json", metrics);
   plot_lines(out_dir + "/psnr_horizon.png", psnr_plot);
   plot_lines(out_dir + "/agent_horizon.png", agent_plot);
+  plot_lines(out_dir + "/ssim_horizon.png", ssim_plot);
 
   // The report: tables, plots, prediction strips, bump images, training curves.
   HtmlReport report("gcq eval: " + run_dir);
@@ -544,12 +550,14 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
           t.push_back({std::to_string(fd_h[k]), fmt(m["fd_p"][k], 3), fmt(m["floor_p"][k], 3),
                        fmt(1000 * m["kid_p"][k].get<double>(), 2) + " +- " + fmt(1000 * m["kid_p_std"][k].get<double>(), 2)});
         t.push_back({"reconstruction", fmt(m["fd_r"], 3), fmt(m["floor_r"], 3), ""});
+        t.push_back({"uniform noise images", fmt(m["noise"], 3), "", ""});
         report.table(t, std::string(name) + ", " + net + ", " + std::to_string(m["samples"].get<int64_t>()) + " samples");
       }
     for (const auto& [png, cap] : fd_pngs) report.image(png, cap);
   }
   report.heading("Curves");
   report.image(out_dir + "/psnr_horizon.png", "Prediction PSNR against horizon");
+  report.image(out_dir + "/ssim_horizon.png", "Prediction SSIM against horizon");
   report.image(out_dir + "/agent_horizon.png", "Fraction of predicted frames with the agent in the right cell");
   report.heading("Bits per clip");
   report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},

@@ -89,6 +89,7 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
   EXPECT_EQ(fd["fd_p"].size(), 3u);
   EXPECT_EQ(fd["floor_p"].size(), 3u);
   EXPECT_GE(fd["fd_r"].get<double>(), 0.0);
+  EXPECT_GE(fd["noise"].get<double>(), 0.0);  // (noise >> reconstruction needs trained nets: test_features.cpp)
   EXPECT_DOUBLE_EQ(m["bits_per_clip"]["per_frame_vq"].get<double>(), 7 * m["bits_per_clip"]["gcq"].get<double>());
   EXPECT_TRUE(fs::exists(run + "/eval/metrics.json"));
   EXPECT_TRUE(fs::exists(run + "/eval/report.html"));
@@ -138,6 +139,8 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
     EXPECT_EQ(total, 3 * (10 - 1)) << set;  // every transition of 3 episodes of 10 frames
     EXPECT_TRUE(fs::exists(inv[set]["transfer_png"].get<std::string>()));
   }
+  EXPECT_TRUE(fs::exists(run + "/plan/report.html"));
+  EXPECT_TRUE(fs::exists(run + "/inverse/report.html"));
   EXPECT_NE(error_of([&] { evaluate_planning(run + "/nothing", run + "/p2", 3, {"lrta"}, 5); }).find("no checkpoint"),
             std::string::npos);
   EXPECT_NE(error_of([&] { evaluate_inverse(run, run + "/i2", 1); }).find("--episodes must be >= 2"), std::string::npos);
