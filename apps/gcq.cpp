@@ -187,12 +187,12 @@ int main(int argc, char** argv) {
   predict->add_flag("--unseen", predict_unseen, "use unseen mazes instead of held-out episodes of training mazes");
 
   auto* plan = app.add_subcommand("plan", "planning evaluation: reach goal observations in training and unseen mazes");
-  std::string plan_out, plan_planners = "greedy,map,lrta";
+  std::string plan_out, plan_planners = "greedy,map,sight,lrta";
   int64_t plan_pairs = 100, plan_max_steps = 200;
   plan->add_option("--run", run_dir, "run folder")->capture_default_str();
   plan->add_option("--out", plan_out, "output folder (default: RUN/plan)");
   plan->add_option("--pairs", plan_pairs, "start/goal pairs per maze set")->capture_default_str();
-  auto* planner_opt = plan->add_option("--planner", plan_planners, "comma-separated planners: greedy (Eq. 11), map (ours), lrta (ours, local)")
+  auto* planner_opt = plan->add_option("--planner", plan_planners, "comma-separated planners: greedy (Eq. 11), map, sight, lrta (ours)")
       ->capture_default_str();
   plan->add_option("--max-steps", plan_max_steps, "step budget per episode")->capture_default_str();
   double plan_loops = -1;

@@ -1,9 +1,12 @@
 // Planning (greedy Eq. 11 and LRTA* on the code torus) and inverse modeling.
 #include "gcq/planning.h"
 
+#include <algorithm>
+#include <array>
 #include <chrono>
 #include <cmath>
 #include <map>
+#include <memory>
 #include <set>
 
 #include "gcq/common.h"
@@ -106,6 +109,140 @@ int64_t map_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& 
   return best_action;
 }
 
+// The "sight" planner's picture of the maze (planning.h): where each move's passage lies in
+// the image, what an open passage and a wall look like there, and the moves tried so far.
+// Positions are displacements from the start in moves, (theta, phi).
+class SightMap {
+ public:
+  static constexpr double kSameColour = 24.0;  // RGB distance (0..255 per channel) of "looks alike"
+  using Vec = std::array<int64_t, 2>;
+
+  SightMap(const torch::Tensor& disp, const std::vector<int64_t>& modules, int64_t step, int64_t stay) : stay_(stay) {
+    const char* op = "gcq plan";
+    for (int64_t a = 0; a < disp.size(0); ++a) {
+      Vec v = {disp[a][modules[0]][0].item<int64_t>() / step, disp[a][modules[0]][1].item<int64_t>() / step};
+      for (int64_t m : modules)
+        GCQ_CHECK(disp[a][m][0].item<int64_t>() / step == v[0] && disp[a][m][1].item<int64_t>() / step == v[1], op,
+                  "the sight planner needs one action group (all moving modules moving alike)");
+      moves_.push_back(v);
+    }
+  }
+  const Vec& move(int64_t a) const { return moves_[a]; }
+
+  // One step's evidence: move a from `at`, and the frames before and after it.
+  void record(const Vec& at, int64_t a, const torch::Tensor& before, const torch::Tensor& after) {
+    const bool moved = !torch::equal(before, after);
+    tried_[{at, a}] = moved;
+    if (!moved) return;
+    // The pixels that changed are the agent's old and new places; their centroid is the
+    // passage between them.
+    auto changed = (before.to(torch::kInt32) - after.to(torch::kInt32)).abs().sum(-1).gt(0).nonzero().to(torch::kFloat64);
+    const double mr = changed.select(1, 0).mean().item<double>(), mc = changed.select(1, 1).mean().item<double>();
+    passages_.push_back({at[0] + 0.5 * moves_[a][0], at[1] + 0.5 * moves_[a][1], mr, mc});
+    open_colour_ += colour(before, mr, mc);
+    ++open_count_;
+    fit();
+  }
+
+  // The first move of a shortest route from cur to goal over the moves believed open; stay
+  // when cur is the goal or no route exists. With `trust_sight` false, every move not yet
+  // tried is believed open (the free-space assumption).
+  int64_t route(const Vec& cur, const Vec& goal, const torch::Tensor& obs, bool trust_sight, size_t max_states) const {
+    if (cur == goal) return stay_;
+    // What a wall looks like: the colour at the passages of moves that were blocked.
+    torch::Tensor wall;
+    int64_t walls = 0;
+    if (fitted_ && trust_sight)
+      for (const auto& [key, moved] : tried_)
+        if (!moved) {
+          auto m = midpoint(key.first, key.second);
+          if (inside(obs, m)) wall = walls++ ? wall + colour(obs, m[0], m[1]) : colour(obs, m[0], m[1]);
+        }
+    auto open = [&](const Vec& at, int64_t a) {
+      const auto t = tried_.find({at, a});
+      if (t != tried_.end()) return t->second;
+      if (!fitted_ || !trust_sight) return true;
+      const auto m = midpoint(at, a);
+      if (!inside(obs, m)) return false;  // beyond the image: the edge of the world
+      const auto c = colour(obs, m[0], m[1]);
+      const double to_open = (c - open_colour_ / open_count_).norm().item<double>();
+      // Before it has met a wall: open only what looks like the passages crossed so far.
+      if (walls == 0) return to_open <= kSameColour;
+      return to_open <= (c - wall / walls).norm().item<double>();
+    };
+    std::map<Vec, int64_t> first = {{cur, stay_}};
+    std::vector<Vec> frontier = {cur};
+    for (size_t head = 0; head < frontier.size() && first.size() < max_states; ++head) {
+      const Vec u = frontier[head];
+      for (int64_t a = 0; a < static_cast<int64_t>(moves_.size()); ++a) {
+        if (a == stay_ || !open(u, a)) continue;
+        const Vec v = {u[0] + moves_[a][0], u[1] + moves_[a][1]};
+        if (first.count(v)) continue;
+        first[v] = u == cur ? a : first[u];
+        if (v == goal) return first[v];
+        frontier.push_back(v);
+      }
+    }
+    return stay_;
+  }
+
+ private:
+  struct Passage {
+    double qt, qp, row, col;  // passage position in moves; its centroid in pixels
+  };
+  int64_t stay_;
+  std::vector<Vec> moves_;
+  std::map<std::pair<Vec, int64_t>, bool> tried_;  // (from, action) -> the frame changed
+  std::vector<Passage> passages_;
+  torch::Tensor open_colour_ = torch::zeros({3}, torch::kFloat64);
+  int64_t open_count_ = 0;
+  bool fitted_ = false;
+  double x_[3][2] = {};  // pixel = x[0] + qt x[1] + qp x[2], per pixel axis (row, col)
+
+  // Least squares of the passages' pixels on their positions: the image origin and one pixel
+  // vector per axis of moves. Needs passages along both axes.
+  void fit() {
+    double a[3][3] = {}, b[3][2] = {};
+    for (const auto& p : passages_) {
+      const double r[3] = {1, p.qt, p.qp}, m[2] = {p.row, p.col};
+      for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) a[i][j] += r[i] * r[j];
+        for (int k = 0; k < 2; ++k) b[i][k] += r[i] * m[k];
+      }
+    }
+    const double det = a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0]) +
+                       a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]);
+    fitted_ = std::abs(det) > 1e-6;
+    if (!fitted_) return;
+    double inv[3][3];
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) {
+        const int i1 = (j + 1) % 3, i2 = (j + 2) % 3, j1 = (i + 1) % 3, j2 = (i + 2) % 3;
+        inv[i][j] = (a[i1][j1] * a[i2][j2] - a[i1][j2] * a[i2][j1]) / det;  // adjugate (cyclic cofactors)
+      }
+    for (int i = 0; i < 3; ++i)
+      for (int k = 0; k < 2; ++k) {
+        x_[i][k] = 0;
+        for (int j = 0; j < 3; ++j) x_[i][k] += inv[i][j] * b[j][k];
+      }
+  }
+  std::array<double, 2> midpoint(const Vec& at, int64_t a) const {
+    const double qt = at[0] + 0.5 * moves_[a][0], qp = at[1] + 0.5 * moves_[a][1];
+    return {x_[0][0] + qt * x_[1][0] + qp * x_[2][0], x_[0][1] + qt * x_[1][1] + qp * x_[2][1]};
+  }
+  static bool inside(const torch::Tensor& img, const std::array<double, 2>& m) {
+    return m[0] >= 0 && m[1] >= 0 && m[0] <= img.size(0) - 1 && m[1] <= img.size(1) - 1;
+  }
+  // Mean colour of the up to 2 x 2 pixels around a (fractional) pixel position.
+  static torch::Tensor colour(const torch::Tensor& img, double r, double c) {
+    const int64_t r0 = std::clamp<int64_t>(static_cast<int64_t>(std::floor(r)), 0, img.size(0) - 1),
+                  r1 = std::clamp<int64_t>(static_cast<int64_t>(std::ceil(r)), 0, img.size(0) - 1),
+                  c0 = std::clamp<int64_t>(static_cast<int64_t>(std::floor(c)), 0, img.size(1) - 1),
+                  c1 = std::clamp<int64_t>(static_cast<int64_t>(std::ceil(c)), 0, img.size(1) - 1);
+    return img.slice(0, r0, r1 + 1).slice(1, c0, c1 + 1).to(torch::kFloat64).mean(std::vector<int64_t>{0, 1});
+  }
+};
+
 }  // namespace
 
 torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
@@ -131,8 +268,8 @@ PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& en
 PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const ActionMap& map, MazeEnv& env,
                          const torch::Tensor& goal_observation, const PlanOptions& options) {
   const char* op = "gcq plan";
-  GCQ_CHECK(options.planner == "greedy" || options.planner == "lrta" || options.planner == "map", op,
-            "planner must be 'greedy', 'lrta' or 'map', got '" << options.planner << "'");
+  GCQ_CHECK(options.planner == "greedy" || options.planner == "lrta" || options.planner == "map" || options.planner == "sight",
+            op, "planner must be 'greedy', 'map', 'sight' or 'lrta', got '" << options.planner << "'");
   GCQ_CHECK(options.max_steps >= 1, op, "max_steps must be >= 1, got " << options.max_steps);
   const auto modules = moving_modules(map);
   GCQ_CHECK(!modules.empty(), op, "the action map has no moving modules: nothing to plan with");
@@ -161,14 +298,52 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   auto t0 = std::chrono::steady_clock::now();
   auto obs_codes = read(env.observation().unsqueeze(0))[0];  // (M)
   CodeState cur = state_of(obs_codes, modules);
+  // sight: its position in moves from the start, and the goal's from the codes' offset.
+  const bool sight_planner = options.planner == "sight";
+  std::unique_ptr<SightMap> sight;
+  SightMap::Vec pos = {0, 0}, goal_pos = {0, 0};
+  torch::Tensor obs = env.observation();
+  // Where the goal is, in moves from here: the median over the moving modules of the offset
+  // between the goal observation's codes and these codes (robust to one module misreading).
+  auto goal_offset = [&](const CodeState& here) {
+    std::vector<int64_t> dt, dp;
+    const int64_t side = cb.side();
+    for (size_t i = 0; i < here.size(); ++i) {
+      dt.push_back(wrap_delta(goal[i] / side - here[i] / side, side));
+      dp.push_back(wrap_delta(goal[i] % side - here[i] % side, side));
+    }
+    auto median = [&](std::vector<int64_t>& v) {
+      std::sort(v.begin(), v.end());
+      const double m = v.size() % 2 ? double(v[v.size() / 2]) : 0.5 * double(v[v.size() / 2 - 1] + v[v.size() / 2]);
+      return std::lround(m / static_cast<double>(map.step));
+    };
+    return SightMap::Vec{median(dt), median(dp)};
+  };
+  if (sight_planner) {
+    sight = std::make_unique<SightMap>(disp, modules, map.step, stay);
+    goal_pos = goal_offset(cur);
+  }
   for (int64_t t = 0; t < options.max_steps; ++t) {
     int64_t action = stay;
     if (options.planner == "greedy") action = difference_action(cb, map, disp, modules, cur, goal, stay);
-    const bool arrived = options.planner != "greedy" && torch::equal(obs_codes, goal_codes);
+    // sight judges arrival by its eyes (the observation is the goal image); map and lrta by the codes.
+    const bool arrived = sight_planner ? torch::equal(obs, goal_observation)
+                                       : options.planner != "greedy" && torch::equal(obs_codes, goal_codes);
     if (options.planner == "map" && !arrived) action = map_step(cb, map, disp, modules, cur, goal, blocked, stay);
+    if (sight_planner && !arrived) {
+      const size_t cap = 4 * static_cast<size_t>(cb.side() * cb.side());
+      if (pos == goal_pos) {
+        // At the goal's estimated place without seeing the goal image: read the offset again
+        // from this observation's codes (the cognitive map from here).
+        const auto off = goal_offset(state_of(obs_codes, modules));
+        goal_pos = {pos[0] + off[0], pos[1] + off[1]};
+      }
+      action = sight->route(pos, goal_pos, obs, true, cap);
+      if (action == stay) action = sight->route(pos, goal_pos, obs, false, cap);  // sight misled: free space
+    }
     // lrta, and map when its route is empty although the goal's observation is not in sight
     // (the goal state was estimated wrong): one LRTA* step explores on.
-    if (!arrived && (options.planner == "lrta" || (options.planner == "map" && action == stay))) {
+    if (!arrived && (options.planner == "lrta" || ((options.planner == "map" || sight_planner) && action == stay))) {
       auto& known = blocked[cur];
       if (static_cast<int64_t>(known.size()) >= A - 1) known.clear();  // boxed in: a wrong state; forget
       double best = INFINITY, best_d = INFINITY;
@@ -191,7 +366,18 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
     ++ep.steps;
     ep.route.push_back(env.agent());
     auto now_codes = read(r.observation.unsqueeze(0))[0];
-    if (options.planner != "greedy") {
+    if (sight_planner) {
+      // sight trusts its eyes for "did I move": the frame changed or it did not.
+      const bool moved = !torch::equal(r.observation, obs);
+      sight->record(pos, action, obs, r.observation);
+      if (moved) {
+        pos = {pos[0] + sight->move(action)[0], pos[1] + sight->move(action)[1]};
+        cur = after(cb, disp, cur, modules, action);
+      } else {
+        blocked[cur].insert(action);
+      }
+      obs = r.observation;
+    } else if (options.planner != "greedy") {
       if (torch::equal(now_codes, obs_codes)) blocked[cur].insert(action);
       else cur = after(cb, disp, cur, modules, action);
     } else {

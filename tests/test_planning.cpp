@@ -47,11 +47,11 @@ TEST(Planning, LrtaAndMapReachEveryGoalAndGreedyStopsAtWalls) {
   MazeConfig mc;
   MazeEnv env(mc);
   const auto read = oracle(env, cb, map);
-  int64_t lrta_ok = 0, greedy_ok = 0, greedy_blocked = 0, map_ok = 0;
-  double lrta_ratio = 0, map_ratio = 0;
+  int64_t lrta_ok = 0, greedy_ok = 0, greedy_blocked = 0, map_ok = 0, sight_ok = 0, sight_within = 0;
+  double lrta_ratio = 0, map_ratio = 0, sight_ratio = 0;
   const int64_t pairs = 30;
   for (int64_t i = 0; i < pairs; ++i) {
-    for (const char* planner : {"lrta", "greedy", "map"}) {
+    for (const char* planner : {"lrta", "greedy", "map", "sight"}) {
       env.reset(100 + i, 7 + i);
       const Cell start = env.agent();
       env.set_agent(env.goal());
@@ -60,7 +60,15 @@ TEST(Planning, LrtaAndMapReachEveryGoalAndGreedyStopsAtWalls) {
       auto ep = plan_episode(read, cb, map, env, goal_obs, {planner, 400});
       EXPECT_EQ(ep.route.front(), start);
       EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps + 1));
-      if (std::string(planner) == "map") {
+      if (std::string(planner) == "sight") {
+        sight_ok += ep.success;
+        if (ep.success) {
+          EXPECT_GE(ep.steps, ep.shortest);
+          const double r = ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
+          sight_ratio += r;
+          sight_within += r <= 1.5;
+        }
+      } else if (std::string(planner) == "map") {
         map_ok += ep.success;
         if (ep.success) {
           EXPECT_GE(ep.steps, ep.shortest);
@@ -84,7 +92,11 @@ TEST(Planning, LrtaAndMapReachEveryGoalAndGreedyStopsAtWalls) {
   }
   EXPECT_EQ(lrta_ok, pairs);
   EXPECT_EQ(map_ok, pairs);
-  std::cout << "oracle codes, 7x7 perfect mazes: lrta " << lrta_ok << "/" << pairs << ", path "
+  EXPECT_EQ(sight_ok, pairs);
+  // Seeing walls once it has met one: shorter routes than finding every wall by contact.
+  EXPECT_LT(sight_ratio, map_ratio);
+  std::cout << "oracle codes, 7x7 perfect mazes: sight " << sight_ok << "/" << pairs << ", path "
+            << sight_ratio / double(std::max<int64_t>(sight_ok, 1)) << "x shortest, " << sight_within << " within 1.5x; lrta " << lrta_ok << "/" << pairs << ", path "
             << lrta_ratio / double(std::max<int64_t>(lrta_ok, 1)) << "x shortest; map " << map_ok << "/" << pairs << ", path "
             << map_ratio / double(std::max<int64_t>(map_ok, 1)) << "x; greedy " << greedy_ok << "/" << pairs << "\n";
   EXPECT_LT(greedy_ok, pairs);  // perfect mazes put most goals behind walls

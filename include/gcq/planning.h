@@ -11,6 +11,21 @@
 //    assumed open: planning under the free-space assumption). At most side^2 states for one
 //    action group, so the work per step is bounded by the codebook, not by the maze size or
 //    the distance. Falls back to an lrta step when its route is empty before arrival.
+//  - "sight", ours: map's route-finding, with walls seen before they are met. The agent
+//    learns where passages lie in its observation from its own moves: the pixels a move
+//    changes are its old and new places, so their centroid is the passage between them; a
+//    least-squares fit of those centroids on the path-integrated positions gives the image
+//    origin and one pixel vector per axis of moves (the grid of the world), after a move
+//    along each axis. It learns what a passage and a wall look like from the colours at the
+//    passages it crossed and at those it was blocked at, and believes a move open when the
+//    colour at its passage is nearer the passages' colour (a passage outside the image is
+//    closed). Each step: breadth-first route to the goal's position (the goal codes' offset
+//    from its own, in moves) over the moves believed open; when sight leaves no route, the
+//    free-space route; when none, an lrta step. Work per step is bounded by the number of
+//    positions (4 side^2), not by the distance. It knows only its observations, its own
+//    moves' effect on them, and the codes (for where the goal is and that it has arrived);
+//    it assumes a world where moves translate the agent by a fixed image offset, as in
+//    top-down grid worlds.
 //  - "lrta", ours (local): Learning Real-Time A* (Korf, 1990) on the code torus. It keeps a cost-to-go
 //    estimate h per code state, initialised to the torus distance to the goal codes, and the
 //    moves known to be blocked. Each step looks at the neighbours the codebook predicts for
@@ -50,7 +65,7 @@ struct PlanEpisode {
 };
 
 struct PlanOptions {
-  std::string planner = "map";  // "greedy", "map" or "lrta"
+  std::string planner = "map";  // "greedy", "map", "sight" or "lrta"
   int64_t max_steps = 200;
 };
 
