@@ -7,6 +7,7 @@
 #include <cmath>
 #include <map>
 #include <memory>
+#include <optional>
 #include <set>
 
 #include "gcq/common.h"
@@ -142,6 +143,23 @@ class SightMap {
     open_colour_ += colour(before, mr, mc);
     ++open_count_;
     fit();
+  }
+
+  // Where the goal image shows the agent, in moves from the start, once the image's grid is
+  // known: the goal image and the current observation differ at the agent's place and at
+  // the goal's, so the centroid of the difference is midway between them.
+  std::optional<Vec> locate_goal(const torch::Tensor& goal_obs, const torch::Tensor& obs, const Vec& at) const {
+    if (!fitted_) return std::nullopt;
+    auto changed = (goal_obs.to(torch::kInt32) - obs.to(torch::kInt32)).abs().sum(-1).gt(0).nonzero().to(torch::kFloat64);
+    if (changed.size(0) == 0) return at;
+    const double mr = changed.select(1, 0).mean().item<double>(), mc = changed.select(1, 1).mean().item<double>();
+    // Pixel of `at`, then of the goal; back to moves through the 2 x 2 grid matrix.
+    const double ar = x_[0][0] + at[0] * x_[1][0] + at[1] * x_[2][0], ac = x_[0][1] + at[0] * x_[1][1] + at[1] * x_[2][1];
+    const double gr = 2 * mr - ar - x_[0][0], gc = 2 * mc - ac - x_[0][1];
+    const double det = x_[1][0] * x_[2][1] - x_[2][0] * x_[1][1];
+    if (std::abs(det) < 1e-9) return std::nullopt;
+    const double qt = (gr * x_[2][1] - x_[2][0] * gc) / det, qp = (x_[1][0] * gc - gr * x_[1][1]) / det;
+    return Vec{std::lround(qt), std::lround(qp)};
   }
 
   // The first move of a shortest route from cur to goal over the moves believed open; stay
@@ -332,7 +350,9 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
     if (options.planner == "map" && !arrived) action = map_step(cb, map, disp, modules, cur, goal, blocked, stay);
     if (sight_planner && !arrived) {
       const size_t cap = 4 * static_cast<size_t>(cb.side() * cb.side());
-      if (pos == goal_pos) {
+      if (const auto seen = sight->locate_goal(goal_observation, obs, pos)) {
+        goal_pos = *seen;  // its eyes, once it knows the image's grid
+      } else if (pos == goal_pos) {
         // At the goal's estimated place without seeing the goal image: read the offset again
         // from this observation's codes (the cognitive map from here).
         const auto off = goal_offset(state_of(obs_codes, modules));

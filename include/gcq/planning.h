@@ -19,13 +19,16 @@
 //    along each axis. It learns what a passage and a wall look like from the colours at the
 //    passages it crossed and at those it was blocked at, and believes a move open when the
 //    colour at its passage is nearer the passages' colour (a passage outside the image is
-//    closed). Each step: breadth-first route to the goal's position (the goal codes' offset
-//    from its own, in moves) over the moves believed open; when sight leaves no route, the
-//    free-space route; when none, an lrta step. Work per step is bounded by the number of
-//    positions (4 side^2), not by the distance. It knows only its observations, its own
-//    moves' effect on them, and the codes (for where the goal is and that it has arrived);
-//    it assumes a world where moves translate the agent by a fixed image offset, as in
-//    top-down grid worlds.
+//    closed). Each step: breadth-first route to the goal's position over the moves believed
+//    open; when sight leaves no route, the free-space route; when none, an lrta step. The
+//    goal's position comes from the cognitive map until the image's grid is known (the
+//    median over the moving modules of the goal codes' offset from its own, in moves, read
+//    again when it stands at the estimate without seeing the goal image), then from its
+//    eyes (the goal image and its observation differ at its own place and the goal's). It
+//    has arrived when its observation is the goal image. Work per step is bounded by the
+//    number of positions (4 side^2), not by the distance. It knows only its observations,
+//    its own moves' effect on them and the codes; it assumes a world where moves translate
+//    the agent by a fixed image offset, as in top-down grid worlds.
 //  - "lrta", ours (local): Learning Real-Time A* (Korf, 1990) on the code torus. It keeps a cost-to-go
 //    estimate h per code state, initialised to the torus distance to the goal codes, and the
 //    moves known to be blocked. Each step looks at the neighbours the codebook predicts for
