@@ -253,8 +253,11 @@ TEST(Match, TiesGoToTheLowestIndex) {
   auto latents = 0.5 * (trajectories(cb, bi, shifts) + trajectories(cb, bj, shifts));
   auto expect = torch::tensor({{3, 2}}, torch::kInt64);
   EXPECT_TRUE(torch::equal(reference::match(cb, latents, shifts), expect));
-  for (const auto& name : matcher_names())
-    if (matcher_supports(name, cb, shifts)) EXPECT_TRUE(torch::equal(match(cb, latents, shifts, name), expect)) << name;
+  for (const auto& name : matcher_names()) {
+    if (matcher_supports(name, cb, shifts)) {
+      EXPECT_TRUE(torch::equal(match(cb, latents, shifts, name), expect)) << name;
+    }
+  }
   // Zero latents tie every candidate of a bump codebook: all matchers pick code 0.
   Codebook bumps(cb_config(6));
   auto zeros = torch::zeros({1, 5, 2, 36});
