@@ -52,7 +52,7 @@ const std::map<std::string, Experiment>& experiments() {
         "| Paper (rebuttal; Google Street View) | 1 % | 2 % | 4 % | 8 % | 16 % |\n|---|---|---|---|---|---|\n"
         "| FIDp | 44 | 44 | 46 | 52 | 58 |\n"}},
       {"scaling",
-       {"Model-size scaling (Fig. 4A/B) and planning (rebuttal)", "parameters",
+       {"Model-size scaling (Fig. 4A/B) and planning (rebuttal)", "model",
         "| Paper (rebuttal; 2D maze planning success of 100) | 542M | 307M | 140M |\n|---|---|---|---|\n"
         "| seen goals | 97 | 93 | 68 |\n| unseen goals | 91 | 88 | 65 |\n\n"
         "Fig. 4A/B show prediction quality improving with model size; the text gives no numbers.\n"}},
@@ -384,8 +384,9 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
       report.table(t);
     }
     if (opt.name == "action-noise" || opt.name == "scaling") {
-      PlotSpec fdp{"FD-gcqnet of predictions (held-out episodes)", ex.axis, "FD-gcqnet", {{"FD-gcqnet p", {}, {}}, {"floor", {}, {}}}};
-      PlotSpec pp{"Prediction PSNR (held-out episodes)", ex.axis, "PSNR (dB)", {{"PSNRp mean", {}, {}}}};
+      const std::string x_axis = opt.name == "scaling" ? "parameters" : ex.axis;
+      PlotSpec fdp{"FD-gcqnet of predictions (held-out episodes)", x_axis, "FD-gcqnet", {{"FD-gcqnet p", {}, {}}, {"floor", {}, {}}}};
+      PlotSpec pp{"Prediction PSNR (held-out episodes)", x_axis, "PSNR (dB)", {{"PSNRp mean", {}, {}}}};
       for (const auto& v : vs) {
         const auto& r = results["variants"][v.id];
         const double x = opt.name == "scaling" ? double(r["parameters"].get<int64_t>()) : v.x;
