@@ -157,25 +157,39 @@ struct GcqNetImpl : torch::nn::Module {
 };
 TORCH_MODULE(GcqNet);
 
-class GcqNetExtractor : public FeatureExtractor {
+// A feature network behind the FeatureExtractor interface: images resized to the side the
+// network expects, scaled to [-1, 1], net->features() in batches, eval mode, no gradients.
+struct ExtractorSpec {
+  const char* name;
+  const char* label;
+  int64_t dim, side, batch;
+  bool antialias;
+};
+
+template <class Net>
+class NetExtractor : public FeatureExtractor {
  public:
-  explicit GcqNetExtractor(GcqNet net) : net_(std::move(net)) {}
-  std::string name() const override { return kGcqNetName; }
-  std::string fd_label() const override { return "FD-gcqnet"; }
-  int64_t dim() const override { return kGcqNetDim; }
+  NetExtractor(Net net, ExtractorSpec spec) : net_(std::move(net)), spec_(spec) {}
+  std::string name() const override { return spec_.name; }
+  std::string fd_label() const override { return spec_.label; }
+  int64_t dim() const override { return spec_.dim; }
   torch::Tensor features(const torch::Tensor& images) override {
     auto x = check_images(images, name());
     torch::NoGradGuard no_grad;
     net_->eval();
-    return run_batched(x, 256, dim(), [&](const torch::Tensor& b) {
-      return net_->features(resize_bilinear(b, kGcqNetSide, /*antialias=*/true) * 2 - 1);
+    return run_batched(x, spec_.batch, dim(), [&](const torch::Tensor& b) {
+      return net_->features(resize_bilinear(b, spec_.side, spec_.antialias) * 2 - 1);
     });
   }
   torch::nn::Module& module() override { return *net_; }
 
  private:
-  GcqNet net_;
+  Net net_;
+  ExtractorSpec spec_;
 };
+
+const ExtractorSpec kGcqNetSpec = {kGcqNetName, "FD-gcqnet", kGcqNetDim, kGcqNetSide, 256, /*antialias=*/true};
+using GcqNetExtractor = NetExtractor<GcqNet>;
 
 // Fashion-MNIST (B, 28, 28) uint8 -> (B, 1, 32, 32) float in [0, 1], padded with background.
 torch::Tensor pad_fashion(const torch::Tensor& images) {
@@ -343,7 +357,7 @@ struct InceptionFidImpl : torch::nn::Module {
     fc = register_module("fc", torch::nn::Linear(2048, 1008));  // in the checkpoint; unused for features
   }
   // x (N, 3, 299, 299) in [-1, 1] -> (N, 2048)
-  torch::Tensor forward(const torch::Tensor& x) {
+  torch::Tensor features(const torch::Tensor& x) {
     auto h = max_pool(c2b(c2a(c1a(x))), 2, 0);  // (N, 64, 73, 73)
     h = max_pool(c4a(c3b(h)), 2, 0);            // (N, 192, 35, 35)
     h = m5d(m5c(m5b(h)));                       // (N, 288, 35, 35)
@@ -361,25 +375,9 @@ struct InceptionFidImpl : torch::nn::Module {
 };
 TORCH_MODULE(InceptionFid);
 
-class InceptionExtractor : public FeatureExtractor {
- public:
-  explicit InceptionExtractor(InceptionFid net) : net_(std::move(net)) {}
-  std::string name() const override { return kInceptionName; }
-  std::string fd_label() const override { return "FID"; }
-  int64_t dim() const override { return 2048; }
-  torch::Tensor features(const torch::Tensor& images) override {
-    auto x = check_images(images, name());
-    torch::NoGradGuard no_grad;
-    net_->eval();
-    return run_batched(x, 32, dim(), [&](const torch::Tensor& b) {
-      return net_->forward(resize_bilinear(b, 299, /*antialias=*/false) * 2 - 1);
-    });
-  }
-  torch::nn::Module& module() override { return *net_; }
-
- private:
-  InceptionFid net_;
-};
+// As pytorch-fid: no antialiasing when resizing to 299.
+const ExtractorSpec kInceptionSpec = {kInceptionName, "FID", 2048, 299, 32, /*antialias=*/false};
+using InceptionExtractor = NetExtractor<InceptionFid>;
 
 std::vector<char> read_bytes(const std::string& path, const char* op) {
   std::ifstream f(path, std::ios::binary);
@@ -553,7 +551,7 @@ std::unique_ptr<FeatureExtractor> load_feature_extractor(const std::string& name
 
 std::unique_ptr<FeatureExtractor> make_gcqnet(uint64_t seed) {
   torch::manual_seed(seed);
-  return std::make_unique<GcqNetExtractor>(GcqNet());
+  return std::make_unique<GcqNetExtractor>(GcqNet(), kGcqNetSpec);
 }
 
 std::unique_ptr<FeatureExtractor> make_inception(uint64_t seed) {
@@ -565,7 +563,7 @@ std::unique_ptr<FeatureExtractor> make_inception(uint64_t seed) {
   for (auto& p : net->named_parameters())
     if (ends_with(p.key(), "conv.weight"))
       torch::nn::init::kaiming_normal_(p.value(), 0, torch::kFanIn, torch::kReLU);
-  return std::make_unique<InceptionExtractor>(net);
+  return std::make_unique<InceptionExtractor>(net, kInceptionSpec);
 }
 
 // ---------------------------------------------------------------------------- Fashion-MNIST
@@ -735,7 +733,7 @@ std::unique_ptr<FeatureExtractor> load_gcqnet(const std::string& path) {
       GCQ_CHECK(want == got, op, path << ": weights checksum " << got << ", the file says " << want << " (corrupt file)");
     }
   }
-  return std::make_unique<GcqNetExtractor>(net);
+  return std::make_unique<GcqNetExtractor>(net, kGcqNetSpec);
 }
 
 // ---------------------------------------------------------------------------- Inception files
@@ -798,7 +796,7 @@ std::unique_ptr<FeatureExtractor> load_inception(const std::string& path) {
   };
   for (auto& p : net->named_parameters()) restore(p.key(), p.value());
   for (auto& b : net->named_buffers()) restore(b.key(), b.value());
-  return std::make_unique<InceptionExtractor>(net);
+  return std::make_unique<InceptionExtractor>(net, kInceptionSpec);
 }
 
 }  // namespace gcq

@@ -340,11 +340,11 @@ Json fd_metrics(GcqWorldModel& model, const Json& cfg, bool unseen, const std::v
     Json m = {{"features", net->name()}, {"label", net->fd_label()}, {"samples", n}, {"horizons", horizons}};
     std::vector<double> fd_p, floor_p, kid_p, kid_p_std;
     for (int64_t k = 0; k < K; ++k) {
-      auto ft = feats(truth[k]);
+      const auto ft = feats(truth[k]), fp = feats(pred[k]);
       const auto st = feature_stats(ft);
-      fd_p.push_back(frechet_distance(feature_stats(feats(pred[k])), st));
+      fd_p.push_back(frechet_distance(feature_stats(fp), st));
       floor_p.push_back(frechet_distance(feature_stats(feats(real[k])), st));
-      const auto kid = kernel_inception_distance(feats(pred[k]), ft, 20, std::max<int64_t>(2, n / 2), 0);
+      const auto kid = kernel_inception_distance(fp, ft, 20, std::max<int64_t>(2, n / 2), 0);
       kid_p.push_back(kid.mean);
       kid_p_std.push_back(kid.std);
     }
@@ -491,21 +491,19 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   std::vector<std::pair<std::string, std::string>> fd_pngs;
   if (fd) {
     const auto nets = eval_feature_extractors(cfg);
+    for (const char* name : {"heldout_episodes", "unseen_mazes"})  // every net, from one pass over the episodes
+      metrics[name]["fd"] = fd_metrics(model, cfg, std::string(name) == "unseen_mazes", fd_h, nets);
+    const std::vector<double> xs(fd_h.begin(), fd_h.end());
     for (const auto& net : nets) {
       PlotSpec plot{net->fd_label() + " of predictions against horizon", "prediction step", net->fd_label(), {}};
-      for (bool unseen : {false, true}) {
-        const std::string name = unseen ? "unseen_mazes" : "heldout_episodes";
-        auto m = fd_metrics(model, cfg, unseen, fd_h, nets);
-        for (auto& [k, v] : m.items()) metrics[name]["fd"][k] = v;
-        std::vector<double> xs(fd_h.begin(), fd_h.end());
+      for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
         const auto& mine = metrics[name]["fd"][net->name()];
         plot.series.push_back({name, xs, mine["fd_p"].get<std::vector<double>>()});
-        plot.series.push_back({name + " real-vs-real floor", xs, mine["floor_p"].get<std::vector<double>>()});
+        plot.series.push_back({std::string(name) + " real-vs-real floor", xs, mine["floor_p"].get<std::vector<double>>()});
       }
       const std::string png = out_dir + "/fd_horizon_" + net->name() + ".png";
       plot_lines(png, plot);
       fd_pngs.emplace_back(png, plot.title + " (floor: true frames against true frames of other episodes)");
-      if (nets.size() > 1) break;  // both nets were measured in fd_metrics; plot each once
     }
   }
   // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
@@ -563,7 +561,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},
                 {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});
   report.heading("Predictions and bumps");
-  predict_strips(run_dir, out_dir, 4, L, std::min<int64_t>(H, 16), false);
+  predict_strips(model, cfg, out_dir, 4, L, std::min<int64_t>(H, 16), false);
   report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
   {
     const auto data = generate_maze_dataset(heldout_data_config(cfg, false, L + 8, 1));
@@ -583,6 +581,11 @@ std::string predict_strips(const std::string& run_dir, const std::string& out_di
                            int64_t horizon, bool unseen) {
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
+  return predict_strips(model, cfg, out_dir, episodes, context, horizon, unseen);
+}
+
+std::string predict_strips(GcqWorldModel& model, const Json& cfg, const std::string& out_dir, int64_t episodes,
+                           int64_t context, int64_t horizon, bool unseen) {
   torch::NoGradGuard no_grad;
   GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, "gcq predict", "--context, --horizon and --episodes must be >= 1");
   auto dcfg = heldout_data_config(cfg, unseen, context + horizon);

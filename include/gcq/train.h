@@ -67,5 +67,8 @@ std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Jso
 // Writes PNG strips (context | prediction | ground truth) of a few held-out episodes.
 std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
                            int64_t horizon, bool unseen);
+// The same with a loaded model (eval mode) and its config.
+std::string predict_strips(GcqWorldModel& model, const Json& cfg, const std::string& out_dir, int64_t episodes,
+                           int64_t context, int64_t horizon, bool unseen);
 
 }  // namespace gcq
