@@ -35,6 +35,15 @@ void check_feature_matrix(const torch::Tensor& x, const char* op, const std::str
   GCQ_CHECK(bad == 0, op, which << ": features contain NaN or Inf (" << bad << " of " << x.numel() << " values)");
 }
 
+// Two feature matrices to compare: each checked, and the same F.
+void check_feature_pair(const torch::Tensor& a, const torch::Tensor& b, const char* op, const std::string& name_a,
+                        const std::string& name_b) {
+  check_feature_matrix(a, op, name_a);
+  check_feature_matrix(b, op, name_b);
+  GCQ_CHECK(a.size(1) == b.size(1), op,
+            "expected the same feature count F in both sets, got " << shape_str(a.sizes()) << " and " << shape_str(b.sizes()));
+}
+
 FeatureStats stats_of(const torch::Tensor& feats) {  // feats checked already
   auto x = feats.to(torch::kDouble);                  // (N, F)
   FeatureStats s;
@@ -477,10 +486,7 @@ double frechet_distance(const FeatureStats& a, const FeatureStats& b) {
 
 double frechet_distance(const torch::Tensor& a, const torch::Tensor& b) {
   const char* op = "gcq::frechet_distance";
-  check_feature_matrix(a, op, "set a");
-  check_feature_matrix(b, op, "set b");
-  GCQ_CHECK(a.size(1) == b.size(1), op,
-            "expected the same feature count F in both sets, got " << shape_str(a.sizes()) << " and " << shape_str(b.sizes()));
+  check_feature_pair(a, b, op, "set a", "set b");
   return frechet_distance(stats_of(a), stats_of(b));
 }
 
@@ -488,10 +494,7 @@ double frechet_distance(const torch::Tensor& a, const torch::Tensor& b) {
 
 double mmd2_polynomial(const torch::Tensor& x, const torch::Tensor& y) {
   const char* op = "gcq::mmd2_polynomial";
-  check_feature_matrix(x, op, "x");
-  check_feature_matrix(y, op, "y");
-  GCQ_CHECK(x.size(1) == y.size(1), op,
-            "expected the same feature count F, got " << shape_str(x.sizes()) << " and " << shape_str(y.sizes()));
+  check_feature_pair(x, y, op, "x", "y");
   auto xd = x.to(torch::kDouble), yd = y.to(torch::kDouble);
   const double f = static_cast<double>(x.size(1));
   const double m = static_cast<double>(x.size(0)), n = static_cast<double>(y.size(0));
@@ -506,10 +509,7 @@ double mmd2_polynomial(const torch::Tensor& x, const torch::Tensor& y) {
 KidResult kernel_inception_distance(const torch::Tensor& a, const torch::Tensor& b, int64_t subsets,
                                     int64_t subset_size, uint64_t seed) {
   const char* op = "gcq::kernel_inception_distance";
-  check_feature_matrix(a, op, "set a");
-  check_feature_matrix(b, op, "set b");
-  GCQ_CHECK(a.size(1) == b.size(1), op,
-            "expected the same feature count F in both sets, got " << shape_str(a.sizes()) << " and " << shape_str(b.sizes()));
+  check_feature_pair(a, b, op, "set a", "set b");
   GCQ_CHECK(subsets >= 1, op, "subsets = " << subsets << ", expected >= 1");
   GCQ_CHECK(subset_size >= 2, op, "subset_size = " << subset_size << ", expected >= 2");
   KidResult r;
