@@ -20,6 +20,9 @@ namespace {
 
 // The agent's true cell on the torus, at (row + 1, col + 1).
 CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap& map) { return test::oracle(env, cb, map, 1, 1); }
+CodeDrawer oracle_drawer(const MazeEnv& env, const Codebook& cb, const ActionMap& map) {
+  return test::oracle_drawer(env, cb, map, 1, 1);
+}
 
 }  // namespace
 
@@ -55,6 +58,7 @@ int main(int argc, char** argv) {
     mc.image = 32;
     MazeEnv env(mc);
     const auto read = oracle(env, cb, map);
+    const auto draw = oracle_drawer(env, cb, map);
     // Buckets of BFS distance: short (<= cells), long (> cells).
     std::map<std::string, std::vector<double>> sums;
     std::map<std::string, int64_t> counts;
@@ -76,7 +80,7 @@ int main(int argc, char** argv) {
         int64_t steps = 0;
         for (int rep = 0; rep < 20; ++rep) {
           env.set_agent(start);
-          steps += std::max<int64_t>(1, plan_episode(read, cb, map, env, goal_obs, {p, 40}).steps);
+          steps += std::max<int64_t>(1, plan_episode(read, cb, map, env, goal_obs, {p, 40}, draw).steps);
         }
         t.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / double(steps));
       }

@@ -117,6 +117,7 @@ class SightMap {
  public:
   static constexpr double kSameColour = 24.0;  // RGB distance (0..255 per channel) of "looks alike"
   using Vec = std::array<int64_t, 2>;
+  using Colour = std::array<double, 3>;  // RGB, 0..255
 
   SightMap(const torch::Tensor& disp, const std::vector<int64_t>& modules, int64_t step, int64_t stay) : stay_(stay) {
     const char* op = "gcq plan";
@@ -129,33 +130,77 @@ class SightMap {
     }
   }
   const Vec& move(int64_t a) const { return moves_[a]; }
+  bool fitted() const { return fitted_; }
 
-  // One step's evidence: move a from `at`, and the frames before and after it.
+  // The goal image and the first observation: they differ where the agent stands and where
+  // the goal image shows it, so the agent is in that difference before its first move.
+  void start(const torch::Tensor& obs, const torch::Tensor& goal_obs) { agent_ = differs(obs, goal_obs); }
+
+  // One step's evidence: move a from `at`, and the frames before and after it. The pixels
+  // that changed are the agent's old and new places; the old is where it was seen before
+  // (or, before its first move, the part of the change inside the goal difference), the
+  // rest is the new. Their centroids are the two cells' pixels, and midway between them
+  // lies the passage crossed.
   void record(const Vec& at, int64_t a, const torch::Tensor& before, const torch::Tensor& after) {
-    const bool moved = !torch::equal(before, after);
+    const auto changed = differs(before, after);
+    const bool moved = changed.any().item<bool>();
     tried_[{at, a}] = moved;
-    if (!moved) return;
-    // The pixels that changed are the agent's old and new places; their centroid is the
-    // passage between them.
-    auto changed = (before.to(torch::kInt32) - after.to(torch::kInt32)).abs().sum(-1).gt(0).nonzero().to(torch::kFloat64);
-    const double mr = changed.select(1, 0).mean().item<double>(), mc = changed.select(1, 1).mean().item<double>();
-    passages_.push_back({at[0] + 0.5 * moves_[a][0], at[1] + 0.5 * moves_[a][1], mr, mc});
-    open_colour_ += colour(before, mr, mc);
+    if (!moved) {
+      // Blocked along the guessed axis where the guess saw a passage, and the other side
+      // shows a wall: the guess has the side wrong.
+      if (guessed_ && moves_[a][guessed_axis_] != 0 && looks_open(before, at, a)) {
+        flipped_ = !flipped_;
+        fit_line();
+        if (looks_open(before, at, a)) flipped_ = !flipped_, fit_line();  // no better: keep it
+      }
+      return;
+    }
+    const auto old_place = changed.logical_and(agent_), new_place = changed.logical_and(agent_.logical_not());
+    const Vec to = {at[0] + moves_[a][0], at[1] + moves_[a][1]};
+    const auto o = centroid(old_place), n = centroid(new_place);
+    if (o && n) {
+      cells_.push_back({double(at[0]), double(at[1]), (*o)[0], (*o)[1]});
+      cells_.push_back({double(to[0]), double(to[1]), (*n)[0], (*n)[1]});
+    }
+    moved_axis_[moves_[a][0] != 0 ? 0 : 1] = true;
+    const auto c = centroid(changed);
+    const auto crossed = colour(before, (*c)[0], (*c)[1]);
+    for (int k = 0; k < 3; ++k) open_colour_[k] += crossed[k];
     ++open_count_;
+    agent_ = n ? new_place : changed;
     fit();
+  }
+
+  // The world model's drawings of every action from the start (frames (A, H, W, 3) float,
+  // 0..255; the stay action's is the start itself): every move empties the start, so what
+  // all drawings change is the start, and the rest of each drawing's change is where that
+  // move goes. The displacements are only hints (drawings are blurred): fit_line takes the
+  // side of its guessed axis from them.
+  void imagine(const torch::Tensor& frames) {
+    const auto here = frames[stay_].to(torch::kFloat64);
+    std::vector<torch::Tensor> diffs;
+    std::vector<int64_t> acts;
+    for (int64_t a = 0; a < static_cast<int64_t>(moves_.size()); ++a)
+      if (a != stay_) diffs.push_back((frames[a].to(torch::kFloat64) - here).abs().sum(-1)), acts.push_back(a);
+    if (diffs.size() < 2) return;
+    const auto common = std::get<0>(torch::stack(diffs).min(0));
+    const auto from = weighted_centroid(common);
+    if (!from) return;
+    for (size_t i = 0; i < diffs.size(); ++i)
+      if (const auto to = weighted_centroid((diffs[i] - common).clamp_min(0)))
+        hints_[acts[i]] = {(*to)[0] - (*from)[0], (*to)[1] - (*from)[1]};
   }
 
   // Where the goal image shows the agent, in moves from the start, once the image's grid is
   // known: the goal image and the current observation differ at the agent's place and at
-  // the goal's, so the centroid of the difference is midway between them.
+  // the goal's; the part away from the agent is the goal.
   std::optional<Vec> locate_goal(const torch::Tensor& goal_obs, const torch::Tensor& obs, const Vec& at) const {
     if (!fitted_) return std::nullopt;
-    auto changed = (goal_obs.to(torch::kInt32) - obs.to(torch::kInt32)).abs().sum(-1).gt(0).nonzero().to(torch::kFloat64);
-    if (changed.size(0) == 0) return at;
-    const double mr = changed.select(1, 0).mean().item<double>(), mc = changed.select(1, 1).mean().item<double>();
-    // Pixel of `at`, then of the goal; back to moves through the 2 x 2 grid matrix.
-    const double ar = x_[0][0] + at[0] * x_[1][0] + at[1] * x_[2][0], ac = x_[0][1] + at[0] * x_[1][1] + at[1] * x_[2][1];
-    const double gr = 2 * mr - ar - x_[0][0], gc = 2 * mc - ac - x_[0][1];
+    const auto diff = differs(goal_obs, obs);
+    if (!diff.any().item<bool>()) return at;
+    const auto g = centroid(diff.logical_and(agent_.logical_not()));
+    if (!g) return std::nullopt;
+    const double gr = (*g)[0] - x_[0][0], gc = (*g)[1] - x_[0][1];  // back to moves through the 2 x 2 grid matrix
     const double det = x_[1][0] * x_[2][1] - x_[2][0] * x_[1][1];
     if (std::abs(det) < 1e-9) return std::nullopt;
     const double qt = (gr * x_[2][1] - x_[2][0] * gc) / det, qp = (x_[1][0] * gc - gr * x_[1][1]) / det;
@@ -168,32 +213,36 @@ class SightMap {
   int64_t route(const Vec& cur, const Vec& goal, const torch::Tensor& obs, bool trust_sight, size_t max_states) const {
     if (cur == goal) return stay_;
     // What a wall looks like: the colour at the passages of moves that were blocked.
-    torch::Tensor wall;
+    Colour wall = {0, 0, 0};
     int64_t walls = 0;
     if (fitted_ && trust_sight)
       for (const auto& [key, moved] : tried_)
         if (!moved) {
-          auto m = midpoint(key.first, key.second);
-          if (inside(obs, m)) wall = walls++ ? wall + colour(obs, m[0], m[1]) : colour(obs, m[0], m[1]);
+          const auto m = midpoint(key.first, key.second);
+          if (!inside(obs, m)) continue;
+          const auto c = colour(obs, m[0], m[1]);
+          for (int k = 0; k < 3; ++k) wall[k] += c[k];
+          ++walls;
         }
+    for (auto& v : wall) v /= static_cast<double>(std::max<int64_t>(walls, 1));
     auto open = [&](const Vec& at, int64_t a) {
       const auto t = tried_.find({at, a});
       if (t != tried_.end()) return t->second;
       if (!fitted_ || !trust_sight) return true;
-      const auto m = midpoint(at, a);
-      if (!inside(obs, m)) return false;  // beyond the image: the edge of the world
-      const auto c = colour(obs, m[0], m[1]);
-      const double to_open = (c - open_colour_ / open_count_).norm().item<double>();
-      // Before it has met a wall: open only what looks like the passages crossed so far.
-      if (walls == 0) return to_open <= kSameColour;
-      return to_open <= (c - wall / walls).norm().item<double>();
+      return looks_open(obs, at, a, walls > 0 ? &wall : nullptr);
     };
+    // Until the grid is known, among routes of one length the one that first moves along an
+    // axis it has not yet moved along: a move along each axis gives the grid.
+    std::vector<int64_t> order;
+    for (int pass = 0; pass < 2; ++pass)
+      for (int64_t a = 0; a < static_cast<int64_t>(moves_.size()); ++a)
+        if (a != stay_ && (fitted_ || (pass == 0) == !moved_along(a))) order.push_back(a);
     std::map<Vec, int64_t> first = {{cur, stay_}};
     std::vector<Vec> frontier = {cur};
     for (size_t head = 0; head < frontier.size() && first.size() < max_states; ++head) {
       const Vec u = frontier[head];
-      for (int64_t a = 0; a < static_cast<int64_t>(moves_.size()); ++a) {
-        if (a == stay_ || !open(u, a)) continue;
+      for (int64_t a : order) {
+        if (!open(u, a)) continue;
         const Vec v = {u[0] + moves_[a][0], u[1] + moves_[a][1]};
         if (first.count(v)) continue;
         first[v] = u == cur ? a : first[u];
@@ -205,23 +254,84 @@ class SightMap {
   }
 
  private:
-  struct Passage {
-    double qt, qp, row, col;  // passage position in moves; its centroid in pixels
+  struct Sighting {
+    double qt, qp, row, col;  // a cell's position in moves; the agent's centroid there in pixels
   };
   int64_t stay_;
   std::vector<Vec> moves_;
   std::map<std::pair<Vec, int64_t>, bool> tried_;  // (from, action) -> the frame changed
-  std::vector<Passage> passages_;
-  torch::Tensor open_colour_ = torch::zeros({3}, torch::kFloat64);
+  std::vector<Sighting> cells_;
+  bool moved_axis_[2] = {false, false};  // it has moved along theta, phi
+  bool moved_along(int64_t a) const { return moved_axis_[moves_[a][0] != 0 ? 0 : 1]; }
+  torch::Tensor agent_;  // (H, W) bool: where the agent is seen now
+  Colour open_colour_ = {0, 0, 0};
   int64_t open_count_ = 0;
   bool fitted_ = false;
+  bool guessed_ = false, flipped_ = false;  // the grid's second axis is guessed (fit_line); its side flipped
+  int guessed_axis_ = 1;
+  std::map<int64_t, std::array<double, 2>> hints_;  // action -> the world model's drawing of its move, in pixels
   double x_[3][2] = {};  // pixel = x[0] + qt x[1] + qp x[2], per pixel axis (row, col)
 
-  // Least squares of the passages' pixels on their positions: the image origin and one pixel
-  // vector per axis of moves. Needs passages along both axes.
+  // Whether the passage of move a from `at` looks like the passages crossed so far: nearer
+  // their colour than the walls' (`wall`, the mean colour at blocked moves), or before it has
+  // met a wall, alike. A passage outside the image is the edge of the world.
+  bool looks_open(const torch::Tensor& obs, const Vec& at, int64_t a, const Colour* wall = nullptr) const {
+    const auto m = midpoint(at, a);
+    if (!inside(obs, m)) return false;
+    const auto c = colour(obs, m[0], m[1]);
+    Colour open = open_colour_;
+    for (auto& v : open) v /= static_cast<double>(std::max<int64_t>(open_count_, 1));
+    const double to_open = distance(c, open);
+    return wall ? to_open <= distance(c, *wall) : to_open <= kSameColour;
+  }
+  // Least squares of the agent's pixels on its positions: the image origin and one pixel
+  // vector per axis of moves. Needs moves along both axes.
   void fit() {
+    if (fit_plane()) {
+      guessed_ = false;
+      return;
+    }
+    fit_line();
+  }
+  // After moves along one axis only: that axis' pixel vector is known, and the other is
+  // taken at right angles and of the same length, on the side the world model draws its
+  // moves (`hint`; a square grid, as in top-down grid worlds). A move along it corrects the
+  // guess: it gives the plane fit, or, blocked where the guess saw a passage, flips the side.
+  void fit_line() {
+    const auto& c0 = cells_.front();
+    int axis = -1;
+    for (const auto& c : cells_)
+      if (c.qt != c0.qt || c.qp != c0.qp) axis = c.qt != c0.qt ? 0 : 1;
+    if (axis < 0) return;
+    double sq = 0, sqq = 0, sp[2] = {}, sqp[2] = {};
+    const double n = static_cast<double>(cells_.size());
+    for (const auto& c : cells_) {
+      const double q = axis == 0 ? c.qt : c.qp, px[2] = {c.row, c.col};
+      sq += q, sqq += q * q;
+      for (int k = 0; k < 2; ++k) sp[k] += px[k], sqp[k] += q * px[k];
+    }
+    const double den = n * sqq - sq * sq;
+    if (std::abs(den) < 1e-9) return;
+    double v[2], b[2];
+    for (int k = 0; k < 2; ++k) v[k] = (n * sqp[k] - sq * sp[k]) / den, b[k] = (sp[k] - v[k] * sq) / n;
+    // The other axis at right angles, on the side the world model's drawings put it.
+    double u[2] = {-v[1], v[0]};
+    double along = 0;
+    for (int64_t a = 0; a < static_cast<int64_t>(moves_.size()); ++a)
+      if (hints_.count(a)) along += static_cast<double>(moves_[a][1 - axis]) * (hints_.at(a)[0] * u[0] + hints_.at(a)[1] * u[1]);
+    const double sign = (along < 0 ? -1.0 : 1.0) * (flipped_ ? -1.0 : 1.0);
+    const double other = axis == 0 ? c0.qp : c0.qt;  // the line's constant coordinate
+    for (int k = 0; k < 2; ++k) {
+      x_[1 + axis][k] = v[k];
+      x_[2 - axis][k] = sign * u[k];
+      x_[0][k] = b[k] - other * sign * u[k];
+    }
+    fitted_ = guessed_ = true;
+    guessed_axis_ = 1 - axis;
+  }
+  bool fit_plane() {
     double a[3][3] = {}, b[3][2] = {};
-    for (const auto& p : passages_) {
+    for (const auto& p : cells_) {
       const double r[3] = {1, p.qt, p.qp}, m[2] = {p.row, p.col};
       for (int i = 0; i < 3; ++i) {
         for (int j = 0; j < 3; ++j) a[i][j] += r[i] * r[j];
@@ -230,8 +340,8 @@ class SightMap {
     }
     const double det = a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0]) +
                        a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]);
-    fitted_ = std::abs(det) > 1e-6;
-    if (!fitted_) return;
+    if (!(std::abs(det) > 1e-6)) return false;
+    fitted_ = true;
     double inv[3][3];
     for (int i = 0; i < 3; ++i)
       for (int j = 0; j < 3; ++j) {
@@ -243,21 +353,52 @@ class SightMap {
         x_[i][k] = 0;
         for (int j = 0; j < 3; ++j) x_[i][k] += inv[i][j] * b[j][k];
       }
+    return true;
   }
   std::array<double, 2> midpoint(const Vec& at, int64_t a) const {
     const double qt = at[0] + 0.5 * moves_[a][0], qp = at[1] + 0.5 * moves_[a][1];
     return {x_[0][0] + qt * x_[1][0] + qp * x_[2][0], x_[0][1] + qt * x_[1][1] + qp * x_[2][1]};
   }
+  static torch::Tensor differs(const torch::Tensor& x, const torch::Tensor& y) {  // (H, W) bool
+    return x.ne(y).any(-1);
+  }
+  static std::optional<std::array<double, 2>> centroid(const torch::Tensor& mask) {
+    const auto at = mask.nonzero().to(torch::kFloat64);
+    if (at.size(0) == 0) return std::nullopt;
+    return std::array<double, 2>{at.select(1, 0).mean().item<double>(), at.select(1, 1).mean().item<double>()};
+  }
+  // Centroid of the pixels of d (H, W) at least half its peak, weighted by d; none when the
+  // peak is below a visible change.
+  static std::optional<std::array<double, 2>> weighted_centroid(const torch::Tensor& d) {
+    const double peak = d.max().item<double>();
+    if (!(peak > 2 * kSameColour)) return std::nullopt;
+    const auto w = d * d.ge(0.5 * peak);
+    const double total = w.sum().item<double>();
+    const auto rows = torch::arange(d.size(0), torch::kFloat64).unsqueeze(1), cols = torch::arange(d.size(1), torch::kFloat64);
+    return std::array<double, 2>{(w * rows).sum().item<double>() / total, (w * cols).sum().item<double>() / total};
+  }
   static bool inside(const torch::Tensor& img, const std::array<double, 2>& m) {
     return m[0] >= 0 && m[1] >= 0 && m[0] <= img.size(0) - 1 && m[1] <= img.size(1) - 1;
   }
-  // Mean colour of the up to 2 x 2 pixels around a (fractional) pixel position.
-  static torch::Tensor colour(const torch::Tensor& img, double r, double c) {
-    const int64_t r0 = std::clamp<int64_t>(static_cast<int64_t>(std::floor(r)), 0, img.size(0) - 1),
-                  r1 = std::clamp<int64_t>(static_cast<int64_t>(std::ceil(r)), 0, img.size(0) - 1),
-                  c0 = std::clamp<int64_t>(static_cast<int64_t>(std::floor(c)), 0, img.size(1) - 1),
-                  c1 = std::clamp<int64_t>(static_cast<int64_t>(std::ceil(c)), 0, img.size(1) - 1);
-    return img.slice(0, r0, r1 + 1).slice(1, c0, c1 + 1).to(torch::kFloat64).mean(std::vector<int64_t>{0, 1});
+  // Mean colour of the up to 2 x 2 pixels around a (fractional) pixel position of an
+  // observation (H, W, 3) uint8.
+  static Colour colour(const torch::Tensor& img, double r, double c) {
+    const int64_t H = img.size(0), W = img.size(1);
+    const int64_t r0 = std::clamp<int64_t>(static_cast<int64_t>(std::floor(r)), 0, H - 1),
+                  r1 = std::clamp<int64_t>(static_cast<int64_t>(std::ceil(r)), 0, H - 1),
+                  c0 = std::clamp<int64_t>(static_cast<int64_t>(std::floor(c)), 0, W - 1),
+                  c1 = std::clamp<int64_t>(static_cast<int64_t>(std::ceil(c)), 0, W - 1);
+    const auto px = img.accessor<uint8_t, 3>();
+    Colour sum = {0, 0, 0};
+    for (int64_t y = r0; y <= r1; ++y)
+      for (int64_t x = c0; x <= c1; ++x)
+        for (int k = 0; k < 3; ++k) sum[k] += px[y][x][k];
+    const double n = static_cast<double>((r1 - r0 + 1) * (c1 - c0 + 1));
+    for (auto& v : sum) v /= n;
+    return sum;
+  }
+  static double distance(const Colour& a, const Colour& b) {
+    return std::sqrt((a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1]) + (a[2] - b[2]) * (a[2] - b[2]));
   }
 };
 
@@ -280,11 +421,16 @@ torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
 PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& env, const torch::Tensor& goal_observation,
                          const PlanOptions& options) {
   CodeReader read = [&](const torch::Tensor& frames) { return frame_codes(model, frames); };
-  return plan_episode(read, model->quantizer().codebook(), map, env, goal_observation, options);
+  CodeDrawer draw = [&](const torch::Tensor& codes) {
+    torch::NoGradGuard no_grad;
+    model->eval();
+    return model->decode_codes(codes.unsqueeze(1)).squeeze(1).permute({0, 2, 3, 1}).clamp(0, 1).mul(255.0).contiguous();
+  };
+  return plan_episode(read, model->quantizer().codebook(), map, env, goal_observation, options, draw);
 }
 
 PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const ActionMap& map, MazeEnv& env,
-                         const torch::Tensor& goal_observation, const PlanOptions& options) {
+                         const torch::Tensor& goal_observation, const PlanOptions& options, const CodeDrawer& draw) {
   const char* op = "gcq plan";
   GCQ_CHECK(options.planner == "greedy" || options.planner == "lrta" || options.planner == "map" || options.planner == "sight",
             op, "planner must be 'greedy', 'map', 'sight' or 'lrta', got '" << options.planner << "'");
@@ -339,6 +485,15 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   };
   if (sight_planner) {
     sight = std::make_unique<SightMap>(disp, modules, map.step, stay);
+    sight->start(obs, goal_observation);
+    if (draw) {
+      // The world model's drawing of every action from here (the codes shifted, decoded).
+      auto codes = obs_codes.unsqueeze(0).repeat({A, 1});
+      const auto d = disp.accessor<int64_t, 3>();
+      for (int64_t a = 0; a < A; ++a)
+        for (int64_t m = 0; m < map.num_modules(); ++m) codes[a][m] = cb.shifted(obs_codes[m].item<int64_t>(), d[a][m][0], d[a][m][1]);
+      sight->imagine(draw(codes));
+    }
     goal_pos = goal_offset(cur);
   }
   for (int64_t t = 0; t < options.max_steps; ++t) {

@@ -1,4 +1,4 @@
-// A perfect reader of codes for planning tests and benchmarks: it finds the agent by its
+// A perfect reader (and drawer) of codes for planning tests and benchmarks: it finds the agent by its
 // colour and puts moving module m at torus site (row + row0 + m * module_step, col + col0)
 // (rows along theta, columns along phi, as the maze action map moves them); static codes 0.
 #pragma once
@@ -19,6 +19,23 @@ inline CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap
         if (map.module_group[m] >= 0) out[i][m] = (loc.cell.row + row0 + m * module_step) * cb.side() + (loc.cell.col + col0);
     }
     return out;
+  };
+}
+
+// A perfect drawer of codes: the maze with the agent at the cell the codes say (the inverse
+// of oracle()); codes beyond the maze's cells draw the current observation (no move drawn).
+inline CodeDrawer oracle_drawer(const MazeEnv& env, const Codebook& cb, const ActionMap& map, int64_t row0, int64_t col0,
+                                int64_t module_step = 0) {
+  return [&env, &cb, &map, row0, col0, module_step](const torch::Tensor& codes) {
+    int64_t m0 = 0;
+    while (map.module_group[m0] < 0) ++m0;
+    std::vector<torch::Tensor> frames;
+    for (int64_t i = 0; i < codes.size(0); ++i) {
+      const int64_t k = codes[i][m0].item<int64_t>();
+      const Cell cell = {k / cb.side() - row0 - m0 * module_step, k % cb.side() - col0};
+      frames.push_back(env.maze().contains(cell) ? env.maze().render(cell, env.goal()) : env.observation());
+    }
+    return torch::stack(frames).to(torch::kFloat32);
   };
 }
 

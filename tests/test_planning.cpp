@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <iostream>
+#include <map>
 
 #include "gcq/common.h"
 #include "gcq/planning.h"
@@ -24,6 +25,9 @@ Json small_config() {
 
 // Codes of the agent's cell: moving module m at (row + 3 + m, col + 2) on the torus.
 CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap& map) { return test::oracle(env, cb, map, 3, 2, 1); }
+CodeDrawer oracle_drawer(const MazeEnv& env, const Codebook& cb, const ActionMap& map) {
+  return test::oracle_drawer(env, cb, map, 3, 2, 1);
+}
 
 }  // namespace
 
@@ -40,67 +44,67 @@ TEST(Planning, RecoverActionsInvertsShifts) {
             std::string::npos);
 }
 
-TEST(Planning, LrtaAndMapReachEveryGoalAndGreedyStopsAtWalls) {
+TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
   const Json cfg = small_config();
   const auto map = maze_action_map(cfg);
   Codebook cb(codebook_config(cfg));
   MazeConfig mc;
   MazeEnv env(mc);
   const auto read = oracle(env, cb, map);
-  int64_t lrta_ok = 0, greedy_ok = 0, greedy_blocked = 0, map_ok = 0, sight_ok = 0, sight_within = 0;
-  double lrta_ratio = 0, map_ratio = 0, sight_ratio = 0;
+  const auto draw = oracle_drawer(env, cb, map);
+  struct Tally {
+    int64_t ok = 0, within = 0, stuck = 0;
+    double ratio = 0;
+    double mean() const { return ratio / double(std::max<int64_t>(ok, 1)); }
+  };
+  // "sight" three times: with the drawer (the world model's drawings give the side of the
+  // guessed axis), without one (it guesses a side and corrects it by its moves), and with a
+  // drawer that draws every move on the wrong side (its moves must correct the drawing).
+  const CodeDrawer mirrored = [&](const torch::Tensor& codes) {
+    auto f = draw(codes);  // actions in order: stay, up, down, left, right
+    return torch::stack({f[0], f[2], f[1], f[4], f[3]});
+  };
+  std::map<std::string, Tally> tally;
   const int64_t pairs = 30;
   for (int64_t i = 0; i < pairs; ++i) {
-    for (const char* planner : {"lrta", "greedy", "map", "sight"}) {
+    for (const std::string variant : {"lrta", "greedy", "map", "sight", "sight without drawer", "sight mirrored"}) {
+      const std::string planner = variant.substr(0, variant.find(' '));
       env.reset(100 + i, 7 + i);
       const Cell start = env.agent();
       env.set_agent(env.goal());
       auto goal_obs = env.observation();
       env.set_agent(start);
-      auto ep = plan_episode(read, cb, map, env, goal_obs, {planner, 400});
+      const CodeDrawer drawer = variant == "sight" ? draw : variant == "sight mirrored" ? mirrored : CodeDrawer();
+      auto ep = plan_episode(read, cb, map, env, goal_obs, {planner, 400}, drawer);
       EXPECT_EQ(ep.route.front(), start);
       EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps + 1));
-      if (std::string(planner) == "sight") {
-        sight_ok += ep.success;
-        if (ep.success) {
-          EXPECT_GE(ep.steps, ep.shortest);
-          const double r = ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
-          sight_ratio += r;
-          sight_within += r <= 1.5;
-        }
-      } else if (std::string(planner) == "map") {
-        map_ok += ep.success;
-        if (ep.success) {
-          EXPECT_GE(ep.steps, ep.shortest);
-          map_ratio += ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
-        }
-      } else if (std::string(planner) == "lrta") {
-        lrta_ok += ep.success;
-        if (ep.success) {
-          EXPECT_GE(ep.steps, ep.shortest);
-          lrta_ratio += ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
-        }
-      } else {
-        greedy_ok += ep.success;
-        // The greedy step stops at the goal or at a wall it would keep pushing against.
-        if (!ep.success) greedy_blocked += ep.stuck;
-        if (ep.success) {
-          EXPECT_EQ(ep.steps, ep.shortest);  // a straight route that was open
-        }
-      }
+      auto& t = tally[variant];
+      t.ok += ep.success;
+      t.stuck += !ep.success && ep.stuck;
+      if (!ep.success) continue;
+      EXPECT_GE(ep.steps, ep.shortest) << variant;
+      if (planner == "greedy") EXPECT_EQ(ep.steps, ep.shortest);  // a straight route that was open
+      const double r = ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
+      t.ratio += r;
+      t.within += r <= 1.5;
     }
   }
-  EXPECT_EQ(lrta_ok, pairs);
-  EXPECT_EQ(map_ok, pairs);
-  EXPECT_EQ(sight_ok, pairs);
-  // Seeing walls once it has met one: shorter routes than finding every wall by contact.
-  EXPECT_LT(sight_ratio, map_ratio);
-  std::cout << "oracle codes, 7x7 perfect mazes: sight " << sight_ok << "/" << pairs << ", path "
-            << sight_ratio / double(std::max<int64_t>(sight_ok, 1)) << "x shortest, " << sight_within << " within 1.5x; lrta " << lrta_ok << "/" << pairs << ", path "
-            << lrta_ratio / double(std::max<int64_t>(lrta_ok, 1)) << "x shortest; map " << map_ok << "/" << pairs << ", path "
-            << map_ratio / double(std::max<int64_t>(map_ok, 1)) << "x; greedy " << greedy_ok << "/" << pairs << "\n";
-  EXPECT_LT(greedy_ok, pairs);  // perfect mazes put most goals behind walls
-  EXPECT_EQ(greedy_ok + greedy_blocked, pairs);
+  for (const char* v : {"lrta", "map", "sight", "sight without drawer", "sight mirrored"}) EXPECT_EQ(tally[v].ok, pairs) << v;
+  // Seeing walls: shorter routes than finding every wall by contact, and within the target
+  // of 1.5x the shortest path on average.
+  EXPECT_LT(tally["sight"].mean(), tally["map"].mean());
+  EXPECT_LT(tally["sight"].mean(), 1.5);
+  EXPECT_LT(tally["sight without drawer"].mean(), 1.5);
+  // A contradicted guess flips its side at once, so a wrong drawing stays cheap (measured
+  // 1.17x with the flip, 1.36x without it).
+  EXPECT_LT(tally["sight mirrored"].mean(), 1.25);
+  EXPECT_LE(tally["sight"].mean(), tally["sight mirrored"].mean());  // a right drawing helps
+  std::cout << "oracle codes, 7x7 perfect mazes:";
+  for (const auto& [v, t] : tally)
+    std::cout << " " << v << " " << t.ok << "/" << pairs << " at " << t.mean() << "x (" << t.within << " within 1.5x);";
+  std::cout << "\n";
+  EXPECT_LT(tally["greedy"].ok, pairs);  // perfect mazes put most goals behind walls
+  EXPECT_EQ(tally["greedy"].ok + tally["greedy"].stuck, pairs);
 }
 
 TEST(Planning, BadPlannerAndGoalImageAreErrors) {

@@ -12,23 +12,32 @@
 //    action group, so the work per step is bounded by the codebook, not by the maze size or
 //    the distance. Falls back to an lrta step when its route is empty before arrival.
 //  - "sight", ours: map's route-finding, with walls seen before they are met. The agent
-//    learns where passages lie in its observation from its own moves: the pixels a move
-//    changes are its old and new places, so their centroid is the passage between them; a
-//    least-squares fit of those centroids on the path-integrated positions gives the image
-//    origin and one pixel vector per axis of moves (the grid of the world), after a move
-//    along each axis. It learns what a passage and a wall look like from the colours at the
-//    passages it crossed and at those it was blocked at, and believes a move open when the
-//    colour at its passage is nearer the passages' colour (a passage outside the image is
-//    closed). Each step: breadth-first route to the goal's position over the moves believed
-//    open; when sight leaves no route, the free-space route; when none, an lrta step. The
-//    goal's position comes from the cognitive map until the image's grid is known (the
-//    median over the moving modules of the goal codes' offset from its own, in moves, read
-//    again when it stands at the estimate without seeing the goal image), then from its
-//    eyes (the goal image and its observation differ at its own place and the goal's). It
-//    has arrived when its observation is the goal image. Work per step is bounded by the
-//    number of positions (4 side^2), not by the distance. It knows only its observations,
-//    its own moves' effect on them and the codes; it assumes a world where moves translate
-//    the agent by a fixed image offset, as in top-down grid worlds.
+//    learns where cells lie in its observation from its own moves. Before its first move,
+//    the goal image and its observation differ at its own place and at the goal's; each move
+//    changes the pixels of its old place (the part of the change where it was seen before)
+//    and its new one (the rest), so it tracks its own pixels and gets, per move, two cells'
+//    pixel centroids. A least-squares fit of those on its path-integrated positions gives the
+//    image origin and one pixel vector per axis of moves (the grid of the world) once it has
+//    moved along both axes. After moves along one axis only, the other axis is guessed at
+//    right angles and of the same length (a square grid), on the side where the world
+//    model's drawing of the moves puts it (the decoded codes shifted by each action, once,
+//    at the start); a blocked move where the guess saw a passage, and a wall on the other
+//    side, flips the guess, and the first move along that axis replaces it by the fit. It
+//    learns what a passage and a wall look like from the colours at the passages it crossed
+//    and at those it was blocked at, and believes a move open when the colour at its passage
+//    is nearer the passages' colour (a passage outside the image is closed). Each step:
+//    breadth-first route to the goal's position over the moves believed open (before the
+//    grid is known, over every move not yet blocked, preferring an axis it has not moved
+//    along); when sight leaves no route, the free-space route; when none, an lrta step. The
+//    goal's position comes from the cognitive map until the grid is known (the median over
+//    the moving modules of the goal codes' offset from its own, in moves, read again when it
+//    stands at the estimate without seeing the goal image), then from its eyes (the part of
+//    the goal image's difference away from its own pixels). It has arrived when its
+//    observation is the goal image. Work per step is bounded by the number of positions
+//    (4 side^2), not by the distance. It knows only its observations, its own moves' effect
+//    on them, the codes and the world model's drawings; it assumes a world where moves
+//    translate the agent by a fixed image offset on a square grid, as in top-down grid
+//    worlds.
 //  - "lrta", ours (local): Learning Real-Time A* (Korf, 1990) on the code torus. It keeps a cost-to-go
 //    estimate h per code state, initialised to the torus distance to the goal codes, and the
 //    moves known to be blocked. Each step looks at the neighbours the codebook predicts for
@@ -78,8 +87,12 @@ PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& en
                          const PlanOptions& options);
 // The same with any reader of codes: observations (N, H, W, 3) -> codes (N, M).
 using CodeReader = std::function<torch::Tensor(const torch::Tensor&)>;
+// The world model's drawing of codes: codes (N, M) -> frames (N, H, W, 3) float in [0, 255].
+// Only "sight" uses it (for the side of its grid's second axis); it may be empty.
+using CodeDrawer = std::function<torch::Tensor(const torch::Tensor&)>;
 PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const ActionMap& map, MazeEnv& env,
-                         const torch::Tensor& goal_observation, const PlanOptions& options);
+                         const torch::Tensor& goal_observation, const PlanOptions& options,
+                         const CodeDrawer& draw = nullptr);
 
 // The planning evaluation of `gcq plan`: `pairs` start/goal pairs in training mazes and as
 // many in unseen mazes, for each planner; writes metrics.json and route PNGs into out_dir.
