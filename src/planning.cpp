@@ -130,7 +130,6 @@ class SightMap {
     }
   }
   const Vec& move(int64_t a) const { return moves_[a]; }
-  bool fitted() const { return fitted_; }
 
   // The goal image and the first observation: they differ where the agent stands and where
   // the goal image shows it, so the agent is in that difference before its first move.

@@ -107,6 +107,44 @@ TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
   EXPECT_EQ(tally["greedy"].ok + tally["greedy"].stuck, pairs);
 }
 
+// The paper's step where the straight line on the cognitive map is open: in a maze with
+// every inner wall removed (an open arena), greedy reaches every goal by a shortest route;
+// the more inner walls a maze keeps, the more goals lie behind one.
+TEST(Planning, GreedyReachesEveryGoalInAnOpenArenaAndFewerBehindWalls) {
+  const Json cfg = small_config();
+  const auto map = maze_action_map(cfg);
+  Codebook cb(codebook_config(cfg));
+  std::vector<int64_t> reached;
+  const int64_t pairs = 100;
+  std::cout << "greedy with oracle codes, 7x7 mazes, " << pairs << " pairs:";
+  for (double loops : {0.0, 0.25, 0.5, 0.75, 1.0}) {
+    MazeConfig mc;
+    mc.loops = loops;
+    MazeEnv env(mc);
+    const auto read = oracle(env, cb, map);
+    int64_t ok = 0;
+    for (int64_t i = 0; i < pairs; ++i) {
+      env.reset(300 + i, 11 + i);
+      const Cell start = env.agent();
+      env.set_agent(env.goal());
+      auto goal_obs = env.observation();
+      env.set_agent(start);
+      const auto ep = plan_episode(read, cb, map, env, goal_obs, {"greedy", 100});
+      ok += ep.success;
+      if (ep.success) EXPECT_EQ(ep.steps, ep.shortest);
+      if (loops == 1.0) {
+        EXPECT_TRUE(ep.success) << "pair " << i;
+        EXPECT_EQ(ep.shortest, std::abs(start.row - env.goal().row) + std::abs(start.col - env.goal().col));
+      }
+    }
+    reached.push_back(ok);
+    std::cout << " loops " << loops << ": " << ok << ";";
+  }
+  std::cout << "\n";
+  for (size_t i = 1; i < reached.size(); ++i) EXPECT_GE(reached[i], reached[i - 1]) << "loops step " << i;
+  EXPECT_LT(reached.front(), pairs / 4);
+}
+
 TEST(Planning, BadPlannerAndGoalImageAreErrors) {
   const Json cfg = small_config();
   const auto map = maze_action_map(cfg);
