@@ -214,10 +214,6 @@ const Schema& schema() {
     s.add("train.gamma", 1.0, "weight of the codebook term of Eq. 12 (learnable codes / action scale only)", number_in(0, inf));
     s.add("train.action_noise", 0.0, "fraction of training action labels replaced by another random action", number_in(0, 1));
     s.add("train.prefix", true, "match on a random prefix of each clip, reconstruct all frames", boolean);
-    s.add("train.static_match", "prefix",
-          "frames the static modules are matched on with train.prefix: 'prefix' (as the moving ones) or 'clip' (all "
-          "frames, so only what stays put through the clip can be drawn from them)",
-          one_of({"prefix", "clip"}));
     s.add("train.seed", 0, "seed of initialisation and clip sampling", int_in(0, 1 << 30));
     s.add("train.log_every", 10, "steps between metrics lines", int_in(1, 1000000));
     s.add("train.checkpoint_every", 100, "steps between checkpoints", int_in(1, 100000000));

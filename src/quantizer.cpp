@@ -341,21 +341,15 @@ QuantizerOutput GcqQuantizer::forward(const torch::Tensor& latents, const torch:
 }
 
 QuantizerOutput GcqQuantizer::forward_shifts(const torch::Tensor& latents, const torch::Tensor& shifts,
-                                             int64_t context, int64_t static_context) const {
+                                             int64_t context) const {
   QuantizerOutput out;
-  const char* op = "gcq::GcqQuantizer::forward_shifts";
   const int64_t T = latents.dim() == 4 ? latents.size(1) : 0;
-  GCQ_CHECK(context >= 0 && context <= T, op, "context must be in [0, T] = [0, " << T << "] frames (0 = all), got " << context);
-  GCQ_CHECK(static_context >= -1 && static_context <= T, op,
-            "static_context must be -1 (as context) or in [0, T] = [0, " << T << "], got " << static_context);
-  auto match_first = [&](int64_t frames) {
-    return frames > 0 && frames < T ? match(codebook_, latents.narrow(1, 0, frames), shifts.narrow(1, 0, frames), options_.matcher)
-                                    : match(codebook_, latents, shifts, options_.matcher);
-  };
-  out.indices = match_first(context);
-  if (static_context >= 0 && (static_context == 0 ? T : static_context) != (context == 0 ? T : context)) {
-    auto is_static = torch::tensor(map_.module_group, torch::kInt64).lt(0).to(out.indices.device());
-    if (is_static.any().item<bool>()) out.indices = torch::where(is_static.unsqueeze(0), match_first(static_context), out.indices);
+  GCQ_CHECK(context >= 0 && context <= T, "gcq::GcqQuantizer::forward_shifts",
+            "context must be in [0, T] = [0, " << T << "] frames (0 = all), got " << context);
+  if (context > 0 && context < T) {
+    out.indices = match(codebook_, latents.narrow(1, 0, context), shifts.narrow(1, 0, context), options_.matcher);
+  } else {
+    out.indices = match(codebook_, latents, shifts, options_.matcher);
   }
   out.codes = trajectory_indices(codebook_, out.indices, shifts);
   const auto& codes = codebook_.codes();

@@ -170,7 +170,6 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   const double beta = getd(cfg, "train.beta"), change_weight = getd(cfg, "train.change_weight");
   const double gamma = getd(cfg, "train.gamma"), action_noise = getd(cfg, "train.action_noise");
   const bool prefix = config_at(cfg, "train.prefix").get<bool>();
-  const bool static_clip = config_at(cfg, "train.static_match").get<std::string>() == "clip";
   const int64_t log_every = geti(cfg, "train.log_every"), ckpt_every = geti(cfg, "train.checkpoint_every");
   std::cerr << "gcq train: " << parameter_count(*model->encoder()) << " encoder + " << parameter_count(*model->decoder())
             << " decoder parameters (" << config_at(cfg, "model.backbone").get<std::string>() << "), " << E
@@ -203,7 +202,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       a = torch::where(flip, other, a);
     }
     const int64_t context = prefix ? torch::randint(1, T + 1, {1}).item<int64_t>() : 0;
-    auto out = model->forward(x, a, context, static_clip ? 0 : -1);
+    auto out = model->forward(x, a, context);
     window_codes.push_back(out.quant.indices.detach().cpu());
     // Weight pixels that change within the clip (the agent) so the decoder draws what moves.
     auto w = 1.0 + change_weight * (x - x.mean(1, true)).abs().mean(2, true);

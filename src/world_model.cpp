@@ -101,8 +101,7 @@ torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
   return z.view({B, T, z.size(1), z.size(2)});
 }
 
-WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context,
-                                            int64_t static_context) {
+WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context) {
   WorldModelOutput out;
   GCQ_CHECK(frames.dim() == 5 && actions.dim() == 2 && actions.size(0) == frames.size(0) &&
                 actions.size(1) == frames.size(1) - 1,
@@ -115,7 +114,7 @@ WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const t
     out.quant = quantizer_.forward_scaled(out.latents, actions, scale_, context);
   } else {
     const auto shifts = quantizer_.shifts(actions);
-    out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context, static_context);
+    out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context);
   }
   const int64_t B = frames.size(0), T = frames.size(1);
   auto x = decoder_->forward(out.quant.quantized.flatten(0, 1));  // (B*T, C, H, W)

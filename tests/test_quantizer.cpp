@@ -220,27 +220,6 @@ TEST(Quantizer, ContextPrefixPredictsByShifting) {
   EXPECT_THROW(q.forward_shifts(latents, shifts, 11), Error);
 }
 
-TEST(Quantizer, StaticModulesMatchedOnTheirOwnFrames) {
-  // static_context: the static modules' indices are those of matching their own frames, the
-  // moving modules' those of the prefix (each against the slow reference).
-  torch::manual_seed(11);
-  Codebook cb(cb_config(8));
-  auto map = blocks_map(6, 2, 2);  // modules 0, 1 static
-  GcqQuantizer q(cb, map);
-  auto actions = random_actions(map, 3, 10);
-  auto shifts = q.shifts(actions);
-  auto latents = torch::randn({3, 10, 6, 64});
-  const auto prefix = reference::match(cb, latents.narrow(1, 0, 3), shifts.narrow(1, 0, 3));
-  const auto whole = reference::match(cb, latents, shifts);
-  auto out = q.forward_shifts(latents, shifts, 3, 0);
-  EXPECT_TRUE(torch::equal(out.indices.narrow(1, 0, 2), whole.narrow(1, 0, 2)));
-  EXPECT_TRUE(torch::equal(out.indices.narrow(1, 2, 4), prefix.narrow(1, 2, 4)));
-  EXPECT_FALSE(torch::equal(whole.narrow(1, 0, 2), prefix.narrow(1, 0, 2)));  // the case tells them apart
-  EXPECT_TRUE(torch::equal(q.forward_shifts(latents, shifts, 3, -1).indices, prefix));
-  EXPECT_TRUE(torch::equal(q.forward_shifts(latents, shifts, 3, 3).indices, prefix));
-  EXPECT_NE(error_of([&] { q.forward_shifts(latents, shifts, 3, 11); }).find("static_context must be -1"), std::string::npos);
-}
-
 TEST(Match, OffsettingAllShiftsOffsetsTheIndices) {
   // Adding a constant c to every D_t turns candidate i's trajectory into that of i + c, so the
   // winner moves by -c: the cognitive map is equivariant.

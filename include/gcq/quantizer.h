@@ -72,10 +72,7 @@ class GcqQuantizer {
   // Same with shifts (B, T, M, 2) already computed. With context > 0, only the first
   // `context` frames are matched and the bumps are shifted on for the rest (prediction, and
   // prefix-matching training); the output still covers all T frames.
-  // static_context >= 0 matches the static modules (action group -1) on their own number of
-  // frames (0 = all; training with train.static_match = clip); -1 uses `context` for all.
-  QuantizerOutput forward_shifts(const torch::Tensor& latents, const torch::Tensor& shifts, int64_t context = 0,
-                                 int64_t static_context = -1) const;
+  QuantizerOutput forward_shifts(const torch::Tensor& latents, const torch::Tensor& shifts, int64_t context = 0) const;
   // The learnable-action-scale ablation: module m's bump moves by scale[m] moves per action
   // instead of exactly one, a fractional translation (fractional_shift). Matching uses
   // sum_t <s_t, shift(e_k, d_t)> = <sum_t shift(s_t, -d_t), e_k>: the latents are shifted back

@@ -73,9 +73,7 @@ class GcqWorldModelImpl : public torch::nn::Module {
 
   // frames (B, T, C, H, W) in [0, 1], actions (B, T-1). context > 0 matches only the first
   // `context` frames and predicts the rest by shifting.
-  // static_context: frames the static modules are matched on (GcqQuantizer::forward_shifts).
-  WorldModelOutput forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context = 0,
-                           int64_t static_context = -1);
+  WorldModelOutput forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context = 0);
   // Latents of frames (B, T, C, H, W) -> (B, T, M, D), as the quantizer sees them.
   torch::Tensor encode(const torch::Tensor& frames);
   // Frames of per-frame code indices (B, T, M) -> (B, T, C, H, W).
