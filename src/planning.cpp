@@ -670,7 +670,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   HtmlReport report("gcq plan: " + run_dir);
   report.paragraph(std::to_string(pairs) + " start/goal pairs per set, step budget " + std::to_string(max_steps) +
                    ", maze loops " + fmt(dcfg.maze.loops, 2) + ". Path ratio: steps taken (blocked attempts included) over "
-                   "the BFS shortest path, mean over successful episodes. greedy is the paper's Eq. 11; map and lrta are ours.");
+                   "the BFS shortest path, mean over successful episodes. greedy is the paper's Eq. 11; map, sight and lrta are ours (planning.h).");
   Table t = {{"set", "planner", "reached", "path ratio", "within 1.5x", "ms per step"}};
   for (const char* set : {"training_mazes", "unseen_mazes"})
     for (const auto& planner : planners) {
