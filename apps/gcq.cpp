@@ -195,6 +195,16 @@ int main(int argc, char** argv) {
   auto* planner_opt = plan->add_option("--planner", plan_planners, "comma-separated planners: greedy (Eq. 11), map, sight, lrta (ours)")
       ->capture_default_str();
   plan->add_option("--max-steps", plan_max_steps, "step budget per episode")->capture_default_str();
+  int64_t plan_context = 1;
+  plan->add_option("--context", plan_context,
+                   "greedy reads its position from this many last observations, matched as one clip (1: the current "
+                   "observation alone)")
+      ->capture_default_str();
+  std::string plan_goal_read = "frame";
+  plan->add_option("--goal-read", plan_goal_read,
+                   "how greedy quantizes the goal observation: frame (on its own) or joint (with its clip, at a "
+                   "displacement the moving modules share)")
+      ->capture_default_str();
   double plan_loops = -1;
   plan->add_option("--loops", plan_loops, "evaluate in mazes with this fraction of extra passages (default: the run's)");
   std::string plan_goal, plan_start = "0,0";
@@ -292,12 +302,14 @@ int main(int argc, char** argv) {
         GCQ_CHECK((cs >> row >> comma >> col) && comma == ',' && cs.peek() == EOF, "gcq plan",
                   "--start must be ROW,COL (two integers), got '" << plan_start << "'");
         gcq::make_dirs(out);
-        const auto r = gcq::plan_single(run_dir, out + "/route.png", plan_seed, {row, col}, plan_goal, planners[0], plan_max_steps);
+        const auto r = gcq::plan_single(run_dir, out + "/route.png", plan_seed, {row, col}, plan_goal,
+                                        {planners[0], plan_max_steps, plan_context, plan_goal_read});
         std::cout << (r["success"].get<bool>() ? "reached the goal" : "did not reach the goal") << " in "
                   << r["steps"] << " steps (shortest " << r["shortest"] << ") -> " << r["route_png"].get<std::string>() << "\n";
         return 0;
       }
-      const auto m = gcq::evaluate_planning(run_dir, out, plan_pairs, planners, plan_max_steps, plan_loops);
+      const auto m = gcq::evaluate_planning(run_dir, out, plan_pairs, planners,
+                                            {"", plan_max_steps, plan_context, plan_goal_read}, plan_loops);
       for (const char* set : {"training_mazes", "unseen_mazes"})
         for (const auto& p : planners) {
           const auto& r = m[set][p];

@@ -341,7 +341,7 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
           pm = load_json(pdir + "/metrics.json");
         } else {
           std::cerr << "gcq experiment: planning with " << dir << "\n";
-          pm = evaluate_planning(dir, pdir, pairs, {"greedy", "lrta"}, 200);
+          pm = evaluate_planning(dir, pdir, pairs, {"greedy", "lrta"}, PlanOptions{"", 200});
           pm["pairs"] = pairs;
           save_json(pdir + "/metrics.json", pm);
         }

@@ -28,6 +28,8 @@ std::vector<int64_t> moving_modules(const ActionMap& map) {
   return m;
 }
 
+int64_t wrap(int64_t d, int64_t side) { return ((d % side) + side) % side; }
+
 int64_t wrap_delta(int64_t d, int64_t side) {
   d = ((d % side) + side) % side;
   return d > side / 2 ? d - side : d;
@@ -417,6 +419,87 @@ torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
   return match(model->quantizer().codebook(), latents, shifts, model->quantizer().options().matcher);  // (N, M)
 }
 
+torch::Tensor joint_goal_match(const Codebook& cb, const ActionMap& map, const torch::Tensor& cost, const torch::Tensor& shifts) {
+  const char* op = "gcq::joint_goal_match";
+  const int64_t K = cb.size(), M = map.num_modules();
+  GCQ_CHECK(cost.dim() == 3 && cost.size(0) >= 2 && cost.size(1) == M && cost.size(2) == K, op,
+            "cost must be (L + 1, M = " << M << ", K = " << K << "), got " << shape_str(cost.sizes()));
+  const int64_t L = cost.size(0) - 1;
+  GCQ_CHECK(shifts.dim() == 3 && shifts.size(0) == L && shifts.size(1) == M && shifts.size(2) == 2, op,
+            "shifts must be (L = " << L << ", M, 2), got " << shape_str(shifts.sizes()));
+  const auto c = cost.to(torch::kFloat64);
+  const auto sh = shifts.accessor<int64_t, 3>();
+  const int64_t side = cb.side();
+  // table[k][d]: code k shifted by d = (d / side, d % side) lattice steps (Codebook::shifted).
+  const auto ks = torch::arange(K, torch::kInt64), row = ks.div(side, "floor"), col = ks.remainder(side);
+  const auto table = (row.unsqueeze(1) + row.unsqueeze(0)).remainder(side) * side + (col.unsqueeze(1) + col.unsqueeze(0)).remainder(side);
+  const auto tb = table.accessor<int64_t, 2>();
+  auto out = torch::empty({2, M}, torch::kInt64);
+  // Per module: the clip's cost of each base code, A(k) = sum_t cost_t(k + D_t), and the goal's
+  // cost at each displacement d from the last frame, G(k, d) = cost_goal(k + D_L + d).
+  std::vector<torch::Tensor> A(M), G(M);
+  auto last = torch::empty({M, K}, torch::kInt64);  // k + D_L
+  for (int64_t m = 0; m < M; ++m) {
+    A[m] = torch::zeros({K}, torch::kFloat64);
+    for (int64_t t = 0; t < L; ++t) {
+      auto idx = table.select(1, wrap(sh[t][m][0], side) * side + wrap(sh[t][m][1], side));
+      A[m] += c[t][m].index_select(0, idx);
+      if (t == L - 1) last[m] = idx;
+    }
+    // Static modules do not move: only displacement 0 is needed.
+    G[m] = map.module_group[m] < 0 ? c[L][m].index_select(0, last[m]).unsqueeze(1)
+                                   : c[L][m].index_select(0, table.index_select(0, last[m]).reshape({-1})).view({K, K});
+  }
+  // Each action group's displacement: the one whose best base codes cost least over its modules.
+  std::map<int64_t, torch::Tensor> group_cost;
+  for (int64_t m = 0; m < M; ++m) {
+    if (map.module_group[m] < 0) continue;
+    auto best = std::get<0>((A[m].unsqueeze(1) + G[m]).min(0));  // (K,) over displacements
+    auto& g = group_cost[map.module_group[m]];
+    g = g.defined() ? g + best : best;
+  }
+  for (int64_t m = 0; m < M; ++m) {
+    // Static modules do not move: displacement 0.
+    const int64_t d = map.module_group[m] < 0 ? 0 : group_cost[map.module_group[m]].argmin().item<int64_t>();
+    const int64_t k = (A[m] + G[m].select(1, d)).argmin().item<int64_t>();
+    out[0][m] = last[m][k].item<int64_t>();
+    out[1][m] = tb[last[m][k].item<int64_t>()][d];
+  }
+  return out;
+}
+
+torch::Tensor sequence_codes(GcqWorldModel& model, const torch::Tensor& frames, const torch::Tensor& actions,
+                             const torch::Tensor& goal, bool joint) {
+  const auto& c = model->encoder()->config();
+  const char* op = "gcq::sequence_codes";
+  GCQ_CHECK(frames.dim() == 4 && frames.size(0) >= 1 && frames.size(1) == c.image && frames.size(2) == c.image &&
+                frames.size(3) == c.channels,
+            op, "expected observations (L, " << c.image << ", " << c.image << ", " << c.channels << "), got "
+                                             << shape_str(frames.sizes()));
+  GCQ_CHECK(goal.sizes() == frames[0].sizes(), op,
+            "expected a goal observation " << shape_str(frames[0].sizes()) << ", got " << shape_str(goal.sizes()));
+  GCQ_CHECK(actions.dim() == 1 && actions.size(0) == frames.size(0) - 1, op,
+            "expected " << frames.size(0) - 1 << " actions between " << frames.size(0) << " observations, got "
+                        << shape_str(actions.sizes()));
+  torch::NoGradGuard no_grad;
+  model->eval();
+  const auto& q = model->quantizer();
+  const int64_t L = frames.size(0);
+  auto latents = model->encode(to_chw(torch::cat({frames, goal.unsqueeze(0)})).unsqueeze(0).contiguous());  // (1, L+1, M, D)
+  auto shifts = q.shifts(actions.unsqueeze(0));                                                              // (1, L, M, 2)
+  if (joint) {
+    const auto& cb = q.codebook();
+    auto z = latents[0];  // (L+1, M, D)
+    auto cost = cb.codes().unsqueeze(0).pow(2).sum(-1).unsqueeze(0) - 2 * torch::matmul(z, cb.codes().t());  // (L+1, M, K)
+    return joint_goal_match(cb, q.action_map(), cost, shifts[0]);
+  }
+  auto base = match(q.codebook(), latents.narrow(1, 0, L), shifts, q.options().matcher);  // (1, M)
+  auto now = trajectory_indices(q.codebook(), base, shifts)[0][L - 1];
+  auto goal_codes = match(q.codebook(), latents.narrow(1, L, 1), torch::zeros({1, 1, latents.size(2), 2}, torch::kInt64),
+                          q.options().matcher)[0];
+  return torch::stack({now, goal_codes});
+}
+
 PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& env, const torch::Tensor& goal_observation,
                          const PlanOptions& options) {
   CodeReader read = [&](const torch::Tensor& frames) { return frame_codes(model, frames); };
@@ -425,12 +508,21 @@ PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& en
     model->eval();
     return model->decode_codes(codes.unsqueeze(1)).squeeze(1).permute({0, 2, 3, 1}).clamp(0, 1).mul(255.0).contiguous();
   };
-  return plan_episode(read, model->quantizer().codebook(), map, env, goal_observation, options, draw);
+  SequenceReader read_sequence = [&](const torch::Tensor& frames, const torch::Tensor& actions, const torch::Tensor& goal,
+                                     bool joint) { return sequence_codes(model, frames, actions, goal, joint); };
+  return plan_episode(read, model->quantizer().codebook(), map, env, goal_observation, options, draw, read_sequence);
 }
 
 PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const ActionMap& map, MazeEnv& env,
-                         const torch::Tensor& goal_observation, const PlanOptions& options, const CodeDrawer& draw) {
+                         const torch::Tensor& goal_observation, const PlanOptions& options, const CodeDrawer& draw,
+                         const SequenceReader& read_sequence) {
   const char* op = "gcq plan";
+  GCQ_CHECK(options.context >= 1, op, "--context must be >= 1 observations, got " << options.context);
+  GCQ_CHECK(options.goal_read == "frame" || options.goal_read == "joint", op,
+            "goal read must be 'frame' or 'joint', got '" << options.goal_read << "'");
+  const bool joint = options.goal_read == "joint";
+  GCQ_CHECK((options.context == 1 && !joint) || read_sequence, op,
+            "--context " << options.context << " with goal read '" << options.goal_read << "' needs a reader of sequences");
   GCQ_CHECK(options.planner == "greedy" || options.planner == "lrta" || options.planner == "map" || options.planner == "sight",
             op, "planner must be 'greedy', 'map', 'sight' or 'lrta', got '" << options.planner << "'");
   GCQ_CHECK(options.max_steps >= 1, op, "max_steps must be >= 1, got " << options.max_steps);
@@ -461,6 +553,18 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   auto t0 = std::chrono::steady_clock::now();
   auto obs_codes = read(env.observation().unsqueeze(0))[0];  // (M)
   CodeState cur = state_of(obs_codes, modules);
+  // greedy reading clips (context > 1 or a joint goal read): the last observations and the
+  // moves between them; the goal's codes are read again with each clip when joint.
+  const bool greedy = options.planner == "greedy", greedy_clip = greedy && (options.context > 1 || joint);
+  std::vector<torch::Tensor> seen = {env.observation()};
+  std::vector<int64_t> moves;
+  CodeState greedy_goal = goal;
+  auto read_clip = [&] {
+    const auto both = read_sequence(torch::stack(seen), torch::tensor(moves, torch::kInt64), goal_observation, joint);
+    cur = state_of(both[0], modules);
+    if (joint) greedy_goal = state_of(both[1], modules);
+  };
+  if (greedy_clip) read_clip();
   // sight: its position in moves from the start, and the goal's from the codes' offset.
   const bool sight_planner = options.planner == "sight";
   std::unique_ptr<SightMap> sight;
@@ -497,7 +601,7 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   }
   for (int64_t t = 0; t < options.max_steps; ++t) {
     int64_t action = stay;
-    if (options.planner == "greedy") action = difference_action(cb, map, disp, modules, cur, goal, stay);
+    if (greedy) action = difference_action(cb, map, disp, modules, cur, greedy_goal, stay);
     // sight judges arrival by its eyes (the observation is the goal image); map and lrta by the codes.
     const bool arrived = sight_planner ? torch::equal(obs, goal_observation)
                                        : options.planner != "greedy" && torch::equal(obs_codes, goal_codes);
@@ -539,33 +643,40 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
     auto r = env.step(static_cast<int>(action));
     ++ep.steps;
     ep.route.push_back(env.agent());
-    auto now_codes = read(r.observation.unsqueeze(0))[0];
+    const bool changed = !torch::equal(r.observation, obs);
+    const auto now_codes = greedy_clip ? obs_codes : read(r.observation.unsqueeze(0))[0];
     if (sight_planner) {
       // sight trusts its eyes for "did I move": the frame changed or it did not.
-      const bool moved = !torch::equal(r.observation, obs);
       sight->record(pos, action, obs, r.observation);
-      if (moved) {
+      if (changed) {
         pos = {pos[0] + sight->move(action)[0], pos[1] + sight->move(action)[1]};
         cur = after(cb, disp, cur, modules, action);
       } else {
         blocked[cur].insert(action);
       }
-      obs = r.observation;
-    } else if (options.planner != "greedy") {
+    } else if (!greedy) {
       if (torch::equal(now_codes, obs_codes)) blocked[cur].insert(action);
       else cur = after(cb, disp, cur, modules, action);
     } else {
       // Greedy is deterministic in its observation: an unchanged frame means it would push
       // against the same wall until the budget ends. Stop now; it is a failure either way.
-      if (torch::equal(now_codes, obs_codes)) {
+      if (!changed) {
         const auto t1 = std::chrono::steady_clock::now();
         seconds += std::chrono::duration<double>(t1 - t0).count();
         ++decisions;
         ep.stuck = true;
         break;
       }
-      cur = state_of(now_codes, modules);
+      if (greedy_clip) {
+        seen.push_back(r.observation);
+        moves.push_back(action);
+        if (static_cast<int64_t>(seen.size()) > options.context) seen.erase(seen.begin()), moves.erase(moves.begin());
+        read_clip();
+      } else {
+        cur = state_of(now_codes, modules);
+      }
     }
+    obs = r.observation;
     obs_codes = now_codes;
     const auto t1 = std::chrono::steady_clock::now();
     seconds += std::chrono::duration<double>(t1 - t0).count();
@@ -618,8 +729,10 @@ torch::Tensor draw_route(MazeEnv& env, Cell start, const std::vector<Cell>& rout
 }  // namespace
 
 Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
-                       const std::vector<std::string>& planners, int64_t max_steps, double loops) {
+                       const std::vector<std::string>& planners, const PlanOptions& options, double loops) {
   const char* op = "gcq plan";
+  const int64_t max_steps = options.max_steps, context = options.context;
+  GCQ_CHECK(context >= 1, op, "--context must be >= 1 observations, got " << context);
   GCQ_CHECK(pairs >= 1, op, "--pairs must be >= 1, got " << pairs);
   GCQ_CHECK(loops == -1 || (loops >= 0 && loops <= 1), op, "--loops must be in [0, 1], got " << loops);
   Json cfg;
@@ -628,7 +741,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   auto dcfg = train_data_config(cfg);
   if (loops >= 0) dcfg.maze.loops = loops;
   make_dirs(out_dir);
-  Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"loops", dcfg.maze.loops},
+  Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"loops", dcfg.maze.loops}, {"greedy_context", context}, {"greedy_goal_read", options.goal_read},
                   {"path_ratio", "steps taken / BFS shortest path, over successful episodes"}};
   MazeEnv env(dcfg.maze);
   for (bool unseen : {false, true}) {
@@ -645,7 +758,9 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
         env.set_agent(env.goal());
         auto goal_obs = env.observation();
         env.set_agent(start);
-        auto ep = plan_episode(model, map, env, goal_obs, {planner, max_steps});
+        PlanOptions po = options;
+        po.planner = planner;
+        auto ep = plan_episode(model, map, env, goal_obs, po);
         secs += ep.seconds_per_step;
         if (ep.success) {
           ++ok;
@@ -669,7 +784,9 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   save_json(out_dir + "/metrics.json", metrics);
   HtmlReport report("gcq plan: " + run_dir);
   report.paragraph(std::to_string(pairs) + " start/goal pairs per set, step budget " + std::to_string(max_steps) +
-                   ", maze loops " + fmt(dcfg.maze.loops, 2) + ". Path ratio: steps taken (blocked attempts included) over "
+                   ", maze loops " + fmt(dcfg.maze.loops, 2) + ", greedy reads its position from " +
+                   std::to_string(context) + " observation(s) and the goal " +
+                   (options.goal_read == "joint" ? "jointly with them" : "on its own") + ". Path ratio: steps taken (blocked attempts included) over "
                    "the BFS shortest path, mean over successful episodes. greedy is the paper's Eq. 11; map, sight and lrta are ours (planning.h).");
   Table t = {{"set", "planner", "reached", "path ratio", "within 1.5x", "ms per step"}};
   for (const char* set : {"training_mazes", "unseen_mazes"})
@@ -690,7 +807,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
 }
 
 Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_t maze_seed, Cell start,
-                 const std::string& goal_png, const std::string& planner, int64_t max_steps) {
+                 const std::string& goal_png, const PlanOptions& options) {
   const char* op = "gcq plan";
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
@@ -712,7 +829,7 @@ Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_
   GCQ_CHECK(at.found, op, goal_png << ": no agent (red) in the goal observation: it should show the agent on the goal cell");
   env.set_goal(at.cell);
   env.set_agent(start);
-  auto ep = plan_episode(model, map, env, goal, {planner, max_steps});
+  auto ep = plan_episode(model, map, env, goal, options);
   save_png(out_png, upscale(draw_route(env, start, ep.route), 4));
   return {{"success", ep.success}, {"steps", ep.steps}, {"shortest", ep.shortest},
           {"seconds_per_step", ep.seconds_per_step}, {"route_png", out_png}};

@@ -145,6 +145,96 @@ TEST(Planning, GreedyReachesEveryGoalInAnOpenArenaAndFewerBehindWalls) {
   EXPECT_LT(reached.front(), pairs / 4);
 }
 
+// joint_goal_match against a loop over every displacement and base code.
+TEST(Planning, JointGoalMatchEqualsBruteForce) {
+  Json cfg = small_config();
+  cfg["cann"]["n"] = 6;  // K = 36 keeps the brute force quick
+  const auto map = maze_action_map(cfg);
+  Codebook cb(codebook_config(cfg));
+  const int64_t K = cb.size(), M = map.num_modules(), side = cb.side();
+  torch::manual_seed(5);
+  for (int64_t L : {1, 3}) {
+    auto cost = torch::rand({L + 1, M, K}, torch::kFloat64);
+    auto actions = torch::randint(1, map.num_actions(), {1, L - 1}, torch::kInt64);
+    auto shifts = map.cumulative_shifts(actions, side)[0];  // (L, M, 2)
+    const auto got = joint_goal_match(cb, map, cost, shifts);
+    // Reference: for each group displacement, each module's best base code; the cheapest
+    // displacement summed over the group's modules wins (static modules: displacement 0).
+    auto at = [&](int64_t k, int64_t t, int64_t m) { return cb.shifted(k, shifts[t][m][0].item<int64_t>(), shifts[t][m][1].item<int64_t>()); };
+    auto module_best = [&](int64_t m, int64_t d, int64_t* best_k) {
+      double best = INFINITY;
+      for (int64_t k = 0; k < K; ++k) {
+        double c = 0;
+        for (int64_t t = 0; t < L; ++t) c += cost[t][m][at(k, t, m)].item<double>();
+        c += cost[L][m][cb.shifted(at(k, L - 1, m), d / side, d % side)].item<double>();
+        if (c < best) best = c, *best_k = k;
+      }
+      return best;
+    };
+    std::map<int64_t, int64_t> best_d;
+    for (int64_t g = 0; g < map.num_groups; ++g) {
+      double best = INFINITY;
+      for (int64_t d = 0; d < K; ++d) {
+        double c = 0;
+        int64_t k;
+        for (int64_t m = 0; m < M; ++m)
+          if (map.module_group[m] == g) c += module_best(m, d, &k);
+        if (c < best) best = c, best_d[g] = d;
+      }
+    }
+    for (int64_t m = 0; m < M; ++m) {
+      const int64_t d = map.module_group[m] < 0 ? 0 : best_d[map.module_group[m]];
+      int64_t k = 0;
+      module_best(m, d, &k);
+      EXPECT_EQ(got[0][m].item<int64_t>(), at(k, L - 1, m)) << "L " << L << " module " << m;
+      EXPECT_EQ(got[1][m].item<int64_t>(), cb.shifted(at(k, L - 1, m), d / side, d % side)) << "L " << L << " module " << m;
+    }
+  }
+  EXPECT_NE(error_of([&] { joint_goal_match(cb, map, torch::zeros({2, M, K + 1}), torch::zeros({1, M, 2}, torch::kInt64)); })
+                .find("cost must be (L + 1, M = " + std::to_string(M) + ", K = 36)"),
+            std::string::npos);
+}
+
+// greedy reading clips and the goal jointly takes the same shortest routes as reading frames
+// when the reader is perfect (an open arena, oracle codes).
+TEST(Planning, GreedyWithClipsAndAJointGoalRead) {
+  const Json cfg = small_config();
+  const auto map = maze_action_map(cfg);
+  Codebook cb(codebook_config(cfg));
+  MazeConfig mc;
+  mc.loops = 1.0;
+  MazeEnv env(mc);
+  const auto read = oracle(env, cb, map);
+  int64_t calls = 0;
+  const SequenceReader read_sequence = [&](const torch::Tensor& frames, const torch::Tensor& actions, const torch::Tensor& goal,
+                                           bool) {
+    EXPECT_EQ(actions.size(0), frames.size(0) - 1);
+    EXPECT_LE(frames.size(0), 4);
+    ++calls;
+    return torch::cat({read(frames.narrow(0, frames.size(0) - 1, 1)), read(goal.unsqueeze(0))});
+  };
+  for (const char* goal_read : {"frame", "joint"})
+    for (int64_t i = 0; i < 10; ++i) {
+      env.reset(400 + i, 3 + i);
+      const Cell start = env.agent();
+      env.set_agent(env.goal());
+      auto goal_obs = env.observation();
+      env.set_agent(start);
+      const auto ep = plan_episode(read, cb, map, env, goal_obs, {"greedy", 100, 4, goal_read}, nullptr, read_sequence);
+      EXPECT_TRUE(ep.success) << goal_read << " pair " << i;
+      EXPECT_EQ(ep.steps, ep.shortest);
+    }
+  EXPECT_GT(calls, 20);
+  env.reset(1, 1);
+  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, env, env.observation(), {"greedy", 5, 1, "joint"}); })
+                .find("needs a reader of sequences"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, env, env.observation(), {"greedy", 5, 1, "both"}); }).find("'both'"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, env, env.observation(), {"greedy", 5, 0}); }).find("--context must be >= 1"),
+            std::string::npos);
+}
+
 TEST(Planning, BadPlannerAndGoalImageAreErrors) {
   const Json cfg = small_config();
   const auto map = maze_action_map(cfg);
@@ -160,5 +250,15 @@ TEST(Planning, BadPlannerAndGoalImageAreErrors) {
                 .find("expected observations (N, 32, 32, 3), got (1, 16, 16, 3)"),
             std::string::npos);
   EXPECT_NE(error_of([&] { frame_codes(model, torch::zeros({1, 32, 32, 4}, torch::kUInt8)); }).find("got (1, 32, 32, 4)"),
+            std::string::npos);
+  const auto frames = torch::zeros({3, 32, 32, 3}, torch::kUInt8), goal = torch::zeros({32, 32, 3}, torch::kUInt8);
+  const auto acts = torch::ones({2}, torch::kInt64);
+  EXPECT_EQ(sequence_codes(model, frames, acts, goal, true).sizes(), (std::vector<int64_t>{2, 4}));
+  EXPECT_EQ(sequence_codes(model, frames, acts, goal, false).sizes(), (std::vector<int64_t>{2, 4}));
+  EXPECT_NE(error_of([&] { sequence_codes(model, frames, torch::ones({3}, torch::kInt64), goal, true); })
+                .find("expected 2 actions between 3 observations"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { sequence_codes(model, frames, acts, torch::zeros({16, 16, 3}, torch::kUInt8), true); })
+                .find("expected a goal observation"),
             std::string::npos);
 }

@@ -120,7 +120,7 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
   const auto cfg = tiny_config();
   const auto run = tmp("plan");
   train_world_model(cfg, run, false);
-  auto p = evaluate_planning(run, run + "/plan", 3, {"greedy", "map", "lrta"}, 6);
+  auto p = evaluate_planning(run, run + "/plan", 3, {"greedy", "map", "lrta"}, PlanOptions{"", 6});
   for (const char* set : {"training_mazes", "unseen_mazes"})
     for (const char* planner : {"greedy", "map", "lrta"}) {
       const auto& r = p[set][planner];
@@ -141,7 +141,7 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
   }
   EXPECT_TRUE(fs::exists(run + "/plan/report.html"));
   EXPECT_TRUE(fs::exists(run + "/inverse/report.html"));
-  EXPECT_NE(error_of([&] { evaluate_planning(run + "/nothing", run + "/p2", 3, {"lrta"}, 5); }).find("no checkpoint"),
+  EXPECT_NE(error_of([&] { evaluate_planning(run + "/nothing", run + "/p2", 3, {"lrta"}, PlanOptions{"", 5}); }).find("no checkpoint"),
             std::string::npos);
   EXPECT_NE(error_of([&] { evaluate_inverse(run, run + "/i2", 1); }).find("--episodes must be >= 2"), std::string::npos);
 
@@ -150,7 +150,7 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
   env.reset(0, 0);
   env.set_agent({2, 2});
   save_png(run + "/goal.png", env.observation());
-  auto one = plan_single(run, run + "/route.png", 0, {0, 0}, run + "/goal.png", "map", 8);
+  auto one = plan_single(run, run + "/route.png", 0, {0, 0}, run + "/goal.png", {"map", 8});
   EXPECT_LE(one["steps"].get<int64_t>(), 8);
   EXPECT_EQ(one["shortest"].get<int64_t>(), env.maze().distance({0, 0}, {2, 2}));
   EXPECT_TRUE(fs::exists(run + "/route.png"));
@@ -158,7 +158,7 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
   save_png(run + "/rgba.png", torch::zeros({16, 16, 4}, torch::kUInt8));
   save_png(run + "/empty.png", torch::zeros({16, 16, 3}, torch::kUInt8));
   auto bad = [&](const std::string& goal, Cell start) {
-    return error_of([&] { plan_single(run, run + "/r.png", 0, start, goal, "map", 4); });
+    return error_of([&] { plan_single(run, run + "/r.png", 0, start, goal, {"map", 4}); });
   };
   EXPECT_NE(bad(run + "/small.png", {0, 0}).find("expected a 16x16 observation (data.image of the run), got 8x8"),
             std::string::npos);

@@ -66,6 +66,18 @@ namespace gcq {
 
 // Codes (N, M) of frames (N, H, W, 3) uint8, each matched on its own (eval mode).
 torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames);
+// Codes (2, M) of the last of frames (L, H, W, 3) uint8 joined by actions (L-1), and of the
+// goal observation goal (H, W, 3), in eval mode. The frames are matched as one clip (L = 1:
+// the frame alone). joint = false reads the goal on its own. joint = true quantizes the goal
+// as one more frame of the clip, at an unknown displacement from its last frame that the
+// moving modules of an action group share (they move as one): the displacement and the base
+// codes that together cost least (Eq. 9's cost summed over the clip and the goal).
+torch::Tensor sequence_codes(GcqWorldModel& model, const torch::Tensor& frames, const torch::Tensor& actions,
+                             const torch::Tensor& goal, bool joint);
+// The same matching on costs: cost (L + 1, M, K) of each frame (the goal last) against every
+// code, shifts (L, M, 2) of the clip frames. Returns (2, M) codes of the last frame and the goal.
+torch::Tensor joint_goal_match(const Codebook& codebook, const ActionMap& map, const torch::Tensor& cost,
+                               const torch::Tensor& shifts);
 
 struct PlanEpisode {
   bool success = false;         // the agent stopped on the goal cell
@@ -79,6 +91,13 @@ struct PlanEpisode {
 struct PlanOptions {
   std::string planner = "map";  // "greedy", "map", "sight" or "lrta"
   int64_t max_steps = 200;
+  // How greedy quantizes (method §8 leaves it open). It reads its position from the last
+  // `context` observations and the moves between them, matched as one clip (1: the current
+  // observation alone, the paper's loop). goal_read "frame" quantizes the goal observation on
+  // its own; "joint" quantizes it with the clip, at a displacement the moving modules share
+  // (sequence_codes).
+  int64_t context = 1;
+  std::string goal_read = "frame";
 };
 
 // Runs one episode in env from its current state toward `goal_observation` (H, W, 3) uint8,
@@ -90,22 +109,26 @@ using CodeReader = std::function<torch::Tensor(const torch::Tensor&)>;
 // The world model's drawing of codes: codes (N, M) -> frames (N, H, W, 3) float in [0, 255].
 // Only "sight" uses it (for the side of its grid's second axis); it may be empty.
 using CodeDrawer = std::function<torch::Tensor(const torch::Tensor&)>;
+// sequence_codes as a function (frames, actions, goal, joint) -> (2, M). Needed when greedy
+// reads more than single frames (options.context > 1 or goal_read "joint").
+using SequenceReader = std::function<torch::Tensor(const torch::Tensor&, const torch::Tensor&, const torch::Tensor&, bool)>;
 PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const ActionMap& map, MazeEnv& env,
                          const torch::Tensor& goal_observation, const PlanOptions& options,
-                         const CodeDrawer& draw = nullptr);
+                         const CodeDrawer& draw = nullptr, const SequenceReader& read_sequence = nullptr);
 
 // The planning evaluation of `gcq plan`: `pairs` start/goal pairs in training mazes and as
 // many in unseen mazes, for each planner; writes metrics.json and route PNGs into out_dir.
 // loops >= 0 evaluates in mazes with that fraction of extra passages (the run's data.loops
 // otherwise; the model is the run's either way).
+// `options` gives the budget and greedy's reading; its planner is replaced by each of `planners`.
 Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
-                       const std::vector<std::string>& planners, int64_t max_steps, double loops = -1);
+                       const std::vector<std::string>& planners, const PlanOptions& options, double loops = -1);
 
 // One episode of `gcq plan --goal-image`: maze `maze_seed`, the agent at `start`, the goal
 // given as an observation (a PNG of data.image pixels, RGB, showing the agent on the goal
 // cell). Errors name the file or option. Writes the route PNG; returns success and lengths.
 Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_t maze_seed, Cell start,
-                 const std::string& goal_png, const std::string& planner, int64_t max_steps);
+                 const std::string& goal_png, const PlanOptions& options);
 
 // The inverse-model evaluation of `gcq inverse`: recovers the actions between neighbouring
 // frames of held-out episodes from their codes; accuracy and the confusion of moves, and
