@@ -1,5 +1,6 @@
 // Time per planning step against the distance to the goal and the maze size, for the
-// greedy step (Eq. 11), the free-space map planner, the sight planner and LRTA* on the code torus. Two timings per case: the whole step
+// greedy step (Eq. 11; also with the goal quantized jointly), the free-space map planner, the sight planner and
+// LRTA* on the code torus. Two timings per case: the whole step
 // with the world model reading the observation (encoder + matching; an untrained default
 // model, which costs the same as a trained one), and the planner's own decision with an
 // oracle reader of codes (so the model's cost does not hide how the decision scales).
@@ -50,8 +51,8 @@ int main(int argc, char** argv) {
     for (int i = 0; i < 20; ++i) frame_codes(model, warm.observation().unsqueeze(0));
   }
   std::cout << "planning step time (ms), " << episodes << " episodes per maze size, budget 40 steps\n";
-  std::cout << "cells | distance | greedy+model | map+model | sight+model | lrta+model | greedy decision | map decision | "
-               "sight decision | lrta decision\n";
+  std::cout << "cells | distance | greedy+model | map+model | sight+model | lrta+model | greedy-joint+model | greedy decision | "
+               "map decision | sight decision | lrta decision\n";
   for (int64_t cells : {5, 7, 9, 11}) {
     MazeConfig mc;
     mc.cells = cells;
@@ -73,6 +74,8 @@ int main(int argc, char** argv) {
         env.set_agent(start);
         t.push_back(plan_episode(model, map, env, goal_obs, {p, 40}).seconds_per_step);
       }
+      env.set_agent(start);  // greedy quantizing the goal jointly with the current observation
+      t.push_back(plan_episode(model, map, env, goal_obs, {"greedy", 40, 1, "joint"}).seconds_per_step);
       for (const char* p : {"greedy", "map", "sight", "lrta"}) {
         env.set_agent(start);
         // Oracle decisions are microseconds: repeat the episode to time them.
@@ -85,15 +88,15 @@ int main(int argc, char** argv) {
         t.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / double(steps));
       }
       auto& s = sums[bucket];
-      s.resize(8, 0.0);
-      for (int k = 0; k < 8; ++k) s[k] += t[k];
+      s.resize(9, 0.0);
+      for (int k = 0; k < 9; ++k) s[k] += t[k];
       ++counts[bucket];
     }
     for (const auto& [bucket, s] : sums) {
       const double n = static_cast<double>(counts[bucket]);
-      std::printf("%5lld | %-8s | %12.2f | %9.2f | %11.2f | %10.2f | %15.4f | %12.4f | %14.4f | %13.4f\n",
+      std::printf("%5lld | %-8s | %12.2f | %9.2f | %11.2f | %10.2f | %18.2f | %15.4f | %12.4f | %14.4f | %13.4f\n",
                   static_cast<long long>(cells), bucket.c_str(), 1e3 * s[0] / n, 1e3 * s[1] / n, 1e3 * s[2] / n,
-                  1e3 * s[3] / n, 1e3 * s[4] / n, 1e3 * s[5] / n, 1e3 * s[6] / n, 1e3 * s[7] / n);
+                  1e3 * s[3] / n, 1e3 * s[4] / n, 1e3 * s[5] / n, 1e3 * s[6] / n, 1e3 * s[7] / n, 1e3 * s[8] / n);
     }
   }
   std::cout << "(oracle decisions include rendering the observation and locating the agent by colour)\n";

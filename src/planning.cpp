@@ -428,42 +428,46 @@ torch::Tensor joint_goal_match(const Codebook& cb, const ActionMap& map, const t
   GCQ_CHECK(shifts.dim() == 3 && shifts.size(0) == L && shifts.size(1) == M && shifts.size(2) == 2, op,
             "shifts must be (L = " << L << ", M, 2), got " << shape_str(shifts.sizes()));
   const auto c = cost.to(torch::kFloat64);
-  const auto sh = shifts.accessor<int64_t, 3>();
   const int64_t side = cb.side();
   // table[k][d]: code k shifted by d = (d / side, d % side) lattice steps (Codebook::shifted).
   const auto ks = torch::arange(K, torch::kInt64), row = ks.div(side, "floor"), col = ks.remainder(side);
   const auto table = (row.unsqueeze(1) + row.unsqueeze(0)).remainder(side) * side + (col.unsqueeze(1) + col.unsqueeze(0)).remainder(side);
-  const auto tb = table.accessor<int64_t, 2>();
+  // d[t][m]: frame t's shift of module m as a displacement index.
+  auto d = (shifts.remainder(side).select(2, 0) * side + shifts.remainder(side).select(2, 1)).to(torch::kInt64);  // (L, M)
+  // Per module: the clip's cost of each base code, A(k) = sum_t cost_t(k + D_t) ...
+  auto A = torch::zeros({M, K}, torch::kFloat64);
+  torch::Tensor last;  // (M, K): k + D_L
+  for (int64_t t = 0; t < L; ++t) {
+    auto idx = table.index_select(1, d[t]).t().contiguous();  // (M, K): k + D_t
+    A += c[t].gather(1, idx);
+    if (t == L - 1) last = idx;
+  }
+  // ... and the goal's cost at each displacement e from the last frame, G(k, e) = cost_goal(k + D_L + e),
+  // for the moving modules; static modules do not move (e = 0).
+  auto is_static = torch::tensor(map.module_group, torch::kInt64).lt(0);
+  auto moving = is_static.logical_not().nonzero().squeeze(1);
   auto out = torch::empty({2, M}, torch::kInt64);
-  // Per module: the clip's cost of each base code, A(k) = sum_t cost_t(k + D_t), and the goal's
-  // cost at each displacement d from the last frame, G(k, d) = cost_goal(k + D_L + d).
-  std::vector<torch::Tensor> A(M), G(M);
-  auto last = torch::empty({M, K}, torch::kInt64);  // k + D_L
-  for (int64_t m = 0; m < M; ++m) {
-    A[m] = torch::zeros({K}, torch::kFloat64);
-    for (int64_t t = 0; t < L; ++t) {
-      auto idx = table.select(1, wrap(sh[t][m][0], side) * side + wrap(sh[t][m][1], side));
-      A[m] += c[t][m].index_select(0, idx);
-      if (t == L - 1) last[m] = idx;
-    }
-    // Static modules do not move: only displacement 0 is needed.
-    G[m] = map.module_group[m] < 0 ? c[L][m].index_select(0, last[m]).unsqueeze(1)
-                                   : c[L][m].index_select(0, table.index_select(0, last[m]).reshape({-1})).view({K, K});
+  auto cur = out[0], goal = out[1];
+  {
+    auto k = (A + c[L].gather(1, last)).argmin(1, true);  // (M, 1)
+    cur.copy_(last.gather(1, k).squeeze(1));
+    goal.copy_(cur);
   }
-  // Each action group's displacement: the one whose best base codes cost least over its modules.
-  std::map<int64_t, torch::Tensor> group_cost;
-  for (int64_t m = 0; m < M; ++m) {
-    if (map.module_group[m] < 0) continue;
-    auto best = std::get<0>((A[m].unsqueeze(1) + G[m]).min(0));  // (K,) over displacements
-    auto& g = group_cost[map.module_group[m]];
-    g = g.defined() ? g + best : best;
-  }
-  for (int64_t m = 0; m < M; ++m) {
-    // Static modules do not move: displacement 0.
-    const int64_t d = map.module_group[m] < 0 ? 0 : group_cost[map.module_group[m]].argmin().item<int64_t>();
-    const int64_t k = (A[m] + G[m].select(1, d)).argmin().item<int64_t>();
-    out[0][m] = last[m][k].item<int64_t>();
-    out[1][m] = tb[last[m][k].item<int64_t>()][d];
+  if (moving.numel() > 0) {
+    const int64_t Mm = moving.size(0);
+    auto lm = last.index_select(0, moving);                                                  // (Mm, K)
+    auto G = c[L].index_select(0, moving).gather(1, table.index_select(0, lm.reshape({-1})).view({Mm, K * K}))
+                 .view({Mm, K, K});                                                           // (Mm, K bases, K displacements)
+    auto total = A.index_select(0, moving).unsqueeze(2) + G;                                 // (Mm, K, K)
+    auto best = std::get<0>(total.min(1));                                                    // (Mm, K displacements)
+    // Each action group's displacement: the one whose best base codes cost least over its modules.
+    auto groups = torch::tensor(map.module_group, torch::kInt64).index_select(0, moving);
+    auto per_group = torch::zeros({map.num_groups, K}, torch::kFloat64).index_add_(0, groups, best);
+    auto e = per_group.argmin(1).index_select(0, groups);                                     // (Mm,)
+    auto k = total.gather(2, e.view({Mm, 1, 1}).expand({Mm, K, 1})).squeeze(2).argmin(1, true);  // (Mm, 1)
+    auto base_last = lm.gather(1, k).squeeze(1);                                              // (Mm,)
+    cur.index_copy_(0, moving, base_last);
+    goal.index_copy_(0, moving, table.index({base_last, e}));
   }
   return out;
 }
