@@ -1,10 +1,13 @@
 // Goal-directed planning and inverse modeling on the cognitive map (method §6). Both read
-// the codes of single frames: each observation is encoded and quantized on its own, and the
-// codes of the moving modules say where the agent is on the torus.
+// the codes of single frames by default: each observation is encoded and quantized on its
+// own, and the codes of the moving modules say where the agent is on the torus.
 //
 // Planners:
 //  - "greedy", the paper's Eq. 11: take the composite action whose moves bring the current
-//    codes closest to the goal's (goal ⊖ current); stop when no action does (∅).
+//    codes closest to the goal's (goal ⊖ current); stop when no action does (∅), or at the
+//    first move that leaves the observation unchanged (it would repeat it forever). How it
+//    quantizes is PlanOptions::context and goal_read: by default each observation alone;
+//    optionally the last observations as one clip, and the goal jointly with them.
 //  - "map", ours: the same path-integrated state and wall memory as lrta below, but each
 //    step takes the first move of a shortest route to the goal state over the code states
 //    the actions' shifts reach (breadth-first; walls found so far removed, every other move
