@@ -66,8 +66,7 @@ int main(int argc, char** argv) {
     for (int64_t e = 0; e < episodes; ++e) {
       env.reset(5000 + e, 17 + e);
       const Cell start = env.agent();
-      env.set_agent(env.goal());
-      auto goal_obs = env.observation();
+      const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
       const std::string bucket = env.maze().distance(start, env.goal()) <= cells ? "short" : "long";
       std::vector<double> t;
       for (const char* p : {"greedy", "map", "sight", "lrta"}) {

@@ -759,9 +759,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
         const uint64_t maze_seed = unseen ? kMazeUnseenSeedBegin + i : static_cast<uint64_t>(i % dcfg.mazes);
         env.reset(maze_seed, 0x5eedULL * 1000003ULL + static_cast<uint64_t>(i));
         const Cell start = env.agent();
-        env.set_agent(env.goal());
-        auto goal_obs = env.observation();
-        env.set_agent(start);
+        const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
         PlanOptions po = options;
         po.planner = planner;
         auto ep = plan_episode(model, map, env, goal_obs, po);

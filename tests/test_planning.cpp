@@ -71,9 +71,7 @@ TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
       const std::string planner = variant.substr(0, variant.find(' '));
       env.reset(100 + i, 7 + i);
       const Cell start = env.agent();
-      env.set_agent(env.goal());
-      auto goal_obs = env.observation();
-      env.set_agent(start);
+      const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
       const CodeDrawer drawer = variant == "sight" ? draw : variant == "sight mirrored" ? mirrored : CodeDrawer();
       auto ep = plan_episode(read, cb, map, env, goal_obs, {planner, 400}, drawer);
       EXPECT_EQ(ep.route.front(), start);
@@ -126,9 +124,7 @@ TEST(Planning, GreedyReachesEveryGoalInAnOpenArenaAndFewerBehindWalls) {
     for (int64_t i = 0; i < pairs; ++i) {
       env.reset(300 + i, 11 + i);
       const Cell start = env.agent();
-      env.set_agent(env.goal());
-      auto goal_obs = env.observation();
-      env.set_agent(start);
+      const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
       const auto ep = plan_episode(read, cb, map, env, goal_obs, {"greedy", 100});
       ok += ep.success;
       if (ep.success) EXPECT_EQ(ep.steps, ep.shortest);
@@ -217,9 +213,7 @@ TEST(Planning, GreedyWithClipsAndAJointGoalRead) {
     for (int64_t i = 0; i < 10; ++i) {
       env.reset(400 + i, 3 + i);
       const Cell start = env.agent();
-      env.set_agent(env.goal());
-      auto goal_obs = env.observation();
-      env.set_agent(start);
+      const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
       const auto ep = plan_episode(read, cb, map, env, goal_obs, {"greedy", 100, 4, goal_read}, nullptr, read_sequence);
       EXPECT_TRUE(ep.success) << goal_read << " pair " << i;
       EXPECT_EQ(ep.steps, ep.shortest);
