@@ -523,7 +523,7 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
   const char* op = "gcq plan";
   GCQ_CHECK(options.context >= 1, op, "--context must be >= 1 observations, got " << options.context);
   GCQ_CHECK(options.goal_read == "frame" || options.goal_read == "joint", op,
-            "goal read must be 'frame' or 'joint', got '" << options.goal_read << "'");
+            "--goal-read must be 'frame' or 'joint', got '" << options.goal_read << "'");
   const bool joint = options.goal_read == "joint";
   GCQ_CHECK((options.context == 1 && !joint) || read_sequence, op,
             "--context " << options.context << " with goal read '" << options.goal_read << "' needs a reader of sequences");
