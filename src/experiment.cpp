@@ -337,16 +337,23 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
         const int64_t pairs = opt.preset == "full" ? 100 : 20;
         Json pm;
         const auto pdir = dir + "/plan";
-        if (newer(pdir + "/metrics.json", dir + "/checkpoint.pt") && load_json(pdir + "/metrics.json").value("pairs", 0) == pairs) {
+        const std::vector<std::string> planners = {"greedy", "sight", "lrta"};
+        auto cached = [&] {
+          if (!newer(pdir + "/metrics.json", dir + "/checkpoint.pt")) return false;
           pm = load_json(pdir + "/metrics.json");
-        } else {
+          if (pm.value("pairs", 0) != pairs) return false;
+          for (const auto& p : planners)
+            if (!pm["unseen_mazes"].contains(p)) return false;
+          return true;
+        };
+        if (!cached()) {
           std::cerr << "gcq experiment: planning with " << dir << "\n";
-          pm = evaluate_planning(dir, pdir, pairs, {"greedy", "lrta"}, PlanOptions{"", 200});
+          pm = evaluate_planning(dir, pdir, pairs, planners, PlanOptions{"", 200});
           pm["pairs"] = pairs;
           save_json(pdir + "/metrics.json", pm);
         }
         for (const char* set : {"training_mazes", "unseen_mazes"})
-          for (const char* planner : {"greedy", "lrta"}) r["planning"][set][planner] = pm[set][planner]["success"];
+          for (const auto& planner : planners) r["planning"][set][planner] = pm[set][planner]["success"];
         r["planning"]["pairs"] = pairs;
       }
       const auto log = MetricsLog(dir + "/metrics.jsonl").read();
@@ -371,13 +378,16 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
     }
     if (opt.name == "scaling") {
       const int64_t pairs = results["variants"][vs[0].id]["planning"]["pairs"];
-      Table t = {{"model", "params", "greedy: training mazes", "greedy: unseen", "lrta: training mazes", "lrta: unseen"}};
+      Table t = {{"model", "params"}};
+      for (const char* pl : {"greedy", "sight", "lrta"})
+        t[0].push_back(std::string(pl) + ": training mazes"), t[0].push_back(std::string(pl) + ": unseen");
       for (const auto& v : vs) {
         const auto& r = results["variants"][v.id];
         const auto& p = r["planning"];
-        auto cell = [&](const char* set, const char* pl) { return std::to_string(p[set][pl].get<int64_t>()) + "/" + std::to_string(pairs); };
-        t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>()), cell("training_mazes", "greedy"),
-                     cell("unseen_mazes", "greedy"), cell("training_mazes", "lrta"), cell("unseen_mazes", "lrta")});
+        t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>())});
+        for (const char* pl : {"greedy", "sight", "lrta"})
+          for (const char* set : {"training_mazes", "unseen_mazes"})
+            t.back().push_back(std::to_string(p[set][pl].get<int64_t>()) + "/" + std::to_string(pairs));
       }
       md << "\n## Ours: planning success (goals in training mazes / unseen mazes)\n\n" << markdown_table(t);
       report.heading("Planning success");

@@ -28,8 +28,6 @@ std::vector<int64_t> moving_modules(const ActionMap& map) {
   return m;
 }
 
-int64_t wrap(int64_t d, int64_t side) { return ((d % side) + side) % side; }
-
 int64_t wrap_delta(int64_t d, int64_t side) {
   d = ((d % side) + side) % side;
   return d > side / 2 ? d - side : d;
