@@ -81,7 +81,9 @@ TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
       t.stuck += !ep.success && ep.stuck;
       if (!ep.success) continue;
       EXPECT_GE(ep.steps, ep.shortest) << variant;
-      if (planner == "greedy") EXPECT_EQ(ep.steps, ep.shortest);  // a straight route that was open
+      if (planner == "greedy") {
+        EXPECT_EQ(ep.steps, ep.shortest);  // a straight route that was open
+      }
       const double r = ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
       t.ratio += r;
       t.within += r <= 1.5;
@@ -127,7 +129,9 @@ TEST(Planning, GreedyReachesEveryGoalInAnOpenArenaAndFewerBehindWalls) {
       const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
       const auto ep = plan_episode(read, cb, map, env, goal_obs, {"greedy", 100});
       ok += ep.success;
-      if (ep.success) EXPECT_EQ(ep.steps, ep.shortest);
+      if (ep.success) {
+        EXPECT_EQ(ep.steps, ep.shortest);
+      }
       if (loops == 1.0) {
         EXPECT_TRUE(ep.success) << "pair " << i;
         EXPECT_EQ(ep.shortest, std::abs(start.row - env.goal().row) + std::abs(start.col - env.goal().col));
@@ -212,7 +216,6 @@ TEST(Planning, GreedyWithClipsAndAJointGoalRead) {
   for (const char* goal_read : {"frame", "joint"})
     for (int64_t i = 0; i < 10; ++i) {
       env.reset(400 + i, 3 + i);
-      const Cell start = env.agent();
       const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
       const auto ep = plan_episode(read, cb, map, env, goal_obs, {"greedy", 100, 4, goal_read}, nullptr, read_sequence);
       EXPECT_TRUE(ep.success) << goal_read << " pair " << i;
