@@ -492,7 +492,7 @@ torch::Tensor sequence_codes(GcqWorldModel& model, const torch::Tensor& frames, 
   if (joint) {
     const auto& cb = q.codebook();
     auto z = latents[0];  // (L+1, M, D)
-    auto cost = cb.codes().unsqueeze(0).pow(2).sum(-1).unsqueeze(0) - 2 * torch::matmul(z, cb.codes().t());  // (L+1, M, K)
+    auto cost = cb.norms().view({1, 1, -1}) - 2 * torch::matmul(z, cb.codes().t());  // (L+1, M, K): |e_k|^2 - 2 <s, e_k>
     return joint_goal_match(cb, q.action_map(), cost, shifts[0]);
   }
   auto base = match(q.codebook(), latents.narrow(1, 0, L), shifts, q.options().matcher);  // (1, M)
@@ -593,10 +593,7 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
     sight->start(obs, goal_observation);
     if (draw) {
       // The world model's drawing of every action from here (the codes shifted, decoded).
-      auto codes = obs_codes.unsqueeze(0).repeat({A, 1});
-      const auto d = disp.accessor<int64_t, 3>();
-      for (int64_t a = 0; a < A; ++a)
-        for (int64_t m = 0; m < map.num_modules(); ++m) codes[a][m] = cb.shifted(obs_codes[m].item<int64_t>(), d[a][m][0], d[a][m][1]);
+      const auto codes = trajectory_indices(cb, obs_codes.unsqueeze(0).expand({A, -1}), disp.unsqueeze(1)).squeeze(1);  // (A, M)
       sight->imagine(draw(codes));
     }
     goal_pos = goal_offset(cur);

@@ -29,6 +29,20 @@ CodeDrawer oracle_drawer(const MazeEnv& env, const Codebook& cb, const ActionMap
   return test::oracle_drawer(env, cb, map, 3, 2, 1);
 }
 
+// A planning test's world: the small config's action map and codebook, a 7x7 maze with
+// `loops` of its inner walls removed, and the oracle reader of its codes (it holds
+// references to the members, so a World stays where it was made).
+struct World {
+  explicit World(double loops = 0.0) : env(MazeConfig{7, 32, loops}) {}
+  World(const World&) = delete;
+  World& operator=(const World&) = delete;
+  const Json cfg = small_config();
+  const ActionMap map = maze_action_map(cfg);
+  const Codebook cb{codebook_config(cfg)};
+  MazeEnv env;
+  const CodeReader read = oracle(env, cb, map);
+};
+
 }  // namespace
 
 TEST(Planning, RecoverActionsInvertsShifts) {
@@ -45,12 +59,8 @@ TEST(Planning, RecoverActionsInvertsShifts) {
 }
 
 TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
-  const Json cfg = small_config();
-  const auto map = maze_action_map(cfg);
-  Codebook cb(codebook_config(cfg));
-  MazeConfig mc;
-  MazeEnv env(mc);
-  const auto read = oracle(env, cb, map);
+  World w;
+  auto& [cfg, map, cb, env, read] = w;
   const auto draw = oracle_drawer(env, cb, map);
   struct Tally {
     int64_t ok = 0, within = 0, stuck = 0;
@@ -111,17 +121,12 @@ TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
 // every inner wall removed (an open arena), greedy reaches every goal by a shortest route;
 // the more inner walls a maze keeps, the more goals lie behind one.
 TEST(Planning, GreedyReachesEveryGoalInAnOpenArenaAndFewerBehindWalls) {
-  const Json cfg = small_config();
-  const auto map = maze_action_map(cfg);
-  Codebook cb(codebook_config(cfg));
   std::vector<int64_t> reached;
   const int64_t pairs = 100;
   std::cout << "greedy with oracle codes, 7x7 mazes, " << pairs << " pairs:";
   for (double loops : {0.0, 0.25, 0.5, 0.75, 1.0}) {
-    MazeConfig mc;
-    mc.loops = loops;
-    MazeEnv env(mc);
-    const auto read = oracle(env, cb, map);
+    World w(loops);
+    auto& [cfg, map, cb, env, read] = w;
     int64_t ok = 0;
     for (int64_t i = 0; i < pairs; ++i) {
       env.reset(300 + i, 11 + i);
@@ -198,13 +203,8 @@ TEST(Planning, JointGoalMatchEqualsBruteForce) {
 // greedy reading clips and the goal jointly takes the same shortest routes as reading frames
 // when the reader is perfect (an open arena, oracle codes).
 TEST(Planning, GreedyWithClipsAndAJointGoalRead) {
-  const Json cfg = small_config();
-  const auto map = maze_action_map(cfg);
-  Codebook cb(codebook_config(cfg));
-  MazeConfig mc;
-  mc.loops = 1.0;
-  MazeEnv env(mc);
-  const auto read = oracle(env, cb, map);
+  World w(1.0);
+  auto& [cfg, map, cb, env, read] = w;
   int64_t calls = 0;
   const SequenceReader read_sequence = [&](const torch::Tensor& frames, const torch::Tensor& actions, const torch::Tensor& goal,
                                            bool) {
@@ -233,12 +233,9 @@ TEST(Planning, GreedyWithClipsAndAJointGoalRead) {
 }
 
 TEST(Planning, BadPlannerAndGoalImageAreErrors) {
-  const Json cfg = small_config();
-  const auto map = maze_action_map(cfg);
-  Codebook cb(codebook_config(cfg));
-  MazeEnv env(MazeConfig{});
+  World w;
+  auto& [cfg, map, cb, env, read] = w;
   env.reset(1, 1);
-  const auto read = oracle(env, cb, map);
   EXPECT_NE(error_of([&] { plan_episode(read, cb, map, env, env.observation(), {"astar", 10}); }).find("'astar'"),
             std::string::npos);
   torch::manual_seed(0);
