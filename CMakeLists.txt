@@ -70,6 +70,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_metrics.cpp
     tests/test_features.cpp
     tests/test_report.cpp
+    tests/test_first_use.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

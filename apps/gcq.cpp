@@ -118,6 +118,9 @@ int run_quantize(const Json& cfg, const std::string& latents_path, const std::st
 int main(int argc, char** argv) {
   CLI::App app{"gcq: Grid-like Code Quantization (CANN bump codebooks, action-conditioned quantization)"};
   app.require_subcommand(1);
+  app.fallthrough();  // --debug may come after the subcommand
+  bool debug = false;
+  app.add_flag("--debug", debug, "on an error, print LibTorch's C++ backtrace too (also: GCQ_DEBUG=1)");
 
   ConfigFlags cann_flags, codebook_flags, quantize_flags;
 
@@ -255,6 +258,11 @@ int main(int argc, char** argv) {
     if (*train) {
       const auto cfg = train_flags.resolve();
       const auto r = gcq::train_world_model(cfg, run_dir, resume);
+      if (r.already_finished) {
+        std::cout << "gcq train: " << run_dir << " is already trained (step " << r.step << " of train.steps = "
+                  << cfg["train"]["steps"] << "); nothing to do. To train longer, start a new --run folder.\n";
+        return 0;
+      }
       std::cout << "trained " << r.step << " steps in " << r.seconds << " s: loss " << r.loss << ", PSNR " << r.psnr
                 << " dB (training batch) -> " << run_dir << "\n";
       return 0;
@@ -364,7 +372,10 @@ int main(int argc, char** argv) {
     if (*codebook) return run_codebook(codebook_flags.resolve(), codebook_out);
     if (*quantize) return run_quantize(quantize_flags.resolve(), latents_path, actions_path, quantize_out);
   } catch (const std::exception& e) {
-    std::cerr << "gcq: error: " << e.what() << "\n";
+    if (const char* env = std::getenv("GCQ_DEBUG"); env && *env && std::string(env) != "0") debug = true;
+    const auto subs = app.get_subcommands();
+    const std::string command = subs.empty() ? "gcq" : "gcq " + subs.front()->get_name();
+    std::cerr << gcq::error_line(command, e, debug) << "\n";
     return 1;
   }
   return 0;

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs gcq's system packages on Debian 12 (apt, with sudo when not root) and builds gcq
-# into build/ with CMake and Ninja. Safe to run again: installs only what is missing and
+# into build/ (or $GCQ_BUILD_DIR) with CMake and Ninja. Safe to run again: installs only what is missing and
 # rebuilds only what changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -35,5 +35,6 @@ if command -v update-alternatives >/dev/null; then
   case "$blas" in *openblas*|"") ;; *) echo "setup: warning: libblas.so.3 is $blas, not OpenBLAS; matrix products will be slow" ;; esac
 fi
 
-cmake -S . -B build -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
-cmake --build build
+build=${GCQ_BUILD_DIR:-build}
+cmake -S . -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
+cmake --build "$build"

@@ -4,4 +4,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 export GCQ_THREADS="${GCQ_THREADS:-2}"
-ctest --test-dir build --output-on-failure --timeout 600 -j1
+ctest --test-dir "${GCQ_BUILD_DIR:-build}" --output-on-failure --timeout 600 -j1

@@ -16,6 +16,21 @@ namespace gcq {
 
 void fail(const std::string& op, const std::string& msg) { throw Error("[" + op + "] " + msg); }
 
+std::string first_line(const std::string& s, size_t max_len) { return s.substr(0, std::min(s.find('\n'), max_len)); }
+
+std::string user_message(const std::exception& e, bool debug) {
+  if (debug || dynamic_cast<const Error*>(&e)) return e.what();  // gcq's own messages may list lines on purpose
+  if (const auto* ce = dynamic_cast<const c10::Error*>(&e)) return first_line(ce->what_without_backtrace(), 1000);
+  return first_line(e.what(), 1000);
+}
+
+std::string error_line(const std::string& command, const std::exception& e, bool debug) {
+  const bool from_torch = dynamic_cast<const c10::Error*>(&e) != nullptr;
+  std::string line = command + ": error: " + (from_torch ? "[LibTorch] " : "") + user_message(e, debug);
+  if (from_torch && !debug) line += " (--debug or GCQ_DEBUG=1 shows the C++ backtrace)";
+  return line;
+}
+
 std::string shape_str(torch::IntArrayRef sizes) {
   std::ostringstream os;
   os << "(";

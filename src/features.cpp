@@ -126,10 +126,6 @@ std::string tensor_string(const torch::Tensor& t) {
   return std::string(reinterpret_cast<const char*>(c.data_ptr<uint8_t>()), c.numel());
 }
 
-std::string first_line(const std::string& s, size_t max_len = 200) {
-  return s.substr(0, std::min(s.find('\n'), max_len));
-}
-
 // ---------------------------------------------------------------------------- gcqnet-v1
 
 constexpr const char* kGcqNetName = "gcqnet-v1";
@@ -636,6 +632,9 @@ GcqNetTrainReport train_gcqnet(const std::string& out_path, const GcqNetTrainOpt
   const auto train = load_fashion_mnist(o.data_dir, "train", o.limit);
   const auto test = load_fashion_mnist(o.data_dir, "t10k", o.limit);
 
+  // Training needs autograd even when the caller evaluates under a NoGradGuard (gcq eval
+  // trains this network on first use from inside its evaluation).
+  torch::AutoGradMode enable_grad(true);
   const auto t0 = std::chrono::steady_clock::now();
   torch::manual_seed(o.seed);
   GcqNet net;

@@ -139,6 +139,7 @@ MazeDataset training_dataset(const Json& cfg) {
 
 TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
   const char* op = "gcq train";
+  torch::AutoGradMode enable_grad(true);  // whatever guard the caller holds
   make_dirs(run_dir);
   const std::string ckpt = run_dir + "/checkpoint.pt";
   GCQ_CHECK(resume || !file_exists(ckpt), op,
@@ -157,6 +158,12 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       fail(op, ckpt + ": the checkpoint was written with another config (checkpoint vs now):" + all);
     }
     step = load_checkpoint(ckpt, *model, &opt).step;
+    if (step >= geti(cfg, "train.steps")) {
+      TrainSummary done;
+      done.step = step;
+      done.already_finished = true;
+      return done;
+    }
     log.truncate_after(step);
   } else {
     save_json(run_dir + "/config.json", cfg);

@@ -13,6 +13,7 @@
 
 using namespace gcq;
 using gcq::test::error_of;
+using gcq::test::gcq_cli;
 using gcq::test::temp_dir;
 namespace fs = std::filesystem;
 
@@ -21,22 +22,6 @@ namespace {
 void write_bytes(const std::string& path, const std::string& bytes) {
   std::ofstream f(path, std::ios::binary);
   f << bytes;
-}
-
-struct Run {
-  int code;
-  std::string out;
-};
-// Runs the gcq program with arguments; captures stdout and stderr together.
-Run gcq_cli(const std::string& args) {
-  const std::string cmd = std::string(GCQ_CLI_PATH) + " " + args + " 2>&1";
-  FILE* p = popen(cmd.c_str(), "r");
-  std::string out;
-  char buf[4096];
-  size_t n;
-  while ((n = fread(buf, 1, sizeof buf, p)) > 0) out.append(buf, n);
-  const int status = pclose(p);
-  return {WEXITSTATUS(status), out};
 }
 
 }  // namespace

@@ -28,6 +28,18 @@ class Error : public std::runtime_error {
     }                                                \
   } while (0)
 
+// The text up to the first newline, at most max_len characters (LibTorch's messages go on
+// with a C++ backtrace after their first line).
+std::string first_line(const std::string& s, size_t max_len = 200);
+
+// The message a user sees for an exception: gcq::Error's text as it is; LibTorch's
+// (c10::Error) and others as their first line, without the C++ backtrace. With `debug`,
+// the whole text, backtrace included.
+std::string user_message(const std::exception& e, bool debug = false);
+// What the gcq program prints for an exception that ends `command` ("gcq eval"): one line
+// "gcq eval: error: ...", LibTorch's errors marked as such, with a hint to --debug.
+std::string error_line(const std::string& command, const std::exception& e, bool debug = false);
+
 // "(2, 3, 4)"
 std::string shape_str(torch::IntArrayRef sizes);
 std::string dtype_str(torch::ScalarType t);

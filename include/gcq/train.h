@@ -40,6 +40,7 @@ struct TrainSummary {
   int64_t step = 0;
   double loss = 0, psnr = 0;  // last logged values
   double seconds = 0;
+  bool already_finished = false;  // resumed a run that had reached train.steps: nothing trained
 };
 
 // Trains into run_dir. With resume, continues from run_dir/checkpoint.pt (its config must

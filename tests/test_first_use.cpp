@@ -1,0 +1,124 @@
+// First use from a clean state: every path that fills a cache or generates something on the
+// first run (the FD-gcqnet feature network, the README's main job) runs here from empty
+// folders, through the gcq program as a user runs it. Also what the program prints when
+// LibTorch fails, and a resumed run that has nothing left to do.
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
+
+#include "gcq/common.h"
+#include "gcq/config.h"
+#include "gcq/features.h"
+#include "gcq/io.h"
+#include "test_util.h"
+
+namespace gcq {
+namespace {
+
+namespace fs = std::filesystem;
+using test::gcq_cli;
+using test::temp_dir;
+
+// A run small enough to train in seconds: 3x3-cell mazes at 16 px, 4 codes of 4x4 neurons.
+std::string write_tiny_config(const std::string& dir) {
+  Json over = {{"cann", {{"n", 4}}},
+               {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
+               {"model", {{"static_modules", 2}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
+               {"train", {{"steps", 4}, {"batch", 2}, {"clip", 4}, {"log_every", 1}, {"warmup", 2}}},
+               {"eval", {{"context", 3}, {"horizon", 4}, {"episodes", 3}, {"batch", 2}, {"fd_episodes", 16}}}};
+  const auto path = dir + "/tiny.json";
+  save_json(path, over);
+  return path;
+}
+
+TEST(FirstUse, FeatureNetTrainsUnderTheCallersNoGradGuard) {
+  // gcq eval holds a NoGradGuard when it first needs gcqnet-v1 and trains it then.
+  const auto dir = temp_dir("featnet_nograd");
+  torch::NoGradGuard no_grad;
+  GcqNetTrainOptions o;
+  o.limit = 128;
+  o.batch = 64;
+  EXPECT_NO_THROW(train_gcqnet(dir + "/net.pt", o));
+  EXPECT_TRUE(file_exists(dir + "/net.pt"));
+  fs::remove_all(dir);
+}
+
+TEST(FirstUse, EvalTrainsTheFeatureNetIntoAnEmptyCache) {
+  const auto dir = temp_dir("eval_empty_cache");
+  const auto cfg = write_tiny_config(dir), run = dir + "/run", cache = dir + "/cache";
+  auto r = gcq_cli("train --config " + cfg + " --run " + run);
+  ASSERT_EQ(r.code, 0) << r.out;
+  // GCQ_CACHE points at a folder that does not exist yet; the user's own cache is never read.
+  r = gcq_cli("eval --run " + run, "GCQ_CACHE=" + cache + " HOME=" + dir + "/nohome");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("training the FD-gcqnet feature network once into " + cache + "/gcqnet-v1.pt"), std::string::npos)
+      << r.out;
+  EXPECT_TRUE(file_exists(cache + "/gcqnet-v1.pt"));
+  EXPECT_FALSE(fs::exists(dir + "/nohome"));
+  ASSERT_TRUE(file_exists(run + "/eval/report.html"));
+  const auto m = load_json(run + "/eval/metrics.json");
+  EXPECT_TRUE(m["heldout_episodes"]["fd"].contains("gcqnet-v1")) << m["heldout_episodes"].dump();
+  // The second evaluation finds the cached network and trains nothing.
+  r = gcq_cli("eval --run " + run, "GCQ_CACHE=" + cache);
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_EQ(r.out.find("training the FD-gcqnet"), std::string::npos) << r.out;
+  fs::remove_all(dir);
+}
+
+TEST(FirstUse, QuickMainJobRunsFromACleanState) {
+  // The README's first command, ./scripts/run.sh, in its quick form: a fresh run folder and
+  // an empty cache, on the build this test belongs to.
+  const auto dir = temp_dir("quick_main_job");
+  const auto build = fs::path(GCQ_CLI_PATH).parent_path().string();
+  const auto env = "GCQ_SKIP_SETUP=1 GCQ_BUILD_DIR=" + build + " GCQ_RUN=" + dir + "/run GCQ_CACHE=" + dir + "/cache";
+  const auto r = test::shell(env + " " + std::string(GCQ_SOURCE_DIR) + "/scripts/run.sh --quick");
+  ASSERT_EQ(r.code, 0) << r.out.substr(r.out.size() > 4000 ? r.out.size() - 4000 : 0);
+  for (const char* f : {"checkpoint.pt", "eval/report.html", "eval/metrics.json", "predict/predict_heldout.png",
+                        "predict/predict_unseen.png", "inverse/report.html", "plan/report.html", "cann/bump.png"})
+    EXPECT_TRUE(file_exists(dir + "/run/" + f)) << f;
+  EXPECT_TRUE(file_exists(dir + "/cache/gcqnet-v1.pt"));
+  EXPECT_NE(r.out.find("reports: " + dir + "/run/eval/report.html"), std::string::npos);
+  fs::remove_all(dir);
+}
+
+TEST(FirstUse, ResumingAFinishedRunSaysSo) {
+  const auto dir = temp_dir("resume_finished");
+  const auto cfg = write_tiny_config(dir), run = dir + "/run";
+  ASSERT_EQ(gcq_cli("train --config " + cfg + " --run " + run).code, 0);
+  const auto r = gcq_cli("train --config " + cfg + " --run " + run + " --resume");
+  EXPECT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("is already trained (step 4 of train.steps = 4); nothing to do"), std::string::npos) << r.out;
+  EXPECT_EQ(r.out.find("trained 4 steps in"), std::string::npos) << r.out;
+  fs::remove_all(dir);
+}
+
+TEST(ErrorLine, LibTorchErrorsAreOneLineUnlessDebugging) {
+  try {
+    TORCH_CHECK(false, "element 0 of tensors does not require grad");
+  } catch (const c10::Error& e) {
+    const auto line = error_line("gcq eval", e);
+    EXPECT_EQ(line.find('\n'), std::string::npos) << line;
+    EXPECT_EQ(line.rfind("gcq eval: error: [LibTorch] element 0 of tensors does not require grad", 0), 0u) << line;
+    EXPECT_NE(line.find("--debug"), std::string::npos);
+    const auto full = error_line("gcq eval", e, /*debug=*/true);
+    EXPECT_NE(full.find("Exception raised from"), std::string::npos) << full;
+  }
+  // gcq's own errors are printed whole: some list one difference per line on purpose.
+  const Error mine("[gcq train] a.pt: the checkpoint was written with another config:\n  model.width: 128 vs 64");
+  EXPECT_EQ(error_line("gcq train", mine), std::string("gcq train: error: ") + mine.what());
+}
+
+TEST(ErrorLine, TheProgramPrintsOneLineNamingTheCommand) {
+  // main() prints every exception through error_line (tested above for LibTorch's).
+  const auto dir = temp_dir("cli_torch_error");
+  const auto r = gcq_cli("eval --run " + dir + "/none");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_EQ(r.out.rfind("gcq eval: error: ", 0), 0u) << r.out;
+  EXPECT_EQ(r.out.find("frame #"), std::string::npos) << r.out;
+  EXPECT_EQ(std::count(r.out.begin(), r.out.end(), '\n'), 1) << r.out;
+  fs::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace gcq
