@@ -39,6 +39,7 @@ add_library(gcq
   src/features.cpp
   src/report.cpp
   src/world_model.cpp
+  src/map_metrics.cpp
   src/planning.cpp
   src/train.cpp
   src/experiment.cpp
@@ -71,6 +72,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_features.cpp
     tests/test_report.cpp
     tests/test_first_use.cpp
+    tests/test_map_metrics.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

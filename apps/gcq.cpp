@@ -274,13 +274,16 @@ int main(int argc, char** argv) {
       const auto m = gcq::evaluate_world_model(run_dir, eval_out.empty() ? run_dir + "/eval" : eval_out, overrides);
       for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
         const auto& s = m[set];
-        std::printf("%s: PSNRr %.2f dB, agent accuracy in context %.1f%%", set, s["psnr_r"].get<double>(),
-                    100 * s["agent_accuracy_r"].get<double>());
+        std::printf("%s: PSNRr %.2f dB, agent %.1f%%, goal %.1f%% in context (strict)", set, s["psnr_r"].get<double>(),
+                    100 * s["agent_accuracy_r"].get<double>(), 100 * s["goal_accuracy_r"].get<double>());
         for (const char* h : {"at_1", "at_32", "at_128"})
           if (s.contains(h))
-            std::printf(" | H=%s: PSNRp %.2f dB, agent %.1f%%", h + 3, s[h]["psnr_p"].get<double>(),
-                        100 * s[h]["agent_accuracy_p"].get<double>());
-        std::printf("\n");
+            std::printf(" | H=%s: PSNRp %.2f dB, agent %.1f%%, goal %.1f%% (repeat last frame: %.2f dB, agent %.1f%%)", h + 3,
+                        s[h]["psnr_p"].get<double>(), 100 * s[h]["agent_accuracy_p"].get<double>(),
+                        100 * s[h]["goal_accuracy_p"].get<double>(), s[h]["repeat_last_psnr_p"].get<double>(),
+                        100 * s[h]["repeat_last_agent_accuracy_p"].get<double>());
+        std::printf(" | map: moves exact %.1f%%, stays exact %.1f%%\n", 100 * s["map"]["moves_exact"].get<double>(),
+                    100 * s["map"]["stays_exact"].get<double>());
       }
       std::fflush(stdout);
       std::cout << "(PSNR: " << m["psnr"].get<std::string>() << ") -> "

@@ -219,7 +219,7 @@ const Schema& schema() {
     s.add("train.checkpoint_every", 100, "steps between checkpoints", int_in(1, 100000000));
     s.add("eval.context", 8, "context frames L matched before predicting", int_in(1, 100000));
     s.add("eval.horizon", 128, "predicted frames H", int_in(1, 100000));
-    s.add("eval.episodes", 32, "episodes per evaluation set", int_in(1, 100000));
+    s.add("eval.episodes", 256, "episodes per evaluation set", int_in(1, 100000));
     s.add("eval.batch", 8, "episodes per evaluation batch", int_in(1, 4096));
     s.add("eval.fd", true, "measure feature distances (FD-gcqnet; FID with eval.inception)", boolean);
     s.add("eval.fd_episodes", 256, "episodes (samples per horizon) for the feature distances", int_in(2, 1000000));

@@ -124,6 +124,28 @@ Location locate_raw(const T* frame, Rgb colour, const MazeGeometry& g) {
   return best;
 }
 
+template <class T>
+TileCount count_raw(const T* frame, Rgb colour, const MazeGeometry& g) {
+  const float target[3] = {channel(colour.r), channel(colour.g), channel(colour.b)};
+  TileCount out;
+  int64_t tr = -1, tc = -1;
+  for (int64_t r = 0; r < g.tiles; ++r)
+    for (int64_t c = 0; c < g.tiles; ++c) {
+      const int64_t y0 = g.tile_origin(r), x0 = g.tile_origin(c);
+      double sum = 0;
+      for (int64_t y = y0; y < y0 + g.pixels; ++y) {
+        const T* px = frame + (y * g.image + x0) * 3;
+        for (int64_t x = 0; x < g.pixels; ++x, px += 3) {
+          const float d0 = channel(px[0]) - target[0], d1 = channel(px[1]) - target[1], d2 = channel(px[2]) - target[2];
+          sum += std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+        }
+      }
+      if (sum <= kMazeCloseDistance * static_cast<double>(g.pixels * g.pixels)) ++out.count, tr = r, tc = c;
+    }
+  if (out.count == 1 && tr % 2 == 1 && tc % 2 == 1) out.cell = {tr / 2, tc / 2};
+  return out;
+}
+
 // Index of the nearest palette colour: 0 floor, 1 wall, 2 agent, 3 goal.
 template <class T>
 int nearest_palette(const T* px) {
@@ -649,6 +671,59 @@ torch::Tensor locate_cells(const torch::Tensor& frames, Rgb colour, const MazeGe
       o[2 * i] = loc.cell.row, o[2 * i + 1] = loc.cell.col;
     }
   });
+  return out;
+}
+
+TileCount count_colour_tiles(const torch::Tensor& frame, Rgb colour, const MazeGeometry& geometry) {
+  const char* op = "gcq::count_colour_tiles";
+  GCQ_CHECK(frame.dim() == 3, op, "expected one frame (H, W, 3), got " << shape_str(frame.sizes()));
+  const auto f = frames_checked(op, "frame", frame, geometry);
+  return with_pixels(f, [&](const auto* p) { return count_raw(p, colour, geometry); });
+}
+
+torch::Tensor strict_object_hits(const torch::Tensor& frames, Rgb colour, const torch::Tensor& cells,
+                                 const torch::Tensor& visible, const MazeGeometry& geometry) {
+  const char* op = "gcq::strict_object_hits";
+  const auto f = frames_checked(op, "frames", frames, geometry);
+  std::vector<int64_t> lead(frames.sizes().begin(), frames.sizes().end() - 3), with2 = lead;
+  with2.push_back(2);
+  GCQ_CHECK(cells.sizes() == torch::IntArrayRef(with2), op,
+            "cells must be " << shape_str(with2) << " for frames " << shape_str(frames.sizes()) << ", got "
+                             << shape_str(cells.sizes()));
+  GCQ_CHECK(!visible.defined() || visible.sizes() == torch::IntArrayRef(lead), op,
+            "visible must be " << shape_str(lead) << ", got " << shape_str(visible.sizes()));
+  const auto c = cells.to(torch::kInt64).contiguous();
+  const auto v = visible.defined() ? visible.to(torch::kBool).contiguous() : torch::ones(lead, torch::kBool);
+  auto out = torch::zeros(lead, torch::kBool);
+  const int64_t frame_size = geometry.image * geometry.image * 3, n = out.numel();
+  const int64_t* cp = c.data_ptr<int64_t>();
+  const bool* vp = v.data_ptr<bool>();
+  bool* o = out.data_ptr<bool>();
+  with_pixels(f, [&](const auto* base) {
+    for (int64_t i = 0; i < n; ++i) {
+      const TileCount t = count_raw(base + i * frame_size, colour, geometry);
+      o[i] = vp[i] ? (t.count == 1 && t.cell == Cell{cp[2 * i], cp[2 * i + 1]}) : t.count == 0;
+    }
+  });
+  return out;
+}
+
+const MazeObject kMazeObjects[2] = {{"agent", kMazeAgent}, {"goal", kMazeGoal}};
+
+std::map<std::string, torch::Tensor> maze_object_hits(const torch::Tensor& frames, const torch::Tensor& positions,
+                                                      const torch::Tensor& goals, const MazeGeometry& geometry) {
+  const char* op = "gcq::maze_object_hits";
+  GCQ_CHECK(frames.dim() == 5, op, "frames must be (E, T, H, W, 3), got " << shape_str(frames.sizes()));
+  const int64_t E = frames.size(0), T = frames.size(1);
+  GCQ_CHECK(positions.sizes() == torch::IntArrayRef({E, T, 2}) && goals.sizes() == torch::IntArrayRef({E, 2}), op,
+            "positions must be (E, T, 2) = (" << E << ", " << T << ", 2) and goals (E, 2), got "
+                                               << shape_str(positions.sizes()) << " and " << shape_str(goals.sizes()));
+  const auto pos = positions.to(torch::kInt64), goal = goals.to(torch::kInt64).unsqueeze(1).expand({E, T, 2});
+  const auto goal_visible = (pos != goal).any(-1);  // the agent is drawn over the goal
+  std::map<std::string, torch::Tensor> out;
+  out["agent"] = strict_object_hits(frames, kMazeAgent, pos, torch::Tensor(), geometry);
+  out["goal"] = strict_object_hits(frames, kMazeGoal, goal.contiguous(), goal_visible, geometry);
+  out["agent_lenient"] = (locate_cells(frames, kMazeAgent, geometry) == pos).all(-1);
   return out;
 }
 

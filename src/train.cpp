@@ -10,6 +10,7 @@
 #include "gcq/common.h"
 #include "gcq/features.h"
 #include "gcq/io.h"
+#include "gcq/map_metrics.h"
 #include "gcq/metrics.h"
 #include "gcq/report.h"
 
@@ -415,12 +416,142 @@ void bump_image(GcqWorldModel& model, const Json& cfg, const MazeDataset& data, 
 
 }  // namespace
 
+namespace {
+
+double mean_of(const Json& v) {
+  double s = 0;
+  for (const auto& x : v) s += x.get<double>();
+  return v.empty() ? std::nan("") : s / static_cast<double>(v.size());
+}
+
+// Sums per horizon step of one predictor's scores; means on output.
+struct HorizonScores {
+  explicit HorizonScores(int64_t H) : psnr(H, 0), ssim(H, 0), mse(H, 0), agent(H, 0), lenient(H, 0), goal(H, 0), wall(H, 0) {}
+  // pred, truth (b, H, 3, h, w); positions (b, H, 2); goals (b, 2)
+  void add(const torch::Tensor& pred, const torch::Tensor& truth, const torch::Tensor& positions, const torch::Tensor& goals,
+           const MazeGeometry& geom) {
+    const int64_t b = pred.size(0), H = pred.size(1);
+    auto p = gcq::psnr(pred.flatten(0, 1), truth.flatten(0, 1)).view({b, H}).sum(0);
+    auto s = gcq::ssim(pred.flatten(0, 1), truth.flatten(0, 1)).view({b, H}).sum(0);
+    auto e = (pred - truth).pow(2).to(torch::kFloat64).flatten(2).mean(2).sum(0);  // (H,)
+    auto hits = maze_object_hits(to_hwc(pred), positions, goals, geom);
+    auto a = hits["agent"].to(torch::kFloat64).sum(0), l = hits["agent_lenient"].to(torch::kFloat64).sum(0);
+    auto g = hits["goal"].to(torch::kFloat64).sum(0);
+    for (int64_t h = 0; h < H; ++h) {
+      psnr[h] += p[h].item<double>(), ssim[h] += s[h].item<double>(), mse[h] += e[h].item<double>();
+      agent[h] += a[h].item<double>(), lenient[h] += l[h].item<double>(), goal[h] += g[h].item<double>();
+      wall[h] += wall_pixel_error(to_hwc(pred.select(1, h)), to_hwc(truth.select(1, h)), geom) * static_cast<double>(b);
+    }
+    episodes += b;
+  }
+  Json to_json() const {
+    auto mean = [&](const std::vector<double>& v) {
+      std::vector<double> out(v.size());
+      for (size_t i = 0; i < v.size(); ++i) out[i] = v[i] / static_cast<double>(std::max<int64_t>(1, episodes));
+      return out;
+    };
+    std::vector<double> pm = mean(mse);
+    for (auto& v : pm) v = -10.0 * std::log10(std::max(v, 1e-10));
+    return {{"psnr_p", mean(psnr)}, {"psnr_of_mse_p", pm}, {"ssim_p", mean(ssim)}, {"agent_accuracy_p", mean(agent)},
+            {"agent_lenient_p", mean(lenient)}, {"goal_accuracy_p", mean(goal)}, {"wall_error_p", mean(wall)}};
+  }
+  std::vector<double> psnr, ssim, mse, agent, lenient, goal, wall;
+  int64_t episodes = 0;
+};
+
+// Single-frame codes (B, T, M) of latents (B, T, M, D): each frame matched on its own.
+torch::Tensor single_frame_codes(const GcqWorldModel& model, const torch::Tensor& latents) {
+  const int64_t B = latents.size(0), T = latents.size(1), M = latents.size(2);
+  const auto& q = model->quantizer();
+  auto flat = latents.reshape({B * T, 1, M, latents.size(3)});
+  auto zero = torch::zeros({B * T, 1, M, 2}, torch::kInt64);
+  return match(q.codebook(), flat, zero, q.options().matcher).view({B, T, M});
+}
+
+// One evaluation set (held-out episodes of training mazes, or unseen mazes): reconstruction
+// of the L context frames, prediction of H frames, the repeat-last-frame baseline scored
+// the same way, and the equivariance of the moving modules' codes over all L + H frames.
+Json evaluate_set(GcqWorldModel& model, const Json& cfg, bool unseen, const MazeGeometry& geom) {
+  const int64_t L = geti(cfg, "eval.context"), H = geti(cfg, "eval.horizon"), batch = geti(cfg, "eval.batch");
+  const auto data = generate_maze_dataset(heldout_data_config(cfg, unseen, L + H));
+  const int64_t E = std::min<int64_t>(data.episodes(), geti(cfg, "eval.episodes"));
+  HorizonScores rec_s(L), pred_s(H), repeat_s(H);
+  std::vector<torch::Tensor> used;
+  std::vector<int64_t> moving;
+  const auto& map = model->quantizer().action_map();
+  for (int64_t m = 0; m < map.num_modules(); ++m)
+    if (map.module_group[m] >= 0) moving.push_back(m);
+  MapEquivariance in_context, beyond;
+  for (int64_t e0 = 0; e0 < E; e0 += batch) {
+    const int64_t b = std::min(batch, E - e0);
+    auto frames = to_chw(data.frames.narrow(0, e0, b));  // (b, L+H, 3, h, w)
+    auto actions = data.actions.narrow(0, e0, b);        // (b, L+H-1)
+    auto pos = data.positions.narrow(0, e0, b);          // (b, L+H, 2)
+    auto goals = data.goals.narrow(0, e0, b);            // (b, 2)
+    auto ctx = frames.narrow(1, 0, L);
+    auto rec = model->forward(ctx, actions.narrow(1, 0, L - 1));
+    used.push_back(rec.quant.indices);
+    rec_s.add(rec.frames, ctx, pos.narrow(1, 0, L), goals, geom);
+    auto pred = model->predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));  // (b, H, 3, h, w)
+    auto truth = frames.narrow(1, L, H);
+    pred_s.add(pred, truth, pos.narrow(1, L, H), goals, geom);
+    auto repeat = ctx.narrow(1, L - 1, 1).expand_as(truth).contiguous();
+    repeat_s.add(repeat, truth, pos.narrow(1, L, H), goals, geom);
+    // The map: single-frame readings of every frame against the context match's trajectory.
+    const auto& q = model->quantizer();
+    auto shifts = q.shifts(actions);  // (b, L+H, M, 2)
+    auto single = single_frame_codes(model, model->encode(frames));
+    auto base = match(q.codebook(), rec.latents, shifts.narrow(1, 0, L), q.options().matcher);
+    auto traj = trajectory_indices(q.codebook(), base, shifts);  // (b, L+H, M)
+    in_context.add(map_equivariance(q.codebook(), single.narrow(1, 0, L), traj.narrow(1, 0, L), shifts.narrow(1, 0, L), moving));
+    beyond.add(map_equivariance(q.codebook(), single.narrow(1, L - 1, H + 1), traj.narrow(1, L - 1, H + 1),
+                                shifts.narrow(1, L - 1, H + 1), moving));
+  }
+  const auto usage = code_usage(torch::cat(used), model->quantizer().codebook().size());
+  const Json r = rec_s.to_json(), p = pred_s.to_json();
+  Json set = {{"episodes", E},
+              {"mazes", unseen ? "unseen" : "training mazes, held-out episodes"},
+              {"psnr_r", mean_of(r["psnr_p"])},
+              {"ssim_r", mean_of(r["ssim_p"])},
+              {"agent_accuracy_r", mean_of(r["agent_accuracy_p"])},
+              {"agent_lenient_r", mean_of(r["agent_lenient_p"])},
+              {"goal_accuracy_r", mean_of(r["goal_accuracy_p"])},
+              {"codes_used", usage.used},
+              {"code_perplexity", usage.perplexity},
+              {"repeat_last", repeat_s.to_json()}};
+  for (auto& [k, v] : p.items()) set[k] = v;
+  Json eq = in_context.to_json();
+  const Json eb = beyond.to_json();
+  eq["clip_agreement_context"] = eq["clip_agreement"];
+  eq["clip_agreement_prediction"] = eb["clip_agreement"];  // frames L .. L+H-1 (and the last context frame)
+  eq["moves_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.move_exact) + MapEquivariance::total(beyond.move_exact),
+                                             MapEquivariance::total(in_context.moves) + MapEquivariance::total(beyond.moves));
+  eq["stays_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.stay_exact) + MapEquivariance::total(beyond.stay_exact),
+                                             MapEquivariance::total(in_context.stays) + MapEquivariance::total(beyond.stays));
+  eq["modules"] = moving;
+  eq["per_module_prediction"] = eb["per_module"];
+  eq.erase("clip_agreement");
+  set["map"] = eq;
+  for (int64_t h : {1, 32, 128})
+    if (h <= H)
+      set["at_" + std::to_string(h)] = {{"psnr_p", p["psnr_p"][h - 1]},
+                                         {"ssim_p", p["ssim_p"][h - 1]},
+                                         {"agent_accuracy_p", p["agent_accuracy_p"][h - 1]},
+                                         {"agent_lenient_p", p["agent_lenient_p"][h - 1]},
+                                         {"goal_accuracy_p", p["goal_accuracy_p"][h - 1]},
+                                         {"repeat_last_psnr_p", set["repeat_last"]["psnr_p"][h - 1]},
+                                         {"repeat_last_agent_accuracy_p", set["repeat_last"]["agent_accuracy_p"][h - 1]}};
+  return set;
+}
+
+}  // namespace
+
 Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides) {
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
   schema().merge(cfg, overrides, "command line");
   torch::NoGradGuard no_grad;
-  const int64_t L = geti(cfg, "eval.context"), H = geti(cfg, "eval.horizon"), batch = geti(cfg, "eval.batch");
+  const int64_t L = geti(cfg, "eval.context"), H = geti(cfg, "eval.horizon");
   GCQ_CHECK(L >= 1 && H >= 1, "gcq eval", "eval.context and eval.horizon must be >= 1");
   make_dirs(out_dir);
   Json metrics = {{"psnr", "dB, mean over images of the per-image PSNR, data range 1"},
@@ -430,63 +561,21 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                   {"run", run_dir}};
   const auto geom = maze_geometry(train_data_config(cfg).maze);
   PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
-  PlotSpec agent_plot{"Agent in the right cell against horizon", "prediction step", "fraction of frames", {}};
+  PlotSpec agent_plot{"Objects drawn right (strict) against horizon", "prediction step", "fraction of frames", {}};
   PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
   for (bool unseen : {false, true}) {
-    const auto data = generate_maze_dataset(heldout_data_config(cfg, unseen, L + H));
-    const int64_t E = std::min<int64_t>(data.episodes(), geti(cfg, "eval.episodes"));
-    std::vector<double> p_h(H, 0), s_h(H, 0), a_h(H, 0), w_h(H, 0);
-    double psnr_r = 0, ssim_r = 0, agent_r = 0;
-    std::vector<torch::Tensor> used;
-    for (int64_t e0 = 0; e0 < E; e0 += batch) {
-      const int64_t b = std::min(batch, E - e0);
-      auto frames = to_chw(data.frames.narrow(0, e0, b));  // (b, L+H, 3, h, w)
-      auto actions = data.actions.narrow(0, e0, b);        // (b, L+H-1)
-      auto pos = data.positions.narrow(0, e0, b);
-      auto ctx = frames.narrow(1, 0, L);
-      auto rec = model->forward(ctx, actions.narrow(1, 0, L - 1));
-      used.push_back(rec.quant.indices);
-      psnr_r += psnr(rec.frames.flatten(0, 1), ctx.flatten(0, 1)).sum().item<double>();
-      ssim_r += ssim(rec.frames.flatten(0, 1), ctx.flatten(0, 1)).sum().item<double>();
-      agent_r += agent_accuracy(to_hwc(rec.frames), pos.narrow(1, 0, L), geom) * b * L;
-      auto pred = model->predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));  // (b, H, 3, h, w)
-      auto truth = frames.narrow(1, L, H);
-      auto p = psnr(pred.flatten(0, 1), truth.flatten(0, 1)).view({b, H}).sum(0);
-      auto s = ssim(pred.flatten(0, 1), truth.flatten(0, 1)).view({b, H}).sum(0);
-      auto cells = locate_cells(to_hwc(pred), kMazeAgent, geom);               // (b, H, 2)
-      auto hit = (cells == pos.narrow(1, L, H)).all(-1).to(torch::kFloat64).sum(0);  // (H,)
-      for (int64_t h = 0; h < H; ++h) {
-        p_h[h] += p[h].item<double>();
-        s_h[h] += s[h].item<double>();
-        a_h[h] += hit[h].item<double>();
-        w_h[h] += wall_pixel_error(to_hwc(pred.select(1, h)), to_hwc(truth.select(1, h)), geom) * b;
-      }
-    }
-    for (int64_t h = 0; h < H; ++h) p_h[h] /= E, s_h[h] /= E, a_h[h] /= E, w_h[h] /= E;
-    const auto usage = code_usage(torch::cat(used), model->quantizer().codebook().size());
-    auto at = [&](const std::vector<double>& v, int64_t h) { return h <= H ? v[h - 1] : std::nan(""); };
-    Json set = {{"episodes", E},
-                {"mazes", unseen ? "unseen" : "training mazes, held-out episodes"},
-                {"psnr_r", psnr_r / (E * L)},
-                {"ssim_r", ssim_r / (E * L)},
-                {"agent_accuracy_r", agent_r / (E * L)},
-                {"psnr_p", p_h},
-                {"ssim_p", s_h},
-                {"agent_accuracy_p", a_h},
-                {"wall_error_p", w_h},
-                {"codes_used", usage.used},
-                {"code_perplexity", usage.perplexity}};
-    for (int64_t h : {1, 32, 128})
-      if (h <= H) {
-        set["at_" + std::to_string(h)] = {{"psnr_p", at(p_h, h)}, {"ssim_p", at(s_h, h)}, {"agent_accuracy_p", at(a_h, h)}};
-      }
     const std::string name = unseen ? "unseen_mazes" : "heldout_episodes";
-    metrics[name] = set;
+    metrics[name] = evaluate_set(model, cfg, unseen, geom);
+    const auto& set = metrics[name];
     std::vector<double> xs(H);
     for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
-    psnr_plot.series.push_back({name, xs, p_h});
-    agent_plot.series.push_back({name, xs, a_h});
-    ssim_plot.series.push_back({name, xs, s_h});
+    psnr_plot.series.push_back({name, xs, set["psnr_p"].get<std::vector<double>>()});
+    psnr_plot.series.push_back({name + " repeat last frame", xs, set["repeat_last"]["psnr_p"].get<std::vector<double>>()});
+    agent_plot.series.push_back({name + " agent (strict)", xs, set["agent_accuracy_p"].get<std::vector<double>>()});
+    agent_plot.series.push_back({name + " goal (strict)", xs, set["goal_accuracy_p"].get<std::vector<double>>()});
+    agent_plot.series.push_back({name + " agent, repeat last frame", xs,
+                                 set["repeat_last"]["agent_accuracy_p"].get<std::vector<double>>()});
+    ssim_plot.series.push_back({name, xs, set["ssim_p"].get<std::vector<double>>()});
   }
   // Feature distances per horizon, with the real-vs-real floor.
   std::vector<int64_t> fd_h;
@@ -530,19 +619,42 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   report.paragraph("PSNR is the mean over images of the per-image PSNR (data range 1). SSIM: Gaussian window 11x11, "
                    "sigma 1.5, K1 = 0.01, K2 = 0.03. Context L = " + std::to_string(L) + " frames, horizon H = " +
                    std::to_string(H) + ".");
-  Table summary = {{"set", "episodes", "PSNRr (dB)", "SSIMr", "agent acc. r", "PSNRp H=1", "PSNRp H=" + std::to_string(H),
-                    "agent acc. H=1", "agent acc. H=" + std::to_string(H), "codes used", "perplexity"}};
+  auto pct = [](const Json& v) { return fmt(100 * v.get<double>(), 1) + "%"; };
+  Table summary = {{"set", "predictor", "episodes", "PSNRr (dB)", "agent r", "goal r", "PSNRp H=1", "PSNRp H=" + std::to_string(H),
+                    "agent H=1", "agent H=" + std::to_string(H), "goal H=" + std::to_string(H),
+                    "agent lenient H=" + std::to_string(H), "wall error H=" + std::to_string(H)}};
   for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
     const auto& m = metrics[name];
-    const auto& p = m["psnr_p"];
-    const auto& a = m["agent_accuracy_p"];
-    summary.push_back({name, std::to_string(m["episodes"].get<int64_t>()), fmt(m["psnr_r"]), fmt(m["ssim_r"], 3),
-                       fmt(100 * m["agent_accuracy_r"].get<double>(), 1) + "%", fmt(p[0]), fmt(p[H - 1]),
-                       fmt(100 * a[0].get<double>(), 1) + "%", fmt(100 * a[H - 1].get<double>(), 1) + "%",
-                       std::to_string(m["codes_used"].get<int64_t>()), fmt(m["code_perplexity"], 1)});
+    for (const bool repeat : {false, true}) {
+      const auto& p = repeat ? m["repeat_last"] : m;
+      summary.push_back({name, repeat ? "repeat last frame" : "GCQ", std::to_string(m["episodes"].get<int64_t>()),
+                         repeat ? "" : fmt(m["psnr_r"]), repeat ? "" : pct(m["agent_accuracy_r"]),
+                         repeat ? "" : pct(m["goal_accuracy_r"]), fmt(p["psnr_p"][0]), fmt(p["psnr_p"][H - 1]),
+                         pct(p["agent_accuracy_p"][0]), pct(p["agent_accuracy_p"][H - 1]), pct(p["goal_accuracy_p"][H - 1]),
+                         pct(p["agent_lenient_p"][H - 1]), fmt(100 * p["wall_error_p"][H - 1].get<double>(), 2) + "%"});
+    }
+  }
+  Table map_table = {{"set", "moves exact", "stays exact", "single frame = clip code (context)",
+                      "single frame = predicted code (beyond context)", "per module: moves exact"}};
+  for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+    const auto& q = metrics[name]["map"];
+    std::string per;
+    for (const auto& pm : q["per_module"]) per += (per.empty() ? "" : ", ") + fmt(100 * pm["moves_exact"].get<double>(), 0) + "%";
+    map_table.push_back({name, pct(q["moves_exact"]), pct(q["stays_exact"]), pct(q["clip_agreement_context"]),
+                         pct(q["clip_agreement_prediction"]), per});
   }
   report.heading("Reconstruction and prediction");
+  report.paragraph("Objects are counted strictly: a frame draws the agent right when exactly one tile shows its colour "
+                   "(mean distance <= 0.25) and that tile is the agent's cell; the goal likewise (and no goal tile while "
+                   "the agent stands on it). Lenient: the cell nearest the agent's colour is right. Every figure stands "
+                   "next to the repeat-last-frame predictor (the last context frame, repeated).");
   report.table(summary);
+  report.heading("The cognitive map");
+  report.paragraph("Moving modules, each frame's code read on its own: the fraction of steps whose change of reading "
+                   "equals the codebook shift of the effective action (moves and stays separately), and the fraction of "
+                   "frames whose reading equals the trajectory code of the context match (in context, and beyond it, "
+                   "where predictions use those codes).");
+  report.table(map_table);
   if (fd) {
     report.heading("Feature distances");
     report.paragraph("FD-gcqnet is the Frechet distance on the project's own gcqnet-v1 features (Fashion-MNIST-trained; "

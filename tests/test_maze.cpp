@@ -419,6 +419,76 @@ TEST(MazeMetrics, LocateFindsTheAgentInCleanNoisyAndBlurredFrames) {
             std::string::npos);
 }
 
+TEST(MazeMetrics, StrictObjectCountsNeedExactlyOneBlobInTheRightCell) {
+  const auto cfg = maze_config(7, 32);
+  const auto g = maze_geometry(cfg);
+  const auto m = Maze::generate(cfg, 4);
+  const Cell agent{2, 3}, goal{5, 1};
+  const auto clean = m.render(agent, goal).to(torch::kFloat32) / 255.0;  // (H, W, 3)
+  auto tile_of = [&](torch::Tensor f, Cell c) {
+    return f.narrow(0, g.tile_origin(2 * c.row + 1), g.pixels).narrow(1, g.tile_origin(2 * c.col + 1), g.pixels);
+  };
+  auto paint = [&](torch::Tensor f, Cell c, Rgb colour, double alpha) {
+    auto t = tile_of(f, c);
+    const auto col = torch::tensor({colour.r / 255.0, colour.g / 255.0, colour.b / 255.0}, torch::kFloat32);
+    t.copy_(t * (1 - alpha) + col * alpha);
+  };
+  auto hits = [&](const torch::Tensor& f) {
+    const auto pos = torch::tensor({agent.row, agent.col}).view({1, 1, 2});
+    const auto goals = torch::tensor({goal.row, goal.col}).view({1, 2});
+    return maze_object_hits(f.view({1, 1, 32, 32, 3}), pos, goals, g);
+  };
+  // The right agent and goal.
+  auto h = hits(clean);
+  EXPECT_TRUE(h["agent"].item<bool>());
+  EXPECT_TRUE(h["goal"].item<bool>());
+  EXPECT_EQ(count_colour_tiles(clean, kMazeAgent, g).count, 1);
+  EXPECT_EQ(count_colour_tiles(clean, kMazeAgent, g).cell, agent);
+  // No agent: floor where it was. Strict fails; the lenient reading picks some cell anyway.
+  auto none = clean.clone();
+  paint(none, agent, kMazeFloor, 1.0);
+  EXPECT_FALSE(hits(none)["agent"].item<bool>());
+  EXPECT_EQ(count_colour_tiles(none, kMazeAgent, g).count, 0);
+  // Two agents: the right one and another.
+  auto two = clean.clone();
+  paint(two, {0, 6}, kMazeAgent, 1.0);
+  h = hits(two);
+  EXPECT_FALSE(h["agent"].item<bool>());
+  EXPECT_EQ(count_colour_tiles(two, kMazeAgent, g).count, 2);
+  // A faint smear at the right place (40% of the colour over the floor) is not an agent.
+  auto faint = clean.clone();
+  paint(faint, agent, kMazeFloor, 1.0);
+  paint(faint, agent, kMazeAgent, 0.4);
+  h = hits(faint);
+  EXPECT_FALSE(h["agent"].item<bool>());
+  EXPECT_TRUE(h["agent_lenient"].item<bool>());
+  // The agent drawn one cell off.
+  auto off = clean.clone();
+  paint(off, agent, kMazeFloor, 1.0);
+  paint(off, {agent.row, agent.col + 1}, kMazeAgent, 1.0);
+  EXPECT_FALSE(hits(off)["agent"].item<bool>());
+  // A slightly noisy copy still counts.
+  torch::manual_seed(1);
+  EXPECT_TRUE(hits((clean + 0.03 * torch::randn_like(clean)).clamp(0, 1))["agent"].item<bool>());
+  // The goal dropped, or drawn twice.
+  auto nogoal = clean.clone();
+  paint(nogoal, goal, kMazeFloor, 1.0);
+  EXPECT_FALSE(hits(nogoal)["goal"].item<bool>());
+  EXPECT_TRUE(hits(nogoal)["agent"].item<bool>());
+  // The agent on the goal hides it: right when no goal is drawn, wrong when one is.
+  const auto on = m.render(goal, goal).to(torch::kFloat32) / 255.0;
+  const auto at_goal = torch::tensor({goal.row, goal.col}).view({1, 1, 2});
+  const auto goals = torch::tensor({goal.row, goal.col}).view({1, 2});
+  EXPECT_TRUE(maze_object_hits(on.view({1, 1, 32, 32, 3}), at_goal, goals, g)["goal"].item<bool>());
+  auto ghost = on.clone();
+  paint(ghost, {0, 0}, kMazeGoal, 1.0);
+  EXPECT_FALSE(maze_object_hits(ghost.view({1, 1, 32, 32, 3}), at_goal, goals, g)["goal"].item<bool>());
+  // Shapes are checked.
+  EXPECT_NE(error_of([&] { strict_object_hits(clean.view({1, 32, 32, 3}), kMazeAgent, torch::zeros({2, 2}),
+                                              torch::Tensor(), g); }).find("cells must be (1, 2)"),
+            std::string::npos);
+}
+
 TEST(MazeMetrics, WallPixelError) {
   const auto cfg = maze_config(7, 32);
   const auto g = maze_geometry(cfg);

@@ -7,6 +7,7 @@
 
 #include <cstdint>
 #include <nlohmann/json.hpp>
+#include <map>
 #include <optional>
 #include <string>
 #include <vector>
@@ -197,6 +198,38 @@ Location locate_colour(const torch::Tensor& frame, Rgb colour, const MazeGeometr
 torch::Tensor locate_cells(const torch::Tensor& frames, Rgb colour, const MazeGeometry& geometry);  // (..., 2) int64
 // Fraction of frames (..., H, W, 3) whose agent is located at positions (..., 2).
 double agent_accuracy(const torch::Tensor& frames, const torch::Tensor& positions, const MazeGeometry& geometry);
+
+// Strict object counts. A tile (any of the (2c+1)^2 tiles: cells, passages, walls) *shows* a
+// colour when the mean distance of its pixels to the colour is at most kMazeCloseDistance;
+// a faint smear does not. An object is drawn right when exactly one tile shows its colour
+// and that tile is the object's cell; an object that should be hidden (the goal under the
+// agent) is drawn right when no tile shows it. Two blobs, no blob, or one blob elsewhere are
+// wrong.
+struct TileCount {
+  int64_t count = 0;  // tiles that show the colour
+  Cell cell{-1, -1};  // with count == 1 and that tile a cell tile: its cell; else (-1, -1)
+};
+TileCount count_colour_tiles(const torch::Tensor& frame, Rgb colour, const MazeGeometry& geometry);  // (H, W, 3)
+// frames (..., H, W, 3), cells (..., 2) where the object is, visible (...) bool (an undefined
+// tensor: always visible) -> (...) bool, whether each frame draws the object right.
+torch::Tensor strict_object_hits(const torch::Tensor& frames, Rgb colour, const torch::Tensor& cells,
+                                 const torch::Tensor& visible, const MazeGeometry& geometry);
+
+// The objects a maze frame shows, each with its colour; the agent moves, the goal is fixed
+// per episode and hidden while the agent stands on it.
+struct MazeObject {
+  const char* name;
+  Rgb colour;
+};
+extern const MazeObject kMazeObjects[2];  // {"agent", kMazeAgent}, {"goal", kMazeGoal}
+
+// Per frame of decoded episodes (E, T, H, W, 3) with the agent at positions (E, T, 2) and the
+// goal at goals (E, 2): strict hits of every object of kMazeObjects, (E, T) bool each (by
+// name), and the lenient agent hit ("agent_lenient": the cell tile nearest the agent's colour
+// is its cell, whatever else is drawn).
+std::map<std::string, torch::Tensor> maze_object_hits(const torch::Tensor& frames, const torch::Tensor& positions,
+                                                      const torch::Tensor& goals, const MazeGeometry& geometry);
+
 // Over the pixels that are wall or floor in `truth` (agent and goal tiles and the margin
 // excluded): the fraction whose wall/not-wall class in `decoded` (nearest palette colour)
 // differs. decoded and truth are (..., H, W, 3) of one shape.
