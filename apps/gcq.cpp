@@ -208,6 +208,9 @@ int main(int argc, char** argv) {
                    "how greedy quantizes the goal observation: frame (on its own) or joint (with its clip, at a "
                    "displacement the moving modules share)")
       ->capture_default_str();
+  bool plan_ceiling = true;
+  plan->add_flag("!--no-ceiling", plan_ceiling,
+                 "skip the ceiling rows (greedy, map and lrta with perfect codes on the same pairs)");
   double plan_loops = -1;
   plan->add_option("--loops", plan_loops, "evaluate in mazes with this fraction of extra passages (default: the run's)");
   std::string plan_goal, plan_start = "0,0";
@@ -320,10 +323,9 @@ int main(int argc, char** argv) {
         return 0;
       }
       const auto m = gcq::evaluate_planning(run_dir, out, plan_pairs, planners,
-                                            {"", plan_max_steps, plan_context, plan_goal_read}, plan_loops);
+                                            {"", plan_max_steps, plan_context, plan_goal_read}, plan_loops, plan_ceiling);
       for (const char* set : {"training_mazes", "unseen_mazes"})
-        for (const auto& p : planners) {
-          const auto& r = m[set][p];
+        for (const auto& [p, r] : m[set].items()) {
           std::printf("%s, %s: %lld/%lld reached, path %.2fx shortest (mean over successes), %lld within 1.5x, %.1f ms/step\n",
                       set, p.c_str(), static_cast<long long>(r["success"].get<int64_t>()),
                       static_cast<long long>(plan_pairs), r["mean_path_ratio"].is_number() ? r["mean_path_ratio"].get<double>() : NAN,

@@ -109,12 +109,15 @@ constexpr double kAlignedPosStd = 0.02;
 // queries that attend jointly with the patch tokens. Every code sees the whole image.
 struct CodeReadoutImpl : torch::nn::Module {
   CodeReadoutImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
-      : aligned(c.codes >= tokens), extra(c.codes >= tokens ? c.codes - tokens : c.codes) {
+      : aligned(c.codes >= tokens), placed(c.spatial == "placed"), extra(c.codes >= tokens ? c.codes - tokens : c.codes) {
     pos = register_parameter("pos", normal({1, tokens, c.width}, aligned ? kAlignedPosStd : embed_std));
     if (!aligned) queries = register_parameter("queries", normal({1, extra, c.width}, embed_std));
     if (aligned && extra > 0) {
       spot = register_module("spot", torch::nn::Linear(c.width, extra));
-      to_code = register_parameter("to_code", normal({extra, tokens, c.code_dim}, 1.0 / std::sqrt(double(tokens))));
+      if (placed)
+        placement = register_buffer("placement", torch::zeros({tokens, c.code_dim}));
+      else
+        to_code = register_parameter("to_code", normal({extra, tokens, c.code_dim}, 1.0 / std::sqrt(double(tokens))));
     }
     transformer = register_module("transformer", Transformer(c));
     head = register_module("head", torch::nn::Linear(c.width, c.code_dim));
@@ -128,18 +131,26 @@ struct CodeReadoutImpl : torch::nn::Module {
     auto x = transformer(tokens + pos);  // (N, P, W)
     auto codes = head(x);                // (N, P, D)
     if (extra == 0) return codes;
-    auto spatial = torch::einsum("npe,epd->ned", {spot(x), to_code});  // (N, M - P, D)
-    return torch::cat({codes, spatial}, 1);                               // (N, M, D)
+    torch::Tensor spatial;
+    if (placed) {
+      auto heat = torch::softmax(spot(x), 1);                        // (N, P, M - P), sums to 1 over patches
+      spatial = torch::matmul(heat.transpose(1, 2), placement);     // (N, M - P, D)
+    } else {
+      spatial = torch::einsum("npe,epd->ned", {spot(x), to_code});  // (N, M - P, D)
+    }
+    return torch::cat({codes, spatial}, 1);  // (N, M, D)
   }
-  // Every spatial code starts as placement (P, D): a score at patch p adds placement[p].
-  void start_as(const torch::Tensor& placement) {
+  // Every spatial code starts as placement (P, D): a score at patch p adds placement[p]
+  // ("placed": the placement is fixed).
+  void start_as(const torch::Tensor& p) {
     torch::NoGradGuard no_grad;
-    if (to_code.defined()) to_code.copy_(placement.unsqueeze(0).expand_as(to_code));
+    if (to_code.defined()) to_code.copy_(p.unsqueeze(0).expand_as(to_code));
+    if (placement.defined()) placement.copy_(p);
   }
   int64_t spatial() const { return aligned && extra > 0 ? pos.size(1) : 0; }
-  bool aligned;
+  bool aligned, placed;
   int64_t extra;
-  torch::Tensor pos, queries, to_code;
+  torch::Tensor pos, queries, to_code, placement;
   torch::nn::Linear spot{nullptr};
   Transformer transformer{nullptr};
   torch::nn::Linear head{nullptr};
@@ -154,13 +165,18 @@ TORCH_MODULE(CodeReadout);
 // M < P, P learned patch queries attend jointly with the M code tokens (a learned query per
 // position is already a positional embedding). Returns the P patch tokens.
 struct CodeWriteInImpl : torch::nn::Module {
+  static constexpr int64_t kWindow = 9;  // "placed": the site and its 8 neighbours
   CodeWriteInImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
-      : aligned(c.codes >= tokens), patches(tokens), extra(c.codes >= tokens ? c.codes - tokens : 0) {
+      : aligned(c.codes >= tokens), placed(c.spatial == "placed"), patches(tokens),
+        extra(c.codes >= tokens ? c.codes - tokens : 0) {
     in = register_module("in", torch::nn::Linear(c.code_dim, c.width));
     const int64_t embedded = aligned ? tokens : c.codes;
     code_pos = register_parameter("code_pos", normal({1, embedded, c.width}, aligned ? kAlignedPosStd : embed_std));
     if (!aligned) queries = register_parameter("queries", normal({1, tokens, c.width}, embed_std));
-    if (extra > 0) {
+    if (extra > 0 && placed) {
+      window = register_buffer("window", torch::zeros({tokens * kWindow}, torch::kInt64));
+      place = register_module("place", torch::nn::Linear(extra * kWindow, c.width));
+    } else if (extra > 0) {
       to_map = register_parameter("to_map", normal({extra, c.code_dim, tokens}, 1.0 / std::sqrt(double(c.code_dim))));
       place = register_module("place", torch::nn::Linear(extra, c.width));
     }
@@ -173,22 +189,40 @@ struct CodeWriteInImpl : torch::nn::Module {
       return transformer(x).slice(1, M);                                         // (N, P, W)
     }
     auto x = in(z.slice(1, 0, patches)) + code_pos;  // (N, P, W)
-    if (extra > 0) x = x + place(torch::einsum("ned,edp->npe", {z.slice(1, patches), to_map}));
+    if (extra > 0 && placed) {
+      auto local = z.slice(1, patches).index_select(2, window);  // (N, M - P, P * 9)
+      local = local.view({N, extra, patches, kWindow}).permute({0, 2, 1, 3}).reshape({N, patches, extra * kWindow});
+      x = x + place(local);
+    } else if (extra > 0) {
+      x = x + place(torch::einsum("ned,edp->npe", {z.slice(1, patches), to_map}));
+    }
     return transformer(x);  // (N, P, W)
   }
   // Every spatial code starts as the transpose of placement (P, D), normalised so that the
-  // code placement[p] gives 1 at patch p.
+  // code placement[p] gives 1 at patch p. "placed": patch p reads the neuron where
+  // placement[p] peaks and its 8 torus neighbours (N = sqrt(D) neurons a side).
   void start_as(const torch::Tensor& placement) {
     torch::NoGradGuard no_grad;
     if (to_map.defined()) {
       auto t = placement.t() / placement.pow(2).sum(1).mean();  // (D, P)
       to_map.copy_(t.unsqueeze(0).expand_as(to_map));
     }
+    if (window.defined()) {
+      const int64_t D = placement.size(1), n = static_cast<int64_t>(std::lround(std::sqrt(double(D))));
+      const auto peak = placement.argmax(1);  // (P,)
+      auto w = window.accessor<int64_t, 1>();
+      for (int64_t p = 0; p < patches; ++p) {
+        const int64_t i = peak[p].item<int64_t>() / n, j = peak[p].item<int64_t>() % n;
+        int64_t k = 0;
+        for (int64_t di = -1; di <= 1; ++di)
+          for (int64_t dj = -1; dj <= 1; ++dj) w[p * kWindow + k++] = ((i + di + n) % n) * n + (j + dj + n) % n;
+      }
+    }
   }
-  bool aligned;
+  bool aligned, placed;
   int64_t patches, extra;
   torch::nn::Linear in{nullptr};
-  torch::Tensor code_pos, queries, to_map;
+  torch::Tensor code_pos, queries, to_map, window;
   torch::nn::Linear place{nullptr};
   Transformer transformer{nullptr};
 };
@@ -394,6 +428,8 @@ void check_common(const BackboneConfig& c) {
 }
 
 void check_transformer(const BackboneConfig& c) {
+  GCQ_CHECK(c.spatial == "learned" || c.spatial == "placed", kOp,
+            c.name << ": spatial must be 'learned' or 'placed', got '" << c.spatial << "'");
   check_positive("width", c.width);
   check_positive("depth", c.depth);
   check_positive("heads", c.heads);

@@ -727,8 +727,27 @@ torch::Tensor draw_route(MazeEnv& env, Cell start, const std::vector<Cell>& rout
 
 }  // namespace
 
+CodeReader perfect_code_reader(const MazeGeometry& geometry, const Codebook& cb, const ActionMap& map) {
+  return [geometry, side = cb.side(), groups = map.module_group](const torch::Tensor& frames) {
+    auto out = torch::zeros({frames.size(0), static_cast<int64_t>(groups.size())}, torch::kInt64);
+    for (int64_t i = 0; i < frames.size(0); ++i) {
+      const auto loc = locate_colour(frames[i], kMazeAgent, geometry);
+      for (size_t m = 0; m < groups.size(); ++m)
+        if (groups[m] >= 0) out[i][static_cast<int64_t>(m)] = loc.cell.row * side + loc.cell.col;
+    }
+    return out;
+  };
+}
+
+SequenceReader perfect_sequence_reader(const MazeGeometry& geometry, const Codebook& cb, const ActionMap& map) {
+  const auto read = perfect_code_reader(geometry, cb, map);
+  return [read](const torch::Tensor& frames, const torch::Tensor&, const torch::Tensor& goal, bool) {
+    return read(torch::stack({frames[frames.size(0) - 1], goal}));
+  };
+}
+
 Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
-                       const std::vector<std::string>& planners, const PlanOptions& options, double loops) {
+                       const std::vector<std::string>& planners, const PlanOptions& options, double loops, bool ceiling) {
   const char* op = "gcq plan";
   const int64_t max_steps = options.max_steps, context = options.context;
   GCQ_CHECK(context >= 1, op, "--context must be >= 1 observations, got " << context);
@@ -743,10 +762,21 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"loops", dcfg.maze.loops}, {"greedy_context", context}, {"greedy_goal_read", options.goal_read},
                   {"path_ratio", "steps taken / BFS shortest path, over successful episodes"}};
   MazeEnv env(dcfg.maze);
+  // Each planner with the model's codes, then (with `ceiling`) the code readers with perfect codes.
+  std::vector<std::pair<std::string, bool>> runs;
+  for (const auto& p : planners) runs.emplace_back(p, false);
+  if (ceiling)
+    for (const auto& p : planners)
+      if (p == "greedy" || p == "map" || p == "lrta") runs.emplace_back(p, true);
+  const auto& cb = model->quantizer().codebook();
+  const auto geom = maze_geometry(dcfg.maze);
+  const auto perfect = perfect_code_reader(geom, cb, map);
+  const auto perfect_seq = perfect_sequence_reader(geom, cb, map);
   for (bool unseen : {false, true}) {
     const std::string set = unseen ? "unseen_mazes" : "training_mazes";
     Json set_json;
-    for (const auto& planner : planners) {
+    for (const auto& [planner, with_perfect] : runs) {
+      const std::string name = planner + (with_perfect ? "@perfect" : "");
       int64_t ok = 0, within = 0;
       double ratio_sum = 0, secs = 0;
       std::vector<torch::Tensor> pictures;
@@ -757,7 +787,8 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
         const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
         PlanOptions po = options;
         po.planner = planner;
-        auto ep = plan_episode(model, map, env, goal_obs, po);
+        auto ep = with_perfect ? plan_episode(perfect, cb, map, env, goal_obs, po, nullptr, perfect_seq)
+                               : plan_episode(model, map, env, goal_obs, po);
         secs += ep.seconds_per_step;
         if (ep.success) {
           ++ok;
@@ -767,9 +798,9 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
         }
         if (pictures.size() < 16) pictures.push_back(upscale(draw_route(env, start, ep.route), 4));
       }
-      const std::string png = out_dir + "/routes_" + set + "_" + planner + ".png";
+      const std::string png = out_dir + "/routes_" + set + "_" + name + ".png";
       save_png(png, tile(pictures, 8, 2));
-      set_json[planner] = {{"success", ok},
+      set_json[name] = {{"success", ok},
                            {"success_rate", double(ok) / double(pairs)},
                            {"mean_path_ratio", ok > 0 ? ratio_sum / double(ok) : std::nan("")},
                            {"within_1_5x", within},
@@ -785,19 +816,24 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
                    std::to_string(context) + " observation(s) and the goal " +
                    (options.goal_read == "joint" ? "jointly with them" : "on its own") + ". Path ratio: steps taken (blocked attempts included) over "
                    "the BFS shortest path, mean over successful episodes. greedy is the paper's Eq. 11; map, sight and lrta are ours (planning.h).");
-  Table t = {{"set", "planner", "reached", "path ratio", "within 1.5x", "ms per step"}};
+  Table t = {{"set", "planner", "codes", "reached", "path ratio", "within 1.5x", "ms per step"}};
   for (const char* set : {"training_mazes", "unseen_mazes"})
-    for (const auto& planner : planners) {
-      const auto& r = metrics[set][planner];
-      t.push_back({set, planner, std::to_string(r["success"].get<int64_t>()) + "/" + std::to_string(pairs),
+    for (const auto& [planner, with_perfect] : runs) {
+      const auto& r = metrics[set][planner + (with_perfect ? "@perfect" : "")];
+      t.push_back({set, planner, with_perfect ? "perfect (ceiling)" : "the model's",
+                   std::to_string(r["success"].get<int64_t>()) + "/" + std::to_string(pairs),
                    r["mean_path_ratio"].is_number() ? fmt(r["mean_path_ratio"].get<double>()) : "n/a",
                    std::to_string(r["within_1_5x"].get<int64_t>()), fmt(1e3 * r["seconds_per_step"].get<double>(), 1)});
     }
+  report.paragraph("Perfect codes (the ceiling): the same planner reading codes from the agent's true cell instead of "
+                   "the model, on the same pairs; the gap between the two rows is what the model's codes cost.");
   report.table(t);
   for (const char* set : {"training_mazes", "unseen_mazes"})
-    for (const auto& planner : planners)
-      report.image(metrics[set][planner]["routes_png"].get<std::string>(),
-                   std::string(set) + ", " + planner + ": routes (yellow) of the first 16 pairs");
+    for (const auto& [planner, with_perfect] : runs) {
+      const std::string name = planner + (with_perfect ? "@perfect" : "");
+      report.image(metrics[set][name]["routes_png"].get<std::string>(),
+                   std::string(set) + ", " + name + ": routes (yellow) of the first 16 pairs");
+    }
   report.json(metrics, "metrics.json");
   report.write(out_dir + "/report.html");
   return metrics;

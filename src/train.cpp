@@ -37,6 +37,35 @@ void write_samples(const std::string& path, const torch::Tensor& x, const torch:
   save_png(path, tile(tiles, T, 2));
 }
 
+// Per-pixel weight (B, T, 1, H, W), mean 1, that grows as a pixel's colour gets rarer in the
+// batch: 1 / sqrt(frequency) of its colour bin (4 levels a channel), as class-balanced losses
+// weigh rare classes. Small static objects (the maze's goal: 4 pixels of 1024, never changing)
+// otherwise carry almost no weight and the decoder drops them.
+torch::Tensor rarity_weight(const torch::Tensor& x) {  // x (B, T, 3, H, W) in [0, 1]
+  auto q = (x.detach() * 3.999).floor().clamp(0, 3).to(torch::kInt64);
+  auto bin = q.select(2, 0) * 16 + q.select(2, 1) * 4 + q.select(2, 2);  // (B, T, H, W)
+  auto freq = torch::bincount(bin.flatten(), {}, 64).to(torch::kFloat32) / static_cast<double>(bin.numel());
+  auto r = freq.index_select(0, bin.flatten()).rsqrt().view(bin.sizes());
+  return (r / r.mean()).unsqueeze(2);
+}
+
+// The frame tie: a cross-entropy that asks each frame's own reading of a moving module (the
+// code nearest its latent, matched alone) to be the clip's trajectory code for that frame.
+// The clip match sums evidence over frames, so it can be right while single frames are not;
+// planning and inverse modeling read single frames. Logits are -|s_t - e_j|^2 / tau over the
+// K codes, tau a quarter of the squared distance between neighbouring codes (so a latent
+// that is exactly a code beats its neighbours by 4 nats).
+torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& latents, const torch::Tensor& codes,
+                             const torch::Tensor& moving) {
+  const auto& cb = model->quantizer().codebook();
+  const auto e = cb.codes().to(latents.device());                              // (K, D)
+  const double nn = (e[0] - e[cb.shifted(0, 0, 1)]).pow(2).sum().item<double>();  // neighbour distance^2
+  auto s = latents.index_select(2, moving);                                    // (B, T, Mv, D)
+  auto target = codes.index_select(2, moving).flatten();                       // (B T Mv)
+  auto logits = (2 * torch::matmul(s, e.t()) - cb.norms().to(latents.device())) * (4.0 / nn);  // (B, T, Mv, K)
+  return torch::nn::functional::cross_entropy(logits.flatten(0, 2), target);
+}
+
 double lr_at(const Json& cfg, int64_t step) {
   const double lr = getd(cfg, "train.lr"), floor = lr * getd(cfg, "train.min_lr_ratio");
   const int64_t warm = geti(cfg, "train.warmup"), total = geti(cfg, "train.steps");
@@ -84,6 +113,7 @@ BackboneConfig backbone_config(const Json& cfg) {
   b.mlp_ratio = geti(cfg, "model.mlp_ratio");
   b.base_channels = geti(cfg, "model.base_channels");
   b.stages = geti(cfg, "model.stages");
+  b.spatial = config_at(cfg, "model.spatial").get<std::string>();
   return b;
 }
 
@@ -177,6 +207,11 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
   const double beta = getd(cfg, "train.beta"), change_weight = getd(cfg, "train.change_weight");
   const double gamma = getd(cfg, "train.gamma"), action_noise = getd(cfg, "train.action_noise");
+  const double rare_weight = getd(cfg, "train.rare_weight"), frame_tie = getd(cfg, "train.frame_tie");
+  std::vector<int64_t> moving_list;
+  for (int64_t m = 0; m < model->quantizer().action_map().num_modules(); ++m)
+    if (model->quantizer().action_map().module_group[m] >= 0) moving_list.push_back(m);
+  const auto moving = torch::tensor(moving_list, torch::kInt64);
   const bool prefix = config_at(cfg, "train.prefix").get<bool>();
   const int64_t log_every = geti(cfg, "train.log_every"), ckpt_every = geti(cfg, "train.checkpoint_every");
   std::cerr << "gcq train: " << parameter_count(*model->encoder()) << " encoder + " << parameter_count(*model->decoder())
@@ -214,10 +249,16 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     window_codes.push_back(out.quant.indices.detach().cpu());
     // Weight pixels that change within the clip (the agent) so the decoder draws what moves.
     auto w = 1.0 + change_weight * (x - x.mean(1, true)).abs().mean(2, true);
+    if (rare_weight > 0) w = w + rare_weight * rarity_weight(x);
     w = w / w.mean({1, 2, 3, 4}, true);
     auto rec = (w * (out.frames - x).pow(2)).mean();
     auto loss = rec + beta * out.quant.commitment;
     if (out.quant.codebook_loss.defined()) loss = loss + gamma * out.quant.codebook_loss;
+    torch::Tensor tie;
+    if (frame_tie > 0) {
+      tie = frame_tie_loss(model, out.latents, out.quant.codes.detach(), moving);
+      loss = loss + frame_tie * tie;
+    }
     opt.zero_grad();
     loss.backward();
     torch::nn::utils::clip_grad_norm_(model->parameters(), getd(cfg, "train.grad_clip"));
@@ -236,6 +277,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
                    {"commitment", out.quant.commitment.item<double>()}, {"psnr", p}, {"lr", lr}, {"context", context},
                    {"codes_used", usage.used}, {"code_perplexity", usage.perplexity}, {"seconds", secs}};
       if (out.quant.codebook_loss.defined()) line["codebook_loss"] = out.quant.codebook_loss.item<double>();
+      if (tie.defined()) line["frame_tie"] = tie.item<double>();
       if (model->action_scale().defined()) {
         auto sc = model->action_scale().detach();
         line["action_scale_moving"] = sc.narrow(0, geti(cfg, "model.static_modules"), geti(cfg, "model.moving_modules")).mean().item<double>();

@@ -15,7 +15,11 @@ LatentNormImpl::LatentNormImpl(int64_t modules, const torch::Tensor& codes, doub
   code_std_ = register_buffer("code_std", codes.std(0, /*unbiased=*/false).to(torch::kFloat32));
 }
 
-torch::Tensor LatentNormImpl::forward(const torch::Tensor& s) {
+torch::Tensor LatentNormImpl::forward(const torch::Tensor& all) {
+  // Only the first running_mean_.size(0) modules are normalised; the others pass through.
+  const int64_t Mn = running_mean_.size(0);
+  if (Mn < all.size(1)) return torch::cat({forward(all.slice(1, 0, Mn)), all.slice(1, Mn)}, 1);
+  const auto& s = all;
   torch::Tensor mean, var;
   if (is_training() && s.size(0) > 1) {
     mean = s.mean(0);
@@ -70,12 +74,19 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   }
   encoder_ = register_module("encoder", make_encoder(backbone));
   decoder_ = register_module("decoder", make_decoder(backbone));
-  if (model_options.latent_norm)
-    norm_ = register_module("latent_norm", LatentNorm(backbone.codes, quantizer_.codebook().codes().detach()));
   const int64_t P = encoder_->spatial_patches(), grid = static_cast<int64_t>(std::lround(std::sqrt(double(P))));
+  const bool placed = backbone.spatial == "placed" && P > 0;
+  // Placed codes are translation-equivariant by construction; a per-neuron normalisation
+  // would break that (each neuron its own scale), so LatentNorm covers the other codes only.
+  if (model_options.latent_norm)
+    norm_ = register_module("latent_norm", LatentNorm(placed ? P : backbone.codes, quantizer_.codebook().codes().detach()));
   const auto& cb = quantizer_.codebook();
   const int64_t r = cb.side() / cb.n();
-  if (model_options.spatial_init && P > 0 && grid * grid == P && grid * r <= cb.side()) {
+  const bool fits = P > 0 && grid * grid == P && grid * r <= cb.side();
+  GCQ_CHECK(!placed || fits, op,
+            "model.spatial = placed needs the patch grid (" << grid << " x " << grid << ") to fit on the torus ("
+                                                             << cb.side() << " x " << cb.side() << " codes)");
+  if ((model_options.spatial_init || placed) && fits) {
     auto codes = cb.codes().detach().to(torch::kFloat32);
     auto idx = torch::empty({P}, torch::kInt64);
     for (int64_t i = 0; i < grid; ++i)

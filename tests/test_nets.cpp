@@ -234,3 +234,43 @@ TEST(Nets, RegistersAsSubmodule) {
   torch::NoGradGuard no_grad;
   EXPECT_EQ(m.dec(m.enc(torch::rand({2, 3, 16, 16}))).sizes(), torch::IntArrayRef({2, 3, 16, 16}));
 }
+
+TEST(Nets, PlacedSpatialCodesAreHeatMapsOnAFixedPlacement) {
+  // vit, 16 x 16 frames, patch 4: P = 16 patches; M = P + 2 codes, the last two spatial. D = 8 x 8.
+  for (const std::string name : {"vit", "hybrid"}) {
+    auto c = tiny(name, 16, 18, 64);
+    c.spatial = "placed";
+    auto enc = make_encoder(c);
+    auto dec = make_decoder(c);
+    ASSERT_EQ(enc->spatial_patches(), 16);
+    // Placement: patch (i, j) -> a unit bump-like one-hot at neuron (i, j) of the 8 x 8 torus.
+    auto placement = torch::zeros({16, 64});
+    for (int64_t i = 0; i < 4; ++i)
+      for (int64_t j = 0; j < 4; ++j) placement[i * 4 + j][i * 8 + j] = 1.0;
+    enc->place_spatial_codes(placement);
+    dec->place_spatial_codes(placement);
+    // Nothing learned maps patches to the torus: the placement is a buffer.
+    for (const auto& p : enc->named_parameters()) EXPECT_EQ(p.key().find("to_code"), std::string::npos) << p.key();
+    for (const auto& p : dec->named_parameters()) EXPECT_EQ(p.key().find("to_map"), std::string::npos) << p.key();
+    torch::NoGradGuard no_grad;
+    auto z = enc(torch::rand({3, 3, 16, 16}));  // (3, 18, 64)
+    auto spatial = z.slice(1, 16);              // (3, 2, 64): heat over the 16 placed neurons
+    EXPECT_GE(spatial.min().item<double>(), 0.0);
+    EXPECT_NEAR(spatial.sum(-1).sub(1).abs().max().item<double>(), 0.0, 1e-5);  // a distribution over patches
+    auto outside = placement.sum(0).eq(0);                                         // neurons no patch maps to
+    EXPECT_EQ(spatial.index({torch::indexing::Slice(), torch::indexing::Slice(), outside}).abs().max().item<double>(), 0.0);
+    // The write-in reads each patch's site and its 8 neighbours: a code that is zero on every
+    // site and neighbour of the patch grid decodes like a code that is zero everywhere.
+    auto codes = torch::rand({1, 18, 64});
+    auto far = codes.clone();
+    far.slice(1, 16).zero_();
+    auto near = far.clone();
+    near[0][16][6 * 8 + 6] = 5.0;  // neuron (6, 6): no window reaches it (sites 0..3; windows -1..4, -1 wrapping to 7)
+    EXPECT_TRUE(torch::allclose(dec(far), dec(near)));
+    near[0][16][4 * 8 + 4] = 5.0;  // neuron (4, 4): in the window of patch (3, 3)
+    EXPECT_FALSE(torch::allclose(dec(far), dec(near)));
+  }
+  auto bad = tiny("vit", 16, 18, 64);
+  bad.spatial = "fixed";
+  EXPECT_NE(error_of([&] { make_encoder(bad); }).find("spatial must be 'learned' or 'placed', got 'fixed'"), std::string::npos);
+}

@@ -30,6 +30,15 @@ struct BackboneConfig {
   int64_t heads = 4;         // attention heads; width % heads == 0
   int64_t patch = 8;         // vit: patch side; hybrid: the conv stem's downsampling (a power of 2)
   int64_t mlp_ratio = 2;     // MLP hidden width = mlp_ratio * width
+  // How the spatial codes (transformer backbones with M > P) are read out and written in.
+  // "learned": a per-patch score taken through a learned P x D matrix, and back through a
+  // learned D x P one. "placed": translation-equivariant by construction, for top-down views
+  // where a move translates what moves by one patch: the read-out is a softmax heat map over
+  // the patches placed on the torus through a fixed placement (the code is sum_p h_p e_site(p),
+  // a bump when the heat is one patch), and the write-in gives each patch token the code's
+  // values at its site and the 8 sites around it (the drawing is local: a bump at a site never
+  // seen in context still draws there). The placement comes from place_spatial_codes.
+  std::string spatial = "learned";
   // Convolutions ("resnet", "hybrid").
   int64_t base_channels = 32;  // channels of the first stage; stage s has base * 2^s
   int64_t stages = 3;          // resnet: stride-2 stages (feature map image / 2^stages)
@@ -52,7 +61,7 @@ class EncoderImpl : public torch::nn::Module {
   // of a per-patch map) return P; others 0.
   virtual int64_t spatial_patches() const { return 0; }
   // Starts the spatial codes' read-out as placement (P, D), the code each patch maps to
-  // (a no-op for backbones without spatial codes).
+  // (a no-op for backbones without spatial codes); with spatial = "placed" it fixes it.
   virtual void place_spatial_codes(const torch::Tensor& placement) {}
 
  protected:
@@ -74,7 +83,8 @@ class DecoderImpl : public torch::nn::Module {
   torch::Tensor logits(const torch::Tensor& z);
   const BackboneConfig& config() const { return config_; }
   // The decoder's mirror of EncoderImpl::place_spatial_codes: the spatial codes' write-in
-  // starts as the transpose of placement (P, D).
+  // starts as the transpose of placement (P, D); with spatial = "placed", each patch reads the
+  // code at the neuron where placement[p] peaks and its 8 neighbours.
   virtual void place_spatial_codes(const torch::Tensor& placement) {}
 
  protected:

@@ -119,13 +119,25 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const
                          const torch::Tensor& goal_observation, const PlanOptions& options,
                          const CodeDrawer& draw = nullptr, const SequenceReader& read_sequence = nullptr);
 
+// Perfect codes, the ceiling of a planner that reads codes: a reader that finds the agent in
+// an observation by its colour (exact on true frames) and puts every moving module at torus
+// site (row, col) (rows along theta, columns along phi, as the maze's action map moves them);
+// static modules read 0. It reads pixels, so it is never a planner of its own: `gcq plan`
+// runs each code-reading planner with it next to the model, on the same pairs.
+CodeReader perfect_code_reader(const MazeGeometry& geometry, const Codebook& codebook, const ActionMap& map);
+// The same as a SequenceReader: the codes of the last frame and of the goal.
+SequenceReader perfect_sequence_reader(const MazeGeometry& geometry, const Codebook& codebook, const ActionMap& map);
+
 // The planning evaluation of `gcq plan`: `pairs` start/goal pairs in training mazes and as
 // many in unseen mazes, for each planner; writes metrics.json and route PNGs into out_dir.
 // loops >= 0 evaluates in mazes with that fraction of extra passages (the run's data.loops
 // otherwise; the model is the run's either way).
 // `options` gives the budget and greedy's reading; its planner is replaced by each of `planners`.
+// With `ceiling`, greedy, map and lrta also run with perfect codes (perfect_code_reader) on
+// the same pairs, reported as "<planner>@perfect".
 Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
-                       const std::vector<std::string>& planners, const PlanOptions& options, double loops = -1);
+                       const std::vector<std::string>& planners, const PlanOptions& options, double loops = -1,
+                       bool ceiling = true);
 
 // One episode of `gcq plan --goal-image`: maze `maze_seed`, the agent at `start`, the goal
 // given as an observation (a PNG of data.image pixels, RGB, showing the agent on the goal
