@@ -1,6 +1,7 @@
 // Errors, shape strings, atomic writes and thread setup.
 #include "gcq/common.h"
 
+#include <dlfcn.h>
 #include <malloc.h>
 #include <unistd.h>
 
@@ -99,6 +100,13 @@ int setup_threads(int n) {
   }
   if (n <= 0) n = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   at::set_num_threads(n);
+  // OpenBLAS (Debian's pthread build) keeps a pool of its own, one thread a core, whose idle
+  // workers spin. Under LibTorch's n intra-op threads that is 2n threads on n cores: the
+  // default ViT step took 0.96 s with both pools at 2 threads, 0.65 s with OpenBLAS at 1
+  // and LibTorch at 2, 0.67 s with LibTorch at 1 (2 cores, bench: gcq train, 20 steps). So
+  // when LibTorch runs several threads, OpenBLAS runs one, unless OPENBLAS_NUM_THREADS says.
+  if (n > 1 && !std::getenv("OPENBLAS_NUM_THREADS"))
+    if (auto* set = reinterpret_cast<void (*)(int)>(dlsym(RTLD_DEFAULT, "openblas_set_num_threads"))) set(1);
   return n;
 }
 

@@ -209,6 +209,9 @@ const Schema& schema() {
     s.add("train.steps", 600, "optimizer steps", int_in(1, 100000000));
     s.add("train.batch", 16, "clips per step", int_in(1, 4096));
     s.add("train.clip", 8, "frames per clip", int_in(2, 4096));
+    s.add("train.clip_span", 0,
+          "frames a clip spans: its train.clip frames are drawn from a window this long (sorted, the first at its "
+          "start); at most train.clip (0): consecutive frames", int_in(0, 100000));
     s.add("train.lr", 1e-3, "peak learning rate (Adam)", number_in(0, 1, true));
     s.add("train.min_lr_ratio", 0.1, "final learning rate / peak (cosine schedule)", number_in(0, 1));
     s.add("train.warmup", 50, "linear warm-up steps", int_in(0, 100000000));

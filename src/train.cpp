@@ -205,6 +205,10 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   const int64_t steps = geti(cfg, "train.steps"), B = geti(cfg, "train.batch"), T = geti(cfg, "train.clip");
   const int64_t E = data.episodes(), L = data.steps();
   GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
+  const int64_t span = std::max(T, geti(cfg, "train.clip_span"));
+  GCQ_CHECK(span <= L, op, "train.clip_span = " << span << " must be at most data.steps = " << L);
+  GCQ_CHECK(span == T || config_at(cfg, "model.action_scale").get<std::string>() == "fixed", op,
+            "train.clip_span > train.clip needs the fixed action scale (model.action_scale = learnable shifts by actions)");
   const double beta = getd(cfg, "train.beta"), change_weight = getd(cfg, "train.change_weight");
   const double gamma = getd(cfg, "train.gamma"), action_noise = getd(cfg, "train.action_noise");
   const double rare_weight = getd(cfg, "train.rare_weight"), frame_tie = getd(cfg, "train.frame_tie");
@@ -233,11 +237,20 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   while (step < steps) {
     const double lr = lr_at(cfg, step);
     for (auto& g : opt.param_groups()) static_cast<torch::optim::AdamOptions&>(g.options()).lr(lr);
+    // A clip: T frames of one episode within a window of `span` frames, the first at the
+    // window's start; consecutive when span == T, else the others drawn at random (sorted), so
+    // the agent moves farther within a clip and the shifts sum the actions between frames.
     auto ep = torch::randint(E, {B}, torch::kInt64);
-    auto start = torch::randint(L - T + 1, {B}, torch::kInt64);
-    auto t_idx = start.unsqueeze(1) + torch::arange(T, torch::kInt64).unsqueeze(0);  // (B, T)
-    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                    // (B, T, 3, H, W)
-    auto a = data.actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)});       // (B, T-1)
+    auto start = torch::randint(L - span + 1, {B}, torch::kInt64);
+    auto offsets = torch::arange(T, torch::kInt64).unsqueeze(0).expand({B, T});
+    if (span > T) {
+      torch::Tensor later = std::get<0>(torch::rand({B, span - 1}).argsort(1, false).narrow(1, 0, T - 1).sort(1)) + 1;
+      offsets = torch::cat({torch::zeros({B, 1}, torch::kInt64), later}, 1);  // (B, T), first 0
+    }
+    auto t_idx = start.unsqueeze(1) + offsets;                                            // (B, T)
+    auto w_idx = start.unsqueeze(1) + torch::arange(span - 1, torch::kInt64).unsqueeze(0);  // (B, span-1)
+    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                         // (B, T, 3, H, W)
+    auto a = data.actions.index({ep.unsqueeze(1), w_idx});                                // (B, span-1)
     if (action_noise > 0) {
       // Label noise (rebuttal's experiment): a corrupted label is another action, uniformly.
       auto flip = torch::rand(a.sizes()) < action_noise;
@@ -245,7 +258,14 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       a = torch::where(flip, other, a);
     }
     const int64_t context = prefix ? torch::randint(1, T + 1, {1}).item<int64_t>() : 0;
-    auto out = model->forward(x, a, context);
+    WorldModelOutput out;
+    if (span > T) {
+      auto shifts = model->quantizer().shifts(a);  // (B, span, M, 2)
+      shifts = shifts.gather(1, offsets.view({B, T, 1, 1}).expand({B, T, shifts.size(2), 2}));
+      out = model->forward_shifts(x, shifts, context);
+    } else {
+      out = model->forward(x, a, context);
+    }
     window_codes.push_back(out.quant.indices.detach().cpu());
     // Weight pixels that change within the clip (the agent) so the decoder draws what moves.
     auto w = 1.0 + change_weight * (x - x.mean(1, true)).abs().mean(2, true);

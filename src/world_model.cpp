@@ -119,14 +119,27 @@ WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const t
             "gcq::GcqWorldModel::forward",
             "frames must be (B, T, C, H, W) and actions (B, T-1); got " << shape_str(frames.sizes()) << " and "
                                                                        << shape_str(actions.sizes()));
+  if (!scale_.defined()) return forward_shifts(frames, quantizer_.shifts(actions), context);
   refresh_codebook();
   out.latents = encode(frames);
-  if (scale_.defined()) {
-    out.quant = quantizer_.forward_scaled(out.latents, actions, scale_, context);
-  } else {
-    const auto shifts = quantizer_.shifts(actions);
-    out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context);
-  }
+  out.quant = quantizer_.forward_scaled(out.latents, actions, scale_, context);
+  const int64_t B = frames.size(0), T = frames.size(1);
+  auto x = decoder_->forward(out.quant.quantized.flatten(0, 1));  // (B*T, C, H, W)
+  out.frames = x.view({B, T, x.size(1), x.size(2), x.size(3)});
+  return out;
+}
+
+WorldModelOutput GcqWorldModelImpl::forward_shifts(const torch::Tensor& frames, const torch::Tensor& shifts,
+                                                   int64_t context) {
+  const char* op = "gcq::GcqWorldModel::forward_shifts";
+  GCQ_CHECK(!scale_.defined(), op, "the learnable action scale needs the clip's actions (use forward)");
+  GCQ_CHECK(frames.dim() == 5 && shifts.dim() == 4 && shifts.size(0) == frames.size(0) && shifts.size(1) == frames.size(1),
+            op, "frames must be (B, T, C, H, W) and shifts (B, T, M, 2); got " << shape_str(frames.sizes()) << " and "
+                                                                              << shape_str(shifts.sizes()));
+  WorldModelOutput out;
+  refresh_codebook();
+  out.latents = encode(frames);
+  out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context);
   const int64_t B = frames.size(0), T = frames.size(1);
   auto x = decoder_->forward(out.quant.quantized.flatten(0, 1));  // (B*T, C, H, W)
   out.frames = x.view({B, T, x.size(1), x.size(2), x.size(3)});

@@ -74,6 +74,10 @@ class GcqWorldModelImpl : public torch::nn::Module {
   // frames (B, T, C, H, W) in [0, 1], actions (B, T-1). context > 0 matches only the first
   // `context` frames and predicts the rest by shifting.
   WorldModelOutput forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context = 0);
+  // The same with the clip's cumulative shifts (B, T, M, 2) given instead of its actions: for
+  // clips whose frames are not consecutive (the shifts then sum the actions between them).
+  // Not for the learnable-action-scale ablation, which needs the actions.
+  WorldModelOutput forward_shifts(const torch::Tensor& frames, const torch::Tensor& shifts, int64_t context = 0);
   // Latents of frames (B, T, C, H, W) -> (B, T, M, D), as the quantizer sees them.
   torch::Tensor encode(const torch::Tensor& frames);
   // Frames of per-frame code indices (B, T, M) -> (B, T, C, H, W).
