@@ -37,6 +37,16 @@ void write_samples(const std::string& path, const torch::Tensor& x, const torch:
   save_png(path, tile(tiles, T, 2));
 }
 
+double lr_at(const Json& cfg, int64_t step) {
+  const double lr = getd(cfg, "train.lr"), floor = lr * getd(cfg, "train.min_lr_ratio");
+  const int64_t warm = geti(cfg, "train.warmup"), total = geti(cfg, "train.steps");
+  if (step < warm) return lr * static_cast<double>(step + 1) / static_cast<double>(warm);
+  const double p = total > warm ? static_cast<double>(step - warm) / static_cast<double>(total - warm) : 1.0;
+  return floor + 0.5 * (lr - floor) * (1 + std::cos(M_PI * std::min(1.0, p)));
+}
+
+}  // namespace
+
 // Per-pixel weight (B, T, 1, H, W), mean 1, that grows as a pixel's colour gets rarer in the
 // batch: 1 / sqrt(frequency) of its colour bin (4 levels a channel), as class-balanced losses
 // weigh rare classes. Small static objects (the maze's goal: 4 pixels of 1024, never changing)
@@ -65,16 +75,6 @@ torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& la
   auto logits = (2 * torch::matmul(s, e.t()) - cb.norms().to(latents.device())) * (4.0 / nn);  // (B, T, Mv, K)
   return torch::nn::functional::cross_entropy(logits.flatten(0, 2), target);
 }
-
-double lr_at(const Json& cfg, int64_t step) {
-  const double lr = getd(cfg, "train.lr"), floor = lr * getd(cfg, "train.min_lr_ratio");
-  const int64_t warm = geti(cfg, "train.warmup"), total = geti(cfg, "train.steps");
-  if (step < warm) return lr * static_cast<double>(step + 1) / static_cast<double>(warm);
-  const double p = total > warm ? static_cast<double>(step - warm) / static_cast<double>(total - warm) : 1.0;
-  return floor + 0.5 * (lr - floor) * (1 + std::cos(M_PI * std::min(1.0, p)));
-}
-
-}  // namespace
 
 // (..., H, W, 3) uint8 -> (..., 3, H, W) float in [0, 1]
 torch::Tensor to_chw(const torch::Tensor& u8) {

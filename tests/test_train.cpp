@@ -102,6 +102,62 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
   fs::remove_all(run);
 }
 
+TEST(Train, RarityWeightFollowsColourFrequency) {
+  // One clip of one 10 x 10 frame: 90 black pixels, 9 grey, 1 red.
+  auto x = torch::zeros({1, 1, 3, 10, 10});
+  x.select(2, 0).view({-1}).narrow(0, 90, 10).fill_(0.5);
+  x.select(2, 1).view({-1}).narrow(0, 90, 10).fill_(0.5);
+  x.select(2, 2).view({-1}).narrow(0, 90, 10).fill_(0.5);
+  x.select(2, 0).view({-1})[99] = 1.0, x.select(2, 1).view({-1})[99] = 0.1, x.select(2, 2).view({-1})[99] = 0.1;
+  const auto w = rarity_weight(x).view({-1});  // (100,)
+  // 1 / sqrt(frequency), normalised to mean 1: the plain sums by hand.
+  const double black = 1 / std::sqrt(0.9), grey = 1 / std::sqrt(0.09), red = 1 / std::sqrt(0.01);
+  const double mean = (90 * black + 9 * grey + red) / 100;
+  EXPECT_NEAR(w[0].item<double>(), black / mean, 1e-5);
+  EXPECT_NEAR(w[90].item<double>(), grey / mean, 1e-5);
+  EXPECT_NEAR(w[99].item<double>(), red / mean, 1e-5);
+  EXPECT_NEAR(w.mean().item<double>(), 1.0, 1e-5);
+}
+
+TEST(Train, FrameTieIsLowWhenEachFrameReadsItsTrajectoryCode) {
+  const auto cfg = tiny_config();  // N = 4: K = 16 codes of D = 16
+  auto model = build_world_model(cfg);
+  const auto& cb = model->quantizer().codebook();
+  const int64_t B = 2, T = 3, M = 4;
+  auto codes = torch::randint(cb.size(), {B, T, M}, torch::kInt64);
+  auto exact = cb.codes().index_select(0, codes.flatten()).view({B, T, M, cb.dim()});
+  auto off = cb.codes().index_select(0, (codes.flatten() + 1) % cb.size()).view({B, T, M, cb.dim()});
+  const auto moving = torch::tensor({2, 3}, torch::kInt64);
+  const double good = frame_tie_loss(model, exact, codes, moving).item<double>();
+  const double bad = frame_tie_loss(model, off, codes, moving).item<double>();
+  EXPECT_LT(good, 0.5);
+  EXPECT_GT(bad, good + 3.0);
+  // Only the moving modules count: wrong static latents change nothing.
+  auto mixed = exact.clone();
+  mixed.narrow(2, 0, 2).copy_(off.narrow(2, 0, 2));
+  EXPECT_NEAR(frame_tie_loss(model, mixed, codes, moving).item<double>(), good, 1e-6);
+}
+
+TEST(Train, SpreadClipsPlacedCodesAndTheNewLossesTrain) {
+  auto cfg = tiny_config();
+  cfg["model"]["spatial"] = "placed";
+  cfg["model"]["static_modules"] = 16;  // 16 x 16 frames, patch 4: 16 patch codes, then 2 placed codes
+  cfg["train"]["clip_span"] = 8;
+  cfg["train"]["rare_weight"] = 1.0;
+  cfg["train"]["frame_tie"] = 0.01;
+  const auto run = tmp("spread");
+  const auto r = train_world_model(cfg, run, false);
+  EXPECT_EQ(r.step, 6);
+  EXPECT_TRUE(std::isfinite(r.loss));
+  const auto rows = MetricsLog(run + "/metrics.jsonl").read();
+  EXPECT_TRUE(rows.back().contains("frame_tie"));
+  cfg["train"]["clip_span"] = 11;
+  EXPECT_NE(error_of([&] { train_world_model(cfg, tmp("spread_bad"), false); })
+                .find("train.clip_span = 11 must be at most data.steps = 10"),
+            std::string::npos);
+  fs::remove_all(run);
+}
+
 TEST(Train, BadRunFoldersAreClearErrors) {
   auto cfg = tiny_config();
   const auto run = tmp("bad");

@@ -36,6 +36,15 @@ MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_
 // match the config), else generated from data.*.
 MazeDataset training_dataset(const Json& cfg);
 
+// Training's loss pieces beyond Eq. 10 (each an option, measured against the plain form):
+// a per-pixel weight (B, T, 1, H, W), mean 1, growing as a pixel's colour gets rarer in the
+// batch x (B, T, 3, H, W) (train.rare_weight); and the frame tie (train.frame_tie), the
+// cross-entropy of each frame's own reading of the moving modules against the clip's
+// trajectory codes, latents (B, T, M, D), codes (B, T, M), moving (Mv,) module indices.
+torch::Tensor rarity_weight(const torch::Tensor& x);
+torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& latents, const torch::Tensor& codes,
+                             const torch::Tensor& moving);
+
 struct TrainSummary {
   int64_t step = 0;
   double loss = 0, psnr = 0;  // last logged values
