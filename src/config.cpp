@@ -194,6 +194,9 @@ const Schema& schema() {
           "moving codes' read-out and write-in (vit, hybrid): 'learned' matrices, or 'placed': a heat map over "
           "patches placed on the torus, written back locally (translation-equivariant by construction)",
           one_of({"learned", "placed"}));
+    s.add("model.patch_shift", 0,
+          "roll frames by this many pixels (down, right) before the encoder and back after the decoder: the phase of "
+          "the patch grid", int_in(0, 4096));
     s.add("model.spatial_init", true, "start moving codes' read-out as patch (i, j) -> torus site (i, j)", boolean);
     s.add("model.codes", "fixed", "ablation (Table 2): 'fixed' bump codes (the method) or 'learnable' codes (Eq. 12)",
           one_of({"fixed", "learnable"}));

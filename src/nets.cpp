@@ -422,6 +422,7 @@ void check_positive(const char* key, int64_t v) {
 
 void check_common(const BackboneConfig& c) {
   check_positive("image", c.image);
+  GCQ_CHECK(c.shift >= 0 && c.shift < c.image, kOp, "shift = " << c.shift << " must be in [0, image = " << c.image << ")");
   check_positive("channels", c.channels);
   check_positive("codes", c.codes);
   check_positive("code_dim", c.code_dim);
@@ -517,7 +518,7 @@ torch::Tensor EncoderImpl::forward(const torch::Tensor& x) {
   GCQ_CHECK(x.defined() && x.dim() == 4 && x.size(1) == c.channels && x.size(2) == c.image && x.size(3) == c.image,
             op, "expected frames (N, " << c.channels << ", " << c.image << ", " << c.image << "), got " << sizes_or_undefined(x));
   GCQ_CHECK(x.is_floating_point(), op, "expected floating-point frames in [0, 1], got " << dtype_str(x.scalar_type()));
-  return encode(x);
+  return encode(c.shift ? x.roll({c.shift, c.shift}, {2, 3}) : x);
 }
 
 torch::Tensor DecoderImpl::logits(const torch::Tensor& z) {
@@ -526,7 +527,7 @@ torch::Tensor DecoderImpl::logits(const torch::Tensor& z) {
   GCQ_CHECK(z.defined() && z.dim() == 3 && z.size(1) == c.codes && z.size(2) == c.code_dim, op,
             "expected codes (N, M, D) = (N, " << c.codes << ", " << c.code_dim << "), got " << sizes_or_undefined(z));
   GCQ_CHECK(z.is_floating_point(), op, "expected floating-point codes, got " << dtype_str(z.scalar_type()));
-  return decode_logits(z);
+  return c.shift ? decode_logits(z).roll({-c.shift, -c.shift}, {2, 3}) : decode_logits(z);
 }
 
 torch::Tensor DecoderImpl::forward(const torch::Tensor& z) { return torch::sigmoid(logits(z)); }

@@ -114,6 +114,7 @@ BackboneConfig backbone_config(const Json& cfg) {
   b.base_channels = geti(cfg, "model.base_channels");
   b.stages = geti(cfg, "model.stages");
   b.spatial = config_at(cfg, "model.spatial").get<std::string>();
+  b.shift = geti(cfg, "model.patch_shift");
   return b;
 }
 

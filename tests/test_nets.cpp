@@ -274,3 +274,24 @@ TEST(Nets, PlacedSpatialCodesAreHeatMapsOnAFixedPlacement) {
   bad.spatial = "fixed";
   EXPECT_NE(error_of([&] { make_encoder(bad); }).find("spatial must be 'learned' or 'placed', got 'fixed'"), std::string::npos);
 }
+
+TEST(Nets, PatchShiftRollsTheFramesInAndOut) {
+  for (const std::string name : {"vit", "resnet", "hybrid"}) {
+    auto plain = tiny(name), shifted = tiny(name);
+    shifted.shift = 1;
+    torch::manual_seed(3);
+    auto e0 = make_encoder(plain);
+    auto d0 = make_decoder(plain);
+    torch::manual_seed(3);
+    auto e1 = make_encoder(shifted);
+    auto d1 = make_decoder(shifted);
+    torch::NoGradGuard no_grad;
+    auto x = torch::rand({2, 3, 16, 16});
+    EXPECT_TRUE(torch::allclose(e1(x), e0(x.roll({1, 1}, {2, 3})), 1e-5, 1e-6)) << name;
+    auto z = torch::randn({2, 4, 8});
+    EXPECT_TRUE(torch::allclose(d1(z), d0(z).roll({-1, -1}, {2, 3}), 1e-5, 1e-6)) << name;
+  }
+  auto bad = tiny("vit");
+  bad.shift = 16;
+  EXPECT_NE(error_of([&] { make_encoder(bad); }).find("shift = 16 must be in [0, image = 16)"), std::string::npos);
+}

@@ -39,6 +39,10 @@ struct BackboneConfig {
   // values at its site and the 8 sites around it (the drawing is local: a bump at a site never
   // seen in context still draws there). The placement comes from place_spatial_codes.
   std::string spatial = "learned";
+  // The patch grid's phase: frames are rolled by `shift` pixels (down and right, wrapping)
+  // before the encoder and decoded frames rolled back, so a dataset drawn on a grid of its
+  // own (the maze's cells are 4 pixels apart from pixel 1) can have each cell in one patch.
+  int64_t shift = 0;
   // Convolutions ("resnet", "hybrid").
   int64_t base_channels = 32;  // channels of the first stage; stage s has base * 2^s
   int64_t stages = 3;          // resnet: stride-2 stages (feature map image / 2^stages)
