@@ -190,13 +190,13 @@ const Schema& schema() {
     s.add("model.static_modules", 64, "modules that never move (they carry the maze layout; vit: one per patch)", int_in(0, 4096));
     s.add("model.moving_modules", 4, "modules that move with the agent", int_in(1, 4096));
     s.add("model.latent_norm", true, "normalise latents over the batch to the codebook's statistics before matching", boolean);
-    s.add("model.spatial", "learned",
+    s.add("model.spatial", "placed",
           "moving codes' read-out and write-in (vit, hybrid): 'learned' matrices, or 'placed': a heat map over "
           "patches placed on the torus, written back locally (translation-equivariant by construction)",
           one_of({"learned", "placed"}));
-    s.add("model.patch_shift", 0,
+    s.add("model.patch_shift", -1,
           "roll frames by this many pixels (down, right) before the encoder and back after the decoder: the phase of "
-          "the patch grid", int_in(0, 4096));
+          "the patch grid; -1: align it with the maze's cells when one cell spans one patch, else 0", int_in(-1, 4096));
     s.add("model.spatial_init", true, "start moving codes' read-out as patch (i, j) -> torus site (i, j)", boolean);
     s.add("model.codes", "fixed", "ablation (Table 2): 'fixed' bump codes (the method) or 'learnable' codes (Eq. 12)",
           one_of({"fixed", "learnable"}));
@@ -209,7 +209,7 @@ const Schema& schema() {
     s.add("model.mlp_ratio", 2, "transformer MLP width / width", int_in(1, 16));
     s.add("model.base_channels", 32, "resnet/hybrid: channels of the first stage", int_in(4, 1024));
     s.add("model.stages", 3, "resnet: stride-2 stages", int_in(1, 8));
-    s.add("train.steps", 600, "optimizer steps", int_in(1, 100000000));
+    s.add("train.steps", 1200, "optimizer steps", int_in(1, 100000000));
     s.add("train.batch", 16, "clips per step", int_in(1, 4096));
     s.add("train.clip", 8, "frames per clip", int_in(2, 4096));
     s.add("train.clip_span", 0,
@@ -221,10 +221,10 @@ const Schema& schema() {
     s.add("train.grad_clip", 1.0, "gradient norm clip", number_in(0, inf, true));
     s.add("train.beta", 0.25, "commitment weight beta (Eq. 10)", number_in(0, inf));
     s.add("train.change_weight", 20.0, "extra reconstruction weight on pixels that change within a clip", number_in(0, inf));
-    s.add("train.rare_weight", 0.0,
+    s.add("train.rare_weight", 2.0,
           "extra reconstruction weight on pixels of rare colours (1/sqrt of the colour's frequency in the batch)",
           number_in(0, inf));
-    s.add("train.frame_tie", 0.0,
+    s.add("train.frame_tie", 0.01,
           "weight of the frame tie: cross-entropy of each frame's own reading of a moving module against the clip's "
           "trajectory code", number_in(0, inf));
     s.add("train.gamma", 1.0, "weight of the codebook term of Eq. 12 (learnable codes / action scale only)", number_in(0, inf));

@@ -115,6 +115,13 @@ BackboneConfig backbone_config(const Json& cfg) {
   b.stages = geti(cfg, "model.stages");
   b.spatial = config_at(cfg, "model.spatial").get<std::string>();
   b.shift = geti(cfg, "model.patch_shift");
+  if (b.shift < 0) {
+    // Align the patch grid with the maze's cells: cell (0, 0) starts at pixel offset + p and
+    // cells are 2p apart, so with 2p = patch a roll puts every cell at the corner of a patch.
+    const auto g = maze_geometry(train_data_config(cfg).maze);
+    const int64_t first = g.offset + g.pixels;
+    b.shift = (b.name != "resnet" && 2 * g.pixels == b.patch) ? (b.patch - first % b.patch) % b.patch : 0;
+  }
   return b;
 }
 
