@@ -24,6 +24,7 @@ find_package(nlohmann_json REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(Threads REQUIRED)
 find_package(ZLIB REQUIRED)
+find_package(BLAS REQUIRED)  # cblas_sgemm for the fused attention (libblas.so.3: OpenBLAS via Debian's alternatives)
 
 add_library(gcq
   src/common.cpp
@@ -34,6 +35,7 @@ add_library(gcq
   src/quantizer.cpp
   src/checkpoint.cpp
   src/maze.cpp
+  src/attention.cpp
   src/nets.cpp
   src/metrics.cpp
   src/features.cpp
@@ -45,7 +47,7 @@ add_library(gcq
   src/experiment.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG ZLIB::ZLIB Threads::Threads)
+target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})
 target_compile_options(gcq PUBLIC ${TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(gcq PUBLIC include/gcq/pch.h)
 
@@ -90,6 +92,9 @@ if(GCQ_BUILD_BENCH)
   target_include_directories(bench_quantizer PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(bench_quantizer PRIVATE gcq)
   target_precompile_headers(bench_quantizer REUSE_FROM gcq)
+  add_executable(bench_attention bench/bench_attention.cpp)
+  target_link_libraries(bench_attention PRIVATE gcq)
+  target_precompile_headers(bench_attention REUSE_FROM gcq)
   add_executable(bench_planning bench/bench_planning.cpp)
   target_include_directories(bench_planning PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(bench_planning PRIVATE gcq)

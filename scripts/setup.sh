@@ -8,6 +8,7 @@ cd "$(dirname "$0")/.."
 packages=(
   build-essential cmake ninja-build ccache pkg-config
   libtorch-dev libopenblas0-pthread          # LibTorch; OpenBLAS (reference BLAS is ~35x slower)
+  libblas-dev                                # cblas_sgemm for the fused attention
   libgtest-dev libgmock-dev libbenchmark-dev # tests and benchmarks
   libcli11-dev nlohmann-json3-dev            # command line, configs
   libpng-dev zlib1g-dev                      # images

@@ -8,6 +8,7 @@
 #include <functional>
 #include <numeric>
 
+#include "gcq/attention.h"
 #include "gcq/common.h"
 
 namespace gcq {
@@ -45,8 +46,9 @@ struct AttentionImpl : torch::nn::Module {
     auto q = parts[0].view({N, T, heads, dh}).transpose(1, 2);  // (N, h, T, dh)
     auto k = parts[1].view({N, T, heads, dh}).transpose(1, 2);
     auto v = parts[2].view({N, T, heads, dh}).transpose(1, 2);
-    auto att = torch::softmax(torch::matmul(q, k.transpose(-2, -1)) * (1.0 / std::sqrt(double(dh))), -1);  // (N, h, T, T)
-    auto out = torch::matmul(att, v).transpose(1, 2).reshape({N, T, W});  // (N, T, W)
+    auto flat = [&](const torch::Tensor& t) { return t.reshape({N * heads, T, dh}); };
+    auto att = fused_attention(flat(q), flat(k), flat(v), 1.0 / std::sqrt(double(dh)));  // (N h, T, dh)
+    auto out = att.view({N, heads, T, dh}).transpose(1, 2).reshape({N, T, W});              // (N, T, W)
     return proj(out);
   }
   int64_t heads;

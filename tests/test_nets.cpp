@@ -3,6 +3,7 @@
 // config errors and parameter counts.
 #include <gtest/gtest.h>
 
+#include "gcq/attention.h"
 #include "gcq/common.h"
 #include "gcq/nets.h"
 #include "test_util.h"
@@ -294,4 +295,25 @@ TEST(Nets, PatchShiftRollsTheFramesInAndOut) {
   auto bad = tiny("vit");
   bad.shift = 16;
   EXPECT_NE(error_of([&] { make_encoder(bad); }).find("shift = 16 must be in [0, image = 16)"), std::string::npos);
+}
+
+TEST(Nets, FusedAttentionMatchesTheReference) {
+  torch::manual_seed(5);
+  for (auto shape : {std::vector<int64_t>{6, 7, 5}, std::vector<int64_t>{32, 64, 32}, std::vector<int64_t>{1, 1, 3}}) {
+    auto q = torch::randn(shape).requires_grad_(), k = torch::randn(shape).requires_grad_(),
+         v = torch::randn(shape).requires_grad_();
+    auto g = torch::randn(shape);
+    const double scale = 1 / std::sqrt(double(shape[2]));
+    auto fast = fused_attention(q, k, v, scale);
+    auto grads = torch::autograd::grad({fast}, {q, k, v}, {g});
+    auto slow = reference_attention(q, k, v, scale);
+    auto ref = torch::autograd::grad({slow}, {q, k, v}, {g});
+    EXPECT_TRUE(torch::allclose(fast, slow, 1e-4, 1e-5)) << shape_str(shape);
+    for (int i = 0; i < 3; ++i) EXPECT_TRUE(torch::allclose(grads[i], ref[i], 1e-3, 1e-4)) << "gradient " << i;
+  }
+  // Non-contiguous inputs (the transformer passes views) and bad shapes.
+  auto base = torch::randn({4, 8, 6});
+  auto q = base.transpose(1, 2).contiguous().transpose(1, 2);
+  EXPECT_TRUE(torch::allclose(fused_attention(q, base, base, 0.5), reference_attention(q, base, base, 0.5), 1e-4, 1e-5));
+  EXPECT_NE(error_of([&] { fused_attention(base, base.narrow(1, 0, 3), base, 1.0); }).find("of one shape"), std::string::npos);
 }
