@@ -27,29 +27,31 @@ find_package(ZLIB REQUIRED)
 find_package(BLAS REQUIRED)  # cblas_sgemm for the fused attention (libblas.so.3: OpenBLAS via Debian's alternatives)
 
 add_library(gcq
-  src/common.cpp
-  src/io.cpp
-  src/config.cpp
-  src/cann.cpp
-  src/codebook.cpp
-  src/quantizer.cpp
-  src/checkpoint.cpp
-  src/maze.cpp
-  src/attention.cpp
-  src/nets.cpp
-  src/metrics.cpp
-  src/features.cpp
-  src/report.cpp
-  src/world_model.cpp
-  src/map_metrics.cpp
-  src/planning.cpp
-  src/train.cpp
-  src/experiment.cpp
+  src/core/common.cpp
+  src/core/io.cpp
+  src/core/config.cpp
+  src/options.cpp
+  src/cann/cann.cpp
+  src/cann/codebook.cpp
+  src/quantizers/gcq.cpp
+  src/core/checkpoint.cpp
+  src/data/maze.cpp
+  src/nets/attention.cpp
+  src/nets/backbones.cpp
+  src/eval/metrics.cpp
+  src/eval/features.cpp
+  src/core/report.cpp
+  src/models/world_model.cpp
+  src/eval/map_metrics.cpp
+  src/plan/planning.cpp
+  src/eval/evaluate.cpp
+  src/train/train.cpp
+  src/experiments/experiment.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})
 target_compile_options(gcq PUBLIC ${TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
-target_precompile_headers(gcq PUBLIC include/gcq/pch.h)
+target_precompile_headers(gcq PUBLIC include/gcq/core/pch.h)
 
 add_executable(gcq_cli apps/gcq.cpp)
 set_target_properties(gcq_cli PROPERTIES OUTPUT_NAME gcq)

@@ -7,17 +7,18 @@
 #include <map>
 #include <sstream>
 
-#include "gcq/cann.h"
-#include "gcq/codebook.h"
-#include "gcq/common.h"
-#include "gcq/config.h"
-#include "gcq/experiment.h"
-#include "gcq/features.h"
-#include "gcq/io.h"
-#include "gcq/maze.h"
-#include "gcq/planning.h"
-#include "gcq/quantizer.h"
-#include "gcq/train.h"
+#include "gcq/cann/cann.h"
+#include "gcq/cann/codebook.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/data/maze.h"
+#include "gcq/eval/evaluate.h"
+#include "gcq/eval/features.h"
+#include "gcq/experiments/experiment.h"
+#include "gcq/options.h"
+#include "gcq/plan/planning.h"
+#include "gcq/quantizers/gcq.h"
+#include "gcq/train/train.h"
 
 namespace {
 

@@ -6,8 +6,8 @@
 #include <cstring>
 #include <iostream>
 
-#include "gcq/attention.h"
-#include "gcq/common.h"
+#include "gcq/core/common.h"
+#include "gcq/nets/attention.h"
 
 using namespace gcq;
 

@@ -11,9 +11,9 @@
 #include <fstream>
 #include <iostream>
 
-#include "gcq/codebook.h"
-#include "gcq/common.h"
-#include "gcq/quantizer.h"
+#include "gcq/cann/codebook.h"
+#include "gcq/core/common.h"
+#include "gcq/quantizers/gcq.h"
 #include "reference.h"
 
 using namespace gcq;

@@ -2,9 +2,9 @@
 // colour and puts moving module m at torus site (row + row0 + m * module_step, col + col0)
 // (rows along theta, columns along phi, as the maze action map moves them); static codes 0.
 #pragma once
-#include "gcq/codebook.h"
-#include "gcq/maze.h"
-#include "gcq/planning.h"
+#include "gcq/cann/codebook.h"
+#include "gcq/data/maze.h"
+#include "gcq/plan/planning.h"
 
 namespace gcq::test {
 

@@ -5,7 +5,7 @@
 
 #include <limits>
 
-#include "gcq/codebook.h"
+#include "gcq/cann/codebook.h"
 
 namespace gcq::reference {
 

@@ -12,9 +12,9 @@
 #include <string>
 #include <vector>
 
-#include "gcq/cann.h"
-#include "gcq/common.h"
-#include "gcq/io.h"
+#include "gcq/cann/cann.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
 
 namespace {
 

@@ -5,8 +5,8 @@
 #include <filesystem>
 #include <fstream>
 
-#include "gcq/checkpoint.h"
-#include "gcq/common.h"
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/common.h"
 #include "test_util.h"
 
 using namespace gcq;

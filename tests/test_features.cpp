@@ -15,8 +15,8 @@
 #include <fstream>
 #include <map>
 
-#include "gcq/features.h"
-#include "gcq/io.h"
+#include "gcq/core/io.h"
+#include "gcq/eval/features.h"
 #include "test_util.h"
 
 using gcq::test::error_of;

@@ -7,10 +7,10 @@
 #include <filesystem>
 #include <fstream>
 
-#include "gcq/common.h"
-#include "gcq/config.h"
-#include "gcq/features.h"
-#include "gcq/io.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/eval/features.h"
+#include "gcq/options.h"
 #include "test_util.h"
 
 namespace gcq {

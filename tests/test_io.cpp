@@ -6,9 +6,9 @@
 #include <filesystem>
 #include <fstream>
 
-#include "gcq/common.h"
-#include "gcq/config.h"
-#include "gcq/io.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/options.h"
 #include "test_util.h"
 
 using namespace gcq;

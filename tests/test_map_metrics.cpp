@@ -3,9 +3,10 @@
 // about chance; one broken module shows in the per-module counts.
 #include <gtest/gtest.h>
 
-#include "gcq/codebook.h"
-#include "gcq/map_metrics.h"
-#include "gcq/maze.h"
+#include "gcq/cann/codebook.h"
+#include "gcq/data/maze.h"
+#include "gcq/eval/map_metrics.h"
+#include "gcq/quantizers/gcq.h"
 #include "test_util.h"
 
 namespace gcq {

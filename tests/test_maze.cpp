@@ -5,9 +5,9 @@
 #include <filesystem>
 #include <set>
 
-#include "gcq/common.h"
-#include "gcq/io.h"
-#include "gcq/maze.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/data/maze.h"
 #include "test_util.h"
 
 using namespace gcq;

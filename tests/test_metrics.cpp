@@ -3,7 +3,7 @@
 
 #include <cmath>
 
-#include "gcq/metrics.h"
+#include "gcq/eval/metrics.h"
 #include "test_util.h"
 
 namespace gcq {

@@ -3,9 +3,9 @@
 // config errors and parameter counts.
 #include <gtest/gtest.h>
 
-#include "gcq/attention.h"
-#include "gcq/common.h"
-#include "gcq/nets.h"
+#include "gcq/core/common.h"
+#include "gcq/nets/attention.h"
+#include "gcq/nets/backbones.h"
 #include "test_util.h"
 
 using namespace gcq;

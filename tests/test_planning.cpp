@@ -5,9 +5,10 @@
 #include <iostream>
 #include <map>
 
-#include "gcq/common.h"
-#include "gcq/planning.h"
-#include "gcq/train.h"
+#include "gcq/core/common.h"
+#include "gcq/eval/evaluate.h"
+#include "gcq/plan/planning.h"
+#include "gcq/train/train.h"
 #include "oracle.h"
 #include "test_util.h"
 

@@ -1,10 +1,10 @@
 // Codebook, action maps and the GCQ quantizer against the loop references in reference.h.
 #include <gtest/gtest.h>
 
-#include "gcq/codebook.h"
-#include "gcq/common.h"
-#include "gcq/config.h"
-#include "gcq/quantizer.h"
+#include "gcq/cann/codebook.h"
+#include "gcq/core/common.h"
+#include "gcq/options.h"
+#include "gcq/quantizers/gcq.h"
 #include "reference.h"
 #include "test_util.h"
 

@@ -7,8 +7,8 @@
 #include <cstdio>
 #include <fstream>
 
-#include "gcq/io.h"
-#include "gcq/report.h"
+#include "gcq/core/io.h"
+#include "gcq/core/report.h"
 #include "test_util.h"
 
 namespace gcq {

@@ -6,13 +6,14 @@
 #include <fstream>
 #include <iterator>
 
-#include "gcq/checkpoint.h"
-#include "gcq/common.h"
-#include "gcq/experiment.h"
-#include "gcq/features.h"
-#include "gcq/io.h"
-#include "gcq/planning.h"
-#include "gcq/train.h"
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/eval/evaluate.h"
+#include "gcq/eval/features.h"
+#include "gcq/experiments/experiment.h"
+#include "gcq/plan/planning.h"
+#include "gcq/train/train.h"
 #include "test_util.h"
 
 using namespace gcq;

@@ -8,7 +8,7 @@
 #include <filesystem>
 #include <string>
 
-#include "gcq/common.h"
+#include "gcq/core/common.h"
 
 namespace gcq::test {
 

@@ -4,8 +4,8 @@
 
 #include <cmath>
 
-#include "gcq/common.h"
-#include "gcq/world_model.h"
+#include "gcq/core/common.h"
+#include "gcq/models/world_model.h"
 
 using namespace gcq;
 

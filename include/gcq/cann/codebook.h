@@ -1,0 +1,91 @@
+// The fixed bump codebook and the action maps that move bumps (method §3).
+// A codebook holds K = (r N)^2 codes of D = N^2 neurons: code k = (k_theta, k_phi) is the
+// Eq. 4 bump centred at lattice site (k_theta, k_phi) / r in neuron units. Moves translate
+// codes on the K-lattice with wrap-around (Decision: "e + a" is a torus translation).
+// Left out here: P-dimensional attractors (moves are 2-D vectors; the table generalises).
+#pragma once
+#include <torch/torch.h>
+
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+#include "gcq/cann/cann.h"
+
+namespace gcq {
+
+struct CodebookConfig {
+  CannConfig cann;
+  int64_t resolution = 1;  // r: K = (r N)^2 centres; r > 1 puts centres between neurons
+  // Scale of the codes: "peak" makes the bump's peak `peak` (shape of Eq. 4, unit height by
+  // default), "cann" uses Eq. 4's amplitude A (which requires an admissible CANN).
+  std::string amplitude = "peak";
+  double peak = 1.0;
+};
+
+class Codebook {
+ public:
+  explicit Codebook(const CodebookConfig& config);
+  // A codebook with explicit codes (K, D) on the same lattice geometry: for tests (exact
+  // arithmetic) and for learnable-code ablations. K must be a square (side^2), D = n^2.
+  Codebook(torch::Tensor codes, int64_t n, int64_t side);
+
+  int64_t n() const { return n_; }        // neurons per axis N
+  int64_t side() const { return side_; }  // centres per axis r N
+  int64_t size() const { return side_ * side_; }  // K
+  int64_t dim() const { return n_ * n_; }         // D
+  const torch::Tensor& codes() const { return codes_; }    // (K, D) float32
+  const torch::Tensor& norms() const { return norms_; }    // (K,) float32, |e_k|^2
+  // Per-axis factors for separable codes: codes[(i, j)] = amp * theta[i] (x) phi[j].
+  // Undefined tensors when the codes are not known to factorise.
+  const torch::Tensor& axis_theta() const { return axis_theta_; }  // (side, N)
+  const torch::Tensor& axis_phi() const { return axis_phi_; }      // (side, N)
+  bool separable() const { return axis_theta_.defined(); }
+  // True for bumps sampled on the torus (fixed codebooks): shifting a code by r lattice
+  // steps then equals rolling its neurons by one, so the quantizer may roll latents instead.
+  bool translation_invariant() const { return translation_invariant_; }
+  // Code index after shifting k by (dt, dp) lattice steps, wrapping around the torus.
+  int64_t shifted(int64_t k, int64_t dt, int64_t dp) const;
+  const CodebookConfig& config() const { return config_; }
+
+ private:
+  CodebookConfig config_;
+  int64_t n_ = 0, side_ = 0;
+  torch::Tensor codes_, norms_, axis_theta_, axis_phi_;
+  bool translation_invariant_ = false;
+};
+
+// The five moves of a 2-D module; the order is the base-5 digit order of "product" maps.
+enum class Move : int8_t { kStay = 0, kPlusTheta = 1, kMinusTheta = 2, kPlusPhi = 3, kMinusPhi = 4 };
+const char* move_name(Move m);   // "stay", "+theta", "-theta", "+phi", "-phi"
+Move parse_move(const std::string& s);  // accepts the names above; throws on anything else
+
+// Maps dataset action ids to per-module moves. Modules belong to action groups (all
+// modules of a group move together) or are static (group -1, never move).
+struct ActionMap {
+  int64_t num_groups = 1;                  // G
+  std::vector<int64_t> module_group;       // (M,) group of each module, -1 = static
+  std::vector<std::vector<Move>> moves;    // (A, G) move of each group under each action
+  int64_t step = 1;                        // lattice steps per move (Delta)
+
+  int64_t num_actions() const { return static_cast<int64_t>(moves.size()); }
+  int64_t num_modules() const { return static_cast<int64_t>(module_group.size()); }
+  // Checks: groups in [-1, G), every action defines one move per group, no two actions map to
+  // the same moves (injective, hence A <= 5^G), step >= 1. Throws naming the offending entry.
+  void validate() const;
+  // (A, M, 2) int64: per action and module, the (theta, phi) displacement in lattice steps.
+  torch::Tensor displacements() const;
+  // actions (B, T-1) int64 ids -> (B, T, M, 2) int64 cumulative shifts (frame 0 unshifted),
+  // reduced modulo `side` (side <= 0: not reduced, the plain sums). Ids outside [0, A) are an
+  // error naming the sample and step.
+  torch::Tensor cumulative_shifts(const torch::Tensor& actions, int64_t side) const;
+};
+
+// Builds a map from JSON (see docs/config.md):
+//   {"groups": G, "layout": "blocks" | "interleave" | [g0, g1, ...], "static": S,
+//    "table": "product" | [["stay", "+theta"], ...], "step": 1}
+// `num_modules` is M; with "blocks"/"interleave" the first S modules are static and the
+// other M - S are split over the G groups.
+ActionMap action_map_from_json(const nlohmann::json& j, int64_t num_modules);
+
+}  // namespace gcq

@@ -1,0 +1,52 @@
+// Files in and out: .npy arrays, PNG images (libpng), JSON, and line plots drawn by
+// gnuplot (Debian's gnuplot-nox, pngcairo terminal). Every writer is atomic.
+// Left out: .npz archives and HDF5 (the datasets that need them bring their readers).
+#pragma once
+#include <torch/torch.h>
+
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+namespace gcq {
+
+// .npy, format versions 1-3, little-endian, C order. Loads float32/64, int8/16/32/64,
+// uint8 and bool; saves any of those. Errors name the file and what was found.
+torch::Tensor load_npy(const std::string& path);
+void save_npy(const std::string& path, const torch::Tensor& t);
+
+// PNG. save_png takes (H, W), (H, W, 3) or (H, W, 4), uint8, or float in [0, 1] (clamped).
+void save_png(const std::string& path, const torch::Tensor& image);
+torch::Tensor load_png(const std::string& path);  // uint8 (H, W, C), C in {1, 3, 4}
+
+// Image helpers, all on uint8 (H, W, 3) unless said otherwise.
+torch::Tensor to_rgb8(const torch::Tensor& image);   // float [0,1] or uint8, (H,W)/(H,W,C)/(C,H,W) -> (H,W,3)
+torch::Tensor colormap(const torch::Tensor& values, double lo, double hi);  // (H, W) float -> viridis-like RGB
+torch::Tensor upscale(const torch::Tensor& image, int64_t factor);          // nearest neighbour
+// Lays images of equal size out in a grid with `pad` pixels of `background` between them.
+torch::Tensor tile(const std::vector<torch::Tensor>& images, int64_t cols, int64_t pad = 2,
+                   uint8_t background = 255);
+
+nlohmann::json load_json(const std::string& path);
+void save_json(const std::string& path, const nlohmann::json& j);
+
+// Line plots through gnuplot. Missing gnuplot is an error that says what to install.
+struct PlotSeries {
+  std::string label;
+  std::vector<double> x, y;
+};
+struct PlotSpec {
+  std::string title, xlabel, ylabel;
+  std::vector<PlotSeries> series;
+  bool logy = false;
+  int width = 800, height = 480;
+};
+void plot_lines(const std::string& png_path, const PlotSpec& spec);
+
+bool file_exists(const std::string& path);
+
+// Frames (..., H, W, 3) uint8 -> (..., 3, H, W) float in [0, 1]; to_hwc moves channels back.
+torch::Tensor to_chw(const torch::Tensor& frames);
+torch::Tensor to_hwc(const torch::Tensor& frames);
+
+}  // namespace gcq

@@ -1,0 +1,39 @@
+// Evaluating a trained maze world model (gcq eval, gcq predict): metrics per prediction
+// horizon with the repeat-last-frame baseline, the map's equivariance, feature distances,
+// report.html, and prediction strips.
+#pragma once
+#include <torch/torch.h>
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "gcq/data/maze.h"
+#include "gcq/eval/features.h"
+#include "gcq/models/world_model.h"
+#include "gcq/options.h"
+
+namespace gcq {
+
+// Evaluates prediction on held-out episodes of training mazes and on unseen mazes: PSNR (per
+// image, range 1), SSIM, agent accuracy and wall-pixel error per horizon step; codebook usage;
+// with eval.fd, FD-gcqnet (and FID with eval.inception) and KID at eval.fd_horizons with the
+// real-vs-real floor; bits per clip. Writes metrics.json, report.html (self-contained) and its
+// PNGs into out_dir; returns the metrics.
+Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides);
+
+// The gcqnet-v1 weights used when eval.featnet is empty: $GCQ_CACHE/gcqnet-v1.pt, else
+// $XDG_CACHE_HOME/gcq/..., else ~/.cache/gcq/... (trained there on first use).
+std::string default_featnet_path();
+// gcqnet (eval.featnet, or the default file, trained when missing), then Inception when
+// eval.inception names a weights file.
+std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Json& cfg);
+
+// Writes PNG strips (context | prediction | ground truth) of a few held-out episodes.
+std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
+                           int64_t horizon, bool unseen);
+// The same with a loaded model (eval mode) and its config.
+std::string predict_strips(GcqWorldModel& model, const Json& cfg, const std::string& out_dir, int64_t episodes,
+                           int64_t context, int64_t horizon, bool unseen);
+
+}  // namespace gcq

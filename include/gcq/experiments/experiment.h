@@ -1,0 +1,40 @@
+// The paper's GCQ-only experiments on the built-in maze (method §7), as one command:
+//   gcq experiment NAME [--preset quick|full] [--out DIR] [--run RUN] [config flags]
+//   codes        fixed vs learnable codes (Table 2, Eq. 12 with gamma) and a learnable action scale
+//   init-length  prediction quality against the number of context frames L (Fig. 4C)
+//   pred-length  prediction quality against the prediction step (Fig. 4D; the rebuttal's GCQ row)
+//   action-noise training with 1, 2, 4, 8, 16 % of the action labels replaced (rebuttal table)
+//   scaling      model size against prediction quality and planning (Fig. 4A/B, rebuttal planning)
+// Each variant trains into DIR/<variant> (resumed when interrupted, skipped when done) and is
+// evaluated with gcq eval's metrics (cached in DIR/<variant>/eval). The experiment writes
+// DIR/results.json, DIR/results.md (our table next to the paper's figures, marked as the
+// paper's, on its datasets and sizes) and the self-contained DIR/report.html.
+// Presets: "quick" fits in 30 minutes on 2 CPU cores (few training steps: a check that the
+// pipeline and the direction of an effect hold, not the paper's numbers); "full" trains every
+// variant as long as the default run. Config flags given on the command line apply to every
+// variant (a variant's own setting wins for the key it varies).
+// Left out: the two-stage baselines' rows (a later issue adds them), other datasets.
+#pragma once
+#include <string>
+#include <vector>
+
+#include "gcq/options.h"
+
+namespace gcq {
+
+struct ExperimentOptions {
+  std::string name;
+  std::string preset = "quick";
+  std::string out_dir;  // empty: runs/experiments/<name>-<preset>
+  // init-length and pred-length evaluate one trained model: this run folder when given, else
+  // one trained into out_dir/base.
+  std::string run_dir;
+};
+
+const std::vector<std::string>& experiment_names();
+// The config every variant starts from: the defaults, then the preset's settings.
+Json experiment_base_config(const std::string& name, const std::string& preset);
+// `cfg` is the base config with the user's flags applied. Returns results.json's content.
+Json run_experiment(const ExperimentOptions& options, const Json& cfg);
+
+}  // namespace gcq

@@ -1,0 +1,125 @@
+// The GCQ world model (method §4-6): a frame encoder gives M codes per frame, the GCQ
+// quantizer matches the clip against the action-shifted bump trajectories, a frame decoder
+// draws the quantized codes. Prediction keeps shifting the matched bumps (no feedback).
+// Left out here: the training loop (train.h) and the two-stage baselines.
+#pragma once
+#include <torch/torch.h>
+
+#include <nlohmann/json.hpp>
+#include <string>
+
+#include "gcq/cann/codebook.h"
+#include "gcq/nets/backbones.h"
+#include "gcq/quantizers/gcq.h"
+
+namespace gcq {
+
+// Normalises each neuron of each code of the encoder's output over the batch (running
+// statistics in eval mode), then gives it the codebook's per-neuron mean and spread. Why:
+// the bump codes are fixed, so nothing pulls the codes toward the latents as a learned VQ
+// codebook would. At initialisation all frames of a dataset like the maze share most of
+// their latent, so every frame matches the same bump of each module; the decoder then sees
+// one input and learns the mean image, and the straight-through gradient alone moves the
+// matches out of that state only after hundreds of steps. Centring removes the shared part,
+// so the matches spread over the codebook from the first step (maze, ViT, 75 steps of Adam
+// 1e-3 on single frames: 20.4 dB with it, 16.2 dB and one code per module without it).
+// The same idea as the affine re-parameterisation of codebooks (Huh et al., 2023), applied
+// to the latents because the codes must stay bumps.
+class LatentNormImpl : public torch::nn::Module {
+ public:
+  LatentNormImpl(int64_t modules, const torch::Tensor& codes, double momentum = 0.1);
+  // (N, M, D) -> (N, M, D)
+  torch::Tensor forward(const torch::Tensor& s);
+  // Between these two calls, training-mode forwards accumulate the plain average of the
+  // batch statistics instead of the running one: with a fixed encoder, a pass over the data
+  // gives the population statistics eval mode needs. (The running average lags an encoder
+  // that is still changing; measured: eval PSNR 19.4 dB against 24.3 dB in training mode.)
+  void begin_calibration();
+  void end_calibration();
+
+ private:
+  double momentum_;
+  int64_t calibrating_ = -1;  // batches averaged so far; -1 when not calibrating
+  torch::Tensor running_mean_, running_var_, code_mean_, code_std_;
+};
+TORCH_MODULE(LatentNorm);
+
+struct WorldModelOptions {
+  bool latent_norm = true;  // a LatentNorm between the encoder and the quantizer
+  // With spatial codes (nets.h), start their read-out and write-in as the map that puts
+  // patch (i, j) of the patch grid at lattice site (i, j) of the torus (r (i, j) with
+  // codebook resolution r), so a translation by one patch moves the bump by one move: the
+  // action-equivariance the quantizer asks for holds at initialisation. Meant for data where
+  // one move translates what moves by one patch (the maze's default: 4-pixel cells, patch
+  // 4); skipped when the patch grid does not fit on the torus.
+  bool spatial_init = true;
+  // Ablations of method §3 (Table 2). codes = "learnable": the K codes become parameters,
+  // initialised to the bumps, trained by the codebook term of Eq. 12 (gamma |sg[s] - s_hat|^2);
+  // actions still move the code index. learnable_scale: each module's bump moves by a learned
+  // multiple of one move per action (GcqQuantizer::forward_scaled). Fixed codes and whole
+  // moves are the method.
+  std::string codes = "fixed";
+  bool learnable_scale = false;
+};
+
+struct WorldModelOutput {
+  torch::Tensor frames;     // (B, T, C, H, W) decoded, in [0, 1]
+  torch::Tensor latents;    // (B, T, M, D) the latents s the quantizer matched (after LatentNorm)
+  QuantizerOutput quant;    // quantized (B, T, M, D), indices (B, M), codes (B, T, M), commitment
+};
+
+class GcqWorldModelImpl : public torch::nn::Module {
+ public:
+  // backbone.codes must equal the action map's modules and backbone.code_dim the codebook's D.
+  GcqWorldModelImpl(const BackboneConfig& backbone, Codebook codebook, ActionMap map, QuantizerOptions options = {},
+                    WorldModelOptions model_options = {});
+
+  // frames (B, T, C, H, W) in [0, 1], actions (B, T-1). context > 0 matches only the first
+  // `context` frames and predicts the rest by shifting.
+  WorldModelOutput forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context = 0);
+  // The same with the clip's cumulative shifts (B, T, M, 2) given instead of its actions: for
+  // clips whose frames are not consecutive (the shifts then sum the actions between them).
+  // Not for the learnable-action-scale ablation, which needs the actions.
+  WorldModelOutput forward_shifts(const torch::Tensor& frames, const torch::Tensor& shifts, int64_t context = 0);
+  // Latents of frames (B, T, C, H, W) -> (B, T, M, D), as the quantizer sees them.
+  torch::Tensor encode(const torch::Tensor& frames);
+  // Frames of per-frame code indices (B, T, M) -> (B, T, C, H, W).
+  torch::Tensor decode_codes(const torch::Tensor& codes);
+  // From L context frames and their L-1 actions, the H frames after `future` actions (B, H).
+  // Call it in eval mode: in training mode LatentNorm normalises over this batch.
+  torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                        const torch::Tensor& future_actions);
+
+  // Recomputes the LatentNorm's statistics from frames (B, T, C, H, W), in chunks of
+  // `batch` clips (a no-op without LatentNorm). Leaves the model in eval mode.
+  void calibrate(const torch::Tensor& frames, int64_t batch);
+
+  const GcqQuantizer& quantizer() const { return quantizer_; }
+  // The learned action scale (M,), or an undefined tensor when the scale is fixed.
+  const torch::Tensor& action_scale() const { return scale_; }
+  Encoder encoder() const { return encoder_; }
+  Decoder decoder() const { return decoder_; }
+
+ private:
+  Encoder encoder_{nullptr};
+  Decoder decoder_{nullptr};
+  LatentNorm norm_{nullptr};
+  GcqQuantizer quantizer_;
+  torch::Tensor codes_, scale_;  // ablation parameters (undefined for the method)
+
+  // Rebuilds the quantizer's codebook around the learnable codes, so its cached norms
+  // follow the optimizer's updates.
+  void refresh_codebook();
+};
+TORCH_MODULE(GcqWorldModel);
+
+// Building the model from a resolved config (the maze's action map: the first
+// model.static_modules modules never move, the model.moving_modules others move with the
+// agent, row -> theta, column -> phi), and loading a run folder's config and checkpoint
+// (errors name the file).
+ActionMap maze_action_map(const nlohmann::json& cfg);
+BackboneConfig backbone_config(const nlohmann::json& cfg);
+GcqWorldModel build_world_model(const nlohmann::json& cfg);
+GcqWorldModel load_world_model(const std::string& run_dir, nlohmann::json* cfg_out = nullptr);
+
+}  // namespace gcq

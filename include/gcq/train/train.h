@@ -1,0 +1,39 @@
+// Training the GCQ world model on the built-in maze (the project's main job).
+// A run folder holds config.json (the resolved config), checkpoint.pt (model, optimizer,
+// step, RNG; written atomically), metrics.jsonl (one line per logged step) and samples.
+// Left out: other datasets and the two-stage baselines (later issues).
+#pragma once
+#include <torch/torch.h>
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "gcq/data/maze.h"
+#include "gcq/models/world_model.h"
+#include "gcq/options.h"
+
+namespace gcq {
+
+// Training's loss pieces beyond Eq. 10 (each an option, measured against the plain form):
+// a per-pixel weight (B, T, 1, H, W), mean 1, growing as a pixel's colour gets rarer in the
+// batch x (B, T, 3, H, W) (train.rare_weight); and the frame tie (train.frame_tie), the
+// cross-entropy of each frame's own reading of the moving modules against the clip's
+// trajectory codes, latents (B, T, M, D), codes (B, T, M), moving (Mv,) module indices.
+torch::Tensor rarity_weight(const torch::Tensor& x);
+torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& latents, const torch::Tensor& codes,
+                             const torch::Tensor& moving);
+
+struct TrainSummary {
+  int64_t step = 0;
+  double loss = 0, psnr = 0;  // last logged values
+  double seconds = 0;
+  bool already_finished = false;  // resumed a run that had reached train.steps: nothing trained
+};
+
+// Trains into run_dir. With resume, continues from run_dir/checkpoint.pt (its config must
+// match cfg); without it, a run_dir that already holds a checkpoint is an error. stop_at > 0
+// stops after that step (as an interruption would), leaving a checkpoint.
+TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at = 0);
+
+}  // namespace gcq

@@ -1,0 +1,190 @@
+// Checkpoints through LibTorch's archives, written to a temporary file and renamed.
+#include "gcq/core/checkpoint.h"
+
+#include <unistd.h>
+
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <iostream>
+
+#include "gcq/core/common.h"
+
+namespace gcq {
+
+namespace {
+
+torch::Tensor string_tensor(const std::string& s) {
+  auto t = torch::empty({static_cast<int64_t>(s.size())}, torch::kUInt8);
+  std::memcpy(t.data_ptr<uint8_t>(), s.data(), s.size());
+  return t;
+}
+
+std::string tensor_string(const torch::Tensor& t) {
+  auto c = t.contiguous();
+  return std::string(reinterpret_cast<const char*>(c.data_ptr<uint8_t>()), c.numel());
+}
+
+torch::serialize::InputArchive open_archive(const std::string& path) {
+  const char* op = "gcq::load_checkpoint";
+  GCQ_CHECK(std::ifstream(path).good(), op, path << ": cannot open the checkpoint");
+  torch::serialize::InputArchive archive;
+  try {
+    archive.load_from(path);
+  } catch (const c10::Error& e) {
+    fail(op, path + ": not a gcq checkpoint, or truncated/corrupt (" + std::string(e.what_without_backtrace()).substr(0, 200) + ")");
+  }
+  return archive;
+}
+
+std::string read_string(torch::serialize::InputArchive& archive, const std::string& key, const std::string& path) {
+  torch::Tensor t;
+  GCQ_CHECK(archive.try_read(key, t), "gcq::load_checkpoint", path << ": missing '" << key << "': not a gcq checkpoint");
+  return tensor_string(t);
+}
+
+}  // namespace
+
+void save_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer,
+                     const CheckpointState& state) {
+  torch::serialize::OutputArchive archive;
+  torch::serialize::OutputArchive params;
+  for (const auto& p : model.named_parameters()) params.write(p.key(), p.value().detach());
+  for (const auto& b : model.named_buffers()) params.write(b.key(), b.value().detach(), /*is_buffer=*/true);
+  archive.write("model", params);
+  if (optimizer) {
+    torch::serialize::OutputArchive opt;
+    optimizer->save(opt);
+    archive.write("optimizer", opt);
+  }
+  archive.write("gcq.step", torch::tensor(state.step, torch::kInt64));
+  archive.write("gcq.rng", at::detail::getDefaultCPUGenerator().get_state());
+  archive.write("gcq.config", string_tensor(state.config.dump()));
+  archive.write("gcq.extra", string_tensor(state.extra.dump()));
+  atomic_write_file(path, [&](const std::string& tmp) {
+    try {
+      archive.save_to(tmp);
+    } catch (const c10::Error& e) {
+      fail("gcq::save_checkpoint", path + ": write failed: " + e.what_without_backtrace());
+    }
+  });
+}
+
+nlohmann::json checkpoint_config(const std::string& path) {
+  auto archive = open_archive(path);
+  return nlohmann::json::parse(read_string(archive, "gcq.config", path));
+}
+
+CheckpointState load_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer) {
+  const char* op = "gcq::load_checkpoint";
+  auto archive = open_archive(path);
+  CheckpointState state;
+  state.config = nlohmann::json::parse(read_string(archive, "gcq.config", path));
+  state.extra = nlohmann::json::parse(read_string(archive, "gcq.extra", path));
+  torch::Tensor step, rng;
+  GCQ_CHECK(archive.try_read("gcq.step", step) && archive.try_read("gcq.rng", rng), op, path << ": missing step or RNG state");
+  state.step = step.item<int64_t>();
+  torch::serialize::InputArchive params;
+  GCQ_CHECK(archive.try_read("model", params), op, path << ": no model parameters");
+  torch::NoGradGuard no_grad;
+  auto restore = [&](const std::string& name, torch::Tensor& target, bool buffer) {
+    torch::Tensor saved;
+    GCQ_CHECK(params.try_read(name, saved, buffer), op,
+              path << ": the checkpoint has no tensor '" << name << "' (was it written by another model config?)");
+    GCQ_CHECK(saved.sizes() == target.sizes(), op,
+              path << ": tensor '" << name << "' is " << shape_str(saved.sizes()) << " in the checkpoint, the model expects "
+                   << shape_str(target.sizes()) << " (the checkpoint comes from another config)");
+    target.copy_(saved);
+  };
+  for (auto& p : model.named_parameters()) restore(p.key(), p.value(), false);
+  for (auto& b : model.named_buffers()) restore(b.key(), b.value(), true);
+  if (optimizer) {
+    torch::serialize::InputArchive opt;
+    GCQ_CHECK(archive.try_read("optimizer", opt), op, path << ": no optimizer state to resume from");
+    optimizer->load(opt);
+  }
+  auto gen = at::detail::getDefaultCPUGenerator();
+  gen.set_state(rng);
+  return state;
+}
+
+std::vector<std::string> config_differences(const nlohmann::json& a, const nlohmann::json& b,
+                                            const std::vector<std::string>& prefixes) {
+  std::vector<std::string> out;
+  const auto fa = a.flatten(), fb = b.flatten();
+  auto wanted = [&](const std::string& ptr) {
+    std::string key = ptr.substr(1);
+    for (auto& c : key)
+      if (c == '/') c = '.';
+    for (const auto& p : prefixes)
+      if (key.rfind(p, 0) == 0) return key;
+    return std::string();
+  };
+  for (auto it = fa.begin(); it != fa.end(); ++it) {
+    const std::string key = wanted(it.key());
+    if (key.empty()) continue;
+    if (!fb.contains(it.key())) out.push_back(key + ": " + it.value().dump() + " vs (absent)");
+    else if (fb[it.key()] != it.value()) out.push_back(key + ": " + it.value().dump() + " vs " + fb[it.key()].dump());
+  }
+  for (auto it = fb.begin(); it != fb.end(); ++it) {
+    const std::string key = wanted(it.key());
+    if (!key.empty() && !fa.contains(it.key())) out.push_back(key + ": (absent) vs " + it.value().dump());
+  }
+  return out;
+}
+
+// ---------------------------------------------------------------------------- metrics log
+
+void MetricsLog::append(const nlohmann::json& row) const {
+  std::ofstream f(path_, std::ios::app);
+  GCQ_CHECK(f.good(), "gcq::MetricsLog", path_ << ": cannot open for appending");
+  f << row.dump() << "\n";
+  f.flush();
+}
+
+std::vector<nlohmann::json> MetricsLog::read() const {
+  std::vector<nlohmann::json> rows;
+  std::ifstream f(path_);
+  std::string line;
+  while (std::getline(f, line)) {
+    if (line.empty()) continue;
+    auto j = nlohmann::json::parse(line, nullptr, false);
+    if (!j.is_discarded()) rows.push_back(j);  // a line cut by a crash is dropped
+  }
+  return rows;
+}
+
+void MetricsLog::truncate_after(int64_t step) const {
+  auto rows = read();
+  atomic_write(path_, [&](std::ostream& f) {
+    for (const auto& r : rows)
+      if (!r.contains("step") || r["step"].get<int64_t>() <= step) f << r.dump() << "\n";
+  });
+}
+
+// ---------------------------------------------------------------------------- progress
+
+ProgressBar::ProgressBar(int64_t total, int64_t start, double every)
+    : total_(total), start_(start), every_(every), tty_(isatty(fileno(stderr))), t0_(std::chrono::steady_clock::now()) {}
+
+void ProgressBar::update(int64_t step, const std::string& stats, double items_per_step) {
+  const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0_).count();
+  if (!tty_ && elapsed - last_print_ < every_ && step < total_) return;
+  last_print_ = elapsed;
+  const double done = static_cast<double>(step - start_);
+  const double rate = elapsed > 0 ? done / elapsed : 0;
+  const double eta = rate > 0 ? (total_ - step) / rate : 0;
+  const int width = 24, filled = total_ > 0 ? static_cast<int>(width * step / total_) : width;
+  char buf[256];
+  std::snprintf(buf, sizeof buf, "step %ld/%ld [%s%s] %s | %.1f items/s | ETA %02d:%02d", static_cast<long>(step),
+                static_cast<long>(total_), std::string(filled, '=').c_str(), std::string(width - filled, ' ').c_str(),
+                stats.c_str(), rate * items_per_step, static_cast<int>(eta) / 60, static_cast<int>(eta) % 60);
+  if (tty_) std::cerr << "\r" << buf << "\033[K" << std::flush;
+  else std::cerr << buf << "\n";
+}
+
+void ProgressBar::finish() {
+  if (tty_) std::cerr << "\n";
+}
+
+}  // namespace gcq

@@ -1,0 +1,843 @@
+// The 2D maze: generation, rendering, the step environment, random-walk datasets and
+// their .npy folders, and the frame metrics. Rendering and the metrics are raw loops over
+// uint8/float buffers: a frame is a few thousand bytes, far below what a torch op is worth.
+#include "gcq/data/maze.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <deque>
+#include <filesystem>
+#include <limits>
+#include <random>
+
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/options.h"
+
+namespace gcq {
+
+const char* const kMazeActionNames[kMazeActions] = {"stay", "up", "down", "left", "right"};
+
+namespace {
+
+constexpr int64_t kMinCells = 3, kMaxCells = 64, kMaxImage = 4096;
+constexpr int kFormatVersion = 1;
+const char* const kFormatName = "gcq-maze-dataset";
+constexpr int64_t kRowStep[kMazeActions] = {0, -1, 1, 0, 0};
+constexpr int64_t kColStep[kMazeActions] = {0, 0, 0, -1, 1};
+
+// Uniform in [0, n), n >= 1, by rejection: the accepted range [2^64 mod n, 2^64) holds a
+// whole number of copies of [0, n).
+uint64_t draw_below(std::mt19937_64& rng, uint64_t n) {
+  const uint64_t threshold = (0 - n) % n;
+  for (;;) {
+    const uint64_t x = rng();
+    if (x >= threshold) return x % n;
+  }
+}
+
+double draw_unit(std::mt19937_64& rng) { return static_cast<double>(rng() >> 11) * 0x1.0p-53; }  // [0, 1)
+
+uint64_t splitmix64(uint64_t x) {
+  x += 0x9E3779B97F4A7C15ull;
+  x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ull;
+  x = (x ^ (x >> 27)) * 0x94D049BB133111EBull;
+  return x ^ (x >> 31);
+}
+
+void check_action(const char* op, int action) {
+  GCQ_CHECK(action >= 0 && action < kMazeActions, op,
+            "action must be in [0, " << kMazeActions - 1 << "] (stay, up, down, left, right), got " << action);
+}
+
+// Agent, then goal at a different cell: the first draws of every episode.
+void place(const Maze& maze, std::mt19937_64& rng, Cell& agent, Cell& goal) {
+  const int64_t c = maze.cells(), n = c * c;
+  const auto a = static_cast<int64_t>(draw_below(rng, n));
+  auto g = static_cast<int64_t>(draw_below(rng, n - 1));
+  if (g >= a) ++g;
+  agent = {a / c, a % c};
+  goal = {g / c, g % c};
+}
+
+// The random-walk policy of MazeDatasetConfig.
+int draw_action(const Maze& maze, Cell agent, int previous, const MazeDatasetConfig& config, std::mt19937_64& rng) {
+  if (draw_unit(rng) < config.stay_prob) return 0;
+  if (config.momentum > 0 && previous != 0 && maze.open(agent, previous) && draw_unit(rng) < config.momentum)
+    return previous;
+  return 1 + static_cast<int>(draw_below(rng, 4));
+}
+
+void fill_tile(uint8_t* image, const MazeGeometry& g, int64_t tile_row, int64_t tile_col, Rgb colour) {
+  const int64_t y0 = g.tile_origin(tile_row), x0 = g.tile_origin(tile_col);
+  for (int64_t y = y0; y < y0 + g.pixels; ++y) {
+    uint8_t* px = image + (y * g.image + x0) * 3;
+    for (int64_t x = 0; x < g.pixels; ++x, px += 3) px[0] = colour.r, px[1] = colour.g, px[2] = colour.b;
+  }
+}
+
+// Frames (..., H, W, 3) as a contiguous uint8 or float32 tensor; the metrics read the
+// pixels in place (channel() scales and clamps), so a batch is never copied to float.
+torch::Tensor frames_checked(const char* op, const char* name, const torch::Tensor& frames, const MazeGeometry& g) {
+  GCQ_CHECK(frames.dim() >= 3 && frames.size(-1) == 3 && frames.size(-2) == g.image && frames.size(-3) == g.image, op,
+            name << ": expected frames (..., " << g.image << ", " << g.image << ", 3), got "
+                 << shape_str(frames.sizes()));
+  auto t = frames.detach().to(torch::kCPU);
+  if (t.scalar_type() == torch::kUInt8) return t.contiguous();
+  GCQ_CHECK(t.is_floating_point(), op, name << ": expected uint8 or float frames, got " << dtype_str(t.scalar_type()));
+  return t.to(torch::kFloat32).contiguous();
+}
+
+inline float channel(uint8_t v) { return static_cast<float>(v) * (1.0f / 255.0f); }
+inline float channel(float v) { return v >= 0.0f ? (v <= 1.0f ? v : 1.0f) : 0.0f; }  // NaN -> 0
+
+// Calls f(pointer to the first pixel) with the tensor's element type.
+template <class F>
+auto with_pixels(const torch::Tensor& t, F&& f) {
+  if (t.scalar_type() == torch::kUInt8) return f(t.data_ptr<uint8_t>());
+  return f(t.data_ptr<float>());
+}
+
+template <class T>
+Location locate_raw(const T* frame, Rgb colour, const MazeGeometry& g) {
+  const float target[3] = {channel(colour.r), channel(colour.g), channel(colour.b)};
+  Location best;
+  double best_mean = std::numeric_limits<double>::infinity(), best_min = 0;
+  for (int64_t r = 0; r < g.cells; ++r)
+    for (int64_t c = 0; c < g.cells; ++c) {
+      const int64_t y0 = g.tile_origin(2 * r + 1), x0 = g.tile_origin(2 * c + 1);
+      double sum = 0, mn = std::numeric_limits<double>::infinity();
+      for (int64_t y = y0; y < y0 + g.pixels; ++y) {
+        const T* px = frame + (y * g.image + x0) * 3;
+        for (int64_t x = 0; x < g.pixels; ++x, px += 3) {
+          const float d0 = channel(px[0]) - target[0], d1 = channel(px[1]) - target[1], d2 = channel(px[2]) - target[2];
+          const double d = std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+          sum += d;
+          mn = std::min(mn, d);
+        }
+      }
+      const double mean = sum / static_cast<double>(g.pixels * g.pixels);
+      if (mean < best_mean) best_mean = mean, best_min = mn, best.cell = {r, c};
+    }
+  best.distance = best_mean;
+  best.found = best_min <= kMazeCloseDistance;
+  return best;
+}
+
+template <class T>
+TileCount count_raw(const T* frame, Rgb colour, const MazeGeometry& g) {
+  const float target[3] = {channel(colour.r), channel(colour.g), channel(colour.b)};
+  TileCount out;
+  int64_t tr = -1, tc = -1;
+  for (int64_t r = 0; r < g.tiles; ++r)
+    for (int64_t c = 0; c < g.tiles; ++c) {
+      const int64_t y0 = g.tile_origin(r), x0 = g.tile_origin(c);
+      double sum = 0;
+      for (int64_t y = y0; y < y0 + g.pixels; ++y) {
+        const T* px = frame + (y * g.image + x0) * 3;
+        for (int64_t x = 0; x < g.pixels; ++x, px += 3) {
+          const float d0 = channel(px[0]) - target[0], d1 = channel(px[1]) - target[1], d2 = channel(px[2]) - target[2];
+          sum += std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+        }
+      }
+      if (sum <= kMazeCloseDistance * static_cast<double>(g.pixels * g.pixels)) ++out.count, tr = r, tc = c;
+    }
+  if (out.count == 1 && tr % 2 == 1 && tc % 2 == 1) out.cell = {tr / 2, tc / 2};
+  return out;
+}
+
+// Index of the nearest palette colour: 0 floor, 1 wall, 2 agent, 3 goal.
+template <class T>
+int nearest_palette(const T* px) {
+  static const float palette[4][3] = {{channel(kMazeFloor.r), channel(kMazeFloor.g), channel(kMazeFloor.b)},
+                                      {channel(kMazeWall.r), channel(kMazeWall.g), channel(kMazeWall.b)},
+                                      {channel(kMazeAgent.r), channel(kMazeAgent.g), channel(kMazeAgent.b)},
+                                      {channel(kMazeGoal.r), channel(kMazeGoal.g), channel(kMazeGoal.b)}};
+  const float p0 = channel(px[0]), p1 = channel(px[1]), p2 = channel(px[2]);
+  int best = 0;
+  float best_d = std::numeric_limits<float>::infinity();
+  for (int i = 0; i < 4; ++i) {
+    const float d0 = p0 - palette[i][0], d1 = p1 - palette[i][1], d2 = p2 - palette[i][2];
+    const float d = d0 * d0 + d1 * d1 + d2 * d2;
+    if (d < best_d) best_d = d, best = i;
+  }
+  return best;
+}
+
+// numpy's names, which is what a user inspecting the .npy files sees.
+std::string dtype_name(torch::ScalarType t) {
+  switch (t) {
+    case torch::kUInt8: return "uint8";
+    case torch::kInt8: return "int8";
+    case torch::kInt16: return "int16";
+    case torch::kInt32: return "int32";
+    case torch::kInt64: return "int64";
+    case torch::kFloat32: return "float32";
+    case torch::kFloat64: return "float64";
+    case torch::kBool: return "bool";
+    default: return dtype_str(t);
+  }
+}
+
+void expect_array(const char* op, const std::string& name, const torch::Tensor& t, torch::ScalarType dtype,
+                  const std::vector<int64_t>& shape, const std::string& why) {
+  GCQ_CHECK(t.defined(), op, name << ": missing (undefined tensor)");
+  GCQ_CHECK(t.scalar_type() == dtype, op,
+            name << ": dtype " << dtype_name(t.scalar_type()) << ", expected " << dtype_name(dtype));
+  GCQ_CHECK(t.sizes() == torch::IntArrayRef(shape), op,
+            name << ": shape " << shape_str(t.sizes()) << ", expected " << shape_str(shape) << " " << why);
+}
+
+struct ArrayFile {
+  const char* file;
+  torch::Tensor MazeDataset::*member;
+  torch::ScalarType dtype;
+};
+const ArrayFile kArrayFiles[] = {
+    {"frames.npy", &MazeDataset::frames, torch::kUInt8},       {"actions.npy", &MazeDataset::actions, torch::kInt64},
+    {"intended.npy", &MazeDataset::intended, torch::kInt64},   {"positions.npy", &MazeDataset::positions, torch::kInt64},
+    {"goals.npy", &MazeDataset::goals, torch::kInt64},         {"maze_seeds.npy", &MazeDataset::maze_seeds, torch::kInt64},
+};
+
+std::vector<int64_t> expected_shape(const std::string& file, const MazeDatasetConfig& c) {
+  const int64_t E = c.mazes * c.episodes_per_maze, L = c.steps, H = c.maze.image;
+  if (file == "frames.npy") return {E, L, H, H, 3};
+  if (file == "actions.npy" || file == "intended.npy") return {E, L - 1};
+  if (file == "positions.npy") return {E, L, 2};
+  if (file == "goals.npy") return {E, 2};
+  return {E};
+}
+
+std::string shape_reason(const MazeDatasetConfig& c, const std::string& source) {
+  std::ostringstream os;
+  os << "(" << source << ": " << c.mazes * c.episodes_per_maze << " episodes of " << c.steps << " frames at "
+     << c.maze.image << " x " << c.maze.image << " pixels)";
+  return os.str();
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------- config and geometry
+
+void check_maze_config(const MazeConfig& config) {
+  const char* op = "gcq::MazeConfig";
+  GCQ_CHECK(config.cells >= kMinCells && config.cells <= kMaxCells, op,
+            "maze.cells must be in [" << kMinCells << ", " << kMaxCells << "], got " << config.cells);
+  const int64_t tiles = 2 * config.cells + 1;
+  GCQ_CHECK(config.image >= tiles, op,
+            "maze.image = " << config.image << " is too small for maze.cells = " << config.cells << ": the maze is "
+                            << tiles << " x " << tiles << " tiles and needs at least " << tiles
+                            << " pixels a side (1 per tile)");
+  GCQ_CHECK(config.image <= kMaxImage, op, "maze.image must be at most " << kMaxImage << ", got " << config.image);
+  GCQ_CHECK(std::isfinite(config.loops) && config.loops >= 0 && config.loops <= 1, op,
+            "maze.loops must be in [0, 1], got " << config.loops);
+}
+
+MazeGeometry maze_geometry(const MazeConfig& config) {
+  check_maze_config(config);
+  MazeGeometry g;
+  g.cells = config.cells;
+  g.tiles = 2 * config.cells + 1;
+  g.pixels = config.image / g.tiles;
+  g.offset = (config.image - g.tiles * g.pixels) / 2;
+  g.image = config.image;
+  return g;
+}
+
+Cell neighbour(Cell from, int action) {
+  check_action("gcq::neighbour", action);
+  return {from.row + kRowStep[action], from.col + kColStep[action]};
+}
+
+// ---------------------------------------------------------------------------- maze
+
+Maze Maze::generate(const MazeConfig& config, uint64_t seed) {
+  Maze m;
+  m.config_ = config;
+  m.geometry_ = maze_geometry(config);
+  m.seed_ = seed;
+  const int64_t c = m.geometry_.cells, T = m.geometry_.tiles;
+  m.walls_.assign(static_cast<size_t>(T * T), 1);
+  for (int64_t r = 0; r < c; ++r)
+    for (int64_t k = 0; k < c; ++k) m.walls_[(2 * r + 1) * T + 2 * k + 1] = 0;
+
+  // Recursive backtracker: walk to a random unvisited neighbour, back up when there is none.
+  std::mt19937_64 rng(seed);
+  std::vector<uint8_t> visited(static_cast<size_t>(c * c), 0);
+  std::vector<int64_t> stack;
+  const auto start = static_cast<int64_t>(draw_below(rng, c * c));
+  visited[start] = 1;
+  stack.push_back(start);
+  while (!stack.empty()) {
+    const Cell cur{stack.back() / c, stack.back() % c};
+    int options[4], n = 0;
+    for (int a = 1; a < kMazeActions; ++a) {
+      const Cell nb = neighbour(cur, a);
+      if (nb.row >= 0 && nb.row < c && nb.col >= 0 && nb.col < c && !visited[nb.row * c + nb.col]) options[n++] = a;
+    }
+    if (n == 0) {
+      stack.pop_back();
+      continue;
+    }
+    const int a = options[draw_below(rng, n)];
+    const Cell nb = neighbour(cur, a);
+    m.walls_[(2 * cur.row + 1 + kRowStep[a]) * T + 2 * cur.col + 1 + kColStep[a]] = 0;
+    visited[nb.row * c + nb.col] = 1;
+    stack.push_back(nb.row * c + nb.col);
+  }
+
+  if (config.loops > 0) {
+    // Inner walls between two cells have exactly one odd tile coordinate.
+    std::vector<int64_t> closed;
+    for (int64_t tr = 1; tr < T - 1; ++tr)
+      for (int64_t tc = 1; tc < T - 1; ++tc)
+        if ((tr % 2) != (tc % 2) && m.walls_[tr * T + tc]) closed.push_back(tr * T + tc);
+    const auto n = static_cast<int64_t>(closed.size());
+    const int64_t remove = std::min<int64_t>(n, std::llround(config.loops * static_cast<double>(n)));
+    for (int64_t i = 0; i < remove; ++i) {  // partial Fisher-Yates
+      const int64_t j = i + static_cast<int64_t>(draw_below(rng, n - i));
+      std::swap(closed[i], closed[j]);
+      m.walls_[closed[i]] = 0;
+    }
+  }
+
+  const MazeGeometry& g = m.geometry_;
+  m.background_.assign(static_cast<size_t>(g.image * g.image * 3), 0);
+  for (size_t i = 0; i < m.background_.size(); i += 3)
+    m.background_[i] = kMazeFloor.r, m.background_[i + 1] = kMazeFloor.g, m.background_[i + 2] = kMazeFloor.b;
+  for (int64_t tr = 0; tr < T; ++tr)
+    for (int64_t tc = 0; tc < T; ++tc)
+      if (m.walls_[tr * T + tc]) fill_tile(m.background_.data(), g, tr, tc, kMazeWall);
+  return m;
+}
+
+bool Maze::contains(Cell cell) const {
+  return cell.row >= 0 && cell.row < cells() && cell.col >= 0 && cell.col < cells();
+}
+
+void Maze::check_cell(const char* op, Cell cell) const {
+  GCQ_CHECK(contains(cell), op,
+            "cell (" << cell.row << ", " << cell.col << ") is outside the " << cells() << " x " << cells()
+                     << " maze");
+}
+
+bool Maze::wall_tile(int64_t tile_row, int64_t tile_col) const {
+  const int64_t T = geometry_.tiles;
+  GCQ_CHECK(tile_row >= 0 && tile_row < T && tile_col >= 0 && tile_col < T, "gcq::Maze::wall_tile",
+            "tile (" << tile_row << ", " << tile_col << ") is outside the " << T << " x " << T << " tile grid");
+  return walls_[tile_row * T + tile_col] != 0;
+}
+
+bool Maze::open(int64_t r, int64_t c, int action) const {
+  check_cell("gcq::Maze::open", {r, c});
+  check_action("gcq::Maze::open", action);
+  // The border is wall, so an open move never leaves the grid.
+  return walls_[(2 * r + 1 + kRowStep[action]) * geometry_.tiles + 2 * c + 1 + kColStep[action]] == 0;
+}
+
+Cell Maze::move(Cell from, int action) const { return open(from, action) ? neighbour(from, action) : from; }
+
+int64_t Maze::passages() const {
+  const int64_t T = geometry_.tiles;
+  int64_t n = 0;
+  for (int64_t tr = 1; tr < T - 1; ++tr)
+    for (int64_t tc = 1; tc < T - 1; ++tc) n += (tr % 2) != (tc % 2) && !walls_[tr * T + tc];
+  return n;
+}
+
+std::vector<int64_t> Maze::distances(Cell from) const {
+  check_cell("gcq::Maze::distances", from);
+  const int64_t c = cells();
+  std::vector<int64_t> dist(static_cast<size_t>(c * c), -1);
+  std::deque<Cell> queue{from};
+  dist[from.row * c + from.col] = 0;
+  while (!queue.empty()) {
+    const Cell cur = queue.front();
+    queue.pop_front();
+    for (int a = 1; a < kMazeActions; ++a) {
+      if (!open(cur, a)) continue;
+      const Cell nb = neighbour(cur, a);
+      int64_t& d = dist[nb.row * c + nb.col];
+      if (d < 0) d = dist[cur.row * c + cur.col] + 1, queue.push_back(nb);
+    }
+  }
+  return dist;
+}
+
+int64_t Maze::distance(Cell from, Cell to) const {
+  check_cell("gcq::Maze::distance", to);
+  return distances(from)[to.row * cells() + to.col];
+}
+
+std::vector<int> Maze::shortest_path(Cell from, Cell to) const {
+  const char* op = "gcq::Maze::shortest_path";
+  check_cell(op, from);
+  const auto dist = distances(to);  // from the target: each step goes one closer
+  const int64_t c = cells();
+  GCQ_CHECK(dist[from.row * c + from.col] >= 0, op,
+            "cell (" << to.row << ", " << to.col << ") is unreachable from (" << from.row << ", " << from.col << ")");
+  std::vector<int> path;
+  Cell cur = from;
+  while (cur != to) {
+    for (int a = 1; a < kMazeActions; ++a) {
+      if (!open(cur, a)) continue;
+      const Cell nb = neighbour(cur, a);
+      if (dist[nb.row * c + nb.col] == dist[cur.row * c + cur.col] - 1) {
+        path.push_back(a);
+        cur = nb;
+        break;
+      }
+    }
+  }
+  return path;
+}
+
+void Maze::render_into(uint8_t* dst, Cell agent, Cell goal) const {
+  check_cell("gcq::Maze::render (agent)", agent);
+  check_cell("gcq::Maze::render (goal)", goal);
+  std::memcpy(dst, background_.data(), background_.size());
+  fill_tile(dst, geometry_, 2 * goal.row + 1, 2 * goal.col + 1, kMazeGoal);
+  fill_tile(dst, geometry_, 2 * agent.row + 1, 2 * agent.col + 1, kMazeAgent);
+}
+
+torch::Tensor Maze::render(Cell agent, Cell goal) const {
+  auto out = torch::empty({geometry_.image, geometry_.image, 3}, torch::kUInt8);
+  render_into(out.data_ptr<uint8_t>(), agent, goal);
+  return out;
+}
+
+// ---------------------------------------------------------------------------- environment
+
+MazeEnv::MazeEnv(const MazeConfig& config) : config_(config) { check_maze_config(config); }
+
+torch::Tensor MazeEnv::reset(uint64_t maze_seed, uint64_t episode_seed) {
+  if (!maze_ || maze_->seed() != maze_seed) maze_ = Maze::generate(config_, maze_seed);
+  std::mt19937_64 rng(episode_seed);
+  place(*maze_, rng, agent_, goal_);
+  return observation();
+}
+
+const Maze& MazeEnv::maze() const {
+  GCQ_CHECK(maze_.has_value(), "gcq::MazeEnv", "no maze yet: call reset(maze_seed, episode_seed) first");
+  return *maze_;
+}
+
+StepResult MazeEnv::step(int action) {
+  const Cell to = maze().move(agent_, action);
+  StepResult r;
+  r.moved = to != agent_;
+  r.effective_action = r.moved ? action : 0;
+  agent_ = to;
+  r.observation = observation();
+  return r;
+}
+
+torch::Tensor MazeEnv::observation() const { return maze().render(agent_, goal_); }
+
+Cell MazeEnv::agent() const {
+  maze();
+  return agent_;
+}
+
+Cell MazeEnv::goal() const {
+  maze();
+  return goal_;
+}
+
+void MazeEnv::set_agent(Cell cell) {
+  maze().check_cell("gcq::MazeEnv::set_agent", cell);
+  agent_ = cell;
+}
+
+void MazeEnv::set_goal(Cell cell) {
+  maze().check_cell("gcq::MazeEnv::set_goal", cell);
+  goal_ = cell;
+}
+
+// ---------------------------------------------------------------------------- datasets
+
+void check_maze_dataset_config(const MazeDatasetConfig& config) {
+  const char* op = "gcq::MazeDatasetConfig";
+  check_maze_config(config.maze);
+  GCQ_CHECK(config.mazes >= 1, op, "data.mazes must be >= 1, got " << config.mazes);
+  GCQ_CHECK(config.episodes_per_maze >= 1, op, "data.episodes_per_maze must be >= 1, got " << config.episodes_per_maze);
+  GCQ_CHECK(config.steps >= 1, op, "data.steps (frames per episode) must be >= 1, got " << config.steps);
+  GCQ_CHECK(std::isfinite(config.stay_prob) && config.stay_prob >= 0 && config.stay_prob <= 1, op,
+            "data.stay_prob must be in [0, 1], got " << config.stay_prob);
+  GCQ_CHECK(std::isfinite(config.momentum) && config.momentum >= 0 && config.momentum <= 1, op,
+            "data.momentum must be in [0, 1], got " << config.momentum);
+  constexpr auto kMaxSeed = static_cast<uint64_t>(std::numeric_limits<int64_t>::max());
+  GCQ_CHECK(config.seed_offset <= kMaxSeed - static_cast<uint64_t>(config.mazes), op,
+            "data.seed_offset + data.mazes must stay below 2^63 (maze seeds are stored as int64), got seed_offset "
+                << config.seed_offset);
+}
+
+nlohmann::json maze_dataset_config_to_json(const MazeDatasetConfig& c) {
+  return {{"maze", {{"cells", c.maze.cells}, {"image", c.maze.image}, {"loops", c.maze.loops}}},
+          {"mazes", c.mazes},
+          {"seed_offset", c.seed_offset},
+          {"episodes_per_maze", c.episodes_per_maze},
+          {"steps", c.steps},
+          {"stay_prob", c.stay_prob},
+          {"momentum", c.momentum},
+          {"seed", c.seed}};
+}
+
+MazeDatasetConfig maze_dataset_config_from_json(const nlohmann::json& j, const std::string& source) {
+  const char* op = "gcq::maze_dataset_config_from_json";
+  auto object = [&](const nlohmann::json& o, const std::string& where, const std::vector<std::string>& keys) {
+    GCQ_CHECK(o.is_object(), op, source << ": '" << where << "' must be an object, got " << o.dump());
+    for (const auto& item : o.items())
+      GCQ_CHECK(std::find(keys.begin(), keys.end(), item.key()) != keys.end(), op,
+                source << ": unknown key '" << where << "." << item.key() << "'");
+    for (const auto& k : keys) GCQ_CHECK(o.contains(k), op, source << ": missing key '" << where << "." << k << "'");
+  };
+  auto integer = [&](const nlohmann::json& v, const std::string& key) {
+    GCQ_CHECK(v.is_number_integer(), op, source << ": '" << key << "' must be an integer, got " << v.dump());
+    return v.get<int64_t>();
+  };
+  auto seed = [&](const nlohmann::json& v, const std::string& key) {
+    GCQ_CHECK(v.is_number_unsigned() || (v.is_number_integer() && v.get<int64_t>() >= 0), op,
+              source << ": '" << key << "' must be an integer >= 0, got " << v.dump());
+    return v.get<uint64_t>();
+  };
+  auto number = [&](const nlohmann::json& v, const std::string& key) {
+    GCQ_CHECK(v.is_number(), op, source << ": '" << key << "' must be a number, got " << v.dump());
+    return v.get<double>();
+  };
+  object(j, "config", {"maze", "mazes", "seed_offset", "episodes_per_maze", "steps", "stay_prob", "momentum", "seed"});
+  object(j["maze"], "config.maze", {"cells", "image", "loops"});
+  MazeDatasetConfig c;
+  c.maze.cells = integer(j["maze"]["cells"], "maze.cells");
+  c.maze.image = integer(j["maze"]["image"], "maze.image");
+  c.maze.loops = number(j["maze"]["loops"], "maze.loops");
+  c.mazes = integer(j["mazes"], "mazes");
+  c.seed_offset = seed(j["seed_offset"], "seed_offset");
+  c.episodes_per_maze = integer(j["episodes_per_maze"], "episodes_per_maze");
+  c.steps = integer(j["steps"], "steps");
+  c.stay_prob = number(j["stay_prob"], "stay_prob");
+  c.momentum = number(j["momentum"], "momentum");
+  c.seed = seed(j["seed"], "seed");
+  try {
+    check_maze_dataset_config(c);
+  } catch (const Error& e) {
+    fail(op, source + ": " + e.what());
+  }
+  return c;
+}
+
+uint64_t maze_episode_seed(uint64_t dataset_seed, uint64_t maze_seed, int64_t episode) {
+  return splitmix64(splitmix64(splitmix64(dataset_seed) ^ maze_seed) ^ static_cast<uint64_t>(episode));
+}
+
+bool maze_seeds_overlap(const MazeDatasetConfig& a, const MazeDatasetConfig& b) {
+  const uint64_t a_end = a.seed_offset + static_cast<uint64_t>(a.mazes);
+  const uint64_t b_end = b.seed_offset + static_cast<uint64_t>(b.mazes);
+  return a.seed_offset < b_end && b.seed_offset < a_end;
+}
+
+MazeDataset generate_maze_dataset(const MazeDatasetConfig& config) {
+  check_maze_dataset_config(config);
+  const int64_t E = config.mazes * config.episodes_per_maze, L = config.steps, H = config.maze.image;
+  const int64_t frame_bytes = H * H * 3;
+  MazeDataset ds;
+  ds.config = config;
+  ds.frames = torch::empty({E, L, H, H, 3}, torch::kUInt8);
+  ds.actions = torch::empty({E, L - 1}, torch::kInt64);
+  ds.intended = torch::empty({E, L - 1}, torch::kInt64);
+  ds.positions = torch::empty({E, L, 2}, torch::kInt64);
+  ds.goals = torch::empty({E, 2}, torch::kInt64);
+  ds.maze_seeds = torch::empty({E}, torch::kInt64);
+  uint8_t* frames = ds.frames.data_ptr<uint8_t>();
+  int64_t* actions = ds.actions.data_ptr<int64_t>();
+  int64_t* intended = ds.intended.data_ptr<int64_t>();
+  int64_t* positions = ds.positions.data_ptr<int64_t>();
+  int64_t* goals = ds.goals.data_ptr<int64_t>();
+  int64_t* seeds = ds.maze_seeds.data_ptr<int64_t>();
+
+  for (int64_t m = 0; m < config.mazes; ++m) {
+    const uint64_t maze_seed = config.seed_offset + static_cast<uint64_t>(m);
+    const Maze maze = Maze::generate(config.maze, maze_seed);
+    for (int64_t k = 0; k < config.episodes_per_maze; ++k) {
+      const int64_t e = m * config.episodes_per_maze + k;
+      std::mt19937_64 rng(maze_episode_seed(config.seed, maze_seed, k));
+      Cell agent, goal;
+      place(maze, rng, agent, goal);
+      seeds[e] = static_cast<int64_t>(maze_seed);
+      goals[e * 2] = goal.row, goals[e * 2 + 1] = goal.col;
+      int previous = 0;
+      for (int64_t t = 0; t < L; ++t) {
+        maze.render_into(frames + (e * L + t) * frame_bytes, agent, goal);
+        positions[(e * L + t) * 2] = agent.row, positions[(e * L + t) * 2 + 1] = agent.col;
+        if (t == L - 1) break;
+        const int a = draw_action(maze, agent, previous, config, rng);
+        const Cell to = maze.move(agent, a);
+        previous = to != agent ? a : 0;
+        intended[e * (L - 1) + t] = a;
+        actions[e * (L - 1) + t] = previous;
+        agent = to;
+      }
+    }
+  }
+  return ds;
+}
+
+void save_maze_dataset(const std::string& dir, const MazeDataset& ds) {
+  const char* op = "gcq::save_maze_dataset";
+  check_maze_dataset_config(ds.config);
+  const std::string why = shape_reason(ds.config, "the dataset's config");
+  for (const auto& f : kArrayFiles)
+    expect_array(op, std::string("dataset.") + f.file, ds.*f.member, f.dtype, expected_shape(f.file, ds.config), why);
+  make_dirs(dir);
+  const std::string meta_path = dir + "/meta.json";
+  std::error_code ec;
+  std::filesystem::remove(meta_path, ec);
+  GCQ_CHECK(!ec, op, meta_path << ": cannot remove the old file: " << ec.message());
+  for (const auto& f : kArrayFiles) save_npy(dir + "/" + f.file, ds.*f.member);
+  nlohmann::json files;
+  files["frames.npy"] = "uint8 (E, L, H, W, 3)";
+  files["actions.npy"] = "int64 (E, L-1): effective action from frame t to t+1 (0 when a wall blocked the move)";
+  files["intended.npy"] = "int64 (E, L-1): the random-walk policy's action";
+  files["positions.npy"] = "int64 (E, L, 2): agent (row, col)";
+  files["goals.npy"] = "int64 (E, 2): goal (row, col)";
+  files["maze_seeds.npy"] = "int64 (E): episode e = m * episodes_per_maze + k";
+  auto rgb = [](Rgb c) { return nlohmann::json::array({c.r, c.g, c.b}); };
+  const nlohmann::json meta = {
+      {"format", kFormatName},
+      {"version", kFormatVersion},
+      {"config", maze_dataset_config_to_json(ds.config)},
+      {"episodes", ds.episodes()},
+      {"frames", ds.steps()},
+      {"image", ds.config.maze.image},
+      {"actions", {"stay", "up", "down", "left", "right"}},
+      {"colours", {{"floor", rgb(kMazeFloor)}, {"wall", rgb(kMazeWall)}, {"agent", rgb(kMazeAgent)}, {"goal", rgb(kMazeGoal)}}},
+      {"files", files}};
+  save_json(meta_path, meta);
+}
+
+MazeDataset load_maze_dataset(const std::string& dir) {
+  const char* op = "gcq::load_maze_dataset";
+  const std::string regenerate = "regenerate the dataset (delete " + dir + " and rerun the command that wrote it)";
+  const std::string meta_path = dir + "/meta.json";
+  GCQ_CHECK(file_exists(meta_path), op,
+            meta_path << ": missing; " << dir << " is not a maze dataset folder or its save was interrupted: "
+                      << regenerate);
+  const auto meta = load_json(meta_path);
+  GCQ_CHECK(meta.is_object() && meta.contains("format") && meta["format"] == kFormatName, op,
+            meta_path << ": not a maze dataset description (expected \"format\": \"" << kFormatName << "\")");
+  GCQ_CHECK(meta.contains("version") && meta["version"] == kFormatVersion, op,
+            meta_path << ": format version " << (meta.contains("version") ? meta["version"].dump() : "missing")
+                      << ", this gcq reads version " << kFormatVersion << ": " << regenerate);
+  GCQ_CHECK(meta.contains("config"), op, meta_path << ": missing key 'config'");
+  MazeDataset ds;
+  ds.config = maze_dataset_config_from_json(meta["config"], meta_path);
+  const int64_t E = ds.config.mazes * ds.config.episodes_per_maze;
+  auto count = [&](const char* key) {
+    return meta.contains(key) && meta[key].is_number_integer() ? meta[key].get<int64_t>() : int64_t(-1);
+  };
+  GCQ_CHECK(count("episodes") == E && count("frames") == ds.config.steps, op,
+            meta_path << ": 'episodes' and 'frames' are " << meta.value("episodes", nlohmann::json()).dump() << " and "
+                      << meta.value("frames", nlohmann::json()).dump() << ", but its config gives " << E << " and "
+                      << ds.config.steps);
+  const std::string why = shape_reason(ds.config, "meta.json");
+  for (const auto& f : kArrayFiles) {
+    const std::string path = dir + "/" + f.file;
+    GCQ_CHECK(file_exists(path), op, path << ": missing; the dataset folder is incomplete: " << regenerate);
+    ds.*f.member = load_npy(path);
+    expect_array(op, path, ds.*f.member, f.dtype, expected_shape(f.file, ds.config), why);
+  }
+  return ds;
+}
+
+// ---------------------------------------------------------------------------- metrics
+
+Location locate_colour(const torch::Tensor& frame, Rgb colour, const MazeGeometry& geometry) {
+  const char* op = "gcq::locate_colour";
+  GCQ_CHECK(frame.dim() == 3, op, "expected one frame (H, W, 3), got " << shape_str(frame.sizes()));
+  const auto f = frames_checked(op, "frame", frame, geometry);
+  return with_pixels(f, [&](const auto* p) { return locate_raw(p, colour, geometry); });
+}
+
+torch::Tensor locate_cells(const torch::Tensor& frames, Rgb colour, const MazeGeometry& geometry) {
+  const auto f = frames_checked("gcq::locate_cells", "frames", frames, geometry);
+  const int64_t frame_size = geometry.image * geometry.image * 3, n = f.numel() / frame_size;
+  std::vector<int64_t> shape(frames.sizes().begin(), frames.sizes().end() - 3);
+  shape.push_back(2);
+  auto out = torch::empty(shape, torch::kInt64);
+  int64_t* o = out.data_ptr<int64_t>();
+  with_pixels(f, [&](const auto* base) {
+    for (int64_t i = 0; i < n; ++i) {
+      const Location loc = locate_raw(base + i * frame_size, colour, geometry);
+      o[2 * i] = loc.cell.row, o[2 * i + 1] = loc.cell.col;
+    }
+  });
+  return out;
+}
+
+TileCount count_colour_tiles(const torch::Tensor& frame, Rgb colour, const MazeGeometry& geometry) {
+  const char* op = "gcq::count_colour_tiles";
+  GCQ_CHECK(frame.dim() == 3, op, "expected one frame (H, W, 3), got " << shape_str(frame.sizes()));
+  const auto f = frames_checked(op, "frame", frame, geometry);
+  return with_pixels(f, [&](const auto* p) { return count_raw(p, colour, geometry); });
+}
+
+torch::Tensor strict_object_hits(const torch::Tensor& frames, Rgb colour, const torch::Tensor& cells,
+                                 const torch::Tensor& visible, const MazeGeometry& geometry) {
+  const char* op = "gcq::strict_object_hits";
+  const auto f = frames_checked(op, "frames", frames, geometry);
+  std::vector<int64_t> lead(frames.sizes().begin(), frames.sizes().end() - 3), with2 = lead;
+  with2.push_back(2);
+  GCQ_CHECK(cells.sizes() == torch::IntArrayRef(with2), op,
+            "cells must be " << shape_str(with2) << " for frames " << shape_str(frames.sizes()) << ", got "
+                             << shape_str(cells.sizes()));
+  GCQ_CHECK(!visible.defined() || visible.sizes() == torch::IntArrayRef(lead), op,
+            "visible must be " << shape_str(lead) << ", got " << shape_str(visible.sizes()));
+  const auto c = cells.to(torch::kInt64).contiguous();
+  const auto v = visible.defined() ? visible.to(torch::kBool).contiguous() : torch::ones(lead, torch::kBool);
+  auto out = torch::zeros(lead, torch::kBool);
+  const int64_t frame_size = geometry.image * geometry.image * 3, n = out.numel();
+  const int64_t* cp = c.data_ptr<int64_t>();
+  const bool* vp = v.data_ptr<bool>();
+  bool* o = out.data_ptr<bool>();
+  with_pixels(f, [&](const auto* base) {
+    for (int64_t i = 0; i < n; ++i) {
+      const TileCount t = count_raw(base + i * frame_size, colour, geometry);
+      o[i] = vp[i] ? (t.count == 1 && t.cell == Cell{cp[2 * i], cp[2 * i + 1]}) : t.count == 0;
+    }
+  });
+  return out;
+}
+
+const MazeObject kMazeObjects[2] = {{"agent", kMazeAgent}, {"goal", kMazeGoal}};
+
+std::map<std::string, torch::Tensor> maze_object_hits(const torch::Tensor& frames, const torch::Tensor& positions,
+                                                      const torch::Tensor& goals, const MazeGeometry& geometry) {
+  const char* op = "gcq::maze_object_hits";
+  GCQ_CHECK(frames.dim() == 5, op, "frames must be (E, T, H, W, 3), got " << shape_str(frames.sizes()));
+  const int64_t E = frames.size(0), T = frames.size(1);
+  GCQ_CHECK(positions.sizes() == torch::IntArrayRef({E, T, 2}) && goals.sizes() == torch::IntArrayRef({E, 2}), op,
+            "positions must be (E, T, 2) = (" << E << ", " << T << ", 2) and goals (E, 2), got "
+                                               << shape_str(positions.sizes()) << " and " << shape_str(goals.sizes()));
+  const auto pos = positions.to(torch::kInt64), goal = goals.to(torch::kInt64).unsqueeze(1).expand({E, T, 2});
+  const auto goal_visible = (pos != goal).any(-1);  // the agent is drawn over the goal
+  std::map<std::string, torch::Tensor> out;
+  out["agent"] = strict_object_hits(frames, kMazeAgent, pos, torch::Tensor(), geometry);
+  out["goal"] = strict_object_hits(frames, kMazeGoal, goal.contiguous(), goal_visible, geometry);
+  out["agent_lenient"] = (locate_cells(frames, kMazeAgent, geometry) == pos).all(-1);
+  return out;
+}
+
+double agent_accuracy(const torch::Tensor& frames, const torch::Tensor& positions, const MazeGeometry& geometry) {
+  const char* op = "gcq::agent_accuracy";
+  std::vector<int64_t> expected(frames.sizes().begin(), frames.sizes().end() - std::min<int64_t>(3, frames.dim()));
+  expected.push_back(2);
+  GCQ_CHECK(positions.sizes() == torch::IntArrayRef(expected), op,
+            "positions must be " << shape_str(expected) << " for frames " << shape_str(frames.sizes()) << ", got "
+                                 << shape_str(positions.sizes()));
+  const auto found = locate_cells(frames, kMazeAgent, geometry);
+  const int64_t n = found.numel() / 2;
+  GCQ_CHECK(n > 0, op, "no frames");
+  const auto hit = (found == positions.to(torch::kInt64)).all(-1);
+  return hit.sum().item<double>() / static_cast<double>(n);
+}
+
+double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth, const MazeGeometry& geometry) {
+  const char* op = "gcq::wall_pixel_error";
+  GCQ_CHECK(decoded.sizes() == truth.sizes(), op,
+            "decoded " << shape_str(decoded.sizes()) << " and truth " << shape_str(truth.sizes()) << " differ in shape");
+  const auto d = frames_checked(op, "decoded", decoded, geometry);
+  const auto t = frames_checked(op, "truth", truth, geometry);
+  const MazeGeometry& g = geometry;
+  const int64_t frame_size = g.image * g.image * 3, n = d.numel() / frame_size;
+  const int64_t lo = g.offset, hi = g.offset + g.tiles * g.pixels;
+  int64_t wrong = 0, counted = 0;
+  with_pixels(d, [&](const auto* dp) {
+    with_pixels(t, [&](const auto* tp) {
+      for (int64_t i = 0; i < n; ++i)
+        for (int64_t y = lo; y < hi; ++y)
+          for (int64_t x = lo; x < hi; ++x) {
+            const int64_t at = i * frame_size + (y * g.image + x) * 3;
+            const int truth_class = nearest_palette(tp + at);
+            if (truth_class > 1) continue;  // agent or goal
+            ++counted;
+            wrong += (nearest_palette(dp + at) == 1) != (truth_class == 1);
+          }
+    });
+  });
+  return counted ? static_cast<double>(wrong) / static_cast<double>(counted) : 0.0;
+}
+
+// ---------------------------------------------------------------------------- preview
+
+std::string maze_preview(const MazeDatasetConfig& config, const std::string& png_path, int64_t episodes,
+                         int64_t frames) {
+  const char* op = "gcq::maze_preview";
+  GCQ_CHECK(episodes >= 1 && episodes <= 64, op, "episodes must be in [1, 64], got " << episodes);
+  GCQ_CHECK(frames >= 1 && frames <= 256, op, "frames must be in [1, 256], got " << frames);
+  MazeDatasetConfig c = config;
+  c.mazes = episodes;
+  c.episodes_per_maze = 1;
+  c.steps = frames;
+  const MazeDataset ds = generate_maze_dataset(c);
+  const int64_t factor = std::max<int64_t>(1, 128 / c.maze.image);
+  std::vector<torch::Tensor> images;
+  for (int64_t e = 0; e < episodes; ++e)
+    for (int64_t t = 0; t < frames; ++t) images.push_back(upscale(ds.frames[e][t], factor));
+  const auto parent = std::filesystem::path(png_path).parent_path();
+  if (!parent.empty()) make_dirs(parent.string());
+  save_png(png_path, tile(images, frames, 2, 255));
+  const double moved = ds.actions.numel() ? (ds.actions != 0).sum().item<double>() / ds.actions.numel() : 0.0;
+  const MazeGeometry g = maze_geometry(c.maze);
+  std::ostringstream os;
+  os << "maze preview: " << episodes << " episodes x " << frames << " frames of " << c.maze.cells << "x"
+     << c.maze.cells << "-cell mazes (seeds " << c.seed_offset << ".." << c.seed_offset + episodes - 1 << ") at "
+     << g.image << "x" << g.image << " px, " << g.pixels << " px per tile, shown x" << factor << "; agent moved on "
+     << std::lround(100 * moved) << "% of steps -> " << png_path;
+  return os.str();
+}
+
+MazeDatasetConfig train_data_config(const Json& cfg) {
+  MazeDatasetConfig d;
+  d.maze.cells = config_int(cfg, "data.cells");
+  d.maze.image = config_int(cfg, "data.image");
+  d.maze.loops = config_double(cfg, "data.loops");
+  d.mazes = config_int(cfg, "data.mazes");
+  d.seed_offset = kMazeTrainSeedBegin;
+  d.episodes_per_maze = config_int(cfg, "data.episodes_per_maze");
+  d.steps = config_int(cfg, "data.steps");
+  d.stay_prob = config_double(cfg, "data.stay_prob");
+  d.momentum = config_double(cfg, "data.momentum");
+  d.seed = static_cast<uint64_t>(config_int(cfg, "data.seed"));
+  return d;
+}
+
+MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps, int64_t episodes) {
+  MazeDatasetConfig d = train_data_config(cfg);
+  const int64_t E = episodes > 0 ? episodes : config_int(cfg, "eval.episodes");
+  d.steps = steps > 0 ? steps : d.steps;
+  d.seed = d.seed + 7919;  // other placements and walks than the training episodes
+  if (unseen_mazes) {
+    d.seed_offset = kMazeUnseenSeedBegin;
+    d.mazes = E;
+    d.episodes_per_maze = 1;
+  } else {
+    d.mazes = std::min(E, d.mazes);
+    d.episodes_per_maze = (E + d.mazes - 1) / d.mazes;
+  }
+  return d;
+}
+
+MazeDataset training_dataset(const Json& cfg) {
+  const auto dir = config_at(cfg, "data.dir").get<std::string>();
+  if (dir.empty()) return generate_maze_dataset(train_data_config(cfg));
+  auto data = load_maze_dataset(dir);  // errors name the file
+  const auto want = train_data_config(cfg).maze;
+  GCQ_CHECK(data.config.maze.cells == want.cells && data.config.maze.image == want.image, "gcq train",
+            dir << ": the dataset has " << data.config.maze.cells << "x" << data.config.maze.cells << "-cell mazes at "
+                << data.config.maze.image << " px, the config asks for data.cells = " << want.cells
+                << " and data.image = " << want.image);
+  return data;
+}
+
+}  // namespace gcq

@@ -1,0 +1,477 @@
+// Evaluating the maze world model: prediction per horizon step against the repeat-last-
+// frame baseline, object-level and map metrics, feature distances, the report, and
+// prediction strips. Everything reads a trained run folder; nothing here trains the model.
+#include "gcq/eval/evaluate.h"
+
+#include <cmath>
+#include <iostream>
+#include <numeric>
+
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/core/report.h"
+#include "gcq/eval/map_metrics.h"
+#include "gcq/eval/metrics.h"
+
+namespace gcq {
+
+std::string default_featnet_path() {
+  std::string dir;
+  if (const char* c = std::getenv("GCQ_CACHE"); c && *c) {
+    dir = c;
+  } else if (const char* x = std::getenv("XDG_CACHE_HOME"); x && *x) {
+    dir = std::string(x) + "/gcq";
+  } else if (const char* h = std::getenv("HOME"); h && *h) {
+    dir = std::string(h) + "/.cache/gcq";
+  } else {
+    dir = ".gcq-cache";
+  }
+  return dir + "/gcqnet-v1.pt";
+}
+
+std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Json& cfg) {
+  std::vector<std::unique_ptr<FeatureExtractor>> out;
+  std::string featnet = config_at(cfg, "eval.featnet").get<std::string>();
+  if (featnet.empty()) {
+    featnet = default_featnet_path();
+    if (!file_exists(featnet)) {
+      std::cerr << "gcq eval: training the FD-gcqnet feature network once into " << featnet
+                << " (Fashion-MNIST, a few minutes; set eval.featnet to use another file)\n";
+      make_dirs(featnet.substr(0, featnet.find_last_of('/')));
+      const auto rep = train_gcqnet(featnet, GcqNetTrainOptions{});
+      std::cerr << "gcq eval: gcqnet-v1 test accuracy " << fmt(100 * rep.test_accuracy, 1) << "%, checksum " << rep.checksum
+                << "\n";
+    }
+  }
+  out.push_back(load_gcqnet(featnet));
+  const auto inception = config_at(cfg, "eval.inception").get<std::string>();
+  if (!inception.empty()) out.push_back(load_inception(inception));
+  return out;
+}
+
+namespace {
+
+// Frechet distances (and KID) of predicted frames at the given horizons against the true
+// frames, from eval.fd_episodes episodes, with the real-vs-real floor: the same distance
+// between the true frames and as many true frames of other episodes (same distribution).
+Json fd_metrics(GcqWorldModel& model, const Json& cfg, bool unseen, const std::vector<int64_t>& horizons,
+                const std::vector<std::unique_ptr<FeatureExtractor>>& nets) {
+  const int64_t L = config_int(cfg, "eval.context"), batch = config_int(cfg, "eval.batch"), E = config_int(cfg, "eval.fd_episodes");
+  const int64_t H = *std::max_element(horizons.begin(), horizons.end());
+  auto dcfg = heldout_data_config(cfg, unseen, L + H, E);
+  const auto data = generate_maze_dataset(dcfg);
+  auto fcfg = dcfg;  // other episodes of the same distribution
+  fcfg.seed += 104729;
+  if (unseen) fcfg.seed_offset += E;
+  const auto other = generate_maze_dataset(fcfg);
+  const int64_t n = std::min({E, data.episodes(), other.episodes()});
+  const int64_t K = static_cast<int64_t>(horizons.size());
+  std::vector<std::vector<torch::Tensor>> pred(K), truth(K), real(K);
+  std::vector<torch::Tensor> rec0, truth0, real0;
+  for (int64_t e0 = 0; e0 < n; e0 += batch) {
+    const int64_t b = std::min(batch, n - e0);
+    auto frames = to_chw(data.frames.narrow(0, e0, b));
+    auto actions = data.actions.narrow(0, e0, b);
+    auto others = to_chw(other.frames.narrow(0, e0, b));
+    auto ctx = frames.narrow(1, 0, L);
+    rec0.push_back(model->forward(ctx, actions.narrow(1, 0, L - 1)).frames.select(1, 0));
+    truth0.push_back(frames.select(1, 0));
+    real0.push_back(others.select(1, 0));
+    auto p = model->predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));
+    for (int64_t k = 0; k < K; ++k) {
+      const int64_t h = horizons[k];
+      pred[k].push_back(p.select(1, h - 1));
+      truth[k].push_back(frames.select(1, L + h - 1));
+      real[k].push_back(others.select(1, L + h - 1));
+    }
+  }
+  Json out = Json::object();
+  for (const auto& net : nets) {
+    auto feats = [&](const std::vector<torch::Tensor>& xs) { return net->features(torch::cat(xs)); };
+    Json m = {{"features", net->name()}, {"label", net->fd_label()}, {"samples", n}, {"horizons", horizons}};
+    std::vector<double> fd_p, floor_p, kid_p, kid_p_std;
+    for (int64_t k = 0; k < K; ++k) {
+      const auto ft = feats(truth[k]), fp = feats(pred[k]);
+      const auto st = feature_stats(ft);
+      fd_p.push_back(frechet_distance(feature_stats(fp), st));
+      floor_p.push_back(frechet_distance(feature_stats(feats(real[k])), st));
+      const auto kid = kernel_inception_distance(fp, ft, 20, std::max<int64_t>(2, n / 2), 0);
+      kid_p.push_back(kid.mean);
+      kid_p_std.push_back(kid.std);
+    }
+    auto ft0 = feats(truth0);
+    m["fd_p"] = fd_p;
+    m["floor_p"] = floor_p;
+    m["kid_p"] = kid_p;
+    m["kid_p_std"] = kid_p_std;
+    m["fd_r"] = frechet_distance(feats(rec0), ft0);
+    m["floor_r"] = frechet_distance(feats(real0), ft0);
+    // The other end of the scale: uniform noise images against the true frames.
+    torch::manual_seed(0);
+    m["noise"] = frechet_distance(net->features(torch::rand_like(torch::cat(truth0))), ft0);
+    out[net->name()] = m;
+  }
+  return out;
+}
+
+// The run's training curves (metrics.jsonl) as plots; returns the PNGs written.
+std::vector<std::pair<std::string, std::string>> training_plots(const std::string& run_dir, const std::string& out_dir) {
+  std::vector<std::pair<std::string, std::string>> pngs;
+  const std::string path = run_dir + "/metrics.jsonl";
+  if (!file_exists(path)) return pngs;
+  const auto rows = MetricsLog(path).read();
+  PlotSeries psnr_s{"training batch PSNR", {}, {}}, used_s{"distinct base codes (all modules) since the last line", {}, {}};
+  for (const auto& r : rows) {
+    const double st = r.value("step", 0.0);
+    psnr_s.x.push_back(st), psnr_s.y.push_back(r.value("psnr", std::nan("")));
+    if (r.contains("codes_used")) used_s.x.push_back(st), used_s.y.push_back(r["codes_used"].get<double>());
+  }
+  if (psnr_s.x.size() >= 2) {
+    plot_lines(out_dir + "/train_psnr.png", {"Training curve", "step", "PSNR (dB)", {psnr_s}});
+    pngs.emplace_back(out_dir + "/train_psnr.png", "Training curve: PSNR of the training batch");
+  }
+  if (used_s.x.size() >= 2) {
+    plot_lines(out_dir + "/train_code_usage.png", {"Codebook usage during training", "step", "codes", {used_s}});
+    pngs.emplace_back(out_dir + "/train_code_usage.png", "Codebook usage over each logging window");
+  }
+  return pngs;
+}
+
+// The matched bumps of the moving modules over one held-out episode: one row per module,
+// one column per frame (context then prediction), each bump drawn as its N x N activity.
+void bump_image(GcqWorldModel& model, const Json& cfg, const MazeDataset& data, int64_t L, const std::string& path) {
+  const int64_t S = config_int(cfg, "model.static_modules"), Mv = config_int(cfg, "model.moving_modules"), n = config_int(cfg, "cann.n");
+  const int64_t T = std::min<int64_t>(data.steps(), L + 8);
+  auto frames = to_chw(data.frames.narrow(0, 0, 1).narrow(1, 0, T));
+  auto actions = data.actions.narrow(0, 0, 1).narrow(1, 0, T - 1);
+  auto q = model->forward(frames, actions, L).quant.quantized;  // (1, T, M, D)
+  std::vector<torch::Tensor> tiles;
+  // Bumps and frames share one tile size: a multiple of both sides, at least 48 pixels.
+  const int64_t img = frames.size(-1), common = std::lcm(n, img), side = common * ((48 + common - 1) / common);
+  for (int64_t m = 0; m < std::min<int64_t>(Mv, 4); ++m)
+    for (int64_t t = 0; t < T; ++t) {
+      auto code = q[0][t][S + m].view({n, n});
+      tiles.push_back(upscale(colormap(code, 0, std::max(1e-6, code.max().item<double>())), side / n));
+    }
+  for (int64_t t = 0; t < T; ++t) tiles.push_back(upscale(to_rgb8(to_hwc(frames[0][t])), side / img));
+  save_png(path, tile(tiles, T, 2));
+}
+
+}  // namespace
+
+namespace {
+
+double mean_of(const Json& v) {
+  double s = 0;
+  for (const auto& x : v) s += x.get<double>();
+  return v.empty() ? std::nan("") : s / static_cast<double>(v.size());
+}
+
+// Sums per horizon step of one predictor's scores; means on output.
+struct HorizonScores {
+  explicit HorizonScores(int64_t H) : psnr(H, 0), ssim(H, 0), mse(H, 0), agent(H, 0), lenient(H, 0), goal(H, 0), wall(H, 0) {}
+  // pred, truth (b, H, 3, h, w); positions (b, H, 2); goals (b, 2)
+  void add(const torch::Tensor& pred, const torch::Tensor& truth, const torch::Tensor& positions, const torch::Tensor& goals,
+           const MazeGeometry& geom) {
+    const int64_t b = pred.size(0), H = pred.size(1);
+    auto p = gcq::psnr(pred.flatten(0, 1), truth.flatten(0, 1)).view({b, H}).sum(0);
+    auto s = gcq::ssim(pred.flatten(0, 1), truth.flatten(0, 1)).view({b, H}).sum(0);
+    auto e = (pred - truth).pow(2).to(torch::kFloat64).flatten(2).mean(2).sum(0);  // (H,)
+    auto hits = maze_object_hits(to_hwc(pred), positions, goals, geom);
+    auto a = hits["agent"].to(torch::kFloat64).sum(0), l = hits["agent_lenient"].to(torch::kFloat64).sum(0);
+    auto g = hits["goal"].to(torch::kFloat64).sum(0);
+    for (int64_t h = 0; h < H; ++h) {
+      psnr[h] += p[h].item<double>(), ssim[h] += s[h].item<double>(), mse[h] += e[h].item<double>();
+      agent[h] += a[h].item<double>(), lenient[h] += l[h].item<double>(), goal[h] += g[h].item<double>();
+      wall[h] += wall_pixel_error(to_hwc(pred.select(1, h)), to_hwc(truth.select(1, h)), geom) * static_cast<double>(b);
+    }
+    episodes += b;
+  }
+  Json to_json() const {
+    auto mean = [&](const std::vector<double>& v) {
+      std::vector<double> out(v.size());
+      for (size_t i = 0; i < v.size(); ++i) out[i] = v[i] / static_cast<double>(std::max<int64_t>(1, episodes));
+      return out;
+    };
+    std::vector<double> pm = mean(mse);
+    for (auto& v : pm) v = -10.0 * std::log10(std::max(v, 1e-10));
+    return {{"psnr_p", mean(psnr)}, {"psnr_of_mse_p", pm}, {"ssim_p", mean(ssim)}, {"agent_accuracy_p", mean(agent)},
+            {"agent_lenient_p", mean(lenient)}, {"goal_accuracy_p", mean(goal)}, {"wall_error_p", mean(wall)}};
+  }
+  std::vector<double> psnr, ssim, mse, agent, lenient, goal, wall;
+  int64_t episodes = 0;
+};
+
+// Single-frame codes (B, T, M) of latents (B, T, M, D): each frame matched on its own.
+torch::Tensor single_frame_codes(const GcqWorldModel& model, const torch::Tensor& latents) {
+  const int64_t B = latents.size(0), T = latents.size(1), M = latents.size(2);
+  const auto& q = model->quantizer();
+  auto flat = latents.reshape({B * T, 1, M, latents.size(3)});
+  auto zero = torch::zeros({B * T, 1, M, 2}, torch::kInt64);
+  return match(q.codebook(), flat, zero, q.options().matcher).view({B, T, M});
+}
+
+// One evaluation set (held-out episodes of training mazes, or unseen mazes): reconstruction
+// of the L context frames, prediction of H frames, the repeat-last-frame baseline scored
+// the same way, and the equivariance of the moving modules' codes over all L + H frames.
+Json evaluate_set(GcqWorldModel& model, const Json& cfg, bool unseen, const MazeGeometry& geom) {
+  const int64_t L = config_int(cfg, "eval.context"), H = config_int(cfg, "eval.horizon"), batch = config_int(cfg, "eval.batch");
+  const auto data = generate_maze_dataset(heldout_data_config(cfg, unseen, L + H));
+  const int64_t E = std::min<int64_t>(data.episodes(), config_int(cfg, "eval.episodes"));
+  HorizonScores rec_s(L), pred_s(H), repeat_s(H);
+  std::vector<torch::Tensor> used;
+  std::vector<int64_t> moving;
+  const auto& map = model->quantizer().action_map();
+  for (int64_t m = 0; m < map.num_modules(); ++m)
+    if (map.module_group[m] >= 0) moving.push_back(m);
+  MapEquivariance in_context, beyond;
+  for (int64_t e0 = 0; e0 < E; e0 += batch) {
+    const int64_t b = std::min(batch, E - e0);
+    auto frames = to_chw(data.frames.narrow(0, e0, b));  // (b, L+H, 3, h, w)
+    auto actions = data.actions.narrow(0, e0, b);        // (b, L+H-1)
+    auto pos = data.positions.narrow(0, e0, b);          // (b, L+H, 2)
+    auto goals = data.goals.narrow(0, e0, b);            // (b, 2)
+    auto ctx = frames.narrow(1, 0, L);
+    auto rec = model->forward(ctx, actions.narrow(1, 0, L - 1));
+    used.push_back(rec.quant.indices);
+    rec_s.add(rec.frames, ctx, pos.narrow(1, 0, L), goals, geom);
+    auto pred = model->predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));  // (b, H, 3, h, w)
+    auto truth = frames.narrow(1, L, H);
+    pred_s.add(pred, truth, pos.narrow(1, L, H), goals, geom);
+    auto repeat = ctx.narrow(1, L - 1, 1).expand_as(truth).contiguous();
+    repeat_s.add(repeat, truth, pos.narrow(1, L, H), goals, geom);
+    // The map: single-frame readings of every frame against the context match's trajectory.
+    const auto& q = model->quantizer();
+    auto shifts = q.shifts(actions);  // (b, L+H, M, 2)
+    auto single = single_frame_codes(model, model->encode(frames));
+    auto base = match(q.codebook(), rec.latents, shifts.narrow(1, 0, L), q.options().matcher);
+    auto traj = trajectory_indices(q.codebook(), base, shifts);  // (b, L+H, M)
+    in_context.add(map_equivariance(q.codebook(), single.narrow(1, 0, L), traj.narrow(1, 0, L), shifts.narrow(1, 0, L), moving));
+    beyond.add(map_equivariance(q.codebook(), single.narrow(1, L - 1, H + 1), traj.narrow(1, L - 1, H + 1),
+                                shifts.narrow(1, L - 1, H + 1), moving));
+  }
+  const auto usage = code_usage(torch::cat(used), model->quantizer().codebook().size());
+  const Json r = rec_s.to_json(), p = pred_s.to_json();
+  Json set = {{"episodes", E},
+              {"mazes", unseen ? "unseen" : "training mazes, held-out episodes"},
+              {"psnr_r", mean_of(r["psnr_p"])},
+              {"ssim_r", mean_of(r["ssim_p"])},
+              {"agent_accuracy_r", mean_of(r["agent_accuracy_p"])},
+              {"agent_lenient_r", mean_of(r["agent_lenient_p"])},
+              {"goal_accuracy_r", mean_of(r["goal_accuracy_p"])},
+              {"codes_used", usage.used},
+              {"code_perplexity", usage.perplexity},
+              {"repeat_last", repeat_s.to_json()}};
+  for (auto& [k, v] : p.items()) set[k] = v;
+  Json eq = in_context.to_json();
+  const Json eb = beyond.to_json();
+  eq["clip_agreement_context"] = eq["clip_agreement"];
+  eq["clip_agreement_prediction"] = eb["clip_agreement"];  // frames L .. L+H-1 (and the last context frame)
+  eq["moves_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.move_exact) + MapEquivariance::total(beyond.move_exact),
+                                             MapEquivariance::total(in_context.moves) + MapEquivariance::total(beyond.moves));
+  eq["stays_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.stay_exact) + MapEquivariance::total(beyond.stay_exact),
+                                             MapEquivariance::total(in_context.stays) + MapEquivariance::total(beyond.stays));
+  eq["modules"] = moving;
+  eq["per_module_prediction"] = eb["per_module"];
+  eq.erase("clip_agreement");
+  set["map"] = eq;
+  for (int64_t h : {1, 32, 128})
+    if (h <= H)
+      set["at_" + std::to_string(h)] = {{"psnr_p", p["psnr_p"][h - 1]},
+                                         {"ssim_p", p["ssim_p"][h - 1]},
+                                         {"agent_accuracy_p", p["agent_accuracy_p"][h - 1]},
+                                         {"agent_lenient_p", p["agent_lenient_p"][h - 1]},
+                                         {"goal_accuracy_p", p["goal_accuracy_p"][h - 1]},
+                                         {"repeat_last_psnr_p", set["repeat_last"]["psnr_p"][h - 1]},
+                                         {"repeat_last_agent_accuracy_p", set["repeat_last"]["agent_accuracy_p"][h - 1]}};
+  return set;
+}
+
+}  // namespace
+
+Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides) {
+  Json cfg;
+  auto model = load_world_model(run_dir, &cfg);
+  schema().merge(cfg, overrides, "command line");
+  torch::NoGradGuard no_grad;
+  const int64_t L = config_int(cfg, "eval.context"), H = config_int(cfg, "eval.horizon");
+  GCQ_CHECK(L >= 1 && H >= 1, "gcq eval", "eval.context and eval.horizon must be >= 1");
+  make_dirs(out_dir);
+  Json metrics = {{"psnr", "dB, mean over images of the per-image PSNR, data range 1"},
+                  {"ssim", "Gaussian 11x11, sigma 1.5, K1 0.01, K2 0.03"},
+                  {"context", L},
+                  {"horizon", H},
+                  {"run", run_dir}};
+  const auto geom = maze_geometry(train_data_config(cfg).maze);
+  PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
+  PlotSpec agent_plot{"Objects drawn right (strict) against horizon", "prediction step", "fraction of frames", {}};
+  PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
+  for (bool unseen : {false, true}) {
+    const std::string name = unseen ? "unseen_mazes" : "heldout_episodes";
+    metrics[name] = evaluate_set(model, cfg, unseen, geom);
+    const auto& set = metrics[name];
+    std::vector<double> xs(H);
+    for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
+    psnr_plot.series.push_back({name, xs, set["psnr_p"].get<std::vector<double>>()});
+    psnr_plot.series.push_back({name + " repeat last frame", xs, set["repeat_last"]["psnr_p"].get<std::vector<double>>()});
+    agent_plot.series.push_back({name + " agent (strict)", xs, set["agent_accuracy_p"].get<std::vector<double>>()});
+    agent_plot.series.push_back({name + " goal (strict)", xs, set["goal_accuracy_p"].get<std::vector<double>>()});
+    agent_plot.series.push_back({name + " agent, repeat last frame", xs,
+                                 set["repeat_last"]["agent_accuracy_p"].get<std::vector<double>>()});
+    ssim_plot.series.push_back({name, xs, set["ssim_p"].get<std::vector<double>>()});
+  }
+  // Feature distances per horizon, with the real-vs-real floor.
+  std::vector<int64_t> fd_h;
+  for (const auto& h : config_at(cfg, "eval.fd_horizons")) {
+    const int64_t v = h.get<int64_t>();
+    if (v <= H) fd_h.push_back(v);
+  }
+  const bool fd = config_at(cfg, "eval.fd").get<bool>() && !fd_h.empty();
+  std::vector<std::pair<std::string, std::string>> fd_pngs;
+  if (fd) {
+    const auto nets = eval_feature_extractors(cfg);
+    for (const char* name : {"heldout_episodes", "unseen_mazes"})  // every net, from one pass over the episodes
+      metrics[name]["fd"] = fd_metrics(model, cfg, std::string(name) == "unseen_mazes", fd_h, nets);
+    const std::vector<double> xs(fd_h.begin(), fd_h.end());
+    for (const auto& net : nets) {
+      PlotSpec plot{net->fd_label() + " of predictions against horizon", "prediction step", net->fd_label(), {}};
+      for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+        const auto& mine = metrics[name]["fd"][net->name()];
+        plot.series.push_back({name, xs, mine["fd_p"].get<std::vector<double>>()});
+        plot.series.push_back({std::string(name) + " real-vs-real floor", xs, mine["floor_p"].get<std::vector<double>>()});
+      }
+      const std::string png = out_dir + "/fd_horizon_" + net->name() + ".png";
+      plot_lines(png, plot);
+      fd_pngs.emplace_back(png, plot.title + " (floor: true frames against true frames of other episodes)");
+    }
+  }
+  // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
+  const int64_t M = config_int(cfg, "model.static_modules") + config_int(cfg, "model.moving_modules");
+  const int64_t Kc = model->quantizer().codebook().size();
+  metrics["bits_per_clip"] = {{"frames", L + H},
+                              {"gcq", bits_per_clip(M, Kc, L + H, false)},
+                              {"per_frame_vq", bits_per_clip(M, Kc, L + H, true)},
+                              {"note", "M log2 K per clip given the actions, against T M log2 K for per-frame VQ with the same M codes of K entries"}};
+  save_json(out_dir + "/metrics.json", metrics);
+  plot_lines(out_dir + "/psnr_horizon.png", psnr_plot);
+  plot_lines(out_dir + "/agent_horizon.png", agent_plot);
+  plot_lines(out_dir + "/ssim_horizon.png", ssim_plot);
+
+  // The report: tables, plots, prediction strips, bump images, training curves.
+  HtmlReport report("gcq eval: " + run_dir);
+  report.paragraph("PSNR is the mean over images of the per-image PSNR (data range 1). SSIM: Gaussian window 11x11, "
+                   "sigma 1.5, K1 = 0.01, K2 = 0.03. Context L = " + std::to_string(L) + " frames, horizon H = " +
+                   std::to_string(H) + ".");
+  auto pct = [](const Json& v) { return fmt(100 * v.get<double>(), 1) + "%"; };
+  Table summary = {{"set", "predictor", "episodes", "PSNRr (dB)", "agent r", "goal r", "PSNRp H=1", "PSNRp H=" + std::to_string(H),
+                    "agent H=1", "agent H=" + std::to_string(H), "goal H=" + std::to_string(H),
+                    "agent lenient H=" + std::to_string(H), "wall error H=" + std::to_string(H)}};
+  for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+    const auto& m = metrics[name];
+    for (const bool repeat : {false, true}) {
+      const auto& p = repeat ? m["repeat_last"] : m;
+      summary.push_back({name, repeat ? "repeat last frame" : "GCQ", std::to_string(m["episodes"].get<int64_t>()),
+                         repeat ? "" : fmt(m["psnr_r"]), repeat ? "" : pct(m["agent_accuracy_r"]),
+                         repeat ? "" : pct(m["goal_accuracy_r"]), fmt(p["psnr_p"][0]), fmt(p["psnr_p"][H - 1]),
+                         pct(p["agent_accuracy_p"][0]), pct(p["agent_accuracy_p"][H - 1]), pct(p["goal_accuracy_p"][H - 1]),
+                         pct(p["agent_lenient_p"][H - 1]), fmt(100 * p["wall_error_p"][H - 1].get<double>(), 2) + "%"});
+    }
+  }
+  Table map_table = {{"set", "moves exact", "stays exact", "single frame = clip code (context)",
+                      "single frame = predicted code (beyond context)", "per module: moves exact"}};
+  for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+    const auto& q = metrics[name]["map"];
+    std::string per;
+    for (const auto& pm : q["per_module"]) per += (per.empty() ? "" : ", ") + fmt(100 * pm["moves_exact"].get<double>(), 0) + "%";
+    map_table.push_back({name, pct(q["moves_exact"]), pct(q["stays_exact"]), pct(q["clip_agreement_context"]),
+                         pct(q["clip_agreement_prediction"]), per});
+  }
+  report.heading("Reconstruction and prediction");
+  report.paragraph("Objects are counted strictly: a frame draws the agent right when exactly one tile shows its colour "
+                   "(mean distance <= 0.25) and that tile is the agent's cell; the goal likewise (and no goal tile while "
+                   "the agent stands on it). Lenient: the cell nearest the agent's colour is right. Every figure stands "
+                   "next to the repeat-last-frame predictor (the last context frame, repeated).");
+  report.table(summary);
+  report.heading("The cognitive map");
+  report.paragraph("Moving modules, each frame's code read on its own: the fraction of steps whose change of reading "
+                   "equals the codebook shift of the effective action (moves and stays separately), and the fraction of "
+                   "frames whose reading equals the trajectory code of the context match (in context, and beyond it, "
+                   "where predictions use those codes).");
+  report.table(map_table);
+  if (fd) {
+    report.heading("Feature distances");
+    report.paragraph("FD-gcqnet is the Frechet distance on the project's own gcqnet-v1 features (Fashion-MNIST-trained; "
+                     "see features.h). It is not FID and must not be compared with published FIDs. The floor is the "
+                     "distance between true frames and true frames of other episodes, with as many samples.");
+    for (const char* name : {"heldout_episodes", "unseen_mazes"})
+      for (auto& [net, m] : metrics[name]["fd"].items()) {
+        Table t = {{"horizon", m["label"].get<std::string>() + " p", "floor", "KID p (x1000)"}};
+        for (size_t k = 0; k < fd_h.size(); ++k)
+          t.push_back({std::to_string(fd_h[k]), fmt(m["fd_p"][k], 3), fmt(m["floor_p"][k], 3),
+                       fmt(1000 * m["kid_p"][k].get<double>(), 2) + " +- " + fmt(1000 * m["kid_p_std"][k].get<double>(), 2)});
+        t.push_back({"reconstruction", fmt(m["fd_r"], 3), fmt(m["floor_r"], 3), ""});
+        t.push_back({"uniform noise images", fmt(m["noise"], 3), "", ""});
+        report.table(t, std::string(name) + ", " + net + ", " + std::to_string(m["samples"].get<int64_t>()) + " samples");
+      }
+    for (const auto& [png, cap] : fd_pngs) report.image(png, cap);
+  }
+  report.heading("Curves");
+  report.image(out_dir + "/psnr_horizon.png", "Prediction PSNR against horizon");
+  report.image(out_dir + "/ssim_horizon.png", "Prediction SSIM against horizon");
+  report.image(out_dir + "/agent_horizon.png", "Fraction of predicted frames with the agent in the right cell");
+  report.heading("Bits per clip");
+  report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},
+                {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});
+  report.heading("Predictions and bumps");
+  predict_strips(model, cfg, out_dir, 4, L, std::min<int64_t>(H, 16), false);
+  report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
+  {
+    const auto data = generate_maze_dataset(heldout_data_config(cfg, false, L + 8, 1));
+    bump_image(model, cfg, data, L, out_dir + "/bumps.png");
+    report.image(out_dir + "/bumps.png", "Matched CANN bumps of the moving modules (rows), frame by frame (columns; the first " +
+                                             std::to_string(L) + " matched, the rest shifted by the actions), above the frames");
+  }
+  const auto curves = training_plots(run_dir, out_dir);
+  if (!curves.empty()) report.heading("Training");
+  for (const auto& [png, cap] : curves) report.image(png, cap);
+  report.json(metrics, "metrics.json");
+  report.write(out_dir + "/report.html");
+  return metrics;
+}
+
+std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
+                           int64_t horizon, bool unseen) {
+  Json cfg;
+  auto model = load_world_model(run_dir, &cfg);
+  return predict_strips(model, cfg, out_dir, episodes, context, horizon, unseen);
+}
+
+std::string predict_strips(GcqWorldModel& model, const Json& cfg, const std::string& out_dir, int64_t episodes,
+                           int64_t context, int64_t horizon, bool unseen) {
+  torch::NoGradGuard no_grad;
+  GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, "gcq predict", "--context, --horizon and --episodes must be >= 1");
+  auto dcfg = heldout_data_config(cfg, unseen, context + horizon);
+  dcfg.mazes = unseen ? episodes : std::min<int64_t>(episodes, dcfg.mazes);
+  dcfg.episodes_per_maze = unseen ? 1 : (episodes + dcfg.mazes - 1) / dcfg.mazes;
+  const auto data = generate_maze_dataset(dcfg);
+  make_dirs(out_dir);
+  auto frames = to_chw(data.frames.narrow(0, 0, episodes));
+  auto actions = data.actions.narrow(0, 0, episodes);
+  auto pred = model->predict(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1), actions.narrow(1, context - 1, horizon));
+  auto rec = model->forward(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1)).frames;
+  const int64_t shown = std::min<int64_t>(horizon, 16), scale = std::max<int64_t>(1, 64 / frames.size(-1));
+  std::vector<torch::Tensor> tiles;
+  for (int64_t e = 0; e < episodes; ++e) {
+    // Row 1: context (decoded) then predicted frames; row 2: ground truth.
+    for (int64_t t = 0; t < context; ++t) tiles.push_back(upscale(to_hwc(rec[e][t]), scale));
+    for (int64_t h = 0; h < shown; ++h) tiles.push_back(upscale(to_hwc(pred[e][h]), scale));
+    for (int64_t t = 0; t < context + shown; ++t) tiles.push_back(upscale(to_hwc(frames[e][t]), scale));
+  }
+  const std::string path = out_dir + (unseen ? "/predict_unseen.png" : "/predict_heldout.png");
+  save_png(path, tile(tiles, context + shown, 2));
+  return "wrote " + path + ": per episode, top row = decoded context (" + std::to_string(context) +
+         " frames) then predictions, bottom row = ground truth";
+}
+
+}  // namespace gcq

@@ -1,0 +1,436 @@
+// gcq experiment: variants, their runs and evaluations, and the tables next to the paper's.
+#include "gcq/experiments/experiment.h"
+
+#include <filesystem>
+#include <iostream>
+#include <sstream>
+
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/core/report.h"
+#include "gcq/eval/evaluate.h"
+#include "gcq/nets/backbones.h"
+#include "gcq/plan/planning.h"
+#include "gcq/train/train.h"
+
+namespace gcq {
+
+namespace fs = std::filesystem;
+
+namespace {
+
+struct Variant {
+  std::string id, label;
+  Json overrides;  // config settings of this variant
+  double x = 0;    // its position on the experiment's plot axis
+};
+
+struct Experiment {
+  std::string title, axis;  // what the rows vary
+  std::string paper;        // the paper's figures (Markdown), marked as the paper's
+};
+
+const std::map<std::string, Experiment>& experiments() {
+  static const std::map<std::string, Experiment> e = {
+      {"codes",
+       {"Fixed vs learnable codes (Table 2) and a learnable action scale", "variant",
+        "| Paper (Table 2; Google Street View, ViT 128x128, 112M parameters) | FIDp | PSNRp (dB) |\n"
+        "|---|---|---|\n| fixed codes | 43.41 | 27.77 |\n| learnable codes | 47.76 | 24.48 |\n"
+        "| learnable action scale (rebuttal: the same figures as learnable codes) | 47.76 | 24.48 |\n"}},
+      {"init-length",
+       {"Prediction quality against initialization length (Fig. 4C)", "context frames L",
+        "The paper (Fig. 4C, Google Street View) shows prediction quality flat over the number of context frames; "
+        "its text gives no numbers, so none are quoted here.\n"}},
+      {"pred-length",
+       {"Prediction quality against prediction length (Fig. 4D)", "prediction step",
+        "| Paper (rebuttal; Google Street View) FIDp at step | 1 | 2 | 4 | 8 | 16 | 32 |\n|---|---|---|---|---|---|---|\n"
+        "| VQ+UNet (96M) | 51 | 78 | 115 | 149 | 159 | 164 |\n| VQ+Transformer (121M) | 61 | 64 | 71 | 79 | 88 | 111 |\n"
+        "| GCQ (112M) | 42 | 44 | 43 | 44 | 44 | 44 |\n\n"
+        "The two-stage baselines' rows here come with the baselines (a later issue).\n"}},
+      {"action-noise",
+       {"Action-label noise (rebuttal)", "label noise (%)",
+        "| Paper (rebuttal; Google Street View) | 1 % | 2 % | 4 % | 8 % | 16 % |\n|---|---|---|---|---|---|\n"
+        "| FIDp | 44 | 44 | 46 | 52 | 58 |\n"}},
+      {"scaling",
+       {"Model-size scaling (Fig. 4A/B) and planning (rebuttal)", "model",
+        "| Paper (rebuttal; 2D maze planning success of 100) | 542M | 307M | 140M |\n|---|---|---|---|\n"
+        "| seen goals | 97 | 93 | 68 |\n| unseen goals | 91 | 88 | 65 |\n\n"
+        "Fig. 4A/B show prediction quality improving with model size; the text gives no numbers.\n"}},
+  };
+  return e;
+}
+
+
+std::vector<Variant> variants(const std::string& name, const std::string& preset) {
+  const bool full = preset == "full";
+  if (name == "codes")
+    return {{"fixed", "fixed codes (the method)", {{"model", {{"codes", "fixed"}}}}, 0},
+            {"learnable-codes", "learnable codes (Eq. 12)", {{"model", {{"codes", "learnable"}}}}, 1},
+            {"learnable-scale", "learnable action scale", {{"model", {{"action_scale", "learnable"}}}}, 2}};
+  if (name == "action-noise") {
+    std::vector<Variant> v;
+    for (int p : {0, 1, 2, 4, 8, 16})
+      v.push_back({"noise-" + std::to_string(p), std::to_string(p) + " %", {{"train", {{"action_noise", p / 100.0}}}}, double(p)});
+    return v;
+  }
+  if (name == "scaling") {
+    std::vector<Variant> v = {
+        {"small", "small (width 64, depth 2)", {{"model", {{"width", 64}, {"depth", 2}, {"heads", 2}}}}, 0},
+        {"default", "default (width 128, depth 3)", {{"model", {{"width", 128}, {"depth", 3}, {"heads", 4}}}}, 0},
+        {"large", "large (width 192, depth 4)", {{"model", {{"width", 192}, {"depth", 4}, {"heads", 4}}}}, 0}};
+    if (full) v.push_back({"xl", "xl (width 256, depth 6)", {{"model", {{"width", 256}, {"depth", 6}, {"heads", 8}}}}, 0});
+    return v;
+  }
+  return {{"base", "the model", Json::object(), 0}};  // init-length, pred-length: one model
+}
+
+// Trains a variant (resuming an interrupted run, skipping a finished one).
+void train_variant(const Json& cfg, const std::string& dir) {
+  const bool have = file_exists(dir + "/checkpoint.pt");
+  std::cerr << "gcq experiment: " << (have ? "resuming " : "training ") << dir << "\n";
+  train_world_model(cfg, dir, have);
+}
+
+bool newer(const std::string& a, const std::string& b) {
+  return file_exists(a) && file_exists(b) && fs::last_write_time(a) >= fs::last_write_time(b);
+}
+
+// gcq eval's metrics for a run, cached in out_dir (recomputed when the checkpoint is newer).
+Json eval_cached(const std::string& run, const std::string& out_dir, const Json& eval_cfg) {
+  const auto path = out_dir + "/metrics.json";
+  if (newer(path, run + "/checkpoint.pt")) {
+    auto m = load_json(path);
+    if (m.contains("experiment_eval") && m["experiment_eval"] == eval_cfg) return m;
+  }
+  std::cerr << "gcq experiment: evaluating " << run << " into " << out_dir << "\n";
+  auto m = evaluate_world_model(run, out_dir, {{"eval", eval_cfg}});
+  m["experiment_eval"] = eval_cfg;
+  save_json(path, m);
+  return m;
+}
+
+double mean(const Json& a, int64_t upto = -1) {
+  double s = 0;
+  const int64_t n = upto > 0 ? std::min<int64_t>(upto, a.size()) : static_cast<int64_t>(a.size());
+  for (int64_t i = 0; i < n; ++i) s += a[i].get<double>();
+  return n > 0 ? s / n : std::nan("");
+}
+
+// The numbers a row shows, from one evaluation set.
+Json summarize(const Json& m, const std::string& set) {
+  const auto& s = m[set];
+  Json out = {{"psnr_r", s["psnr_r"]},
+              {"ssim_r", s["ssim_r"]},
+              {"psnr_p_mean", mean(s["psnr_p"])},
+              {"psnr_p_last", s["psnr_p"].back()},
+              {"ssim_p_mean", mean(s["ssim_p"])},
+              {"agent_p_mean", mean(s["agent_accuracy_p"])},
+              {"agent_p_last", s["agent_accuracy_p"].back()},
+              {"codes_used", s["codes_used"]}};
+  if (s.contains("fd") && s["fd"].contains("gcqnet-v1")) {
+    const auto& f = s["fd"]["gcqnet-v1"];
+    out["fd_p_mean"] = mean(f["fd_p"]);
+    out["floor_p_mean"] = mean(f["floor_p"]);
+    out["fd_r"] = f["fd_r"];
+    out["floor_r"] = f["floor_r"];
+  }
+  return out;
+}
+
+std::string pct(const Json& v) { return fmt(100 * v.get<double>(), 1) + "%"; }
+std::string num(const Json& j, const char* k, int d = 2) { return j.contains(k) ? fmt(j[k].get<double>(), d) : "n/a"; }
+
+// A row per variant: what it is, then the summary of one evaluation set.
+Table variant_table(const std::vector<Variant>& vs, const Json& results, const std::string& set, const std::string& axis,
+                    int64_t H) {
+  Table t = {{axis, "params", "PSNRr (dB)", "PSNRp mean 1.." + std::to_string(H) + " (dB)", "PSNRp H=" + std::to_string(H),
+              "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)", "codes used"}};
+  for (const auto& v : vs) {
+    const auto& r = results["variants"][v.id];
+    const auto& s = r[set];
+    t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>()), num(s, "psnr_r"), num(s, "psnr_p_mean"),
+                 num(s, "psnr_p_last"), num(s, "fd_p_mean", 3), num(s, "floor_p_mean", 3), pct(s["agent_p_mean"]),
+                 std::to_string(s["codes_used"].get<int64_t>())});
+  }
+  return t;
+}
+
+// Markdown with pipe tables -> report tables and paragraphs.
+void add_markdown(HtmlReport& report, const std::string& text) {
+  std::istringstream in(text);
+  std::string line;
+  Table rows;
+  auto flush = [&] {
+    if (!rows.empty()) report.table(rows);
+    rows.clear();
+  };
+  while (std::getline(in, line)) {
+    if (line.rfind("|", 0) == 0) {
+      if (line.rfind("|---", 0) == 0) continue;
+      std::vector<std::string> cells;
+      std::string cell;
+      for (size_t i = 1; i < line.size(); ++i) {
+        if (line[i] == '|') {
+          cells.push_back(cell.substr(cell.find_first_not_of(' ') == std::string::npos ? 0 : cell.find_first_not_of(' ')));
+          while (!cells.back().empty() && cells.back().back() == ' ') cells.back().pop_back();
+          cell.clear();
+        } else {
+          cell += line[i];
+        }
+      }
+      if (!rows.empty() && rows[0].size() != cells.size()) flush();
+      rows.push_back(cells);
+    } else {
+      flush();
+      if (!line.empty()) report.paragraph(line);
+    }
+  }
+  flush();
+}
+
+int64_t run_parameters(const std::string& run) {
+  auto model = load_world_model(run);
+  return parameter_count(*model);
+}
+
+}  // namespace
+
+const std::vector<std::string>& experiment_names() {
+  static const std::vector<std::string> n = {"codes", "init-length", "pred-length", "action-noise", "scaling"};
+  return n;
+}
+
+Json experiment_base_config(const std::string& name, const std::string& preset) {
+  GCQ_CHECK(experiments().count(name), "gcq experiment",
+            "unknown experiment '" << name << "' (known: codes, init-length, pred-length, action-noise, scaling)");
+  GCQ_CHECK(preset == "quick" || preset == "full", "gcq experiment", "--preset must be quick or full, got '" << preset << "'");
+  Json cfg = schema().defaults();
+  Json over;
+  if (preset == "quick") {
+    // About 30 minutes or less on 2 cores in all: few steps, shorter evaluations.
+    const int64_t steps = name == "action-noise" ? 150 : name == "codes" || name == "scaling" ? 200 : 300;
+    over = {{"train", {{"steps", steps}, {"checkpoint_every", 50}}},
+            {"eval", {{"episodes", 32}, {"horizon", 32}, {"fd_episodes", 128}}}};
+  } else {
+    over = {{"eval", {{"episodes", 64}, {"horizon", name == "pred-length" ? 32 : 128}, {"fd_episodes", 256}}}};
+  }
+  schema().merge(cfg, over, "experiment preset " + preset);
+  return cfg;
+}
+
+Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
+  const char* op = "gcq experiment";
+  experiment_base_config(opt.name, opt.preset);  // validates name and preset
+  const auto& ex = experiments().at(opt.name);
+  const std::string out = opt.out_dir.empty() ? "runs/experiments/" + opt.name + "-" + opt.preset : opt.out_dir;
+  make_dirs(out);
+  const auto vs = variants(opt.name, opt.preset);
+  const int64_t H = config_int(cfg, "eval.horizon");
+  Json results = {{"experiment", opt.name}, {"title", ex.title}, {"preset", opt.preset}, {"variants", Json::object()}};
+  HtmlReport report("gcq experiment " + opt.name + " (" + opt.preset + "): " + ex.title);
+  std::ostringstream md;
+  md << "# " << ex.title << "\n\n`gcq experiment " << opt.name << " --preset " << opt.preset << "`, built-in 2D maze ("
+     << config_int(cfg, "data.cells") << "x" << config_int(cfg, "data.cells") << " cells, " << config_int(cfg, "data.image") << " px), "
+     << config_int(cfg, "train.steps") << " training steps per model. PSNR: mean over images of the per-image PSNR. FD-gcqnet: "
+     << "Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's FIDs), with the "
+     << "real-vs-real floor.\n\n";
+  std::vector<PlotSpec> plots;
+  Table held, unseen;  // our rows, per evaluation set
+  auto emit_tables = [&] {
+    md << "## Ours: held-out episodes of training mazes\n\n" << markdown_table(held) << "\n## Ours: unseen mazes\n\n"
+       << markdown_table(unseen);
+    report.heading("Held-out episodes of training mazes");
+    report.table(held);
+    report.heading("Unseen mazes");
+    report.table(unseen);
+  };
+
+  if (opt.name == "init-length" || opt.name == "pred-length") {
+    std::string run = opt.run_dir;
+    if (run.empty()) {
+      run = out + "/base";
+      train_variant(cfg, run);
+    } else {
+      GCQ_CHECK(file_exists(run + "/checkpoint.pt"), op, run << "/checkpoint.pt: no trained run (train one with gcq train)");
+    }
+    results["run"] = run;
+    results["parameters"] = run_parameters(run);
+    Json eval_cfg = cfg["eval"];
+    PlotSpec psnr_plot{"Prediction PSNR", ex.axis, "PSNR (dB)", {}}, fd_plot{"FD-gcqnet of predictions", ex.axis, "FD-gcqnet", {}};
+    if (opt.name == "init-length") {
+      held = unseen = Table{{"context frames L", "PSNRp mean 1.." + std::to_string(H) + " (dB)", "SSIMp mean",
+                             "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)"}};
+      for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+        psnr_plot.series.push_back({set, {}, {}});
+        fd_plot.series.push_back({set, {}, {}});
+      }
+      for (int64_t L : {1, 2, 4, 8, 16}) {
+        eval_cfg["context"] = L;
+        auto m = eval_cached(run, out + "/eval-L" + std::to_string(L), eval_cfg);
+        int k = 0;
+        for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+          auto s = summarize(m, set);
+          results["variants"]["L" + std::to_string(L)][set] = s;
+          (k == 0 ? held : unseen)
+              .push_back({std::to_string(L), num(s, "psnr_p_mean"), num(s, "ssim_p_mean", 3), num(s, "fd_p_mean", 3),
+                          num(s, "floor_p_mean", 3), pct(s["agent_p_mean"])});
+          psnr_plot.series[k].x.push_back(double(L)), psnr_plot.series[k].y.push_back(s["psnr_p_mean"]);
+          if (s.contains("fd_p_mean")) fd_plot.series[k].x.push_back(double(L)), fd_plot.series[k].y.push_back(s["fd_p_mean"]);
+          ++k;
+        }
+      }
+    } else {
+      auto m = eval_cached(run, out + "/eval", eval_cfg);
+      const std::vector<int64_t> hs = {1, 2, 4, 8, 16, 32};
+      for (int k = 0; k < 2; ++k) {
+        const std::string set = k == 0 ? "heldout_episodes" : "unseen_mazes";
+        const auto& s = m[set];
+        Table t = {{"prediction step", "PSNRp (dB)", "SSIMp", "agent acc. p", "FD-gcqnet p", "floor", "KID p (x1000)"}};
+        PlotSeries ps{set, {}, {}}, fs_{set, {}, {}}, fl{set + " floor", {}, {}};
+        for (size_t i = 0; i < hs.size(); ++i) {
+          const int64_t h = hs[i];
+          if (h > H) continue;
+          std::vector<std::string> row = {std::to_string(h), fmt(s["psnr_p"][h - 1]), fmt(s["ssim_p"][h - 1], 3),
+                                          pct(s["agent_accuracy_p"][h - 1])};
+          Json rec = {{"psnr_p", s["psnr_p"][h - 1]}, {"ssim_p", s["ssim_p"][h - 1]}, {"agent_p", s["agent_accuracy_p"][h - 1]}};
+          if (s.contains("fd") && s["fd"].contains("gcqnet-v1")) {
+            const auto& f = s["fd"]["gcqnet-v1"];
+            const auto& fh = f["horizons"];
+            for (size_t j = 0; j < fh.size(); ++j)
+              if (fh[j] == h) {
+                row.insert(row.end(), {fmt(f["fd_p"][j], 3), fmt(f["floor_p"][j], 3),
+                                       fmt(1000 * f["kid_p"][j].get<double>(), 2) + " +- " +
+                                           fmt(1000 * f["kid_p_std"][j].get<double>(), 2)});
+                rec["fd_p"] = f["fd_p"][j], rec["floor_p"] = f["floor_p"][j];
+                fs_.x.push_back(double(h)), fs_.y.push_back(f["fd_p"][j]);
+                fl.x.push_back(double(h)), fl.y.push_back(f["floor_p"][j]);
+              }
+          }
+          while (row.size() < t[0].size()) row.push_back("n/a");
+          t.push_back(row);
+          results["variants"]["h" + std::to_string(h)][set] = rec;
+          ps.x.push_back(double(h)), ps.y.push_back(s["psnr_p"][h - 1]);
+        }
+        (k == 0 ? held : unseen) = t;
+        psnr_plot.series.push_back(ps);
+        fd_plot.series.push_back(fs_);
+        fd_plot.series.push_back(fl);
+      }
+      if (file_exists(out + "/eval/predict_heldout.png")) report.image(out + "/eval/predict_heldout.png", "Predictions");
+    }
+    plots = {psnr_plot, fd_plot};
+    md << "Model: " << run << " (" << results["parameters"].get<int64_t>() << " parameters).\n\n";
+    emit_tables();
+  } else {
+    // One trained model per variant.
+    PlotSpec curves{"Training curves", "step", "training batch PSNR (dB)", {}};
+    for (const auto& v : vs) {
+      Json vcfg = cfg;
+      schema().merge(vcfg, v.overrides, "experiment variant " + v.id);
+      const std::string dir = out + "/" + v.id;
+      train_variant(vcfg, dir);
+      auto m = eval_cached(dir, dir + "/eval", vcfg["eval"]);
+      Json r = {{"label", v.label}, {"parameters", run_parameters(dir)}, {"overrides", v.overrides}};
+      for (const char* set : {"heldout_episodes", "unseen_mazes"}) r[set] = summarize(m, set);
+      if (opt.name == "scaling") {
+        const int64_t pairs = opt.preset == "full" ? 100 : 20;
+        Json pm;
+        const auto pdir = dir + "/plan";
+        const std::vector<std::string> planners = {"greedy", "sight", "lrta"};
+        auto cached = [&] {
+          if (!newer(pdir + "/metrics.json", dir + "/checkpoint.pt")) return false;
+          pm = load_json(pdir + "/metrics.json");
+          if (pm.value("pairs", 0) != pairs) return false;
+          for (const auto& p : planners)
+            if (!pm["unseen_mazes"].contains(p)) return false;
+          return true;
+        };
+        if (!cached()) {
+          std::cerr << "gcq experiment: planning with " << dir << "\n";
+          pm = evaluate_planning(dir, pdir, pairs, planners, PlanOptions{"", 200});
+          pm["pairs"] = pairs;
+          save_json(pdir + "/metrics.json", pm);
+        }
+        for (const char* set : {"training_mazes", "unseen_mazes"})
+          for (const auto& planner : planners) r["planning"][set][planner] = pm[set][planner]["success"];
+        r["planning"]["pairs"] = pairs;
+      }
+      const auto log = MetricsLog(dir + "/metrics.jsonl").read();
+      PlotSeries c{v.id, {}, {}};
+      for (const auto& row : log) c.x.push_back(row["step"].get<double>()), c.y.push_back(row["psnr"].get<double>());
+      curves.series.push_back(c);
+      if (m.contains("heldout_episodes") && v.overrides.contains("model") && v.overrides["model"].contains("action_scale")) {
+        // The scale the variant learned (mean over the moving modules), from its last log line.
+        if (!log.empty() && log.back().contains("action_scale_moving")) r["learned_action_scale"] = log.back()["action_scale_moving"];
+      }
+      results["variants"][v.id] = r;
+    }
+    plots.push_back(curves);
+    held = variant_table(vs, results, "heldout_episodes", ex.axis, H);
+    unseen = variant_table(vs, results, "unseen_mazes", ex.axis, H);
+    emit_tables();
+    if (opt.name == "codes") {
+      for (const auto& v : vs)
+        if (results["variants"][v.id].contains("learned_action_scale"))
+          md << "\nLearned action scale (" << v.id << ", mean over moving modules): "
+             << fmt(results["variants"][v.id]["learned_action_scale"].get<double>(), 3) << " moves per action (1 = the method).\n";
+    }
+    if (opt.name == "scaling") {
+      const int64_t pairs = results["variants"][vs[0].id]["planning"]["pairs"];
+      Table t = {{"model", "params"}};
+      for (const char* pl : {"greedy", "sight", "lrta"})
+        t[0].push_back(std::string(pl) + ": training mazes"), t[0].push_back(std::string(pl) + ": unseen");
+      for (const auto& v : vs) {
+        const auto& r = results["variants"][v.id];
+        const auto& p = r["planning"];
+        t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>())});
+        for (const char* pl : {"greedy", "sight", "lrta"})
+          for (const char* set : {"training_mazes", "unseen_mazes"})
+            t.back().push_back(std::to_string(p[set][pl].get<int64_t>()) + "/" + std::to_string(pairs));
+      }
+      md << "\n## Ours: planning success (goals in training mazes / unseen mazes)\n\n" << markdown_table(t);
+      report.heading("Planning success");
+      report.table(t);
+    }
+    if (opt.name == "action-noise" || opt.name == "scaling") {
+      const std::string x_axis = opt.name == "scaling" ? "parameters" : ex.axis;
+      PlotSpec fdp{"FD-gcqnet of predictions (held-out episodes)", x_axis, "FD-gcqnet", {{"FD-gcqnet p", {}, {}}, {"floor", {}, {}}}};
+      PlotSpec pp{"Prediction PSNR (held-out episodes)", x_axis, "PSNR (dB)", {{"PSNRp mean", {}, {}}}};
+      for (const auto& v : vs) {
+        const auto& r = results["variants"][v.id];
+        const double x = opt.name == "scaling" ? double(r["parameters"].get<int64_t>()) : v.x;
+        const auto& s = r["heldout_episodes"];
+        pp.series[0].x.push_back(x), pp.series[0].y.push_back(s["psnr_p_mean"]);
+        if (s.contains("fd_p_mean")) {
+          fdp.series[0].x.push_back(x), fdp.series[0].y.push_back(s["fd_p_mean"]);
+          fdp.series[1].x.push_back(x), fdp.series[1].y.push_back(s["floor_p_mean"]);
+        }
+      }
+      plots.push_back(pp);
+      if (!fdp.series[0].x.empty()) plots.push_back(fdp);
+    }
+  }
+  md << "\n## The paper's figures (its datasets and model sizes, not this run)\n\n" << ex.paper;
+  report.heading("The paper's figures (its datasets and model sizes, not this run)");
+  add_markdown(report, ex.paper);
+  int k = 0;
+  report.heading("Plots");
+  for (auto& p : plots) {
+    bool any = false;
+    for (const auto& s : p.series) any = any || s.x.size() >= 1;
+    if (!any) continue;
+    const auto png = out + "/plot" + std::to_string(k++) + ".png";
+    plot_lines(png, p);
+    report.image(png, p.title);
+  }
+  report.json(results, "results.json");
+  save_json(out + "/results.json", results);
+  const auto text = md.str();
+  atomic_write(out + "/results.md", [&](std::ostream& o) { o << text; });
+  report.write(out + "/report.html");
+  std::cout << text << "\nwrote " << out << "/results.md, results.json and report.html\n";
+  return results;
+}
+
+}  // namespace gcq

@@ -1,0 +1,248 @@
+// The GCQ world model: encoder -> GCQ quantizer -> decoder, and prediction by shifting.
+#include "gcq/models/world_model.h"
+
+#include <cmath>
+
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/data/maze.h"
+#include "gcq/options.h"
+
+namespace gcq {
+
+LatentNormImpl::LatentNormImpl(int64_t modules, const torch::Tensor& codes, double momentum) : momentum_(momentum) {
+  const int64_t D = codes.size(1);
+  running_mean_ = register_buffer("running_mean", torch::zeros({modules, D}));
+  running_var_ = register_buffer("running_var", torch::ones({modules, D}));
+  code_mean_ = register_buffer("code_mean", codes.mean(0).to(torch::kFloat32));
+  code_std_ = register_buffer("code_std", codes.std(0, /*unbiased=*/false).to(torch::kFloat32));
+}
+
+torch::Tensor LatentNormImpl::forward(const torch::Tensor& all) {
+  // Only the first running_mean_.size(0) modules are normalised; the others pass through.
+  const int64_t Mn = running_mean_.size(0);
+  if (Mn < all.size(1)) return torch::cat({forward(all.slice(1, 0, Mn)), all.slice(1, Mn)}, 1);
+  const auto& s = all;
+  torch::Tensor mean, var;
+  if (is_training() && s.size(0) > 1) {
+    mean = s.mean(0);
+    var = s.var(0, /*unbiased=*/false);
+    torch::NoGradGuard no_grad;
+    const double m = calibrating_ >= 0 ? 1.0 / static_cast<double>(++calibrating_) : momentum_;
+    running_mean_.mul_(1 - m).add_(mean.detach(), m);
+    running_var_.mul_(1 - m).add_(var.detach(), m);
+  } else {
+    mean = running_mean_;
+    var = running_var_;
+  }
+  return (s - mean) * torch::rsqrt(var + 1e-5) * code_std_ + code_mean_;
+}
+
+void LatentNormImpl::begin_calibration() { calibrating_ = 0; }
+void LatentNormImpl::end_calibration() { calibrating_ = -1; }
+
+void GcqWorldModelImpl::calibrate(const torch::Tensor& frames, int64_t batch) {
+  GCQ_CHECK(frames.dim() == 5 && batch >= 2, "gcq::GcqWorldModel::calibrate",
+            "frames must be (B, T, C, H, W) and batch >= 2, got " << shape_str(frames.sizes()) << " and " << batch);
+  if (norm_) {
+    torch::NoGradGuard no_grad;
+    train();
+    norm_->begin_calibration();
+    for (int64_t b0 = 0; b0 + batch <= frames.size(0); b0 += batch) encode(frames.narrow(0, b0, batch));
+    norm_->end_calibration();
+  }
+  eval();
+}
+
+GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook codebook, ActionMap map,
+                                     QuantizerOptions options, WorldModelOptions model_options)
+    : quantizer_(std::move(codebook), std::move(map), std::move(options)) {
+  const char* op = "gcq::GcqWorldModel";
+  GCQ_CHECK(backbone.codes == quantizer_.action_map().num_modules(), op,
+            "the backbone makes " << backbone.codes << " codes per frame, the action map has "
+                                  << quantizer_.action_map().num_modules() << " modules");
+  GCQ_CHECK(backbone.code_dim == quantizer_.codebook().dim(), op,
+            "the backbone's codes have " << backbone.code_dim << " neurons, the codebook's D = N^2 = "
+                                         << quantizer_.codebook().dim());
+  GCQ_CHECK(model_options.codes == "fixed" || model_options.codes == "learnable", op,
+            "codes must be 'fixed' or 'learnable', got '" << model_options.codes << "'");
+  if (model_options.codes == "learnable") {
+    codes_ = register_parameter("codes", quantizer_.codebook().codes().detach().clone());
+    refresh_codebook();
+  }
+  if (model_options.learnable_scale) {
+    GCQ_CHECK(quantizer_.codebook().translation_invariant(), op,
+              "a learnable action scale needs the fixed bump codebook (it shifts bumps by fractions of a neuron)");
+    scale_ = register_parameter("action_scale", torch::ones({backbone.codes}));
+  }
+  encoder_ = register_module("encoder", make_encoder(backbone));
+  decoder_ = register_module("decoder", make_decoder(backbone));
+  const int64_t P = encoder_->spatial_patches(), grid = static_cast<int64_t>(std::lround(std::sqrt(double(P))));
+  const bool placed = backbone.spatial == "placed" && P > 0;
+  // Placed codes are translation-equivariant by construction; a per-neuron normalisation
+  // would break that (each neuron its own scale), so LatentNorm covers the other codes only.
+  if (model_options.latent_norm)
+    norm_ = register_module("latent_norm", LatentNorm(placed ? P : backbone.codes, quantizer_.codebook().codes().detach()));
+  const auto& cb = quantizer_.codebook();
+  const int64_t r = cb.side() / cb.n();
+  const bool fits = P > 0 && grid * grid == P && grid * r <= cb.side();
+  GCQ_CHECK(!placed || fits, op,
+            "model.spatial = placed needs the patch grid (" << grid << " x " << grid << ") to fit on the torus ("
+                                                             << cb.side() << " x " << cb.side() << " codes)");
+  if ((model_options.spatial_init || placed) && fits) {
+    auto codes = cb.codes().detach().to(torch::kFloat32);
+    auto idx = torch::empty({P}, torch::kInt64);
+    for (int64_t i = 0; i < grid; ++i)
+      for (int64_t j = 0; j < grid; ++j) idx[i * grid + j] = (i * r) * cb.side() + j * r;
+    auto placement = codes.index_select(0, idx);  // (P, D)
+    encoder_->place_spatial_codes(placement);
+    decoder_->place_spatial_codes(placement);
+  }
+}
+
+void GcqWorldModelImpl::refresh_codebook() {
+  if (!codes_.defined()) return;
+  const auto& cb = quantizer_.codebook();
+  quantizer_ = GcqQuantizer(Codebook(codes_, cb.n(), cb.side()), quantizer_.action_map(), quantizer_.options());
+}
+
+torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
+  GCQ_CHECK(frames.dim() == 5, "gcq::GcqWorldModel::encode",
+            "frames must be (B, T, C, H, W), got " << shape_str(frames.sizes()));
+  const int64_t B = frames.size(0), T = frames.size(1);
+  auto z = encoder_->forward(frames.flatten(0, 1));  // (B*T, M, D)
+  if (norm_) z = norm_->forward(z);
+  return z.view({B, T, z.size(1), z.size(2)});
+}
+
+WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context) {
+  WorldModelOutput out;
+  GCQ_CHECK(frames.dim() == 5 && actions.dim() == 2 && actions.size(0) == frames.size(0) &&
+                actions.size(1) == frames.size(1) - 1,
+            "gcq::GcqWorldModel::forward",
+            "frames must be (B, T, C, H, W) and actions (B, T-1); got " << shape_str(frames.sizes()) << " and "
+                                                                       << shape_str(actions.sizes()));
+  if (!scale_.defined()) return forward_shifts(frames, quantizer_.shifts(actions), context);
+  refresh_codebook();
+  out.latents = encode(frames);
+  out.quant = quantizer_.forward_scaled(out.latents, actions, scale_, context);
+  const int64_t B = frames.size(0), T = frames.size(1);
+  auto x = decoder_->forward(out.quant.quantized.flatten(0, 1));  // (B*T, C, H, W)
+  out.frames = x.view({B, T, x.size(1), x.size(2), x.size(3)});
+  return out;
+}
+
+WorldModelOutput GcqWorldModelImpl::forward_shifts(const torch::Tensor& frames, const torch::Tensor& shifts,
+                                                   int64_t context) {
+  const char* op = "gcq::GcqWorldModel::forward_shifts";
+  GCQ_CHECK(!scale_.defined(), op, "the learnable action scale needs the clip's actions (use forward)");
+  GCQ_CHECK(frames.dim() == 5 && shifts.dim() == 4 && shifts.size(0) == frames.size(0) && shifts.size(1) == frames.size(1),
+            op, "frames must be (B, T, C, H, W) and shifts (B, T, M, 2); got " << shape_str(frames.sizes()) << " and "
+                                                                              << shape_str(shifts.sizes()));
+  WorldModelOutput out;
+  refresh_codebook();
+  out.latents = encode(frames);
+  out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context);
+  const int64_t B = frames.size(0), T = frames.size(1);
+  auto x = decoder_->forward(out.quant.quantized.flatten(0, 1));  // (B*T, C, H, W)
+  out.frames = x.view({B, T, x.size(1), x.size(2), x.size(3)});
+  return out;
+}
+
+torch::Tensor GcqWorldModelImpl::decode_codes(const torch::Tensor& codes) {
+  GCQ_CHECK(codes.dim() == 3, "gcq::GcqWorldModel::decode_codes", "codes must be (B, T, M), got " << shape_str(codes.sizes()));
+  const auto& cb = quantizer_.codebook().codes();
+  const int64_t B = codes.size(0), T = codes.size(1), M = codes.size(2);
+  auto z = cb.to(codes.device()).index_select(0, codes.reshape({-1})).view({B * T, M, cb.size(1)});
+  auto x = decoder_->forward(z);
+  return x.view({B, T, x.size(1), x.size(2), x.size(3)});
+}
+
+torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                                         const torch::Tensor& future_actions) {
+  const char* op = "gcq::GcqWorldModel::predict";
+  GCQ_CHECK(context_frames.dim() == 5 && context_frames.size(1) >= 1, op,
+            "context frames must be (B, L, C, H, W) with L >= 1, got " << shape_str(context_frames.sizes()));
+  const int64_t B = context_frames.size(0), L = context_frames.size(1);
+  GCQ_CHECK(context_actions.dim() == 2 && context_actions.size(0) == B && context_actions.size(1) == L - 1, op,
+            "context actions must be (B, L-1) = (" << B << ", " << L - 1 << "), got " << shape_str(context_actions.sizes()));
+  GCQ_CHECK(future_actions.dim() == 2 && future_actions.size(0) == B && future_actions.size(1) >= 1, op,
+            "future actions must be (B, H) with H >= 1, got " << shape_str(future_actions.sizes()));
+  const int64_t H = future_actions.size(1);
+  auto all_actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1);  // (B, L+H-1)
+  refresh_codebook();
+  if (scale_.defined()) {
+    // Fractional shifts have no code index: shift the matched bumps and decode them directly.
+    auto latents = encode(context_frames);
+    auto padded = torch::cat({latents, torch::zeros({B, H, latents.size(2), latents.size(3)}, latents.options())}, 1);
+    auto q = quantizer_.forward_scaled(padded, all_actions.to(latents.device()), scale_, L).quantized.narrow(1, L, H);
+    auto x = decoder_->forward(q.flatten(0, 1));
+    return x.view({B, H, x.size(1), x.size(2), x.size(3)});
+  }
+  auto shifts = quantizer_.shifts(all_actions);                                                           // (B, L+H, M, 2)
+  auto latents = encode(context_frames);
+  auto base = match(quantizer_.codebook(), latents, shifts.narrow(1, 0, L).to(latents.device()),
+                    quantizer_.options().matcher);
+  auto codes = trajectory_indices(quantizer_.codebook(), base, shifts.narrow(1, L, H).to(base.device()));  // (B, H, M)
+  return decode_codes(codes);
+}
+
+namespace {
+// Maze actions 0..4 = stay, up, down, left, right; rows run along theta, columns along phi.
+const char* kMazeMoves[kMazeActions] = {"stay", "-theta", "+theta", "-phi", "+phi"};
+}  // namespace
+
+ActionMap maze_action_map(const Json& cfg) {
+  Json table = Json::array();
+  for (const char* m : kMazeMoves) table.push_back({m});
+  const int64_t S = config_int(cfg, "model.static_modules"), Mv = config_int(cfg, "model.moving_modules");
+  return action_map_from_json({{"groups", 1}, {"static", S}, {"table", table}}, S + Mv);
+}
+
+BackboneConfig backbone_config(const Json& cfg) {
+  BackboneConfig b;
+  b.name = config_at(cfg, "model.backbone").get<std::string>();
+  b.image = config_int(cfg, "data.image");
+  b.codes = config_int(cfg, "model.static_modules") + config_int(cfg, "model.moving_modules");
+  b.code_dim = config_int(cfg, "cann.n") * config_int(cfg, "cann.n");
+  b.width = config_int(cfg, "model.width");
+  b.depth = config_int(cfg, "model.depth");
+  b.heads = config_int(cfg, "model.heads");
+  b.patch = config_int(cfg, "model.patch");
+  b.mlp_ratio = config_int(cfg, "model.mlp_ratio");
+  b.base_channels = config_int(cfg, "model.base_channels");
+  b.stages = config_int(cfg, "model.stages");
+  b.spatial = config_at(cfg, "model.spatial").get<std::string>();
+  b.shift = config_int(cfg, "model.patch_shift");
+  if (b.shift < 0) {
+    // Align the patch grid with the maze's cells: cell (0, 0) starts at pixel offset + p and
+    // cells are 2p apart, so with 2p = patch a roll puts every cell at the corner of a patch.
+    const auto g = maze_geometry(train_data_config(cfg).maze);
+    const int64_t first = g.offset + g.pixels;
+    b.shift = (b.name != "resnet" && 2 * g.pixels == b.patch) ? (b.patch - first % b.patch) % b.patch : 0;
+  }
+  return b;
+}
+
+GcqWorldModel build_world_model(const Json& cfg) {
+  return GcqWorldModel(backbone_config(cfg), Codebook(codebook_config(cfg)), maze_action_map(cfg), quantizer_options(cfg),
+                       WorldModelOptions{config_at(cfg, "model.latent_norm").get<bool>(),
+                                         config_at(cfg, "model.spatial_init").get<bool>(),
+                                         config_at(cfg, "model.codes").get<std::string>(),
+                                         config_at(cfg, "model.action_scale").get<std::string>() == "learnable"});
+}
+
+GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out) {
+  const std::string ckpt = run_dir + "/checkpoint.pt";
+  GCQ_CHECK(file_exists(ckpt), "gcq::load_world_model", ckpt << ": no checkpoint (train with: gcq train --run " << run_dir << ")");
+  Json cfg = schema().defaults();
+  schema().merge(cfg, checkpoint_config(ckpt), ckpt);
+  auto model = build_world_model(cfg);
+  load_checkpoint(ckpt, *model, nullptr);
+  model->eval();
+  if (cfg_out) *cfg_out = cfg;
+  return model;
+}
+
+}  // namespace gcq

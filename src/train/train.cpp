@@ -1,0 +1,227 @@
+// Training the maze world model: the loss (Eq. 10 with change and rare-colour weighting, the
+// frame tie), Adam with warm-up and a cosine schedule, checkpoints, metrics and samples.
+#include "gcq/train/train.h"
+
+#include <chrono>
+#include <cmath>
+#include <numeric>
+#include <iostream>
+
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/core/report.h"
+#include "gcq/eval/metrics.h"
+
+namespace gcq {
+
+namespace {
+
+
+
+// Up to 4 clips of the last training batch: ground truth row, then reconstruction row.
+void write_samples(const std::string& path, const torch::Tensor& x, const torch::Tensor& y) {
+  const int64_t clips = std::min<int64_t>(4, x.size(0)), T = x.size(1);
+  const int64_t scale = std::max<int64_t>(1, 64 / x.size(-1));
+  std::vector<torch::Tensor> tiles;
+  for (int64_t b = 0; b < clips; ++b)
+    for (const auto* src : {&x, &y})
+      for (int64_t t = 0; t < T; ++t) tiles.push_back(upscale(to_hwc((*src)[b][t]), scale));
+  save_png(path, tile(tiles, T, 2));
+}
+
+double lr_at(const Json& cfg, int64_t step) {
+  const double lr = config_double(cfg, "train.lr"), floor = lr * config_double(cfg, "train.min_lr_ratio");
+  const int64_t warm = config_int(cfg, "train.warmup"), total = config_int(cfg, "train.steps");
+  if (step < warm) return lr * static_cast<double>(step + 1) / static_cast<double>(warm);
+  const double p = total > warm ? static_cast<double>(step - warm) / static_cast<double>(total - warm) : 1.0;
+  return floor + 0.5 * (lr - floor) * (1 + std::cos(M_PI * std::min(1.0, p)));
+}
+
+}  // namespace
+
+// Per-pixel weight (B, T, 1, H, W), mean 1, that grows as a pixel's colour gets rarer in the
+// batch: 1 / sqrt(frequency) of its colour bin (4 levels a channel), as class-balanced losses
+// weigh rare classes. Small static objects (the maze's goal: 4 pixels of 1024, never changing)
+// otherwise carry almost no weight and the decoder drops them.
+torch::Tensor rarity_weight(const torch::Tensor& x) {  // x (B, T, 3, H, W) in [0, 1]
+  auto q = (x.detach() * 3.999).floor().clamp(0, 3).to(torch::kInt64);
+  auto bin = q.select(2, 0) * 16 + q.select(2, 1) * 4 + q.select(2, 2);  // (B, T, H, W)
+  auto freq = torch::bincount(bin.flatten(), {}, 64).to(torch::kFloat32) / static_cast<double>(bin.numel());
+  auto r = freq.index_select(0, bin.flatten()).rsqrt().view(bin.sizes());
+  return (r / r.mean()).unsqueeze(2);
+}
+
+// The frame tie: a cross-entropy that asks each frame's own reading of a moving module (the
+// code nearest its latent, matched alone) to be the clip's trajectory code for that frame.
+// The clip match sums evidence over frames, so it can be right while single frames are not;
+// planning and inverse modeling read single frames. Logits are -|s_t - e_j|^2 / tau over the
+// K codes, tau a quarter of the squared distance between neighbouring codes (so a latent
+// that is exactly a code beats its neighbours by 4 nats).
+torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& latents, const torch::Tensor& codes,
+                             const torch::Tensor& moving) {
+  const auto& cb = model->quantizer().codebook();
+  const auto e = cb.codes().to(latents.device());                              // (K, D)
+  const double nn = (e[0] - e[cb.shifted(0, 0, 1)]).pow(2).sum().item<double>();  // neighbour distance^2
+  auto s = latents.index_select(2, moving);                                    // (B, T, Mv, D)
+  auto target = codes.index_select(2, moving).flatten();                       // (B T Mv)
+  auto logits = (2 * torch::matmul(s, e.t()) - cb.norms().to(latents.device())) * (4.0 / nn);  // (B, T, Mv, K)
+  return torch::nn::functional::cross_entropy(logits.flatten(0, 2), target);
+}
+
+
+TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
+  const char* op = "gcq train";
+  torch::AutoGradMode enable_grad(true);  // whatever guard the caller holds
+  make_dirs(run_dir);
+  const std::string ckpt = run_dir + "/checkpoint.pt";
+  GCQ_CHECK(resume || !file_exists(ckpt), op,
+            run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
+  torch::manual_seed(config_int(cfg, "train.seed"));
+  auto model = build_world_model(cfg);
+  torch::optim::Adam opt(model->parameters(), torch::optim::AdamOptions(config_double(cfg, "train.lr")));
+  MetricsLog log(run_dir + "/metrics.jsonl");
+  int64_t step = 0;
+  if (resume) {
+    GCQ_CHECK(file_exists(ckpt), op, ckpt << ": no checkpoint to resume from (run without --resume to start)");
+    auto diffs = config_differences(checkpoint_config(ckpt), cfg, {"cann", "codebook", "model", "data", "train", "quantizer"});
+    if (!diffs.empty()) {
+      std::string all;
+      for (const auto& d : diffs) all += "\n  " + d;
+      fail(op, ckpt + ": the checkpoint was written with another config (checkpoint vs now):" + all);
+    }
+    step = load_checkpoint(ckpt, *model, &opt).step;
+    if (step >= config_int(cfg, "train.steps")) {
+      TrainSummary done;
+      done.step = step;
+      done.already_finished = true;
+      return done;
+    }
+    log.truncate_after(step);
+  } else {
+    save_json(run_dir + "/config.json", cfg);
+    std::remove((run_dir + "/metrics.jsonl").c_str());
+  }
+
+  const auto data = training_dataset(cfg);
+  const int64_t steps = config_int(cfg, "train.steps"), B = config_int(cfg, "train.batch"), T = config_int(cfg, "train.clip");
+  const int64_t E = data.episodes(), L = data.steps();
+  GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
+  const int64_t span = std::max(T, config_int(cfg, "train.clip_span"));
+  GCQ_CHECK(span <= L, op, "train.clip_span = " << span << " must be at most data.steps = " << L);
+  GCQ_CHECK(span == T || config_at(cfg, "model.action_scale").get<std::string>() == "fixed", op,
+            "train.clip_span > train.clip needs the fixed action scale (model.action_scale = learnable shifts by actions)");
+  const double beta = config_double(cfg, "train.beta"), change_weight = config_double(cfg, "train.change_weight");
+  const double gamma = config_double(cfg, "train.gamma"), action_noise = config_double(cfg, "train.action_noise");
+  const double rare_weight = config_double(cfg, "train.rare_weight"), frame_tie = config_double(cfg, "train.frame_tie");
+  std::vector<int64_t> moving_list;
+  for (int64_t m = 0; m < model->quantizer().action_map().num_modules(); ++m)
+    if (model->quantizer().action_map().module_group[m] >= 0) moving_list.push_back(m);
+  const auto moving = torch::tensor(moving_list, torch::kInt64);
+  const bool prefix = config_at(cfg, "train.prefix").get<bool>();
+  const int64_t log_every = config_int(cfg, "train.log_every"), ckpt_every = config_int(cfg, "train.checkpoint_every");
+  std::cerr << "gcq train: " << parameter_count(*model->encoder()) << " encoder + " << parameter_count(*model->decoder())
+            << " decoder parameters (" << config_at(cfg, "model.backbone").get<std::string>() << "), " << E
+            << " episodes of " << L << " frames, " << steps << " steps of " << B << " clips x " << T << " frames"
+            << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string()) << "\n";
+
+  // Clips for the LatentNorm statistics saved with each checkpoint: fixed (no RNG drawn, so
+  // a resumed run sees the same random stream), spread over the episodes.
+  const int64_t calib_clips = std::min<int64_t>(E, 16 * B);
+  const auto calib_ep = torch::linspace(0, E - 1, calib_clips).to(torch::kInt64);
+  const auto calib = to_chw(data.frames.index_select(0, calib_ep).narrow(1, 0, T));
+
+  model->train();
+  TrainSummary summary;
+  ProgressBar bar(steps, step);
+  std::vector<torch::Tensor> window_codes;
+  const auto t0 = std::chrono::steady_clock::now();
+  while (step < steps) {
+    const double lr = lr_at(cfg, step);
+    for (auto& g : opt.param_groups()) static_cast<torch::optim::AdamOptions&>(g.options()).lr(lr);
+    // A clip: T frames of one episode within a window of `span` frames, the first at the
+    // window's start; consecutive when span == T, else the others drawn at random (sorted), so
+    // the agent moves farther within a clip and the shifts sum the actions between frames.
+    auto ep = torch::randint(E, {B}, torch::kInt64);
+    auto start = torch::randint(L - span + 1, {B}, torch::kInt64);
+    auto offsets = torch::arange(T, torch::kInt64).unsqueeze(0).expand({B, T});
+    if (span > T) {
+      torch::Tensor later = std::get<0>(torch::rand({B, span - 1}).argsort(1, false).narrow(1, 0, T - 1).sort(1)) + 1;
+      offsets = torch::cat({torch::zeros({B, 1}, torch::kInt64), later}, 1);  // (B, T), first 0
+    }
+    auto t_idx = start.unsqueeze(1) + offsets;                                            // (B, T)
+    auto w_idx = start.unsqueeze(1) + torch::arange(span - 1, torch::kInt64).unsqueeze(0);  // (B, span-1)
+    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                         // (B, T, 3, H, W)
+    auto a = data.actions.index({ep.unsqueeze(1), w_idx});                                // (B, span-1)
+    if (action_noise > 0) {
+      // Label noise (rebuttal's experiment): a corrupted label is another action, uniformly.
+      auto flip = torch::rand(a.sizes()) < action_noise;
+      auto other = (a + torch::randint(1, kMazeActions, a.sizes(), torch::kInt64)).remainder(kMazeActions);
+      a = torch::where(flip, other, a);
+    }
+    const int64_t context = prefix ? torch::randint(1, T + 1, {1}).item<int64_t>() : 0;
+    WorldModelOutput out;
+    if (span > T) {
+      auto shifts = model->quantizer().shifts(a);  // (B, span, M, 2)
+      shifts = shifts.gather(1, offsets.view({B, T, 1, 1}).expand({B, T, shifts.size(2), 2}));
+      out = model->forward_shifts(x, shifts, context);
+    } else {
+      out = model->forward(x, a, context);
+    }
+    window_codes.push_back(out.quant.indices.detach().cpu());
+    // Weight pixels that change within the clip (the agent) so the decoder draws what moves.
+    auto w = 1.0 + change_weight * (x - x.mean(1, true)).abs().mean(2, true);
+    if (rare_weight > 0) w = w + rare_weight * rarity_weight(x);
+    w = w / w.mean({1, 2, 3, 4}, true);
+    auto rec = (w * (out.frames - x).pow(2)).mean();
+    auto loss = rec + beta * out.quant.commitment;
+    if (out.quant.codebook_loss.defined()) loss = loss + gamma * out.quant.codebook_loss;
+    torch::Tensor tie;
+    if (frame_tie > 0) {
+      tie = frame_tie_loss(model, out.latents, out.quant.codes.detach(), moving);
+      loss = loss + frame_tie * tie;
+    }
+    opt.zero_grad();
+    loss.backward();
+    torch::nn::utils::clip_grad_norm_(model->parameters(), config_double(cfg, "train.grad_clip"));
+    opt.step();
+    ++step;
+    if (step % log_every == 0 || step == steps) {
+      torch::NoGradGuard ng;
+      const double p = psnr(out.frames.detach().flatten(0, 1), x.flatten(0, 1)).mean().item<double>();
+      summary.loss = loss.item<double>();
+      summary.psnr = p;
+      const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      // Codebook usage over the window since the last line: distinct base codes per module.
+      const auto usage = code_usage(torch::cat(window_codes), model->quantizer().codebook().size());
+      window_codes.clear();
+      Json line = {{"step", step}, {"loss", summary.loss}, {"rec", rec.item<double>()},
+                   {"commitment", out.quant.commitment.item<double>()}, {"psnr", p}, {"lr", lr}, {"context", context},
+                   {"codes_used", usage.used}, {"code_perplexity", usage.perplexity}, {"seconds", secs}};
+      if (out.quant.codebook_loss.defined()) line["codebook_loss"] = out.quant.codebook_loss.item<double>();
+      if (tie.defined()) line["frame_tie"] = tie.item<double>();
+      if (model->action_scale().defined()) {
+        auto sc = model->action_scale().detach();
+        line["action_scale_moving"] = sc.narrow(0, config_int(cfg, "model.static_modules"), config_int(cfg, "model.moving_modules")).mean().item<double>();
+      }
+      log.append(line);
+      char stats[128];
+      std::snprintf(stats, sizeof stats, "loss %.4f psnr %.2f dB", summary.loss, p);
+      bar.update(step, stats, static_cast<double>(B));
+    }
+    const bool stop = stop_at > 0 && step >= stop_at;
+    if (step % ckpt_every == 0 || step == steps || stop) {
+      model->calibrate(calib, std::max<int64_t>(B, 2));
+      model->train();
+      save_checkpoint(ckpt, *model, &opt, {step, cfg, {}});
+      write_samples(run_dir + "/samples.png", x, out.frames.detach());
+    }
+    if (stop) break;
+  }
+  bar.finish();
+  summary.step = step;
+  summary.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return summary;
+}
+
+}  // namespace gcq
