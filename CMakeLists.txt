@@ -43,7 +43,15 @@ add_library(gcq
   src/core/report.cpp
   src/models/world_model.cpp
   src/eval/map_metrics.cpp
-  src/plan/planning.cpp
+  src/plan/planner.cpp
+  src/plan/code_state.cpp
+  src/plan/greedy.cpp
+  src/plan/map.cpp
+  src/plan/lrta.cpp
+  src/plan/sight.cpp
+  src/plan/readers.cpp
+  src/plan/evaluate.cpp
+  src/plan/inverse.cpp
   src/eval/evaluate.cpp
   src/train/train.cpp
   src/experiments/experiment.cpp

@@ -16,7 +16,9 @@
 #include "gcq/eval/features.h"
 #include "gcq/experiments/experiment.h"
 #include "gcq/options.h"
-#include "gcq/plan/planning.h"
+#include "gcq/plan/evaluate.h"
+#include "gcq/plan/inverse.h"
+#include "gcq/plan/readers.h"
 #include "gcq/quantizers/gcq.h"
 #include "gcq/train/train.h"
 

@@ -12,7 +12,9 @@
 
 #include "gcq/core/common.h"
 #include "gcq/eval/evaluate.h"
-#include "gcq/plan/planning.h"
+#include "gcq/plan/evaluate.h"
+#include "gcq/plan/inverse.h"
+#include "gcq/plan/readers.h"
 #include "gcq/train/train.h"
 #include "oracle.h"
 

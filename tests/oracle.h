@@ -4,7 +4,9 @@
 #pragma once
 #include "gcq/cann/codebook.h"
 #include "gcq/data/maze.h"
-#include "gcq/plan/planning.h"
+#include "gcq/plan/evaluate.h"
+#include "gcq/plan/inverse.h"
+#include "gcq/plan/readers.h"
 
 namespace gcq::test {
 

@@ -12,7 +12,9 @@
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/features.h"
 #include "gcq/experiments/experiment.h"
-#include "gcq/plan/planning.h"
+#include "gcq/plan/evaluate.h"
+#include "gcq/plan/inverse.h"
+#include "gcq/plan/readers.h"
 #include "gcq/train/train.h"
 #include "test_util.h"
 

@@ -65,6 +65,14 @@ int64_t Codebook::shifted(int64_t k, int64_t dt, int64_t dp) const {
   return ii * side_ + jj;
 }
 
+std::array<int64_t, 2> Codebook::offset(int64_t from, int64_t to) const {
+  auto wrap = [s = side_](int64_t d) {
+    d = ((d % s) + s) % s;
+    return d > s / 2 ? d - s : d;
+  };
+  return {wrap(to / side_ - from / side_), wrap(to % side_ - from % side_)};
+}
+
 // ---------------------------------------------------------------------------- moves
 
 namespace {

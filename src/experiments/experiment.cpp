@@ -11,7 +11,9 @@
 #include "gcq/core/report.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/nets/backbones.h"
-#include "gcq/plan/planning.h"
+#include "gcq/plan/evaluate.h"
+#include "gcq/plan/inverse.h"
+#include "gcq/plan/readers.h"
 #include "gcq/train/train.h"
 
 namespace gcq {

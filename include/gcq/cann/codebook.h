@@ -6,6 +6,8 @@
 #pragma once
 #include <torch/torch.h>
 
+#include <array>
+
 #include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
@@ -46,6 +48,9 @@ class Codebook {
   bool translation_invariant() const { return translation_invariant_; }
   // Code index after shifting k by (dt, dp) lattice steps, wrapping around the torus.
   int64_t shifted(int64_t k, int64_t dt, int64_t dp) const;
+  // The shortest lattice displacement (dt, dp) from code `from` to code `to`, each in
+  // (-side/2, side/2]: shifted(from, dt, dp) == to. The one place torus offsets are taken.
+  std::array<int64_t, 2> offset(int64_t from, int64_t to) const;
   const CodebookConfig& config() const { return config_; }
 
  private:

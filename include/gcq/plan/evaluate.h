@@ -1,0 +1,35 @@
+// The planning evaluation (`gcq plan`): start/goal pairs in training and unseen mazes for
+// each planner, with the model's codes and, for planners that read codes only, with
+// perfect codes (the ceiling); one episode toward a goal image.
+#pragma once
+#include <string>
+#include <vector>
+
+#include "gcq/models/world_model.h"
+#include "gcq/options.h"
+#include "gcq/plan/planner.h"
+
+namespace gcq {
+
+// One episode with the world model's readers (plan_episode with frame_codes, sequence_codes
+// and the model's drawing).
+PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& env, const torch::Tensor& goal_observation,
+                         const PlanOptions& options);
+
+// `pairs` start/goal pairs in training mazes and as many in unseen mazes, for each planner;
+// writes metrics.json, report.html and route PNGs into out_dir. loops >= 0 evaluates in
+// mazes with that fraction of extra passages (the run's data.loops otherwise; the model is
+// the run's either way). `options` gives the budget and greedy's reading; its planner is
+// replaced by each of `planners`. With `ceiling`, planners that read codes only also run
+// with perfect codes (perfect_code_reader) on the same pairs, reported as "<planner>@perfect".
+Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
+                       const std::vector<std::string>& planners, const PlanOptions& options, double loops = -1,
+                       bool ceiling = true);
+
+// One episode of `gcq plan --goal-image`: maze `maze_seed`, the agent at `start`, the goal
+// given as an observation (a PNG of data.image pixels, RGB, showing the agent on the goal
+// cell). Errors name the file or option. Writes the route PNG; returns success and lengths.
+Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_t maze_seed, Cell start,
+                 const std::string& goal_png, const PlanOptions& options);
+
+}  // namespace gcq

@@ -1,0 +1,117 @@
+// Inverse modeling: actions recovered from codes, and action transfer.
+#include "gcq/plan/inverse.h"
+
+#include <cmath>
+
+#include "gcq/core/common.h"
+#include "gcq/core/io.h"
+#include "gcq/core/report.h"
+#include "gcq/data/maze.h"
+#include "gcq/models/world_model.h"
+#include "gcq/plan/code_state.h"
+#include "gcq/plan/readers.h"
+#include "gcq/quantizers/gcq.h"
+
+namespace gcq {
+
+torch::Tensor recover_actions(const Codebook& codebook, const ActionMap& map, const torch::Tensor& codes) {
+  GCQ_CHECK(codes.dim() == 2 && codes.size(1) == map.num_modules(), "gcq::recover_actions",
+            "codes must be (T, M = " << map.num_modules() << "), got " << shape_str(codes.sizes()));
+  const auto modules = moving_modules(map);
+  const auto disp = map.displacements();
+  const int64_t T = codes.size(0), stay = stay_action(disp);
+  auto out = torch::zeros({std::max<int64_t>(T - 1, 0)}, torch::kInt64);
+  for (int64_t t = 0; t + 1 < T; ++t) {
+    const CodeState a = state_of(codes[t], modules), b = state_of(codes[t + 1], modules);
+    out[t] = difference_action(codebook, map, disp, modules, a, b, stay);
+  }
+  return out;
+}
+
+Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, int64_t episodes) {
+  const char* op = "gcq inverse";
+  GCQ_CHECK(episodes >= 2, op, "--episodes must be >= 2 (one sequence gives the actions, another receives them), got "
+                                   << episodes);
+  Json cfg;
+  auto model = load_world_model(run_dir, &cfg);
+  torch::NoGradGuard no_grad;
+  const auto map = maze_action_map(cfg);
+  const auto& cb = model->quantizer().codebook();
+  make_dirs(out_dir);
+  Json metrics = {{"run", run_dir}, {"actions", {"stay", "up", "down", "left", "right"}},
+                  {"confusion", "rows: true effective action, columns: recovered"}};
+  for (bool unseen : {false, true}) {
+    auto d = heldout_data_config(cfg, unseen, 0);
+    d.mazes = unseen ? episodes : std::min<int64_t>(episodes, d.mazes);
+    d.episodes_per_maze = unseen ? 1 : (episodes + d.mazes - 1) / d.mazes;
+    const auto data = generate_maze_dataset(d);
+    const int64_t E = std::min<int64_t>(episodes, data.episodes()), A = map.num_actions();
+    auto confusion = torch::zeros({A, A}, torch::kInt64);
+    std::vector<torch::Tensor> recovered;
+    for (int64_t e = 0; e < E; ++e) {
+      auto codes = frame_codes(model, data.frames[e]);
+      auto r = recover_actions(cb, map, codes);
+      recovered.push_back(r);
+      auto truth = data.actions[e];
+      for (int64_t t = 0; t < r.size(0); ++t) confusion[truth[t].item<int64_t>()][r[t].item<int64_t>()] += 1;
+    }
+    const double correct = confusion.diagonal().sum().item<double>(), total = confusion.sum().item<double>();
+    const double moves_total = confusion.slice(0, 1).sum().item<double>();
+    const double moves_correct = confusion.diagonal().slice(0, 1).sum().item<double>();
+    Json conf = Json::array();
+    for (int64_t i = 0; i < A; ++i) {
+      Json row = Json::array();
+      for (int64_t j = 0; j < A; ++j) row.push_back(confusion[i][j].item<int64_t>());
+      conf.push_back(row);
+    }
+    const std::string set = unseen ? "unseen_mazes" : "heldout_episodes";
+    // Action transfer: the actions recovered from episode e drive the first frame of e + 1.
+    std::vector<torch::Tensor> tiles;
+    const int64_t shown = std::min<int64_t>(16, data.steps()), strips = std::min<int64_t>(4, E - 1);
+    for (int64_t e = 0; e < strips; ++e) {
+      auto target0 = data.frames[e + 1].narrow(0, 0, 1);
+      auto base = frame_codes(model, target0);  // (1, M)
+      auto acts = recovered[e].narrow(0, 0, shown - 1).unsqueeze(0);
+      auto shifts = map.cumulative_shifts(acts, cb.side());  // (1, shown, M, 2)
+      auto codes = trajectory_indices(cb, base, shifts);      // (1, shown, M)
+      auto frames = model->decode_codes(codes)[0];            // (shown, 3, H, W)
+      for (int64_t t = 0; t < shown; ++t) tiles.push_back(upscale(data.frames[e][t], 2));
+      for (int64_t t = 0; t < shown; ++t) tiles.push_back(upscale(frames[t].permute({1, 2, 0}).contiguous(), 2));
+    }
+    std::string png;
+    if (!tiles.empty()) {
+      png = out_dir + "/transfer_" + set + ".png";
+      save_png(png, tile(tiles, shown, 2));
+    }
+    metrics[set] = {{"episodes", E},
+                    {"accuracy", total > 0 ? correct / total : std::nan("")},
+                    {"accuracy_moves", moves_total > 0 ? moves_correct / moves_total : std::nan("")},
+                    {"confusion", conf},
+                    {"transfer_png", png}};
+  }
+  save_json(out_dir + "/metrics.json", metrics);
+  HtmlReport report("gcq inverse: " + run_dir);
+  report.paragraph("Actions recovered between neighbouring frames (repeated goal-minus-current steps until none helps), "
+                   "against the effective actions (a blocked move is 'stay').");
+  for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+    const auto& m = metrics[set];
+    report.heading(set);
+    report.table({{"episodes", "accuracy", "accuracy on moves"},
+                  {std::to_string(m["episodes"].get<int64_t>()), fmt(100 * m["accuracy"].get<double>(), 1) + "%",
+                   fmt(100 * m["accuracy_moves"].get<double>(), 1) + "%"}});
+    Table c = {{"true \\ recovered"}};
+    for (int64_t j = 0; j < kMazeActions; ++j) c[0].push_back(kMazeActionNames[j]);
+    for (int64_t i = 0; i < kMazeActions; ++i) {
+      c.push_back({kMazeActionNames[i]});
+      for (int64_t j = 0; j < kMazeActions; ++j) c.back().push_back(std::to_string(m["confusion"][i][j].get<int64_t>()));
+    }
+    report.table(c, "confusion of actions");
+    if (!m["transfer_png"].get<std::string>().empty())
+      report.image(m["transfer_png"].get<std::string>(), "action transfer: given sequence (top) | transferred sequence (bottom)");
+  }
+  report.json(metrics, "metrics.json");
+  report.write(out_dir + "/report.html");
+  return metrics;
+}
+
+}  // namespace gcq
