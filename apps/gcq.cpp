@@ -18,6 +18,7 @@
 #include "gcq/options.h"
 #include "gcq/plan/evaluate.h"
 #include "gcq/plan/inverse.h"
+#include "gcq/plan/planner.h"
 #include "gcq/plan/readers.h"
 #include "gcq/quantizers/gcq.h"
 #include "gcq/train/train.h"
@@ -193,12 +194,17 @@ int main(int argc, char** argv) {
   predict->add_flag("--unseen", predict_unseen, "use unseen mazes instead of held-out episodes of training mazes");
 
   auto* plan = app.add_subcommand("plan", "planning evaluation: reach goal observations in training and unseen mazes");
-  std::string plan_out, plan_planners = "greedy,map,sight,lrta";
+  // Planners, their order and their help come from the registry.
+  std::string plan_out, plan_planners, planner_help = "comma-separated planners:";
+  for (const auto& p : gcq::planner_registry()) {
+    plan_planners += (plan_planners.empty() ? "" : ",") + p.name;
+    planner_help += "\n  " + p.name + ": " + p.help;
+  }
   int64_t plan_pairs = 100, plan_max_steps = 200;
   plan->add_option("--run", run_dir, "run folder")->capture_default_str();
   plan->add_option("--out", plan_out, "output folder (default: RUN/plan)");
   plan->add_option("--pairs", plan_pairs, "start/goal pairs per maze set")->capture_default_str();
-  auto* planner_opt = plan->add_option("--planner", plan_planners, "comma-separated planners: greedy (Eq. 11), map, sight, lrta (ours)")
+  auto* planner_opt = plan->add_option("--planner", plan_planners, planner_help)
       ->capture_default_str();
   plan->add_option("--max-steps", plan_max_steps, "step budget per episode")->capture_default_str();
   int64_t plan_context = 1;

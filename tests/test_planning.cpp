@@ -4,6 +4,7 @@
 
 #include <iostream>
 #include <map>
+#include <set>
 
 #include "gcq/core/common.h"
 #include "gcq/eval/evaluate.h"
@@ -257,5 +258,35 @@ TEST(Planning, BadPlannerAndGoalImageAreErrors) {
             std::string::npos);
   EXPECT_NE(error_of([&] { sequence_codes(model, frames, acts, torch::zeros({16, 16, 3}, torch::kUInt8), true); })
                 .find("expected a goal observation"),
+            std::string::npos);
+}
+
+// Conformance: every registered planner runs an episode with the oracle's codes, stays within
+// its budget, records one route cell per step, and reaches a goal two moves away in an open
+// arena; the registry's names are unique and unknown names are errors that list them.
+TEST(Planning, EveryRegisteredPlannerConforms) {
+  World w(1.0);  // an open arena: every planner can reach a near goal
+  std::set<std::string> names;
+  for (const auto& info : planner_registry()) {
+    SCOPED_TRACE(info.name);
+    EXPECT_TRUE(names.insert(info.name).second) << "duplicate name";
+    EXPECT_FALSE(info.help.empty());
+    EXPECT_EQ(&find_planner(info.name), &info);
+    for (int64_t budget : {1, 3, 40}) {
+      w.env.reset(4, 11);
+      w.env.set_agent({3, 3});
+      w.env.set_goal({3, 5});
+      const auto goal = w.env.maze().render(w.env.goal(), w.env.goal());
+      const auto ep = plan_episode(w.read, w.cb, w.map, w.env, goal, {info.name, budget},
+                                   oracle_drawer(w.env, w.cb, w.map));
+      EXPECT_LE(ep.steps, budget);
+      EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps) + 1);
+      EXPECT_EQ(ep.shortest, 2);
+      EXPECT_EQ(ep.success, w.env.agent() == w.env.goal());
+      if (budget == 1) EXPECT_FALSE(ep.success);
+      if (budget == 40) EXPECT_TRUE(ep.success) << ep.steps << " steps";
+    }
+  }
+  EXPECT_NE(error_of([] { find_planner("astar"); }).find("one of 'greedy', 'map', 'sight', 'lrta', got 'astar'"),
             std::string::npos);
 }
