@@ -5,6 +5,7 @@
 #include <limits>
 
 #include "gcq/core/common.h"
+#include "gcq/nets/backbones.h"
 
 namespace gcq {
 
@@ -64,7 +65,9 @@ const Schema& schema() {
     s.add("data.stay_prob", 0.1, "random walk: probability of staying", number_in(0, 1));
     s.add("data.momentum", 0.5, "random walk: probability of repeating the last move", number_in(0, 1));
     s.add("data.seed", 0, "seed of episode placement and walks", int_in(0, 1 << 30));
-    s.add("model.backbone", "vit", "frame encoder/decoder: vit, resnet or hybrid", one_of({"vit", "resnet", "hybrid"}));
+    std::string backbones;
+    for (const auto& b : backbone_names()) backbones += (backbones.empty() ? "" : ", ") + b;
+    s.add("model.backbone", backbone_names().front(), "frame encoder/decoder: " + backbones, one_of(backbone_names()));
     s.add("model.static_modules", 64, "modules that never move (they carry the maze layout; vit: one per patch)", int_in(0, 4096));
     s.add("model.moving_modules", 4, "modules that move with the agent", int_in(1, 4096));
     s.add("model.latent_norm", true, "normalise latents over the batch to the codebook's statistics before matching", boolean);
