@@ -69,6 +69,14 @@ void CodePlanner::start(const torch::Tensor& observation, const torch::Tensor& g
   cur_ = state_of(obs_codes_, modules_);
 }
 
+bool CodePlanner::observe(int64_t action, const torch::Tensor& observation) {
+  const auto now = ctx_.read(observation.unsqueeze(0))[0];
+  integrate(action, now);
+  observation_ = observation;
+  obs_codes_ = now;
+  return true;
+}
+
 double CodePlanner::h_of(const CodeState& s) const {
   auto it = h_.find(s);
   return it != h_.end() ? it->second : state_distance(ctx_.codebook, ctx_.map, s, goal_);

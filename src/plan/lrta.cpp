@@ -17,14 +17,6 @@ class LrtaPlanner : public CodePlanner {
   using CodePlanner::CodePlanner;
 
   int64_t decide() override { return codes_at_goal() ? ctx_.stay : lrta_step(); }
-
-  bool observe(int64_t action, const torch::Tensor& observation) override {
-    const auto now = ctx_.read(observation.unsqueeze(0))[0];
-    integrate(action, now);
-    observation_ = observation;
-    obs_codes_ = now;
-    return true;
-  }
 };
 
 }  // namespace

@@ -52,14 +52,6 @@ class MapPlanner : public CodePlanner {
     // estimated wrong; one LRTA* step explores on.
     return a != ctx_.stay ? a : lrta_step();
   }
-
-  bool observe(int64_t action, const torch::Tensor& observation) override {
-    const auto now = ctx_.read(observation.unsqueeze(0))[0];
-    integrate(action, now);
-    observation_ = observation;
-    obs_codes_ = now;
-    return true;
-  }
 };
 
 }  // namespace

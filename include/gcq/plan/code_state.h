@@ -36,6 +36,8 @@ class CodePlanner : public Planner {
  public:
   explicit CodePlanner(const PlanContext& ctx);
   void start(const torch::Tensor& observation, const torch::Tensor& goal) override;
+  // Reads the observation's codes and integrates the move (map and lrta use this as it is).
+  bool observe(int64_t action, const torch::Tensor& observation) override;
 
  protected:
   bool codes_at_goal() const { return torch::equal(obs_codes_, goal_codes_); }
