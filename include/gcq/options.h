@@ -1,20 +1,43 @@
-// gcq's options: every option of every module, declared once (key, default, help, check),
-// and the typed views that read a resolved config. The one place that knows all modules'
-// options; the machinery is core/config.h.
+// gcq's options: every module's typed section (declared once, in the module's header), the
+// schema made from them, and RunConfig: a resolved config read into the sections once, at
+// the command. Below the command, code takes these structs, never JSON by key.
 #pragma once
 #include "gcq/cann/codebook.h"
 #include "gcq/core/config.h"
+#include "gcq/data/maze.h"
+#include "gcq/eval/options.h"
+#include "gcq/models/options.h"
 #include "gcq/quantizers/gcq.h"
+#include "gcq/train/options.h"
 
 namespace gcq {
 
-// All of gcq's options.
+// All of gcq's options (sections cann, codebook, actions, quantizer, data, model, train, eval).
 const Schema& schema();
 
-// Typed views of a resolved config.
+// A resolved config, typed. `json` keeps the resolved JSON (what run folders save).
+struct RunConfig {
+  CannConfig cann;
+  CodebookConfig codebook;  // codebook.cann is cann
+  ActionOptions actions;
+  QuantizerOptions quantizer;
+  MazeDataOptions data;
+  ModelOptions model;
+  TrainOptions train;
+  EvalOptions eval;
+  Json json;
+};
+// Reads a resolved config (schema().defaults() with overrides merged) into its sections.
+RunConfig run_config(const Json& resolved);
+
+// Views of a resolved config, for callers that hold the JSON (tests, the quantize command).
 CannConfig cann_config(const Json& cfg);
 CodebookConfig codebook_config(const Json& cfg);
 ActionMap action_map(const Json& cfg, int64_t num_modules);
 QuantizerOptions quantizer_options(const Json& cfg);
+MazeDatasetConfig train_data_config(const Json& cfg);
+// episodes 0: eval.episodes.
+MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps, int64_t episodes = 0);
+MazeDataset training_dataset(const Json& cfg);
 
 }  // namespace gcq

@@ -216,4 +216,11 @@ ActionMap action_map_from_json(const nlohmann::json& j, int64_t num_modules) {
   return map;
 }
 
+ActionMap action_map(const ActionOptions& o, int64_t num_modules) {
+  nlohmann::json j = {{"groups", o.groups}, {"layout", o.layout}, {"table", o.table}, {"step", o.step}};
+  // "static" is only meaningful with a named layout; the default 0 is dropped for explicit lists.
+  if (!(o.layout.is_array() && o.static_modules == 0)) j["static"] = o.static_modules;
+  return action_map_from_json(j, num_modules);
+}
+
 }  // namespace gcq

@@ -33,14 +33,14 @@ Json* slot(Json& root, const std::string& key) {
 
 }  // namespace
 
-std::function<std::string(const Json&)> int_in(int64_t lo, int64_t hi) {
+Check int_in(int64_t lo, int64_t hi) {
   return [lo, hi](const Json& v) -> std::string {
     if (v.is_number_integer() && v.get<int64_t>() >= lo && v.get<int64_t>() <= hi) return "";
     return "an integer in [" + std::to_string(lo) + ", " + std::to_string(hi) + "]";
   };
 }
 
-std::function<std::string(const Json&)> number_in(double lo, double hi, bool open_lo) {
+Check number_in(double lo, double hi, bool open_lo) {
   return [lo, hi, open_lo](const Json& v) -> std::string {
     if (v.is_number()) {
       const double x = v.get<double>();
@@ -52,7 +52,7 @@ std::function<std::string(const Json&)> number_in(double lo, double hi, bool ope
   };
 }
 
-std::function<std::string(const Json&)> one_of(std::vector<std::string> choices) {
+Check one_of(std::vector<std::string> choices) {
   return [choices](const Json& v) -> std::string {
     if (v.is_string())
       for (const auto& c : choices)
@@ -130,7 +130,12 @@ const Json& config_at(const Json& cfg, const std::string& key) {
   return *cur;
 }
 
-int64_t config_int(const Json& cfg, const std::string& key) { return config_at(cfg, key).get<int64_t>(); }
-double config_double(const Json& cfg, const std::string& key) { return config_at(cfg, key).get<double>(); }
+Check boolean() {
+  return [](const Json& v) -> std::string { return v.is_boolean() ? "" : "true or false"; };
+}
+
+Check text(const std::string& what) {
+  return [what](const Json& v) -> std::string { return v.is_string() ? "" : what + " (string)"; };
+}
 
 }  // namespace gcq

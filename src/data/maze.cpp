@@ -13,7 +13,6 @@
 
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
-#include "gcq/options.h"
 
 namespace gcq {
 
@@ -797,46 +796,42 @@ std::string maze_preview(const MazeDatasetConfig& config, const std::string& png
   return os.str();
 }
 
-MazeDatasetConfig train_data_config(const Json& cfg) {
+MazeDatasetConfig train_data_config(const MazeDataOptions& o) {
   MazeDatasetConfig d;
-  d.maze.cells = config_int(cfg, "data.cells");
-  d.maze.image = config_int(cfg, "data.image");
-  d.maze.loops = config_double(cfg, "data.loops");
-  d.mazes = config_int(cfg, "data.mazes");
+  d.maze = {o.cells, o.image, o.loops};
+  d.mazes = o.mazes;
   d.seed_offset = kMazeTrainSeedBegin;
-  d.episodes_per_maze = config_int(cfg, "data.episodes_per_maze");
-  d.steps = config_int(cfg, "data.steps");
-  d.stay_prob = config_double(cfg, "data.stay_prob");
-  d.momentum = config_double(cfg, "data.momentum");
-  d.seed = static_cast<uint64_t>(config_int(cfg, "data.seed"));
+  d.episodes_per_maze = o.episodes_per_maze;
+  d.steps = o.steps;
+  d.stay_prob = o.stay_prob;
+  d.momentum = o.momentum;
+  d.seed = static_cast<uint64_t>(o.seed);
   return d;
 }
 
-MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps, int64_t episodes) {
-  MazeDatasetConfig d = train_data_config(cfg);
-  const int64_t E = episodes > 0 ? episodes : config_int(cfg, "eval.episodes");
+MazeDatasetConfig heldout_data_config(const MazeDataOptions& o, bool unseen_mazes, int64_t steps, int64_t episodes) {
+  GCQ_CHECK(episodes >= 1, "gcq::heldout_data_config", "episodes must be >= 1, got " << episodes);
+  MazeDatasetConfig d = train_data_config(o);
   d.steps = steps > 0 ? steps : d.steps;
   d.seed = d.seed + 7919;  // other placements and walks than the training episodes
   if (unseen_mazes) {
     d.seed_offset = kMazeUnseenSeedBegin;
-    d.mazes = E;
+    d.mazes = episodes;
     d.episodes_per_maze = 1;
   } else {
-    d.mazes = std::min(E, d.mazes);
-    d.episodes_per_maze = (E + d.mazes - 1) / d.mazes;
+    d.mazes = std::min(episodes, d.mazes);
+    d.episodes_per_maze = (episodes + d.mazes - 1) / d.mazes;
   }
   return d;
 }
 
-MazeDataset training_dataset(const Json& cfg) {
-  const auto dir = config_at(cfg, "data.dir").get<std::string>();
-  if (dir.empty()) return generate_maze_dataset(train_data_config(cfg));
-  auto data = load_maze_dataset(dir);  // errors name the file
-  const auto want = train_data_config(cfg).maze;
-  GCQ_CHECK(data.config.maze.cells == want.cells && data.config.maze.image == want.image, "gcq train",
-            dir << ": the dataset has " << data.config.maze.cells << "x" << data.config.maze.cells << "-cell mazes at "
-                << data.config.maze.image << " px, the config asks for data.cells = " << want.cells
-                << " and data.image = " << want.image);
+MazeDataset training_dataset(const MazeDataOptions& o) {
+  if (o.dir.empty()) return generate_maze_dataset(train_data_config(o));
+  auto data = load_maze_dataset(o.dir);  // errors name the file
+  GCQ_CHECK(data.config.maze.cells == o.cells && data.config.maze.image == o.image, "gcq train",
+            o.dir << ": the dataset has " << data.config.maze.cells << "x" << data.config.maze.cells << "-cell mazes at "
+                  << data.config.maze.image << " px, the config asks for data.cells = " << o.cells
+                  << " and data.image = " << o.image);
   return data;
 }
 

@@ -30,9 +30,9 @@ std::string default_featnet_path() {
   return dir + "/gcqnet-v1.pt";
 }
 
-std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Json& cfg) {
+std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const EvalOptions& eval) {
   std::vector<std::unique_ptr<FeatureExtractor>> out;
-  std::string featnet = config_at(cfg, "eval.featnet").get<std::string>();
+  std::string featnet = eval.featnet;
   if (featnet.empty()) {
     featnet = default_featnet_path();
     if (!file_exists(featnet)) {
@@ -45,7 +45,7 @@ std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Jso
     }
   }
   out.push_back(load_gcqnet(featnet));
-  const auto inception = config_at(cfg, "eval.inception").get<std::string>();
+  const auto& inception = eval.inception;
   if (!inception.empty()) out.push_back(load_inception(inception));
   return out;
 }
@@ -55,11 +55,11 @@ namespace {
 // Frechet distances (and KID) of predicted frames at the given horizons against the true
 // frames, from eval.fd_episodes episodes, with the real-vs-real floor: the same distance
 // between the true frames and as many true frames of other episodes (same distribution).
-Json fd_metrics(GcqWorldModel& model, const Json& cfg, bool unseen, const std::vector<int64_t>& horizons,
+Json fd_metrics(GcqWorldModel& model, const RunConfig& rc, bool unseen, const std::vector<int64_t>& horizons,
                 const std::vector<std::unique_ptr<FeatureExtractor>>& nets) {
-  const int64_t L = config_int(cfg, "eval.context"), batch = config_int(cfg, "eval.batch"), E = config_int(cfg, "eval.fd_episodes");
+  const int64_t L = rc.eval.context, batch = rc.eval.batch, E = rc.eval.fd_episodes;
   const int64_t H = *std::max_element(horizons.begin(), horizons.end());
-  auto dcfg = heldout_data_config(cfg, unseen, L + H, E);
+  auto dcfg = heldout_data_config(rc.data, unseen, L + H, E);
   const auto data = generate_maze_dataset(dcfg);
   auto fcfg = dcfg;  // other episodes of the same distribution
   fcfg.seed += 104729;
@@ -140,8 +140,8 @@ std::vector<std::pair<std::string, std::string>> training_plots(const std::strin
 
 // The matched bumps of the moving modules over one held-out episode: one row per module,
 // one column per frame (context then prediction), each bump drawn as its N x N activity.
-void bump_image(GcqWorldModel& model, const Json& cfg, const MazeDataset& data, int64_t L, const std::string& path) {
-  const int64_t S = config_int(cfg, "model.static_modules"), Mv = config_int(cfg, "model.moving_modules"), n = config_int(cfg, "cann.n");
+void bump_image(GcqWorldModel& model, const RunConfig& rc, const MazeDataset& data, int64_t L, const std::string& path) {
+  const int64_t S = rc.model.static_modules, Mv = rc.model.moving_modules, n = rc.cann.n;
   const int64_t T = std::min<int64_t>(data.steps(), L + 8);
   auto frames = to_chw(data.frames.narrow(0, 0, 1).narrow(1, 0, T));
   auto actions = data.actions.narrow(0, 0, 1).narrow(1, 0, T - 1);
@@ -215,10 +215,10 @@ torch::Tensor single_frame_codes(const GcqWorldModel& model, const torch::Tensor
 // One evaluation set (held-out episodes of training mazes, or unseen mazes): reconstruction
 // of the L context frames, prediction of H frames, the repeat-last-frame baseline scored
 // the same way, and the equivariance of the moving modules' codes over all L + H frames.
-Json evaluate_set(GcqWorldModel& model, const Json& cfg, bool unseen, const MazeGeometry& geom) {
-  const int64_t L = config_int(cfg, "eval.context"), H = config_int(cfg, "eval.horizon"), batch = config_int(cfg, "eval.batch");
-  const auto data = generate_maze_dataset(heldout_data_config(cfg, unseen, L + H));
-  const int64_t E = std::min<int64_t>(data.episodes(), config_int(cfg, "eval.episodes"));
+Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, bool unseen, const MazeGeometry& geom) {
+  const int64_t L = rc.eval.context, H = rc.eval.horizon, batch = rc.eval.batch;
+  const auto data = generate_maze_dataset(heldout_data_config(rc.data, unseen, L + H, rc.eval.episodes));
+  const int64_t E = std::min<int64_t>(data.episodes(), rc.eval.episodes);
   HorizonScores rec_s(L), pred_s(H), repeat_s(H);
   std::vector<torch::Tensor> used;
   std::vector<int64_t> moving;
@@ -294,8 +294,9 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
   schema().merge(cfg, overrides, "command line");
+  const RunConfig rc = run_config(cfg);
   torch::NoGradGuard no_grad;
-  const int64_t L = config_int(cfg, "eval.context"), H = config_int(cfg, "eval.horizon");
+  const int64_t L = rc.eval.context, H = rc.eval.horizon;
   GCQ_CHECK(L >= 1 && H >= 1, "gcq eval", "eval.context and eval.horizon must be >= 1");
   make_dirs(out_dir);
   Json metrics = {{"psnr", "dB, mean over images of the per-image PSNR, data range 1"},
@@ -303,13 +304,13 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                   {"context", L},
                   {"horizon", H},
                   {"run", run_dir}};
-  const auto geom = maze_geometry(train_data_config(cfg).maze);
+  const auto geom = maze_geometry(train_data_config(rc.data).maze);
   PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
   PlotSpec agent_plot{"Objects drawn right (strict) against horizon", "prediction step", "fraction of frames", {}};
   PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
   for (bool unseen : {false, true}) {
     const std::string name = unseen ? "unseen_mazes" : "heldout_episodes";
-    metrics[name] = evaluate_set(model, cfg, unseen, geom);
+    metrics[name] = evaluate_set(model, rc, unseen, geom);
     const auto& set = metrics[name];
     std::vector<double> xs(H);
     for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
@@ -323,16 +324,14 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   }
   // Feature distances per horizon, with the real-vs-real floor.
   std::vector<int64_t> fd_h;
-  for (const auto& h : config_at(cfg, "eval.fd_horizons")) {
-    const int64_t v = h.get<int64_t>();
-    if (v <= H) fd_h.push_back(v);
-  }
-  const bool fd = config_at(cfg, "eval.fd").get<bool>() && !fd_h.empty();
+  for (const int64_t h : rc.eval.fd_horizons)
+    if (h <= H) fd_h.push_back(h);
+  const bool fd = rc.eval.fd && !fd_h.empty();
   std::vector<std::pair<std::string, std::string>> fd_pngs;
   if (fd) {
-    const auto nets = eval_feature_extractors(cfg);
+    const auto nets = eval_feature_extractors(rc.eval);
     for (const char* name : {"heldout_episodes", "unseen_mazes"})  // every net, from one pass over the episodes
-      metrics[name]["fd"] = fd_metrics(model, cfg, std::string(name) == "unseen_mazes", fd_h, nets);
+      metrics[name]["fd"] = fd_metrics(model, rc, std::string(name) == "unseen_mazes", fd_h, nets);
     const std::vector<double> xs(fd_h.begin(), fd_h.end());
     for (const auto& net : nets) {
       PlotSpec plot{net->fd_label() + " of predictions against horizon", "prediction step", net->fd_label(), {}};
@@ -347,7 +346,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
     }
   }
   // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
-  const int64_t M = config_int(cfg, "model.static_modules") + config_int(cfg, "model.moving_modules");
+  const int64_t M = rc.model.static_modules + rc.model.moving_modules;
   const int64_t Kc = model->quantizer().codebook().size();
   metrics["bits_per_clip"] = {{"frames", L + H},
                               {"gcq", bits_per_clip(M, Kc, L + H, false)},
@@ -424,11 +423,11 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},
                 {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});
   report.heading("Predictions and bumps");
-  predict_strips(model, cfg, out_dir, 4, L, std::min<int64_t>(H, 16), false);
+  predict_strips(model, rc, out_dir, 4, L, std::min<int64_t>(H, 16), false);
   report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
   {
-    const auto data = generate_maze_dataset(heldout_data_config(cfg, false, L + 8, 1));
-    bump_image(model, cfg, data, L, out_dir + "/bumps.png");
+    const auto data = generate_maze_dataset(heldout_data_config(rc.data, false, L + 8, 1));
+    bump_image(model, rc, data, L, out_dir + "/bumps.png");
     report.image(out_dir + "/bumps.png", "Matched CANN bumps of the moving modules (rows), frame by frame (columns; the first " +
                                              std::to_string(L) + " matched, the rest shifted by the actions), above the frames");
   }
@@ -444,14 +443,14 @@ std::string predict_strips(const std::string& run_dir, const std::string& out_di
                            int64_t horizon, bool unseen) {
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
-  return predict_strips(model, cfg, out_dir, episodes, context, horizon, unseen);
+  return predict_strips(model, run_config(cfg), out_dir, episodes, context, horizon, unseen);
 }
 
-std::string predict_strips(GcqWorldModel& model, const Json& cfg, const std::string& out_dir, int64_t episodes,
+std::string predict_strips(GcqWorldModel& model, const RunConfig& rc, const std::string& out_dir, int64_t episodes,
                            int64_t context, int64_t horizon, bool unseen) {
   torch::NoGradGuard no_grad;
   GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, "gcq predict", "--context, --horizon and --episodes must be >= 1");
-  auto dcfg = heldout_data_config(cfg, unseen, context + horizon);
+  auto dcfg = heldout_data_config(rc.data, unseen, context + horizon, episodes);
   dcfg.mazes = unseen ? episodes : std::min<int64_t>(episodes, dcfg.mazes);
   dcfg.episodes_per_maze = unseen ? 1 : (episodes + dcfg.mazes - 1) / dcfg.mazes;
   const auto data = generate_maze_dataset(dcfg);

@@ -228,13 +228,14 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
   const std::string out = opt.out_dir.empty() ? "runs/experiments/" + opt.name + "-" + opt.preset : opt.out_dir;
   make_dirs(out);
   const auto vs = variants(opt.name, opt.preset);
-  const int64_t H = config_int(cfg, "eval.horizon");
+  const RunConfig rc = run_config(cfg);
+  const int64_t H = rc.eval.horizon;
   Json results = {{"experiment", opt.name}, {"title", ex.title}, {"preset", opt.preset}, {"variants", Json::object()}};
   HtmlReport report("gcq experiment " + opt.name + " (" + opt.preset + "): " + ex.title);
   std::ostringstream md;
   md << "# " << ex.title << "\n\n`gcq experiment " << opt.name << " --preset " << opt.preset << "`, built-in 2D maze ("
-     << config_int(cfg, "data.cells") << "x" << config_int(cfg, "data.cells") << " cells, " << config_int(cfg, "data.image") << " px), "
-     << config_int(cfg, "train.steps") << " training steps per model. PSNR: mean over images of the per-image PSNR. FD-gcqnet: "
+     << rc.data.cells << "x" << rc.data.cells << " cells, " << rc.data.image << " px), "
+     << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR. FD-gcqnet: "
      << "Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's FIDs), with the "
      << "real-vs-real floor.\n\n";
   std::vector<PlotSpec> plots;

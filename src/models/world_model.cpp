@@ -193,45 +193,48 @@ namespace {
 const char* kMazeMoves[kMazeActions] = {"stay", "-theta", "+theta", "-phi", "+phi"};
 }  // namespace
 
-ActionMap maze_action_map(const Json& cfg) {
+ActionMap maze_action_map(const ModelOptions& m) {
   Json table = Json::array();
-  for (const char* m : kMazeMoves) table.push_back({m});
-  const int64_t S = config_int(cfg, "model.static_modules"), Mv = config_int(cfg, "model.moving_modules");
-  return action_map_from_json({{"groups", 1}, {"static", S}, {"table", table}}, S + Mv);
+  for (const char* move : kMazeMoves) table.push_back({move});
+  return action_map_from_json({{"groups", 1}, {"static", m.static_modules}, {"table", table}},
+                              m.static_modules + m.moving_modules);
 }
 
-BackboneConfig backbone_config(const Json& cfg) {
+BackboneConfig backbone_config(const RunConfig& rc) {
+  const auto& m = rc.model;
   BackboneConfig b;
-  b.name = config_at(cfg, "model.backbone").get<std::string>();
-  b.image = config_int(cfg, "data.image");
-  b.codes = config_int(cfg, "model.static_modules") + config_int(cfg, "model.moving_modules");
-  b.code_dim = config_int(cfg, "cann.n") * config_int(cfg, "cann.n");
-  b.width = config_int(cfg, "model.width");
-  b.depth = config_int(cfg, "model.depth");
-  b.heads = config_int(cfg, "model.heads");
-  b.patch = config_int(cfg, "model.patch");
-  b.mlp_ratio = config_int(cfg, "model.mlp_ratio");
-  b.base_channels = config_int(cfg, "model.base_channels");
-  b.stages = config_int(cfg, "model.stages");
-  b.spatial = config_at(cfg, "model.spatial").get<std::string>();
-  b.shift = config_int(cfg, "model.patch_shift");
+  b.name = m.backbone;
+  b.image = rc.data.image;
+  b.codes = m.static_modules + m.moving_modules;
+  b.code_dim = rc.cann.n * rc.cann.n;
+  b.width = m.width;
+  b.depth = m.depth;
+  b.heads = m.heads;
+  b.patch = m.patch;
+  b.mlp_ratio = m.mlp_ratio;
+  b.base_channels = m.base_channels;
+  b.stages = m.stages;
+  b.spatial = m.spatial;
+  b.shift = m.patch_shift;
   if (b.shift < 0) {
     // Align the patch grid with the maze's cells: cell (0, 0) starts at pixel offset + p and
     // cells are 2p apart, so with 2p = patch a roll puts every cell at the corner of a patch.
-    const auto g = maze_geometry(train_data_config(cfg).maze);
+    const auto g = maze_geometry(train_data_config(rc.data).maze);
     const int64_t first = g.offset + g.pixels;
     b.shift = (b.name != "resnet" && 2 * g.pixels == b.patch) ? (b.patch - first % b.patch) % b.patch : 0;
   }
   return b;
 }
 
-GcqWorldModel build_world_model(const Json& cfg) {
-  return GcqWorldModel(backbone_config(cfg), Codebook(codebook_config(cfg)), maze_action_map(cfg), quantizer_options(cfg),
-                       WorldModelOptions{config_at(cfg, "model.latent_norm").get<bool>(),
-                                         config_at(cfg, "model.spatial_init").get<bool>(),
-                                         config_at(cfg, "model.codes").get<std::string>(),
-                                         config_at(cfg, "model.action_scale").get<std::string>() == "learnable"});
+GcqWorldModel build_world_model(const RunConfig& rc) {
+  const auto& m = rc.model;
+  return GcqWorldModel(backbone_config(rc), Codebook(rc.codebook), maze_action_map(m), rc.quantizer,
+                       WorldModelOptions{m.latent_norm, m.spatial_init, m.codes, m.action_scale == "learnable"});
 }
+
+ActionMap maze_action_map(const Json& cfg) { return maze_action_map(read_section<ModelOptions>(cfg, "model")); }
+BackboneConfig backbone_config(const Json& cfg) { return backbone_config(run_config(cfg)); }
+GcqWorldModel build_world_model(const Json& cfg) { return build_world_model(run_config(cfg)); }
 
 GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out) {
   const std::string ckpt = run_dir + "/checkpoint.pt";

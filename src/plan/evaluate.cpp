@@ -51,8 +51,9 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   GCQ_CHECK(loops == -1 || (loops >= 0 && loops <= 1), op, "--loops must be in [0, 1], got " << loops);
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
-  const auto map = maze_action_map(cfg);
-  auto dcfg = train_data_config(cfg);
+  const RunConfig rc = run_config(cfg);
+  const auto map = maze_action_map(rc.model);
+  auto dcfg = train_data_config(rc.data);
   if (loops >= 0) dcfg.maze.loops = loops;
   make_dirs(out_dir);
   Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"loops", dcfg.maze.loops}, {"greedy_context", context}, {"greedy_goal_read", options.goal_read},
@@ -140,8 +141,9 @@ Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_
   const char* op = "gcq plan";
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
-  const auto map = maze_action_map(cfg);
-  const auto mc = train_data_config(cfg).maze;
+  const RunConfig rc = run_config(cfg);
+  const auto map = maze_action_map(rc.model);
+  const auto mc = train_data_config(rc.data).maze;
   auto goal = load_png(goal_png);  // (H, W, C) uint8; errors name the file
   GCQ_CHECK(goal.size(2) == 3, op,
             goal_png << ": expected an RGB image (3 channels), got " << goal.size(2) << " channel(s)");

@@ -35,13 +35,14 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
   torch::NoGradGuard no_grad;
-  const auto map = maze_action_map(cfg);
+  const RunConfig rc = run_config(cfg);
+  const auto map = maze_action_map(rc.model);
   const auto& cb = model->quantizer().codebook();
   make_dirs(out_dir);
   Json metrics = {{"run", run_dir}, {"actions", {"stay", "up", "down", "left", "right"}},
                   {"confusion", "rows: true effective action, columns: recovered"}};
   for (bool unseen : {false, true}) {
-    auto d = heldout_data_config(cfg, unseen, 0);
+    auto d = heldout_data_config(rc.data, unseen, 0, rc.eval.episodes);
     d.mazes = unseen ? episodes : std::min<int64_t>(episodes, d.mazes);
     d.episodes_per_maze = unseen ? 1 : (episodes + d.mazes - 1) / d.mazes;
     const auto data = generate_maze_dataset(d);

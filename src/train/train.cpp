@@ -30,9 +30,9 @@ void write_samples(const std::string& path, const torch::Tensor& x, const torch:
   save_png(path, tile(tiles, T, 2));
 }
 
-double lr_at(const Json& cfg, int64_t step) {
-  const double lr = config_double(cfg, "train.lr"), floor = lr * config_double(cfg, "train.min_lr_ratio");
-  const int64_t warm = config_int(cfg, "train.warmup"), total = config_int(cfg, "train.steps");
+double lr_at(const TrainOptions& t, int64_t step) {
+  const double lr = t.lr, floor = lr * t.min_lr_ratio;
+  const int64_t warm = t.warmup, total = t.steps;
   if (step < warm) return lr * static_cast<double>(step + 1) / static_cast<double>(warm);
   const double p = total > warm ? static_cast<double>(step - warm) / static_cast<double>(total - warm) : 1.0;
   return floor + 0.5 * (lr - floor) * (1 + std::cos(M_PI * std::min(1.0, p)));
@@ -73,13 +73,15 @@ torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& la
 TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
   const char* op = "gcq train";
   torch::AutoGradMode enable_grad(true);  // whatever guard the caller holds
+  const RunConfig rc = run_config(cfg);
+  const TrainOptions& tr = rc.train;
   make_dirs(run_dir);
   const std::string ckpt = run_dir + "/checkpoint.pt";
   GCQ_CHECK(resume || !file_exists(ckpt), op,
             run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
-  torch::manual_seed(config_int(cfg, "train.seed"));
-  auto model = build_world_model(cfg);
-  torch::optim::Adam opt(model->parameters(), torch::optim::AdamOptions(config_double(cfg, "train.lr")));
+  torch::manual_seed(tr.seed);
+  auto model = build_world_model(rc);
+  torch::optim::Adam opt(model->parameters(), torch::optim::AdamOptions(tr.lr));
   MetricsLog log(run_dir + "/metrics.jsonl");
   int64_t step = 0;
   if (resume) {
@@ -91,7 +93,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       fail(op, ckpt + ": the checkpoint was written with another config (checkpoint vs now):" + all);
     }
     step = load_checkpoint(ckpt, *model, &opt).step;
-    if (step >= config_int(cfg, "train.steps")) {
+    if (step >= tr.steps) {
       TrainSummary done;
       done.step = step;
       done.already_finished = true;
@@ -103,25 +105,25 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     std::remove((run_dir + "/metrics.jsonl").c_str());
   }
 
-  const auto data = training_dataset(cfg);
-  const int64_t steps = config_int(cfg, "train.steps"), B = config_int(cfg, "train.batch"), T = config_int(cfg, "train.clip");
+  const auto data = training_dataset(rc.data);
+  const int64_t steps = tr.steps, B = tr.batch, T = tr.clip;
   const int64_t E = data.episodes(), L = data.steps();
   GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
-  const int64_t span = std::max(T, config_int(cfg, "train.clip_span"));
+  const int64_t span = std::max(T, tr.clip_span);
   GCQ_CHECK(span <= L, op, "train.clip_span = " << span << " must be at most data.steps = " << L);
-  GCQ_CHECK(span == T || config_at(cfg, "model.action_scale").get<std::string>() == "fixed", op,
+  GCQ_CHECK(span == T || rc.model.action_scale == "fixed", op,
             "train.clip_span > train.clip needs the fixed action scale (model.action_scale = learnable shifts by actions)");
-  const double beta = config_double(cfg, "train.beta"), change_weight = config_double(cfg, "train.change_weight");
-  const double gamma = config_double(cfg, "train.gamma"), action_noise = config_double(cfg, "train.action_noise");
-  const double rare_weight = config_double(cfg, "train.rare_weight"), frame_tie = config_double(cfg, "train.frame_tie");
+  const double beta = tr.beta, change_weight = tr.change_weight;
+  const double gamma = tr.gamma, action_noise = tr.action_noise;
+  const double rare_weight = tr.rare_weight, frame_tie = tr.frame_tie;
   std::vector<int64_t> moving_list;
   for (int64_t m = 0; m < model->quantizer().action_map().num_modules(); ++m)
     if (model->quantizer().action_map().module_group[m] >= 0) moving_list.push_back(m);
   const auto moving = torch::tensor(moving_list, torch::kInt64);
-  const bool prefix = config_at(cfg, "train.prefix").get<bool>();
-  const int64_t log_every = config_int(cfg, "train.log_every"), ckpt_every = config_int(cfg, "train.checkpoint_every");
+  const bool prefix = tr.prefix;
+  const int64_t log_every = tr.log_every, ckpt_every = tr.checkpoint_every;
   std::cerr << "gcq train: " << parameter_count(*model->encoder()) << " encoder + " << parameter_count(*model->decoder())
-            << " decoder parameters (" << config_at(cfg, "model.backbone").get<std::string>() << "), " << E
+            << " decoder parameters (" << rc.model.backbone << "), " << E
             << " episodes of " << L << " frames, " << steps << " steps of " << B << " clips x " << T << " frames"
             << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string()) << "\n";
 
@@ -137,7 +139,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   std::vector<torch::Tensor> window_codes;
   const auto t0 = std::chrono::steady_clock::now();
   while (step < steps) {
-    const double lr = lr_at(cfg, step);
+    const double lr = lr_at(tr, step);
     for (auto& g : opt.param_groups()) static_cast<torch::optim::AdamOptions&>(g.options()).lr(lr);
     // A clip: T frames of one episode within a window of `span` frames, the first at the
     // window's start; consecutive when span == T, else the others drawn at random (sorted), so
@@ -183,7 +185,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     }
     opt.zero_grad();
     loss.backward();
-    torch::nn::utils::clip_grad_norm_(model->parameters(), config_double(cfg, "train.grad_clip"));
+    torch::nn::utils::clip_grad_norm_(model->parameters(), tr.grad_clip);
     opt.step();
     ++step;
     if (step % log_every == 0 || step == steps) {
@@ -202,7 +204,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       if (tie.defined()) line["frame_tie"] = tie.item<double>();
       if (model->action_scale().defined()) {
         auto sc = model->action_scale().detach();
-        line["action_scale_moving"] = sc.narrow(0, config_int(cfg, "model.static_modules"), config_int(cfg, "model.moving_modules")).mean().item<double>();
+        line["action_scale_moving"] = sc.narrow(0, rc.model.static_modules, rc.model.moving_modules).mean().item<double>();
       }
       log.append(line);
       char stats[128];

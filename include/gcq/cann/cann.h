@@ -13,8 +13,13 @@
 #pragma once
 #include <torch/torch.h>
 
+#include <cmath>
+#include <limits>
+
 #include <string>
 #include <vector>
+
+#include "gcq/core/config.h"
 
 namespace gcq {
 
@@ -28,6 +33,18 @@ struct CannConfig {
   double k = 0.0;
   double inhibition = 0.5;
   double dt = 0.05;        // Euler step, in the same units as tau
+
+  template <class V>
+  void visit(V& v) {  // the cann.* options (core/config.h)
+    const double inf = std::numeric_limits<double>::infinity();
+    v(n, "n", "neurons per torus axis N (a code has D = N^2 neurons)", int_in(2, 256));
+    v(tau, "tau", "CANN time constant tau", number_in(0, inf, true));
+    v(a, "a", "bump width a (radians)", number_in(0, M_PI, true));
+    v(J, "J", "recurrent strength J", number_in(0, inf, true));
+    v(k, "k", "global inhibition k; 0 derives it from cann.inhibition", number_in(0, inf));
+    v(inhibition, "inhibition", "32 pi a^2 k / (J^2 rho) when k is derived; a bump needs (0, 1]", number_in(0, 1, true));
+    v(dt, "dt", "Euler time step of the dynamics", number_in(0, inf, true));
+  }
 };
 
 double cann_density(int64_t n);                 // rho = N^2 / (2 pi)^2

@@ -23,6 +23,14 @@ struct CodebookConfig {
   // default), "cann" uses Eq. 4's amplitude A (which requires an admissible CANN).
   std::string amplitude = "peak";
   double peak = 1.0;
+
+  template <class V>
+  void visit(V& v) {  // the codebook.* options; `cann` is its own section
+    v(resolution, "resolution", "r: K = (r N)^2 bump centres (r > 1: centres between neurons)", int_in(1, 16));
+    v(amplitude, "amplitude", "code scale: 'peak' (bump peak = codebook.peak) or 'cann' (Eq. 4's A)",
+      one_of({"peak", "cann"}));
+    v(peak, "peak", "bump peak when codebook.amplitude = peak", number_in(0, std::numeric_limits<double>::infinity(), true));
+  }
 };
 
 class Codebook {
@@ -92,5 +100,40 @@ struct ActionMap {
 // `num_modules` is M; with "blocks"/"interleave" the first S modules are static and the
 // other M - S are split over the G groups.
 ActionMap action_map_from_json(const nlohmann::json& j, int64_t num_modules);
+
+// The actions.* options: an action map for configs that give one (gcq quantize); the maze
+// world model builds its own from the maze's moves.
+struct ActionOptions {
+  int64_t groups = 4;
+  nlohmann::json layout = "blocks";
+  int64_t static_modules = 0;
+  nlohmann::json table = "product";
+  int64_t step = 1;
+
+  template <class V>
+  void visit(V& v) {
+    v(groups, "groups", "action groups G (modules of a group move together)", int_in(1, 12));
+    v(layout, "layout", "module-to-group layout: 'blocks', 'interleave' or a list of group ids (-1 = static), one per module",
+      [](const nlohmann::json& j) -> std::string {
+        if (j.is_string() && (j == "blocks" || j == "interleave")) return "";
+        if (j.is_array()) {
+          for (const auto& x : j)
+            if (!x.is_number_integer()) return "'blocks', 'interleave' or a list of integers";
+          return "";
+        }
+        return "'blocks', 'interleave' or a list of integers";
+      });
+    v(static_modules, "static", "with layout blocks/interleave: the first S modules are static", int_in(0, 1 << 20));
+    v(table, "table",
+      "action id -> moves: 'product' (base-5 digits per group) or a list of move lists "
+      "(stay, +theta, -theta, +phi, -phi), one list per action, one move per group",
+      [](const nlohmann::json& j) -> std::string {
+        if ((j.is_string() && j == "product") || j.is_array()) return "";
+        return "'product' or a list of move lists";
+      });
+    v(step, "step", "lattice steps per move (Delta)", int_in(1, 1024));
+  }
+};
+ActionMap action_map(const ActionOptions& options, int64_t num_modules);
 
 }  // namespace gcq

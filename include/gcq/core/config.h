@@ -1,6 +1,10 @@
 // Configuration machinery: options declared once (key, default, help, check) in a schema.
 // A run's config is the defaults, overridden by a JSON file, overridden by command-line
 // values; unknown keys and bad values are errors that name the key and the source.
+// Modules declare their options as typed sections (below): the struct's member
+// initialisers are the defaults, its visit() names each field once with its help and
+// check. The schema is made from the sections, and a resolved config is read back into them
+// once, at the command; nothing below reads options by string key.
 #pragma once
 #include <nlohmann/json.hpp>
 
@@ -8,7 +12,6 @@
 #include <string>
 #include <utility>
 #include <vector>
-
 
 namespace gcq {
 
@@ -41,13 +44,69 @@ class Schema {
 
 // Reads a dotted key ("codebook.resolution") from a resolved config.
 const Json& config_at(const Json& cfg, const std::string& key);
-// The same, typed.
-int64_t config_int(const Json& cfg, const std::string& key);
-double config_double(const Json& cfg, const std::string& key);
 
-// Check builders for Schema::add.
-std::function<std::string(const Json&)> int_in(int64_t lo, int64_t hi);
-std::function<std::string(const Json&)> number_in(double lo, double hi, bool open_lo = false);
-std::function<std::string(const Json&)> one_of(std::vector<std::string> choices);
+using Check = std::function<std::string(const Json&)>;
+
+// A typed section, e.g.
+//   struct TrainOptions {
+//     int64_t steps = 1200;
+//     template <class V> void visit(V& v) { v(steps, "steps", "optimizer steps", int_in(1, 100000000)); }
+//   };
+// declare_section<TrainOptions>(schema, "train") adds "train.steps" (default 1200);
+// read_section<TrainOptions>(cfg, "train") fills the struct from a resolved config.
+namespace section_detail {
+struct Declare {
+  Schema& schema;
+  const std::string& prefix;
+  template <class F>
+  void operator()(F& field, const char* name, const std::string& help, Check check) {
+    schema.add(prefix + "." + name, Json(field), help, std::move(check));
+  }
+};
+struct Read {
+  const Json& section;
+  template <class F>
+  void operator()(F& field, const char* name, const std::string&, const Check&) {
+    field = section.at(name).template get<F>();
+  }
+};
+struct Write {
+  Json& out;
+  template <class F>
+  void operator()(F& field, const char* name, const std::string&, const Check&) {
+    out[name] = Json(field);
+  }
+};
+}  // namespace section_detail
+
+template <class T, class... Args>
+void declare_section(Schema& schema, const std::string& prefix, const Args&... args) {
+  T defaults;
+  section_detail::Declare d{schema, prefix};
+  defaults.visit(d, args...);
+}
+
+template <class T>
+T read_section(const Json& cfg, const std::string& prefix) {
+  T out;
+  section_detail::Read r{config_at(cfg, prefix)};
+  out.visit(r);
+  return out;
+}
+
+template <class T>
+Json section_json(T section) {
+  Json out = Json::object();
+  section_detail::Write w{out};
+  section.visit(w);
+  return out;
+}
+
+// Check builders.
+Check int_in(int64_t lo, int64_t hi);
+Check number_in(double lo, double hi, bool open_lo = false);
+Check one_of(std::vector<std::string> choices);
+Check boolean();
+Check text(const std::string& what);  // any string; `what` says what it names ("a file path")
 
 }  // namespace gcq

@@ -12,6 +12,8 @@
 #include <string>
 #include <vector>
 
+#include "gcq/core/config.h"
+
 namespace gcq {
 
 // Determinism: everything random is drawn from std::mt19937_64 (fully specified by the
@@ -241,14 +243,42 @@ double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth
 std::string maze_preview(const MazeDatasetConfig& config, const std::string& png_path, int64_t episodes,
                          int64_t frames);
 
-// Datasets of a resolved config: training episodes, new episodes of the training mazes, and
-// unseen mazes (seeds from kMazeUnseenSeedBegin); `steps` frames each (0: data.steps),
-// `episodes` episodes (0: eval.episodes).
-MazeDatasetConfig train_data_config(const nlohmann::json& cfg);
-MazeDatasetConfig heldout_data_config(const nlohmann::json& cfg, bool unseen_mazes, int64_t steps, int64_t episodes = 0);
+// The data.* options: the built-in maze's training episodes (or a saved dataset folder).
+struct MazeDataOptions {
+  std::string dir;
+  int64_t cells = 7;
+  int64_t image = 32;
+  double loops = 0.0;
+  int64_t mazes = 200;
+  int64_t episodes_per_maze = 8;
+  int64_t steps = 48;
+  double stay_prob = 0.1;
+  double momentum = 0.5;
+  int64_t seed = 0;
+
+  template <class V>
+  void visit(V& v) {
+    v(dir, "dir", "train on a saved dataset folder (gcq maze-dataset) instead of generating one", text("a folder path"));
+    v(cells, "cells", "maze size in cells", int_in(3, 64));
+    v(image, "image", "frame side in pixels", int_in(8, 512));
+    v(loops, "loops", "fraction of extra inner walls removed (0 = perfect maze)", number_in(0, 1));
+    v(mazes, "mazes", "training mazes (seeds 0 ..)", int_in(1, 1000));
+    v(episodes_per_maze, "episodes_per_maze", "random-walk episodes per training maze", int_in(1, 100000));
+    v(steps, "steps", "frames per training episode", int_in(2, 100000));
+    v(stay_prob, "stay_prob", "random walk: probability of staying", number_in(0, 1));
+    v(momentum, "momentum", "random walk: probability of repeating the last move", number_in(0, 1));
+    v(seed, "seed", "seed of episode placement and walks", int_in(0, 1 << 30));
+  }
+};
+
+// The datasets of the options: training episodes, and `episodes` new episodes of the
+// training mazes or of unseen mazes (seeds from kMazeUnseenSeedBegin), `steps` frames each
+// (0: data.steps).
+MazeDatasetConfig train_data_config(const MazeDataOptions& options);
+MazeDatasetConfig heldout_data_config(const MazeDataOptions& options, bool unseen_mazes, int64_t steps, int64_t episodes);
 
 // The training episodes: loaded from data.dir when set (its maze size and image size must
-// match the config), else generated from data.*.
-MazeDataset training_dataset(const nlohmann::json& cfg);
+// match the options), else generated.
+MazeDataset training_dataset(const MazeDataOptions& options);
 
 }  // namespace gcq

@@ -27,13 +27,13 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
 std::string default_featnet_path();
 // gcqnet (eval.featnet, or the default file, trained when missing), then Inception when
 // eval.inception names a weights file.
-std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Json& cfg);
+std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const EvalOptions& eval);
 
 // Writes PNG strips (context | prediction | ground truth) of a few held-out episodes.
 std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
                            int64_t horizon, bool unseen);
 // The same with a loaded model (eval mode) and its config.
-std::string predict_strips(GcqWorldModel& model, const Json& cfg, const std::string& out_dir, int64_t episodes,
+std::string predict_strips(GcqWorldModel& model, const RunConfig& config, const std::string& out_dir, int64_t episodes,
                            int64_t context, int64_t horizon, bool unseen);
 
 }  // namespace gcq

@@ -10,6 +10,7 @@
 
 #include "gcq/cann/codebook.h"
 #include "gcq/nets/backbones.h"
+#include "gcq/options.h"
 #include "gcq/quantizers/gcq.h"
 
 namespace gcq {
@@ -116,7 +117,10 @@ TORCH_MODULE(GcqWorldModel);
 // Building the model from a resolved config (the maze's action map: the first
 // model.static_modules modules never move, the model.moving_modules others move with the
 // agent, row -> theta, column -> phi), and loading a run folder's config and checkpoint
-// (errors name the file).
+// (errors name the file). The JSON forms read the config once and call the typed ones.
+ActionMap maze_action_map(const ModelOptions& model);
+BackboneConfig backbone_config(const RunConfig& config);
+GcqWorldModel build_world_model(const RunConfig& config);
 ActionMap maze_action_map(const nlohmann::json& cfg);
 BackboneConfig backbone_config(const nlohmann::json& cfg);
 GcqWorldModel build_world_model(const nlohmann::json& cfg);

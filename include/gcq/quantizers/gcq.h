@@ -61,6 +61,12 @@ struct QuantizerOutput {
 
 struct QuantizerOptions {
   std::string matcher = "auto";
+
+  template <class V>
+  void visit(V& v) {  // the quantizer.* options
+    v(matcher, "matcher", "matching implementation: auto, dense, separable, rolled-dense, rolled-separable, gather",
+      one_of({"auto", "dense", "separable", "rolled-dense", "rolled-separable", "gather"}));
+  }
 };
 
 class GcqQuantizer {

@@ -1,0 +1,63 @@
+// The world model's options (model.*): backbone sizes, the module split, the moving codes'
+// read-out, and the Table 2 ablations. A plain struct, so that configs can name it without
+// pulling in the networks.
+#pragma once
+#include <string>
+
+#include "gcq/core/config.h"
+
+namespace gcq {
+
+struct ModelOptions {
+  std::string backbone = "vit";
+  int64_t static_modules = 64;
+  int64_t moving_modules = 4;
+  bool latent_norm = true;
+  std::string spatial = "placed";
+  int64_t patch_shift = -1;
+  bool spatial_init = true;
+  std::string codes = "fixed";
+  std::string action_scale = "fixed";
+  int64_t width = 128;
+  int64_t depth = 3;
+  int64_t heads = 4;
+  int64_t patch = 4;
+  int64_t mlp_ratio = 2;
+  int64_t base_channels = 32;
+  int64_t stages = 3;
+
+  // backbones: the registered backbone names (nets/backbones.h), passed in so that this
+  // header stays free of the networks.
+  template <class V>
+  void visit(V& v, const std::vector<std::string>& backbones = {"vit", "resnet", "hybrid"}) {
+    std::string names;
+    for (const auto& b : backbones) names += (names.empty() ? "" : ", ") + b;
+    v(backbone, "backbone", "frame encoder/decoder: " + names, one_of(backbones));
+    v(static_modules, "static_modules", "modules that never move (they carry the maze layout; vit: one per patch)",
+      int_in(0, 4096));
+    v(moving_modules, "moving_modules", "modules that move with the agent", int_in(1, 4096));
+    v(latent_norm, "latent_norm", "normalise latents over the batch to the codebook's statistics before matching", boolean());
+    v(spatial, "spatial",
+      "moving codes' read-out and write-in (vit, hybrid): 'learned' matrices, or 'placed': a heat map over "
+      "patches placed on the torus, written back locally (translation-equivariant by construction)",
+      one_of({"learned", "placed"}));
+    v(patch_shift, "patch_shift",
+      "roll frames by this many pixels (down, right) before the encoder and back after the decoder: the phase of "
+      "the patch grid; -1: align it with the maze's cells when one cell spans one patch, else 0",
+      int_in(-1, 4096));
+    v(spatial_init, "spatial_init", "start moving codes' read-out as patch (i, j) -> torus site (i, j)", boolean());
+    v(codes, "codes", "ablation (Table 2): 'fixed' bump codes (the method) or 'learnable' codes (Eq. 12)",
+      one_of({"fixed", "learnable"}));
+    v(action_scale, "action_scale", "ablation: 'fixed' (one move per action) or 'learnable' scale per module",
+      one_of({"fixed", "learnable"}));
+    v(width, "width", "transformer width", int_in(8, 4096));
+    v(depth, "depth", "transformer blocks in the encoder and in the decoder", int_in(1, 64));
+    v(heads, "heads", "attention heads", int_in(1, 64));
+    v(patch, "patch", "ViT patch side (hybrid: conv stem downsampling)", int_in(1, 64));
+    v(mlp_ratio, "mlp_ratio", "transformer MLP width / width", int_in(1, 16));
+    v(base_channels, "base_channels", "resnet/hybrid: channels of the first stage", int_in(4, 1024));
+    v(stages, "stages", "resnet: stride-2 stages", int_in(1, 8));
+  }
+};
+
+}  // namespace gcq
