@@ -3,6 +3,7 @@
 // subcommand; the resolved config is written next to every output.
 #include <CLI/CLI.hpp>
 
+#include <algorithm>
 #include <iostream>
 #include <map>
 #include <sstream>
@@ -27,28 +28,45 @@ namespace {
 
 using gcq::Json;
 
-// Flags shared by all subcommands: --config, --threads and one flag per schema option.
+// Flags shared by the subcommands that take a config: --config, --threads and one flag per
+// option of the sections the command reads. A config file may hold the other sections
+// only at their defaults: a value the command would ignore is an error.
 struct ConfigFlags {
+  std::string command;                // "gcq eval"
+  std::vector<std::string> sections;  // the sections the command reads
+  std::string why;                    // why the others are not read, for the error
   std::string config_file;
   int threads = 0;
   std::map<std::string, std::string> values;
   std::map<std::string, CLI::Option*> flags;
+
+  bool reads(const std::string& key) const {
+    const auto section = key.substr(0, key.find('.'));
+    return std::find(sections.begin(), sections.end(), section) != sections.end();
+  }
 
   void add_to(CLI::App* sub) {
     sub->add_option("--config", config_file, "JSON config file; its values override the defaults")
         ->check(CLI::ExistingFile);
     sub->add_option("--threads", threads, "CPU threads (default: GCQ_THREADS or all cores)");
     for (const auto& o : gcq::schema().options())
-      flags[o.key] = sub->add_option("--" + o.key, values[o.key], o.help + " [default: " + o.value.dump() + "]")
-                         ->type_name("VALUE")
-                         ->group("Config options");
+      if (reads(o.key))
+        flags[o.key] = sub->add_option("--" + o.key, values[o.key], o.help + " [default: " + o.value.dump() + "]")
+                           ->type_name("VALUE")
+                           ->group("Config options");
   }
 
   // base (the defaults unless given) <- config file <- flags
   Json resolve(Json base = nullptr) const {
     const auto& s = gcq::schema();
     Json cfg = base.is_null() ? s.defaults() : std::move(base);
-    if (!config_file.empty()) s.merge(cfg, gcq::load_json(config_file), config_file);
+    if (!config_file.empty()) {
+      const Json before = cfg;
+      s.merge(cfg, gcq::load_json(config_file), config_file);
+      for (const auto& o : s.options())
+        GCQ_CHECK(reads(o.key) || gcq::config_at(cfg, o.key) == gcq::config_at(before, o.key), command,
+                  config_file << ": " << o.key << " is not read by " << command << " (" << why << "); remove it");
+    }
     std::vector<std::pair<std::string, std::string>> given;
     for (const auto& [key, opt] : flags)
       if (opt->count() > 0) given.emplace_back(key, values.at(key));
@@ -57,6 +75,29 @@ struct ConfigFlags {
     return cfg;
   }
 };
+
+// What a subcommand ran with (its options as given or by default; config flags only when
+// given), saved as options.json next to its outputs, as train saves config.json.
+void save_options(const CLI::App* sub, const std::string& dir, const Json& extra = Json::object()) {
+  Json j = {{"command", "gcq " + sub->get_name()}};
+  for (const CLI::Option* o : sub->get_options()) {
+    if (o->get_lnames().empty() || o->get_lnames()[0] == "help") continue;
+    const std::string name = o->get_lnames()[0];
+    const bool config_flag = o->get_group() == "Config options";
+    if (config_flag && o->count() == 0) continue;
+    if (o->get_items_expected_min() == 0) {  // a flag
+      j[name] = o->count() > 0;
+      continue;
+    }
+    const std::string text = o->count() > 0 && !o->results().empty() ? o->results().back() : o->get_default_str();
+    if (text.empty() && o->count() == 0) continue;  // no default shown (e.g. --threads: GCQ_THREADS or all cores)
+    const Json parsed = Json::parse(text, nullptr, /*allow_exceptions=*/false);
+    j[name] = parsed.is_discarded() ? Json(text) : parsed;
+  }
+  j.update(extra);
+  gcq::make_dirs(dir);
+  gcq::save_json(dir + "/options.json", j);
+}
 
 int run_codebook(const Json& cfg, const std::string& out) {
   gcq::Codebook cb(gcq::codebook_config(cfg));
@@ -126,7 +167,10 @@ int main(int argc, char** argv) {
   bool debug = false;
   app.add_flag("--debug", debug, "on an error, print LibTorch's C++ backtrace too (also: GCQ_DEBUG=1)");
 
-  ConfigFlags cann_flags, codebook_flags, quantize_flags;
+  ConfigFlags cann_flags{"gcq cann", {"cann"}, "it simulates the CANN alone"};
+  ConfigFlags codebook_flags{"gcq codebook", {"cann", "codebook"}, "it writes the codebook alone"};
+  ConfigFlags quantize_flags{"gcq quantize", {"cann", "codebook", "actions", "quantizer"},
+                             "it quantizes given latents with the config's action map"};
 
   auto* cann = app.add_subcommand("cann", "simulate the CANN and write PNG images of its bump dynamics");
   cann_flags.add_to(cann);
@@ -151,7 +195,7 @@ int main(int argc, char** argv) {
   quantize->add_option("--out", quantize_out, "output folder")->capture_default_str();
 
   auto* dataset_cmd = app.add_subcommand("maze-dataset", "write the config's training episodes as a dataset folder");
-  ConfigFlags dataset_flags;
+  ConfigFlags dataset_flags{"gcq maze-dataset", {"data"}, "it writes the maze episodes of data.*"};
   dataset_flags.add_to(dataset_cmd);
   std::string dataset_out = "data/maze";
   dataset_cmd->add_option("--out", dataset_out, "output folder")->capture_default_str();
@@ -168,7 +212,12 @@ int main(int argc, char** argv) {
   preview->add_option("--episodes", preview_episodes, "episodes (rows)")->capture_default_str();
   preview->add_option("--frames", preview_frames, "frames per episode (columns)")->capture_default_str();
 
-  ConfigFlags train_flags, eval_flags;
+  // actions.* is not a world-model option: the maze builds its action map from its moves and
+  // model.static_modules / model.moving_modules.
+  const std::vector<std::string> run_sections = {"cann", "codebook", "quantizer", "data", "model", "train", "eval"};
+  ConfigFlags train_flags{"gcq train", run_sections,
+                          "the maze world model builds its action map from the maze's moves and model.*_modules"};
+  ConfigFlags eval_flags{"gcq eval", {"eval"}, "the model and its data come from the run folder's config"};
   std::string run_dir = "runs/maze";
   bool resume = false;
   auto* train = app.add_subcommand("train", "train the GCQ world model on the built-in maze into a run folder");
@@ -236,7 +285,7 @@ int main(int argc, char** argv) {
   inverse->add_option("--episodes", inverse_episodes, "held-out episodes per maze set")->capture_default_str();
 
   auto* experiment = app.add_subcommand("experiment", "run one of the paper's GCQ experiments: tables next to the paper's, report.html");
-  ConfigFlags experiment_flags;
+  ConfigFlags experiment_flags{"gcq experiment", run_sections, "its variants are maze world models (see gcq train)"};
   experiment_flags.add_to(experiment);
   gcq::ExperimentOptions ex;
   experiment->add_option("name", ex.name, "codes | init-length | pred-length | action-noise | scaling")->required();
@@ -284,6 +333,7 @@ int main(int argc, char** argv) {
       const auto given = eval_flags.resolve();
       gcq::Json overrides = {{"eval", given["eval"]}};
       const auto m = gcq::evaluate_world_model(run_dir, eval_out.empty() ? run_dir + "/eval" : eval_out, overrides);
+      save_options(eval, eval_out.empty() ? run_dir + "/eval" : eval_out, {{"eval", given["eval"]}});
       for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
         const auto& s = m[set];
         std::printf("%s: PSNRr %.2f dB, agent %.1f%%, goal %.1f%% in context (strict)", set, s["psnr_r"].get<double>(),
@@ -304,9 +354,10 @@ int main(int argc, char** argv) {
     }
     if (*predict) {
       gcq::setup_threads(threads);
-      std::cout << gcq::predict_strips(run_dir, predict_out.empty() ? run_dir + "/predict" : predict_out,
-                                       predict_episodes, predict_context, predict_horizon, predict_unseen)
+      const auto out = predict_out.empty() ? run_dir + "/predict" : predict_out;
+      std::cout << gcq::predict_strips(run_dir, out, predict_episodes, predict_context, predict_horizon, predict_unseen)
                 << "\n";
+      save_options(predict, out);
       return 0;
     }
     if (*plan) {
@@ -324,7 +375,7 @@ int main(int argc, char** argv) {
         std::stringstream cs(plan_start);
         GCQ_CHECK((cs >> row >> comma >> col) && comma == ',' && cs.peek() == EOF, "gcq plan",
                   "--start must be ROW,COL (two integers), got '" << plan_start << "'");
-        gcq::make_dirs(out);
+        save_options(plan, out);
         const auto r = gcq::plan_single(run_dir, out + "/route.png", plan_seed, {row, col}, plan_goal,
                                         {planners[0], plan_max_steps, plan_context, plan_goal_read});
         std::cout << (r["success"].get<bool>() ? "reached the goal" : "did not reach the goal") << " in "
@@ -333,6 +384,7 @@ int main(int argc, char** argv) {
       }
       const auto m = gcq::evaluate_planning(run_dir, out, plan_pairs, planners,
                                             {"", plan_max_steps, plan_context, plan_goal_read}, plan_loops, plan_ceiling);
+      save_options(plan, out);
       for (const char* set : {"training_mazes", "unseen_mazes"})
         for (const auto& [p, r] : m[set].items()) {
           std::printf("%s, %s: %lld/%lld reached, path %.2fx shortest (mean over successes), %lld within 1.5x, %.1f ms/step\n",
@@ -348,6 +400,7 @@ int main(int argc, char** argv) {
       gcq::setup_threads(threads);
       const auto out = inverse_out.empty() ? run_dir + "/inverse" : inverse_out;
       const auto m = gcq::evaluate_inverse(run_dir, out, inverse_episodes);
+      save_options(inverse, out);
       for (const char* set : {"heldout_episodes", "unseen_mazes"})
         std::printf("%s: actions recovered %.1f%% (moves only %.1f%%)\n", set, 100 * m[set]["accuracy"].get<double>(),
                     100 * m[set]["accuracy_moves"].get<double>());

@@ -93,6 +93,44 @@ TEST(FirstUse, ResumingAFinishedRunSaysSo) {
   fs::remove_all(dir);
 }
 
+// Commands record what they ran with next to their outputs, and options a command would
+// ignore are errors: flags of other sections do not exist, and a config file may hold them
+// only at their defaults.
+TEST(FirstUse, CommandsSaveTheirOptionsAndRejectIgnoredOnes) {
+  const auto dir = temp_dir("options_saved");
+  const auto cfg = write_tiny_config(dir), run = dir + "/run";
+  ASSERT_EQ(gcq_cli("train --config " + cfg + " --run " + run).code, 0);
+  auto r = gcq_cli("plan --run " + run + " --pairs 2 --max-steps 5 --planner map,lrta --out " + dir + "/plan");
+  ASSERT_EQ(r.code, 0) << r.out;
+  auto opts = load_json(dir + "/plan/options.json");
+  EXPECT_EQ(opts["command"], "gcq plan");
+  EXPECT_EQ(opts["pairs"], 2);
+  EXPECT_EQ(opts["max-steps"], 5);
+  EXPECT_EQ(opts["planner"], "map,lrta");
+  EXPECT_EQ(opts["goal-read"], "frame");  // defaults are recorded too
+  r = gcq_cli("inverse --run " + run + " --episodes 2 --out " + dir + "/inverse");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_EQ(load_json(dir + "/inverse/options.json")["episodes"], 2);
+  r = gcq_cli("predict --run " + run + " --episodes 1 --context 2 --horizon 3 --out " + dir + "/predict");
+  ASSERT_EQ(r.code, 0) << r.out;
+  opts = load_json(dir + "/predict/options.json");
+  EXPECT_EQ(opts["horizon"], 3);
+  EXPECT_EQ(opts["unseen"], false);
+
+  // gcq train builds the maze's own action map: actions.* is not one of its flags.
+  r = gcq_cli("train --run " + dir + "/other --actions.groups 2");
+  EXPECT_NE(r.code, 0);
+  EXPECT_NE(r.out.find("--actions.groups"), std::string::npos) << r.out;
+  // gcq eval reads eval.* only; a file that sets the model is an error naming file and key.
+  save_json(dir + "/eval.json", {{"model", {{"width", 64}}}, {"eval", {{"episodes", 2}}}});
+  r = gcq_cli("eval --run " + run + " --config " + dir + "/eval.json");
+  EXPECT_NE(r.code, 0);
+  EXPECT_EQ(r.out.rfind("gcq eval: error: " + dir + "/eval.json: model.width is not read by gcq eval", 0), 0u) << r.out;
+  // ... while the run's own config (every section at the run's values) is fine for train.
+  EXPECT_EQ(gcq_cli("train --config " + run + "/config.json --run " + run + " --resume").code, 0);
+  fs::remove_all(dir);
+}
+
 TEST(ErrorLine, LibTorchErrorsAreOneLineUnlessDebugging) {
   try {
     TORCH_CHECK(false, "element 0 of tensors does not require grad");
@@ -104,9 +142,13 @@ TEST(ErrorLine, LibTorchErrorsAreOneLineUnlessDebugging) {
     const auto full = error_line("gcq eval", e, /*debug=*/true);
     EXPECT_NE(full.find("Exception raised from"), std::string::npos) << full;
   }
-  // gcq's own errors are printed whole: some list one difference per line on purpose.
+  // gcq's own errors are printed whole (some list one difference per line on purpose), the
+  // command named once: an error raised under the command's own name drops its "[gcq train] ".
   const Error mine("[gcq train] a.pt: the checkpoint was written with another config:\n  model.width: 128 vs 64");
-  EXPECT_EQ(error_line("gcq train", mine), std::string("gcq train: error: ") + mine.what());
+  EXPECT_EQ(error_line("gcq train", mine),
+            "gcq train: error: a.pt: the checkpoint was written with another config:\n  model.width: 128 vs 64");
+  const Error inner("[gcq::load_world_model] r/checkpoint.pt: no checkpoint");
+  EXPECT_EQ(error_line("gcq eval", inner), "gcq eval: error: [gcq::load_world_model] r/checkpoint.pt: no checkpoint");
 }
 
 TEST(ErrorLine, TheProgramPrintsOneLineNamingTheCommand) {

@@ -357,11 +357,11 @@ TEST(MazeDataset, LoadErrorsNameTheFile) {
 
 TEST(MazeDataset, BadConfigsNameTheOption) {
   auto e = error_of([] { maze_geometry(maze_config(2)); });
-  EXPECT_NE(e.find("maze.cells must be in [3, 64], got 2"), std::string::npos) << e;
+  EXPECT_NE(e.find("data.cells must be in [3, 64], got 2"), std::string::npos) << e;
   e = error_of([] { Maze::generate(maze_config(11, 20), 0); });
-  EXPECT_NE(e.find("maze.image = 20 is too small for maze.cells = 11"), std::string::npos) << e;
+  EXPECT_NE(e.find("data.image = 20 is too small for data.cells = 11"), std::string::npos) << e;
   e = error_of([] { MazeEnv env(maze_config(7, 32, 1.5)); });
-  EXPECT_NE(e.find("maze.loops"), std::string::npos) << e;
+  EXPECT_NE(e.find("data.loops must be in [0, 1]"), std::string::npos) << e;
   EXPECT_EQ(error_of([] { maze_geometry(maze_config(11, 23)); }), "");  // one pixel per tile is enough
 
   auto cfg = small_dataset();

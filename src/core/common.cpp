@@ -27,7 +27,10 @@ std::string user_message(const std::exception& e, bool debug) {
 
 std::string error_line(const std::string& command, const std::exception& e, bool debug) {
   const bool from_torch = dynamic_cast<const c10::Error*>(&e) != nullptr;
-  std::string line = command + ": error: " + (from_torch ? "[LibTorch] " : "") + user_message(e, debug);
+  std::string message = user_message(e, debug);
+  const std::string own = "[" + command + "] ";  // the command names itself once
+  if (message.rfind(own, 0) == 0) message = message.substr(own.size());
+  std::string line = command + ": error: " + (from_torch ? "[LibTorch] " : "") + message;
   if (from_torch && !debug) line += " (--debug or GCQ_DEBUG=1 shows the C++ backtrace)";
   return line;
 }

@@ -222,15 +222,15 @@ std::string shape_reason(const MazeDatasetConfig& c, const std::string& source) 
 void check_maze_config(const MazeConfig& config) {
   const char* op = "gcq::MazeConfig";
   GCQ_CHECK(config.cells >= kMinCells && config.cells <= kMaxCells, op,
-            "maze.cells must be in [" << kMinCells << ", " << kMaxCells << "], got " << config.cells);
+            "data.cells must be in [" << kMinCells << ", " << kMaxCells << "], got " << config.cells);
   const int64_t tiles = 2 * config.cells + 1;
   GCQ_CHECK(config.image >= tiles, op,
-            "maze.image = " << config.image << " is too small for maze.cells = " << config.cells << ": the maze is "
+            "data.image = " << config.image << " is too small for data.cells = " << config.cells << ": the maze is "
                             << tiles << " x " << tiles << " tiles and needs at least " << tiles
                             << " pixels a side (1 per tile)");
-  GCQ_CHECK(config.image <= kMaxImage, op, "maze.image must be at most " << kMaxImage << ", got " << config.image);
+  GCQ_CHECK(config.image <= kMaxImage, op, "data.image must be at most " << kMaxImage << ", got " << config.image);
   GCQ_CHECK(std::isfinite(config.loops) && config.loops >= 0 && config.loops <= 1, op,
-            "maze.loops must be in [0, 1], got " << config.loops);
+            "data.loops must be in [0, 1], got " << config.loops);
 }
 
 MazeGeometry maze_geometry(const MazeConfig& config) {

@@ -44,11 +44,11 @@ constexpr int64_t kMazeTrainSeeds = 1000;
 constexpr uint64_t kMazeUnseenSeedBegin = 1000000;
 
 struct MazeConfig {
-  int64_t cells = 7;   // maze.cells: cells per side c, in [3, 64]
-  int64_t image = 32;  // maze.image: pixels per side; needs at least 2c+1
-  double loops = 0.0;  // maze.loops: fraction of the perfect maze's inner walls removed, in [0, 1]
+  int64_t cells = 7;   // data.cells: cells per side c, in [3, 64]
+  int64_t image = 32;  // data.image: pixels per side; needs at least 2c+1
+  double loops = 0.0;  // data.loops: fraction of the perfect maze's inner walls removed, in [0, 1]
 };
-// Errors name the option: "[gcq::MazeConfig] maze.cells must be in [3, 64], got 2".
+// Errors name the option: "[gcq::MazeConfig] data.cells must be in [3, 64], got 2".
 void check_maze_config(const MazeConfig& config);
 
 struct Cell {
@@ -150,7 +150,7 @@ class MazeEnv {
 struct MazeDatasetConfig {
   MazeConfig maze;
   int64_t mazes = 1;              // data.mazes: maze seeds [seed_offset, seed_offset + mazes)
-  uint64_t seed_offset = 0;       // data.seed_offset
+  uint64_t seed_offset = 0;       // first maze seed (training 0, unseen kMazeUnseenSeedBegin; not an option)
   int64_t episodes_per_maze = 1;  // data.episodes_per_maze
   int64_t steps = 32;             // data.steps: frames per episode L (L - 1 actions)
   double stay_prob = 0.1;         // data.stay_prob
