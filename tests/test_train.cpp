@@ -85,6 +85,25 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
     EXPECT_EQ(m[set]["psnr_p"].size(), 4u);
     EXPECT_GT(m[set]["psnr_r"].get<double>(), 0.0);
     EXPECT_GE(m[set]["agent_accuracy_p"][0].get<double>(), 0.0);
+    // Known answers: the repeat-last-frame row depends on the episodes only. Repeating frame
+    // L-1 draws the agent right at step h exactly when it has not moved since, the goal right
+    // exactly when it is hidden (the agent on it) in both frames or in neither, and no wall
+    // wrong. The same episodes, generated again from the run's config:
+    const int64_t L = 3, H = 4;
+    const auto data = generate_maze_dataset(heldout_data_config(cfg, std::string(set) == "unseen_mazes", L + H));
+    const int64_t E = std::min<int64_t>(data.episodes(), 3);
+    const auto& rep = m[set]["repeat_last"];
+    for (int64_t h = 1; h <= H; ++h) {
+      int64_t agent = 0, goal = 0;
+      for (int64_t e = 0; e < E; ++e) {
+        const auto then = data.positions[e][L - 1], now = data.positions[e][L - 1 + h], g = data.goals[e];
+        agent += torch::equal(then, now);
+        goal += torch::equal(then, g) == torch::equal(now, g);
+      }
+      EXPECT_DOUBLE_EQ(rep["agent_accuracy_p"][h - 1].get<double>(), double(agent) / double(E)) << set << " step " << h;
+      EXPECT_DOUBLE_EQ(rep["goal_accuracy_p"][h - 1].get<double>(), double(goal) / double(E)) << set << " step " << h;
+      EXPECT_EQ(rep["wall_error_p"][h - 1].get<double>(), 0.0) << set << " step " << h;
+    }
   }
   const auto& fd = m["unseen_mazes"]["fd"]["gcqnet-v1"];
   EXPECT_EQ(fd["label"], "FD-gcqnet");
@@ -188,6 +207,18 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
       EXPECT_GT(r["seconds_per_step"].get<double>(), 0.0);
       EXPECT_TRUE(fs::exists(r["routes_png"].get<std::string>()));
     }
+  // Known answers: with perfect codes in an open arena every code-reading planner takes a
+  // shortest path to every goal (the budget, 6, exceeds the 3x3 arena's largest distance, 4).
+  auto arena = evaluate_planning(run, run + "/plan_arena", 4, {"greedy", "map", "lrta", "sight"}, PlanOptions{"", 6}, 1.0);
+  for (const char* set : {"training_mazes", "unseen_mazes"}) {
+    for (const char* planner : {"greedy@perfect", "map@perfect", "lrta@perfect"}) {
+      const auto& r = arena[set][planner];
+      EXPECT_EQ(r["success"].get<int64_t>(), 4) << set << " " << planner;
+      EXPECT_DOUBLE_EQ(r["mean_path_ratio"].get<double>(), 1.0) << set << " " << planner;
+      EXPECT_EQ(r["within_1_5x"].get<int64_t>(), 4) << set << " " << planner;
+    }
+    EXPECT_FALSE(arena[set].contains("sight@perfect")) << "sight reads pixels: it has no perfect-code ceiling";
+  }
   auto inv = evaluate_inverse(run, run + "/inverse", 3);
   for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
     const auto& conf = inv[set]["confusion"];
