@@ -36,6 +36,8 @@ add_library(gcq
   src/quantizers/gcq.cpp
   src/core/checkpoint.cpp
   src/data/maze.cpp
+  src/data/dataset.cpp
+  src/data/maze_data.cpp
   src/nets/attention.cpp
   src/nets/backbones.cpp
   src/eval/metrics.cpp
@@ -85,6 +87,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_report.cpp
     tests/test_first_use.cpp
     tests/test_map_metrics.cpp
+    tests/test_dataset.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

@@ -46,7 +46,7 @@ int main(int argc, char** argv) {
   torch::manual_seed(0);
   auto model = build_world_model(cfg);
   model->eval();
-  const auto map = maze_action_map(cfg);
+  const auto map = model_action_map(cfg);
   const auto& cb = model->quantizer().codebook();
   {  // warm up: the first encodings pay for allocation
     MazeEnv warm(MazeConfig{});

@@ -2,6 +2,7 @@
 #include "gcq/options.h"
 
 #include "gcq/core/common.h"
+#include "gcq/data/dataset.h"
 #include "gcq/nets/backbones.h"
 
 namespace gcq {
@@ -13,7 +14,7 @@ const Schema& schema() {
     declare_section<CodebookConfig>(s, "codebook");    // method §3
     declare_section<ActionOptions>(s, "actions");      // method §3
     declare_section<QuantizerOptions>(s, "quantizer");  // method §4
-    declare_section<MazeDataOptions>(s, "data");
+    declare_section<MazeDataOptions>(s, "data", dataset_names());
     declare_section<ModelOptions>(s, "model", backbone_names());
     declare_section<TrainOptions>(s, "train");
     declare_section<EvalOptions>(s, "eval");

@@ -41,7 +41,7 @@ struct World {
   World(const World&) = delete;
   World& operator=(const World&) = delete;
   const Json cfg = small_config();
-  const ActionMap map = maze_action_map(cfg);
+  const ActionMap map = model_action_map(cfg);
   const Codebook cb{codebook_config(cfg)};
   MazeEnv env;
   const CodeReader read = oracle(env, cb, map);
@@ -51,7 +51,7 @@ struct World {
 
 TEST(Planning, RecoverActionsInvertsShifts) {
   const Json cfg = small_config();
-  const auto map = maze_action_map(cfg);
+  const auto map = model_action_map(cfg);
   Codebook cb(codebook_config(cfg));
   torch::manual_seed(3);
   auto actions = torch::randint(5, {1, 40}, torch::kInt64);
@@ -158,7 +158,7 @@ TEST(Planning, GreedyReachesEveryGoalInAnOpenArenaAndFewerBehindWalls) {
 TEST(Planning, JointGoalMatchEqualsBruteForce) {
   Json cfg = small_config();
   cfg["cann"]["n"] = 6;  // K = 36 keeps the brute force quick
-  const auto map = maze_action_map(cfg);
+  const auto map = model_action_map(cfg);
   Codebook cb(codebook_config(cfg));
   const int64_t K = cb.size(), M = map.num_modules(), side = cb.side();
   torch::manual_seed(5);

@@ -11,6 +11,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
+#include "gcq/data/dataset.h"
 #include "gcq/eval/map_metrics.h"
 #include "gcq/eval/metrics.h"
 
@@ -59,12 +60,9 @@ Json fd_metrics(GcqWorldModel& model, const RunConfig& rc, bool unseen, const st
                 const std::vector<std::unique_ptr<FeatureExtractor>>& nets) {
   const int64_t L = rc.eval.context, batch = rc.eval.batch, E = rc.eval.fd_episodes;
   const int64_t H = *std::max_element(horizons.begin(), horizons.end());
-  auto dcfg = heldout_data_config(rc.data, unseen, L + H, E);
-  const auto data = generate_maze_dataset(dcfg);
-  auto fcfg = dcfg;  // other episodes of the same distribution
-  fcfg.seed += 104729;
-  if (unseen) fcfg.seed_offset += E;
-  const auto other = generate_maze_dataset(fcfg);
+  const auto dataset = make_dataset(rc);
+  const auto data = dataset->heldout(unseen, L + H, E);
+  const auto other = dataset->heldout(unseen, L + H, E, /*draw=*/1);  // other episodes of the same distribution
   const int64_t n = std::min({E, data.episodes(), other.episodes()});
   const int64_t K = static_cast<int64_t>(horizons.size());
   std::vector<std::vector<torch::Tensor>> pred(K), truth(K), real(K);
@@ -140,7 +138,7 @@ std::vector<std::pair<std::string, std::string>> training_plots(const std::strin
 
 // The matched bumps of the moving modules over one held-out episode: one row per module,
 // one column per frame (context then prediction), each bump drawn as its N x N activity.
-void bump_image(GcqWorldModel& model, const RunConfig& rc, const MazeDataset& data, int64_t L, const std::string& path) {
+void bump_image(GcqWorldModel& model, const RunConfig& rc, const Episodes& data, int64_t L, const std::string& path) {
   const int64_t S = rc.model.static_modules, Mv = rc.model.moving_modules, n = rc.cann.n;
   const int64_t T = std::min<int64_t>(data.steps(), L + 8);
   auto frames = to_chw(data.frames.narrow(0, 0, 1).narrow(1, 0, T));
@@ -168,23 +166,23 @@ double mean_of(const Json& v) {
   return v.empty() ? std::nan("") : s / static_cast<double>(v.size());
 }
 
-// Sums per horizon step of one predictor's scores; means on output.
+// Sums per horizon step of one predictor's scores (PSNR, SSIM, MSE and the dataset's frame
+// metrics); means on output.
 struct HorizonScores {
-  explicit HorizonScores(int64_t H) : psnr(H, 0), ssim(H, 0), mse(H, 0), agent(H, 0), lenient(H, 0), goal(H, 0), wall(H, 0) {}
-  // pred, truth (b, H, 3, h, w); positions (b, H, 2); goals (b, 2)
-  void add(const torch::Tensor& pred, const torch::Tensor& truth, const torch::Tensor& positions, const torch::Tensor& goals,
-           const MazeGeometry& geom) {
+  HorizonScores(const Dataset& dataset, int64_t H) : dataset(dataset), psnr(H, 0), ssim(H, 0), mse(H, 0) {
+    for (const auto& name : dataset.frame_metrics()) frame[name] = std::vector<double>(H, 0);
+  }
+  // pred, truth (b, H, 3, h, w) in [0, 1]; state (b, H, S), the dataset's truth of those frames
+  void add(const torch::Tensor& pred, const torch::Tensor& truth, const torch::Tensor& state) {
     const int64_t b = pred.size(0), H = pred.size(1);
     auto p = gcq::psnr(pred.flatten(0, 1), truth.flatten(0, 1)).view({b, H}).sum(0);
     auto s = gcq::ssim(pred.flatten(0, 1), truth.flatten(0, 1)).view({b, H}).sum(0);
     auto e = (pred - truth).pow(2).to(torch::kFloat64).flatten(2).mean(2).sum(0);  // (H,)
-    auto hits = maze_object_hits(to_hwc(pred), positions, goals, geom);
-    auto a = hits["agent"].to(torch::kFloat64).sum(0), l = hits["agent_lenient"].to(torch::kFloat64).sum(0);
-    auto g = hits["goal"].to(torch::kFloat64).sum(0);
-    for (int64_t h = 0; h < H; ++h) {
+    for (int64_t h = 0; h < H; ++h)
       psnr[h] += p[h].item<double>(), ssim[h] += s[h].item<double>(), mse[h] += e[h].item<double>();
-      agent[h] += a[h].item<double>(), lenient[h] += l[h].item<double>(), goal[h] += g[h].item<double>();
-      wall[h] += wall_pixel_error(to_hwc(pred.select(1, h)), to_hwc(truth.select(1, h)), geom) * static_cast<double>(b);
+    for (const auto& [name, v] : dataset.score(to_hwc(pred), to_hwc(truth), state)) {
+      auto sum = v.sum(0);  // (H,)
+      for (int64_t h = 0; h < H; ++h) frame.at(name)[h] += sum[h].item<double>();
     }
     episodes += b;
   }
@@ -196,10 +194,13 @@ struct HorizonScores {
     };
     std::vector<double> pm = mean(mse);
     for (auto& v : pm) v = -10.0 * std::log10(std::max(v, 1e-10));
-    return {{"psnr_p", mean(psnr)}, {"psnr_of_mse_p", pm}, {"ssim_p", mean(ssim)}, {"agent_accuracy_p", mean(agent)},
-            {"agent_lenient_p", mean(lenient)}, {"goal_accuracy_p", mean(goal)}, {"wall_error_p", mean(wall)}};
+    Json out = {{"psnr_p", mean(psnr)}, {"psnr_of_mse_p", pm}, {"ssim_p", mean(ssim)}};
+    for (const auto& [name, v] : frame) out[name + "_p"] = mean(v);
+    return out;
   }
-  std::vector<double> psnr, ssim, mse, agent, lenient, goal, wall;
+  const Dataset& dataset;
+  std::vector<double> psnr, ssim, mse;
+  std::map<std::string, std::vector<double>> frame;  // the dataset's metrics by name
   int64_t episodes = 0;
 };
 
@@ -215,11 +216,11 @@ torch::Tensor single_frame_codes(const GcqWorldModel& model, const torch::Tensor
 // One evaluation set (held-out episodes of training mazes, or unseen mazes): reconstruction
 // of the L context frames, prediction of H frames, the repeat-last-frame baseline scored
 // the same way, and the equivariance of the moving modules' codes over all L + H frames.
-Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, bool unseen, const MazeGeometry& geom) {
+Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, const Dataset& dataset, bool unseen) {
   const int64_t L = rc.eval.context, H = rc.eval.horizon, batch = rc.eval.batch;
-  const auto data = generate_maze_dataset(heldout_data_config(rc.data, unseen, L + H, rc.eval.episodes));
+  const auto data = dataset.heldout(unseen, L + H, rc.eval.episodes);
   const int64_t E = std::min<int64_t>(data.episodes(), rc.eval.episodes);
-  HorizonScores rec_s(L), pred_s(H), repeat_s(H);
+  HorizonScores rec_s(dataset, L), pred_s(dataset, H), repeat_s(dataset, H);
   std::vector<torch::Tensor> used;
   std::vector<int64_t> moving;
   const auto& map = model->quantizer().action_map();
@@ -230,17 +231,16 @@ Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, bool unseen, const 
     const int64_t b = std::min(batch, E - e0);
     auto frames = to_chw(data.frames.narrow(0, e0, b));  // (b, L+H, 3, h, w)
     auto actions = data.actions.narrow(0, e0, b);        // (b, L+H-1)
-    auto pos = data.positions.narrow(0, e0, b);          // (b, L+H, 2)
-    auto goals = data.goals.narrow(0, e0, b);            // (b, 2)
+    auto state = data.state.narrow(0, e0, b);            // (b, L+H, S)
     auto ctx = frames.narrow(1, 0, L);
     auto rec = model->forward(ctx, actions.narrow(1, 0, L - 1));
     used.push_back(rec.quant.indices);
-    rec_s.add(rec.frames, ctx, pos.narrow(1, 0, L), goals, geom);
+    rec_s.add(rec.frames, ctx, state.narrow(1, 0, L));
     auto pred = model->predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));  // (b, H, 3, h, w)
     auto truth = frames.narrow(1, L, H);
-    pred_s.add(pred, truth, pos.narrow(1, L, H), goals, geom);
+    pred_s.add(pred, truth, state.narrow(1, L, H));
     auto repeat = ctx.narrow(1, L - 1, 1).expand_as(truth).contiguous();
-    repeat_s.add(repeat, truth, pos.narrow(1, L, H), goals, geom);
+    repeat_s.add(repeat, truth, state.narrow(1, L, H));
     // The map: single-frame readings of every frame against the context match's trajectory.
     const auto& q = model->quantizer();
     auto shifts = q.shifts(actions);  // (b, L+H, M, 2)
@@ -257,12 +257,10 @@ Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, bool unseen, const 
               {"mazes", unseen ? "unseen" : "training mazes, held-out episodes"},
               {"psnr_r", mean_of(r["psnr_p"])},
               {"ssim_r", mean_of(r["ssim_p"])},
-              {"agent_accuracy_r", mean_of(r["agent_accuracy_p"])},
-              {"agent_lenient_r", mean_of(r["agent_lenient_p"])},
-              {"goal_accuracy_r", mean_of(r["goal_accuracy_p"])},
               {"codes_used", usage.used},
               {"code_perplexity", usage.perplexity},
               {"repeat_last", repeat_s.to_json()}};
+  for (const auto& name : dataset.frame_metrics()) set[name + "_r"] = mean_of(r[name + "_p"]);
   for (auto& [k, v] : p.items()) set[k] = v;
   Json eq = in_context.to_json();
   const Json eb = beyond.to_json();
@@ -277,14 +275,15 @@ Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, bool unseen, const 
   eq.erase("clip_agreement");
   set["map"] = eq;
   for (int64_t h : {1, 32, 128})
-    if (h <= H)
-      set["at_" + std::to_string(h)] = {{"psnr_p", p["psnr_p"][h - 1]},
-                                         {"ssim_p", p["ssim_p"][h - 1]},
-                                         {"agent_accuracy_p", p["agent_accuracy_p"][h - 1]},
-                                         {"agent_lenient_p", p["agent_lenient_p"][h - 1]},
-                                         {"goal_accuracy_p", p["goal_accuracy_p"][h - 1]},
-                                         {"repeat_last_psnr_p", set["repeat_last"]["psnr_p"][h - 1]},
-                                         {"repeat_last_agent_accuracy_p", set["repeat_last"]["agent_accuracy_p"][h - 1]}};
+    if (h <= H) {
+      Json at = {{"psnr_p", p["psnr_p"][h - 1]}, {"ssim_p", p["ssim_p"][h - 1]},
+                 {"repeat_last_psnr_p", set["repeat_last"]["psnr_p"][h - 1]}};
+      for (const auto& name : dataset.frame_metrics()) {
+        at[name + "_p"] = p[name + "_p"][h - 1];
+        at["repeat_last_" + name + "_p"] = set["repeat_last"][name + "_p"][h - 1];
+      }
+      set["at_" + std::to_string(h)] = at;
+    }
   return set;
 }
 
@@ -304,13 +303,13 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                   {"context", L},
                   {"horizon", H},
                   {"run", run_dir}};
-  const auto geom = maze_geometry(train_data_config(rc.data).maze);
+  const auto dataset = make_dataset(rc);
   PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
   PlotSpec agent_plot{"Objects drawn right (strict) against horizon", "prediction step", "fraction of frames", {}};
   PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
   for (bool unseen : {false, true}) {
     const std::string name = unseen ? "unseen_mazes" : "heldout_episodes";
-    metrics[name] = evaluate_set(model, rc, unseen, geom);
+    metrics[name] = evaluate_set(model, rc, *dataset, unseen);
     const auto& set = metrics[name];
     std::vector<double> xs(H);
     for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
@@ -426,7 +425,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   predict_strips(model, rc, out_dir, 4, L, std::min<int64_t>(H, 16), false);
   report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
   {
-    const auto data = generate_maze_dataset(heldout_data_config(rc.data, false, L + 8, 1));
+    const auto data = dataset->heldout(false, L + 8, 1);
     bump_image(model, rc, data, L, out_dir + "/bumps.png");
     report.image(out_dir + "/bumps.png", "Matched CANN bumps of the moving modules (rows), frame by frame (columns; the first " +
                                              std::to_string(L) + " matched, the rest shifted by the actions), above the frames");
@@ -450,10 +449,7 @@ std::string predict_strips(GcqWorldModel& model, const RunConfig& rc, const std:
                            int64_t context, int64_t horizon, bool unseen) {
   torch::NoGradGuard no_grad;
   GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, "gcq predict", "--context, --horizon and --episodes must be >= 1");
-  auto dcfg = heldout_data_config(rc.data, unseen, context + horizon, episodes);
-  dcfg.mazes = unseen ? episodes : std::min<int64_t>(episodes, dcfg.mazes);
-  dcfg.episodes_per_maze = unseen ? 1 : (episodes + dcfg.mazes - 1) / dcfg.mazes;
-  const auto data = generate_maze_dataset(dcfg);
+  const auto data = make_dataset(rc)->heldout(unseen, context + horizon, episodes);
   make_dirs(out_dir);
   auto frames = to_chw(data.frames.narrow(0, 0, episodes));
   auto actions = data.actions.narrow(0, 0, episodes);

@@ -6,7 +6,7 @@
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
-#include "gcq/data/maze.h"
+#include "gcq/data/dataset.h"
 #include "gcq/options.h"
 
 namespace gcq {
@@ -188,17 +188,14 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
   return decode_codes(codes);
 }
 
-namespace {
-// Maze actions 0..4 = stay, up, down, left, right; rows run along theta, columns along phi.
-const char* kMazeMoves[kMazeActions] = {"stay", "-theta", "+theta", "-phi", "+phi"};
-}  // namespace
-
-ActionMap maze_action_map(const ModelOptions& m) {
+ActionMap model_action_map(const Dataset& data, const ModelOptions& m) {
   Json table = Json::array();
-  for (const char* move : kMazeMoves) table.push_back({move});
+  for (const auto& move : data.action_moves()) table.push_back({move});
   return action_map_from_json({{"groups", 1}, {"static", m.static_modules}, {"table", table}},
                               m.static_modules + m.moving_modules);
 }
+
+ActionMap model_action_map(const RunConfig& rc) { return model_action_map(*make_dataset(rc), rc.model); }
 
 BackboneConfig backbone_config(const RunConfig& rc) {
   const auto& m = rc.model;
@@ -216,23 +213,18 @@ BackboneConfig backbone_config(const RunConfig& rc) {
   b.stages = m.stages;
   b.spatial = m.spatial;
   b.shift = m.patch_shift;
-  if (b.shift < 0) {
-    // Align the patch grid with the maze's cells: cell (0, 0) starts at pixel offset + p and
-    // cells are 2p apart, so with 2p = patch a roll puts every cell at the corner of a patch.
-    const auto g = maze_geometry(train_data_config(rc.data).maze);
-    const int64_t first = g.offset + g.pixels;
-    b.shift = (b.name != "resnet" && 2 * g.pixels == b.patch) ? (b.patch - first % b.patch) % b.patch : 0;
-  }
+  // -1: the dataset's grid phase for transformer patches (the ResNet has no patch grid).
+  if (b.shift < 0) b.shift = b.name != "resnet" ? make_dataset(rc)->patch_phase(b.patch) : 0;
   return b;
 }
 
 GcqWorldModel build_world_model(const RunConfig& rc) {
   const auto& m = rc.model;
-  return GcqWorldModel(backbone_config(rc), Codebook(rc.codebook), maze_action_map(m), rc.quantizer,
+  return GcqWorldModel(backbone_config(rc), Codebook(rc.codebook), model_action_map(rc), rc.quantizer,
                        WorldModelOptions{m.latent_norm, m.spatial_init, m.codes, m.action_scale == "learnable"});
 }
 
-ActionMap maze_action_map(const Json& cfg) { return maze_action_map(read_section<ModelOptions>(cfg, "model")); }
+ActionMap model_action_map(const Json& cfg) { return model_action_map(run_config(cfg)); }
 BackboneConfig backbone_config(const Json& cfg) { return backbone_config(run_config(cfg)); }
 GcqWorldModel build_world_model(const Json& cfg) { return build_world_model(run_config(cfg)); }
 

@@ -52,7 +52,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
   const RunConfig rc = run_config(cfg);
-  const auto map = maze_action_map(rc.model);
+  const auto map = model_action_map(rc);
   auto dcfg = train_data_config(rc.data);
   if (loops >= 0) dcfg.maze.loops = loops;
   make_dirs(out_dir);
@@ -142,7 +142,7 @@ Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
   const RunConfig rc = run_config(cfg);
-  const auto map = maze_action_map(rc.model);
+  const auto map = model_action_map(rc);
   const auto mc = train_data_config(rc.data).maze;
   auto goal = load_png(goal_png);  // (H, W, C) uint8; errors name the file
   GCQ_CHECK(goal.size(2) == 3, op,

@@ -6,7 +6,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
-#include "gcq/data/maze.h"
+#include "gcq/data/dataset.h"
 #include "gcq/models/world_model.h"
 #include "gcq/plan/code_state.h"
 #include "gcq/plan/readers.h"
@@ -36,16 +36,15 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
   auto model = load_world_model(run_dir, &cfg);
   torch::NoGradGuard no_grad;
   const RunConfig rc = run_config(cfg);
-  const auto map = maze_action_map(rc.model);
+  const auto dataset = make_dataset(rc);
+  const auto map = model_action_map(*dataset, rc.model);
+  const auto names = dataset->action_names();
   const auto& cb = model->quantizer().codebook();
   make_dirs(out_dir);
-  Json metrics = {{"run", run_dir}, {"actions", {"stay", "up", "down", "left", "right"}},
+  Json metrics = {{"run", run_dir}, {"actions", names},
                   {"confusion", "rows: true effective action, columns: recovered"}};
   for (bool unseen : {false, true}) {
-    auto d = heldout_data_config(rc.data, unseen, 0, rc.eval.episodes);
-    d.mazes = unseen ? episodes : std::min<int64_t>(episodes, d.mazes);
-    d.episodes_per_maze = unseen ? 1 : (episodes + d.mazes - 1) / d.mazes;
-    const auto data = generate_maze_dataset(d);
+    const auto data = dataset->heldout(unseen, 0, episodes);
     const int64_t E = std::min<int64_t>(episodes, data.episodes()), A = map.num_actions();
     auto confusion = torch::zeros({A, A}, torch::kInt64);
     std::vector<torch::Tensor> recovered;
@@ -101,10 +100,11 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
                   {std::to_string(m["episodes"].get<int64_t>()), fmt(100 * m["accuracy"].get<double>(), 1) + "%",
                    fmt(100 * m["accuracy_moves"].get<double>(), 1) + "%"}});
     Table c = {{"true \\ recovered"}};
-    for (int64_t j = 0; j < kMazeActions; ++j) c[0].push_back(kMazeActionNames[j]);
-    for (int64_t i = 0; i < kMazeActions; ++i) {
-      c.push_back({kMazeActionNames[i]});
-      for (int64_t j = 0; j < kMazeActions; ++j) c.back().push_back(std::to_string(m["confusion"][i][j].get<int64_t>()));
+    const int64_t A = static_cast<int64_t>(names.size());
+    for (int64_t j = 0; j < A; ++j) c[0].push_back(names[j]);
+    for (int64_t i = 0; i < A; ++i) {
+      c.push_back({names[i]});
+      for (int64_t j = 0; j < A; ++j) c.back().push_back(std::to_string(m["confusion"][i][j].get<int64_t>()));
     }
     report.table(c, "confusion of actions");
     if (!m["transfer_png"].get<std::string>().empty())

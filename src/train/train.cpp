@@ -11,6 +11,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
+#include "gcq/data/dataset.h"
 #include "gcq/eval/metrics.h"
 
 namespace gcq {
@@ -105,7 +106,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     std::remove((run_dir + "/metrics.jsonl").c_str());
   }
 
-  const auto data = training_dataset(rc.data);
+  const auto data = make_dataset(rc)->training();
   const int64_t steps = tr.steps, B = tr.batch, T = tr.clip;
   const int64_t E = data.episodes(), L = data.steps();
   GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");

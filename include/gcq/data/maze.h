@@ -245,6 +245,7 @@ std::string maze_preview(const MazeDatasetConfig& config, const std::string& png
 
 // The data.* options: the built-in maze's training episodes (or a saved dataset folder).
 struct MazeDataOptions {
+  std::string name = "maze";  // the dataset (data/dataset.h's registry); data.* below are the maze's
   std::string dir;
   int64_t cells = 7;
   int64_t image = 32;
@@ -256,8 +257,12 @@ struct MazeDataOptions {
   double momentum = 0.5;
   int64_t seed = 0;
 
+  // datasets: the registered names (data/dataset.h), passed in by the schema.
   template <class V>
-  void visit(V& v) {
+  void visit(V& v, const std::vector<std::string>& datasets = {"maze"}) {
+    std::string names;
+    for (const auto& d : datasets) names += (names.empty() ? "" : ", ") + d;
+    v(name, "name", "dataset: " + names, one_of(datasets));
     v(dir, "dir", "train on a saved dataset folder (gcq maze-dataset) instead of generating one", text("a folder path"));
     v(cells, "cells", "maze size in cells", int_in(3, 64));
     v(image, "image", "frame side in pixels", int_in(8, 512));

@@ -114,14 +114,16 @@ class GcqWorldModelImpl : public torch::nn::Module {
 };
 TORCH_MODULE(GcqWorldModel);
 
-// Building the model from a resolved config (the maze's action map: the first
-// model.static_modules modules never move, the model.moving_modules others move with the
-// agent, row -> theta, column -> phi), and loading a run folder's config and checkpoint
-// (errors name the file). The JSON forms read the config once and call the typed ones.
-ActionMap maze_action_map(const ModelOptions& model);
+// Building the model from a resolved config: its action map from the dataset's moves (the
+// first model.static_modules modules never move, the model.moving_modules others make the
+// dataset's moves as one group), and loading a run folder's config and checkpoint (errors
+// name the file). The JSON forms read the config once and call the typed ones.
+class Dataset;
+ActionMap model_action_map(const Dataset& data, const ModelOptions& model);
+ActionMap model_action_map(const RunConfig& config);
 BackboneConfig backbone_config(const RunConfig& config);
 GcqWorldModel build_world_model(const RunConfig& config);
-ActionMap maze_action_map(const nlohmann::json& cfg);
+ActionMap model_action_map(const nlohmann::json& cfg);
 BackboneConfig backbone_config(const nlohmann::json& cfg);
 GcqWorldModel build_world_model(const nlohmann::json& cfg);
 GcqWorldModel load_world_model(const std::string& run_dir, nlohmann::json* cfg_out = nullptr);

@@ -1,0 +1,68 @@
+// The dataset interface: what training, evaluation, prediction and inverse modeling need of
+// observation–action episodes, and the registry of datasets. A dataset gives episodes
+// (training, and held-out: new episodes of the training worlds or unseen worlds), its
+// actions' moves on the code torus (from which the world model builds its action map), and
+// its own frame metrics (for the maze: strict agent and goal, the lenient agent, wall
+// error), reported by evaluation under the dataset's names.
+// Left out: environments to act in (planning steps the maze directly, plan/).
+#pragma once
+#include <torch/torch.h>
+
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "gcq/options.h"
+
+namespace gcq {
+
+struct Episodes {
+  torch::Tensor frames;   // uint8 (E, L, H, W, C)
+  torch::Tensor actions;  // int64 (E, L-1), effective: frame t -> t+1
+  torch::Tensor state;    // the ground truth the dataset's frame metrics read, (E, L, S)
+  int64_t episodes() const { return frames.size(0); }
+  int64_t steps() const { return frames.size(1); }
+  Episodes slice(int64_t first, int64_t count) const;  // episodes [first, first + count)
+};
+
+class Dataset {
+ public:
+  virtual ~Dataset() = default;
+  virtual std::string name() const = 0;
+  virtual int64_t image() const = 0;  // H = W
+  virtual int64_t channels() const = 0;
+  virtual std::vector<std::string> action_names() const = 0;
+  // Each action's move of the moving modules (one action group): stay, +theta, -theta, +phi, -phi.
+  virtual std::vector<std::string> action_moves() const = 0;
+  virtual Episodes training() const = 0;
+  // `episodes` episodes of `steps` frames (0: as many as training episodes have): new episodes
+  // of the training worlds, or of unseen ones. Draw k > 0 gives as many other episodes of the
+  // same distribution (the real-vs-real floor of feature distances).
+  virtual Episodes heldout(bool unseen, int64_t steps, int64_t episodes, int64_t draw = 0) const = 0;
+  // The names of score()'s metrics, in report order: each is a fraction per frame, "right"
+  // metrics (higher is better) first; names ending in "_error" are errors.
+  virtual std::vector<std::string> frame_metrics() const = 0;
+  // Frames (n, T, H, W, C), uint8 or float in [0, 1], scored against the episodes' truth
+  // frames and state (n, T, S): metric name -> (n, T) float64.
+  virtual std::map<std::string, torch::Tensor> score(const torch::Tensor& frames, const torch::Tensor& truth,
+                                                     const torch::Tensor& state) const = 0;
+  // The patch grid's phase (pixels) that puts each of the dataset's cells in one patch of
+  // side `patch`; 0 when it has no such grid.
+  virtual int64_t patch_phase(int64_t patch) const { return 0; }
+};
+
+struct DatasetInfo {
+  std::string name;
+  std::string help;
+  std::unique_ptr<Dataset> (*make)(const RunConfig&);
+};
+
+// Every dataset. Adding one: a file with its class and factory, one line in this table
+// (dataset.cpp), and its options section; the conformance test covers it.
+const std::vector<DatasetInfo>& dataset_registry();
+std::vector<std::string> dataset_names();
+// The dataset config.data.name names.
+std::unique_ptr<Dataset> make_dataset(const RunConfig& config);
+
+}  // namespace gcq

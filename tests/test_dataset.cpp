@@ -1,0 +1,102 @@
+// Conformance of every registered dataset (data/dataset.h): shapes and dtypes of its
+// episodes, actions within the action map, determinism, disjoint splits, its frame metrics
+// on the truth itself, and the registry's agreement with the data.name option.
+#include <gtest/gtest.h>
+
+#include <set>
+
+#include "gcq/data/dataset.h"
+#include "gcq/models/world_model.h"
+#include "test_util.h"
+
+using namespace gcq;
+using gcq::test::error_of;
+
+namespace {
+
+// A small config of the dataset `name`: few, short episodes.
+RunConfig small_config(const std::string& name) {
+  Json cfg = schema().defaults();
+  schema().merge(cfg, {{"data", {{"name", name}, {"mazes", 3}, {"episodes_per_maze", 2}, {"steps", 6}}}}, "test");
+  return run_config(cfg);
+}
+
+// Episodes e of a and f of b show the same frames.
+bool same_frames(const Episodes& a, int64_t e, const Episodes& b, int64_t f) {
+  return torch::equal(a.frames[e], b.frames[f]);
+}
+
+}  // namespace
+
+TEST(Dataset, EveryRegisteredDatasetConforms) {
+  ASSERT_FALSE(dataset_registry().empty());
+  for (const auto& info : dataset_registry()) {
+    SCOPED_TRACE(info.name);
+    const auto rc = small_config(info.name);
+    const auto ds = make_dataset(rc);
+    EXPECT_EQ(ds->name(), info.name);
+    const auto names = ds->action_names(), moves = ds->action_moves();
+    ASSERT_EQ(names.size(), moves.size());
+    const auto map = model_action_map(*ds, rc.model);  // the world model's map accepts its moves
+    EXPECT_EQ(map.num_actions(), static_cast<int64_t>(moves.size()));
+
+    const auto train = ds->training();
+    const int64_t E = train.episodes(), L = train.steps(), H = ds->image(), C = ds->channels();
+    EXPECT_EQ(E, 6);
+    EXPECT_EQ(L, 6);
+    EXPECT_EQ(train.frames.sizes(), torch::IntArrayRef({E, L, H, H, C}));
+    EXPECT_EQ(train.frames.scalar_type(), torch::kUInt8);
+    EXPECT_EQ(train.actions.sizes(), torch::IntArrayRef({E, L - 1}));
+    EXPECT_EQ(train.actions.scalar_type(), torch::kInt64);
+    EXPECT_GE(train.actions.min().item<int64_t>(), 0);
+    EXPECT_LT(train.actions.max().item<int64_t>(), map.num_actions());
+    EXPECT_EQ(train.state.size(0), E);
+    EXPECT_EQ(train.state.size(1), L);
+
+    // Deterministic: a second instance gives the same episodes.
+    const auto again = make_dataset(rc)->training();
+    EXPECT_TRUE(torch::equal(train.frames, again.frames));
+    EXPECT_TRUE(torch::equal(train.actions, again.actions));
+
+    // Held-out and unseen episodes: the asked sizes, and none repeats a training episode; a
+    // second draw repeats none of the first.
+    for (bool unseen : {false, true}) {
+      const auto held = ds->heldout(unseen, 9, 4), other = ds->heldout(unseen, 9, 4, 1);
+      EXPECT_EQ(held.episodes(), 4);
+      EXPECT_EQ(held.steps(), 9);
+      EXPECT_EQ(ds->heldout(unseen, 0, 2).steps(), L);  // steps 0: the training length
+      for (int64_t e = 0; e < 4; ++e) {
+        for (int64_t f = 0; f < E; ++f)
+          EXPECT_FALSE(torch::equal(held.frames[e].narrow(0, 0, L), train.frames[f])) << "unseen " << unseen;
+        for (int64_t f = 0; f < 4; ++f) EXPECT_FALSE(same_frames(held, e, other, f)) << "unseen " << unseen;
+      }
+    }
+    // Unseen worlds share no first frame with the training episodes (the world differs).
+    const auto unseen = ds->heldout(true, L, 6);
+    for (int64_t e = 0; e < 6; ++e)
+      for (int64_t f = 0; f < E; ++f) EXPECT_FALSE(torch::equal(unseen.frames[e][0], train.frames[f][0]));
+
+    // Its frame metrics on the truth itself: every "right" metric 1, every error 0.
+    const auto m = ds->score(train.frames, train.frames, train.state);
+    ASSERT_EQ(m.size(), ds->frame_metrics().size());
+    for (const auto& name : ds->frame_metrics()) {
+      ASSERT_TRUE(m.count(name)) << name;
+      EXPECT_EQ(m.at(name).sizes(), torch::IntArrayRef({E, L})) << name;
+      const bool error = name.size() > 6 && name.substr(name.size() - 6) == "_error";
+      EXPECT_TRUE(torch::all(m.at(name) == (error ? 0.0 : 1.0)).item<bool>()) << name;
+    }
+    // ... and on blank frames, below 1.
+    const auto blank = ds->score(torch::zeros_like(train.frames), train.frames, train.state);
+    for (const auto& name : ds->frame_metrics()) {
+      const bool error = name.size() > 6 && name.substr(name.size() - 6) == "_error";
+      if (!error) {
+        EXPECT_LT(blank.at(name).mean().item<double>(), 1.0) << name;
+      }
+    }
+  }
+  // The option's choices are the registry's names.
+  const auto* opt = schema().find("data.name");
+  ASSERT_NE(opt, nullptr);
+  for (const auto& n : dataset_names()) EXPECT_EQ(opt->check(n), "") << n;
+  EXPECT_NE(opt->check("no-such-dataset"), "");
+}
