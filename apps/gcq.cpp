@@ -34,6 +34,8 @@ using gcq::Json;
 // option of the sections the command reads. A config file may hold the other sections
 // only at their defaults: a value the command would ignore is an error.
 struct ConfigFlags {
+  ConfigFlags(std::string command, std::vector<std::string> sections, std::string why)
+      : command(std::move(command)), sections(std::move(sections)), why(std::move(why)) {}
   std::string command;                // "gcq eval"
   std::vector<std::string> sections;  // the sections the command reads
   std::string why;                    // why the others are not read, for the error

@@ -130,6 +130,12 @@ const Json& config_at(const Json& cfg, const std::string& key) {
   return *cur;
 }
 
+std::string join_names(const std::vector<std::string>& names, bool quote) {
+  std::string out;
+  for (const auto& n : names) out += (out.empty() ? "" : ", ") + (quote ? "'" + n + "'" : n);
+  return out;
+}
+
 Check boolean() {
   return [](const Json& v) -> std::string { return v.is_boolean() ? "" : "true or false"; };
 }

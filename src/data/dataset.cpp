@@ -27,9 +27,8 @@ std::vector<std::string> dataset_names() {
 std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
   for (const auto& d : dataset_registry())
     if (d.name == config.data.name) return d.make(config);
-  std::string names;
-  for (const auto& n : dataset_names()) names += (names.empty() ? "'" : ", '") + n + "'";
-  fail("gcq::make_dataset", "data.name must be one of " + names + ", got '" + config.data.name + "'");
+  fail("gcq::make_dataset", "data.name must be one of " + join_names(dataset_names(), true) + ", got '" +
+                                config.data.name + "'");
 }
 
 }  // namespace gcq

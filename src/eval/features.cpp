@@ -17,6 +17,7 @@
 
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
+#include "gcq/core/config.h"
 #include "gcq/core/io.h"
 
 namespace gcq {
@@ -540,8 +541,7 @@ const std::vector<std::string>& feature_extractor_names() {
 std::unique_ptr<FeatureExtractor> load_feature_extractor(const std::string& name, const std::string& path) {
   if (name == "gcqnet") return load_gcqnet(path);
   if (name == "inception") return load_inception(path);
-  std::string known;
-  for (const auto& n : feature_extractor_names()) known += (known.empty() ? "" : ", ") + n;
+  const std::string known = join_names(feature_extractor_names());
   fail("gcq::load_feature_extractor", "unknown feature network '" + name + "', expected one of: " + known);
 }
 

@@ -9,6 +9,7 @@
 #include <numeric>
 
 #include "gcq/core/common.h"
+#include "gcq/core/config.h"
 #include "gcq/nets/attention.h"
 
 namespace gcq {
@@ -490,9 +491,7 @@ const std::vector<Backbone>& registry() {
 const Backbone& find_backbone(const std::string& name) {
   for (const auto& b : registry())
     if (b.name == name) return b;
-  std::string known;
-  for (const auto& n : backbone_names()) known += (known.empty() ? "" : ", ") + n;
-  fail(kOp, "unknown backbone name '" + name + "', known: " + known);
+  fail(kOp, "unknown backbone name '" + name + "', known: " + join_names(backbone_names()));
 }
 
 std::string sizes_or_undefined(const torch::Tensor& t) { return t.defined() ? shape_str(t.sizes()) : "undefined"; }

@@ -4,6 +4,7 @@
 #include <chrono>
 
 #include "gcq/core/common.h"
+#include "gcq/core/config.h"
 #include "gcq/plan/code_state.h"
 
 namespace gcq {
@@ -23,12 +24,12 @@ const std::vector<PlannerInfo>& planner_registry() {
 }
 
 const PlannerInfo& find_planner(const std::string& name) {
-  std::string names;
+  std::vector<std::string> names;
   for (const auto& p : planner_registry()) {
     if (p.name == name) return p;
-    names += (names.empty() ? "'" : ", '") + p.name + "'";
+    names.push_back(p.name);
   }
-  fail("gcq plan", "planner must be one of " + names + ", got '" + name + "'");
+  fail("gcq plan", "planner must be one of " + join_names(names, true) + ", got '" + name + "'");
 }
 
 PlanEpisode run_episode(Planner& planner, int64_t stay, MazeEnv& env, const torch::Tensor& goal_observation,

@@ -102,6 +102,9 @@ Json section_json(T section) {
   return out;
 }
 
+// "a, b, c" (quote: "'a', 'b', 'c'"), for help texts and errors that list a registry's names.
+std::string join_names(const std::vector<std::string>& names, bool quote = false);
+
 // Check builders.
 Check int_in(int64_t lo, int64_t hi);
 Check number_in(double lo, double hi, bool open_lo = false);

@@ -260,9 +260,7 @@ struct MazeDataOptions {
   // datasets: the registered names (data/dataset.h), passed in by the schema.
   template <class V>
   void visit(V& v, const std::vector<std::string>& datasets = {"maze"}) {
-    std::string names;
-    for (const auto& d : datasets) names += (names.empty() ? "" : ", ") + d;
-    v(name, "name", "dataset: " + names, one_of(datasets));
+    v(name, "name", "dataset: " + join_names(datasets), one_of(datasets));
     v(dir, "dir", "train on a saved dataset folder (gcq maze-dataset) instead of generating one", text("a folder path"));
     v(cells, "cells", "maze size in cells", int_in(3, 64));
     v(image, "image", "frame side in pixels", int_in(8, 512));

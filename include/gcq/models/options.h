@@ -30,9 +30,7 @@ struct ModelOptions {
   // header stays free of the networks.
   template <class V>
   void visit(V& v, const std::vector<std::string>& backbones = {"vit", "resnet", "hybrid"}) {
-    std::string names;
-    for (const auto& b : backbones) names += (names.empty() ? "" : ", ") + b;
-    v(backbone, "backbone", "frame encoder/decoder: " + names, one_of(backbones));
+    v(backbone, "backbone", "frame encoder/decoder: " + join_names(backbones), one_of(backbones));
     v(static_modules, "static_modules", "modules that never move (they carry the maze layout; vit: one per patch)",
       int_in(0, 4096));
     v(moving_modules, "moving_modules", "modules that move with the agent", int_in(1, 4096));
