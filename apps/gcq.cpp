@@ -14,6 +14,7 @@
 #include "gcq/cann/codebook.h"
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "gcq/core/report.h"
 #include "gcq/data/maze.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/features.h"
@@ -297,18 +298,28 @@ struct EvalCommand : Command {
     const auto dir = out.empty() ? run_dir + "/eval" : out;
     const auto m = gcq::evaluate_world_model(run_dir, dir, {{"eval", given["eval"]}});
     save_options(app, dir, {{"eval", given["eval"]}});
+    // One line per set: in context, then H = 1 / 32 / 128 beside the repeat-last-frame row, in
+    // the dataset's own frame metrics (errors as percentages too), then the map.
+    const auto names = m["frame_metrics"].get<std::vector<std::string>>();
+    auto figures = [&](const Json& at, const std::string& prefix, const std::string& suffix) {
+      std::string out;
+      for (const auto& n : names) {
+        const bool error = n.size() >= 6 && n.substr(n.size() - 6) == "_error";
+        out += ", " + n + " " + gcq::fmt(100 * at[prefix + n + suffix].get<double>(), error ? 3 : 1) + "%";
+      }
+      return out;
+    };
     for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
       const auto& s = m[set];
-      std::printf("%s: PSNRr %.2f dB, agent %.1f%%, goal %.1f%% in context (strict)", set, s["psnr_r"].get<double>(),
-                  100 * s["agent_accuracy_r"].get<double>(), 100 * s["goal_accuracy_r"].get<double>());
+      std::cout << set << ": PSNRr " << gcq::fmt(s["psnr_r"].get<double>(), 2) << " dB" << figures(s, "", "_r")
+                << " in context";
       for (const char* h : {"at_1", "at_32", "at_128"})
         if (s.contains(h))
-          std::printf(" | H=%s: PSNRp %.2f dB, agent %.1f%%, goal %.1f%% (repeat last frame: %.2f dB, agent %.1f%%)", h + 3,
-                      s[h]["psnr_p"].get<double>(), 100 * s[h]["agent_accuracy_p"].get<double>(),
-                      100 * s[h]["goal_accuracy_p"].get<double>(), s[h]["repeat_last_psnr_p"].get<double>(),
-                      100 * s[h]["repeat_last_agent_accuracy_p"].get<double>());
-      std::printf(" | map: moves exact %.1f%%, stays exact %.1f%%\n", 100 * s["map"]["moves_exact"].get<double>(),
-                  100 * s["map"]["stays_exact"].get<double>());
+          std::cout << " | H=" << h + 3 << ": PSNRp " << gcq::fmt(s[h]["psnr_p"].get<double>(), 2) << " dB"
+                    << figures(s[h], "", "_p") << " (repeat last frame: " << gcq::fmt(s[h]["repeat_last_psnr_p"].get<double>(), 2)
+                    << " dB" << figures(s[h], "repeat_last_", "_p") << ")";
+      std::cout << " | map: moves exact " << gcq::fmt(100 * s["map"]["moves_exact"].get<double>(), 1) << "%, stays exact "
+                << gcq::fmt(100 * s["map"]["stays_exact"].get<double>(), 1) << "%\n";
     }
     std::fflush(stdout);
     std::cout << "(PSNR: " << m["psnr"].get<std::string>() << ") -> " << dir << "/metrics.json\n";

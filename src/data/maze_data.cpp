@@ -55,6 +55,12 @@ class MazeData : public Dataset {
             {"goal_accuracy", hits["goal"].to(torch::kFloat64)},
             {"wall_error", wall}};
   }
+  std::string frame_metrics_help() const override {
+    return "Objects are counted strictly: a frame draws the agent right when exactly one tile shows its colour "
+           "(mean distance <= 0.25) and that tile is the agent's cell; the goal likewise (and no goal tile while "
+           "the agent stands on it). agent_lenient: the cell nearest the agent's colour is right. wall_error: the "
+           "fraction of wall and floor pixels drawn as the other class.";
+  }
   // Cell (0, 0) starts at pixel offset + p and cells are 2p apart, so with 2p = patch a roll
   // puts every cell at the corner of a patch.
   int64_t patch_phase(int64_t patch) const override {

@@ -305,7 +305,11 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                   {"run", run_dir}};
   const auto dataset = make_dataset(rc);
   PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
-  PlotSpec agent_plot{"Objects drawn right (strict) against horizon", "prediction step", "fraction of frames", {}};
+  std::map<std::string, PlotSpec> frame_plots;  // per set: the dataset's "right" metrics, model and repeat-last
+  std::vector<std::string> rights;  // the dataset's "right" metrics (higher is better), for the plot and the table
+  for (const auto& m : dataset->frame_metrics())
+    if (m.size() < 6 || m.substr(m.size() - 6) != "_error") rights.push_back(m);
+  metrics["frame_metrics"] = dataset->frame_metrics();
   PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
   for (bool unseen : {false, true}) {
     const std::string name = unseen ? "unseen_mazes" : "heldout_episodes";
@@ -315,10 +319,12 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
     for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
     psnr_plot.series.push_back({name, xs, set["psnr_p"].get<std::vector<double>>()});
     psnr_plot.series.push_back({name + " repeat last frame", xs, set["repeat_last"]["psnr_p"].get<std::vector<double>>()});
-    agent_plot.series.push_back({name + " agent (strict)", xs, set["agent_accuracy_p"].get<std::vector<double>>()});
-    agent_plot.series.push_back({name + " goal (strict)", xs, set["goal_accuracy_p"].get<std::vector<double>>()});
-    agent_plot.series.push_back({name + " agent, repeat last frame", xs,
-                                 set["repeat_last"]["agent_accuracy_p"].get<std::vector<double>>()});
+    auto& plot = frame_plots[name];
+    plot = {name + ": frame metrics against horizon", "prediction step", "fraction of frames", {}};
+    for (const auto& m : rights) {
+      plot.series.push_back({m, xs, set[m + "_p"].get<std::vector<double>>()});
+      plot.series.push_back({m + ", repeat last frame", xs, set["repeat_last"][m + "_p"].get<std::vector<double>>()});
+    }
     ssim_plot.series.push_back({name, xs, set["ssim_p"].get<std::vector<double>>()});
   }
   // Feature distances per horizon, with the real-vs-real floor.
@@ -353,7 +359,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                               {"note", "M log2 K per clip given the actions, against T M log2 K for per-frame VQ with the same M codes of K entries"}};
   save_json(out_dir + "/metrics.json", metrics);
   plot_lines(out_dir + "/psnr_horizon.png", psnr_plot);
-  plot_lines(out_dir + "/agent_horizon.png", agent_plot);
+  for (const auto& [name, plot] : frame_plots) plot_lines(out_dir + "/frames_horizon_" + name + ".png", plot);
   plot_lines(out_dir + "/ssim_horizon.png", ssim_plot);
 
   // The report: tables, plots, prediction strips, bump images, training curves.
@@ -362,18 +368,23 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                    "sigma 1.5, K1 = 0.01, K2 = 0.03. Context L = " + std::to_string(L) + " frames, horizon H = " +
                    std::to_string(H) + ".");
   auto pct = [](const Json& v) { return fmt(100 * v.get<double>(), 1) + "%"; };
-  Table summary = {{"set", "predictor", "episodes", "PSNRr (dB)", "agent r", "goal r", "PSNRp H=1", "PSNRp H=" + std::to_string(H),
-                    "agent H=1", "agent H=" + std::to_string(H), "goal H=" + std::to_string(H),
-                    "agent lenient H=" + std::to_string(H), "wall error H=" + std::to_string(H)}};
+  // Per dataset metric: in context (reconstruction), at H = 1 and at H.
+  const std::string hs = "H=" + std::to_string(H);
+  std::vector<std::string> head = {"set", "predictor", "episodes", "PSNRr (dB)", "PSNRp H=1", "PSNRp " + hs};
+  for (const auto& f : dataset->frame_metrics()) head.insert(head.end(), {f + " r", f + " H=1", f + " " + hs});
+  Table summary = {head};
   for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
     const auto& m = metrics[name];
     for (const bool repeat : {false, true}) {
       const auto& p = repeat ? m["repeat_last"] : m;
-      summary.push_back({name, repeat ? "repeat last frame" : "GCQ", std::to_string(m["episodes"].get<int64_t>()),
-                         repeat ? "" : fmt(m["psnr_r"]), repeat ? "" : pct(m["agent_accuracy_r"]),
-                         repeat ? "" : pct(m["goal_accuracy_r"]), fmt(p["psnr_p"][0]), fmt(p["psnr_p"][H - 1]),
-                         pct(p["agent_accuracy_p"][0]), pct(p["agent_accuracy_p"][H - 1]), pct(p["goal_accuracy_p"][H - 1]),
-                         pct(p["agent_lenient_p"][H - 1]), fmt(100 * p["wall_error_p"][H - 1].get<double>(), 2) + "%"});
+      std::vector<std::string> row = {name, repeat ? "repeat last frame" : "GCQ", std::to_string(m["episodes"].get<int64_t>()),
+                                      repeat ? "" : fmt(m["psnr_r"]), fmt(p["psnr_p"][0]), fmt(p["psnr_p"][H - 1])};
+      for (const auto& f : dataset->frame_metrics()) {
+        const bool error = f.size() >= 6 && f.substr(f.size() - 6) == "_error";
+        auto cell = [&](const Json& v) { return error ? fmt(100 * v.get<double>(), 3) + "%" : pct(v); };
+        row.insert(row.end(), {repeat ? "" : cell(m[f + "_r"]), cell(p[f + "_p"][0]), cell(p[f + "_p"][H - 1])});
+      }
+      summary.push_back(row);
     }
   }
   Table map_table = {{"set", "moves exact", "stays exact", "single frame = clip code (context)",
@@ -386,10 +397,8 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                          pct(q["clip_agreement_prediction"]), per});
   }
   report.heading("Reconstruction and prediction");
-  report.paragraph("Objects are counted strictly: a frame draws the agent right when exactly one tile shows its colour "
-                   "(mean distance <= 0.25) and that tile is the agent's cell; the goal likewise (and no goal tile while "
-                   "the agent stands on it). Lenient: the cell nearest the agent's colour is right. Every figure stands "
-                   "next to the repeat-last-frame predictor (the last context frame, repeated).");
+  report.paragraph(dataset->frame_metrics_help() + " Every figure stands next to the repeat-last-frame predictor (the "
+                   "last context frame, repeated).");
   report.table(summary);
   report.heading("The cognitive map");
   report.paragraph("Moving modules, each frame's code read on its own: the fraction of steps whose change of reading "
@@ -417,7 +426,9 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   report.heading("Curves");
   report.image(out_dir + "/psnr_horizon.png", "Prediction PSNR against horizon");
   report.image(out_dir + "/ssim_horizon.png", "Prediction SSIM against horizon");
-  report.image(out_dir + "/agent_horizon.png", "Fraction of predicted frames with the agent in the right cell");
+  for (const auto& [name, plot] : frame_plots)
+    report.image(out_dir + "/frames_horizon_" + name + ".png",
+                 name + ": the dataset's frame metrics of the predictions and of repeating the last frame");
   report.heading("Bits per clip");
   report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},
                 {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});

@@ -47,6 +47,8 @@ class Dataset {
   // frames and state (n, T, S): metric name -> (n, T) float64.
   virtual std::map<std::string, torch::Tensor> score(const torch::Tensor& frames, const torch::Tensor& truth,
                                                      const torch::Tensor& state) const = 0;
+  // A sentence or two for reports: how score() counts.
+  virtual std::string frame_metrics_help() const = 0;
   // The patch grid's phase (pixels) that puts each of the dataset's cells in one patch of
   // side `patch`; 0 when it has no such grid.
   virtual int64_t patch_phase(int64_t patch) const { return 0; }
