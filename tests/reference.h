@@ -40,7 +40,7 @@ inline torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, con
   return out;
 }
 
-// The shift-and-add of quantizer.h by loops.
+// The shift-and-add of quantizers/gcq.h by loops.
 inline torch::Tensor shift_sum(const torch::Tensor& x, const torch::Tensor& shifts) {
   const int64_t B = x.size(0), T = x.size(1), M = x.size(2), S = x.size(3);
   auto xd = x.to(torch::kFloat64);

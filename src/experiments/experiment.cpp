@@ -49,7 +49,7 @@ const std::map<std::string, Experiment>& experiments() {
         "| Paper (rebuttal; Google Street View) FIDp at step | 1 | 2 | 4 | 8 | 16 | 32 |\n|---|---|---|---|---|---|---|\n"
         "| VQ+UNet (96M) | 51 | 78 | 115 | 149 | 159 | 164 |\n| VQ+Transformer (121M) | 61 | 64 | 71 | 79 | 88 | 111 |\n"
         "| GCQ (112M) | 42 | 44 | 43 | 44 | 44 | 44 |\n\n"
-        "The two-stage baselines' rows here come with the baselines (a later issue).\n"}},
+        "The two-stage baselines' rows come with the baselines (not built yet).\n"}},
       {"action-noise",
        {"Action-label noise (rebuttal)", "label noise (%)",
         "| Paper (rebuttal; Google Street View) | 1 % | 2 % | 4 % | 8 % | 16 % |\n|---|---|---|---|---|---|\n"

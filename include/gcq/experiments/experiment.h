@@ -13,7 +13,7 @@
 // pipeline and the direction of an effect hold, not the paper's numbers); "full" trains every
 // variant as long as the default run. Config flags given on the command line apply to every
 // variant (a variant's own setting wins for the key it varies).
-// Left out: the two-stage baselines' rows (a later issue adds them), other datasets.
+// Left out: the two-stage baselines' rows (not built yet), other datasets.
 #pragma once
 #include <string>
 #include <vector>

@@ -1,7 +1,7 @@
 // The GCQ world model (method §4-6): a frame encoder gives M codes per frame, the GCQ
 // quantizer matches the clip against the action-shifted bump trajectories, a frame decoder
 // draws the quantized codes. Prediction keeps shifting the matched bumps (no feedback).
-// Left out here: the training loop (train.h) and the two-stage baselines.
+// Left out here: the training loop (train/train.h) and the two-stage baselines.
 #pragma once
 #include <torch/torch.h>
 
@@ -47,7 +47,7 @@ TORCH_MODULE(LatentNorm);
 
 struct WorldModelOptions {
   bool latent_norm = true;  // a LatentNorm between the encoder and the quantizer
-  // With spatial codes (nets.h), start their read-out and write-in as the map that puts
+  // With spatial codes (nets/backbones.h), start their read-out and write-in as the map that puts
   // patch (i, j) of the patch grid at lattice site (i, j) of the torus (r (i, j) with
   // codebook resolution r), so a translation by one patch moves the bump by one move: the
   // action-equivariance the quantizer asks for holds at initialisation. Meant for data where

@@ -1,7 +1,7 @@
 // Training the GCQ world model on the built-in maze (the project's main job).
 // A run folder holds config.json (the resolved config), checkpoint.pt (model, optimizer,
 // step, RNG; written atomically), metrics.jsonl (one line per logged step) and samples.
-// Left out: other datasets and the two-stage baselines (later issues).
+// Left out: the two-stage baselines (not built yet).
 #pragma once
 #include <torch/torch.h>
 
