@@ -283,8 +283,12 @@ TEST(Planning, EveryRegisteredPlannerConforms) {
       EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps) + 1);
       EXPECT_EQ(ep.shortest, 2);
       EXPECT_EQ(ep.success, w.env.agent() == w.env.goal());
-      if (budget == 1) EXPECT_FALSE(ep.success);
-      if (budget == 40) EXPECT_TRUE(ep.success) << ep.steps << " steps";
+      if (budget == 1) {
+        EXPECT_FALSE(ep.success);
+      }
+      if (budget == 40) {
+        EXPECT_TRUE(ep.success) << ep.steps << " steps";
+      }
     }
   }
   EXPECT_NE(error_of([] { find_planner("astar"); }).find("one of 'greedy', 'map', 'sight', 'lrta', got 'astar'"),
