@@ -265,28 +265,42 @@ double seconds_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 
-}  // namespace
+// (a) of the demo: the network settling from a noisy transient input, against Eqs. 4 and 5.
+struct Settle {
+  torch::Tensor input;                   // (N, N) the transient input
+  std::pair<double, double> settled;     // the settled bump's centre
+  torch::Tensor r_settled, analytic;     // (N, N) settled rate, Eq. 4's bump there
+  double analytic_activity;
+  std::vector<double> times, activity, max_u, du_norm, centre_theta, centre_phi;
+  double peak, in_theta, in_phi, best_theta, best_phi, lattice_off;
+  bool nearest_is_argmax;
+  double fine_theta, fine_phi, fine_off;
+  bool eq5_holds;
+  double profile_error, activity_ratio, settle_seconds;
+};
 
-std::string cann_demo(const CannDemoOptions& options) {
+// (b) of the demo: bumps driven along agents' walks, and one neuron's firing map.
+struct Walk {
+  double side;
+  int64_t agents, warmup, cell_i, cell_j;
+  torch::Tensor rate_map, ideal_map, visited_mask;  // (bins, bins)
+  std::vector<std::pair<double, double>> input_path, bump_path;
+  double lag_sum, lag_max;
+  int64_t lag_count;
+  double bump_alive, coverage, map_corr, walk_seconds;
+};
+
+// gen and normal are shared with walk_bump, in this order, as one stream of draws.
+Settle settle_from_noise(const Cann& cann, const CannDemoOptions& options, std::mt19937_64& gen,
+                         std::normal_distribution<double>& normal) {
   const char* op = "gcq::cann_demo";
-  GCQ_CHECK(options.input_steps >= 1 && options.settle_steps >= 1 && options.walk_steps >= 1, op,
-            "expected input_steps, settle_steps and walk_steps >= 1, got " << options.input_steps << ", "
-                                                                           << options.settle_steps << ", "
-                                                                           << options.walk_steps);
-  GCQ_CHECK(std::isfinite(options.noise) && options.noise >= 0, op, "expected noise >= 0, got " << options.noise);
-  GCQ_CHECK(!options.out_dir.empty(), op, "expected an output directory, got an empty out_dir");
-  torch::NoGradGuard no_grad;
-  const Cann cann(options.cann);
   const CannConfig& cfg = cann.config();
   const int64_t n = cfg.n;
   const double a_amp = bump_amplitude(cfg), u0 = bump_u_amplitude(cfg);
   const double spacing = kTwoPi / static_cast<double>(n);
   const auto f64 = torch::TensorOptions().dtype(torch::kFloat64);
   const auto angles = cann.angles();
-  make_dirs(options.out_dir);
-  std::mt19937_64 gen(options.seed);
   std::uniform_real_distribution<double> uniform(-kPi, kPi);
-  std::normal_distribution<double> normal(0.0, 1.0);
 
   // (a) A noisy transient input at a random off-lattice centre, then free dynamics. The noise is
   // drawn once, so I is one fixed pattern and Eq. 5's argmax over <e_c, I> is well defined.
@@ -349,6 +363,18 @@ std::string cann_demo(const CannDemoOptions& options) {
                                    std::abs(wrap_angle(settled.second - fine_phi)));
   const bool eq5_holds = fine_off < 0.5 * spacing;
   const double settle_seconds = seconds_since(t_settle);
+  return {input, settled, r_settled, analytic, analytic_activity, times, activity, max_u, du_norm, centre_theta,
+          centre_phi, peak, in_theta, in_phi, best_theta, best_phi, lattice_off, nearest_is_argmax, fine_theta,
+          fine_phi, fine_off, eq5_holds, profile_error, activity_ratio, settle_seconds};
+}
+
+Walk walk_bump(const Cann& cann, const CannDemoOptions& options, std::mt19937_64& gen,
+               std::normal_distribution<double>& normal) {
+  const CannConfig& cfg = cann.config();
+  const int64_t n = cfg.n;
+  const double a_amp = bump_amplitude(cfg), u0 = bump_u_amplitude(cfg);
+  const auto f64 = torch::TensorOptions().dtype(torch::kFloat64);
+  const auto angles = cann.angles();
 
   // (b) The moving bump. Each agent walks smoothly in a square arena, reflecting at its walls; a
   // weaker bump-shaped input sits at the agent's torus position and pulls the network's bump along.
@@ -444,8 +470,22 @@ std::string cann_demo(const CannDemoOptions& options) {
                   : std::nan("");
   const double coverage = static_cast<double>(visited) / static_cast<double>(kMapBins * kMapBins);
   const double walk_seconds = seconds_since(t_walk);
+  return {side, agents, warmup, cell_i, cell_j, rate_map, ideal_map, visited_mask, input_path, bump_path,
+          lag_sum, lag_max, lag_count, bump_alive, coverage, map_corr, walk_seconds};
+}
 
-  // ------------------------------------------------------------------------ images and numbers
+// The images, summary.json and the summary text of a demo's two runs.
+std::string write_demo(const Cann& cann, const CannDemoOptions& options, const Settle& s, const Walk& w) {
+  const CannConfig& cfg = cann.config();
+  const int64_t n = cfg.n;
+  const double a_amp = bump_amplitude(cfg), u0 = bump_u_amplitude(cfg);
+  const double spacing = kTwoPi / static_cast<double>(n);
+  const auto angles = cann.angles();
+  const auto& [input, settled, r_settled, analytic, analytic_activity, times, activity, max_u, du_norm, centre_theta,
+               centre_phi, peak, in_theta, in_phi, best_theta, best_phi, lattice_off, nearest_is_argmax, fine_theta,
+               fine_phi, fine_off, eq5_holds, profile_error, activity_ratio, settle_seconds] = s;
+  const auto& [side, agents, warmup, cell_i, cell_j, rate_map, ideal_map, visited_mask, input_path, bump_path, lag_sum,
+               lag_max, lag_count, bump_alive, coverage, map_corr, walk_seconds] = w;
   const std::string dir = options.out_dir;
   const int64_t zoom = std::max<int64_t>(1, 256 / n);
   save_png(dir + "/bump.png",
@@ -566,6 +606,26 @@ std::string cann_demo(const CannDemoOptions& options) {
         "trajectory.png (red input, blue bump), summary.json to "
      << dir;
   return os.str();
+}
+
+}  // namespace
+
+std::string cann_demo(const CannDemoOptions& options) {
+  const char* op = "gcq::cann_demo";
+  GCQ_CHECK(options.input_steps >= 1 && options.settle_steps >= 1 && options.walk_steps >= 1, op,
+            "expected input_steps, settle_steps and walk_steps >= 1, got " << options.input_steps << ", "
+                                                                           << options.settle_steps << ", "
+                                                                           << options.walk_steps);
+  GCQ_CHECK(std::isfinite(options.noise) && options.noise >= 0, op, "expected noise >= 0, got " << options.noise);
+  GCQ_CHECK(!options.out_dir.empty(), op, "expected an output directory, got an empty out_dir");
+  torch::NoGradGuard no_grad;
+  const Cann cann(options.cann);
+  make_dirs(options.out_dir);
+  std::mt19937_64 gen(options.seed);
+  std::normal_distribution<double> normal(0.0, 1.0);
+  const auto settle = settle_from_noise(cann, options, gen, normal);  // draws first, then the walk
+  const auto walk = walk_bump(cann, options, gen, normal);
+  return write_demo(cann, options, settle, walk);
 }
 
 }  // namespace gcq
