@@ -196,6 +196,222 @@ int64_t run_parameters(const std::string& run) {
   return parameter_count(*model);
 }
 
+// What an experiment writes: results.json, results.md and report.html, built up as it runs.
+struct Writeup {
+  Json results;
+  HtmlReport report;
+  std::ostringstream md;
+  std::vector<PlotSpec> plots;
+  Table held, unseen;  // our rows, per evaluation set
+
+  void emit_tables() {
+    md << "## Ours: held-out episodes of training mazes\n\n" << markdown_table(held) << "\n## Ours: unseen mazes\n\n"
+       << markdown_table(unseen);
+    report.heading("Held-out episodes of training mazes");
+    report.table(held);
+    report.heading("Unseen mazes");
+    report.table(unseen);
+  }
+};
+
+// init-length and pred-length: one trained model (opt.run_dir, or trained into out/base),
+// evaluated at several context lengths or read at several prediction steps.
+void single_model_sweep(const ExperimentOptions& opt, const Experiment& ex, const Json& cfg, const std::string& out,
+                        int64_t H, Writeup& w) {
+  const char* op = "gcq experiment";
+  std::string run = opt.run_dir;
+  if (run.empty()) {
+    run = out + "/base";
+    train_variant(cfg, run);
+  } else {
+    GCQ_CHECK(file_exists(run + "/checkpoint.pt"), op, run << "/checkpoint.pt: no trained run (train one with gcq train)");
+  }
+  w.results["run"] = run;
+  w.results["parameters"] = run_parameters(run);
+  Json eval_cfg = cfg["eval"];
+  PlotSpec psnr_plot{"Prediction PSNR", ex.axis, "PSNR (dB)", {}}, fd_plot{"FD-gcqnet of predictions", ex.axis, "FD-gcqnet", {}};
+  if (opt.name == "init-length") {
+    w.held = w.unseen = Table{{"context frames L", "PSNRp mean 1.." + std::to_string(H) + " (dB)", "SSIMp mean",
+                           "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)"}};
+    for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+      psnr_plot.series.push_back({set, {}, {}});
+      fd_plot.series.push_back({set, {}, {}});
+    }
+    for (int64_t L : {1, 2, 4, 8, 16}) {
+      eval_cfg["context"] = L;
+      auto m = eval_cached(run, out + "/eval-L" + std::to_string(L), eval_cfg);
+      int k = 0;
+      for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+        auto s = summarize(m, set);
+        w.results["variants"]["L" + std::to_string(L)][set] = s;
+        (k == 0 ? w.held : w.unseen)
+            .push_back({std::to_string(L), num(s, "psnr_p_mean"), num(s, "ssim_p_mean", 3), num(s, "fd_p_mean", 3),
+                        num(s, "floor_p_mean", 3), pct(s["agent_p_mean"])});
+        psnr_plot.series[k].x.push_back(double(L)), psnr_plot.series[k].y.push_back(s["psnr_p_mean"]);
+        if (s.contains("fd_p_mean")) fd_plot.series[k].x.push_back(double(L)), fd_plot.series[k].y.push_back(s["fd_p_mean"]);
+        ++k;
+      }
+    }
+  } else {
+    auto m = eval_cached(run, out + "/eval", eval_cfg);
+    const std::vector<int64_t> hs = {1, 2, 4, 8, 16, 32};
+    for (int k = 0; k < 2; ++k) {
+      const std::string set = k == 0 ? "heldout_episodes" : "unseen_mazes";
+      const auto& s = m[set];
+      Table t = {{"prediction step", "PSNRp (dB)", "SSIMp", "agent acc. p", "FD-gcqnet p", "floor", "KID p (x1000)"}};
+      PlotSeries ps{set, {}, {}}, fs_{set, {}, {}}, fl{set + " floor", {}, {}};
+      for (size_t i = 0; i < hs.size(); ++i) {
+        const int64_t h = hs[i];
+        if (h > H) continue;
+        std::vector<std::string> row = {std::to_string(h), fmt(s["psnr_p"][h - 1]), fmt(s["ssim_p"][h - 1], 3),
+                                        pct(s["agent_accuracy_p"][h - 1])};
+        Json rec = {{"psnr_p", s["psnr_p"][h - 1]}, {"ssim_p", s["ssim_p"][h - 1]}, {"agent_p", s["agent_accuracy_p"][h - 1]}};
+        if (s.contains("fd") && s["fd"].contains("gcqnet-v1")) {
+          const auto& f = s["fd"]["gcqnet-v1"];
+          const auto& fh = f["horizons"];
+          for (size_t j = 0; j < fh.size(); ++j)
+            if (fh[j] == h) {
+              row.insert(row.end(), {fmt(f["fd_p"][j], 3), fmt(f["floor_p"][j], 3),
+                                     fmt(1000 * f["kid_p"][j].get<double>(), 2) + " +- " +
+                                         fmt(1000 * f["kid_p_std"][j].get<double>(), 2)});
+              rec["fd_p"] = f["fd_p"][j], rec["floor_p"] = f["floor_p"][j];
+              fs_.x.push_back(double(h)), fs_.y.push_back(f["fd_p"][j]);
+              fl.x.push_back(double(h)), fl.y.push_back(f["floor_p"][j]);
+            }
+        }
+        while (row.size() < t[0].size()) row.push_back("n/a");
+        t.push_back(row);
+        w.results["variants"]["h" + std::to_string(h)][set] = rec;
+        ps.x.push_back(double(h)), ps.y.push_back(s["psnr_p"][h - 1]);
+      }
+      (k == 0 ? w.held : w.unseen) = t;
+      psnr_plot.series.push_back(ps);
+      fd_plot.series.push_back(fs_);
+      fd_plot.series.push_back(fl);
+    }
+    if (file_exists(out + "/eval/predict_heldout.png")) w.report.image(out + "/eval/predict_heldout.png", "Predictions");
+  }
+  w.plots = {psnr_plot, fd_plot};
+  w.md << "Model: " << run << " (" << w.results["parameters"].get<int64_t>() << " parameters).\n\n";
+  w.emit_tables();
+}
+
+// codes, action-noise, scaling: one trained model per variant, evaluated (and, for scaling,
+// planned with), then tabulated against the variants' axis.
+void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const std::vector<Variant>& vs, const Json& cfg,
+                      const std::string& out, int64_t H, Writeup& w) {
+  // One trained model per variant.
+  PlotSpec curves{"Training curves", "step", "training batch PSNR (dB)", {}};
+  for (const auto& v : vs) {
+    Json vcfg = cfg;
+    schema().merge(vcfg, v.overrides, "experiment variant " + v.id);
+    const std::string dir = out + "/" + v.id;
+    train_variant(vcfg, dir);
+    auto m = eval_cached(dir, dir + "/eval", vcfg["eval"]);
+    Json r = {{"label", v.label}, {"parameters", run_parameters(dir)}, {"overrides", v.overrides}};
+    for (const char* set : {"heldout_episodes", "unseen_mazes"}) r[set] = summarize(m, set);
+    if (opt.name == "scaling") {
+      const int64_t pairs = opt.preset == "full" ? 100 : 20;
+      Json pm;
+      const auto pdir = dir + "/plan";
+      const std::vector<std::string> planners = {"greedy", "sight", "lrta"};
+      auto cached = [&] {
+        if (!newer(pdir + "/metrics.json", dir + "/checkpoint.pt")) return false;
+        pm = load_json(pdir + "/metrics.json");
+        if (pm.value("pairs", 0) != pairs) return false;
+        for (const auto& p : planners)
+          if (!pm["unseen_mazes"].contains(p)) return false;
+        return true;
+      };
+      if (!cached()) {
+        std::cerr << "gcq experiment: planning with " << dir << "\n";
+        pm = evaluate_planning(dir, pdir, pairs, planners, PlanOptions{"", 200});
+        pm["pairs"] = pairs;
+        save_json(pdir + "/metrics.json", pm);
+      }
+      for (const char* set : {"training_mazes", "unseen_mazes"})
+        for (const auto& planner : planners) r["planning"][set][planner] = pm[set][planner]["success"];
+      r["planning"]["pairs"] = pairs;
+    }
+    const auto log = MetricsLog(dir + "/metrics.jsonl").read();
+    PlotSeries c{v.id, {}, {}};
+    for (const auto& row : log) c.x.push_back(row["step"].get<double>()), c.y.push_back(row["psnr"].get<double>());
+    curves.series.push_back(c);
+    if (m.contains("heldout_episodes") && v.overrides.contains("model") && v.overrides["model"].contains("action_scale")) {
+      // The scale the variant learned (mean over the moving modules), from its last log line.
+      if (!log.empty() && log.back().contains("action_scale_moving")) r["learned_action_scale"] = log.back()["action_scale_moving"];
+    }
+    w.results["variants"][v.id] = r;
+  }
+  w.plots.push_back(curves);
+  w.held = variant_table(vs, w.results, "heldout_episodes", ex.axis, H);
+  w.unseen = variant_table(vs, w.results, "unseen_mazes", ex.axis, H);
+  w.emit_tables();
+  if (opt.name == "codes") {
+    for (const auto& v : vs)
+      if (w.results["variants"][v.id].contains("learned_action_scale"))
+        w.md << "\nLearned action scale (" << v.id << ", mean over moving modules): "
+           << fmt(w.results["variants"][v.id]["learned_action_scale"].get<double>(), 3) << " moves per action (1 = the method).\n";
+  }
+  if (opt.name == "scaling") {
+    const int64_t pairs = w.results["variants"][vs[0].id]["planning"]["pairs"];
+    Table t = {{"model", "params"}};
+    for (const char* pl : {"greedy", "sight", "lrta"})
+      t[0].push_back(std::string(pl) + ": training mazes"), t[0].push_back(std::string(pl) + ": unseen");
+    for (const auto& v : vs) {
+      const auto& r = w.results["variants"][v.id];
+      const auto& p = r["planning"];
+      t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>())});
+      for (const char* pl : {"greedy", "sight", "lrta"})
+        for (const char* set : {"training_mazes", "unseen_mazes"})
+          t.back().push_back(std::to_string(p[set][pl].get<int64_t>()) + "/" + std::to_string(pairs));
+    }
+    w.md << "\n## Ours: planning success (goals in training mazes / unseen mazes)\n\n" << markdown_table(t);
+    w.report.heading("Planning success");
+    w.report.table(t);
+  }
+  if (opt.name == "action-noise" || opt.name == "scaling") {
+    const std::string x_axis = opt.name == "scaling" ? "parameters" : ex.axis;
+    PlotSpec fdp{"FD-gcqnet of predictions (held-out episodes)", x_axis, "FD-gcqnet", {{"FD-gcqnet p", {}, {}}, {"floor", {}, {}}}};
+    PlotSpec pp{"Prediction PSNR (held-out episodes)", x_axis, "PSNR (dB)", {{"PSNRp mean", {}, {}}}};
+    for (const auto& v : vs) {
+      const auto& r = w.results["variants"][v.id];
+      const double x = opt.name == "scaling" ? double(r["parameters"].get<int64_t>()) : v.x;
+      const auto& s = r["heldout_episodes"];
+      pp.series[0].x.push_back(x), pp.series[0].y.push_back(s["psnr_p_mean"]);
+      if (s.contains("fd_p_mean")) {
+        fdp.series[0].x.push_back(x), fdp.series[0].y.push_back(s["fd_p_mean"]);
+        fdp.series[1].x.push_back(x), fdp.series[1].y.push_back(s["floor_p_mean"]);
+      }
+    }
+    w.plots.push_back(pp);
+    if (!fdp.series[0].x.empty()) w.plots.push_back(fdp);
+  }
+}
+
+// The paper's figures, the plots and the three output files.
+std::string finish_writeup(const Experiment& ex, const std::string& out, Writeup& w) {
+  w.md << "\n## The paper's figures (its datasets and model sizes, not this run)\n\n" << ex.paper;
+  w.report.heading("The paper's figures (its datasets and model sizes, not this run)");
+  add_markdown(w.report, ex.paper);
+  int k = 0;
+  w.report.heading("Plots");
+  for (auto& p : w.plots) {
+    bool any = false;
+    for (const auto& s : p.series) any = any || s.x.size() >= 1;
+    if (!any) continue;
+    const auto png = out + "/plot" + std::to_string(k++) + ".png";
+    plot_lines(png, p);
+    w.report.image(png, p.title);
+  }
+  w.report.json(w.results, "results.json");
+  save_json(out + "/results.json", w.results);
+  const auto text = w.md.str();
+  atomic_write(out + "/results.md", [&](std::ostream& o) { o << text; });
+  w.report.write(out + "/report.html");
+  return text;
+}
+
 }  // namespace
 
 const std::vector<std::string>& experiment_names() {
@@ -222,7 +438,6 @@ Json experiment_base_config(const std::string& name, const std::string& preset) 
 }
 
 Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
-  const char* op = "gcq experiment";
   experiment_base_config(opt.name, opt.preset);  // validates name and preset
   const auto& ex = experiments().at(opt.name);
   const std::string out = opt.out_dir.empty() ? "runs/experiments/" + opt.name + "-" + opt.preset : opt.out_dir;
@@ -230,210 +445,18 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
   const auto vs = variants(opt.name, opt.preset);
   const RunConfig rc = run_config(cfg);
   const int64_t H = rc.eval.horizon;
-  Json results = {{"experiment", opt.name}, {"title", ex.title}, {"preset", opt.preset}, {"variants", Json::object()}};
-  HtmlReport report("gcq experiment " + opt.name + " (" + opt.preset + "): " + ex.title);
-  std::ostringstream md;
-  md << "# " << ex.title << "\n\n`gcq experiment " << opt.name << " --preset " << opt.preset << "`, built-in 2D maze ("
-     << rc.data.cells << "x" << rc.data.cells << " cells, " << rc.data.image << " px), "
-     << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR. FD-gcqnet: "
-     << "Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's FIDs), with the "
-     << "real-vs-real floor.\n\n";
-  std::vector<PlotSpec> plots;
-  Table held, unseen;  // our rows, per evaluation set
-  auto emit_tables = [&] {
-    md << "## Ours: held-out episodes of training mazes\n\n" << markdown_table(held) << "\n## Ours: unseen mazes\n\n"
-       << markdown_table(unseen);
-    report.heading("Held-out episodes of training mazes");
-    report.table(held);
-    report.heading("Unseen mazes");
-    report.table(unseen);
-  };
-
-  if (opt.name == "init-length" || opt.name == "pred-length") {
-    std::string run = opt.run_dir;
-    if (run.empty()) {
-      run = out + "/base";
-      train_variant(cfg, run);
-    } else {
-      GCQ_CHECK(file_exists(run + "/checkpoint.pt"), op, run << "/checkpoint.pt: no trained run (train one with gcq train)");
-    }
-    results["run"] = run;
-    results["parameters"] = run_parameters(run);
-    Json eval_cfg = cfg["eval"];
-    PlotSpec psnr_plot{"Prediction PSNR", ex.axis, "PSNR (dB)", {}}, fd_plot{"FD-gcqnet of predictions", ex.axis, "FD-gcqnet", {}};
-    if (opt.name == "init-length") {
-      held = unseen = Table{{"context frames L", "PSNRp mean 1.." + std::to_string(H) + " (dB)", "SSIMp mean",
-                             "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)"}};
-      for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
-        psnr_plot.series.push_back({set, {}, {}});
-        fd_plot.series.push_back({set, {}, {}});
-      }
-      for (int64_t L : {1, 2, 4, 8, 16}) {
-        eval_cfg["context"] = L;
-        auto m = eval_cached(run, out + "/eval-L" + std::to_string(L), eval_cfg);
-        int k = 0;
-        for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
-          auto s = summarize(m, set);
-          results["variants"]["L" + std::to_string(L)][set] = s;
-          (k == 0 ? held : unseen)
-              .push_back({std::to_string(L), num(s, "psnr_p_mean"), num(s, "ssim_p_mean", 3), num(s, "fd_p_mean", 3),
-                          num(s, "floor_p_mean", 3), pct(s["agent_p_mean"])});
-          psnr_plot.series[k].x.push_back(double(L)), psnr_plot.series[k].y.push_back(s["psnr_p_mean"]);
-          if (s.contains("fd_p_mean")) fd_plot.series[k].x.push_back(double(L)), fd_plot.series[k].y.push_back(s["fd_p_mean"]);
-          ++k;
-        }
-      }
-    } else {
-      auto m = eval_cached(run, out + "/eval", eval_cfg);
-      const std::vector<int64_t> hs = {1, 2, 4, 8, 16, 32};
-      for (int k = 0; k < 2; ++k) {
-        const std::string set = k == 0 ? "heldout_episodes" : "unseen_mazes";
-        const auto& s = m[set];
-        Table t = {{"prediction step", "PSNRp (dB)", "SSIMp", "agent acc. p", "FD-gcqnet p", "floor", "KID p (x1000)"}};
-        PlotSeries ps{set, {}, {}}, fs_{set, {}, {}}, fl{set + " floor", {}, {}};
-        for (size_t i = 0; i < hs.size(); ++i) {
-          const int64_t h = hs[i];
-          if (h > H) continue;
-          std::vector<std::string> row = {std::to_string(h), fmt(s["psnr_p"][h - 1]), fmt(s["ssim_p"][h - 1], 3),
-                                          pct(s["agent_accuracy_p"][h - 1])};
-          Json rec = {{"psnr_p", s["psnr_p"][h - 1]}, {"ssim_p", s["ssim_p"][h - 1]}, {"agent_p", s["agent_accuracy_p"][h - 1]}};
-          if (s.contains("fd") && s["fd"].contains("gcqnet-v1")) {
-            const auto& f = s["fd"]["gcqnet-v1"];
-            const auto& fh = f["horizons"];
-            for (size_t j = 0; j < fh.size(); ++j)
-              if (fh[j] == h) {
-                row.insert(row.end(), {fmt(f["fd_p"][j], 3), fmt(f["floor_p"][j], 3),
-                                       fmt(1000 * f["kid_p"][j].get<double>(), 2) + " +- " +
-                                           fmt(1000 * f["kid_p_std"][j].get<double>(), 2)});
-                rec["fd_p"] = f["fd_p"][j], rec["floor_p"] = f["floor_p"][j];
-                fs_.x.push_back(double(h)), fs_.y.push_back(f["fd_p"][j]);
-                fl.x.push_back(double(h)), fl.y.push_back(f["floor_p"][j]);
-              }
-          }
-          while (row.size() < t[0].size()) row.push_back("n/a");
-          t.push_back(row);
-          results["variants"]["h" + std::to_string(h)][set] = rec;
-          ps.x.push_back(double(h)), ps.y.push_back(s["psnr_p"][h - 1]);
-        }
-        (k == 0 ? held : unseen) = t;
-        psnr_plot.series.push_back(ps);
-        fd_plot.series.push_back(fs_);
-        fd_plot.series.push_back(fl);
-      }
-      if (file_exists(out + "/eval/predict_heldout.png")) report.image(out + "/eval/predict_heldout.png", "Predictions");
-    }
-    plots = {psnr_plot, fd_plot};
-    md << "Model: " << run << " (" << results["parameters"].get<int64_t>() << " parameters).\n\n";
-    emit_tables();
-  } else {
-    // One trained model per variant.
-    PlotSpec curves{"Training curves", "step", "training batch PSNR (dB)", {}};
-    for (const auto& v : vs) {
-      Json vcfg = cfg;
-      schema().merge(vcfg, v.overrides, "experiment variant " + v.id);
-      const std::string dir = out + "/" + v.id;
-      train_variant(vcfg, dir);
-      auto m = eval_cached(dir, dir + "/eval", vcfg["eval"]);
-      Json r = {{"label", v.label}, {"parameters", run_parameters(dir)}, {"overrides", v.overrides}};
-      for (const char* set : {"heldout_episodes", "unseen_mazes"}) r[set] = summarize(m, set);
-      if (opt.name == "scaling") {
-        const int64_t pairs = opt.preset == "full" ? 100 : 20;
-        Json pm;
-        const auto pdir = dir + "/plan";
-        const std::vector<std::string> planners = {"greedy", "sight", "lrta"};
-        auto cached = [&] {
-          if (!newer(pdir + "/metrics.json", dir + "/checkpoint.pt")) return false;
-          pm = load_json(pdir + "/metrics.json");
-          if (pm.value("pairs", 0) != pairs) return false;
-          for (const auto& p : planners)
-            if (!pm["unseen_mazes"].contains(p)) return false;
-          return true;
-        };
-        if (!cached()) {
-          std::cerr << "gcq experiment: planning with " << dir << "\n";
-          pm = evaluate_planning(dir, pdir, pairs, planners, PlanOptions{"", 200});
-          pm["pairs"] = pairs;
-          save_json(pdir + "/metrics.json", pm);
-        }
-        for (const char* set : {"training_mazes", "unseen_mazes"})
-          for (const auto& planner : planners) r["planning"][set][planner] = pm[set][planner]["success"];
-        r["planning"]["pairs"] = pairs;
-      }
-      const auto log = MetricsLog(dir + "/metrics.jsonl").read();
-      PlotSeries c{v.id, {}, {}};
-      for (const auto& row : log) c.x.push_back(row["step"].get<double>()), c.y.push_back(row["psnr"].get<double>());
-      curves.series.push_back(c);
-      if (m.contains("heldout_episodes") && v.overrides.contains("model") && v.overrides["model"].contains("action_scale")) {
-        // The scale the variant learned (mean over the moving modules), from its last log line.
-        if (!log.empty() && log.back().contains("action_scale_moving")) r["learned_action_scale"] = log.back()["action_scale_moving"];
-      }
-      results["variants"][v.id] = r;
-    }
-    plots.push_back(curves);
-    held = variant_table(vs, results, "heldout_episodes", ex.axis, H);
-    unseen = variant_table(vs, results, "unseen_mazes", ex.axis, H);
-    emit_tables();
-    if (opt.name == "codes") {
-      for (const auto& v : vs)
-        if (results["variants"][v.id].contains("learned_action_scale"))
-          md << "\nLearned action scale (" << v.id << ", mean over moving modules): "
-             << fmt(results["variants"][v.id]["learned_action_scale"].get<double>(), 3) << " moves per action (1 = the method).\n";
-    }
-    if (opt.name == "scaling") {
-      const int64_t pairs = results["variants"][vs[0].id]["planning"]["pairs"];
-      Table t = {{"model", "params"}};
-      for (const char* pl : {"greedy", "sight", "lrta"})
-        t[0].push_back(std::string(pl) + ": training mazes"), t[0].push_back(std::string(pl) + ": unseen");
-      for (const auto& v : vs) {
-        const auto& r = results["variants"][v.id];
-        const auto& p = r["planning"];
-        t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>())});
-        for (const char* pl : {"greedy", "sight", "lrta"})
-          for (const char* set : {"training_mazes", "unseen_mazes"})
-            t.back().push_back(std::to_string(p[set][pl].get<int64_t>()) + "/" + std::to_string(pairs));
-      }
-      md << "\n## Ours: planning success (goals in training mazes / unseen mazes)\n\n" << markdown_table(t);
-      report.heading("Planning success");
-      report.table(t);
-    }
-    if (opt.name == "action-noise" || opt.name == "scaling") {
-      const std::string x_axis = opt.name == "scaling" ? "parameters" : ex.axis;
-      PlotSpec fdp{"FD-gcqnet of predictions (held-out episodes)", x_axis, "FD-gcqnet", {{"FD-gcqnet p", {}, {}}, {"floor", {}, {}}}};
-      PlotSpec pp{"Prediction PSNR (held-out episodes)", x_axis, "PSNR (dB)", {{"PSNRp mean", {}, {}}}};
-      for (const auto& v : vs) {
-        const auto& r = results["variants"][v.id];
-        const double x = opt.name == "scaling" ? double(r["parameters"].get<int64_t>()) : v.x;
-        const auto& s = r["heldout_episodes"];
-        pp.series[0].x.push_back(x), pp.series[0].y.push_back(s["psnr_p_mean"]);
-        if (s.contains("fd_p_mean")) {
-          fdp.series[0].x.push_back(x), fdp.series[0].y.push_back(s["fd_p_mean"]);
-          fdp.series[1].x.push_back(x), fdp.series[1].y.push_back(s["floor_p_mean"]);
-        }
-      }
-      plots.push_back(pp);
-      if (!fdp.series[0].x.empty()) plots.push_back(fdp);
-    }
-  }
-  md << "\n## The paper's figures (its datasets and model sizes, not this run)\n\n" << ex.paper;
-  report.heading("The paper's figures (its datasets and model sizes, not this run)");
-  add_markdown(report, ex.paper);
-  int k = 0;
-  report.heading("Plots");
-  for (auto& p : plots) {
-    bool any = false;
-    for (const auto& s : p.series) any = any || s.x.size() >= 1;
-    if (!any) continue;
-    const auto png = out + "/plot" + std::to_string(k++) + ".png";
-    plot_lines(png, p);
-    report.image(png, p.title);
-  }
-  report.json(results, "results.json");
-  save_json(out + "/results.json", results);
-  const auto text = md.str();
-  atomic_write(out + "/results.md", [&](std::ostream& o) { o << text; });
-  report.write(out + "/report.html");
+  Writeup w{{{"experiment", opt.name}, {"title", ex.title}, {"preset", opt.preset}, {"variants", Json::object()}},
+            HtmlReport("gcq experiment " + opt.name + " (" + opt.preset + "): " + ex.title), {}, {}, {}, {}};
+  w.md << "# " << ex.title << "\n\n`gcq experiment " << opt.name << " --preset " << opt.preset << "`, built-in 2D maze ("
+       << rc.data.cells << "x" << rc.data.cells << " cells, " << rc.data.image << " px), "
+       << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR. FD-gcqnet: "
+       << "Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's FIDs), with the "
+       << "real-vs-real floor.\n\n";
+  if (opt.name == "init-length" || opt.name == "pred-length") single_model_sweep(opt, ex, cfg, out, H, w);
+  else per_variant_runs(opt, ex, vs, cfg, out, H, w);
+  const auto text = finish_writeup(ex, out, w);
   std::cout << text << "\nwrote " << out << "/results.md, results.json and report.html\n";
-  return results;
+  return w.results;
 }
 
 }  // namespace gcq
