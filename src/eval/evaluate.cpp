@@ -289,79 +289,58 @@ Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, const Dataset& data
 
 }  // namespace
 
-Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides) {
-  Json cfg;
-  auto model = load_world_model(run_dir, &cfg);
-  schema().merge(cfg, overrides, "command line");
-  const RunConfig rc = run_config(cfg);
-  torch::NoGradGuard no_grad;
-  const int64_t L = rc.eval.context, H = rc.eval.horizon;
-  GCQ_CHECK(L >= 1 && H >= 1, "gcq eval", "eval.context and eval.horizon must be >= 1");
-  make_dirs(out_dir);
-  Json metrics = {{"psnr", "dB, mean over images of the per-image PSNR, data range 1"},
-                  {"ssim", "Gaussian 11x11, sigma 1.5, K1 0.01, K2 0.03"},
-                  {"context", L},
-                  {"horizon", H},
-                  {"run", run_dir}};
-  const auto dataset = make_dataset(rc);
-  PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
-  std::map<std::string, PlotSpec> frame_plots;  // per set: the dataset's "right" metrics, model and repeat-last
-  std::vector<std::string> rights;  // the dataset's "right" metrics (higher is better), for the plot and the table
-  for (const auto& m : dataset->frame_metrics())
+// The horizon plots of an evaluation's metrics (PSNR, SSIM, the dataset's "right" frame
+// metrics per set, each beside the repeat-last-frame row; feature distances with their floor):
+// a pure function of metrics.json. Returns the feature-distance PNGs with their captions.
+std::vector<std::pair<std::string, std::string>> write_eval_plots(const Json& metrics, const Dataset& dataset,
+                                                                  const std::string& out_dir) {
+  const int64_t H = metrics["horizon"].get<int64_t>();
+  std::vector<double> xs(H);
+  for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
+  std::vector<std::string> rights;  // the dataset's "right" metrics (higher is better)
+  for (const auto& m : dataset.frame_metrics())
     if (m.size() < 6 || m.substr(m.size() - 6) != "_error") rights.push_back(m);
-  metrics["frame_metrics"] = dataset->frame_metrics();
+  PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
   PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
-  for (bool unseen : {false, true}) {
-    const std::string name = unseen ? "unseen_mazes" : "heldout_episodes";
-    metrics[name] = evaluate_set(model, rc, *dataset, unseen);
+  for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
     const auto& set = metrics[name];
-    std::vector<double> xs(H);
-    for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
     psnr_plot.series.push_back({name, xs, set["psnr_p"].get<std::vector<double>>()});
-    psnr_plot.series.push_back({name + " repeat last frame", xs, set["repeat_last"]["psnr_p"].get<std::vector<double>>()});
-    auto& plot = frame_plots[name];
-    plot = {name + ": frame metrics against horizon", "prediction step", "fraction of frames", {}};
+    psnr_plot.series.push_back({std::string(name) + " repeat last frame", xs, set["repeat_last"]["psnr_p"].get<std::vector<double>>()});
+    ssim_plot.series.push_back({name, xs, set["ssim_p"].get<std::vector<double>>()});
+    PlotSpec plot{std::string(name) + ": frame metrics against horizon", "prediction step", "fraction of frames", {}};
     for (const auto& m : rights) {
       plot.series.push_back({m, xs, set[m + "_p"].get<std::vector<double>>()});
       plot.series.push_back({m + ", repeat last frame", xs, set["repeat_last"][m + "_p"].get<std::vector<double>>()});
     }
-    ssim_plot.series.push_back({name, xs, set["ssim_p"].get<std::vector<double>>()});
+    plot_lines(out_dir + "/frames_horizon_" + name + ".png", plot);
   }
-  // Feature distances per horizon, with the real-vs-real floor.
-  std::vector<int64_t> fd_h;
-  for (const int64_t h : rc.eval.fd_horizons)
-    if (h <= H) fd_h.push_back(h);
-  const bool fd = rc.eval.fd && !fd_h.empty();
-  std::vector<std::pair<std::string, std::string>> fd_pngs;
-  if (fd) {
-    const auto nets = eval_feature_extractors(rc.eval);
-    for (const char* name : {"heldout_episodes", "unseen_mazes"})  // every net, from one pass over the episodes
-      metrics[name]["fd"] = fd_metrics(model, rc, std::string(name) == "unseen_mazes", fd_h, nets);
-    const std::vector<double> xs(fd_h.begin(), fd_h.end());
-    for (const auto& net : nets) {
-      PlotSpec plot{net->fd_label() + " of predictions against horizon", "prediction step", net->fd_label(), {}};
-      for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
-        const auto& mine = metrics[name]["fd"][net->name()];
-        plot.series.push_back({name, xs, mine["fd_p"].get<std::vector<double>>()});
-        plot.series.push_back({std::string(name) + " real-vs-real floor", xs, mine["floor_p"].get<std::vector<double>>()});
-      }
-      const std::string png = out_dir + "/fd_horizon_" + net->name() + ".png";
-      plot_lines(png, plot);
-      fd_pngs.emplace_back(png, plot.title + " (floor: true frames against true frames of other episodes)");
-    }
-  }
-  // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
-  const int64_t M = rc.model.static_modules + rc.model.moving_modules;
-  const int64_t Kc = model->quantizer().codebook().size();
-  metrics["bits_per_clip"] = {{"frames", L + H},
-                              {"gcq", bits_per_clip(M, Kc, L + H, false)},
-                              {"per_frame_vq", bits_per_clip(M, Kc, L + H, true)},
-                              {"note", "M log2 K per clip given the actions, against T M log2 K for per-frame VQ with the same M codes of K entries"}};
-  save_json(out_dir + "/metrics.json", metrics);
   plot_lines(out_dir + "/psnr_horizon.png", psnr_plot);
-  for (const auto& [name, plot] : frame_plots) plot_lines(out_dir + "/frames_horizon_" + name + ".png", plot);
   plot_lines(out_dir + "/ssim_horizon.png", ssim_plot);
+  std::vector<std::pair<std::string, std::string>> fd_pngs;
+  if (!metrics["heldout_episodes"].contains("fd")) return fd_pngs;
+  for (const auto& [net, first] : metrics["heldout_episodes"]["fd"].items()) {
+    const std::vector<double> hx = first["horizons"].get<std::vector<double>>();
+    const std::string label = first["label"].get<std::string>();
+    PlotSpec plot{label + " of predictions against horizon", "prediction step", label, {}};
+    for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+      const auto& mine = metrics[name]["fd"][net];
+      plot.series.push_back({name, hx, mine["fd_p"].get<std::vector<double>>()});
+      plot.series.push_back({std::string(name) + " real-vs-real floor", hx, mine["floor_p"].get<std::vector<double>>()});
+    }
+    const std::string png = out_dir + "/fd_horizon_" + net + ".png";
+    plot_lines(png, plot);
+    fd_pngs.emplace_back(png, plot.title + " (floor: true frames against true frames of other episodes)");
+  }
+  return fd_pngs;
+}
 
+// report.html of an evaluation: its tables, the plots, prediction strips and bumps drawn with
+// the model, and the run's training curves.
+void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset& dataset, const Json& metrics,
+                       const std::vector<std::pair<std::string, std::string>>& fd_pngs, const std::string& run_dir,
+                       const std::string& out_dir) {
+  const int64_t L = rc.eval.context, H = rc.eval.horizon;
+  const bool fd = metrics["heldout_episodes"].contains("fd");
   // The report: tables, plots, prediction strips, bump images, training curves.
   HtmlReport report("gcq eval: " + run_dir);
   report.paragraph("PSNR is the mean over images of the per-image PSNR (data range 1). SSIM: Gaussian window 11x11, "
@@ -371,7 +350,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   // Per dataset metric: in context (reconstruction), at H = 1 and at H.
   const std::string hs = "H=" + std::to_string(H);
   std::vector<std::string> head = {"set", "predictor", "episodes", "PSNRr (dB)", "PSNRp H=1", "PSNRp " + hs};
-  for (const auto& f : dataset->frame_metrics()) head.insert(head.end(), {f + " r", f + " H=1", f + " " + hs});
+  for (const auto& f : dataset.frame_metrics()) head.insert(head.end(), {f + " r", f + " H=1", f + " " + hs});
   Table summary = {head};
   for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
     const auto& m = metrics[name];
@@ -379,7 +358,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
       const auto& p = repeat ? m["repeat_last"] : m;
       std::vector<std::string> row = {name, repeat ? "repeat last frame" : "GCQ", std::to_string(m["episodes"].get<int64_t>()),
                                       repeat ? "" : fmt(m["psnr_r"]), fmt(p["psnr_p"][0]), fmt(p["psnr_p"][H - 1])};
-      for (const auto& f : dataset->frame_metrics()) {
+      for (const auto& f : dataset.frame_metrics()) {
         const bool error = f.size() >= 6 && f.substr(f.size() - 6) == "_error";
         auto cell = [&](const Json& v) { return error ? fmt(100 * v.get<double>(), 3) + "%" : pct(v); };
         row.insert(row.end(), {repeat ? "" : cell(m[f + "_r"]), cell(p[f + "_p"][0]), cell(p[f + "_p"][H - 1])});
@@ -397,7 +376,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                          pct(q["clip_agreement_prediction"]), per});
   }
   report.heading("Reconstruction and prediction");
-  report.paragraph(dataset->frame_metrics_help() + " Every figure stands next to the repeat-last-frame predictor (the "
+  report.paragraph(dataset.frame_metrics_help() + " Every figure stands next to the repeat-last-frame predictor (the "
                    "last context frame, repeated).");
   report.table(summary);
   report.heading("The cognitive map");
@@ -414,8 +393,8 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
     for (const char* name : {"heldout_episodes", "unseen_mazes"})
       for (auto& [net, m] : metrics[name]["fd"].items()) {
         Table t = {{"horizon", m["label"].get<std::string>() + " p", "floor", "KID p (x1000)"}};
-        for (size_t k = 0; k < fd_h.size(); ++k)
-          t.push_back({std::to_string(fd_h[k]), fmt(m["fd_p"][k], 3), fmt(m["floor_p"][k], 3),
+        for (size_t k = 0; k < m["horizons"].size(); ++k)
+          t.push_back({std::to_string(m["horizons"][k].get<int64_t>()), fmt(m["fd_p"][k], 3), fmt(m["floor_p"][k], 3),
                        fmt(1000 * m["kid_p"][k].get<double>(), 2) + " +- " + fmt(1000 * m["kid_p_std"][k].get<double>(), 2)});
         t.push_back({"reconstruction", fmt(m["fd_r"], 3), fmt(m["floor_r"], 3), ""});
         t.push_back({"uniform noise images", fmt(m["noise"], 3), "", ""});
@@ -426,7 +405,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   report.heading("Curves");
   report.image(out_dir + "/psnr_horizon.png", "Prediction PSNR against horizon");
   report.image(out_dir + "/ssim_horizon.png", "Prediction SSIM against horizon");
-  for (const auto& [name, plot] : frame_plots)
+  for (const std::string name : {"heldout_episodes", "unseen_mazes"})
     report.image(out_dir + "/frames_horizon_" + name + ".png",
                  name + ": the dataset's frame metrics of the predictions and of repeating the last frame");
   report.heading("Bits per clip");
@@ -436,7 +415,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   predict_strips(model, rc, out_dir, 4, L, std::min<int64_t>(H, 16), false);
   report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
   {
-    const auto data = dataset->heldout(false, L + 8, 1);
+    const auto data = dataset.heldout(false, L + 8, 1);
     bump_image(model, rc, data, L, out_dir + "/bumps.png");
     report.image(out_dir + "/bumps.png", "Matched CANN bumps of the moving modules (rows), frame by frame (columns; the first " +
                                              std::to_string(L) + " matched, the rest shifted by the actions), above the frames");
@@ -446,6 +425,45 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   for (const auto& [png, cap] : curves) report.image(png, cap);
   report.json(metrics, "metrics.json");
   report.write(out_dir + "/report.html");
+}
+
+Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides) {
+  Json cfg;
+  auto model = load_world_model(run_dir, &cfg);
+  schema().merge(cfg, overrides, "command line");
+  const RunConfig rc = run_config(cfg);
+  torch::NoGradGuard no_grad;
+  const int64_t L = rc.eval.context, H = rc.eval.horizon;
+  GCQ_CHECK(L >= 1 && H >= 1, "gcq eval", "eval.context and eval.horizon must be >= 1");
+  make_dirs(out_dir);
+  Json metrics = {{"psnr", "dB, mean over images of the per-image PSNR, data range 1"},
+                  {"ssim", "Gaussian 11x11, sigma 1.5, K1 0.01, K2 0.03"},
+                  {"context", L},
+                  {"horizon", H},
+                  {"run", run_dir}};
+  const auto dataset = make_dataset(rc);
+  metrics["frame_metrics"] = dataset->frame_metrics();
+  for (bool unseen : {false, true})
+    metrics[unseen ? "unseen_mazes" : "heldout_episodes"] = evaluate_set(model, rc, *dataset, unseen);
+  // Feature distances per horizon, with the real-vs-real floor.
+  std::vector<int64_t> fd_h;
+  for (const int64_t h : rc.eval.fd_horizons)
+    if (h <= H) fd_h.push_back(h);
+  if (rc.eval.fd && !fd_h.empty()) {
+    const auto nets = eval_feature_extractors(rc.eval);
+    for (const char* name : {"heldout_episodes", "unseen_mazes"})  // every net, from one pass over the episodes
+      metrics[name]["fd"] = fd_metrics(model, rc, std::string(name) == "unseen_mazes", fd_h, nets);
+  }
+  // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
+  const int64_t M = rc.model.static_modules + rc.model.moving_modules;
+  const int64_t Kc = model->quantizer().codebook().size();
+  metrics["bits_per_clip"] = {{"frames", L + H},
+                              {"gcq", bits_per_clip(M, Kc, L + H, false)},
+                              {"per_frame_vq", bits_per_clip(M, Kc, L + H, true)},
+                              {"note", "M log2 K per clip given the actions, against T M log2 K for per-frame VQ with the same M codes of K entries"}};
+  save_json(out_dir + "/metrics.json", metrics);
+  const auto fd_pngs = write_eval_plots(metrics, *dataset, out_dir);
+  write_eval_report(model, rc, *dataset, metrics, fd_pngs, run_dir, out_dir);
   return metrics;
 }
 
