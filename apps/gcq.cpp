@@ -15,6 +15,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
+#include "gcq/data/dataset.h"
 #include "gcq/data/maze.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/features.h"
@@ -304,7 +305,7 @@ struct EvalCommand : Command {
     auto figures = [&](const Json& at, const std::string& prefix, const std::string& suffix) {
       std::string out;
       for (const auto& n : names) {
-        const bool error = n.size() >= 6 && n.substr(n.size() - 6) == "_error";
+        const bool error = gcq::is_error_metric(n);
         out += ", " + n + " " + gcq::fmt(100 * at[prefix + n + suffix].get<double>(), error ? 3 : 1) + "%";
       }
       return out;

@@ -82,13 +82,13 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     for (const auto& name : ds->frame_metrics()) {
       ASSERT_TRUE(m.count(name)) << name;
       EXPECT_EQ(m.at(name).sizes(), torch::IntArrayRef({E, L})) << name;
-      const bool error = name.size() > 6 && name.substr(name.size() - 6) == "_error";
+      const bool error = is_error_metric(name);
       EXPECT_TRUE(torch::all(m.at(name) == (error ? 0.0 : 1.0)).item<bool>()) << name;
     }
     // ... and on blank frames, below 1.
     const auto blank = ds->score(torch::zeros_like(train.frames), train.frames, train.state);
     for (const auto& name : ds->frame_metrics()) {
-      const bool error = name.size() > 6 && name.substr(name.size() - 6) == "_error";
+      const bool error = is_error_metric(name);
       if (!error) {
         EXPECT_LT(blank.at(name).mean().item<double>(), 1.0) << name;
       }

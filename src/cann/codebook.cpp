@@ -216,6 +216,13 @@ ActionMap action_map_from_json(const nlohmann::json& j, int64_t num_modules) {
   return map;
 }
 
+std::vector<int64_t> ActionMap::moving_modules() const {
+  std::vector<int64_t> m;
+  for (int64_t i = 0; i < num_modules(); ++i)
+    if (module_group[i] >= 0) m.push_back(i);
+  return m;
+}
+
 ActionMap action_map(const ActionOptions& o, int64_t num_modules) {
   nlohmann::json j = {{"groups", o.groups}, {"layout", o.layout}, {"table", o.table}, {"step", o.step}};
   // "static" is only meaningful with a named layout; the default 0 is dropped for explicit lists.

@@ -56,13 +56,12 @@ namespace {
 // Frechet distances (and KID) of predicted frames at the given horizons against the true
 // frames, from eval.fd_episodes episodes, with the real-vs-real floor: the same distance
 // between the true frames and as many true frames of other episodes (same distribution).
-Json fd_metrics(GcqWorldModel& model, const RunConfig& rc, bool unseen, const std::vector<int64_t>& horizons,
+Json fd_metrics(GcqWorldModel& model, const RunConfig& rc, const Dataset& dataset, bool unseen, const std::vector<int64_t>& horizons,
                 const std::vector<std::unique_ptr<FeatureExtractor>>& nets) {
   const int64_t L = rc.eval.context, batch = rc.eval.batch, E = rc.eval.fd_episodes;
   const int64_t H = *std::max_element(horizons.begin(), horizons.end());
-  const auto dataset = make_dataset(rc);
-  const auto data = dataset->heldout(unseen, L + H, E);
-  const auto other = dataset->heldout(unseen, L + H, E, /*draw=*/1);  // other episodes of the same distribution
+  const auto data = dataset.heldout(unseen, L + H, E);
+  const auto other = dataset.heldout(unseen, L + H, E, /*draw=*/1);  // other episodes of the same distribution
   const int64_t n = std::min({E, data.episodes(), other.episodes()});
   const int64_t K = static_cast<int64_t>(horizons.size());
   std::vector<std::vector<torch::Tensor>> pred(K), truth(K), real(K);
@@ -222,10 +221,7 @@ Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, const Dataset& data
   const int64_t E = std::min<int64_t>(data.episodes(), rc.eval.episodes);
   HorizonScores rec_s(dataset, L), pred_s(dataset, H), repeat_s(dataset, H);
   std::vector<torch::Tensor> used;
-  std::vector<int64_t> moving;
-  const auto& map = model->quantizer().action_map();
-  for (int64_t m = 0; m < map.num_modules(); ++m)
-    if (map.module_group[m] >= 0) moving.push_back(m);
+  const auto moving = model->quantizer().action_map().moving_modules();
   MapEquivariance in_context, beyond;
   for (int64_t e0 = 0; e0 < E; e0 += batch) {
     const int64_t b = std::min(batch, E - e0);
@@ -299,7 +295,7 @@ std::vector<std::pair<std::string, std::string>> write_eval_plots(const Json& me
   for (int64_t h = 0; h < H; ++h) xs[h] = static_cast<double>(h + 1);
   std::vector<std::string> rights;  // the dataset's "right" metrics (higher is better)
   for (const auto& m : dataset.frame_metrics())
-    if (m.size() < 6 || m.substr(m.size() - 6) != "_error") rights.push_back(m);
+    if (!is_error_metric(m)) rights.push_back(m);
   PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
   PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
   for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
@@ -359,7 +355,7 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
       std::vector<std::string> row = {name, repeat ? "repeat last frame" : "GCQ", std::to_string(m["episodes"].get<int64_t>()),
                                       repeat ? "" : fmt(m["psnr_r"]), fmt(p["psnr_p"][0]), fmt(p["psnr_p"][H - 1])};
       for (const auto& f : dataset.frame_metrics()) {
-        const bool error = f.size() >= 6 && f.substr(f.size() - 6) == "_error";
+        const bool error = is_error_metric(f);
         auto cell = [&](const Json& v) { return error ? fmt(100 * v.get<double>(), 3) + "%" : pct(v); };
         row.insert(row.end(), {repeat ? "" : cell(m[f + "_r"]), cell(p[f + "_p"][0]), cell(p[f + "_p"][H - 1])});
       }
@@ -452,7 +448,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   if (rc.eval.fd && !fd_h.empty()) {
     const auto nets = eval_feature_extractors(rc.eval);
     for (const char* name : {"heldout_episodes", "unseen_mazes"})  // every net, from one pass over the episodes
-      metrics[name]["fd"] = fd_metrics(model, rc, std::string(name) == "unseen_mazes", fd_h, nets);
+      metrics[name]["fd"] = fd_metrics(model, rc, *dataset, std::string(name) == "unseen_mazes", fd_h, nets);
   }
   // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
   const int64_t M = rc.model.static_modules + rc.model.moving_modules;

@@ -197,7 +197,10 @@ ActionMap model_action_map(const Dataset& data, const ModelOptions& m) {
 
 ActionMap model_action_map(const RunConfig& rc) { return model_action_map(*make_dataset(rc), rc.model); }
 
-BackboneConfig backbone_config(const RunConfig& rc) {
+namespace {
+
+// The backbone of the config, on `data`'s patch-grid phase when model.patch_shift is -1.
+BackboneConfig backbone_config_for(const RunConfig& rc, const Dataset& data) {
   const auto& m = rc.model;
   BackboneConfig b;
   b.name = m.backbone;
@@ -214,13 +217,18 @@ BackboneConfig backbone_config(const RunConfig& rc) {
   b.spatial = m.spatial;
   b.shift = m.patch_shift;
   // -1: the dataset's grid phase for transformer patches (the ResNet has no patch grid).
-  if (b.shift < 0) b.shift = b.name != "resnet" ? make_dataset(rc)->patch_phase(b.patch) : 0;
+  if (b.shift < 0) b.shift = b.name != "resnet" ? data.patch_phase(b.patch) : 0;
   return b;
 }
 
+}  // namespace
+
+BackboneConfig backbone_config(const RunConfig& rc) { return backbone_config_for(rc, *make_dataset(rc)); }
+
 GcqWorldModel build_world_model(const RunConfig& rc) {
   const auto& m = rc.model;
-  return GcqWorldModel(backbone_config(rc), Codebook(rc.codebook), model_action_map(rc), rc.quantizer,
+  const auto data = make_dataset(rc);
+  return GcqWorldModel(backbone_config_for(rc, *data), Codebook(rc.codebook), model_action_map(*data, m), rc.quantizer,
                        WorldModelOptions{m.latent_norm, m.spatial_init, m.codes, m.action_scale == "learnable"});
 }
 

@@ -7,13 +7,6 @@
 
 namespace gcq {
 
-std::vector<int64_t> moving_modules(const ActionMap& map) {
-  std::vector<int64_t> m;
-  for (int64_t i = 0; i < map.num_modules(); ++i)
-    if (map.module_group[i] >= 0) m.push_back(i);
-  return m;
-}
-
 int64_t stay_action(const torch::Tensor& disp) {
   for (int64_t a = 0; a < disp.size(0); ++a)
     if (disp[a].abs().sum().item<int64_t>() == 0) return a;
@@ -56,7 +49,7 @@ int64_t difference_action(const Codebook& cb, const ActionMap& map, const torch:
 }
 
 CodePlanner::CodePlanner(const PlanContext& ctx)
-    : ctx_(ctx), modules_(moving_modules(ctx.map)), disp_(ctx.map.displacements()), actions_(ctx.map.num_actions()) {
+    : ctx_(ctx), modules_(ctx.map.moving_modules()), disp_(ctx.map.displacements()), actions_(ctx.map.num_actions()) {
   GCQ_CHECK(!modules_.empty(), "gcq plan", "the action map has no moving modules: nothing to plan with");
 }
 

@@ -17,7 +17,7 @@ namespace gcq {
 torch::Tensor recover_actions(const Codebook& codebook, const ActionMap& map, const torch::Tensor& codes) {
   GCQ_CHECK(codes.dim() == 2 && codes.size(1) == map.num_modules(), "gcq::recover_actions",
             "codes must be (T, M = " << map.num_modules() << "), got " << shape_str(codes.sizes()));
-  const auto modules = moving_modules(map);
+  const auto modules = map.moving_modules();
   const auto disp = map.displacements();
   const int64_t T = codes.size(0), stay = stay_action(disp);
   auto out = torch::zeros({std::max<int64_t>(T - 1, 0)}, torch::kInt64);

@@ -12,12 +12,12 @@ namespace gcq {
 const std::vector<PlannerInfo>& planner_registry() {
   static const std::vector<PlannerInfo> registry = {
       {"greedy", "the paper's Eq. 11: the action that brings the codes closest to the goal's, until none does", true,
-       false, make_greedy_planner},
-      {"map", "ours: the first move of a shortest route on the code torus, walls found by meeting them", true, false,
+       make_greedy_planner},
+      {"map", "ours: the first move of a shortest route on the code torus, walls found by meeting them", true,
        make_map_planner},
       {"sight", "ours, a maze-specific pixel heuristic: map with walls seen in the image's fitted cell grid", false,
-       true, make_sight_planner},
-      {"lrta", "ours: Learning Real-Time A* on the code torus (constant work a step)", true, false,
+       make_sight_planner},
+      {"lrta", "ours: Learning Real-Time A* on the code torus (constant work a step)", true,
        make_lrta_planner},
   };
   return registry;

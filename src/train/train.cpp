@@ -117,10 +117,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   const double beta = tr.beta, change_weight = tr.change_weight;
   const double gamma = tr.gamma, action_noise = tr.action_noise;
   const double rare_weight = tr.rare_weight, frame_tie = tr.frame_tie;
-  std::vector<int64_t> moving_list;
-  for (int64_t m = 0; m < model->quantizer().action_map().num_modules(); ++m)
-    if (model->quantizer().action_map().module_group[m] >= 0) moving_list.push_back(m);
-  const auto moving = torch::tensor(moving_list, torch::kInt64);
+  const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
   const bool prefix = tr.prefix;
   const int64_t log_every = tr.log_every, ckpt_every = tr.checkpoint_every;
   std::cerr << "gcq train: " << parameter_count(*model->encoder()) << " encoder + " << parameter_count(*model->decoder())

@@ -83,6 +83,7 @@ struct ActionMap {
 
   int64_t num_actions() const { return static_cast<int64_t>(moves.size()); }
   int64_t num_modules() const { return static_cast<int64_t>(module_group.size()); }
+  std::vector<int64_t> moving_modules() const;  // the modules of some group, in order
   // Checks: groups in [-1, G), every action defines one move per group, no two actions map to
   // the same moves (injective, hence A <= 5^G), step >= 1. Throws naming the offending entry.
   void validate() const;

@@ -70,13 +70,6 @@ struct Read {
     field = section.at(name).template get<F>();
   }
 };
-struct Write {
-  Json& out;
-  template <class F>
-  void operator()(F& field, const char* name, const std::string&, const Check&) {
-    out[name] = Json(field);
-  }
-};
 }  // namespace section_detail
 
 template <class T, class... Args>
@@ -94,13 +87,6 @@ T read_section(const Json& cfg, const std::string& prefix) {
   return out;
 }
 
-template <class T>
-Json section_json(T section) {
-  Json out = Json::object();
-  section_detail::Write w{out};
-  section.visit(w);
-  return out;
-}
 
 // "a, b, c" (quote: "'a', 'b', 'c'"), for help texts and errors that list a registry's names.
 std::string join_names(const std::vector<std::string>& names, bool quote = false);

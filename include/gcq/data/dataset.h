@@ -54,6 +54,11 @@ class Dataset {
   virtual int64_t patch_phase(int64_t patch) const { return 0; }
 };
 
+// Whether a frame metric is an error (lower is better): its name ends in "_error".
+inline bool is_error_metric(const std::string& name) {
+  return name.size() >= 6 && name.compare(name.size() - 6, 6, "_error") == 0;
+}
+
 struct DatasetInfo {
   std::string name;
   std::string help;

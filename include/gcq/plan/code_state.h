@@ -14,7 +14,6 @@ namespace gcq {
 
 using CodeState = std::vector<int64_t>;  // codes of the moving modules
 
-std::vector<int64_t> moving_modules(const ActionMap& map);
 // The first action that moves no module; an error when there is none.
 int64_t stay_action(const torch::Tensor& displacements);
 // Codes (M) -> the state of `modules`.

@@ -76,9 +76,8 @@ class Planner {
 
 struct PlannerInfo {
   std::string name;
-  std::string help;
+  std::string help;        // a pixel heuristic (reading the image beyond the codes) says so here
   bool reads_codes_only;  // decides from codes alone: `gcq plan` also runs it with perfect codes (its ceiling)
-  bool pixel_heuristic;   // reads the image beyond the codes (labelled as such; never a headline figure)
   std::unique_ptr<Planner> (*make)(const PlanContext&);
 };
 
