@@ -310,7 +310,7 @@ struct EvalCommand : Command {
       }
       return out;
     };
-    for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+    for (const char* set : {gcq::kHeldoutSet, gcq::kUnseenSet}) {
       const auto& s = m[set];
       std::cout << set << ": PSNRr " << gcq::fmt(s["psnr_r"].get<double>(), 2) << " dB" << figures(s, "", "_r")
                 << " in context";
@@ -355,7 +355,7 @@ struct PlanCommand : Command {
   int64_t pairs = 100, max_steps = 200, context = 1;
   bool ceiling = true;
   double loops = -1;
-  uint64_t maze_seed = 0;
+  uint64_t world = 0;
   CLI::Option* planner_opt = nullptr;
   void setup(CLI::App& sub) override {
     // Planners, their order and their help come from the registry.
@@ -366,7 +366,7 @@ struct PlanCommand : Command {
     }
     sub.add_option("--run", run_dir, "run folder")->capture_default_str();
     sub.add_option("--out", out, "output folder (default: RUN/plan)");
-    sub.add_option("--pairs", pairs, "start/goal pairs per maze set")->capture_default_str();
+    sub.add_option("--pairs", pairs, "start/goal pairs per set (training worlds, unseen worlds)")->capture_default_str();
     planner_opt = sub.add_option("--planner", planners, help)->capture_default_str();
     sub.add_option("--max-steps", max_steps, "step budget per episode")->capture_default_str();
     sub.add_option("--context", context,
@@ -378,10 +378,10 @@ struct PlanCommand : Command {
                    "displacement the moving modules share)")
         ->capture_default_str();
     sub.add_flag("!--no-ceiling", ceiling, "skip the ceiling rows (greedy, map and lrta with perfect codes on the same pairs)");
-    sub.add_option("--loops", loops, "evaluate in mazes with this fraction of extra passages (default: the run's)");
+    sub.add_option("--loops", loops, "maze: plan in mazes with this fraction of extra passages (default: the run's data.loops)");
     sub.add_option("--goal-image", goal_image, "one episode instead: the goal observation (PNG, RGB, data.image pixels)");
-    sub.add_option("--start", start, "with --goal-image: the agent's start cell ROW,COL")->capture_default_str();
-    sub.add_option("--maze-seed", maze_seed, "with --goal-image: the maze")->capture_default_str();
+    sub.add_option("--start", start, "with --goal-image: the agent's start state (maze: the cell ROW,COL)")->capture_default_str();
+    sub.add_option("--world", world, "with --goal-image: the world (0 .. data.mazes - 1: training mazes)")->capture_default_str();
     add_threads();
   }
   int run() override {
@@ -392,9 +392,11 @@ struct PlanCommand : Command {
       if (!p.empty()) names.push_back(p);
     const auto dir = out.empty() ? run_dir + "/plan" : out;
     if (!goal_image.empty()) return run_one(names, dir);
-    const auto m = gcq::evaluate_planning(run_dir, dir, pairs, names, {"", max_steps, context, goal_read}, loops, ceiling);
+    GCQ_CHECK(loops == -1 || (loops >= 0 && loops <= 1), "gcq plan", "--loops must be in [0, 1], got " << loops);
+    const gcq::Json data = loops >= 0 ? gcq::Json{{"loops", loops}} : gcq::Json::object();
+    const auto m = gcq::evaluate_planning(run_dir, dir, pairs, names, {"", max_steps, context, goal_read}, data, ceiling);
     save_options(app, dir);
-    for (const char* set : {"training_mazes", "unseen_mazes"})
+    for (const char* set : {gcq::kTrainingWorldsSet, gcq::kUnseenSet})
       for (const auto& [p, r] : m[set].items()) {
         std::printf("%s, %s: %lld/%lld reached, path %.2fx shortest (mean over successes), %lld within 1.5x, %.1f ms/step\n",
                     set, p.c_str(), static_cast<long long>(r["success"].get<int64_t>()), static_cast<long long>(pairs),
@@ -409,13 +411,8 @@ struct PlanCommand : Command {
   int run_one(std::vector<std::string> names, const std::string& dir) {
     if (planner_opt->count() == 0) names = {"map"};
     GCQ_CHECK(names.size() == 1, "gcq plan", "--goal-image runs one planner; got --planner " << planners);
-    int row = -1, col = -1;
-    char comma = 0;
-    std::stringstream cs(start);
-    GCQ_CHECK((cs >> row >> comma >> col) && comma == ',' && cs.peek() == EOF, "gcq plan",
-              "--start must be ROW,COL (two integers), got '" << start << "'");
     save_options(app, dir);
-    const auto r = gcq::plan_single(run_dir, dir + "/route.png", maze_seed, {row, col}, goal_image,
+    const auto r = gcq::plan_single(run_dir, dir + "/route.png", world, start, goal_image,
                                     {names[0], max_steps, context, goal_read});
     std::cout << (r["success"].get<bool>() ? "reached the goal" : "did not reach the goal") << " in " << r["steps"]
               << " steps (shortest " << r["shortest"] << ") -> " << r["route_png"].get<std::string>() << "\n";
@@ -437,7 +434,7 @@ struct InverseCommand : Command {
     const auto dir = out.empty() ? run_dir + "/inverse" : out;
     const auto m = gcq::evaluate_inverse(run_dir, dir, episodes);
     save_options(app, dir);
-    for (const char* set : {"heldout_episodes", "unseen_mazes"})
+    for (const char* set : {gcq::kHeldoutSet, gcq::kUnseenSet})
       std::printf("%s: actions recovered %.1f%% (moves only %.1f%%)\n", set, 100 * m[set]["accuracy"].get<double>(),
                   100 * m[set]["accuracy_moves"].get<double>());
     std::fflush(stdout);

@@ -60,7 +60,8 @@ int main(int argc, char** argv) {
     MazeConfig mc;
     mc.cells = cells;
     mc.image = 32;
-    MazeEnv env(mc);
+    MazeWorld world(mc);  // the Environment planners act in
+    MazeEnv& env = world.env();
     const auto read = oracle(env, cb, map);
     const auto draw = oracle_drawer(env, cb, map);
     // Buckets of BFS distance: short (<= cells), long (> cells).
@@ -74,10 +75,10 @@ int main(int argc, char** argv) {
       std::vector<double> t;
       for (const char* p : {"greedy", "map", "sight", "lrta"}) {
         env.set_agent(start);
-        t.push_back(plan_episode(model, map, env, goal_obs, {p, 40}).seconds_per_step);
+        t.push_back(plan_episode(model, map, world, goal_obs, {p, 40}).seconds_per_step);
       }
       env.set_agent(start);  // greedy quantizing the goal jointly with the current observation
-      t.push_back(plan_episode(model, map, env, goal_obs, {"greedy", 40, 1, "joint"}).seconds_per_step);
+      t.push_back(plan_episode(model, map, world, goal_obs, {"greedy", 40, 1, "joint"}).seconds_per_step);
       for (const char* p : {"greedy", "map", "sight", "lrta"}) {
         env.set_agent(start);
         // Oracle decisions are microseconds: repeat the episode to time them.
@@ -85,7 +86,7 @@ int main(int argc, char** argv) {
         int64_t steps = 0;
         for (int rep = 0; rep < 20; ++rep) {
           env.set_agent(start);
-          steps += std::max<int64_t>(1, plan_episode(read, cb, map, env, goal_obs, {p, 40}, draw).steps);
+          steps += std::max<int64_t>(1, plan_episode(read, cb, map, world, goal_obs, {p, 40}, draw).steps);
         }
         t.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / double(steps));
       }

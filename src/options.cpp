@@ -52,13 +52,5 @@ ActionMap action_map(const Json& cfg, int64_t num_modules) {
 
 QuantizerOptions quantizer_options(const Json& cfg) { return read_section<QuantizerOptions>(cfg, "quantizer"); }
 
-MazeDatasetConfig train_data_config(const Json& cfg) { return train_data_config(read_section<MazeDataOptions>(cfg, "data")); }
-
-MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps, int64_t episodes) {
-  return heldout_data_config(read_section<MazeDataOptions>(cfg, "data"), unseen_mazes, steps,
-                             episodes > 0 ? episodes : read_section<EvalOptions>(cfg, "eval").episodes);
-}
-
-MazeDataset training_dataset(const Json& cfg) { return training_dataset(read_section<MazeDataOptions>(cfg, "data")); }
 
 }  // namespace gcq

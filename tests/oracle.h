@@ -3,7 +3,7 @@
 // (rows along theta, columns along phi, as the maze action map moves them); static codes 0.
 #pragma once
 #include "gcq/cann/codebook.h"
-#include "gcq/data/maze.h"
+#include "gcq/data/maze_data.h"
 #include "gcq/plan/evaluate.h"
 #include "gcq/plan/inverse.h"
 #include "gcq/plan/readers.h"

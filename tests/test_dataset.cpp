@@ -1,6 +1,7 @@
 // Conformance of every registered dataset (data/dataset.h): shapes and dtypes of its
 // episodes, actions within the action map, determinism, disjoint splits, its frame metrics
-// on the truth itself, and the registry's agreement with the data.name option.
+// on the truth itself, its environment (when its actions are moves), and the registry's
+// agreement with the data.name option.
 #include <gtest/gtest.h>
 
 #include <set>
@@ -24,6 +25,72 @@ RunConfig small_config(const std::string& name) {
 // Episodes e of a and f of b show the same frames.
 bool same_frames(const Episodes& a, int64_t e, const Episodes& b, int64_t f) {
   return torch::equal(a.frames[e], b.frames[f]);
+}
+
+// The site change an action's move makes ("stay", "+theta", "-phi", ...): {dtheta, dphi}.
+std::array<int64_t, 2> move_of(const std::string& move) {
+  if (move == "stay") return {0, 0};
+  const int64_t sign = move[0] == '+' ? 1 : -1;
+  return move.substr(1) == "theta" ? std::array<int64_t, 2>{sign, 0} : std::array<int64_t, 2>{0, sign};
+}
+
+// The environment's conformance: observations of the dataset's frame shape, deterministic
+// pairs, states read back from observations, every action moving the agent's site by its
+// move on the torus (or not at all, when blocked), and distances that change by at most one
+// per step.
+void check_environment(const Dataset& ds, Environment& env) {
+  const int64_t H = ds.image(), C = ds.channels();
+  const auto moves = ds.action_moves();
+  EXPECT_GE(env.training_worlds(), 1);
+  auto other = ds.environment();
+  std::vector<int64_t> moved(moves.size(), 0);
+  for (bool unseen : {false, true})
+    for (int64_t i = 0; i < 6; ++i) {
+      env.reset_pair(unseen, i);
+      other->reset_pair(unseen, i);
+      const auto obs = env.observation();
+      EXPECT_EQ(obs.sizes(), torch::IntArrayRef({H, H, C}));
+      EXPECT_EQ(obs.scalar_type(), torch::kUInt8);
+      EXPECT_TRUE(torch::equal(obs, other->observation()));
+      EXPECT_EQ(env.agent(), other->agent());
+      EXPECT_EQ(env.goal(), other->goal());
+      EXPECT_NE(env.agent(), env.goal());
+      EXPECT_GE(env.distance(), 1);
+      EXPECT_EQ(env.read_state(obs, "test"), env.agent());
+      EXPECT_EQ(env.read_state(env.goal_observation(), "test"), env.goal());
+      const auto start = env.agent();
+      std::vector<WorldState> route = {start};
+      int64_t d = env.distance();
+      for (int64_t t = 0; t < 12; ++t) {
+        const int64_t a = (t * 7 + i) % static_cast<int64_t>(moves.size());
+        const auto before = env.site(env.agent());
+        const auto seen = env.step(a);
+        const auto after = env.site(env.agent());
+        EXPECT_TRUE(torch::equal(seen, env.observation()));
+        const auto step = move_of(moves[a]);
+        const bool stayed = before == after;
+        EXPECT_TRUE(stayed || (after[0] - before[0] == step[0] && after[1] - before[1] == step[1]))
+            << "action " << a << " (" << moves[a] << ")";
+        moved[a] += !stayed;
+        EXPECT_LE(std::abs(env.distance() - d), 1);
+        d = env.distance();
+        route.push_back(env.agent());
+      }
+      const auto picture = env.draw_route(start, route);
+      EXPECT_EQ(picture.dim(), 3);
+      EXPECT_EQ(picture.size(2), 3);
+      EXPECT_EQ(picture.scalar_type(), torch::kUInt8);
+    }
+  for (size_t a = 0; a < moves.size(); ++a) {
+    if (moves[a] == "stay") {
+      EXPECT_EQ(moved[a], 0) << "stay moved the agent";
+    } else {
+      EXPECT_GT(moved[a], 0) << "action " << a << " (" << moves[a] << ") never moved the agent";
+    }
+  }
+  EXPECT_NE(error_of([&] { env.parse_state("not a state", "--start"); }).find("--start"), std::string::npos);
+  EXPECT_NE(error_of([&] { env.read_state(torch::zeros({H, H, C}, torch::kUInt8), "blank.png"); }).find("blank.png"),
+            std::string::npos);
 }
 
 }  // namespace
@@ -93,6 +160,7 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
         EXPECT_LT(blank.at(name).mean().item<double>(), 1.0) << name;
       }
     }
+    if (auto env = ds->environment()) check_environment(*ds, *env);
   }
   // The option's choices are the registry's names.
   const auto* opt = schema().find("data.name");

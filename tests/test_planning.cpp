@@ -37,15 +37,18 @@ CodeDrawer oracle_drawer(const MazeEnv& env, const Codebook& cb, const ActionMap
 // `loops` of its inner walls removed, and the oracle reader of its codes (it holds
 // references to the members, so a World stays where it was made).
 struct World {
-  explicit World(double loops = 0.0) : env(MazeConfig{7, 32, loops}) {}
+  explicit World(double loops = 0.0) : world(MazeConfig{7, 32, loops}) {}
   World(const World&) = delete;
   World& operator=(const World&) = delete;
   const Json cfg = small_config();
   const ActionMap map = model_action_map(cfg);
   const Codebook cb{codebook_config(cfg)};
-  MazeEnv env;
+  MazeWorld world;  // the Environment planners act in
+  MazeEnv& env = world.env();
   const CodeReader read = oracle(env, cb, map);
 };
+
+WorldState state(Cell c) { return {c.row, c.col}; }
 
 }  // namespace
 
@@ -64,7 +67,7 @@ TEST(Planning, RecoverActionsInvertsShifts) {
 
 TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
   World w;
-  auto& [cfg, map, cb, env, read] = w;
+  auto& [cfg, map, cb, world, env, read] = w;
   const auto draw = oracle_drawer(env, cb, map);
   struct Tally {
     int64_t ok = 0, within = 0, stuck = 0;
@@ -87,8 +90,8 @@ TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
       const Cell start = env.agent();
       const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
       const CodeDrawer drawer = variant == "sight" ? draw : variant == "sight mirrored" ? mirrored : CodeDrawer();
-      auto ep = plan_episode(read, cb, map, env, goal_obs, {planner, 400}, drawer);
-      EXPECT_EQ(ep.route.front(), start);
+      auto ep = plan_episode(read, cb, map, world, goal_obs, {planner, 400}, drawer);
+      EXPECT_EQ(ep.route.front(), state(start));
       EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps + 1));
       auto& t = tally[variant];
       t.ok += ep.success;
@@ -130,13 +133,13 @@ TEST(Planning, GreedyReachesEveryGoalInAnOpenArenaAndFewerBehindWalls) {
   std::cout << "greedy with oracle codes, 7x7 mazes, " << pairs << " pairs:";
   for (double loops : {0.0, 0.25, 0.5, 0.75, 1.0}) {
     World w(loops);
-    auto& [cfg, map, cb, env, read] = w;
+    auto& [cfg, map, cb, world, env, read] = w;
     int64_t ok = 0;
     for (int64_t i = 0; i < pairs; ++i) {
       env.reset(300 + i, 11 + i);
       const Cell start = env.agent();
       const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
-      const auto ep = plan_episode(read, cb, map, env, goal_obs, {"greedy", 100});
+      const auto ep = plan_episode(read, cb, map, world, goal_obs, {"greedy", 100});
       ok += ep.success;
       if (ep.success) {
         EXPECT_EQ(ep.steps, ep.shortest);
@@ -208,7 +211,7 @@ TEST(Planning, JointGoalMatchEqualsBruteForce) {
 // when the reader is perfect (an open arena, oracle codes).
 TEST(Planning, GreedyWithClipsAndAJointGoalRead) {
   World w(1.0);
-  auto& [cfg, map, cb, env, read] = w;
+  auto& [cfg, map, cb, world, env, read] = w;
   int64_t calls = 0;
   const SequenceReader read_sequence = [&](const torch::Tensor& frames, const torch::Tensor& actions, const torch::Tensor& goal,
                                            bool) {
@@ -221,26 +224,26 @@ TEST(Planning, GreedyWithClipsAndAJointGoalRead) {
     for (int64_t i = 0; i < 10; ++i) {
       env.reset(400 + i, 3 + i);
       const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
-      const auto ep = plan_episode(read, cb, map, env, goal_obs, {"greedy", 100, 4, goal_read}, nullptr, read_sequence);
+      const auto ep = plan_episode(read, cb, map, world, goal_obs, {"greedy", 100, 4, goal_read}, nullptr, read_sequence);
       EXPECT_TRUE(ep.success) << goal_read << " pair " << i;
       EXPECT_EQ(ep.steps, ep.shortest);
     }
   EXPECT_GT(calls, 20);
   env.reset(1, 1);
-  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, env, env.observation(), {"greedy", 5, 1, "joint"}); })
+  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, world, env.observation(), {"greedy", 5, 1, "joint"}); })
                 .find("needs a reader of sequences"),
             std::string::npos);
-  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, env, env.observation(), {"greedy", 5, 1, "both"}); }).find("'both'"),
+  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, world, env.observation(), {"greedy", 5, 1, "both"}); }).find("'both'"),
             std::string::npos);
-  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, env, env.observation(), {"greedy", 5, 0}); }).find("--context must be >= 1"),
+  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, world, env.observation(), {"greedy", 5, 0}); }).find("--context must be >= 1"),
             std::string::npos);
 }
 
 TEST(Planning, BadPlannerAndGoalImageAreErrors) {
   World w;
-  auto& [cfg, map, cb, env, read] = w;
+  auto& [cfg, map, cb, world, env, read] = w;
   env.reset(1, 1);
-  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, env, env.observation(), {"astar", 10}); }).find("'astar'"),
+  EXPECT_NE(error_of([&] { plan_episode(read, cb, map, world, env.observation(), {"astar", 10}); }).find("'astar'"),
             std::string::npos);
   torch::manual_seed(0);
   auto model = build_world_model(cfg);
@@ -277,7 +280,7 @@ TEST(Planning, EveryRegisteredPlannerConforms) {
       w.env.set_agent({3, 3});
       w.env.set_goal({3, 5});
       const auto goal = w.env.maze().render(w.env.goal(), w.env.goal());
-      const auto ep = plan_episode(w.read, w.cb, w.map, w.env, goal, {info.name, budget},
+      const auto ep = plan_episode(w.read, w.cb, w.map, w.world, goal, {info.name, budget},
                                    oracle_drawer(w.env, w.cb, w.map));
       EXPECT_LE(ep.steps, budget);
       EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps) + 1);

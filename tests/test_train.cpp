@@ -80,7 +80,7 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
   train_gcqnet(run + "/gcqnet.pt", fo);
   Json over = {{"eval", {{"fd_episodes", 8}, {"fd_horizons", {1, 2, 4, 64}}, {"featnet", run + "/gcqnet.pt"}}}};
   auto m = evaluate_world_model(run, run + "/eval", over);
-  for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+  for (const char* set : {"heldout_episodes", "unseen_worlds"}) {
     ASSERT_TRUE(m.contains(set)) << set;
     EXPECT_EQ(m[set]["psnr_p"].size(), 4u);
     EXPECT_GT(m[set]["psnr_r"].get<double>(), 0.0);
@@ -90,7 +90,7 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
     // exactly when it is hidden (the agent on it) in both frames or in neither, and no wall
     // wrong. The same episodes, generated again from the run's config:
     const int64_t L = 3, H = 4;
-    const auto data = generate_maze_dataset(heldout_data_config(cfg, std::string(set) == "unseen_mazes", L + H));
+    const auto data = generate_maze_dataset(heldout_data_config(run_config(cfg).data, std::string(set) == "unseen_worlds", L + H, run_config(cfg).eval.episodes));
     const int64_t E = std::min<int64_t>(data.episodes(), 3);
     const auto& rep = m[set]["repeat_last"];
     for (int64_t h = 1; h <= H; ++h) {
@@ -105,7 +105,7 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
       EXPECT_EQ(rep["wall_error_p"][h - 1].get<double>(), 0.0) << set << " step " << h;
     }
   }
-  const auto& fd = m["unseen_mazes"]["fd"]["gcqnet-v1"];
+  const auto& fd = m["unseen_worlds"]["fd"]["gcqnet-v1"];
   EXPECT_EQ(fd["label"], "FD-gcqnet");
   EXPECT_EQ(fd["horizons"], Json::array({1, 2, 4}));  // 64 > eval.horizon is dropped
   EXPECT_EQ(fd["fd_p"].size(), 3u);
@@ -199,7 +199,7 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
   const auto run = tmp("plan");
   train_world_model(cfg, run, false);
   auto p = evaluate_planning(run, run + "/plan", 3, {"greedy", "map", "lrta"}, PlanOptions{"", 6});
-  for (const char* set : {"training_mazes", "unseen_mazes"})
+  for (const char* set : {"training_worlds", "unseen_worlds"})
     for (const char* planner : {"greedy", "map", "lrta"}) {
       const auto& r = p[set][planner];
       EXPECT_GE(r["success"].get<int64_t>(), 0);
@@ -209,8 +209,8 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
     }
   // Known answers: with perfect codes in an open arena every code-reading planner takes a
   // shortest path to every goal (the budget, 6, exceeds the 3x3 arena's largest distance, 4).
-  auto arena = evaluate_planning(run, run + "/plan_arena", 4, {"greedy", "map", "lrta", "sight"}, PlanOptions{"", 6}, 1.0);
-  for (const char* set : {"training_mazes", "unseen_mazes"}) {
+  auto arena = evaluate_planning(run, run + "/plan_arena", 4, {"greedy", "map", "lrta", "sight"}, PlanOptions{"", 6}, {{"loops", 1.0}});
+  for (const char* set : {"training_worlds", "unseen_worlds"}) {
     for (const char* planner : {"greedy@perfect", "map@perfect", "lrta@perfect"}) {
       const auto& r = arena[set][planner];
       EXPECT_EQ(r["success"].get<int64_t>(), 4) << set << " " << planner;
@@ -220,7 +220,7 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
     EXPECT_FALSE(arena[set].contains("sight@perfect")) << "sight reads pixels: it has no perfect-code ceiling";
   }
   auto inv = evaluate_inverse(run, run + "/inverse", 3);
-  for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+  for (const char* set : {"heldout_episodes", "unseen_worlds"}) {
     const auto& conf = inv[set]["confusion"];
     ASSERT_EQ(conf.size(), 5u);
     int64_t total = 0;
@@ -236,41 +236,42 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
   EXPECT_NE(error_of([&] { evaluate_inverse(run, run + "/i2", 1); }).find("--episodes must be >= 2"), std::string::npos);
 
   // One episode from a goal image, and its bad inputs.
-  MazeEnv env(train_data_config(cfg).maze);
+  MazeEnv env(train_data_config(run_config(cfg).data).maze);
   env.reset(0, 0);
   env.set_agent({2, 2});
   save_png(run + "/goal.png", env.observation());
-  auto one = plan_single(run, run + "/route.png", 0, {0, 0}, run + "/goal.png", {"map", 8});
+  auto one = plan_single(run, run + "/route.png", 0, "0,0", run + "/goal.png", {"map", 8});
   EXPECT_LE(one["steps"].get<int64_t>(), 8);
   EXPECT_EQ(one["shortest"].get<int64_t>(), env.maze().distance({0, 0}, {2, 2}));
   EXPECT_TRUE(fs::exists(run + "/route.png"));
   save_png(run + "/small.png", torch::zeros({8, 8, 3}, torch::kUInt8));
   save_png(run + "/rgba.png", torch::zeros({16, 16, 4}, torch::kUInt8));
   save_png(run + "/empty.png", torch::zeros({16, 16, 3}, torch::kUInt8));
-  auto bad = [&](const std::string& goal, Cell start) {
+  auto bad = [&](const std::string& goal, const std::string& start) {
     return error_of([&] { plan_single(run, run + "/r.png", 0, start, goal, {"map", 4}); });
   };
-  EXPECT_NE(bad(run + "/small.png", {0, 0}).find("expected a 16x16 observation (data.image of the run), got 8x8"),
+  EXPECT_NE(bad(run + "/small.png", "0,0").find("expected a 16x16 observation (the run's frames), got 8x8"),
             std::string::npos);
-  EXPECT_NE(bad(run + "/rgba.png", {0, 0}).find("expected an RGB image (3 channels), got 4 channel(s)"), std::string::npos);
-  EXPECT_NE(bad(run + "/empty.png", {0, 0}).find("no agent (red) in the goal observation"), std::string::npos);
-  EXPECT_NE(bad(run + "/goal.png", {3, 0}).find("--start 3,0 is not a cell of the 3x3 maze"), std::string::npos);
-  EXPECT_NE(bad(run + "/missing.png", {0, 0}).find("missing.png"), std::string::npos);
+  EXPECT_NE(bad(run + "/rgba.png", "0,0").find("expected an image of 3 channels (RGB), got 4 channel(s)"), std::string::npos);
+  EXPECT_NE(bad(run + "/empty.png", "0,0").find("empty.png: no agent (red) in the observation"), std::string::npos);
+  EXPECT_NE(bad(run + "/goal.png", "3,0").find("--start 3,0 is not a cell of the 3x3 maze"), std::string::npos);
+  EXPECT_NE(bad(run + "/missing.png", "0,0").find("missing.png"), std::string::npos);
+  EXPECT_NE(bad(run + "/goal.png", "2;2").find("--start must be ROW,COL (two integers), got '2;2'"), std::string::npos);
   fs::remove_all(run);
 }
 
 TEST(Train, DatasetFolderIsUsedAndCheckedAgainstTheConfig) {
   auto cfg = tiny_config();
   const auto dir = tmp("dataset");
-  const auto data = generate_maze_dataset(train_data_config(cfg));
+  const auto data = generate_maze_dataset(train_data_config(run_config(cfg).data));
   save_maze_dataset(dir, data);
   cfg["data"]["dir"] = dir;
-  EXPECT_TRUE(torch::equal(training_dataset(cfg).frames, data.frames));
+  EXPECT_TRUE(torch::equal(training_dataset(run_config(cfg).data).frames, data.frames));
   auto other = cfg;
   other["data"]["cells"] = 4;
-  EXPECT_NE(error_of([&] { training_dataset(other); }).find("the dataset has 3x3-cell mazes at 16 px"), std::string::npos);
+  EXPECT_NE(error_of([&] { training_dataset(run_config(other).data); }).find("the dataset has 3x3-cell mazes at 16 px"), std::string::npos);
   fs::remove(dir + "/frames.npy");
-  EXPECT_NE(error_of([&] { training_dataset(cfg); }).find("frames.npy"), std::string::npos);
+  EXPECT_NE(error_of([&] { training_dataset(run_config(cfg).data); }).find("frames.npy"), std::string::npos);
   fs::remove_all(dir);
 }
 
@@ -309,7 +310,7 @@ TEST(Experiment, VariantsTrainEvaluateAndResume) {
   auto p = run_experiment(pl, cfg);
   EXPECT_TRUE(p["variants"].contains("h1"));
   EXPECT_TRUE(p["variants"].contains("h4"));
-  EXPECT_TRUE(p["variants"]["h4"]["unseen_mazes"].contains("fd_p"));
+  EXPECT_TRUE(p["variants"]["h4"]["unseen_worlds"].contains("fd_p"));
   EXPECT_NE(error_of([&] { experiment_base_config("nope", "quick"); }).find("unknown experiment 'nope'"), std::string::npos);
   EXPECT_NE(error_of([&] { experiment_base_config("codes", "huge"); }).find("quick or full"), std::string::npos);
   fs::remove_all(out);

@@ -35,9 +35,5 @@ CannConfig cann_config(const Json& cfg);
 CodebookConfig codebook_config(const Json& cfg);
 ActionMap action_map(const Json& cfg, int64_t num_modules);
 QuantizerOptions quantizer_options(const Json& cfg);
-MazeDatasetConfig train_data_config(const Json& cfg);
-// episodes 0: eval.episodes.
-MazeDatasetConfig heldout_data_config(const Json& cfg, bool unseen_mazes, int64_t steps, int64_t episodes = 0);
-MazeDataset training_dataset(const Json& cfg);
 
 }  // namespace gcq

@@ -250,7 +250,7 @@ Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, const Dataset& data
   const auto usage = code_usage(torch::cat(used), model->quantizer().codebook().size());
   const Json r = rec_s.to_json(), p = pred_s.to_json();
   Json set = {{"episodes", E},
-              {"mazes", unseen ? "unseen" : "training mazes, held-out episodes"},
+              {"worlds", unseen ? "unseen" : "training worlds, held-out episodes"},
               {"psnr_r", mean_of(r["psnr_p"])},
               {"ssim_r", mean_of(r["ssim_p"])},
               {"codes_used", usage.used},
@@ -298,7 +298,7 @@ std::vector<std::pair<std::string, std::string>> write_eval_plots(const Json& me
     if (!is_error_metric(m)) rights.push_back(m);
   PlotSpec psnr_plot{"Prediction PSNR against horizon", "prediction step", "PSNR (dB)", {}};
   PlotSpec ssim_plot{"Prediction SSIM against horizon", "prediction step", "SSIM", {}};
-  for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+  for (const char* name : {kHeldoutSet, kUnseenSet}) {
     const auto& set = metrics[name];
     psnr_plot.series.push_back({name, xs, set["psnr_p"].get<std::vector<double>>()});
     psnr_plot.series.push_back({std::string(name) + " repeat last frame", xs, set["repeat_last"]["psnr_p"].get<std::vector<double>>()});
@@ -313,12 +313,12 @@ std::vector<std::pair<std::string, std::string>> write_eval_plots(const Json& me
   plot_lines(out_dir + "/psnr_horizon.png", psnr_plot);
   plot_lines(out_dir + "/ssim_horizon.png", ssim_plot);
   std::vector<std::pair<std::string, std::string>> fd_pngs;
-  if (!metrics["heldout_episodes"].contains("fd")) return fd_pngs;
-  for (const auto& [net, first] : metrics["heldout_episodes"]["fd"].items()) {
+  if (!metrics[kHeldoutSet].contains("fd")) return fd_pngs;
+  for (const auto& [net, first] : metrics[kHeldoutSet]["fd"].items()) {
     const std::vector<double> hx = first["horizons"].get<std::vector<double>>();
     const std::string label = first["label"].get<std::string>();
     PlotSpec plot{label + " of predictions against horizon", "prediction step", label, {}};
-    for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+    for (const char* name : {kHeldoutSet, kUnseenSet}) {
       const auto& mine = metrics[name]["fd"][net];
       plot.series.push_back({name, hx, mine["fd_p"].get<std::vector<double>>()});
       plot.series.push_back({std::string(name) + " real-vs-real floor", hx, mine["floor_p"].get<std::vector<double>>()});
@@ -336,7 +336,7 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
                        const std::vector<std::pair<std::string, std::string>>& fd_pngs, const std::string& run_dir,
                        const std::string& out_dir) {
   const int64_t L = rc.eval.context, H = rc.eval.horizon;
-  const bool fd = metrics["heldout_episodes"].contains("fd");
+  const bool fd = metrics[kHeldoutSet].contains("fd");
   // The report: tables, plots, prediction strips, bump images, training curves.
   HtmlReport report("gcq eval: " + run_dir);
   report.paragraph("PSNR is the mean over images of the per-image PSNR (data range 1). SSIM: Gaussian window 11x11, "
@@ -348,7 +348,7 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
   std::vector<std::string> head = {"set", "predictor", "episodes", "PSNRr (dB)", "PSNRp H=1", "PSNRp " + hs};
   for (const auto& f : dataset.frame_metrics()) head.insert(head.end(), {f + " r", f + " H=1", f + " " + hs});
   Table summary = {head};
-  for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+  for (const char* name : {kHeldoutSet, kUnseenSet}) {
     const auto& m = metrics[name];
     for (const bool repeat : {false, true}) {
       const auto& p = repeat ? m["repeat_last"] : m;
@@ -364,7 +364,7 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
   }
   Table map_table = {{"set", "moves exact", "stays exact", "single frame = clip code (context)",
                       "single frame = predicted code (beyond context)", "per module: moves exact"}};
-  for (const char* name : {"heldout_episodes", "unseen_mazes"}) {
+  for (const char* name : {kHeldoutSet, kUnseenSet}) {
     const auto& q = metrics[name]["map"];
     std::string per;
     for (const auto& pm : q["per_module"]) per += (per.empty() ? "" : ", ") + fmt(100 * pm["moves_exact"].get<double>(), 0) + "%";
@@ -386,7 +386,7 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
     report.paragraph("FD-gcqnet is the Frechet distance on the project's own gcqnet-v1 features (Fashion-MNIST-trained; "
                      "see features.h). It is not FID and must not be compared with published FIDs. The floor is the "
                      "distance between true frames and true frames of other episodes, with as many samples.");
-    for (const char* name : {"heldout_episodes", "unseen_mazes"})
+    for (const char* name : {kHeldoutSet, kUnseenSet})
       for (auto& [net, m] : metrics[name]["fd"].items()) {
         Table t = {{"horizon", m["label"].get<std::string>() + " p", "floor", "KID p (x1000)"}};
         for (size_t k = 0; k < m["horizons"].size(); ++k)
@@ -401,7 +401,7 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
   report.heading("Curves");
   report.image(out_dir + "/psnr_horizon.png", "Prediction PSNR against horizon");
   report.image(out_dir + "/ssim_horizon.png", "Prediction SSIM against horizon");
-  for (const std::string name : {"heldout_episodes", "unseen_mazes"})
+  for (const std::string name : {kHeldoutSet, kUnseenSet})
     report.image(out_dir + "/frames_horizon_" + name + ".png",
                  name + ": the dataset's frame metrics of the predictions and of repeating the last frame");
   report.heading("Bits per clip");
@@ -440,15 +440,15 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   const auto dataset = make_dataset(rc);
   metrics["frame_metrics"] = dataset->frame_metrics();
   for (bool unseen : {false, true})
-    metrics[unseen ? "unseen_mazes" : "heldout_episodes"] = evaluate_set(model, rc, *dataset, unseen);
+    metrics[eval_set_name(unseen)] = evaluate_set(model, rc, *dataset, unseen);
   // Feature distances per horizon, with the real-vs-real floor.
   std::vector<int64_t> fd_h;
   for (const int64_t h : rc.eval.fd_horizons)
     if (h <= H) fd_h.push_back(h);
   if (rc.eval.fd && !fd_h.empty()) {
     const auto nets = eval_feature_extractors(rc.eval);
-    for (const char* name : {"heldout_episodes", "unseen_mazes"})  // every net, from one pass over the episodes
-      metrics[name]["fd"] = fd_metrics(model, rc, *dataset, std::string(name) == "unseen_mazes", fd_h, nets);
+    for (const char* name : {kHeldoutSet, kUnseenSet})  // every net, from one pass over the episodes
+      metrics[name]["fd"] = fd_metrics(model, rc, *dataset, std::string(name) == kUnseenSet, fd_h, nets);
   }
   // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
   const int64_t M = rc.model.static_modules + rc.model.moving_modules;

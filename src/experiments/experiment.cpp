@@ -7,6 +7,7 @@
 
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
+#include "gcq/data/dataset.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/eval/evaluate.h"
@@ -103,7 +104,7 @@ Json eval_cached(const std::string& run, const std::string& out_dir, const Json&
   const auto path = out_dir + "/metrics.json";
   if (newer(path, run + "/checkpoint.pt")) {
     auto m = load_json(path);
-    if (m.contains("experiment_eval") && m["experiment_eval"] == eval_cfg) return m;
+    if (m.contains("experiment_eval") && m["experiment_eval"] == eval_cfg && m.contains(kUnseenSet)) return m;
   }
   std::cerr << "gcq experiment: evaluating " << run << " into " << out_dir << "\n";
   auto m = evaluate_world_model(run, out_dir, {{"eval", eval_cfg}});
@@ -233,7 +234,7 @@ void single_model_sweep(const ExperimentOptions& opt, const Experiment& ex, cons
   if (opt.name == "init-length") {
     w.held = w.unseen = Table{{"context frames L", "PSNRp mean 1.." + std::to_string(H) + " (dB)", "SSIMp mean",
                            "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)"}};
-    for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+    for (const char* set : {kHeldoutSet, kUnseenSet}) {
       psnr_plot.series.push_back({set, {}, {}});
       fd_plot.series.push_back({set, {}, {}});
     }
@@ -241,7 +242,7 @@ void single_model_sweep(const ExperimentOptions& opt, const Experiment& ex, cons
       eval_cfg["context"] = L;
       auto m = eval_cached(run, out + "/eval-L" + std::to_string(L), eval_cfg);
       int k = 0;
-      for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+      for (const char* set : {kHeldoutSet, kUnseenSet}) {
         auto s = summarize(m, set);
         w.results["variants"]["L" + std::to_string(L)][set] = s;
         (k == 0 ? w.held : w.unseen)
@@ -256,7 +257,7 @@ void single_model_sweep(const ExperimentOptions& opt, const Experiment& ex, cons
     auto m = eval_cached(run, out + "/eval", eval_cfg);
     const std::vector<int64_t> hs = {1, 2, 4, 8, 16, 32};
     for (int k = 0; k < 2; ++k) {
-      const std::string set = k == 0 ? "heldout_episodes" : "unseen_mazes";
+      const std::string set = k == 0 ? kHeldoutSet : kUnseenSet;
       const auto& s = m[set];
       Table t = {{"prediction step", "PSNRp (dB)", "SSIMp", "agent acc. p", "FD-gcqnet p", "floor", "KID p (x1000)"}};
       PlotSeries ps{set, {}, {}}, fs_{set, {}, {}}, fl{set + " floor", {}, {}};
@@ -309,7 +310,7 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
     train_variant(vcfg, dir);
     auto m = eval_cached(dir, dir + "/eval", vcfg["eval"]);
     Json r = {{"label", v.label}, {"parameters", run_parameters(dir)}, {"overrides", v.overrides}};
-    for (const char* set : {"heldout_episodes", "unseen_mazes"}) r[set] = summarize(m, set);
+    for (const char* set : {kHeldoutSet, kUnseenSet}) r[set] = summarize(m, set);
     if (opt.name == "scaling") {
       const int64_t pairs = opt.preset == "full" ? 100 : 20;
       Json pm;
@@ -320,7 +321,7 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
         pm = load_json(pdir + "/metrics.json");
         if (pm.value("pairs", 0) != pairs) return false;
         for (const auto& p : planners)
-          if (!pm["unseen_mazes"].contains(p)) return false;
+          if (!pm[kUnseenSet].contains(p)) return false;
         return true;
       };
       if (!cached()) {
@@ -329,7 +330,7 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
         pm["pairs"] = pairs;
         save_json(pdir + "/metrics.json", pm);
       }
-      for (const char* set : {"training_mazes", "unseen_mazes"})
+      for (const char* set : {kTrainingWorldsSet, kUnseenSet})
         for (const auto& planner : planners) r["planning"][set][planner] = pm[set][planner]["success"];
       r["planning"]["pairs"] = pairs;
     }
@@ -337,15 +338,15 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
     PlotSeries c{v.id, {}, {}};
     for (const auto& row : log) c.x.push_back(row["step"].get<double>()), c.y.push_back(row["psnr"].get<double>());
     curves.series.push_back(c);
-    if (m.contains("heldout_episodes") && v.overrides.contains("model") && v.overrides["model"].contains("action_scale")) {
+    if (m.contains(kHeldoutSet) && v.overrides.contains("model") && v.overrides["model"].contains("action_scale")) {
       // The scale the variant learned (mean over the moving modules), from its last log line.
       if (!log.empty() && log.back().contains("action_scale_moving")) r["learned_action_scale"] = log.back()["action_scale_moving"];
     }
     w.results["variants"][v.id] = r;
   }
   w.plots.push_back(curves);
-  w.held = variant_table(vs, w.results, "heldout_episodes", ex.axis, H);
-  w.unseen = variant_table(vs, w.results, "unseen_mazes", ex.axis, H);
+  w.held = variant_table(vs, w.results, kHeldoutSet, ex.axis, H);
+  w.unseen = variant_table(vs, w.results, kUnseenSet, ex.axis, H);
   w.emit_tables();
   if (opt.name == "codes") {
     for (const auto& v : vs)
@@ -363,7 +364,7 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
       const auto& p = r["planning"];
       t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>())});
       for (const char* pl : {"greedy", "sight", "lrta"})
-        for (const char* set : {"training_mazes", "unseen_mazes"})
+        for (const char* set : {kTrainingWorldsSet, kUnseenSet})
           t.back().push_back(std::to_string(p[set][pl].get<int64_t>()) + "/" + std::to_string(pairs));
     }
     w.md << "\n## Ours: planning success (goals in training mazes / unseen mazes)\n\n" << markdown_table(t);
@@ -377,7 +378,7 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
     for (const auto& v : vs) {
       const auto& r = w.results["variants"][v.id];
       const double x = opt.name == "scaling" ? double(r["parameters"].get<int64_t>()) : v.x;
-      const auto& s = r["heldout_episodes"];
+      const auto& s = r[kHeldoutSet];
       pp.series[0].x.push_back(x), pp.series[0].y.push_back(s["psnr_p_mean"]);
       if (s.contains("fd_p_mean")) {
         fdp.series[0].x.push_back(x), fdp.series[0].y.push_back(s["fd_p_mean"]);

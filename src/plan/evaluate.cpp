@@ -4,13 +4,14 @@
 #include <cmath>
 
 #include "gcq/core/common.h"
+#include "gcq/data/dataset.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/plan/readers.h"
 
 namespace gcq {
 
-PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& env, const torch::Tensor& goal_observation,
+PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, Environment& env, const torch::Tensor& goal_observation,
                          const PlanOptions& options) {
   return plan_episode(model_code_reader(model), model->quantizer().codebook(), map, env, goal_observation, options,
                       model_code_drawer(model), model_sequence_reader(model));
@@ -18,47 +19,39 @@ PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, MazeEnv& en
 
 namespace {
 
-// The maze at the start with the route painted over the floor (yellow), the passages
-// between consecutive cells included; start (red agent) and goal (green) stay visible.
-torch::Tensor draw_route(MazeEnv& env, Cell start, const std::vector<Cell>& route) {
-  const Cell now = env.agent();
-  env.set_agent(start);
-  auto img = env.observation().clone();  // (H, W, 3) uint8
-  env.set_agent(now);
-  const auto& g = env.maze().geometry();
-  auto paint = [&](int64_t tr, int64_t tc) {
-    for (int64_t y = 0; y < g.pixels; ++y)
-      for (int64_t x = 0; x < g.pixels; ++x) {
-        auto px = img[g.tile_origin(tr) + y][g.tile_origin(tc) + x];
-        if (px.sum().item<int64_t>() == 0) px.copy_(torch::tensor({250, 210, 40}, torch::kUInt8));
-      }
-  };
-  for (size_t i = 0; i < route.size(); ++i) {
-    paint(2 * route[i].row + 1, 2 * route[i].col + 1);
-    if (i > 0) paint(route[i - 1].row + route[i].row + 1, route[i - 1].col + route[i].col + 1);
-  }
-  return img;
+// The run's model, its config with `data` merged over data.*, and the dataset's environment.
+struct PlanSetup {
+  GcqWorldModel model{nullptr};
+  RunConfig rc;
+  std::unique_ptr<Environment> env;
+};
+
+PlanSetup plan_setup(const std::string& run_dir, const Json& data) {
+  PlanSetup s;
+  Json cfg;
+  s.model = load_world_model(run_dir, &cfg);
+  if (!data.empty()) schema().merge(cfg, {{"data", data}}, "gcq plan");
+  s.rc = run_config(cfg);
+  const auto dataset = make_dataset(s.rc);
+  s.env = dataset->environment();
+  GCQ_CHECK(s.env, "gcq plan", "dataset '" << dataset->name() << "' has no environment to act in (its actions are not moves)");
+  return s;
 }
 
 }  // namespace
 
 Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, int64_t pairs,
-                       const std::vector<std::string>& planners, const PlanOptions& options, double loops, bool ceiling) {
+                       const std::vector<std::string>& planners, const PlanOptions& options, const Json& data, bool ceiling) {
   const char* op = "gcq plan";
   const int64_t max_steps = options.max_steps, context = options.context;
   GCQ_CHECK(context >= 1, op, "--context must be >= 1 observations, got " << context);
   GCQ_CHECK(pairs >= 1, op, "--pairs must be >= 1, got " << pairs);
-  GCQ_CHECK(loops == -1 || (loops >= 0 && loops <= 1), op, "--loops must be in [0, 1], got " << loops);
-  Json cfg;
-  auto model = load_world_model(run_dir, &cfg);
-  const RunConfig rc = run_config(cfg);
+  auto [model, rc, env] = plan_setup(run_dir, data);
   const auto map = model_action_map(rc);
-  auto dcfg = train_data_config(rc.data);
-  if (loops >= 0) dcfg.maze.loops = loops;
   make_dirs(out_dir);
-  Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"loops", dcfg.maze.loops}, {"greedy_context", context}, {"greedy_goal_read", options.goal_read},
-                  {"path_ratio", "steps taken / BFS shortest path, over successful episodes"}};
-  MazeEnv env(dcfg.maze);
+  Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"world", env->describe()},
+                  {"greedy_context", context}, {"greedy_goal_read", options.goal_read},
+                  {"path_ratio", "steps taken / the shortest route, over successful episodes"}};
   // Each planner with the model's codes, then (with `ceiling`) the code readers with perfect codes.
   std::vector<std::pair<std::string, bool>> runs;
   for (const auto& p : planners) runs.emplace_back(p, false);
@@ -66,11 +59,10 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
     for (const auto& p : planners)
       if (find_planner(p).reads_codes_only) runs.emplace_back(p, true);
   const auto& cb = model->quantizer().codebook();
-  const auto geom = maze_geometry(dcfg.maze);
-  const auto perfect = perfect_code_reader(geom, cb, map);
-  const auto perfect_seq = perfect_sequence_reader(geom, cb, map);
+  const auto perfect = perfect_code_reader(*env, cb, map);
+  const auto perfect_seq = perfect_sequence_reader(*env, cb, map);
   for (bool unseen : {false, true}) {
-    const std::string set = unseen ? "unseen_mazes" : "training_mazes";
+    const std::string set = unseen ? kUnseenSet : kTrainingWorldsSet;
     Json set_json;
     for (const auto& [planner, with_perfect] : runs) {
       const std::string name = planner + (with_perfect ? "@perfect" : "");
@@ -78,14 +70,13 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
       double ratio_sum = 0, secs = 0;
       std::vector<torch::Tensor> pictures;
       for (int64_t i = 0; i < pairs; ++i) {
-        const uint64_t maze_seed = unseen ? kMazeUnseenSeedBegin + i : static_cast<uint64_t>(i % dcfg.mazes);
-        env.reset(maze_seed, 0x5eedULL * 1000003ULL + static_cast<uint64_t>(i));
-        const Cell start = env.agent();
-        const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
+        env->reset_pair(unseen, i);
+        const auto start = env->agent();
+        const auto goal_obs = env->goal_observation();
         PlanOptions po = options;
         po.planner = planner;
-        auto ep = with_perfect ? plan_episode(perfect, cb, map, env, goal_obs, po, nullptr, perfect_seq)
-                               : plan_episode(model, map, env, goal_obs, po);
+        auto ep = with_perfect ? plan_episode(perfect, cb, map, *env, goal_obs, po, nullptr, perfect_seq)
+                               : plan_episode(model, map, *env, goal_obs, po);
         secs += ep.seconds_per_step;
         if (ep.success) {
           ++ok;
@@ -93,7 +84,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
           ratio_sum += ratio;
           within += ratio <= 1.5 ? 1 : 0;
         }
-        if (pictures.size() < 16) pictures.push_back(upscale(draw_route(env, start, ep.route), 4));
+        if (pictures.size() < 16) pictures.push_back(env->draw_route(start, ep.route));
       }
       const std::string png = out_dir + "/routes_" + set + "_" + name + ".png";
       save_png(png, tile(pictures, 8, 2));
@@ -109,12 +100,12 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   save_json(out_dir + "/metrics.json", metrics);
   HtmlReport report("gcq plan: " + run_dir);
   report.paragraph(std::to_string(pairs) + " start/goal pairs per set, step budget " + std::to_string(max_steps) +
-                   ", maze loops " + fmt(dcfg.maze.loops, 2) + ", greedy reads its position from " +
+                   ", " + env->describe() + ", greedy reads its position from " +
                    std::to_string(context) + " observation(s) and the goal " +
                    (options.goal_read == "joint" ? "jointly with them" : "on its own") + ". Path ratio: steps taken (blocked attempts included) over "
-                   "the BFS shortest path, mean over successful episodes. greedy is the paper's Eq. 11; map, sight and lrta are ours (plan/); sight reads the image beyond the codes (a maze-specific pixel heuristic).");
+                   "the shortest route, mean over successful episodes. greedy is the paper's Eq. 11; map, sight and lrta are ours (plan/); sight reads the image beyond the codes (a maze-specific pixel heuristic).");
   Table t = {{"set", "planner", "codes", "reached", "path ratio", "within 1.5x", "ms per step"}};
-  for (const char* set : {"training_mazes", "unseen_mazes"})
+  for (const char* set : {kTrainingWorldsSet, kUnseenSet})
     for (const auto& [planner, with_perfect] : runs) {
       const auto& r = metrics[set][planner + (with_perfect ? "@perfect" : "")];
       t.push_back({set, planner, with_perfect ? "perfect (ceiling)" : "the model's",
@@ -125,7 +116,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   report.paragraph("Perfect codes (the ceiling): the same planner reading codes from the agent's true cell instead of "
                    "the model, on the same pairs; the gap between the two rows is what the model's codes cost.");
   report.table(t);
-  for (const char* set : {"training_mazes", "unseen_mazes"})
+  for (const char* set : {kTrainingWorldsSet, kUnseenSet})
     for (const auto& [planner, with_perfect] : runs) {
       const std::string name = planner + (with_perfect ? "@perfect" : "");
       report.image(metrics[set][name]["routes_png"].get<std::string>(),
@@ -136,32 +127,25 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   return metrics;
 }
 
-Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_t maze_seed, Cell start,
+Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_t world, const std::string& start,
                  const std::string& goal_png, const PlanOptions& options) {
   const char* op = "gcq plan";
-  Json cfg;
-  auto model = load_world_model(run_dir, &cfg);
-  const RunConfig rc = run_config(cfg);
+  auto [model, rc, env] = plan_setup(run_dir, Json::object());
   const auto map = model_action_map(rc);
-  const auto mc = train_data_config(rc.data).maze;
   auto goal = load_png(goal_png);  // (H, W, C) uint8; errors name the file
-  GCQ_CHECK(goal.size(2) == 3, op,
-            goal_png << ": expected an RGB image (3 channels), got " << goal.size(2) << " channel(s)");
-  GCQ_CHECK(goal.size(0) == mc.image && goal.size(1) == mc.image, op,
-            goal_png << ": expected a " << mc.image << "x" << mc.image << " observation (data.image of the run), got "
+  env->reset_world(world);
+  const auto seen = env->observation();
+  GCQ_CHECK(goal.size(2) == seen.size(2), op,
+            goal_png << ": expected an image of " << seen.size(2) << " channels (RGB), got " << goal.size(2) << " channel(s)");
+  GCQ_CHECK(goal.size(0) == seen.size(0) && goal.size(1) == seen.size(1), op,
+            goal_png << ": expected a " << seen.size(1) << "x" << seen.size(0) << " observation (the run's frames), got "
                      << goal.size(1) << "x" << goal.size(0));
-  MazeEnv env(mc);
-  env.reset(maze_seed, 0);
-  GCQ_CHECK(env.maze().contains(start), op,
-            "--start " << start.row << "," << start.col << " is not a cell of the " << mc.cells << "x" << mc.cells
-                       << " maze (rows and columns 0.." << mc.cells - 1 << "; walls lie between cells)");
+  const auto from = env->parse_state(start, "--start");
   // Where the goal image shows the agent: only to score the run and draw the goal.
-  const auto at = locate_colour(goal, kMazeAgent, env.maze().geometry());
-  GCQ_CHECK(at.found, op, goal_png << ": no agent (red) in the goal observation: it should show the agent on the goal cell");
-  env.set_goal(at.cell);
-  env.set_agent(start);
-  auto ep = plan_episode(model, map, env, goal, options);
-  save_png(out_png, upscale(draw_route(env, start, ep.route), 4));
+  env->set_goal(env->read_state(goal, goal_png));
+  env->set_agent(from);
+  auto ep = plan_episode(model, map, *env, goal, options);
+  save_png(out_png, env->draw_route(from, ep.route));
   return {{"success", ep.success}, {"steps", ep.steps}, {"shortest", ep.shortest},
           {"seconds_per_step", ep.seconds_per_step}, {"route_png", out_png}};
 }

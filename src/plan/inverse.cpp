@@ -64,7 +64,7 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
       for (int64_t j = 0; j < A; ++j) row.push_back(confusion[i][j].item<int64_t>());
       conf.push_back(row);
     }
-    const std::string set = unseen ? "unseen_mazes" : "heldout_episodes";
+    const std::string set = eval_set_name(unseen);
     // Action transfer: the actions recovered from episode e drive the first frame of e + 1.
     std::vector<torch::Tensor> tiles;
     const int64_t shown = std::min<int64_t>(16, data.steps()), strips = std::min<int64_t>(4, E - 1);
@@ -93,7 +93,7 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
   HtmlReport report("gcq inverse: " + run_dir);
   report.paragraph("Actions recovered between neighbouring frames (repeated goal-minus-current steps until none helps), "
                    "against the effective actions (a blocked move is 'stay').");
-  for (const char* set : {"heldout_episodes", "unseen_mazes"}) {
+  for (const char* set : {kHeldoutSet, kUnseenSet}) {
     const auto& m = metrics[set];
     report.heading(set);
     report.table({{"episodes", "accuracy", "accuracy on moves"},

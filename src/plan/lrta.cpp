@@ -4,7 +4,7 @@
 // (shift the codes, no decoding), takes the one with the least 1 + h, and raises h of the
 // current state to that value. Its state is path-integrated (CodePlanner). It has arrived
 // when the observation's codes equal the goal observation's. Work per step: one encoding
-// and A look-ups, constant in the distance and the maze size. Raising h fills dead ends, so
+// and A look-ups, constant in the distance and the world size. Raising h fills dead ends, so
 // unlike the greedy step it gets out of them and reaches goals behind walls.
 #include "gcq/plan/code_state.h"
 

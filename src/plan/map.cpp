@@ -2,7 +2,7 @@
 // but each step takes the first move of a shortest route to the goal state over the code
 // states the actions' shifts reach (breadth-first; walls found so far removed, every other
 // move assumed open: planning under the free-space assumption). At most side^2 states for
-// one action group, so the work per step is bounded by the codebook, not by the maze size
+// one action group, so the work per step is bounded by the codebook, not by the world size
 // or the distance. Falls back to an lrta step when its route is empty before arrival.
 #include "gcq/plan/code_state.h"
 

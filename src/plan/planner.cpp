@@ -32,10 +32,10 @@ const PlannerInfo& find_planner(const std::string& name) {
   fail("gcq plan", "planner must be one of " + join_names(names, true) + ", got '" + name + "'");
 }
 
-PlanEpisode run_episode(Planner& planner, int64_t stay, MazeEnv& env, const torch::Tensor& goal_observation,
+PlanEpisode run_episode(Planner& planner, int64_t stay, Environment& env, const torch::Tensor& goal_observation,
                         int64_t max_steps) {
   PlanEpisode ep;
-  ep.shortest = env.maze().distance(env.agent(), env.goal());
+  ep.shortest = env.distance();
   ep.route.push_back(env.agent());
   double seconds = 0;
   int64_t decisions = 0;
@@ -55,10 +55,10 @@ PlanEpisode run_episode(Planner& planner, int64_t stay, MazeEnv& env, const torc
       lap();
       break;
     }
-    auto r = env.step(static_cast<int>(action));
+    const auto seen = env.step(action);
     ++ep.steps;
     ep.route.push_back(env.agent());
-    const bool going = planner.observe(action, r.observation);
+    const bool going = planner.observe(action, seen);
     lap();
     if (!going) {
       ep.stuck = true;
@@ -70,7 +70,7 @@ PlanEpisode run_episode(Planner& planner, int64_t stay, MazeEnv& env, const torc
   return ep;
 }
 
-PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const ActionMap& map, MazeEnv& env,
+PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const ActionMap& map, Environment& env,
                          const torch::Tensor& goal_observation, const PlanOptions& options, const CodeDrawer& draw,
                          const SequenceReader& read_sequence) {
   const char* op = "gcq plan";

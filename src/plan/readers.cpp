@@ -124,20 +124,20 @@ CodeDrawer model_code_drawer(GcqWorldModel& model) {
   };
 }
 
-CodeReader perfect_code_reader(const MazeGeometry& geometry, const Codebook& cb, const ActionMap& map) {
-  return [geometry, side = cb.side(), groups = map.module_group](const torch::Tensor& frames) {
+CodeReader perfect_code_reader(const Environment& env, const Codebook& cb, const ActionMap& map) {
+  return [&env, &cb, groups = map.module_group](const torch::Tensor& frames) {
     auto out = torch::zeros({frames.size(0), static_cast<int64_t>(groups.size())}, torch::kInt64);
     for (int64_t i = 0; i < frames.size(0); ++i) {
-      const auto loc = locate_colour(frames[i], kMazeAgent, geometry);
+      const auto s = env.site(env.read_state(frames[i], "perfect codes"));
       for (size_t m = 0; m < groups.size(); ++m)
-        if (groups[m] >= 0) out[i][static_cast<int64_t>(m)] = loc.cell.row * side + loc.cell.col;
+        if (groups[m] >= 0) out[i][static_cast<int64_t>(m)] = cb.shifted(0, s[0], s[1]);
     }
     return out;
   };
 }
 
-SequenceReader perfect_sequence_reader(const MazeGeometry& geometry, const Codebook& cb, const ActionMap& map) {
-  const auto read = perfect_code_reader(geometry, cb, map);
+SequenceReader perfect_sequence_reader(const Environment& env, const Codebook& cb, const ActionMap& map) {
+  const auto read = perfect_code_reader(env, cb, map);
   return [read](const torch::Tensor& frames, const torch::Tensor&, const torch::Tensor& goal, bool) {
     return read(torch::stack({frames[frames.size(0) - 1], goal}));
   };

@@ -1,4 +1,4 @@
-// Training the maze world model: the loss (Eq. 10 with change and rare-colour weighting, the
+// Training the world model: the loss (Eq. 10 with change and rare-colour weighting, the
 // frame tie), Adam with warm-up and a cosine schedule, checkpoints, metrics and samples.
 #include "gcq/train/train.h"
 
@@ -43,7 +43,7 @@ double lr_at(const TrainOptions& t, int64_t step) {
 
 // Per-pixel weight (B, T, 1, H, W), mean 1, that grows as a pixel's colour gets rarer in the
 // batch: 1 / sqrt(frequency) of its colour bin (4 levels a channel), as class-balanced losses
-// weigh rare classes. Small static objects (the maze's goal: 4 pixels of 1024, never changing)
+// weigh rare classes. Small static objects (e.g. the maze's goal: 4 pixels of 1024, never changing)
 // otherwise carry almost no weight and the decoder drops them.
 torch::Tensor rarity_weight(const torch::Tensor& x) {  // x (B, T, 3, H, W) in [0, 1]
   auto q = (x.detach() * 3.999).floor().clamp(0, 3).to(torch::kInt64);
@@ -106,7 +106,9 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     std::remove((run_dir + "/metrics.jsonl").c_str());
   }
 
-  const auto data = make_dataset(rc)->training();
+  const auto dataset = make_dataset(rc);
+  const auto data = dataset->training();
+  const int64_t num_actions = static_cast<int64_t>(dataset->action_names().size());
   const int64_t steps = tr.steps, B = tr.batch, T = tr.clip;
   const int64_t E = data.episodes(), L = data.steps();
   GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
@@ -156,7 +158,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     if (action_noise > 0) {
       // Label noise (rebuttal's experiment): a corrupted label is another action, uniformly.
       auto flip = torch::rand(a.sizes()) < action_noise;
-      auto other = (a + torch::randint(1, kMazeActions, a.sizes(), torch::kInt64)).remainder(kMazeActions);
+      auto other = (a + torch::randint(1, num_actions, a.sizes(), torch::kInt64)).remainder(num_actions);
       a = torch::where(flip, other, a);
     }
     const int64_t context = prefix ? torch::randint(1, T + 1, {1}).item<int64_t>() : 0;

@@ -3,8 +3,8 @@
 // (training, and held-out: new episodes of the training worlds or unseen worlds), its
 // actions' moves on the code torus (from which the world model builds its action map), and
 // its own frame metrics (for the maze: strict agent and goal, the lenient agent, wall
-// error), reported by evaluation under the dataset's names.
-// Left out: environments to act in (planning steps the maze directly, plan/).
+// error), reported by evaluation under the dataset's names; and, when its actions are moves
+// in a world, an environment to act in (planning).
 #pragma once
 #include <torch/torch.h>
 
@@ -13,6 +13,7 @@
 #include <string>
 #include <vector>
 
+#include "gcq/data/environment.h"
 #include "gcq/options.h"
 
 namespace gcq {
@@ -52,7 +53,17 @@ class Dataset {
   // The patch grid's phase (pixels) that puts each of the dataset's cells in one patch of
   // side `patch`; 0 when it has no such grid.
   virtual int64_t patch_phase(int64_t patch) const { return 0; }
+  // A world to act in, with the training worlds of training() and unseen ones; nullptr when
+  // the dataset's actions are not moves in a world (planning needs one).
+  virtual std::unique_ptr<Environment> environment() const { return nullptr; }
 };
+
+// The evaluation sets, as metrics files and reports name them: new episodes of the training
+// worlds, worlds never trained on, and (planning) start/goal pairs in the training worlds.
+inline constexpr const char* kHeldoutSet = "heldout_episodes";
+inline constexpr const char* kUnseenSet = "unseen_worlds";
+inline constexpr const char* kTrainingWorldsSet = "training_worlds";
+inline const char* eval_set_name(bool unseen) { return unseen ? kUnseenSet : kHeldoutSet; }
 
 // Whether a frame metric is an error (lower is better): its name ends in "_error".
 inline bool is_error_metric(const std::string& name) {

@@ -1,7 +1,7 @@
 // Goal-directed planning on the cognitive map (method §6): the planner interface, the
 // registry of planners, and the episode loop that owns the environment, the step budget,
 // the timing and the route. A planner sees only observations and the goal observation,
-// through a reader of codes; it never reads the maze. One file per planner:
+// through a reader of codes; it never reads the environment's state. One file per planner:
 //   greedy.cpp  the paper's Eq. 11 (goal ⊖ current, repeated until ∅)
 //   map.cpp     ours: shortest routes on the code torus under the free-space assumption
 //   lrta.cpp    ours: Learning Real-Time A* on the code torus (local, constant work a step)
@@ -16,7 +16,7 @@
 #include <vector>
 
 #include "gcq/cann/codebook.h"
-#include "gcq/data/maze.h"
+#include "gcq/data/environment.h"
 
 namespace gcq {
 
@@ -24,9 +24,9 @@ struct PlanEpisode {
   bool success = false;         // the agent stopped on the goal cell
   bool stuck = false;           // the planner gave up (greedy: a move left the observation unchanged)
   int64_t steps = 0;            // actions executed (blocked ones included)
-  int64_t shortest = 0;         // BFS distance from start to goal on the true maze
+  int64_t shortest = 0;         // the environment's fewest actions from start to goal
   double seconds_per_step = 0;  // encoding + decision + environment step, mean over steps
-  std::vector<Cell> route;      // cells visited, start first
+  std::vector<WorldState> route;  // states visited, start first
 };
 
 struct PlanOptions {
@@ -89,11 +89,11 @@ const PlannerInfo& find_planner(const std::string& name);
 
 // Runs one episode in env from its current state toward `goal_observation` (H, W, 3) uint8
 // with the planner options.planner, reading codes with `read`.
-PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const ActionMap& map, MazeEnv& env,
+PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const ActionMap& map, Environment& env,
                          const torch::Tensor& goal_observation, const PlanOptions& options,
                          const CodeDrawer& draw = nullptr, const SequenceReader& read_sequence = nullptr);
 // The loop itself, for any planner.
-PlanEpisode run_episode(Planner& planner, int64_t stay, MazeEnv& env, const torch::Tensor& goal_observation,
+PlanEpisode run_episode(Planner& planner, int64_t stay, Environment& env, const torch::Tensor& goal_observation,
                         int64_t max_steps);
 
 }  // namespace gcq

@@ -3,7 +3,7 @@
 #pragma once
 #include <torch/torch.h>
 
-#include "gcq/data/maze.h"
+#include "gcq/data/environment.h"
 #include "gcq/models/world_model.h"
 #include "gcq/plan/planner.h"
 
@@ -29,13 +29,13 @@ CodeReader model_code_reader(GcqWorldModel& model);
 SequenceReader model_sequence_reader(GcqWorldModel& model);
 CodeDrawer model_code_drawer(GcqWorldModel& model);
 
-// Perfect codes, the ceiling of a planner that reads codes: a reader that finds the agent in
-// an observation by its colour (exact on true frames) and puts every moving module at torus
-// site (row, col) (rows along theta, columns along phi, as the maze's action map moves them);
-// static modules read 0. It reads pixels, so it is never a planner of its own: `gcq plan`
-// runs each code-reading planner with it next to the model, on the same pairs.
-CodeReader perfect_code_reader(const MazeGeometry& geometry, const Codebook& codebook, const ActionMap& map);
+// Perfect codes, the ceiling of a planner that reads codes: a reader that asks the
+// environment which state an observation shows (Environment::read_state: exact on true
+// frames) and puts every moving module at that state's torus site; static modules read 0.
+// It reads pixels, so it is never a planner of its own: `gcq plan` runs each code-reading
+// planner with it next to the model, on the same pairs. It holds a reference to env.
+CodeReader perfect_code_reader(const Environment& env, const Codebook& codebook, const ActionMap& map);
 // The same as a SequenceReader: the codes of the last frame and of the goal.
-SequenceReader perfect_sequence_reader(const MazeGeometry& geometry, const Codebook& codebook, const ActionMap& map);
+SequenceReader perfect_sequence_reader(const Environment& env, const Codebook& codebook, const ActionMap& map);
 
 }  // namespace gcq

@@ -1,4 +1,5 @@
-// Training the GCQ world model on the built-in maze (the project's main job).
+// Training the GCQ world model on a registered dataset (the built-in maze by default: the
+// project's main job).
 // A run folder holds config.json (the resolved config), checkpoint.pt (model, optimizer,
 // step, RNG; written atomically), metrics.jsonl (one line per logged step) and samples.
 // Left out: the two-stage baselines (not built yet).
@@ -9,7 +10,6 @@
 #include <string>
 #include <vector>
 
-#include "gcq/data/maze.h"
 #include "gcq/models/world_model.h"
 #include "gcq/options.h"
 
