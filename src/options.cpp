@@ -3,6 +3,7 @@
 
 #include "gcq/core/common.h"
 #include "gcq/data/dataset.h"
+#include "gcq/models/model.h"
 #include "gcq/nets/backbones.h"
 
 namespace gcq {
@@ -15,7 +16,7 @@ const Schema& schema() {
     declare_section<ActionOptions>(s, "actions");      // method §3
     declare_section<QuantizerOptions>(s, "quantizer");  // method §4
     declare_section<MazeDataOptions>(s, "data", dataset_names());
-    declare_section<ModelOptions>(s, "model", backbone_names());
+    declare_section<ModelOptions>(s, "model", backbone_names(), world_model_names());
     declare_section<TrainOptions>(s, "train");
     declare_section<EvalOptions>(s, "eval");
     return s;

@@ -1,4 +1,4 @@
-// Evaluating the maze world model: prediction per horizon step against the repeat-last-
+// Evaluating a world model: prediction per horizon step against the repeat-last-
 // frame baseline, object-level and map metrics, feature distances, the report, and
 // prediction strips. Everything reads a trained run folder; nothing here trains the model.
 #include "gcq/eval/evaluate.h"
@@ -56,7 +56,7 @@ namespace {
 // Frechet distances (and KID) of predicted frames at the given horizons against the true
 // frames, from eval.fd_episodes episodes, with the real-vs-real floor: the same distance
 // between the true frames and as many true frames of other episodes (same distribution).
-Json fd_metrics(GcqWorldModel& model, const RunConfig& rc, const Dataset& dataset, bool unseen, const std::vector<int64_t>& horizons,
+Json fd_metrics(WorldModel& model, const RunConfig& rc, const Dataset& dataset, bool unseen, const std::vector<int64_t>& horizons,
                 const std::vector<std::unique_ptr<FeatureExtractor>>& nets) {
   const int64_t L = rc.eval.context, batch = rc.eval.batch, E = rc.eval.fd_episodes;
   const int64_t H = *std::max_element(horizons.begin(), horizons.end());
@@ -72,10 +72,10 @@ Json fd_metrics(GcqWorldModel& model, const RunConfig& rc, const Dataset& datase
     auto actions = data.actions.narrow(0, e0, b);
     auto others = to_chw(other.frames.narrow(0, e0, b));
     auto ctx = frames.narrow(1, 0, L);
-    rec0.push_back(model->forward(ctx, actions.narrow(1, 0, L - 1)).frames.select(1, 0));
+    rec0.push_back(model.reconstruct(ctx, actions.narrow(1, 0, L - 1)).select(1, 0));
     truth0.push_back(frames.select(1, 0));
     real0.push_back(others.select(1, 0));
-    auto p = model->predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));
+    auto p = model.predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));
     for (int64_t k = 0; k < K; ++k) {
       const int64_t h = horizons[k];
       pred[k].push_back(p.select(1, h - 1));
@@ -212,64 +212,77 @@ torch::Tensor single_frame_codes(const GcqWorldModel& model, const torch::Tensor
   return match(q.codebook(), flat, zero, q.options().matcher).view({B, T, M});
 }
 
-// One evaluation set (held-out episodes of training mazes, or unseen mazes): reconstruction
-// of the L context frames, prediction of H frames, the repeat-last-frame baseline scored
-// the same way, and the equivariance of the moving modules' codes over all L + H frames.
-Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, const Dataset& dataset, bool unseen) {
-  const int64_t L = rc.eval.context, H = rc.eval.horizon, batch = rc.eval.batch;
-  const auto data = dataset.heldout(unseen, L + H, rc.eval.episodes);
-  const int64_t E = std::min<int64_t>(data.episodes(), rc.eval.episodes);
-  HorizonScores rec_s(dataset, L), pred_s(dataset, H), repeat_s(dataset, H);
+// The GCQ codes' figures of one batch: the codes used, and the map (single-frame readings of
+// every frame against the context match's trajectory, in context and beyond it).
+struct CodeFigures {
   std::vector<torch::Tensor> used;
-  const auto moving = model->quantizer().action_map().moving_modules();
   MapEquivariance in_context, beyond;
+  void add(GcqWorldModel& model, const torch::Tensor& frames, const torch::Tensor& actions, int64_t L) {
+    const int64_t H = frames.size(1) - L;
+    const auto& q = model->quantizer();
+    const auto moving = q.action_map().moving_modules();
+    auto shifts = q.shifts(actions);  // (b, L+H, M, 2)
+    // The context's match, as reconstruction makes it (the context encoded on its own).
+    auto base = match(q.codebook(), model->encode(frames.narrow(1, 0, L)), shifts.narrow(1, 0, L), q.options().matcher);
+    used.push_back(base);  // (b, M)
+    auto single = single_frame_codes(model, model->encode(frames));
+    auto traj = trajectory_indices(q.codebook(), base, shifts);  // (b, L+H, M)
+    in_context.add(map_equivariance(q.codebook(), single.narrow(1, 0, L), traj.narrow(1, 0, L), shifts.narrow(1, 0, L), moving));
+    beyond.add(map_equivariance(q.codebook(), single.narrow(1, L - 1, H + 1), traj.narrow(1, L - 1, H + 1),
+                                shifts.narrow(1, L - 1, H + 1), moving));
+  }
+  void write(const GcqWorldModel& model, Json& set) const {
+    const auto usage = code_usage(torch::cat(used), model->quantizer().codebook().size());
+    set["codes_used"] = usage.used;
+    set["code_perplexity"] = usage.perplexity;
+    Json eq = in_context.to_json();
+    const Json eb = beyond.to_json();
+    eq["clip_agreement_context"] = eq["clip_agreement"];
+    eq["clip_agreement_prediction"] = eb["clip_agreement"];  // frames L .. L+H-1 (and the last context frame)
+    eq["moves_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.move_exact) + MapEquivariance::total(beyond.move_exact),
+                                               MapEquivariance::total(in_context.moves) + MapEquivariance::total(beyond.moves));
+    eq["stays_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.stay_exact) + MapEquivariance::total(beyond.stay_exact),
+                                               MapEquivariance::total(in_context.stays) + MapEquivariance::total(beyond.stays));
+    eq["modules"] = model->quantizer().action_map().moving_modules();
+    eq["per_module_prediction"] = eb["per_module"];
+    eq.erase("clip_agreement");
+    set["map"] = eq;
+  }
+};
+
+}  // namespace
+
+Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dataset, bool unseen) {
+  torch::NoGradGuard no_grad;
+  const int64_t L = eval.context, H = eval.horizon, batch = eval.batch;
+  const auto data = dataset.heldout(unseen, L + H, eval.episodes);
+  const int64_t E = std::min<int64_t>(data.episodes(), eval.episodes);
+  HorizonScores rec_s(dataset, L), pred_s(dataset, H), repeat_s(dataset, H);
+  CodeFigures codes;
+  GcqWorldModel* gcq = model.gcq();
   for (int64_t e0 = 0; e0 < E; e0 += batch) {
     const int64_t b = std::min(batch, E - e0);
     auto frames = to_chw(data.frames.narrow(0, e0, b));  // (b, L+H, 3, h, w)
     auto actions = data.actions.narrow(0, e0, b);        // (b, L+H-1)
     auto state = data.state.narrow(0, e0, b);            // (b, L+H, S)
     auto ctx = frames.narrow(1, 0, L);
-    auto rec = model->forward(ctx, actions.narrow(1, 0, L - 1));
-    used.push_back(rec.quant.indices);
-    rec_s.add(rec.frames, ctx, state.narrow(1, 0, L));
-    auto pred = model->predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));  // (b, H, 3, h, w)
+    rec_s.add(model.reconstruct(ctx, actions.narrow(1, 0, L - 1)), ctx, state.narrow(1, 0, L));
+    auto pred = model.predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));  // (b, H, 3, h, w)
     auto truth = frames.narrow(1, L, H);
     pred_s.add(pred, truth, state.narrow(1, L, H));
     auto repeat = ctx.narrow(1, L - 1, 1).expand_as(truth).contiguous();
     repeat_s.add(repeat, truth, state.narrow(1, L, H));
-    // The map: single-frame readings of every frame against the context match's trajectory.
-    const auto& q = model->quantizer();
-    auto shifts = q.shifts(actions);  // (b, L+H, M, 2)
-    auto single = single_frame_codes(model, model->encode(frames));
-    auto base = match(q.codebook(), rec.latents, shifts.narrow(1, 0, L), q.options().matcher);
-    auto traj = trajectory_indices(q.codebook(), base, shifts);  // (b, L+H, M)
-    in_context.add(map_equivariance(q.codebook(), single.narrow(1, 0, L), traj.narrow(1, 0, L), shifts.narrow(1, 0, L), moving));
-    beyond.add(map_equivariance(q.codebook(), single.narrow(1, L - 1, H + 1), traj.narrow(1, L - 1, H + 1),
-                                shifts.narrow(1, L - 1, H + 1), moving));
+    if (gcq) codes.add(*gcq, frames, actions, L);
   }
-  const auto usage = code_usage(torch::cat(used), model->quantizer().codebook().size());
   const Json r = rec_s.to_json(), p = pred_s.to_json();
   Json set = {{"episodes", E},
               {"worlds", unseen ? "unseen" : "training worlds, held-out episodes"},
               {"psnr_r", mean_of(r["psnr_p"])},
               {"ssim_r", mean_of(r["ssim_p"])},
-              {"codes_used", usage.used},
-              {"code_perplexity", usage.perplexity},
               {"repeat_last", repeat_s.to_json()}};
   for (const auto& name : dataset.frame_metrics()) set[name + "_r"] = mean_of(r[name + "_p"]);
   for (auto& [k, v] : p.items()) set[k] = v;
-  Json eq = in_context.to_json();
-  const Json eb = beyond.to_json();
-  eq["clip_agreement_context"] = eq["clip_agreement"];
-  eq["clip_agreement_prediction"] = eb["clip_agreement"];  // frames L .. L+H-1 (and the last context frame)
-  eq["moves_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.move_exact) + MapEquivariance::total(beyond.move_exact),
-                                             MapEquivariance::total(in_context.moves) + MapEquivariance::total(beyond.moves));
-  eq["stays_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.stay_exact) + MapEquivariance::total(beyond.stay_exact),
-                                             MapEquivariance::total(in_context.stays) + MapEquivariance::total(beyond.stays));
-  eq["modules"] = moving;
-  eq["per_module_prediction"] = eb["per_module"];
-  eq.erase("clip_agreement");
-  set["map"] = eq;
+  if (gcq) codes.write(*gcq, set);
   for (int64_t h : {1, 32, 128})
     if (h <= H) {
       Json at = {{"psnr_p", p["psnr_p"][h - 1]}, {"ssim_p", p["ssim_p"][h - 1]},
@@ -282,8 +295,6 @@ Json evaluate_set(GcqWorldModel& model, const RunConfig& rc, const Dataset& data
     }
   return set;
 }
-
-}  // namespace
 
 // The horizon plots of an evaluation's metrics (PSNR, SSIM, the dataset's "right" frame
 // metrics per set, each beside the repeat-last-frame row; feature distances with their floor):
@@ -332,7 +343,7 @@ std::vector<std::pair<std::string, std::string>> write_eval_plots(const Json& me
 
 // report.html of an evaluation: its tables, the plots, prediction strips and bumps drawn with
 // the model, and the run's training curves.
-void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset& dataset, const Json& metrics,
+void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& dataset, const Json& metrics,
                        const std::vector<std::pair<std::string, std::string>>& fd_pngs, const std::string& run_dir,
                        const std::string& out_dir) {
   const int64_t L = rc.eval.context, H = rc.eval.horizon;
@@ -352,7 +363,7 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
     const auto& m = metrics[name];
     for (const bool repeat : {false, true}) {
       const auto& p = repeat ? m["repeat_last"] : m;
-      std::vector<std::string> row = {name, repeat ? "repeat last frame" : "GCQ", std::to_string(m["episodes"].get<int64_t>()),
+      std::vector<std::string> row = {name, repeat ? "repeat last frame" : model.label(), std::to_string(m["episodes"].get<int64_t>()),
                                       repeat ? "" : fmt(m["psnr_r"]), fmt(p["psnr_p"][0]), fmt(p["psnr_p"][H - 1])};
       for (const auto& f : dataset.frame_metrics()) {
         const bool error = is_error_metric(f);
@@ -362,9 +373,11 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
       summary.push_back(row);
     }
   }
+  const bool map = metrics[kHeldoutSet].contains("map");  // the GCQ codes' figures
   Table map_table = {{"set", "moves exact", "stays exact", "single frame = clip code (context)",
                       "single frame = predicted code (beyond context)", "per module: moves exact"}};
   for (const char* name : {kHeldoutSet, kUnseenSet}) {
+    if (!map) break;
     const auto& q = metrics[name]["map"];
     std::string per;
     for (const auto& pm : q["per_module"]) per += (per.empty() ? "" : ", ") + fmt(100 * pm["moves_exact"].get<double>(), 0) + "%";
@@ -375,12 +388,12 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
   report.paragraph(dataset.frame_metrics_help() + " Every figure stands next to the repeat-last-frame predictor (the "
                    "last context frame, repeated).");
   report.table(summary);
-  report.heading("The cognitive map");
-  report.paragraph("Moving modules, each frame's code read on its own: the fraction of steps whose change of reading "
+  if (map) report.heading("The cognitive map");
+  if (map) report.paragraph("Moving modules, each frame's code read on its own: the fraction of steps whose change of reading "
                    "equals the codebook shift of the effective action (moves and stays separately), and the fraction of "
                    "frames whose reading equals the trajectory code of the context match (in context, and beyond it, "
                    "where predictions use those codes).");
-  report.table(map_table);
+  if (map) report.table(map_table);
   if (fd) {
     report.heading("Feature distances");
     report.paragraph("FD-gcqnet is the Frechet distance on the project's own gcqnet-v1 features (Fashion-MNIST-trained; "
@@ -404,15 +417,17 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
   for (const std::string name : {kHeldoutSet, kUnseenSet})
     report.image(out_dir + "/frames_horizon_" + name + ".png",
                  name + ": the dataset's frame metrics of the predictions and of repeating the last frame");
-  report.heading("Bits per clip");
-  report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},
-                {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});
-  report.heading("Predictions and bumps");
+  if (metrics.contains("bits_per_clip")) {
+    report.heading("Bits per clip");
+    report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},
+                  {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});
+  }
+  report.heading(model.gcq() ? "Predictions and bumps" : "Predictions");
   predict_strips(model, rc, out_dir, 4, L, std::min<int64_t>(H, 16), false);
   report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
-  {
+  if (GcqWorldModel* gcq = model.gcq()) {
     const auto data = dataset.heldout(false, L + 8, 1);
-    bump_image(model, rc, data, L, out_dir + "/bumps.png");
+    bump_image(*gcq, rc, data, L, out_dir + "/bumps.png");
     report.image(out_dir + "/bumps.png", "Matched CANN bumps of the moving modules (rows), frame by frame (columns; the first " +
                                              std::to_string(L) + " matched, the rest shifted by the actions), above the frames");
   }
@@ -425,7 +440,7 @@ void write_eval_report(GcqWorldModel& model, const RunConfig& rc, const Dataset&
 
 Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides) {
   Json cfg;
-  auto model = load_world_model(run_dir, &cfg);
+  auto model = load_model(run_dir, &cfg);
   schema().merge(cfg, overrides, "command line");
   const RunConfig rc = run_config(cfg);
   torch::NoGradGuard no_grad;
@@ -440,7 +455,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   const auto dataset = make_dataset(rc);
   metrics["frame_metrics"] = dataset->frame_metrics();
   for (bool unseen : {false, true})
-    metrics[eval_set_name(unseen)] = evaluate_set(model, rc, *dataset, unseen);
+    metrics[eval_set_name(unseen)] = evaluate_set(*model, rc.eval, *dataset, unseen);
   // Feature distances per horizon, with the real-vs-real floor.
   std::vector<int64_t> fd_h;
   for (const int64_t h : rc.eval.fd_horizons)
@@ -448,29 +463,31 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   if (rc.eval.fd && !fd_h.empty()) {
     const auto nets = eval_feature_extractors(rc.eval);
     for (const char* name : {kHeldoutSet, kUnseenSet})  // every net, from one pass over the episodes
-      metrics[name]["fd"] = fd_metrics(model, rc, *dataset, std::string(name) == kUnseenSet, fd_h, nets);
+      metrics[name]["fd"] = fd_metrics(*model, rc, *dataset, std::string(name) == kUnseenSet, fd_h, nets);
   }
+  if (GcqWorldModel* gcq = model->gcq()) {
   // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
   const int64_t M = rc.model.static_modules + rc.model.moving_modules;
-  const int64_t Kc = model->quantizer().codebook().size();
+  const int64_t Kc = (*gcq)->quantizer().codebook().size();
   metrics["bits_per_clip"] = {{"frames", L + H},
                               {"gcq", bits_per_clip(M, Kc, L + H, false)},
                               {"per_frame_vq", bits_per_clip(M, Kc, L + H, true)},
                               {"note", "M log2 K per clip given the actions, against T M log2 K for per-frame VQ with the same M codes of K entries"}};
+  }
   save_json(out_dir + "/metrics.json", metrics);
   const auto fd_pngs = write_eval_plots(metrics, *dataset, out_dir);
-  write_eval_report(model, rc, *dataset, metrics, fd_pngs, run_dir, out_dir);
+  write_eval_report(*model, rc, *dataset, metrics, fd_pngs, run_dir, out_dir);
   return metrics;
 }
 
 std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
                            int64_t horizon, bool unseen) {
   Json cfg;
-  auto model = load_world_model(run_dir, &cfg);
-  return predict_strips(model, run_config(cfg), out_dir, episodes, context, horizon, unseen);
+  auto model = load_model(run_dir, &cfg);
+  return predict_strips(*model, run_config(cfg), out_dir, episodes, context, horizon, unseen);
 }
 
-std::string predict_strips(GcqWorldModel& model, const RunConfig& rc, const std::string& out_dir, int64_t episodes,
+std::string predict_strips(WorldModel& model, const RunConfig& rc, const std::string& out_dir, int64_t episodes,
                            int64_t context, int64_t horizon, bool unseen) {
   torch::NoGradGuard no_grad;
   GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, "gcq predict", "--context, --horizon and --episodes must be >= 1");
@@ -478,8 +495,8 @@ std::string predict_strips(GcqWorldModel& model, const RunConfig& rc, const std:
   make_dirs(out_dir);
   auto frames = to_chw(data.frames.narrow(0, 0, episodes));
   auto actions = data.actions.narrow(0, 0, episodes);
-  auto pred = model->predict(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1), actions.narrow(1, context - 1, horizon));
-  auto rec = model->forward(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1)).frames;
+  auto pred = model.predict(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1), actions.narrow(1, context - 1, horizon));
+  auto rec = model.reconstruct(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1));
   const int64_t shown = std::min<int64_t>(horizon, 16), scale = std::max<int64_t>(1, 64 / frames.size(-1));
   std::vector<torch::Tensor> tiles;
   for (int64_t e = 0; e < episodes; ++e) {

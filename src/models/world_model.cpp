@@ -7,6 +7,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/data/dataset.h"
+#include "gcq/models/model.h"
 #include "gcq/options.h"
 
 namespace gcq {
@@ -237,15 +238,10 @@ BackboneConfig backbone_config(const Json& cfg) { return backbone_config(run_con
 GcqWorldModel build_world_model(const Json& cfg) { return build_world_model(run_config(cfg)); }
 
 GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out) {
-  const std::string ckpt = run_dir + "/checkpoint.pt";
-  GCQ_CHECK(file_exists(ckpt), "gcq::load_world_model", ckpt << ": no checkpoint (train with: gcq train --run " << run_dir << ")");
-  Json cfg = schema().defaults();
-  schema().merge(cfg, checkpoint_config(ckpt), ckpt);
-  auto model = build_world_model(cfg);
-  load_checkpoint(ckpt, *model, nullptr);
-  model->eval();
-  if (cfg_out) *cfg_out = cfg;
-  return model;
+  auto model = load_model(run_dir, cfg_out);
+  GCQ_CHECK(model->gcq(), "gcq::load_world_model",
+            run_dir << ": a '" << model->name() << "' model has no GCQ codes, which this command reads");
+  return *model->gcq();
 }
 
 }  // namespace gcq

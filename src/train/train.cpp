@@ -87,7 +87,9 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   int64_t step = 0;
   if (resume) {
     GCQ_CHECK(file_exists(ckpt), op, ckpt << ": no checkpoint to resume from (run without --resume to start)");
-    auto diffs = config_differences(checkpoint_config(ckpt), cfg, {"cann", "codebook", "model", "data", "train", "quantizer"});
+    Json saved = schema().defaults();  // options added since the checkpoint was written take their defaults
+    schema().merge(saved, checkpoint_config(ckpt), ckpt);
+    auto diffs = config_differences(saved, cfg, {"cann", "codebook", "model", "data", "train", "quantizer"});
     if (!diffs.empty()) {
       std::string all;
       for (const auto& d : diffs) all += "\n  " + d;

@@ -1,6 +1,6 @@
-// Evaluating a trained maze world model (gcq eval, gcq predict): metrics per prediction
-// horizon with the repeat-last-frame baseline, the map's equivariance, feature distances,
-// report.html, and prediction strips.
+// Evaluating a trained world model (gcq eval, gcq predict) on its dataset: metrics per
+// prediction horizon with the repeat-last-frame baseline, the map's equivariance (GCQ codes),
+// feature distances, report.html, and prediction strips.
 #pragma once
 #include <torch/torch.h>
 
@@ -8,19 +8,26 @@
 #include <string>
 #include <vector>
 
-#include "gcq/data/maze.h"
+#include "gcq/data/dataset.h"
 #include "gcq/eval/features.h"
-#include "gcq/models/world_model.h"
+#include "gcq/models/model.h"
 #include "gcq/options.h"
 
 namespace gcq {
 
-// Evaluates prediction on held-out episodes of training mazes and on unseen mazes: PSNR (per
-// image, range 1), SSIM, agent accuracy and wall-pixel error per horizon step; codebook usage;
+// Evaluates prediction on held-out episodes of the training worlds and on unseen worlds: PSNR
+// (per image, range 1), SSIM and the dataset's frame metrics per horizon step, each beside the
+// repeat-last-frame row; for GCQ codes, codebook usage and the map;
 // with eval.fd, FD-gcqnet (and FID with eval.inception) and KID at eval.fd_horizons with the
 // real-vs-real floor; bits per clip. Writes metrics.json, report.html (self-contained) and its
 // PNGs into out_dir; returns the metrics.
 Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides);
+
+// One evaluation set (held-out episodes of the training worlds, or unseen worlds):
+// reconstruction of the eval.context frames, open-loop prediction of eval.horizon frames and
+// the repeat-last-frame row, scored by PSNR, SSIM and the dataset's frame metrics; with GCQ
+// codes, also code usage and the map's equivariance over all frames.
+Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dataset, bool unseen);
 
 // The gcqnet-v1 weights used when eval.featnet is empty: $GCQ_CACHE/gcqnet-v1.pt, else
 // $XDG_CACHE_HOME/gcq/..., else ~/.cache/gcq/... (trained there on first use).
@@ -33,7 +40,7 @@ std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Eva
 std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
                            int64_t horizon, bool unseen);
 // The same with a loaded model (eval mode) and its config.
-std::string predict_strips(GcqWorldModel& model, const RunConfig& config, const std::string& out_dir, int64_t episodes,
+std::string predict_strips(WorldModel& model, const RunConfig& config, const std::string& out_dir, int64_t episodes,
                            int64_t context, int64_t horizon, bool unseen);
 
 }  // namespace gcq

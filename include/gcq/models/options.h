@@ -9,6 +9,7 @@
 namespace gcq {
 
 struct ModelOptions {
+  std::string kind = "gcq";
   std::string backbone = "vit";
   int64_t static_modules = 64;
   int64_t moving_modules = 4;
@@ -26,12 +27,14 @@ struct ModelOptions {
   int64_t base_channels = 32;
   int64_t stages = 3;
 
-  // backbones: the registered backbone names (nets/backbones.h), passed in so that this
-  // header stays free of the networks.
+  // backbones, kinds: the registered backbones (nets/backbones.h) and world models
+  // (models/model.h), passed in so that this header stays free of the networks.
   template <class V>
-  void visit(V& v, const std::vector<std::string>& backbones = {"vit", "resnet", "hybrid"}) {
+  void visit(V& v, const std::vector<std::string>& backbones = {"vit", "resnet", "hybrid"},
+             const std::vector<std::string>& kinds = {"gcq"}) {
+    v(kind, "kind", "world model: " + join_names(kinds), one_of(kinds));
     v(backbone, "backbone", "frame encoder/decoder: " + join_names(backbones), one_of(backbones));
-    v(static_modules, "static_modules", "modules that never move (they carry the maze layout; vit: one per patch)",
+    v(static_modules, "static_modules", "modules that never move (they carry what stays, e.g. the maze's layout; vit: one per patch)",
       int_in(0, 4096));
     v(moving_modules, "moving_modules", "modules that move with the agent", int_in(1, 4096));
     v(latent_norm, "latent_norm", "normalise latents over the batch to the codebook's statistics before matching", boolean());
@@ -41,7 +44,7 @@ struct ModelOptions {
       one_of({"learned", "placed"}));
     v(patch_shift, "patch_shift",
       "roll frames by this many pixels (down, right) before the encoder and back after the decoder: the phase of "
-      "the patch grid; -1: align it with the maze's cells when one cell spans one patch, else 0",
+      "the patch grid; -1: align it with the dataset's cells when one cell spans one patch (the maze), else 0",
       int_in(-1, 4096));
     v(spatial_init, "spatial_init", "start moving codes' read-out as patch (i, j) -> torus site (i, j)", boolean());
     v(codes, "codes", "ablation (Table 2): 'fixed' bump codes (the method) or 'learnable' codes (Eq. 12)",

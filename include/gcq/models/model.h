@@ -1,0 +1,75 @@
+// The world-model interface and the registry of world models. Evaluation, prediction and
+// the experiments see a world model through this interface: reconstruction of a clip and
+// open-loop prediction from a context, on frames (B, T, C, H, W) in [0, 1] and actions
+// (B, T-1) int64. A model whose codes are GCQ's also gives its GcqWorldModel, for the
+// code-level figures (the map, the bumps, code usage) and for planning, which reads codes.
+// One file per world model: world_model.h (GCQ); the two-stage baselines are next.
+#pragma once
+#include <torch/torch.h>
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "gcq/models/world_model.h"
+#include "gcq/options.h"
+
+namespace gcq {
+
+class WorldModel {
+ public:
+  virtual ~WorldModel() = default;
+  virtual std::string name() const = 0;   // its registry name (model.kind)
+  virtual std::string label() const = 0;  // how reports name its rows ("GCQ")
+  // The clip as the model draws it back: (B, T, C, H, W).
+  virtual torch::Tensor reconstruct(const torch::Tensor& frames, const torch::Tensor& actions) = 0;
+  // Open loop: from L context frames and their L-1 actions, the H frames after the H future
+  // actions (B, H, C, H, W). It sees no frame beyond the context, and frame h depends on
+  // the first h future actions only.
+  virtual torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                                const torch::Tensor& future_actions) = 0;
+  // The parameters and buffers (checkpoints); the model's own networks.
+  virtual torch::nn::Module& module() = 0;
+  // The GCQ model behind it (code-level figures, planning); nullptr for a model without
+  // GCQ codes.
+  virtual GcqWorldModel* gcq() { return nullptr; }
+};
+
+struct WorldModelInfo {
+  std::string name;
+  std::string help;
+  // An untrained model of the config (model.kind names the entry).
+  std::unique_ptr<WorldModel> (*build)(const RunConfig&);
+};
+
+// Every world model. Adding one: a file with its class and factory, one line in this table
+// (model.cpp); the config's model.kind choices and the conformance test follow.
+const std::vector<WorldModelInfo>& world_model_registry();
+std::vector<std::string> world_model_names();
+// The entry model.kind names, built from the config.
+std::unique_ptr<WorldModel> make_world_model(const RunConfig& config);
+// A run folder's model: its checkpoint's config (over the defaults, into cfg_out when
+// given), the model built from it and its weights, in eval mode. Errors name the file.
+std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out = nullptr);
+
+// The GCQ world model behind the interface.
+class GcqWorld : public WorldModel {
+ public:
+  explicit GcqWorld(GcqWorldModel model) : model_(std::move(model)) {}
+  std::string name() const override { return "gcq"; }
+  std::string label() const override { return "GCQ"; }
+  torch::Tensor reconstruct(const torch::Tensor& frames, const torch::Tensor& actions) override {
+    return model_->forward(frames, actions).frames;
+  }
+  torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                        const torch::Tensor& future_actions) override {
+    return model_->predict(context_frames, context_actions, future_actions);
+  }
+  torch::nn::Module& module() override { return *model_; }
+  GcqWorldModel* gcq() override { return &model_; }
+
+ private:
+  GcqWorldModel model_;
+};
+
+}  // namespace gcq

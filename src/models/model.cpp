@@ -1,0 +1,49 @@
+// The registry of world models, and loading a run folder's model.
+#include "gcq/models/model.h"
+
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/common.h"
+#include "gcq/core/config.h"
+#include "gcq/core/io.h"
+
+namespace gcq {
+
+namespace {
+
+std::unique_ptr<WorldModel> make_gcq(const RunConfig& config) { return std::make_unique<GcqWorld>(build_world_model(config)); }
+
+}  // namespace
+
+const std::vector<WorldModelInfo>& world_model_registry() {
+  static const std::vector<WorldModelInfo> registry = {
+      {"gcq", "GCQ (method §4-6): one action-conditioned match of the clip against CANN bump codes", make_gcq},
+  };
+  return registry;
+}
+
+std::vector<std::string> world_model_names() {
+  std::vector<std::string> names;
+  for (const auto& m : world_model_registry()) names.push_back(m.name);
+  return names;
+}
+
+std::unique_ptr<WorldModel> make_world_model(const RunConfig& config) {
+  for (const auto& m : world_model_registry())
+    if (m.name == config.model.kind) return m.build(config);
+  fail("gcq::make_world_model", "model.kind must be one of " + join_names(world_model_names(), true) + ", got '" +
+                                    config.model.kind + "'");
+}
+
+std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out) {
+  const std::string ckpt = run_dir + "/checkpoint.pt";
+  GCQ_CHECK(file_exists(ckpt), "gcq::load_world_model", ckpt << ": no checkpoint (train with: gcq train --run " << run_dir << ")");
+  Json cfg = schema().defaults();
+  schema().merge(cfg, checkpoint_config(ckpt), ckpt);
+  auto model = make_world_model(run_config(cfg));
+  load_checkpoint(ckpt, model->module(), nullptr);
+  model->module().eval();
+  if (cfg_out) *cfg_out = cfg;
+  return model;
+}
+
+}  // namespace gcq

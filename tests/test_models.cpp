@@ -1,0 +1,162 @@
+// Conformance of every registered world model (models/model.h): shapes, range, open-loop and
+// causal prediction, determinism, and the checkpoint round trip through a run folder; and
+// known answers of the evaluation with hand-built models whose figures are known in advance:
+// a perfect model (PSNR at its 100 dB cap, every object right, no wall wrong) and a model that
+// repeats the last context frame (exactly the repeat-last-frame row).
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <set>
+
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/io.h"
+#include "gcq/eval/evaluate.h"
+#include "gcq/models/model.h"
+#include "test_util.h"
+
+using namespace gcq;
+using gcq::test::error_of;
+namespace fs = std::filesystem;
+
+namespace {
+
+RunConfig small_config(const std::string& kind = "gcq") {
+  Json cfg = schema().defaults();
+  Json over = {{"cann", {{"n", 4}}},
+               {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
+               {"model", {{"kind", kind}, {"static_modules", 2}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
+               {"eval", {{"context", 3}, {"horizon", 5}, {"episodes", 6}, {"batch", 4}}}};
+  schema().merge(cfg, over, "test");
+  return run_config(cfg);
+}
+
+// A hand-built model: "perfect" draws the truth (the episodes evaluate_set draws, taken in the
+// order it asks for them; the context must match them), "repeat" repeats the last context frame.
+class HandBuilt : public WorldModel {
+ public:
+  HandBuilt(std::string kind, Episodes episodes) : kind_(std::move(kind)), episodes_(std::move(episodes)) {}
+  std::string name() const override { return kind_; }
+  std::string label() const override { return kind_; }
+  torch::Tensor reconstruct(const torch::Tensor& frames, const torch::Tensor&) override { return frames.clone(); }
+  torch::Tensor predict(const torch::Tensor& context, const torch::Tensor&, const torch::Tensor& future) override {
+    const int64_t b = context.size(0), L = context.size(1), H = future.size(1);
+    if (kind_ == "repeat") return context.narrow(1, L - 1, 1).expand({b, H, -1, -1, -1}).contiguous();
+    auto truth = to_chw(episodes_.frames.narrow(0, cursor_, b));  // (b, L + H, C, h, w)
+    EXPECT_TRUE(torch::equal(truth.narrow(1, 0, L), context)) << "episodes asked out of order";
+    cursor_ += b;
+    return truth.narrow(1, L, H);
+  }
+  torch::nn::Module& module() override { return module_; }
+
+ private:
+  std::string kind_;
+  Episodes episodes_;
+  int64_t cursor_ = 0;
+  torch::nn::Module module_;
+};
+
+}  // namespace
+
+TEST(Models, EveryRegisteredWorldModelConforms) {
+  ASSERT_FALSE(world_model_registry().empty());
+  std::set<std::string> names;
+  for (const auto& info : world_model_registry()) {
+    SCOPED_TRACE(info.name);
+    EXPECT_TRUE(names.insert(info.name).second) << "duplicate name";
+    EXPECT_FALSE(info.help.empty());
+    const auto rc = small_config(info.name);
+    torch::manual_seed(0);
+    auto model = make_world_model(rc);
+    EXPECT_EQ(model->name(), info.name);
+    EXPECT_FALSE(model->module().parameters().empty());
+    model->module().eval();
+    torch::NoGradGuard no_grad;
+    const auto data = make_dataset(rc)->heldout(false, 9, 3);
+    const int64_t B = 3, L = 3, H = 6, S = rc.data.image;
+    auto frames = to_chw(data.frames);  // (3, 9, 3, S, S)
+    auto actions = data.actions;       // (3, 8)
+    auto ctx = frames.narrow(1, 0, L), ctx_a = actions.narrow(1, 0, L - 1), fut = actions.narrow(1, L - 1, H);
+    const auto rec = model->reconstruct(ctx, ctx_a);
+    EXPECT_EQ(rec.sizes(), torch::IntArrayRef({B, L, 3, S, S}));
+    const auto pred = model->predict(ctx, ctx_a, fut);
+    EXPECT_EQ(pred.sizes(), torch::IntArrayRef({B, H, 3, S, S}));
+    for (const auto& x : {rec, pred}) {
+      EXPECT_GE(x.min().item<double>(), 0.0);
+      EXPECT_LE(x.max().item<double>(), 1.0);
+      EXPECT_FALSE(torch::isnan(x).any().item<bool>());
+    }
+    EXPECT_TRUE(torch::equal(model->predict(ctx, ctx_a, fut), pred)) << "deterministic in eval mode";
+    // Open loop and causal: frame h depends on the first h future actions only, and on no
+    // frame beyond the context (the interface gives it none).
+    for (int64_t k : {1, 3}) {
+      auto other = fut.clone();
+      other.narrow(1, k, H - k).copy_((fut.narrow(1, k, H - k) + 1).remainder(5));
+      const auto changed = model->predict(ctx, ctx_a, other);
+      EXPECT_TRUE(torch::equal(changed.narrow(1, 0, k), pred.narrow(1, 0, k))) << "actions after step " << k;
+    }
+    // One episode alone predicts what it predicts in the batch.
+    EXPECT_TRUE(torch::allclose(model->predict(ctx.narrow(0, 1, 1), ctx_a.narrow(0, 1, 1), fut.narrow(0, 1, 1)),
+                                pred.narrow(0, 1, 1), 1e-5, 1e-5));
+    // A run folder's checkpoint loads back into the same model.
+    const auto run = gcq::test::temp_dir("models_" + info.name);
+    save_checkpoint(run + "/checkpoint.pt", model->module(), nullptr, {0, rc.json, Json::object()});
+    Json cfg;
+    auto loaded = load_model(run, &cfg);
+    EXPECT_EQ(loaded->name(), info.name);
+    EXPECT_EQ(cfg["model"]["kind"], info.name);
+    EXPECT_TRUE(torch::equal(loaded->predict(ctx, ctx_a, fut), pred));
+    fs::remove_all(run);
+  }
+  // The option's choices are the registry's names.
+  const auto* opt = schema().find("model.kind");
+  ASSERT_NE(opt, nullptr);
+  for (const auto& n : world_model_names()) EXPECT_EQ(opt->check(n), "") << n;
+  EXPECT_NE(opt->check("no-such-model"), "");
+}
+
+TEST(Evaluation, KnownAnswersOfAPerfectAndARepeatingModel) {
+  const auto rc = small_config();
+  const auto ds = make_dataset(rc);
+  const int64_t L = rc.eval.context, H = rc.eval.horizon;
+  for (bool unseen : {false, true}) {
+    SCOPED_TRACE(unseen ? "unseen" : "held-out");
+    const auto episodes = ds->heldout(unseen, L + H, rc.eval.episodes);  // what evaluate_set draws
+    HandBuilt perfect("perfect", episodes), repeat("repeat", episodes);
+    const auto p = evaluate_set(perfect, rc.eval, *ds, unseen);
+    const auto r = evaluate_set(repeat, rc.eval, *ds, unseen);
+    EXPECT_EQ(p["episodes"].get<int64_t>(), rc.eval.episodes);
+    EXPECT_DOUBLE_EQ(p["psnr_r"].get<double>(), 100.0);  // the cap: identical frames
+    EXPECT_NEAR(p["ssim_r"].get<double>(), 1.0, 1e-9);
+    for (int64_t h = 0; h < H; ++h) {
+      EXPECT_DOUBLE_EQ(p["psnr_p"][h].get<double>(), 100.0) << "step " << h + 1;
+      EXPECT_NEAR(p["ssim_p"][h].get<double>(), 1.0, 1e-9) << "step " << h + 1;
+      for (const auto& name : ds->frame_metrics())
+        EXPECT_DOUBLE_EQ(p[name + "_p"][h].get<double>(), is_error_metric(name) ? 0.0 : 1.0) << name << " step " << h + 1;
+    }
+    for (const auto& name : ds->frame_metrics())
+      EXPECT_DOUBLE_EQ(p[name + "_r"].get<double>(), is_error_metric(name) ? 0.0 : 1.0) << name;
+    // The repeating model's prediction row is the repeat-last-frame row, figure for figure;
+    // the repeat-last-frame row does not depend on the model.
+    for (const auto& [key, row] : r["repeat_last"].items()) {
+      EXPECT_EQ(r[key], row) << key;
+      EXPECT_EQ(p["repeat_last"][key], row) << key;
+    }
+    // The agent moves in some episode, so repeating the last frame loses it somewhere.
+    double lost = 0;
+    for (const auto& v : r["agent_accuracy_p"]) lost += 1.0 - v.get<double>();
+    EXPECT_GT(lost, 0.0);
+    // Models without GCQ codes have no map section.
+    EXPECT_FALSE(p.contains("map"));
+    EXPECT_FALSE(p.contains("codes_used"));
+  }
+  // A GCQ model does.
+  torch::manual_seed(0);
+  auto gcq = make_world_model(rc);
+  gcq->module().eval();
+  const auto g = evaluate_set(*gcq, rc.eval, *ds, false);
+  ASSERT_TRUE(g.contains("map"));
+  EXPECT_GE(g["codes_used"].get<int64_t>(), 1);
+  RunConfig bad = rc;
+  bad.model.kind = "none";
+  EXPECT_NE(error_of([&] { make_world_model(bad); }).find("model.kind must be one of 'gcq', got 'none'"), std::string::npos);
+}
