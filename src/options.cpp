@@ -14,7 +14,9 @@ const Schema& schema() {
     declare_section<CannConfig>(s, "cann");            // method §2
     declare_section<CodebookConfig>(s, "codebook");    // method §3
     declare_section<ActionOptions>(s, "actions");      // method §3
-    declare_section<QuantizerOptions>(s, "quantizer");  // method §4
+    std::vector<std::string> matchers = {"auto"};
+    for (const auto& m : matcher_names()) matchers.push_back(m);
+    declare_section<QuantizerOptions>(s, "quantizer", matchers);  // method §4
     declare_section<MazeDataOptions>(s, "data", dataset_names());
     declare_section<ModelOptions>(s, "model", backbone_names(), world_model_names());
     declare_section<TrainOptions>(s, "train");

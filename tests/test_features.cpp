@@ -268,9 +268,10 @@ TEST(KidTest, Errors) {
 
 // One conformance test over every registered extractor (randomly initialised: plumbing only).
 TEST(FeaturesTest, ExtractorConformance) {
-  for (const auto& name : gcq::feature_extractor_names()) {
-    SCOPED_TRACE(name);
-    auto fx = name == "gcqnet" ? gcq::make_gcqnet(1) : gcq::make_inception(1);
+  for (const auto& info : gcq::feature_net_registry()) {
+    SCOPED_TRACE(info.name);
+    EXPECT_FALSE(info.help.empty());
+    auto fx = info.make(1);
     ASSERT_TRUE(fx);
     EXPECT_FALSE(fx->name().empty());
     torch::manual_seed(9);

@@ -1,6 +1,8 @@
 // Codebook, action maps and the GCQ quantizer against the loop references in reference.h.
 #include <gtest/gtest.h>
 
+#include <set>
+
 #include "gcq/cann/codebook.h"
 #include "gcq/core/common.h"
 #include "gcq/options.h"
@@ -182,7 +184,18 @@ TEST(Match, EveryMatcherEqualsReference) {
     }
     EXPECT_TRUE(torch::equal(match(cb, latents, shifts, "auto"), ref));
   }
-  EXPECT_EQ(checked, 5 * 5 + 3);
+  EXPECT_EQ(checked, 5 * static_cast<int>(matcher_names().size()) + 3);
+  // The registry: unique names with help; the option's choices are "auto" and its names.
+  std::set<std::string> names;
+  for (const auto& m : matcher_registry()) {
+    EXPECT_TRUE(names.insert(m.name).second) << m.name;
+    EXPECT_FALSE(m.help.empty()) << m.name;
+  }
+  const auto* opt = schema().find("quantizer.matcher");
+  ASSERT_NE(opt, nullptr);
+  for (const auto& n : matcher_names()) EXPECT_EQ(opt->check(n), "") << n;
+  EXPECT_EQ(opt->check("auto"), "");
+  EXPECT_NE(opt->check("fastest"), "");
 }
 
 TEST(Match, ExactTrajectoryIsRecoveredAndReproduced) {

@@ -533,14 +533,28 @@ KidResult kernel_inception_distance(const torch::Tensor& a, const torch::Tensor&
 
 FeatureExtractor::~FeatureExtractor() = default;
 
+const std::vector<FeatureNetInfo>& feature_net_registry() {
+  static const std::vector<FeatureNetInfo> registry = {
+      {"gcqnet", "gcqnet-v1: the project's own Fashion-MNIST classifier (FD-gcqnet; trained on first use)", load_gcqnet,
+       make_gcqnet},
+      {"inception", "pytorch-fid's InceptionV3 (real FID, from a weights file the user brings)", load_inception,
+       make_inception},
+  };
+  return registry;
+}
+
 const std::vector<std::string>& feature_extractor_names() {
-  static const std::vector<std::string> names = {"gcqnet", "inception"};
+  static const std::vector<std::string> names = [] {
+    std::vector<std::string> out;
+    for (const auto& f : feature_net_registry()) out.push_back(f.name);
+    return out;
+  }();
   return names;
 }
 
 std::unique_ptr<FeatureExtractor> load_feature_extractor(const std::string& name, const std::string& path) {
-  if (name == "gcqnet") return load_gcqnet(path);
-  if (name == "inception") return load_inception(path);
+  for (const auto& f : feature_net_registry())
+    if (f.name == name) return f.load(path);
   const std::string known = join_names(feature_extractor_names());
   fail("gcq::load_feature_extractor", "unknown feature network '" + name + "', expected one of: " + known);
 }

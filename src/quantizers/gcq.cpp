@@ -126,16 +126,41 @@ torch::Tensor shift_sum_gather(const torch::Tensor& x, const torch::Tensor& shif
 
 // ---------------------------------------------------------------------------- matching
 
+const std::vector<MatcherInfo>& matcher_registry() {
+  static const std::vector<MatcherInfo> registry = {
+      {"dense", "every frame's latents against every shifted code, dense products", false, false, false},
+      {"separable", "dense, correlating along each torus axis in turn", false, true, false},
+      {"rolled-dense", "the shifted latents summed once (shift-and-add), then one correlation", true, false, false},
+      {"rolled-separable", "rolled-dense, correlating along each axis in turn (large codes)", true, true, false},
+      {"gather", "tensor ops only (any device)", false, false, true},
+  };
+  return registry;
+}
+
 const std::vector<std::string>& matcher_names() {
-  static const std::vector<std::string> names = {"dense", "separable", "rolled-dense", "rolled-separable", "gather"};
+  static const std::vector<std::string> names = [] {
+    std::vector<std::string> out;
+    for (const auto& m : matcher_registry()) out.push_back(m.name);
+    return out;
+  }();
   return names;
 }
 
+namespace {
+
+const MatcherInfo* find_matcher(const std::string& name) {
+  for (const auto& m : matcher_registry())
+    if (m.name == name) return &m;
+  return nullptr;
+}
+
+}  // namespace
+
 bool matcher_supports(const std::string& name, const Codebook& cb, const torch::Tensor& shifts) {
-  const auto& names = matcher_names();
-  if (std::find(names.begin(), names.end(), name) == names.end()) return false;
-  if (ends_with(name, "separable") && !cb.separable()) return false;
-  if (starts_with(name, "rolled")) {
+  const MatcherInfo* info = find_matcher(name);
+  if (!info) return false;
+  if (info->separable && !cb.separable()) return false;
+  if (info->rolled) {
     if (!cb.translation_invariant()) return false;
     const int64_t r = cb.side() / cb.n();
     if (r > 1 && shifts.numel() > 0 && shifts.remainder(r).ne(0).any().item<bool>()) return false;
@@ -162,8 +187,8 @@ torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, const torc
                  "; rolled-* need fixed codes and whole-neuron shifts, *separable need bump codes)");
   }
   torch::NoGradGuard no_grad;
-  const bool rolled = starts_with(name, "rolled"), separable = ends_with(name, "separable");
-  const bool gather = name == "gather";
+  const MatcherInfo& info = *find_matcher(name);
+  const bool rolled = info.rolled, separable = info.separable, gather = info.gather;
   const int64_t B = latents.size(0), T = latents.size(1), M = latents.size(2), D = cb.dim(), K = cb.size();
   const int64_t N = cb.n(), S = cb.side();
   auto s = latents.detach();

@@ -111,15 +111,23 @@ class FeatureExtractor {
   virtual torch::nn::Module& module() = 0;
 };
 
-// Registered extractors: {"gcqnet", "inception"}; load_feature_extractor(name, path) calls
-// load_gcqnet or load_inception.
-const std::vector<std::string>& feature_extractor_names();
-std::unique_ptr<FeatureExtractor> load_feature_extractor(const std::string& name, const std::string& path);
-
 // Randomly initialised networks (torch::manual_seed(seed) first): for tests and training;
 // their features mean nothing.
 std::unique_ptr<FeatureExtractor> make_gcqnet(uint64_t seed = 0);
 std::unique_ptr<FeatureExtractor> make_inception(uint64_t seed = 0);
+
+// Every feature network. Adding one: its extractor with a loader and a random initialiser,
+// and one line in this table (features.cpp); the conformance test covers it.
+struct FeatureNetInfo {
+  std::string name;
+  std::string help;
+  std::unique_ptr<FeatureExtractor> (*load)(const std::string& path);  // trained weights; errors name the file
+  std::unique_ptr<FeatureExtractor> (*make)(uint64_t seed);           // randomly initialised
+};
+const std::vector<FeatureNetInfo>& feature_net_registry();
+const std::vector<std::string>& feature_extractor_names();
+// The entry `name`, loaded from `path`; an unknown name is an error listing the names.
+std::unique_ptr<FeatureExtractor> load_feature_extractor(const std::string& name, const std::string& path);
 
 // ---------------------------------------------------------------------------- gcqnet
 

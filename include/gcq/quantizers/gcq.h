@@ -20,8 +20,19 @@
 
 namespace gcq {
 
-// Matching implementations, by name. "gather" uses only tensor ops (any device); the others
-// run the shift-and-add as a CPU kernel. "auto" picks the fastest one valid for the input.
+// Matching implementations: one computation (Eq. 8), five ways to run it, all tested against
+// the plain loop. "gather" uses only tensor ops (any device); the others run the
+// shift-and-add as a CPU kernel. "auto" picks the fastest one valid for the input. Adding
+// one: a line in this table (gcq.cpp) and its branch in match(); the conformance test
+// (Match.EveryMatcherEqualsReference) covers it.
+struct MatcherInfo {
+  std::string name;
+  std::string help;
+  bool rolled;     // sums the shifted latents once, then correlates: fixed translation-invariant codes, whole-neuron shifts
+  bool separable;  // correlates along each axis in turn: factorising (bump) codes
+  bool gather;     // tensor ops only
+};
+const std::vector<MatcherInfo>& matcher_registry();
 const std::vector<std::string>& matcher_names();
 // Whether `name` can match with this codebook and these shifts (rolled-* need fixed codes and
 // whole-neuron shifts; *separable need factorising codes).
@@ -62,10 +73,10 @@ struct QuantizerOutput {
 struct QuantizerOptions {
   std::string matcher = "auto";
 
+  // matchers: "auto" and the registered matchers' names, passed in by the schema.
   template <class V>
-  void visit(V& v) {  // the quantizer.* options
-    v(matcher, "matcher", "matching implementation: auto, dense, separable, rolled-dense, rolled-separable, gather",
-      one_of({"auto", "dense", "separable", "rolled-dense", "rolled-separable", "gather"}));
+  void visit(V& v, const std::vector<std::string>& matchers = {"auto"}) {  // the quantizer.* options
+    v(matcher, "matcher", "matching implementation: " + join_names(matchers), one_of(matchers));
   }
 };
 
