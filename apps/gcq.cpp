@@ -444,11 +444,13 @@ struct InverseCommand : Command {
 };
 
 struct ExperimentCommand : Command {
-  ConfigFlags flags{"gcq experiment", kRunSections, "its variants are maze world models (see gcq train)"};
+  ConfigFlags flags{"gcq experiment", kRunSections, "its variants are world models trained like gcq train's"};
   gcq::ExperimentOptions ex;
   void setup(CLI::App& sub) override {
     flags.add_to(&sub);
-    sub.add_option("name", ex.name, "codes | init-length | pred-length | action-noise | scaling")->required();
+    std::string help = "the experiment:";
+    for (const auto& e : gcq::experiment_registry()) help += "\n  " + e.name + ": " + e.title;
+    sub.add_option("name", ex.name, help)->required();
     sub.add_option("--preset", ex.preset, "quick (<= 30 min on 2 cores) or full")->capture_default_str();
     sub.add_option("--out", ex.out_dir, "output folder (default: runs/experiments/NAME-PRESET)");
     sub.add_option("--run", ex.run_dir, "init-length, pred-length: evaluate this trained run instead of training one");

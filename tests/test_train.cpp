@@ -2,6 +2,8 @@
 // evaluation and prediction write their files, and bad run folders give clear errors.
 #include <gtest/gtest.h>
 
+#include <set>
+
 #include <filesystem>
 #include <fstream>
 #include <iterator>
@@ -314,4 +316,40 @@ TEST(Experiment, VariantsTrainEvaluateAndResume) {
   EXPECT_NE(error_of([&] { experiment_base_config("nope", "quick"); }).find("unknown experiment 'nope'"), std::string::npos);
   EXPECT_NE(error_of([&] { experiment_base_config("codes", "huge"); }).find("quick or full"), std::string::npos);
   fs::remove_all(out);
+}
+
+// Conformance of every registered experiment: a title, an axis and the paper's figures;
+// either variants (unique ids, labels, overrides the schema accepts, in quick and full) or a
+// sweep over one model; base configs for both presets; names in the registry's order.
+TEST(Experiment, EveryRegisteredExperimentConforms) {
+  ASSERT_FALSE(experiment_registry().empty());
+  std::vector<std::string> names;
+  for (const auto& ex : experiment_registry()) {
+    SCOPED_TRACE(ex.name);
+    names.push_back(ex.name);
+    EXPECT_FALSE(ex.title.empty());
+    EXPECT_FALSE(ex.axis.empty());
+    EXPECT_FALSE(ex.paper.empty());
+    EXPECT_GE(ex.quick_steps, 1);
+    EXPECT_NE(ex.variants == nullptr, ex.sweep == nullptr) << "variants or a sweep, not both";
+    for (const char* preset : {"quick", "full"}) {
+      auto cfg = experiment_base_config(ex.name, preset);
+      const auto rc = run_config(cfg);
+      if (std::string(preset) == "quick") {
+        EXPECT_EQ(rc.train.steps, ex.quick_steps);
+      }
+      if (!ex.variants) continue;
+      std::set<std::string> ids;
+      const auto vs = ex.variants(std::string(preset) == "full");
+      EXPECT_GE(vs.size(), 2u);
+      for (const auto& v : vs) {
+        EXPECT_TRUE(ids.insert(v.id).second) << "duplicate variant " << v.id;
+        EXPECT_FALSE(v.label.empty()) << v.id;
+        Json vcfg = cfg;
+        schema().merge(vcfg, v.overrides, "variant " + v.id);  // throws on a key or value the schema refuses
+        EXPECT_NO_THROW(run_config(vcfg)) << v.id;
+      }
+    }
+  }
+  EXPECT_EQ(names, experiment_names());
 }

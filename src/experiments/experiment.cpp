@@ -23,69 +23,26 @@ namespace fs = std::filesystem;
 
 namespace {
 
-struct Variant {
-  std::string id, label;
-  Json overrides;  // config settings of this variant
-  double x = 0;    // its position on the experiment's plot axis
-};
-
-struct Experiment {
-  std::string title, axis;  // what the rows vary
-  std::string paper;        // the paper's figures (Markdown), marked as the paper's
-};
-
-const std::map<std::string, Experiment>& experiments() {
-  static const std::map<std::string, Experiment> e = {
-      {"codes",
-       {"Fixed vs learnable codes (Table 2) and a learnable action scale", "variant",
-        "| Paper (Table 2; Google Street View, ViT 128x128, 112M parameters) | FIDp | PSNRp (dB) |\n"
-        "|---|---|---|\n| fixed codes | 43.41 | 27.77 |\n| learnable codes | 47.76 | 24.48 |\n"
-        "| learnable action scale (rebuttal: the same figures as learnable codes) | 47.76 | 24.48 |\n"}},
-      {"init-length",
-       {"Prediction quality against initialization length (Fig. 4C)", "context frames L",
-        "The paper (Fig. 4C, Google Street View) shows prediction quality flat over the number of context frames; "
-        "its text gives no numbers, so none are quoted here.\n"}},
-      {"pred-length",
-       {"Prediction quality against prediction length (Fig. 4D)", "prediction step",
-        "| Paper (rebuttal; Google Street View) FIDp at step | 1 | 2 | 4 | 8 | 16 | 32 |\n|---|---|---|---|---|---|---|\n"
-        "| VQ+UNet (96M) | 51 | 78 | 115 | 149 | 159 | 164 |\n| VQ+Transformer (121M) | 61 | 64 | 71 | 79 | 88 | 111 |\n"
-        "| GCQ (112M) | 42 | 44 | 43 | 44 | 44 | 44 |\n\n"
-        "The two-stage baselines' rows come with the baselines (not built yet).\n"}},
-      {"action-noise",
-       {"Action-label noise (rebuttal)", "label noise (%)",
-        "| Paper (rebuttal; Google Street View) | 1 % | 2 % | 4 % | 8 % | 16 % |\n|---|---|---|---|---|---|\n"
-        "| FIDp | 44 | 44 | 46 | 52 | 58 |\n"}},
-      {"scaling",
-       {"Model-size scaling (Fig. 4A/B) and planning (rebuttal)", "model",
-        "| Paper (rebuttal; 2D maze planning success of 100) | 542M | 307M | 140M |\n|---|---|---|---|\n"
-        "| seen goals | 97 | 93 | 68 |\n| unseen goals | 91 | 88 | 65 |\n\n"
-        "Fig. 4A/B show prediction quality improving with model size; the text gives no numbers.\n"}},
-  };
-  return e;
+std::vector<Variant> codes_variants(bool) {
+  return {{"fixed", "fixed codes (the method)", {{"model", {{"codes", "fixed"}}}}, 0},
+          {"learnable-codes", "learnable codes (Eq. 12)", {{"model", {{"codes", "learnable"}}}}, 1},
+          {"learnable-scale", "learnable action scale", {{"model", {{"action_scale", "learnable"}}}}, 2}};
 }
 
+std::vector<Variant> noise_variants(bool) {
+  std::vector<Variant> v;
+  for (int p : {0, 1, 2, 4, 8, 16})
+    v.push_back({"noise-" + std::to_string(p), std::to_string(p) + " %", {{"train", {{"action_noise", p / 100.0}}}}, double(p)});
+  return v;
+}
 
-std::vector<Variant> variants(const std::string& name, const std::string& preset) {
-  const bool full = preset == "full";
-  if (name == "codes")
-    return {{"fixed", "fixed codes (the method)", {{"model", {{"codes", "fixed"}}}}, 0},
-            {"learnable-codes", "learnable codes (Eq. 12)", {{"model", {{"codes", "learnable"}}}}, 1},
-            {"learnable-scale", "learnable action scale", {{"model", {{"action_scale", "learnable"}}}}, 2}};
-  if (name == "action-noise") {
-    std::vector<Variant> v;
-    for (int p : {0, 1, 2, 4, 8, 16})
-      v.push_back({"noise-" + std::to_string(p), std::to_string(p) + " %", {{"train", {{"action_noise", p / 100.0}}}}, double(p)});
-    return v;
-  }
-  if (name == "scaling") {
-    std::vector<Variant> v = {
-        {"small", "small (width 64, depth 2)", {{"model", {{"width", 64}, {"depth", 2}, {"heads", 2}}}}, 0},
-        {"default", "default (width 128, depth 3)", {{"model", {{"width", 128}, {"depth", 3}, {"heads", 4}}}}, 0},
-        {"large", "large (width 192, depth 4)", {{"model", {{"width", 192}, {"depth", 4}, {"heads", 4}}}}, 0}};
-    if (full) v.push_back({"xl", "xl (width 256, depth 6)", {{"model", {{"width", 256}, {"depth", 6}, {"heads", 8}}}}, 0});
-    return v;
-  }
-  return {{"base", "the model", Json::object(), 0}};  // init-length, pred-length: one model
+std::vector<Variant> scaling_variants(bool full) {
+  std::vector<Variant> v = {
+      {"small", "small (width 64, depth 2)", {{"model", {{"width", 64}, {"depth", 2}, {"heads", 2}}}}, 0},
+      {"default", "default (width 128, depth 3)", {{"model", {{"width", 128}, {"depth", 3}, {"heads", 4}}}}, 0},
+      {"large", "large (width 192, depth 4)", {{"model", {{"width", 192}, {"depth", 4}, {"heads", 4}}}}, 0}};
+  if (full) v.push_back({"xl", "xl (width 256, depth 6)", {{"model", {{"width", 256}, {"depth", 6}, {"heads", 8}}}}, 0});
+  return v;
 }
 
 // Trains a variant (resuming an interrupted run, skipping a finished one).
@@ -197,6 +154,8 @@ int64_t run_parameters(const std::string& run) {
   return parameter_count(*model);
 }
 
+}  // namespace
+
 // What an experiment writes: results.json, results.md and report.html, built up as it runs.
 struct Writeup {
   Json results;
@@ -206,32 +165,23 @@ struct Writeup {
   Table held, unseen;  // our rows, per evaluation set
 
   void emit_tables() {
-    md << "## Ours: held-out episodes of training mazes\n\n" << markdown_table(held) << "\n## Ours: unseen mazes\n\n"
+    md << "## Ours: held-out episodes of the training worlds\n\n" << markdown_table(held) << "\n## Ours: unseen worlds\n\n"
        << markdown_table(unseen);
-    report.heading("Held-out episodes of training mazes");
+    report.heading("Held-out episodes of the training worlds");
     report.table(held);
-    report.heading("Unseen mazes");
+    report.heading("Unseen worlds");
     report.table(unseen);
   }
 };
 
-// init-length and pred-length: one trained model (opt.run_dir, or trained into out/base),
-// evaluated at several context lengths or read at several prediction steps.
-void single_model_sweep(const ExperimentOptions& opt, const Experiment& ex, const Json& cfg, const std::string& out,
-                        int64_t H, Writeup& w) {
-  const char* op = "gcq experiment";
-  std::string run = opt.run_dir;
-  if (run.empty()) {
-    run = out + "/base";
-    train_variant(cfg, run);
-  } else {
-    GCQ_CHECK(file_exists(run + "/checkpoint.pt"), op, run << "/checkpoint.pt: no trained run (train one with gcq train)");
-  }
-  w.results["run"] = run;
-  w.results["parameters"] = run_parameters(run);
+namespace {
+
+// init-length: the model evaluated at several context lengths L.
+void init_length_sweep(const std::string& run, const std::string& out, const Json& cfg, int64_t H, const Experiment& ex,
+                       Writeup& w) {
   Json eval_cfg = cfg["eval"];
   PlotSpec psnr_plot{"Prediction PSNR", ex.axis, "PSNR (dB)", {}}, fd_plot{"FD-gcqnet of predictions", ex.axis, "FD-gcqnet", {}};
-  if (opt.name == "init-length") {
+  {
     w.held = w.unseen = Table{{"context frames L", "PSNRp mean 1.." + std::to_string(H) + " (dB)", "SSIMp mean",
                            "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)"}};
     for (const char* set : {kHeldoutSet, kUnseenSet}) {
@@ -253,8 +203,16 @@ void single_model_sweep(const ExperimentOptions& opt, const Experiment& ex, cons
         ++k;
       }
     }
-  } else {
-    auto m = eval_cached(run, out + "/eval", eval_cfg);
+  }
+  w.plots = {psnr_plot, fd_plot};
+}
+
+// pred-length: the model's predictions read at several prediction steps.
+void pred_length_sweep(const std::string& run, const std::string& out, const Json& cfg, int64_t H, const Experiment& ex,
+                       Writeup& w) {
+  PlotSpec psnr_plot{"Prediction PSNR", ex.axis, "PSNR (dB)", {}}, fd_plot{"FD-gcqnet of predictions", ex.axis, "FD-gcqnet", {}};
+  {
+    auto m = eval_cached(run, out + "/eval", cfg["eval"]);
     const std::vector<int64_t> hs = {1, 2, 4, 8, 16, 32};
     for (int k = 0; k < 2; ++k) {
       const std::string set = k == 0 ? kHeldoutSet : kUnseenSet;
@@ -293,6 +251,22 @@ void single_model_sweep(const ExperimentOptions& opt, const Experiment& ex, cons
     if (file_exists(out + "/eval/predict_heldout.png")) w.report.image(out + "/eval/predict_heldout.png", "Predictions");
   }
   w.plots = {psnr_plot, fd_plot};
+}
+
+// An experiment over one trained model (opt.run_dir, or trained into out/base): its sweep.
+void single_model_sweep(const ExperimentOptions& opt, const Experiment& ex, const Json& cfg, const std::string& out,
+                        int64_t H, Writeup& w) {
+  std::string run = opt.run_dir;
+  if (run.empty()) {
+    run = out + "/base";
+    train_variant(cfg, run);
+  } else {
+    GCQ_CHECK(file_exists(run + "/checkpoint.pt"), "gcq experiment",
+              run << "/checkpoint.pt: no trained run (train one with gcq train)");
+  }
+  w.results["run"] = run;
+  w.results["parameters"] = run_parameters(run);
+  ex.sweep(run, out, cfg, H, ex, w);
   w.md << "Model: " << run << " (" << w.results["parameters"].get<int64_t>() << " parameters).\n\n";
   w.emit_tables();
 }
@@ -311,29 +285,7 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
     auto m = eval_cached(dir, dir + "/eval", vcfg["eval"]);
     Json r = {{"label", v.label}, {"parameters", run_parameters(dir)}, {"overrides", v.overrides}};
     for (const char* set : {kHeldoutSet, kUnseenSet}) r[set] = summarize(m, set);
-    if (opt.name == "scaling") {
-      const int64_t pairs = opt.preset == "full" ? 100 : 20;
-      Json pm;
-      const auto pdir = dir + "/plan";
-      const std::vector<std::string> planners = {"greedy", "sight", "lrta"};
-      auto cached = [&] {
-        if (!newer(pdir + "/metrics.json", dir + "/checkpoint.pt")) return false;
-        pm = load_json(pdir + "/metrics.json");
-        if (pm.value("pairs", 0) != pairs) return false;
-        for (const auto& p : planners)
-          if (!pm[kUnseenSet].contains(p)) return false;
-        return true;
-      };
-      if (!cached()) {
-        std::cerr << "gcq experiment: planning with " << dir << "\n";
-        pm = evaluate_planning(dir, pdir, pairs, planners, PlanOptions{"", 200});
-        pm["pairs"] = pairs;
-        save_json(pdir + "/metrics.json", pm);
-      }
-      for (const char* set : {kTrainingWorldsSet, kUnseenSet})
-        for (const auto& planner : planners) r["planning"][set][planner] = pm[set][planner]["success"];
-      r["planning"]["pairs"] = pairs;
-    }
+    if (ex.after_eval) ex.after_eval(opt, dir, r);
     const auto log = MetricsLog(dir + "/metrics.jsonl").read();
     PlotSeries c{v.id, {}, {}};
     for (const auto& row : log) c.x.push_back(row["step"].get<double>()), c.y.push_back(row["psnr"].get<double>());
@@ -348,46 +300,82 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
   w.held = variant_table(vs, w.results, kHeldoutSet, ex.axis, H);
   w.unseen = variant_table(vs, w.results, kUnseenSet, ex.axis, H);
   w.emit_tables();
-  if (opt.name == "codes") {
-    for (const auto& v : vs)
-      if (w.results["variants"][v.id].contains("learned_action_scale"))
-        w.md << "\nLearned action scale (" << v.id << ", mean over moving modules): "
+  if (ex.write_more) ex.write_more(ex, vs, w);
+}
+
+// scaling: each variant also plans (greedy, sight, lrta), cached in DIR/<variant>/plan.
+void plan_variant(const ExperimentOptions& opt, const std::string& dir, Json& r) {
+  const int64_t pairs = opt.preset == "full" ? 100 : 20;
+  Json pm;
+  const auto pdir = dir + "/plan";
+  const std::vector<std::string> planners = {"greedy", "sight", "lrta"};
+  auto cached = [&] {
+    if (!newer(pdir + "/metrics.json", dir + "/checkpoint.pt")) return false;
+    pm = load_json(pdir + "/metrics.json");
+    if (pm.value("pairs", 0) != pairs) return false;
+    for (const auto& p : planners)
+      if (!pm[kUnseenSet].contains(p)) return false;
+    return true;
+  };
+  if (!cached()) {
+    std::cerr << "gcq experiment: planning with " << dir << "\n";
+    pm = evaluate_planning(dir, pdir, pairs, planners, PlanOptions{"", 200});
+    pm["pairs"] = pairs;
+    save_json(pdir + "/metrics.json", pm);
+  }
+  for (const char* set : {kTrainingWorldsSet, kUnseenSet})
+    for (const auto& planner : planners) r["planning"][set][planner] = pm[set][planner]["success"];
+  r["planning"]["pairs"] = pairs;
+}
+
+// codes: the scale the learnable-scale variant learned.
+void write_learned_scale(const Experiment&, const std::vector<Variant>& vs, Writeup& w) {
+  for (const auto& v : vs)
+    if (w.results["variants"][v.id].contains("learned_action_scale"))
+      w.md << "\nLearned action scale (" << v.id << ", mean over moving modules): "
            << fmt(w.results["variants"][v.id]["learned_action_scale"].get<double>(), 3) << " moves per action (1 = the method).\n";
+}
+
+// Prediction PSNR and FD-gcqnet (held-out episodes) against the variants' x: their position
+// on the axis, or (by_parameters) their parameter count.
+void variant_plots(const Experiment& ex, const std::vector<Variant>& vs, Writeup& w, bool by_parameters) {
+  const std::string x_axis = by_parameters ? "parameters" : ex.axis;
+  PlotSpec fdp{"FD-gcqnet of predictions (held-out episodes)", x_axis, "FD-gcqnet", {{"FD-gcqnet p", {}, {}}, {"floor", {}, {}}}};
+  PlotSpec pp{"Prediction PSNR (held-out episodes)", x_axis, "PSNR (dB)", {{"PSNRp mean", {}, {}}}};
+  for (const auto& v : vs) {
+    const auto& r = w.results["variants"][v.id];
+    const double x = by_parameters ? double(r["parameters"].get<int64_t>()) : v.x;
+    const auto& s = r[kHeldoutSet];
+    pp.series[0].x.push_back(x), pp.series[0].y.push_back(s["psnr_p_mean"]);
+    if (s.contains("fd_p_mean")) {
+      fdp.series[0].x.push_back(x), fdp.series[0].y.push_back(s["fd_p_mean"]);
+      fdp.series[1].x.push_back(x), fdp.series[1].y.push_back(s["floor_p_mean"]);
+    }
   }
-  if (opt.name == "scaling") {
-    const int64_t pairs = w.results["variants"][vs[0].id]["planning"]["pairs"];
-    Table t = {{"model", "params"}};
+  w.plots.push_back(pp);
+  if (!fdp.series[0].x.empty()) w.plots.push_back(fdp);
+}
+
+void write_noise_plots(const Experiment& ex, const std::vector<Variant>& vs, Writeup& w) { variant_plots(ex, vs, w, false); }
+
+// scaling: the planning table, and the plots against parameter count.
+void write_scaling(const Experiment& ex, const std::vector<Variant>& vs, Writeup& w) {
+  const int64_t pairs = w.results["variants"][vs[0].id]["planning"]["pairs"];
+  Table t = {{"model", "params"}};
+  for (const char* pl : {"greedy", "sight", "lrta"})
+    t[0].push_back(std::string(pl) + ": training worlds"), t[0].push_back(std::string(pl) + ": unseen");
+  for (const auto& v : vs) {
+    const auto& r = w.results["variants"][v.id];
+    const auto& p = r["planning"];
+    t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>())});
     for (const char* pl : {"greedy", "sight", "lrta"})
-      t[0].push_back(std::string(pl) + ": training mazes"), t[0].push_back(std::string(pl) + ": unseen");
-    for (const auto& v : vs) {
-      const auto& r = w.results["variants"][v.id];
-      const auto& p = r["planning"];
-      t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>())});
-      for (const char* pl : {"greedy", "sight", "lrta"})
-        for (const char* set : {kTrainingWorldsSet, kUnseenSet})
-          t.back().push_back(std::to_string(p[set][pl].get<int64_t>()) + "/" + std::to_string(pairs));
-    }
-    w.md << "\n## Ours: planning success (goals in training mazes / unseen mazes)\n\n" << markdown_table(t);
-    w.report.heading("Planning success");
-    w.report.table(t);
+      for (const char* set : {kTrainingWorldsSet, kUnseenSet})
+        t.back().push_back(std::to_string(p[set][pl].get<int64_t>()) + "/" + std::to_string(pairs));
   }
-  if (opt.name == "action-noise" || opt.name == "scaling") {
-    const std::string x_axis = opt.name == "scaling" ? "parameters" : ex.axis;
-    PlotSpec fdp{"FD-gcqnet of predictions (held-out episodes)", x_axis, "FD-gcqnet", {{"FD-gcqnet p", {}, {}}, {"floor", {}, {}}}};
-    PlotSpec pp{"Prediction PSNR (held-out episodes)", x_axis, "PSNR (dB)", {{"PSNRp mean", {}, {}}}};
-    for (const auto& v : vs) {
-      const auto& r = w.results["variants"][v.id];
-      const double x = opt.name == "scaling" ? double(r["parameters"].get<int64_t>()) : v.x;
-      const auto& s = r[kHeldoutSet];
-      pp.series[0].x.push_back(x), pp.series[0].y.push_back(s["psnr_p_mean"]);
-      if (s.contains("fd_p_mean")) {
-        fdp.series[0].x.push_back(x), fdp.series[0].y.push_back(s["fd_p_mean"]);
-        fdp.series[1].x.push_back(x), fdp.series[1].y.push_back(s["floor_p_mean"]);
-      }
-    }
-    w.plots.push_back(pp);
-    if (!fdp.series[0].x.empty()) w.plots.push_back(fdp);
-  }
+  w.md << "\n## Ours: planning success (goals in training worlds / unseen worlds)\n\n" << markdown_table(t);
+  w.report.heading("Planning success");
+  w.report.table(t);
+  variant_plots(ex, vs, w, true);
 }
 
 // The paper's figures, the plots and the three output files.
@@ -415,24 +403,69 @@ std::string finish_writeup(const Experiment& ex, const std::string& out, Writeup
 
 }  // namespace
 
+// Every experiment, in the order `gcq experiment --help` lists them. Adding one: its variants
+// (or its sweep) and write-up parts above, and one line here.
+const std::vector<Experiment>& experiment_registry() {
+  static const std::vector<Experiment> e = {
+      {"codes", "Fixed vs learnable codes (Table 2) and a learnable action scale", "variant",
+       "| Paper (Table 2; Google Street View, ViT 128x128, 112M parameters) | FIDp | PSNRp (dB) |\n"
+       "|---|---|---|\n| fixed codes | 43.41 | 27.77 |\n| learnable codes | 47.76 | 24.48 |\n"
+       "| learnable action scale (rebuttal: the same figures as learnable codes) | 47.76 | 24.48 |\n",
+       200, codes_variants, nullptr, nullptr, write_learned_scale},
+      {"init-length", "Prediction quality against initialization length (Fig. 4C)", "context frames L",
+       "The paper (Fig. 4C, Google Street View) shows prediction quality flat over the number of context frames; "
+       "its text gives no numbers, so none are quoted here.\n",
+       300, nullptr, init_length_sweep, nullptr, nullptr},
+      {"pred-length", "Prediction quality against prediction length (Fig. 4D)", "prediction step",
+       "| Paper (rebuttal; Google Street View) FIDp at step | 1 | 2 | 4 | 8 | 16 | 32 |\n|---|---|---|---|---|---|---|\n"
+       "| VQ+UNet (96M) | 51 | 78 | 115 | 149 | 159 | 164 |\n| VQ+Transformer (121M) | 61 | 64 | 71 | 79 | 88 | 111 |\n"
+       "| GCQ (112M) | 42 | 44 | 43 | 44 | 44 | 44 |\n\n"
+       "The two-stage baselines' rows come with the baselines (not built yet).\n",
+       300, nullptr, pred_length_sweep, nullptr, nullptr},
+      {"action-noise", "Action-label noise (rebuttal)", "label noise (%)",
+       "| Paper (rebuttal; Google Street View) | 1 % | 2 % | 4 % | 8 % | 16 % |\n|---|---|---|---|---|---|\n"
+       "| FIDp | 44 | 44 | 46 | 52 | 58 |\n",
+       150, noise_variants, nullptr, nullptr, write_noise_plots},
+      {"scaling", "Model-size scaling (Fig. 4A/B) and planning (rebuttal)", "model",
+       "| Paper (rebuttal; 2D maze planning success of 100) | 542M | 307M | 140M |\n|---|---|---|---|\n"
+       "| seen goals | 97 | 93 | 68 |\n| unseen goals | 91 | 88 | 65 |\n\n"
+       "Fig. 4A/B show prediction quality improving with model size; the text gives no numbers.\n",
+       200, scaling_variants, nullptr, plan_variant, write_scaling},
+  };
+  return e;
+}
+
+namespace {
+
+const Experiment& find_experiment(const std::string& name) {
+  for (const auto& e : experiment_registry())
+    if (e.name == name) return e;
+  fail("gcq experiment", "unknown experiment '" + name + "' (known: " + join_names(experiment_names()) + ")");
+}
+
+}  // namespace
+
 const std::vector<std::string>& experiment_names() {
-  static const std::vector<std::string> n = {"codes", "init-length", "pred-length", "action-noise", "scaling"};
+  static const std::vector<std::string> n = [] {
+    std::vector<std::string> out;
+    for (const auto& e : experiment_registry()) out.push_back(e.name);
+    return out;
+  }();
   return n;
 }
 
 Json experiment_base_config(const std::string& name, const std::string& preset) {
-  GCQ_CHECK(experiments().count(name), "gcq experiment",
-            "unknown experiment '" << name << "' (known: codes, init-length, pred-length, action-noise, scaling)");
+  const auto& ex = find_experiment(name);
   GCQ_CHECK(preset == "quick" || preset == "full", "gcq experiment", "--preset must be quick or full, got '" << preset << "'");
   Json cfg = schema().defaults();
   Json over;
   if (preset == "quick") {
     // About 30 minutes or less on 2 cores in all: few steps, shorter evaluations.
-    const int64_t steps = name == "action-noise" ? 150 : name == "codes" || name == "scaling" ? 200 : 300;
-    over = {{"train", {{"steps", steps}, {"checkpoint_every", 50}}},
+    over = {{"train", {{"steps", ex.quick_steps}, {"checkpoint_every", 50}}},
             {"eval", {{"episodes", 32}, {"horizon", 32}, {"fd_episodes", 128}}}};
   } else {
-    over = {{"eval", {{"episodes", 64}, {"horizon", name == "pred-length" ? 32 : 128}, {"fd_episodes", 256}}}};
+    // pred-length reads steps 1 .. 32 (the rebuttal's table); the others predict 128 steps.
+    over = {{"eval", {{"episodes", 64}, {"horizon", ex.sweep == pred_length_sweep ? 32 : 128}, {"fd_episodes", 256}}}};
   }
   schema().merge(cfg, over, "experiment preset " + preset);
   return cfg;
@@ -440,21 +473,20 @@ Json experiment_base_config(const std::string& name, const std::string& preset) 
 
 Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
   experiment_base_config(opt.name, opt.preset);  // validates name and preset
-  const auto& ex = experiments().at(opt.name);
+  const auto& ex = find_experiment(opt.name);
   const std::string out = opt.out_dir.empty() ? "runs/experiments/" + opt.name + "-" + opt.preset : opt.out_dir;
   make_dirs(out);
-  const auto vs = variants(opt.name, opt.preset);
   const RunConfig rc = run_config(cfg);
   const int64_t H = rc.eval.horizon;
   Writeup w{{{"experiment", opt.name}, {"title", ex.title}, {"preset", opt.preset}, {"variants", Json::object()}},
             HtmlReport("gcq experiment " + opt.name + " (" + opt.preset + "): " + ex.title), {}, {}, {}, {}};
-  w.md << "# " << ex.title << "\n\n`gcq experiment " << opt.name << " --preset " << opt.preset << "`, built-in 2D maze ("
-       << rc.data.cells << "x" << rc.data.cells << " cells, " << rc.data.image << " px), "
+  w.md << "# " << ex.title << "\n\n`gcq experiment " << opt.name << " --preset " << opt.preset << "`, dataset " << rc.data.name << " ("
+       << rc.data.image << " px frames), "
        << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR. FD-gcqnet: "
        << "Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's FIDs), with the "
        << "real-vs-real floor.\n\n";
-  if (opt.name == "init-length" || opt.name == "pred-length") single_model_sweep(opt, ex, cfg, out, H, w);
-  else per_variant_runs(opt, ex, vs, cfg, out, H, w);
+  if (ex.sweep) single_model_sweep(opt, ex, cfg, out, H, w);
+  else per_variant_runs(opt, ex, ex.variants(opt.preset == "full"), cfg, out, H, w);
   const auto text = finish_writeup(ex, out, w);
   std::cout << text << "\nwrote " << out << "/results.md, results.json and report.html\n";
   return w.results;

@@ -31,6 +31,34 @@ struct ExperimentOptions {
   std::string run_dir;
 };
 
+struct Variant {
+  std::string id, label;
+  Json overrides;  // config settings of this variant
+  double x = 0;    // its position on the experiment's plot axis
+};
+
+struct Writeup;  // what an experiment writes (experiment.cpp)
+
+// An experiment: what it varies, the paper's figures, its variants (one trained model each)
+// or a sweep over one trained model, and its own parts of the write-up.
+struct Experiment {
+  std::string name, title, axis;  // axis: what the rows vary
+  std::string paper;              // the paper's figures (Markdown), marked as the paper's
+  int64_t quick_steps;            // training steps per model in the quick preset
+  // One trained model per variant (nullptr: one model, read by `sweep`).
+  std::vector<Variant> (*variants)(bool full);
+  // The sweep over one trained model `run`: fills the write-up's tables, results and plots.
+  void (*sweep)(const std::string& run, const std::string& out, const Json& cfg, int64_t H, const Experiment& ex,
+                Writeup& w);
+  // After a variant's evaluation: more figures into its results row r (may be nullptr).
+  void (*after_eval)(const ExperimentOptions& opt, const std::string& dir, Json& r);
+  // After the variants' tables: its own paragraphs, tables and plots (may be nullptr).
+  void (*write_more)(const Experiment& ex, const std::vector<Variant>& vs, Writeup& w);
+};
+
+// Every experiment. Adding one: its variants (or sweep) and write-up parts, and one line in
+// this table (experiment.cpp); the conformance test covers it.
+const std::vector<Experiment>& experiment_registry();
 const std::vector<std::string>& experiment_names();
 // The config every variant starts from: the defaults, then the preset's settings.
 Json experiment_base_config(const std::string& name, const std::string& preset);
