@@ -208,17 +208,26 @@ TEST(Planning, JointGoalMatchEqualsBruteForce) {
 }
 
 // greedy reading clips and the goal jointly takes the same shortest routes as reading frames
-// when the reader is perfect (an open arena, oracle codes).
+// when the reader is perfect (an open arena). The reader of sequences does the real matching
+// (joint_goal_match) on costs made from the oracle's codes: 0 for a frame's own code, 1 for
+// every other, so the clip and the goal are matched as the model's readings would be.
 TEST(Planning, GreedyWithClipsAndAJointGoalRead) {
   World w(1.0);
   auto& [cfg, map, cb, world, env, read] = w;
   int64_t calls = 0;
   const SequenceReader read_sequence = [&](const torch::Tensor& frames, const torch::Tensor& actions, const torch::Tensor& goal,
-                                           bool) {
+                                           bool joint) {
     EXPECT_EQ(actions.size(0), frames.size(0) - 1);
     EXPECT_LE(frames.size(0), 4);
     ++calls;
-    return torch::cat({read(frames.narrow(0, frames.size(0) - 1, 1)), read(goal.unsqueeze(0))});
+    const auto codes = read(torch::cat({frames, goal.unsqueeze(0)}));  // (L + 1, M)
+    auto cost = torch::ones({codes.size(0), map.num_modules(), cb.size()}, torch::kFloat64);
+    cost.scatter_(2, codes.unsqueeze(2), 0.0);
+    if (!joint) cost[codes.size(0) - 1].zero_();  // the goal takes no part in the clip's match
+    const auto shifts = map.cumulative_shifts(actions.unsqueeze(0), cb.side())[0];  // (L, M, 2)
+    auto both = joint_goal_match(cb, map, cost, shifts);
+    if (!joint) both[1] = codes[codes.size(0) - 1];  // read on its own
+    return both;
   };
   for (const char* goal_read : {"frame", "joint"})
     for (int64_t i = 0; i < 10; ++i) {
