@@ -222,41 +222,35 @@ struct QuantizeCommand : Command {
   int run() override { return run_quantize(flags.resolve(), latents, actions, out); }
 };
 
-struct MazeDatasetCommand : Command {
-  ConfigFlags flags{"gcq maze-dataset", {"data"}, "it writes the maze episodes of data.*"};
-  std::string out = "data/maze";
+struct DatasetCommand : Command {
+  ConfigFlags flags{"gcq dataset", {"data"}, "it writes the training episodes of data.*"};
+  std::string out;
   void setup(CLI::App& sub) override {
     flags.add_to(&sub);
-    sub.add_option("--out", out, "output folder")->capture_default_str();
+    sub.add_option("--out", out, "output folder (default: data/DATA.NAME)");
   }
   int run() override {
-    const auto cfg = flags.resolve();
-    const auto data_options = gcq::read_section<gcq::MazeDataOptions>(cfg, "data");
-    GCQ_CHECK(data_options.dir.empty(), "gcq maze-dataset", "--data.dir reads a dataset; this command writes one (use --out)");
-    const auto data = gcq::generate_maze_dataset(gcq::train_data_config(data_options));
-    gcq::save_maze_dataset(out, data);
-    std::cout << "wrote " << data.episodes() << " episodes of " << data.steps() << " frames -> " << out << "\n";
+    const auto rc = gcq::run_config(flags.resolve());
+    std::cout << gcq::make_dataset(rc)->save(out.empty() ? "data/" + rc.data.name : out) << "\n";
     return 0;
   }
 };
 
-struct MazePreviewCommand : Command {
-  gcq::MazeDatasetConfig cfg;
-  std::string out = "out/maze_preview.png";
+struct PreviewCommand : Command {
+  ConfigFlags flags{"gcq preview", {"data"}, "it draws episodes of data.*"};
+  std::string out = "out/preview.png";
   int64_t episodes = 4, frames = 12;
+  bool unseen = false;
   void setup(CLI::App& sub) override {
+    flags.add_to(&sub);
     sub.add_option("--out", out, "output PNG")->capture_default_str();
-    sub.add_option("--cells", cfg.maze.cells, "maze size in cells")->capture_default_str();
-    sub.add_option("--image", cfg.maze.image, "image side in pixels")->capture_default_str();
-    sub.add_option("--loops", cfg.maze.loops, "fraction of extra inner walls removed")->capture_default_str();
-    sub.add_option("--seed-offset", cfg.seed_offset, "first maze seed")->capture_default_str();
     sub.add_option("--episodes", episodes, "episodes (rows)")->capture_default_str();
     sub.add_option("--frames", frames, "frames per episode (columns)")->capture_default_str();
-    add_threads();
+    sub.add_flag("--unseen", unseen, "episodes of unseen worlds instead of held-out episodes of the training worlds");
   }
-  int run() override {
-    gcq::setup_threads(threads);
-    std::cout << gcq::maze_preview(cfg, out, episodes, frames) << "\n";
+  int run() override {  // resolve() sets the threads
+    std::cout << gcq::write_preview(*gcq::make_dataset(gcq::run_config(flags.resolve())), out, episodes, frames, unseen)
+              << "\n";
     return 0;
   }
 };
@@ -498,8 +492,8 @@ const std::vector<CommandInfo> kCommands = {
     {"cann", "simulate the CANN and write PNG images of its bump dynamics", make<CannCommand>},
     {"codebook", "write the K x D bump codebook of a configuration as .npy", make<CodebookCommand>},
     {"quantize", "quantize latents (B,T,M,D) .npy with actions (B,T-1) .npy", make<QuantizeCommand>},
-    {"maze-dataset", "write the config's training episodes as a dataset folder", make<MazeDatasetCommand>},
-    {"maze-preview", "write a PNG grid of random-walk episodes in built-in mazes", make<MazePreviewCommand>},
+    {"dataset", "write the dataset's training episodes as a folder that data.dir loads", make<DatasetCommand>},
+    {"preview", "write a PNG grid of the dataset's episodes", make<PreviewCommand>},
     {"train", "train the GCQ world model on the built-in maze into a run folder", make<TrainCommand>},
     {"eval", "evaluate a trained run: PSNR/SSIM/agent accuracy per horizon step", make<EvalCommand>},
     {"predict", "write PNG strips: context | prediction | ground truth", make<PredictCommand>},

@@ -4,7 +4,10 @@
 // agreement with the data.name option.
 #include <gtest/gtest.h>
 
+#include <filesystem>
 #include <set>
+
+#include "gcq/core/io.h"
 
 #include "gcq/data/dataset.h"
 #include "gcq/models/world_model.h"
@@ -161,6 +164,30 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
       }
     }
     if (auto env = ds->environment()) check_environment(*ds, *env);
+
+    // The preview: episodes (rows) of frames (columns), upscaled to at least 128 px with
+    // 2 px of padding around and between them.
+    const auto dir = gcq::test::temp_dir("preview_" + info.name);
+    const auto summary = write_preview(*ds, dir + "/sub/preview.png", 3, 5, true);
+    const auto png = load_png(dir + "/sub/preview.png");
+    const int64_t side = H * std::max<int64_t>(1, 128 / H);
+    EXPECT_EQ(png.size(0), 3 * side + 4 * 2);
+    EXPECT_EQ(png.size(1), 5 * side + 6 * 2);
+    EXPECT_NE(summary.find("3 episodes x 5 frames"), std::string::npos) << summary;
+    EXPECT_NE(error_of([&] { write_preview(*ds, dir + "/p.png", 0, 5, false); }).find("--episodes must be in [1, 64]"),
+              std::string::npos);
+    // A saved folder loads back (data.dir) as the same training episodes.
+    const auto summary_save = ds->save(dir + "/folder");
+    EXPECT_NE(summary_save.find(dir + "/folder"), std::string::npos) << summary_save;
+    Json from_dir = rc.json;
+    from_dir["data"]["dir"] = dir + "/folder";
+    const auto loaded = make_dataset(run_config(from_dir))->training();
+    EXPECT_TRUE(torch::equal(loaded.frames, train.frames));
+    EXPECT_TRUE(torch::equal(loaded.actions, train.actions));
+    EXPECT_TRUE(torch::equal(loaded.state, train.state));
+    EXPECT_NE(error_of([&] { make_dataset(run_config(from_dir))->save(dir + "/again"); }).find("--data.dir reads a dataset"),
+              std::string::npos);
+    std::filesystem::remove_all(dir);
   }
   // The option's choices are the registry's names.
   const auto* opt = schema().find("data.name");

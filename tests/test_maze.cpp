@@ -507,15 +507,3 @@ TEST(MazeMetrics, WallPixelError) {
   const auto noisy = truth.to(torch::kFloat32) / 255.0 + 0.05 * torch::randn({32, 32, 3});
   EXPECT_EQ(wall_pixel_error(noisy, truth, g), 0.0);
 }
-
-TEST(MazeMetrics, PreviewWritesAGrid) {
-  const auto dir = temp_dir("maze_preview");
-  auto cfg = small_dataset();
-  const auto summary = maze_preview(cfg, dir + "/sub/preview.png", 3, 5);
-  const auto png = load_png(dir + "/sub/preview.png");
-  // Frames upscaled x4 (128 px) with 2 px of padding around and between them.
-  EXPECT_EQ(png.size(0), 3 * 128 + 4 * 2);
-  EXPECT_EQ(png.size(1), 5 * 128 + 6 * 2);
-  EXPECT_NE(summary.find("3 episodes x 5 frames"), std::string::npos) << summary;
-  fs::remove_all(dir);
-}

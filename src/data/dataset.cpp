@@ -1,13 +1,48 @@
 // The registry of datasets.
 #include "gcq/data/dataset.h"
 
+#include <filesystem>
+#include <sstream>
+
 #include "gcq/core/common.h"
+#include "gcq/core/io.h"
 #include "gcq/data/maze_data.h"
 
 namespace gcq {
 
 Episodes Episodes::slice(int64_t first, int64_t count) const {
   return {frames.narrow(0, first, count), actions.narrow(0, first, count), state.narrow(0, first, count)};
+}
+
+std::string Dataset::save(const std::string&) const {
+  fail("gcq dataset", "dataset '" + name() + "' has no folder format to write");
+}
+
+std::string write_preview(const Dataset& ds, const std::string& png_path, int64_t episodes, int64_t frames, bool unseen) {
+  const char* op = "gcq preview";
+  GCQ_CHECK(episodes >= 1 && episodes <= 64, op, "--episodes must be in [1, 64], got " << episodes);
+  GCQ_CHECK(frames >= 2 && frames <= 256, op, "--frames must be in [2, 256], got " << frames);
+  const auto data = ds.heldout(unseen, frames, episodes);
+  const int64_t n = std::min(episodes, data.episodes());
+  const int64_t factor = std::max<int64_t>(1, 128 / ds.image());
+  std::vector<torch::Tensor> images;
+  for (int64_t e = 0; e < n; ++e)
+    for (int64_t t = 0; t < frames; ++t) images.push_back(upscale(data.frames[e][t], factor));
+  const auto parent = std::filesystem::path(png_path).parent_path();
+  if (!parent.empty()) make_dirs(parent.string());
+  save_png(png_path, tile(images, frames, 2, 255));
+  // How often an episode's step is a move (not the dataset's stay).
+  const auto moves = ds.action_moves();
+  auto actions = data.actions.narrow(0, 0, n);
+  int64_t moving = 0;
+  for (int64_t a = 0; a < static_cast<int64_t>(moves.size()); ++a)
+    if (moves[a] != "stay") moving += actions.eq(a).sum().item<int64_t>();
+  std::ostringstream os;
+  os << "preview: " << n << " episodes x " << frames << " frames of " << ds.name() << " ("
+     << (unseen ? "unseen worlds" : "training worlds, held-out episodes") << ") at " << ds.image() << "x" << ds.image()
+     << " px, shown x" << factor << "; a move on " << (100 * moving) / std::max<int64_t>(1, actions.numel())
+     << "% of steps -> " << png_path;
+  return os.str();
 }
 
 const std::vector<DatasetInfo>& dataset_registry() {

@@ -769,33 +769,6 @@ double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth
 
 // ---------------------------------------------------------------------------- preview
 
-std::string maze_preview(const MazeDatasetConfig& config, const std::string& png_path, int64_t episodes,
-                         int64_t frames) {
-  const char* op = "gcq::maze_preview";
-  GCQ_CHECK(episodes >= 1 && episodes <= 64, op, "episodes must be in [1, 64], got " << episodes);
-  GCQ_CHECK(frames >= 1 && frames <= 256, op, "frames must be in [1, 256], got " << frames);
-  MazeDatasetConfig c = config;
-  c.mazes = episodes;
-  c.episodes_per_maze = 1;
-  c.steps = frames;
-  const MazeDataset ds = generate_maze_dataset(c);
-  const int64_t factor = std::max<int64_t>(1, 128 / c.maze.image);
-  std::vector<torch::Tensor> images;
-  for (int64_t e = 0; e < episodes; ++e)
-    for (int64_t t = 0; t < frames; ++t) images.push_back(upscale(ds.frames[e][t], factor));
-  const auto parent = std::filesystem::path(png_path).parent_path();
-  if (!parent.empty()) make_dirs(parent.string());
-  save_png(png_path, tile(images, frames, 2, 255));
-  const double moved = ds.actions.numel() ? (ds.actions != 0).sum().item<double>() / ds.actions.numel() : 0.0;
-  const MazeGeometry g = maze_geometry(c.maze);
-  std::ostringstream os;
-  os << "maze preview: " << episodes << " episodes x " << frames << " frames of " << c.maze.cells << "x"
-     << c.maze.cells << "-cell mazes (seeds " << c.seed_offset << ".." << c.seed_offset + episodes - 1 << ") at "
-     << g.image << "x" << g.image << " px, " << g.pixels << " px per tile, shown x" << factor << "; agent moved on "
-     << std::lround(100 * moved) << "% of steps -> " << png_path;
-  return os.str();
-}
-
 MazeDatasetConfig train_data_config(const MazeDataOptions& o) {
   MazeDatasetConfig d;
   d.maze = {o.cells, o.image, o.loops};

@@ -67,6 +67,12 @@ class MazeData : public Dataset {
   }
   // Cell (0, 0) starts at pixel offset + p and cells are 2p apart, so with 2p = patch a roll
   // puts every cell at the corner of a patch.
+  std::string save(const std::string& dir) const override {
+    GCQ_CHECK(options_.dir.empty(), "gcq dataset", "--data.dir reads a dataset; this command writes one (use --out)");
+    const auto data = generate_maze_dataset(train_data_config(options_));
+    save_maze_dataset(dir, data);
+    return "wrote " + std::to_string(data.episodes()) + " episodes of " + std::to_string(data.steps()) + " frames -> " + dir;
+  }
   std::unique_ptr<Environment> environment() const override {
     return std::make_unique<MazeWorld>(train_data_config(options_).maze, options_.mazes);
   }

@@ -56,6 +56,9 @@ class Dataset {
   // A world to act in, with the training worlds of training() and unseen ones; nullptr when
   // the dataset's actions are not moves in a world (planning needs one).
   virtual std::unique_ptr<Environment> environment() const { return nullptr; }
+  // Writes the training episodes as a folder that data.dir loads (gcq dataset); returns a
+  // summary line. An error for a dataset without a folder format.
+  virtual std::string save(const std::string& dir) const;
 };
 
 // The evaluation sets, as metrics files and reports name them: new episodes of the training
@@ -82,5 +85,10 @@ const std::vector<DatasetInfo>& dataset_registry();
 std::vector<std::string> dataset_names();
 // The dataset config.data.name names.
 std::unique_ptr<Dataset> make_dataset(const RunConfig& config);
+
+// A PNG grid of `episodes` held-out episodes (rows) of `frames` frames (columns), of the
+// training worlds or of unseen ones, upscaled to be visible (gcq preview). Returns a summary.
+std::string write_preview(const Dataset& dataset, const std::string& png_path, int64_t episodes, int64_t frames,
+                          bool unseen);
 
 }  // namespace gcq

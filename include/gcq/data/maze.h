@@ -237,11 +237,6 @@ std::map<std::string, torch::Tensor> maze_object_hits(const torch::Tensor& frame
 // differs. decoded and truth are (..., H, W, 3) of one shape.
 double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth, const MazeGeometry& geometry);
 
-// Generates `episodes` episodes of `frames` frames (one per maze seed from the config's
-// seed_offset) and writes them as a PNG grid, one episode a row, upscaled to be visible.
-// Returns a one-line summary.
-std::string maze_preview(const MazeDatasetConfig& config, const std::string& png_path, int64_t episodes,
-                         int64_t frames);
 
 // The data.* options: the built-in maze's training episodes (or a saved dataset folder).
 struct MazeDataOptions {
@@ -261,7 +256,7 @@ struct MazeDataOptions {
   template <class V>
   void visit(V& v, const std::vector<std::string>& datasets = {"maze"}) {
     v(name, "name", "dataset: " + join_names(datasets), one_of(datasets));
-    v(dir, "dir", "train on a saved dataset folder (gcq maze-dataset) instead of generating one", text("a folder path"));
+    v(dir, "dir", "train on a saved dataset folder (gcq dataset) instead of generating one", text("a folder path"));
     v(cells, "cells", "maze size in cells", int_in(3, 64));
     v(image, "image", "frame side in pixels", int_in(8, 512));
     v(loops, "loops", "fraction of extra inner walls removed (0 = perfect maze)", number_in(0, 1));
