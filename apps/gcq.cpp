@@ -16,7 +16,6 @@
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/data/dataset.h"
-#include "gcq/data/maze.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/features.h"
 #include "gcq/experiments/experiment.h"
@@ -176,8 +175,8 @@ struct Command {
   void add_threads() { app->add_option("--threads", threads, "CPU threads (default: GCQ_THREADS or all cores)"); }
 };
 
-// actions.* is not a world-model option: the maze builds its action map from its moves and
-// model.static_modules / model.moving_modules.
+// actions.* is not a world-model option: the world model builds its action map from the
+// dataset's moves and model.static_modules / model.moving_modules.
 const std::vector<std::string> kRunSections = {"cann", "codebook", "quantizer", "data", "model", "train", "eval"};
 
 struct CannCommand : Command {
@@ -257,7 +256,7 @@ struct PreviewCommand : Command {
 
 struct TrainCommand : Command {
   ConfigFlags flags{"gcq train", kRunSections,
-                    "the maze world model builds its action map from the maze's moves and model.*_modules"};
+                    "the world model builds its action map from the dataset's moves and model.*_modules"};
   std::string run_dir = "runs/maze";
   bool resume = false;
   void setup(CLI::App& sub) override {
@@ -332,7 +331,7 @@ struct PredictCommand : Command {
     sub.add_option("--episodes", episodes, "episodes")->capture_default_str();
     sub.add_option("--context", context, "context frames L")->capture_default_str();
     sub.add_option("--horizon", horizon, "predicted frames H (at most 16 are drawn)")->capture_default_str();
-    sub.add_flag("--unseen", unseen, "use unseen mazes instead of held-out episodes of training mazes");
+    sub.add_flag("--unseen", unseen, "use unseen worlds instead of held-out episodes of the training worlds");
     add_threads();
   }
   int run() override {
@@ -420,7 +419,7 @@ struct InverseCommand : Command {
   void setup(CLI::App& sub) override {
     sub.add_option("--run", run_dir, "run folder")->capture_default_str();
     sub.add_option("--out", out, "output folder (default: RUN/inverse)");
-    sub.add_option("--episodes", episodes, "held-out episodes per maze set")->capture_default_str();
+    sub.add_option("--episodes", episodes, "held-out episodes per set (training worlds, unseen worlds)")->capture_default_str();
     add_threads();
   }
   int run() override {
@@ -494,10 +493,10 @@ const std::vector<CommandInfo> kCommands = {
     {"quantize", "quantize latents (B,T,M,D) .npy with actions (B,T-1) .npy", make<QuantizeCommand>},
     {"dataset", "write the dataset's training episodes as a folder that data.dir loads", make<DatasetCommand>},
     {"preview", "write a PNG grid of the dataset's episodes", make<PreviewCommand>},
-    {"train", "train the GCQ world model on the built-in maze into a run folder", make<TrainCommand>},
+    {"train", "train a world model (model.kind) on the dataset (data.name; the built-in maze by default) into a run folder", make<TrainCommand>},
     {"eval", "evaluate a trained run: PSNR/SSIM/agent accuracy per horizon step", make<EvalCommand>},
     {"predict", "write PNG strips: context | prediction | ground truth", make<PredictCommand>},
-    {"plan", "planning evaluation: reach goal observations in training and unseen mazes", make<PlanCommand>},
+    {"plan", "planning evaluation: reach goal observations in training and unseen worlds", make<PlanCommand>},
     {"inverse", "inverse model: recover actions from observation sequences; action transfer", make<InverseCommand>},
     {"experiment", "run one of the paper's GCQ experiments: tables next to the paper's, report.html", make<ExperimentCommand>},
     {"featnet", "train the gcqnet-v1 feature network behind FD-gcqnet (Fashion-MNIST)", make<FeatnetCommand>},

@@ -506,4 +506,13 @@ TEST(MazeMetrics, WallPixelError) {
   EXPECT_GT(wall_pixel_error(Maze::generate(cfg, 3).render({0, 0}, {6, 6}), truth, g), 0.05);
   const auto noisy = truth.to(torch::kFloat32) / 255.0 + 0.05 * torch::randn({32, 32, 3});
   EXPECT_EQ(wall_pixel_error(noisy, truth, g), 0.0);
+  // Per frame in one pass: each frame's figure as the single-frame call gives it.
+  const auto other = Maze::generate(cfg, 3).render({0, 0}, {6, 6});
+  const auto frames = torch::stack({torch::stack({truth, decoded, other}), torch::stack({other, truth, decoded})});  // (2, 3, ...)
+  const auto truths = torch::stack({torch::stack({truth, truth, truth}), torch::stack({truth, other, truth})});
+  const auto per = wall_pixel_errors(frames, truths, g);
+  ASSERT_EQ(per.sizes(), torch::IntArrayRef({2, 3}));
+  for (int64_t i = 0; i < 2; ++i)
+    for (int64_t j = 0; j < 3; ++j)
+      EXPECT_DOUBLE_EQ(per[i][j].item<double>(), wall_pixel_error(frames[i][j], truths[i][j], g)) << i << "," << j;
 }

@@ -4,6 +4,7 @@
 #include "gcq/data/maze.h"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstring>
 #include <deque>
@@ -741,8 +742,12 @@ double agent_accuracy(const torch::Tensor& frames, const torch::Tensor& position
   return hit.sum().item<double>() / static_cast<double>(n);
 }
 
-double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth, const MazeGeometry& geometry) {
-  const char* op = "gcq::wall_pixel_error";
+namespace {
+
+// Per frame of decoded and truth (..., H, W, 3): the wall and floor pixels drawn as the other
+// class, and the wall and floor pixels counted.
+std::vector<std::array<int64_t, 2>> wall_pixel_counts(const char* op, const torch::Tensor& decoded, const torch::Tensor& truth,
+                                                      const MazeGeometry& geometry) {
   GCQ_CHECK(decoded.sizes() == truth.sizes(), op,
             "decoded " << shape_str(decoded.sizes()) << " and truth " << shape_str(truth.sizes()) << " differ in shape");
   const auto d = frames_checked(op, "decoded", decoded, geometry);
@@ -750,10 +755,11 @@ double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth
   const MazeGeometry& g = geometry;
   const int64_t frame_size = g.image * g.image * 3, n = d.numel() / frame_size;
   const int64_t lo = g.offset, hi = g.offset + g.tiles * g.pixels;
-  int64_t wrong = 0, counted = 0;
+  std::vector<std::array<int64_t, 2>> counts(static_cast<size_t>(n), {0, 0});
   with_pixels(d, [&](const auto* dp) {
     with_pixels(t, [&](const auto* tp) {
-      for (int64_t i = 0; i < n; ++i)
+      for (int64_t i = 0; i < n; ++i) {
+        auto& [wrong, counted] = counts[static_cast<size_t>(i)];
         for (int64_t y = lo; y < hi; ++y)
           for (int64_t x = lo; x < hi; ++x) {
             const int64_t at = i * frame_size + (y * g.image + x) * 3;
@@ -762,12 +768,28 @@ double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth
             ++counted;
             wrong += (nearest_palette(dp + at) == 1) != (truth_class == 1);
           }
+      }
     });
   });
+  return counts;
+}
+
+}  // namespace
+
+double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth, const MazeGeometry& geometry) {
+  int64_t wrong = 0, counted = 0;
+  for (const auto& [w, c] : wall_pixel_counts("gcq::wall_pixel_error", decoded, truth, geometry)) wrong += w, counted += c;
   return counted ? static_cast<double>(wrong) / static_cast<double>(counted) : 0.0;
 }
 
-// ---------------------------------------------------------------------------- preview
+torch::Tensor wall_pixel_errors(const torch::Tensor& decoded, const torch::Tensor& truth, const MazeGeometry& geometry) {
+  const auto counts = wall_pixel_counts("gcq::wall_pixel_errors", decoded, truth, geometry);
+  auto out = torch::empty({static_cast<int64_t>(counts.size())}, torch::kFloat64);
+  auto* o = out.data_ptr<double>();
+  for (size_t i = 0; i < counts.size(); ++i)
+    o[i] = counts[i][1] ? static_cast<double>(counts[i][0]) / static_cast<double>(counts[i][1]) : 0.0;
+  return out.view(decoded.sizes().slice(0, decoded.dim() - 3));
+}
 
 MazeDatasetConfig train_data_config(const MazeDataOptions& o) {
   MazeDatasetConfig d;

@@ -49,11 +49,8 @@ class MazeData : public Dataset {
               op, "expected frames and truth (n, T, H, W, 3) and state (n, T, 4), got " << shape_str(frames.sizes()) << ", "
                                                                                        << shape_str(truth.sizes()) << ", "
                                                                                        << shape_str(state.sizes()));
-    const int64_t n = frames.size(0), T = frames.size(1);
     auto hits = maze_object_hits(frames, state.narrow(2, 0, 2), state.select(1, 0).narrow(1, 2, 2), geometry_);
-    auto wall = torch::empty({n, T}, torch::kFloat64);
-    for (int64_t e = 0; e < n; ++e)
-      for (int64_t t = 0; t < T; ++t) wall[e][t] = wall_pixel_error(frames[e][t], truth[e][t], geometry_);
+    auto wall = wall_pixel_errors(frames, truth, geometry_);  // (n, T)
     return {{"agent_accuracy", hits["agent"].to(torch::kFloat64)},
             {"agent_lenient", hits["agent_lenient"].to(torch::kFloat64)},
             {"goal_accuracy", hits["goal"].to(torch::kFloat64)},

@@ -236,6 +236,8 @@ std::map<std::string, torch::Tensor> maze_object_hits(const torch::Tensor& frame
 // excluded): the fraction whose wall/not-wall class in `decoded` (nearest palette colour)
 // differs. decoded and truth are (..., H, W, 3) of one shape.
 double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth, const MazeGeometry& geometry);
+// The same per frame: (...) float64, one pass over frames (..., H, W, 3).
+torch::Tensor wall_pixel_errors(const torch::Tensor& decoded, const torch::Tensor& truth, const MazeGeometry& geometry);
 
 
 // The data.* options: the built-in maze's training episodes (or a saved dataset folder).
