@@ -65,6 +65,11 @@ int64_t Codebook::shifted(int64_t k, int64_t dt, int64_t dp) const {
   return ii * side_ + jj;
 }
 
+torch::Tensor Codebook::shifted(const torch::Tensor& k, const torch::Tensor& dt, const torch::Tensor& dp) const {
+  const auto i = k.div(side_, "floor"), j = k.remainder(side_);
+  return (i + dt).remainder(side_) * side_ + (j + dp).remainder(side_);  // remainder: non-negative for side > 0
+}
+
 std::array<int64_t, 2> Codebook::offset(int64_t from, int64_t to) const {
   auto wrap = [s = side_](int64_t d) {
     d = ((d % s) + s) % s;

@@ -42,7 +42,7 @@ MapEquivariance map_equivariance(const Codebook& cb, const torch::Tensor& frame_
                                  const torch::Tensor& shifts, const std::vector<int64_t>& modules) {
   const char* op = "gcq::map_equivariance";
   GCQ_CHECK(frame_codes.dim() == 3, op, "frame codes must be (B, T, M), got " << shape_str(frame_codes.sizes()));
-  const int64_t B = frame_codes.size(0), T = frame_codes.size(1), M = frame_codes.size(2), S = cb.side();
+  const int64_t B = frame_codes.size(0), T = frame_codes.size(1), M = frame_codes.size(2);
   GCQ_CHECK(shifts.sizes() == torch::IntArrayRef({B, T, M, 2}), op,
             "shifts must be (B, T, M, 2) = (" << B << ", " << T << ", " << M << ", 2), got " << shape_str(shifts.sizes()));
   GCQ_CHECK(!clip_codes.defined() || clip_codes.sizes() == frame_codes.sizes(), op,
@@ -52,7 +52,6 @@ MapEquivariance map_equivariance(const Codebook& cb, const torch::Tensor& frame_
   const auto c = clip_codes.defined() ? clip_codes.to(torch::kInt64).contiguous() : torch::Tensor();
   const auto fa = f.accessor<int64_t, 3>();
   const auto sa = sh.accessor<int64_t, 4>();
-  auto wrap = [S](int64_t v) { return ((v % S) + S) % S; };
   MapEquivariance r;
   const size_t n = modules.size();
   r.move_exact.assign(n, 0), r.moves.assign(n, 0), r.stay_exact.assign(n, 0), r.stays.assign(n, 0);
@@ -62,10 +61,10 @@ MapEquivariance map_equivariance(const Codebook& cb, const torch::Tensor& frame_
     GCQ_CHECK(m >= 0 && m < M, op, "module " << m << " is outside [0, " << M << ")");
     for (int64_t b = 0; b < B; ++b) {
       for (int64_t t = 0; t + 1 < T; ++t) {
-        const int64_t want_t = wrap(sa[b][t + 1][m][0] - sa[b][t][m][0]), want_p = wrap(sa[b][t + 1][m][1] - sa[b][t][m][1]);
+        const int64_t dt = sa[b][t + 1][m][0] - sa[b][t][m][0], dp = sa[b][t + 1][m][1] - sa[b][t][m][1];
         const int64_t k0 = fa[b][t][m], k1 = fa[b][t + 1][m];
-        const bool exact = wrap(k1 / S - k0 / S) == want_t && wrap(k1 % S - k0 % S) == want_p;
-        if (want_t == 0 && want_p == 0) {
+        const bool exact = cb.shifted(k0, dt, dp) == k1;  // the reading moved exactly as the action
+        if (cb.shifted(0, dt, dp) == 0) {  // a stay (or a whole turn of the torus)
           ++r.stays[i];
           r.stay_exact[i] += exact;
         } else {

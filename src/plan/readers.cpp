@@ -31,11 +31,12 @@ torch::Tensor joint_goal_match(const Codebook& cb, const ActionMap& map, const t
             "shifts must be (L = " << L << ", M, 2), got " << shape_str(shifts.sizes()));
   const auto c = cost.to(torch::kFloat64);
   const int64_t side = cb.side();
-  // table[k][d]: code k shifted by d = (d / side, d % side) lattice steps (Codebook::shifted).
+  // table[k][d]: code k shifted by d = (d / side, d % side) lattice steps.
   const auto ks = torch::arange(K, torch::kInt64), row = ks.div(side, "floor"), col = ks.remainder(side);
-  const auto table = (row.unsqueeze(1) + row.unsqueeze(0)).remainder(side) * side + (col.unsqueeze(1) + col.unsqueeze(0)).remainder(side);
-  // d[t][m]: frame t's shift of module m as a displacement index.
-  auto d = (shifts.remainder(side).select(2, 0) * side + shifts.remainder(side).select(2, 1)).to(torch::kInt64);  // (L, M)
+  const auto table = cb.shifted(ks.unsqueeze(1), row.unsqueeze(0), col.unsqueeze(0));  // (K, K)
+  // d[t][m]: frame t's shift of module m as a displacement index (code 0 shifted by it).
+  const auto sh = shifts.to(torch::kInt64);
+  auto d = cb.shifted(torch::zeros({}, torch::kInt64), sh.select(2, 0), sh.select(2, 1));  // (L, M)
   // Per module: the clip's cost of each base code, A(k) = sum_t cost_t(k + D_t) ...
   auto A = torch::zeros({M, K}, torch::kFloat64);
   torch::Tensor last;  // (M, K): k + D_L

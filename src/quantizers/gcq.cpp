@@ -13,11 +13,6 @@ namespace gcq {
 
 namespace {
 
-bool starts_with(const std::string& s, const std::string& p) { return s.rfind(p, 0) == 0; }
-bool ends_with(const std::string& s, const std::string& p) {
-  return s.size() >= p.size() && s.compare(s.size() - p.size(), p.size(), p) == 0;
-}
-
 void check_inputs(const char* op, const Codebook& cb, const torch::Tensor& latents, const torch::Tensor& shifts) {
   GCQ_CHECK(latents.defined() && latents.dim() == 4, op,
             "latents must be (B, T, M, D), got " << (latents.defined() ? shape_str(latents.sizes()) : "undefined"));
@@ -221,10 +216,7 @@ torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, const torc
 }
 
 torch::Tensor trajectory_indices(const Codebook& cb, const torch::Tensor& base, const torch::Tensor& shifts) {
-  const int64_t S = cb.side();
-  auto i = base.div(S, "floor").unsqueeze(1), j = base.remainder(S).unsqueeze(1);  // (B, 1, M)
-  auto ii = (i + shifts.select(3, 0)).remainder(S), jj = (j + shifts.select(3, 1)).remainder(S);
-  return ii * S + jj;  // (B, T, M)
+  return cb.shifted(base.unsqueeze(1), shifts.select(3, 0), shifts.select(3, 1));  // (B, T, M)
 }
 
 // ---------------------------------------------------------------------------- straight-through

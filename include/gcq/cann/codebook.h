@@ -56,6 +56,8 @@ class Codebook {
   bool translation_invariant() const { return translation_invariant_; }
   // Code index after shifting k by (dt, dp) lattice steps, wrapping around the torus.
   int64_t shifted(int64_t k, int64_t dt, int64_t dp) const;
+  // The same on int64 tensors (broadcast together).
+  torch::Tensor shifted(const torch::Tensor& k, const torch::Tensor& dt, const torch::Tensor& dp) const;
   // The shortest lattice displacement (dt, dp) from code `from` to code `to`, each in
   // (-side/2, side/2]: shifted(from, dt, dp) == to. The one place torus offsets are taken.
   std::array<int64_t, 2> offset(int64_t from, int64_t to) const;
