@@ -78,8 +78,9 @@ TEST(Codebook, ShiftIsATorusRoll) {
     EXPECT_EQ(cb.shifted(cb.side() - 1, 0, 1), 0);  // wrap along phi
     // The tensor form agrees with the scalar one, negative and multi-turn shifts included.
     const auto ks = torch::arange(cb.size(), torch::kInt64).unsqueeze(1);
-    const auto dt = torch::tensor({-2 * cb.side() - 1, -1, 0, 3, cb.side() + 2}, torch::kInt64).unsqueeze(0);
-    const auto dp = torch::tensor({1, -cb.side() - 3, 5, 0, -1}, torch::kInt64).unsqueeze(0);
+    const int64_t S = cb.side();
+    const auto dt = torch::tensor(std::vector<int64_t>{-2 * S - 1, -1, 0, 3, S + 2}).unsqueeze(0);
+    const auto dp = torch::tensor(std::vector<int64_t>{1, -S - 3, 5, 0, -1}).unsqueeze(0);
     const auto got = cb.shifted(ks, dt, dp);  // (K, 5)
     for (int64_t i = 0; i < cb.size(); i += 7)
       for (int64_t c = 0; c < 5; ++c)
