@@ -122,6 +122,15 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     EXPECT_LT(train.actions.max().item<int64_t>(), map.num_actions());
     EXPECT_EQ(train.state.size(0), E);
     EXPECT_EQ(train.state.size(1), L);
+    // Intended actions, where the dataset knows them: the effective action is the intended
+    // one or the stay (a blocked move), and some moves are blocked.
+    if (train.intended.defined()) {
+      EXPECT_EQ(train.intended.sizes(), train.actions.sizes());
+      int64_t stay = 0;
+      while (moves[stay] != "stay") ++stay;
+      EXPECT_TRUE(((train.actions == train.intended) | (train.actions == stay)).all().item<bool>());
+      EXPECT_TRUE(train.slice(1, 2).intended.defined());
+    }
 
     // Deterministic: a second instance gives the same episodes.
     const auto again = make_dataset(rc)->training();

@@ -343,6 +343,23 @@ TEST(MazeDataset, LoadErrorsNameTheFile) {
 
   save_npy(dir + "/positions.npy", ds.positions);
   EXPECT_EQ(error_of([&] { load_maze_dataset(dir); }), "");
+  // An effective move the intended action does not allow names the file, episode and step.
+  auto contradicting = ds.intended.clone();
+  const auto moved = ds.actions.flatten().ne(0).nonzero()[0].item<int64_t>();  // the first effective move
+  const int64_t e0 = moved / ds.actions.size(1), t0 = moved % ds.actions.size(1);
+  contradicting[e0][t0] = ds.actions[e0][t0].item<int64_t>() % 4 + 1;  // another move
+  save_npy(dir + "/intended.npy", contradicting);
+  e = error_of([&] { load_maze_dataset(dir); });
+  EXPECT_NE(e.find("actions.npy: episode " + std::to_string(e0) + ", step " + std::to_string(t0) +
+                   ": effective action " + std::to_string(ds.actions[e0][t0].item<int64_t>()) + " is neither the intended"),
+            std::string::npos)
+      << e;
+  // A folder written before intended actions were kept loads, with them unknown.
+  fs::remove(dir + "/intended.npy");
+  const auto older = load_maze_dataset(dir);
+  EXPECT_FALSE(older.intended.defined());
+  EXPECT_TRUE(torch::equal(older.actions, ds.actions));
+  save_npy(dir + "/intended.npy", ds.intended);
   fs::remove(dir + "/actions.npy");
   e = error_of([&] { load_maze_dataset(dir); });
   EXPECT_NE(e.find("[gcq::load_maze_dataset]"), std::string::npos) << e;

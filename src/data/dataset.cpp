@@ -11,7 +11,8 @@
 namespace gcq {
 
 Episodes Episodes::slice(int64_t first, int64_t count) const {
-  return {frames.narrow(0, first, count), actions.narrow(0, first, count), state.narrow(0, first, count)};
+  return {frames.narrow(0, first, count), actions.narrow(0, first, count), state.narrow(0, first, count),
+          intended.defined() ? intended.narrow(0, first, count) : torch::Tensor()};
 }
 
 std::string Dataset::save(const std::string&) const {

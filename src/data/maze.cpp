@@ -643,9 +643,23 @@ MazeDataset load_maze_dataset(const std::string& dir) {
   const std::string why = shape_reason(ds.config, "meta.json");
   for (const auto& f : kArrayFiles) {
     const std::string path = dir + "/" + f.file;
+    // Folders written before intended actions were kept lack intended.npy: the intended
+    // actions are then unknown (undefined), and the commands that need them say so.
+    if (std::string(f.file) == "intended.npy" && !file_exists(path)) continue;
     GCQ_CHECK(file_exists(path), op, path << ": missing; the dataset folder is incomplete: " << regenerate);
     ds.*f.member = load_npy(path);
     expect_array(op, path, ds.*f.member, f.dtype, expected_shape(f.file, ds.config), why);
+  }
+  if (ds.intended.defined()) {
+    // An effective action is the intended one, or a stay (the move was blocked).
+    const auto bad = (ds.actions != ds.intended) & (ds.actions != 0);
+    if (bad.any().item<bool>()) {
+      const auto at = bad.flatten().nonzero()[0].item<int64_t>();
+      const int64_t e = at / (ds.config.steps - 1), t = at % (ds.config.steps - 1);
+      fail(op, dir + "/actions.npy: episode " + std::to_string(e) + ", step " + std::to_string(t) + ": effective action " +
+                   std::to_string(ds.actions[e][t].item<int64_t>()) + " is neither the intended action " +
+                   std::to_string(ds.intended[e][t].item<int64_t>()) + " (intended.npy) nor a stay (0)");
+    }
   }
   return ds;
 }

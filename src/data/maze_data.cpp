@@ -12,7 +12,7 @@ namespace gcq {
 Episodes maze_episodes(const MazeDataset& data) {
   const int64_t L = data.steps();
   auto goals = data.goals.unsqueeze(1).expand({-1, L, -1});  // (E, L, 2)
-  return {data.frames, data.actions, torch::cat({data.positions, goals}, 2).contiguous()};
+  return {data.frames, data.actions, torch::cat({data.positions, goals}, 2).contiguous(), data.intended};
 }
 
 namespace {

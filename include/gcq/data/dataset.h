@@ -19,9 +19,10 @@
 namespace gcq {
 
 struct Episodes {
-  torch::Tensor frames;   // uint8 (E, L, H, W, C)
-  torch::Tensor actions;  // int64 (E, L-1), effective: frame t -> t+1
-  torch::Tensor state;    // the ground truth the dataset's frame metrics read, (E, L, S)
+  torch::Tensor frames;    // uint8 (E, L, H, W, C)
+  torch::Tensor actions;   // int64 (E, L-1), effective: frame t -> t+1 (a blocked move is a stay)
+  torch::Tensor state;     // the ground truth the dataset's frame metrics read, (E, L, S)
+  torch::Tensor intended;  // int64 (E, L-1), the actions the agent chose; undefined when unknown
   int64_t episodes() const { return frames.size(0); }
   int64_t steps() const { return frames.size(1); }
   Episodes slice(int64_t first, int64_t count) const;  // episodes [first, first + count)
