@@ -54,15 +54,10 @@ const std::vector<DatasetInfo>& dataset_registry() {
   return registry;
 }
 
-std::vector<std::string> dataset_names() {
-  std::vector<std::string> names;
-  for (const auto& d : dataset_registry()) names.push_back(d.name);
-  return names;
-}
+std::vector<std::string> dataset_names() { return entry_names(dataset_registry()); }
 
 std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
-  for (const auto& d : dataset_registry())
-    if (d.name == config.data.name) return d.make(config);
+  if (const auto* d = find_entry(dataset_registry(), config.data.name)) return d->make(config);
   fail("gcq::make_dataset", "data.name must be one of " + join_names(dataset_names(), true) + ", got '" +
                                 config.data.name + "'");
 }

@@ -544,17 +544,12 @@ const std::vector<FeatureNetInfo>& feature_net_registry() {
 }
 
 const std::vector<std::string>& feature_extractor_names() {
-  static const std::vector<std::string> names = [] {
-    std::vector<std::string> out;
-    for (const auto& f : feature_net_registry()) out.push_back(f.name);
-    return out;
-  }();
+  static const auto names = entry_names(feature_net_registry());
   return names;
 }
 
 std::unique_ptr<FeatureExtractor> load_feature_extractor(const std::string& name, const std::string& path) {
-  for (const auto& f : feature_net_registry())
-    if (f.name == name) return f.load(path);
+  if (const auto* f = find_entry(feature_net_registry(), name)) return f->load(path);
   const std::string known = join_names(feature_extractor_names());
   fail("gcq::load_feature_extractor", "unknown feature network '" + name + "', expected one of: " + known);
 }

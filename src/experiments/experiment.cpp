@@ -438,20 +438,15 @@ const std::vector<Experiment>& experiment_registry() {
 namespace {
 
 const Experiment& find_experiment(const std::string& name) {
-  for (const auto& e : experiment_registry())
-    if (e.name == name) return e;
+  if (const auto* e = find_entry(experiment_registry(), name)) return *e;
   fail("gcq experiment", "unknown experiment '" + name + "' (known: " + join_names(experiment_names()) + ")");
 }
 
 }  // namespace
 
 const std::vector<std::string>& experiment_names() {
-  static const std::vector<std::string> n = [] {
-    std::vector<std::string> out;
-    for (const auto& e : experiment_registry()) out.push_back(e.name);
-    return out;
-  }();
-  return n;
+  static const auto names = entry_names(experiment_registry());
+  return names;
 }
 
 Json experiment_base_config(const std::string& name, const std::string& preset) {

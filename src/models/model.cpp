@@ -21,15 +21,10 @@ const std::vector<WorldModelInfo>& world_model_registry() {
   return registry;
 }
 
-std::vector<std::string> world_model_names() {
-  std::vector<std::string> names;
-  for (const auto& m : world_model_registry()) names.push_back(m.name);
-  return names;
-}
+std::vector<std::string> world_model_names() { return entry_names(world_model_registry()); }
 
 std::unique_ptr<WorldModel> make_world_model(const RunConfig& config) {
-  for (const auto& m : world_model_registry())
-    if (m.name == config.model.kind) return m.build(config);
+  if (const auto* m = find_entry(world_model_registry(), config.model.kind)) return m->build(config);
   fail("gcq::make_world_model", "model.kind must be one of " + join_names(world_model_names(), true) + ", got '" +
                                     config.model.kind + "'");
 }

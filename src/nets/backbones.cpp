@@ -489,8 +489,7 @@ const std::vector<Backbone>& registry() {
 }
 
 const Backbone& find_backbone(const std::string& name) {
-  for (const auto& b : registry())
-    if (b.name == name) return b;
+  if (const auto* b = find_entry(registry(), name)) return *b;
   fail(kOp, "unknown backbone name '" + name + "', known: " + join_names(backbone_names()));
 }
 
@@ -499,11 +498,7 @@ std::string sizes_or_undefined(const torch::Tensor& t) { return t.defined() ? sh
 }  // namespace
 
 const std::vector<std::string>& backbone_names() {
-  static const std::vector<std::string> names = [] {
-    std::vector<std::string> n;
-    for (const auto& b : registry()) n.push_back(b.name);
-    return n;
-  }();
+  static const auto names = entry_names(registry());
   return names;
 }
 

@@ -24,12 +24,8 @@ const std::vector<PlannerInfo>& planner_registry() {
 }
 
 const PlannerInfo& find_planner(const std::string& name) {
-  std::vector<std::string> names;
-  for (const auto& p : planner_registry()) {
-    if (p.name == name) return p;
-    names.push_back(p.name);
-  }
-  fail("gcq plan", "planner must be one of " + join_names(names, true) + ", got '" + name + "'");
+  if (const auto* p = find_entry(planner_registry(), name)) return *p;
+  fail("gcq plan", "planner must be one of " + join_names(entry_names(planner_registry()), true) + ", got '" + name + "'");
 }
 
 PlanEpisode run_episode(Planner& planner, int64_t stay, Environment& env, const torch::Tensor& goal_observation,

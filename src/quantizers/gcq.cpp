@@ -133,21 +133,13 @@ const std::vector<MatcherInfo>& matcher_registry() {
 }
 
 const std::vector<std::string>& matcher_names() {
-  static const std::vector<std::string> names = [] {
-    std::vector<std::string> out;
-    for (const auto& m : matcher_registry()) out.push_back(m.name);
-    return out;
-  }();
+  static const auto names = entry_names(matcher_registry());
   return names;
 }
 
 namespace {
 
-const MatcherInfo* find_matcher(const std::string& name) {
-  for (const auto& m : matcher_registry())
-    if (m.name == name) return &m;
-  return nullptr;
-}
+const MatcherInfo* find_matcher(const std::string& name) { return find_entry(matcher_registry(), name); }
 
 }  // namespace
 

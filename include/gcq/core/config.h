@@ -91,6 +91,21 @@ T read_section(const Json& cfg, const std::string& prefix) {
 // "a, b, c" (quote: "'a', 'b', 'c'"), for help texts and errors that list a registry's names.
 std::string join_names(const std::vector<std::string>& names, bool quote = false);
 
+// The names of a registry's entries (a table of structs with a `name`), in table order; and
+// the entry named `name`, or nullptr.
+template <class Table>
+std::vector<std::string> entry_names(const Table& table) {
+  std::vector<std::string> names;
+  for (const auto& e : table) names.push_back(e.name);
+  return names;
+}
+template <class Table>
+auto find_entry(const Table& table, const std::string& name) -> decltype(&*std::begin(table)) {
+  for (const auto& e : table)
+    if (e.name == name) return &e;
+  return nullptr;
+}
+
 // Check builders.
 Check int_in(int64_t lo, int64_t hi);
 Check number_in(double lo, double hi, bool open_lo = false);
