@@ -45,6 +45,7 @@ add_library(gcq
   src/core/report.cpp
   src/models/world_model.cpp
   src/models/model.cpp
+  src/models/validity.cpp
   src/eval/map_metrics.cpp
   src/plan/planner.cpp
   src/plan/code_state.cpp
@@ -90,6 +91,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_map_metrics.cpp
     tests/test_dataset.cpp
     tests/test_models.cpp
+    tests/test_validity.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

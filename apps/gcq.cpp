@@ -19,6 +19,7 @@
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/features.h"
 #include "gcq/experiments/experiment.h"
+#include "gcq/models/validity.h"
 #include "gcq/options.h"
 #include "gcq/plan/evaluate.h"
 #include "gcq/plan/inverse.h"
@@ -436,6 +437,32 @@ struct InverseCommand : Command {
   }
 };
 
+struct ValidityCommand : Command {
+  std::string run_dir = "runs/maze";
+  gcq::ValidityOptions options;
+  void setup(CLI::App& sub) override {
+    sub.add_option("--run", run_dir, "run folder")->capture_default_str();
+    sub.add_option("--episodes", options.episodes, "training episodes to read codes from (0: all)")->capture_default_str();
+    sub.add_option("--epochs", options.epochs, "passes over their transitions")->capture_default_str();
+    sub.add_option("--eval-episodes", options.eval_episodes, "held-out and unseen episodes scored")->capture_default_str();
+    add_threads();
+  }
+  int run() override {
+    gcq::setup_threads(threads);
+    const auto r = gcq::fit_validity(run_dir, options);
+    for (const char* set : {"training", gcq::kHeldoutSet, gcq::kUnseenSet}) {
+      const auto& s = r[set];
+      std::printf("%s: moves judged right %.2f%% of %lld intended moves; blocked: precision %.2f%%, recall %.2f%% (%lld blocked)\n",
+                  set, 100 * s["accuracy"].get<double>(), static_cast<long long>(s["transitions"].get<int64_t>()),
+                  100 * s["blocked_precision"].get<double>(), 100 * s["blocked_recall"].get<double>(),
+                  static_cast<long long>(s["blocked"].get<int64_t>()));
+    }
+    std::fflush(stdout);
+    std::cout << "-> " << run_dir << "/validity.pt and validity.json (" << gcq::fmt(r["seconds"].get<double>(), 1) << " s)\n";
+    return 0;
+  }
+};
+
 struct ExperimentCommand : Command {
   ConfigFlags flags{"gcq experiment", kRunSections, "its variants are world models trained like gcq train's"};
   gcq::ExperimentOptions ex;
@@ -496,6 +523,7 @@ const std::vector<CommandInfo> kCommands = {
     {"train", "train a world model (model.kind) on the dataset (data.name; the built-in maze by default) into a run folder", make<TrainCommand>},
     {"eval", "evaluate a trained run: PSNR/SSIM/agent accuracy per horizon step", make<EvalCommand>},
     {"predict", "write PNG strips: context | prediction | ground truth", make<PredictCommand>},
+    {"validity", "fit the move-validity head on the model's frozen codes (which intended moves succeed)", make<ValidityCommand>},
     {"plan", "planning evaluation: reach goal observations in training and unseen worlds", make<PlanCommand>},
     {"inverse", "inverse model: recover actions from observation sequences; action transfer", make<InverseCommand>},
     {"experiment", "run one of the paper's GCQ experiments: tables next to the paper's, report.html", make<ExperimentCommand>},

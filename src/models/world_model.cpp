@@ -233,6 +233,20 @@ GcqWorldModel build_world_model(const RunConfig& rc) {
                        WorldModelOptions{m.latent_norm, m.spatial_init, m.codes, m.action_scale == "learnable"});
 }
 
+torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
+  const auto& c = model->encoder()->config();
+  GCQ_CHECK(frames.dim() == 4 && frames.size(1) == c.image && frames.size(2) == c.image && frames.size(3) == c.channels,
+            "gcq::frame_codes",
+            "expected observations (N, " << c.image << ", " << c.image << ", " << c.channels << "), got "
+                                         << shape_str(frames.sizes()));
+  torch::NoGradGuard no_grad;
+  model->eval();
+  auto x = (frames.scalar_type() == torch::kUInt8 ? to_chw(frames) : frames.permute({0, 3, 1, 2})).unsqueeze(1).contiguous();
+  auto latents = model->encode(x);  // (N, 1, M, D)
+  auto shifts = torch::zeros({x.size(0), 1, latents.size(2), 2}, torch::kInt64);
+  return match(model->quantizer().codebook(), latents, shifts, model->quantizer().options().matcher);  // (N, M)
+}
+
 ActionMap model_action_map(const Json& cfg) { return model_action_map(run_config(cfg)); }
 BackboneConfig backbone_config(const Json& cfg) { return backbone_config(run_config(cfg)); }
 GcqWorldModel build_world_model(const Json& cfg) { return build_world_model(run_config(cfg)); }

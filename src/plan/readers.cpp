@@ -7,20 +7,6 @@
 
 namespace gcq {
 
-torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
-  const auto& c = model->encoder()->config();
-  GCQ_CHECK(frames.dim() == 4 && frames.size(1) == c.image && frames.size(2) == c.image && frames.size(3) == c.channels,
-            "gcq::frame_codes",
-            "expected observations (N, " << c.image << ", " << c.image << ", " << c.channels << "), got "
-                                         << shape_str(frames.sizes()));
-  torch::NoGradGuard no_grad;
-  model->eval();
-  auto x = (frames.scalar_type() == torch::kUInt8 ? to_chw(frames) : frames.permute({0, 3, 1, 2})).unsqueeze(1).contiguous();
-  auto latents = model->encode(x);  // (N, 1, M, D)
-  auto shifts = torch::zeros({x.size(0), 1, latents.size(2), 2}, torch::kInt64);
-  return match(model->quantizer().codebook(), latents, shifts, model->quantizer().options().matcher);  // (N, M)
-}
-
 torch::Tensor joint_goal_match(const Codebook& cb, const ActionMap& map, const torch::Tensor& cost, const torch::Tensor& shifts) {
   const char* op = "gcq::joint_goal_match";
   const int64_t K = cb.size(), M = map.num_modules();

@@ -114,6 +114,10 @@ class GcqWorldModelImpl : public torch::nn::Module {
 };
 TORCH_MODULE(GcqWorldModel);
 
+// Codes (N, M) of observations (N, H, W, C) uint8 (or float in [0, 1]), each matched on its
+// own (eval mode, no gradient).
+torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames);
+
 // Building the model from a resolved config: its action map from the dataset's moves (the
 // first model.static_modules modules never move, the model.moving_modules others make the
 // dataset's moves as one group), and loading a run folder's config and checkpoint (errors

@@ -9,8 +9,6 @@
 
 namespace gcq {
 
-// Codes (N, M) of frames (N, H, W, 3) uint8, each matched on its own (eval mode).
-torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames);
 // Codes (2, M) of the last of frames (L, H, W, 3) uint8 joined by actions (L-1), and of the
 // goal observation goal (H, W, 3), in eval mode. The frames are matched as one clip (L = 1:
 // the frame alone). joint = false reads the goal on its own. joint = true quantizes the goal

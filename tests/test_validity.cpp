@@ -1,0 +1,121 @@
+// The move-validity head: its forward against a loop over modules, a rule it must learn from
+// random codes (walls read at a fixed offset from the site, the same at every site), and the
+// fit on a trained run's frozen codes with its files and errors.
+#include <gtest/gtest.h>
+
+#include <filesystem>
+
+#include "gcq/core/checkpoint.h"
+#include "gcq/models/validity.h"
+#include "gcq/train/train.h"
+#include "test_util.h"
+
+using namespace gcq;
+using gcq::test::error_of;
+namespace fs = std::filesystem;
+
+TEST(Validity, ForwardEqualsTheLoopOverModules) {
+  torch::manual_seed(1);
+  const int64_t S = 9, side = 5, K = side * side, A = 3, grid = 3;
+  ValidityHead head(S, K, side, A);
+  for (auto& p : head->parameters()) p.data().normal_();
+  const auto codes = torch::randint(K, {4, S}, torch::kInt64), site = torch::randint(K, {4}, torch::kInt64);
+  const auto got = head->all_actions(codes, site);
+  const auto params = head->named_parameters();
+  const auto W = params["attend"], V = params["value"], b = params["bias"];
+  for (int64_t n = 0; n < 4; ++n)
+    for (int64_t a = 0; a < A; ++a) {
+      const int64_t t = site[n].item<int64_t>() / side, f = site[n].item<int64_t>() % side;
+      std::vector<double> w(S);
+      double z = 0, sum = 0;
+      for (int64_t p = 0; p < S; ++p) {
+        const int64_t dt = ((p / grid - t) % side + side) % side, df = ((p % grid - f) % side + side) % side;
+        w[p] = std::exp(W[dt * side + df][a].item<double>());
+        z += w[p];
+      }
+      for (int64_t p = 0; p < S; ++p) sum += w[p] / z * V[p][codes[n][p].item<int64_t>()][a].item<double>();
+      EXPECT_NEAR(got[n][a].item<double>(), sum + b[a].item<double>(), 1e-5) << n << " " << a;
+    }
+  EXPECT_NE(error_of([] { ValidityHead(8, 25, 5, 3); }).find("a square number"), std::string::npos);
+  EXPECT_NE(error_of([&] { head->forward(codes.narrow(1, 0, 4), site, site); }).find("expected static codes (N, 9)"),
+            std::string::npos);
+}
+
+// Walls the head cannot see anywhere but through the codes: action a is blocked exactly when
+// the module one grid step from the site (down for a = 1, right for a = 2) shows an even code.
+// Learned from random states, it judges fresh ones right.
+TEST(Validity, LearnsARuleReadAtAnOffsetFromTheSite) {
+  torch::manual_seed(2);
+  const int64_t grid = 4, S = grid * grid, side = 6, K = side * side, A = 3;
+  auto make = [&](int64_t n) {
+    ValidityData d;
+    d.static_codes = torch::randint(K, {n, S}, torch::kInt64);
+    // Sites over the grid's modules (those with a module at both offsets).
+    auto t = torch::randint(grid - 1, {n}, torch::kInt64), f = torch::randint(grid - 1, {n}, torch::kInt64);
+    d.site = t * side + f;
+    d.action = torch::randint(1, A, {n}, torch::kInt64);
+    auto seen = (t + (d.action == 1).to(torch::kInt64)) * grid + f + (d.action == 2).to(torch::kInt64);  // module index
+    d.moved = (d.static_codes.gather(1, seen.unsqueeze(1)).squeeze(1).remainder(2) != 0).to(torch::kFloat32);
+    return d;
+  };
+  const auto train = make(20000), test = make(2000);
+  ValidityHead head(S, K, side, A);
+  torch::optim::Adam opt(head->parameters(), torch::optim::AdamOptions(0.05));
+  for (int epoch = 0; epoch < 40; ++epoch)
+    for (int64_t i = 0; i < 20000; i += 2000) {
+      auto idx = torch::arange(i, i + 2000, torch::kInt64);
+      auto loss = torch::binary_cross_entropy_with_logits(
+          head->forward(train.static_codes.index_select(0, idx), train.site.index_select(0, idx), train.action.index_select(0, idx)),
+          train.moved.index_select(0, idx));
+      opt.zero_grad();
+      loss.backward();
+      opt.step();
+    }
+  const auto s = score_validity(head, test);
+  EXPECT_EQ(s.transitions, 2000);
+  EXPECT_GE(s.accuracy, 0.99);
+  EXPECT_GE(s.blocked_precision, 0.98);
+  EXPECT_GE(s.blocked_recall, 0.98);
+  // A head that says "open" everywhere scores the share of open moves, and finds no block.
+  ValidityHead open(S, K, side, A);
+  open->named_parameters()["bias"].data().fill_(5);
+  const auto o = score_validity(open, test);
+  EXPECT_NEAR(o.accuracy, test.moved.to(torch::kFloat64).mean().item<double>(), 1e-12);
+  EXPECT_EQ(o.blocked_recall, 0.0);
+}
+
+TEST(Validity, FitsOnATrainedRunAndLoadsBack) {
+  Json cfg = schema().defaults();
+  schema().merge(cfg,
+                 {{"cann", {{"n", 4}}},
+                  {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
+                  {"model", {{"static_modules", 4}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
+                  {"train", {{"steps", 4}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}}}},
+                 "test");
+  const auto run = gcq::test::temp_dir("validity_run");
+  train_world_model(cfg, run, false);
+  ValidityOptions o;
+  o.epochs = 3;
+  o.eval_episodes = 4;
+  const auto r = fit_validity(run, o);
+  EXPECT_TRUE(fs::exists(run + "/validity.pt"));
+  EXPECT_TRUE(fs::exists(run + "/validity.json"));
+  for (const char* set : {"training", kHeldoutSet, kUnseenSet}) {
+    const auto& s = r[set];
+    EXPECT_GT(s["transitions"].get<int64_t>(), 0) << set;
+    EXPECT_GE(s["accuracy"].get<double>(), 0.0);
+    EXPECT_LE(s["accuracy"].get<double>(), 1.0);
+  }
+  // The saved head gives the same scores.
+  auto model = load_world_model(run);
+  auto head = load_validity(run, model);
+  const auto data = validity_data(model, make_dataset(run_config(cfg))->training(), 4);
+  EXPECT_DOUBLE_EQ(score_validity(head, data).accuracy, r["training"]["accuracy"].get<double>());
+  // Episodes without intended actions cannot teach it.
+  auto ep = make_dataset(run_config(cfg))->training();
+  ep.intended = torch::Tensor();
+  EXPECT_NE(error_of([&] { validity_data(model, ep, 4); }).find("no intended actions"), std::string::npos);
+  EXPECT_NE(error_of([&] { load_validity(run + "/none", model); }).find("no move-validity head"), std::string::npos);
+  EXPECT_NE(error_of([&] { fit_validity(run, ValidityOptions{0, 0}); }).find("--epochs"), std::string::npos);
+  fs::remove_all(run);
+}
