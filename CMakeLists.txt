@@ -51,6 +51,7 @@ add_library(gcq
   src/plan/code_state.cpp
   src/plan/greedy.cpp
   src/plan/map.cpp
+  src/plan/model.cpp
   src/plan/lrta.cpp
   src/plan/sight.cpp
   src/plan/readers.cpp

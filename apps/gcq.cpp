@@ -385,6 +385,14 @@ struct PlanCommand : Command {
     for (std::string p; std::getline(ss, p, ',');)
       if (!p.empty()) names.push_back(p);
     const auto dir = out.empty() ? run_dir + "/plan" : out;
+    if (planner_opt->count() == 0 && !gcq::file_exists(run_dir + "/validity.pt")) {
+      // Planners that need the validity head are left out of the default list until it is fitted.
+      std::vector<std::string> kept;
+      for (const auto& n : names)
+        if (!gcq::find_planner(n).needs_judge) kept.push_back(n);
+        else std::cerr << "gcq plan: no " << n << " planner: " << run_dir << " has no move-validity head (gcq validity --run " << run_dir << ")\n";
+      names = kept;
+    }
     if (!goal_image.empty()) return run_one(names, dir);
     GCQ_CHECK(loops == -1 || (loops >= 0 && loops <= 1), "gcq plan", "--loops must be in [0, 1], got " << loops);
     const gcq::Json data = loops >= 0 ? gcq::Json{{"loops", loops}} : gcq::Json::object();
@@ -445,6 +453,9 @@ struct ValidityCommand : Command {
     sub.add_option("--episodes", options.episodes, "training episodes to read codes from (0: all)")->capture_default_str();
     sub.add_option("--epochs", options.epochs, "passes over their transitions")->capture_default_str();
     sub.add_option("--eval-episodes", options.eval_episodes, "held-out and unseen episodes scored")->capture_default_str();
+    sub.add_option("--static-from", options.static_from,
+                   "static codes of the move's own frame (same) or of a frame with the agent elsewhere (other)")
+        ->capture_default_str();
     add_threads();
   }
   int run() override {

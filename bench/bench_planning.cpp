@@ -75,10 +75,10 @@ int main(int argc, char** argv) {
       std::vector<double> t;
       for (const char* p : {"greedy", "map", "sight", "lrta"}) {
         env.set_agent(start);
-        t.push_back(plan_episode(model, map, world, goal_obs, {p, 40}).seconds_per_step);
+        t.push_back(plan_with_model(model, map, world, goal_obs, {p, 40}).seconds_per_step);
       }
       env.set_agent(start);  // greedy quantizing the goal jointly with the current observation
-      t.push_back(plan_episode(model, map, world, goal_obs, {"greedy", 40, 1, "joint"}).seconds_per_step);
+      t.push_back(plan_with_model(model, map, world, goal_obs, {"greedy", 40, 1, "joint"}).seconds_per_step);
       for (const char* p : {"greedy", "map", "sight", "lrta"}) {
         env.set_agent(start);
         // Oracle decisions are microseconds: repeat the episode to time them.

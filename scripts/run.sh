@@ -3,7 +3,7 @@
 # built-in 2D maze (runs/maze), evaluates prediction out to 128 steps on held-out episodes and
 # unseen mazes (the first evaluation trains the FD-gcqnet feature network once, into the cache
 # folder: $GCQ_CACHE, else $XDG_CACHE_HOME/gcq, else ~/.cache/gcq), writes prediction strips,
-# reads actions back (inverse model) and plans to goals; each evaluation writes a
+# reads actions back (inverse model), fits the move-validity head and plans to goals; each evaluation writes a
 # self-contained report.html. Idempotent: a finished run is evaluated again, an interrupted
 # one resumes.
 #
@@ -35,6 +35,7 @@ if [ $quick = 1 ]; then
   predict_opts=(--episodes 2)
   inverse_opts=(--episodes 4)
   plan_opts=(--pairs 4 --max-steps 40)
+  validity_opts=(--epochs 5 --eval-episodes 8)
 else
   run=${GCQ_RUN:-runs/maze}
   train_opts=()
@@ -42,6 +43,7 @@ else
   predict_opts=()
   inverse_opts=()
   plan_opts=(--pairs 20)  # gcq plan --run runs/maze: the full 100 pairs
+  validity_opts=()
 fi
 
 if [ -f "$run/checkpoint.pt" ]; then
@@ -53,6 +55,7 @@ fi
 "$gcq" predict --run "$run" ${predict_opts[@]+"${predict_opts[@]}"}
 "$gcq" predict --run "$run" --unseen ${predict_opts[@]+"${predict_opts[@]}"}
 "$gcq" inverse --run "$run" ${inverse_opts[@]+"${inverse_opts[@]}"}
+"$gcq" validity --run "$run" ${validity_opts[@]+"${validity_opts[@]}"}
 "$gcq" plan --run "$run" ${plan_opts[@]+"${plan_opts[@]}"}
 "$gcq" cann --out "$run/cann" >/dev/null
 echo "reports: $run/eval/report.html $run/plan/report.html $run/inverse/report.html"

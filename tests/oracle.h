@@ -41,4 +41,22 @@ inline CodeDrawer oracle_drawer(const MazeEnv& env, const Codebook& cb, const Ac
   };
 }
 
+// A perfect judge of moves (the validity head's ceiling): from site k of the first moving
+// module (the cell oracle() puts there), the log-odds (+-30: certain) that each action moves
+// the agent in env's maze; sites beyond the maze's cells judge every move blocked.
+inline MoveJudge oracle_judge(const MazeEnv& env, const Codebook& cb, const ActionMap& map, int64_t row0, int64_t col0,
+                              int64_t module_step = 0) {
+  return [&env, &cb, &map, row0, col0, module_step](const torch::Tensor&) {
+    int64_t m0 = 0;
+    while (map.module_group[m0] < 0) ++m0;
+    auto open = torch::zeros({cb.size(), map.num_actions()}, torch::kBool);
+    for (int64_t k = 0; k < cb.size(); ++k) {
+      const Cell cell = {k / cb.side() - row0 - m0 * module_step, k % cb.side() - col0};
+      if (!env.maze().contains(cell)) continue;
+      for (int64_t a = 1; a < map.num_actions(); ++a) open[k][a] = env.maze().open(cell, static_cast<int>(a));
+    }
+    return open.to(torch::kFloat32) * 60.0 - 30.0;  // log-odds: certain either way
+  };
+}
+
 }  // namespace gcq::test

@@ -32,6 +32,9 @@ CodeReader oracle(const MazeEnv& env, const Codebook& cb, const ActionMap& map) 
 CodeDrawer oracle_drawer(const MazeEnv& env, const Codebook& cb, const ActionMap& map) {
   return test::oracle_drawer(env, cb, map, 3, 2, 1);
 }
+MoveJudge oracle_judge(const MazeEnv& env, const Codebook& cb, const ActionMap& map) {
+  return test::oracle_judge(env, cb, map, 3, 2, 1);
+}
 
 // A planning test's world: the small config's action map and codebook, a 7x7 maze with
 // `loops` of its inner walls removed, and the oracle reader of its codes (it holds
@@ -84,13 +87,13 @@ TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
   std::map<std::string, Tally> tally;
   const int64_t pairs = 30;
   for (int64_t i = 0; i < pairs; ++i) {
-    for (const std::string variant : {"lrta", "greedy", "map", "sight", "sight without drawer", "sight mirrored"}) {
+    for (const std::string variant : {"model", "lrta", "greedy", "map", "sight", "sight without drawer", "sight mirrored"}) {
       const std::string planner = variant.substr(0, variant.find(' '));
       env.reset(100 + i, 7 + i);
       const Cell start = env.agent();
       const auto goal_obs = env.maze().render(env.goal(), env.goal());  // the agent on the goal
       const CodeDrawer drawer = variant == "sight" ? draw : variant == "sight mirrored" ? mirrored : CodeDrawer();
-      auto ep = plan_episode(read, cb, map, world, goal_obs, {planner, 400}, drawer);
+      auto ep = plan_episode(read, cb, map, world, goal_obs, {planner, 400}, drawer, nullptr, oracle_judge(env, cb, map));
       EXPECT_EQ(ep.route.front(), state(start));
       EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps + 1));
       auto& t = tally[variant];
@@ -98,15 +101,15 @@ TEST(Planning, LrtaMapAndSightReachEveryGoalAndGreedyStopsAtWalls) {
       t.stuck += !ep.success && ep.stuck;
       if (!ep.success) continue;
       EXPECT_GE(ep.steps, ep.shortest) << variant;
-      if (planner == "greedy") {
-        EXPECT_EQ(ep.steps, ep.shortest);  // a straight route that was open
+      if (planner == "greedy" || planner == "model") {
+        EXPECT_EQ(ep.steps, ep.shortest) << planner;  // greedy: a straight route that was open; model: perfect judge
       }
       const double r = ep.shortest > 0 ? double(ep.steps) / double(ep.shortest) : 1.0;
       t.ratio += r;
       t.within += r <= 1.5;
     }
   }
-  for (const char* v : {"lrta", "map", "sight", "sight without drawer", "sight mirrored"}) EXPECT_EQ(tally[v].ok, pairs) << v;
+  for (const char* v : {"model", "lrta", "map", "sight", "sight without drawer", "sight mirrored"}) EXPECT_EQ(tally[v].ok, pairs) << v;
   // Seeing walls: shorter routes than finding every wall by contact, and within the target
   // of 1.5x the shortest path on average.
   EXPECT_LT(tally["sight"].mean(), tally["map"].mean());
@@ -290,7 +293,7 @@ TEST(Planning, EveryRegisteredPlannerConforms) {
       w.env.set_goal({3, 5});
       const auto goal = w.env.maze().render(w.env.goal(), w.env.goal());
       const auto ep = plan_episode(w.read, w.cb, w.map, w.world, goal, {info.name, budget},
-                                   oracle_drawer(w.env, w.cb, w.map));
+                                   oracle_drawer(w.env, w.cb, w.map), nullptr, oracle_judge(w.env, w.cb, w.map));
       EXPECT_LE(ep.steps, budget);
       EXPECT_EQ(ep.route.size(), static_cast<size_t>(ep.steps) + 1);
       EXPECT_EQ(ep.shortest, 2);
@@ -303,6 +306,11 @@ TEST(Planning, EveryRegisteredPlannerConforms) {
       }
     }
   }
-  EXPECT_NE(error_of([] { find_planner("astar"); }).find("one of 'greedy', 'map', 'sight', 'lrta', got 'astar'"),
+  EXPECT_NE(error_of([] { find_planner("astar"); }).find("one of 'model', 'greedy', 'map', 'sight', 'lrta', got 'astar'"),
+            std::string::npos);
+  // A planner that needs the model's judge of moves refuses to run without one.
+  w.env.reset(4, 11);
+  EXPECT_NE(error_of([&] { plan_episode(w.read, w.cb, w.map, w.world, w.env.observation(), {"model", 5}); })
+                .find("fit it first (gcq validity"),
             std::string::npos);
 }

@@ -109,7 +109,7 @@ TEST(Validity, FitsOnATrainedRunAndLoadsBack) {
   // The saved head gives the same scores.
   auto model = load_world_model(run);
   auto head = load_validity(run, model);
-  const auto data = validity_data(model, make_dataset(run_config(cfg))->training(), 4);
+  const auto data = validity_data(model, make_dataset(run_config(cfg))->training(), 4, /*other_frame=*/true);  // as fitted
   EXPECT_DOUBLE_EQ(score_validity(head, data).accuracy, r["training"]["accuracy"].get<double>());
   // Episodes without intended actions cannot teach it.
   auto ep = make_dataset(run_config(cfg))->training();

@@ -47,7 +47,7 @@ torch::Tensor ValidityHeadImpl::forward(const torch::Tensor& static_codes, const
   return all_actions(static_codes, site).gather(1, action.unsqueeze(1)).squeeze(1);
 }
 
-ValidityData validity_data(GcqWorldModel& model, const Episodes& ep, int64_t S) {
+ValidityData validity_data(GcqWorldModel& model, const Episodes& ep, int64_t S, bool other_frame) {
   const char* op = "gcq validity";
   GCQ_CHECK(ep.intended.defined(), op,
             "the episodes have no intended actions (a dataset folder written without intended.npy): the head learns "
@@ -59,8 +59,12 @@ ValidityData validity_data(GcqWorldModel& model, const Episodes& ep, int64_t S) 
     codes.push_back(frame_codes(model, ep.frames.narrow(0, e0, b).flatten(0, 1)).view({b, L, -1}));
   }
   auto c = torch::cat(codes).narrow(1, 0, L - 1);  // (E, L-1, M): the state before each step
+  // With other_frame, the static codes come from the frame half an episode away: the world
+  // seen with the agent elsewhere.
+  auto stat = c.narrow(2, 0, S);
+  if (other_frame) stat = stat.index_select(1, (torch::arange(L - 1, torch::kInt64) + (L - 1) / 2).remainder(L - 1));
   auto keep = ep.intended.reshape({-1}) != 0;       // intended moves (0 is the stay)
-  return {c.narrow(2, 0, S).reshape({-1, S}).index({keep}), c.select(2, S).reshape({-1}).index({keep}),
+  return {stat.reshape({-1, S}).index({keep}), c.select(2, S).reshape({-1}).index({keep}),
           ep.intended.reshape({-1}).index({keep}), (ep.actions.reshape({-1}) != 0).index({keep}).to(torch::kFloat32)};
 }
 
@@ -101,10 +105,13 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
   const auto t0 = std::chrono::steady_clock::now();
   const auto all = dataset->training();
   const int64_t used = o.episodes > 0 ? std::min(o.episodes, all.episodes()) : all.episodes();
-  const auto train = validity_data(model, all.slice(0, used), S);
+  GCQ_CHECK(o.static_from == "same" || o.static_from == "other", op,
+            "--static-from must be 'same' or 'other', got '" << o.static_from << "'");
+  const bool other = o.static_from == "other";
+  const auto train = validity_data(model, all.slice(0, used), S, other);
   GCQ_CHECK(train.site.size(0) > 0, op, "the training episodes have no intended moves to learn from");
-  const auto held = validity_data(model, dataset->heldout(false, 0, o.eval_episodes), S);
-  const auto unseen = validity_data(model, dataset->heldout(true, 0, o.eval_episodes), S);
+  const auto held = validity_data(model, dataset->heldout(false, 0, o.eval_episodes), S, other);
+  const auto unseen = validity_data(model, dataset->heldout(true, 0, o.eval_episodes), S, other);
   torch::manual_seed(o.seed);
   ValidityHead head(S, cb.size(), cb.side(), static_cast<int64_t>(dataset->action_names().size()));
   torch::optim::Adam opt(head->parameters(), torch::optim::AdamOptions(o.lr));
@@ -125,6 +132,7 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
   Json out = {{"run", run_dir},
               {"episodes", used},
               {"epochs", o.epochs},
+              {"static_from", o.static_from},
               {"seconds", seconds},
               {"training", score_json(score_validity(head, train))},
               {kHeldoutSet, score_json(score_validity(head, held))},

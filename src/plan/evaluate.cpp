@@ -11,10 +11,15 @@
 
 namespace gcq {
 
-PlanEpisode plan_episode(GcqWorldModel& model, const ActionMap& map, Environment& env, const torch::Tensor& goal_observation,
-                         const PlanOptions& options) {
+PlanEpisode plan_with_model(GcqWorldModel& model, const ActionMap& map, Environment& env, const torch::Tensor& goal_observation,
+                         const PlanOptions& options, const MoveJudge& judge) {
   return plan_episode(model_code_reader(model), model->quantizer().codebook(), map, env, goal_observation, options,
-                      model_code_drawer(model), model_sequence_reader(model));
+                      model_code_drawer(model), model_sequence_reader(model), judge);
+}
+
+MoveJudge run_move_judge(const std::string& run_dir, const GcqWorldModel& model, int64_t static_modules) {
+  if (!file_exists(run_dir + "/validity.pt")) return nullptr;
+  return model_move_judge(load_validity(run_dir, model), static_modules);
 }
 
 namespace {
@@ -48,6 +53,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   GCQ_CHECK(pairs >= 1, op, "--pairs must be >= 1, got " << pairs);
   auto [model, rc, env] = plan_setup(run_dir, data);
   const auto map = model_action_map(rc);
+  const auto judge = run_move_judge(run_dir, model, rc.model.static_modules);
   make_dirs(out_dir);
   Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"world", env->describe()},
                   {"greedy_context", context}, {"greedy_goal_read", options.goal_read},
@@ -76,7 +82,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
         PlanOptions po = options;
         po.planner = planner;
         auto ep = with_perfect ? plan_episode(perfect, cb, map, *env, goal_obs, po, nullptr, perfect_seq)
-                               : plan_episode(model, map, *env, goal_obs, po);
+                               : plan_with_model(model, map, *env, goal_obs, po, judge);
         secs += ep.seconds_per_step;
         if (ep.success) {
           ++ok;
@@ -103,7 +109,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
                    ", " + env->describe() + ", greedy reads its position from " +
                    std::to_string(context) + " observation(s) and the goal " +
                    (options.goal_read == "joint" ? "jointly with them" : "on its own") + ". Path ratio: steps taken (blocked attempts included) over "
-                   "the shortest route, mean over successful episodes. greedy is the paper's Eq. 11; map, sight and lrta are ours (plan/); sight reads the image beyond the codes (a maze-specific pixel heuristic).");
+                   "the shortest route, mean over successful episodes. greedy is the paper's Eq. 11; model, map, sight and lrta are ours (plan/); model judges moves with the model's validity head (gcq validity); sight reads the image beyond the codes (a maze-specific pixel heuristic).");
   Table t = {{"set", "planner", "codes", "reached", "path ratio", "within 1.5x", "ms per step"}};
   for (const char* set : {kTrainingWorldsSet, kUnseenSet})
     for (const auto& [planner, with_perfect] : runs) {
@@ -132,6 +138,7 @@ Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_
   const char* op = "gcq plan";
   auto [model, rc, env] = plan_setup(run_dir, Json::object());
   const auto map = model_action_map(rc);
+  const auto judge = run_move_judge(run_dir, model, rc.model.static_modules);
   auto goal = load_png(goal_png);  // (H, W, C) uint8; errors name the file
   env->reset_world(world);
   const auto seen = env->observation();
@@ -144,7 +151,7 @@ Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_
   // Where the goal image shows the agent: only to score the run and draw the goal.
   env->set_goal(env->read_state(goal, goal_png));
   env->set_agent(from);
-  auto ep = plan_episode(model, map, *env, goal, options);
+  auto ep = plan_with_model(model, map, *env, goal, options, judge);
   save_png(out_png, env->draw_route(from, ep.route));
   return {{"success", ep.success}, {"steps", ep.steps}, {"shortest", ep.shortest},
           {"seconds_per_step", ep.seconds_per_step}, {"route_png", out_png}};

@@ -8,17 +8,12 @@
 
 namespace gcq {
 
-namespace {
-
-// First action of a shortest route from cur toward goal on the code states reachable by the
-// actions' shifts, with the moves known to be blocked removed. The target is the reachable
-// state nearest the goal's codes (the goal state itself when the codes agree; when the
-// modules' readings of the goal disagree, no shift reaches it exactly). stay when cur is the
-// target.
+// The target is the reachable state nearest the goal's codes (the goal state itself when the
+// codes agree; when the modules' readings of the goal disagree, no shift reaches it exactly).
 constexpr size_t kMaxStates = 1 << 16;
-int64_t map_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& disp, const std::vector<int64_t>& modules,
-                 const CodeState& cur, const CodeState& goal, const std::map<CodeState, std::set<int64_t>>& blocked,
-                 int64_t stay) {
+int64_t route_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& disp, const std::vector<int64_t>& modules,
+                   const CodeState& cur, const CodeState& goal, const std::function<bool(const CodeState&, int64_t)>& blocked,
+                   int64_t stay) {
   std::map<CodeState, int64_t> first;  // state -> first action of the route that reached it
   std::vector<CodeState> frontier = {cur};
   first[cur] = stay;
@@ -26,9 +21,8 @@ int64_t map_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& 
   double best = state_distance(cb, map, cur, goal);
   for (size_t head = 0; head < frontier.size() && first.size() < kMaxStates && best > 1e-9; ++head) {
     const CodeState u = frontier[head];
-    const auto bu = blocked.find(u);
     for (int64_t a = 0; a < map.num_actions(); ++a) {
-      if (a == stay || (bu != blocked.end() && bu->second.count(a))) continue;
+      if (a == stay || blocked(u, a)) continue;
       CodeState v = after(cb, disp, u, modules, a);
       if (first.count(v)) continue;
       const int64_t fa = u == cur ? a : first[u];
@@ -41,13 +35,15 @@ int64_t map_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& 
   return best_action;
 }
 
+namespace {
+
 class MapPlanner : public CodePlanner {
  public:
   using CodePlanner::CodePlanner;
 
   int64_t decide() override {
     if (codes_at_goal()) return ctx_.stay;
-    const int64_t a = map_step(ctx_.codebook, ctx_.map, disp_, modules_, cur_, goal_, blocked_, ctx_.stay);
+    const int64_t a = route_step(ctx_.codebook, ctx_.map, disp_, modules_, cur_, goal_, known_blocked(), ctx_.stay);
     // An empty route although the goal's observation is not in sight: the goal state was
     // estimated wrong; one LRTA* step explores on.
     return a != ctx_.stay ? a : lrta_step();

@@ -11,6 +11,10 @@ namespace gcq {
 
 const std::vector<PlannerInfo>& planner_registry() {
   static const std::vector<PlannerInfo> registry = {
+      {"model",
+       "ours: map's shortest routes on the code torus with each move's passability judged by the model's "
+       "validity head (gcq validity) on its own codes, replanning when a move it judged open is blocked",
+       false, make_model_planner, true},
       {"greedy", "the paper's Eq. 11: the action that brings the codes closest to the goal's, until none does", true,
        make_greedy_planner},
       {"map", "ours: the first move of a shortest route on the code torus, walls found by meeting them", true,
@@ -68,7 +72,7 @@ PlanEpisode run_episode(Planner& planner, int64_t stay, Environment& env, const 
 
 PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const ActionMap& map, Environment& env,
                          const torch::Tensor& goal_observation, const PlanOptions& options, const CodeDrawer& draw,
-                         const SequenceReader& read_sequence) {
+                         const SequenceReader& read_sequence, const MoveJudge& judge) {
   const char* op = "gcq plan";
   GCQ_CHECK(options.context >= 1, op, "--context must be >= 1 observations, got " << options.context);
   GCQ_CHECK(options.goal_read == "frame" || options.goal_read == "joint", op,
@@ -77,7 +81,9 @@ PlanEpisode plan_episode(const CodeReader& read, const Codebook& cb, const Actio
             "--context " << options.context << " with goal read '" << options.goal_read << "' needs a reader of sequences");
   const auto& info = find_planner(options.planner);
   GCQ_CHECK(options.max_steps >= 1, op, "max_steps must be >= 1, got " << options.max_steps);
-  PlanContext ctx{cb, map, read, draw, read_sequence, options, stay_action(map.displacements())};
+  GCQ_CHECK(!info.needs_judge || judge, op,
+            "planner '" << info.name << "' plans with the model's move-validity head; fit it first (gcq validity --run RUN)");
+  PlanContext ctx{cb, map, read, draw, read_sequence, options, stay_action(map.displacements()), judge};
   auto planner = info.make(ctx);
   return run_episode(*planner, ctx.stay, env, goal_observation, options.max_steps);
 }

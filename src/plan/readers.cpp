@@ -111,6 +111,15 @@ CodeDrawer model_code_drawer(GcqWorldModel& model) {
   };
 }
 
+MoveJudge model_move_judge(ValidityHead head, int64_t S) {
+  return [head, S](const torch::Tensor& codes) mutable {
+    torch::NoGradGuard no_grad;
+    const int64_t K = head->side() * head->side();
+    const auto sites = torch::arange(K, torch::kInt64);
+    return head->all_actions(codes.narrow(0, 0, S).unsqueeze(0).expand({K, S}).contiguous(), sites);  // (K, A) log-odds
+  };
+}
+
 CodeReader perfect_code_reader(const Environment& env, const Codebook& cb, const ActionMap& map) {
   return [&env, &cb, groups = map.module_group](const torch::Tensor& frames) {
     auto out = torch::zeros({frames.size(0), static_cast<int64_t>(groups.size())}, torch::kInt64);

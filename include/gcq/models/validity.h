@@ -48,15 +48,21 @@ struct ValidityOptions {
   double lr = 0.05;
   int64_t eval_episodes = 128;  // held-out and unseen episodes scored
   uint64_t seed = 0;
+  // Whose static codes the head learns from: "same" (the frame of the move: judging from the
+  // current observation) or "other" (a frame with the agent elsewhere: judging moves away from
+  // it, as the model planner and open-loop prediction need).
+  std::string static_from = "other";
 };
 
-// The labelled transitions of episodes: the codes of the state before each step whose
-// intended action is a move, that action, and whether the agent moved. Errors when the
-// episodes have no intended actions.
+// The labelled transitions of episodes: before each step whose intended action is a move, the
+// site of the first moving module and the static codes of that frame (other_frame: of the
+// frame half an episode away, the world seen with the agent elsewhere), the action, and
+// whether the agent moved. Errors when the episodes have no intended actions.
 struct ValidityData {
   torch::Tensor static_codes, site, action, moved;  // (n, S), (n,), (n,), (n,) float 0/1
 };
-ValidityData validity_data(GcqWorldModel& model, const Episodes& episodes, int64_t static_modules);
+ValidityData validity_data(GcqWorldModel& model, const Episodes& episodes, int64_t static_modules,
+                           bool other_frame = false);
 
 // Accuracy of head's "moves" (log-odds > 0) against the labels, and precision and recall of
 // "blocked".

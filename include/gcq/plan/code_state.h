@@ -3,6 +3,7 @@
 // a base class holding the path-integrated state, the walls found so far and LRTA*'s
 // cost-to-go estimates. The planners' factories are declared here for the registry.
 #pragma once
+#include <functional>
 #include <map>
 #include <memory>
 #include <set>
@@ -47,6 +48,13 @@ class CodePlanner : public Planner {
   int64_t lrta_step();
   // The effect of `action` given the next observation's codes (path integration).
   void integrate(int64_t action, const torch::Tensor& now_codes);
+  // The moves met blocked so far, as route_step's predicate.
+  std::function<bool(const CodeState&, int64_t)> known_blocked() const {
+    return [this](const CodeState& u, int64_t a) {
+      const auto it = blocked_.find(u);
+      return it != blocked_.end() && it->second.count(a) > 0;
+    };
+  }
 
   PlanContext ctx_;
   std::vector<int64_t> modules_;
@@ -58,6 +66,13 @@ class CodePlanner : public Planner {
   std::map<CodeState, std::set<int64_t>> blocked_;  // moves that left the codes unchanged
 };
 
+// The first action of a shortest route from cur toward goal over the code states the actions'
+// shifts reach, skipping the moves `blocked` rules out (map.cpp); stay when cur is the target.
+int64_t route_step(const Codebook& cb, const ActionMap& map, const torch::Tensor& disp, const std::vector<int64_t>& modules,
+                   const CodeState& cur, const CodeState& goal,
+                   const std::function<bool(const CodeState&, int64_t)>& blocked, int64_t stay);
+
+std::unique_ptr<Planner> make_model_planner(const PlanContext& ctx);
 std::unique_ptr<Planner> make_greedy_planner(const PlanContext& ctx);
 std::unique_ptr<Planner> make_map_planner(const PlanContext& ctx);
 std::unique_ptr<Planner> make_lrta_planner(const PlanContext& ctx);

@@ -2,6 +2,7 @@
 // registry of planners, and the episode loop that owns the environment, the step budget,
 // the timing and the route. A planner sees only observations and the goal observation,
 // through a reader of codes; it never reads the environment's state. One file per planner:
+//   model.cpp   ours: map's routes with each move's passability judged by the model
 //   greedy.cpp  the paper's Eq. 11 (goal ⊖ current, repeated until ∅)
 //   map.cpp     ours: shortest routes on the code torus under the free-space assumption
 //   lrta.cpp    ours: Learning Real-Time A* on the code torus (local, constant work a step)
@@ -50,6 +51,12 @@ using CodeDrawer = std::function<torch::Tensor(const torch::Tensor&)>;
 // and of the goal. Needed when greedy reads more than single frames.
 using SequenceReader = std::function<torch::Tensor(const torch::Tensor&, const torch::Tensor&, const torch::Tensor&, bool)>;
 
+// The model's judgement of moves (its validity head, models/validity.h): the codes (M) of an
+// observation -> (K, A) float log-odds that each action moves the agent when the first moving
+// module is at site k, in the world those codes show (> 0: open). Only "model" uses it; it
+// may be empty.
+using MoveJudge = std::function<torch::Tensor(const torch::Tensor&)>;
+
 // What a planner is built with: the codebook and action map it plans on, its readers, its options.
 struct PlanContext {
   const Codebook& codebook;
@@ -59,6 +66,7 @@ struct PlanContext {
   SequenceReader read_sequence;  // may be empty
   PlanOptions options;
   int64_t stay = 0;              // the action that moves no module (the planner's stop, ∅)
+  MoveJudge judge = nullptr;     // may be empty
 };
 
 // One episode's decisions. The loop calls start once, then decide; unless decide returns the
@@ -79,6 +87,7 @@ struct PlannerInfo {
   std::string help;        // a pixel heuristic (reading the image beyond the codes) says so here
   bool reads_codes_only;  // decides from codes alone: `gcq plan` also runs it with perfect codes (its ceiling)
   std::unique_ptr<Planner> (*make)(const PlanContext&);
+  bool needs_judge = false;  // plans with the model's validity head (gcq validity): no perfect-code ceiling
 };
 
 // Every planner, in the order `gcq plan` runs them. Adding one: a file with its class and
@@ -91,7 +100,8 @@ const PlannerInfo& find_planner(const std::string& name);
 // with the planner options.planner, reading codes with `read`.
 PlanEpisode plan_episode(const CodeReader& read, const Codebook& codebook, const ActionMap& map, Environment& env,
                          const torch::Tensor& goal_observation, const PlanOptions& options,
-                         const CodeDrawer& draw = nullptr, const SequenceReader& read_sequence = nullptr);
+                         const CodeDrawer& draw = nullptr, const SequenceReader& read_sequence = nullptr,
+                         const MoveJudge& judge = nullptr);
 // The loop itself, for any planner.
 PlanEpisode run_episode(Planner& planner, int64_t stay, Environment& env, const torch::Tensor& goal_observation,
                         int64_t max_steps);

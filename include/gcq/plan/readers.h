@@ -4,6 +4,7 @@
 #include <torch/torch.h>
 
 #include "gcq/data/environment.h"
+#include "gcq/models/validity.h"
 #include "gcq/models/world_model.h"
 #include "gcq/plan/planner.h"
 
@@ -26,6 +27,9 @@ torch::Tensor joint_goal_match(const Codebook& codebook, const ActionMap& map, c
 CodeReader model_code_reader(GcqWorldModel& model);
 SequenceReader model_sequence_reader(GcqWorldModel& model);
 CodeDrawer model_code_drawer(GcqWorldModel& model);
+// The model's judge of moves: its validity head on an observation's static codes, at every
+// site of the first moving module (log-odds that the move succeeds).
+MoveJudge model_move_judge(ValidityHead head, int64_t static_modules);
 
 // Perfect codes, the ceiling of a planner that reads codes: a reader that asks the
 // environment which state an observation shows (Environment::read_state: exact on true
