@@ -55,7 +55,7 @@ int main(int argc, char** argv) {
   }
   // The model planner's judge: an untrained validity head (it costs what a fitted one does).
   const int64_t S = run_config(cfg).model.static_modules;
-  const auto model_judge = model_move_judge(ValidityHead(S, cb.size(), cb.side(), map.num_actions()), S);
+  const auto model_judge = model_move_judge(ValidityHead(S, cb.size(), cb.side(), map.num_actions()));
   const std::vector<std::string> planners = {"model", "greedy", "map", "sight", "lrta"};
   std::cout << "planning step time (ms), " << episodes << " episodes per maze size, budget 40 steps\n";
   std::cout << "cells | distance";

@@ -228,6 +228,12 @@ std::vector<int64_t> ActionMap::moving_modules() const {
   return m;
 }
 
+int64_t stay_action(const torch::Tensor& disp) {
+  for (int64_t a = 0; a < disp.size(0); ++a)
+    if (disp[a].abs().sum().item<int64_t>() == 0) return a;
+  fail("gcq plan", "the action map has no action that leaves every module in place (stay)");
+}
+
 ActionMap action_map(const ActionOptions& o, int64_t num_modules) {
   nlohmann::json j = {{"groups", o.groups}, {"layout", o.layout}, {"table", o.table}, {"step", o.step}};
   // "static" is only meaningful with a named layout; the default 0 is dropped for explicit lists.

@@ -57,9 +57,7 @@ const std::vector<DatasetInfo>& dataset_registry() {
 std::vector<std::string> dataset_names() { return entry_names(dataset_registry()); }
 
 std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
-  if (const auto* d = find_entry(dataset_registry(), config.data.name)) return d->make(config);
-  fail("gcq::make_dataset", "data.name must be one of " + join_names(dataset_names(), true) + ", got '" +
-                                config.data.name + "'");
+  return entry_or_fail(dataset_registry(), config.data.name, "gcq::make_dataset", "data.name").make(config);
 }
 
 }  // namespace gcq

@@ -24,9 +24,7 @@ const std::vector<WorldModelInfo>& world_model_registry() {
 std::vector<std::string> world_model_names() { return entry_names(world_model_registry()); }
 
 std::unique_ptr<WorldModel> make_world_model(const RunConfig& config) {
-  if (const auto* m = find_entry(world_model_registry(), config.model.kind)) return m->build(config);
-  fail("gcq::make_world_model", "model.kind must be one of " + join_names(world_model_names(), true) + ", got '" +
-                                    config.model.kind + "'");
+  return entry_or_fail(world_model_registry(), config.model.kind, "gcq::make_world_model", "model.kind").build(config);
 }
 
 std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out) {

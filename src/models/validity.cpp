@@ -53,6 +53,7 @@ ValidityData validity_data(GcqWorldModel& model, const Episodes& ep, int64_t S, 
             "the episodes have no intended actions (a dataset folder written without intended.npy): the head learns "
             "from intended against effective actions");
   const int64_t E = ep.episodes(), L = ep.steps();
+  const int64_t stay = stay_action(model->quantizer().action_map().displacements());
   std::vector<torch::Tensor> codes;
   for (int64_t e0 = 0; e0 < E; e0 += 16) {
     const int64_t b = std::min<int64_t>(16, E - e0);
@@ -63,9 +64,9 @@ ValidityData validity_data(GcqWorldModel& model, const Episodes& ep, int64_t S, 
   // seen with the agent elsewhere.
   auto stat = c.narrow(2, 0, S);
   if (other_frame) stat = stat.index_select(1, (torch::arange(L - 1, torch::kInt64) + (L - 1) / 2).remainder(L - 1));
-  auto keep = ep.intended.reshape({-1}) != 0;       // intended moves (0 is the stay)
+  auto keep = ep.intended.reshape({-1}) != stay;  // intended moves
   return {stat.reshape({-1, S}).index({keep}), c.select(2, S).reshape({-1}).index({keep}),
-          ep.intended.reshape({-1}).index({keep}), (ep.actions.reshape({-1}) != 0).index({keep}).to(torch::kFloat32)};
+          ep.intended.reshape({-1}).index({keep}), (ep.actions.reshape({-1}) != stay).index({keep}).to(torch::kFloat32)};
 }
 
 ValidityScore score_validity(ValidityHead& head, const ValidityData& d) {
@@ -146,13 +147,9 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
 ValidityHead load_validity(const std::string& run_dir, const GcqWorldModel& model) {
   const std::string path = run_dir + "/validity.pt";
   GCQ_CHECK(file_exists(path), "gcq::load_validity", path << ": no move-validity head (fit one with: gcq validity --run " << run_dir << ")");
-  const auto cfg = run_config([&] {
-    Json c = schema().defaults();
-    schema().merge(c, checkpoint_config(path), path);
-    return c;
-  }());
-  const auto& cb = model->quantizer().codebook();
-  ValidityHead head(cfg.model.static_modules, cb.size(), cb.side(), model->quantizer().action_map().num_actions());
+  const auto& q = model->quantizer();
+  const int64_t S = q.action_map().num_modules() - static_cast<int64_t>(q.action_map().moving_modules().size());
+  ValidityHead head(S, q.codebook().size(), q.codebook().side(), q.action_map().num_actions());
   load_checkpoint(path, *head, nullptr);
   head->eval();
   return head;

@@ -7,12 +7,6 @@
 
 namespace gcq {
 
-int64_t stay_action(const torch::Tensor& disp) {
-  for (int64_t a = 0; a < disp.size(0); ++a)
-    if (disp[a].abs().sum().item<int64_t>() == 0) return a;
-  fail("gcq plan", "the action map has no action that leaves every module in place (stay)");
-}
-
 CodeState state_of(const torch::Tensor& codes, const std::vector<int64_t>& modules) {  // codes (M)
   CodeState s;
   for (int64_t m : modules) s.push_back(codes[m].item<int64_t>());

@@ -28,8 +28,7 @@ const std::vector<PlannerInfo>& planner_registry() {
 }
 
 const PlannerInfo& find_planner(const std::string& name) {
-  if (const auto* p = find_entry(planner_registry(), name)) return *p;
-  fail("gcq plan", "planner must be one of " + join_names(entry_names(planner_registry()), true) + ", got '" + name + "'");
+  return entry_or_fail(planner_registry(), name, "gcq plan", "planner");
 }
 
 PlanEpisode run_episode(Planner& planner, int64_t stay, Environment& env, const torch::Tensor& goal_observation,

@@ -111,8 +111,8 @@ CodeDrawer model_code_drawer(GcqWorldModel& model) {
   };
 }
 
-MoveJudge model_move_judge(ValidityHead head, int64_t S) {
-  return [head, S](const torch::Tensor& codes) mutable {
+MoveJudge model_move_judge(ValidityHead head) {
+  return [head, S = head->static_modules()](const torch::Tensor& codes) mutable {
     torch::NoGradGuard no_grad;
     const int64_t K = head->side() * head->side();
     const auto sites = torch::arange(K, torch::kInt64);

@@ -97,6 +97,10 @@ struct ActionMap {
   torch::Tensor cumulative_shifts(const torch::Tensor& actions, int64_t side) const;
 };
 
+// The first action that moves no module (the stay), of displacements (A, M, 2); an error when
+// there is none.
+int64_t stay_action(const torch::Tensor& displacements);
+
 // Builds a map from JSON (see docs/config.md):
 //   {"groups": G, "layout": "blocks" | "interleave" | [g0, g1, ...], "static": S,
 //    "table": "product" | [["stay", "+theta"], ...], "step": 1}

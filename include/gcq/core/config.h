@@ -105,6 +105,14 @@ auto find_entry(const Table& table, const std::string& name) -> decltype(&*std::
     if (e.name == name) return &e;
   return nullptr;
 }
+[[noreturn]] void fail(const std::string& op, const std::string& msg);  // core/common.h
+// The entry named `name`; else an error from `op`: "<option> must be one of 'a', 'b', got 'x'".
+template <class Table>
+auto entry_or_fail(const Table& table, const std::string& name, const char* op, const std::string& option)
+    -> decltype(*std::begin(table)) {
+  if (const auto* e = find_entry(table, name)) return *e;
+  fail(op, option + " must be one of " + join_names(entry_names(table), true) + ", got '" + name + "'");
+}
 
 // Check builders.
 Check int_in(int64_t lo, int64_t hi);

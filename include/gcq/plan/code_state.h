@@ -15,8 +15,6 @@ namespace gcq {
 
 using CodeState = std::vector<int64_t>;  // codes of the moving modules
 
-// The first action that moves no module; an error when there is none.
-int64_t stay_action(const torch::Tensor& displacements);
 // Codes (M) -> the state of `modules`.
 CodeState state_of(const torch::Tensor& codes, const std::vector<int64_t>& modules);
 // The state after action a, as the codebook predicts it (shifting, no decoding).

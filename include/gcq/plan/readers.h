@@ -29,7 +29,7 @@ SequenceReader model_sequence_reader(GcqWorldModel& model);
 CodeDrawer model_code_drawer(GcqWorldModel& model);
 // The model's judge of moves: its validity head on an observation's static codes, at every
 // site of the first moving module (log-odds that the move succeeds).
-MoveJudge model_move_judge(ValidityHead head, int64_t static_modules);
+MoveJudge model_move_judge(ValidityHead head);
 
 // Perfect codes, the ceiling of a planner that reads codes: a reader that asks the
 // environment which state an observation shows (Environment::read_state: exact on true
