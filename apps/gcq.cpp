@@ -453,6 +453,8 @@ struct ValidityCommand : Command {
     sub.add_option("--episodes", options.episodes, "training episodes to read codes from (0: all)")->capture_default_str();
     sub.add_option("--epochs", options.epochs, "passes over their transitions")->capture_default_str();
     sub.add_option("--eval-episodes", options.eval_episodes, "held-out and unseen episodes scored")->capture_default_str();
+    sub.add_option("--window", options.window, "the head's window radius (0: the run's validity.window)")->capture_default_str();
+    sub.add_option("--lr", options.lr, "learning rate (0: the run's validity.lr)")->capture_default_str();
     sub.add_option("--static-from", options.static_from,
                    "static codes of the move's own frame (same) or of a frame with the agent elsewhere (other)")
         ->capture_default_str();

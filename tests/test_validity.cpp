@@ -16,28 +16,31 @@ namespace fs = std::filesystem;
 
 TEST(Validity, ForwardEqualsTheLoopOverModules) {
   torch::manual_seed(1);
-  const int64_t S = 9, side = 5, K = side * side, A = 3, grid = 3;
-  ValidityHead head(S, K, side, A);
+  const int64_t S = 9, side = 6, K = side * side, A = 3, grid = 3, window = 2, W = 2 * window;
+  ValidityHead head(S, K, side, A, window);
   for (auto& p : head->parameters()) p.data().normal_();
-  const auto codes = torch::randint(K, {4, S}, torch::kInt64), site = torch::randint(K, {4}, torch::kInt64);
+  const auto codes = torch::randint(K, {6, S}, torch::kInt64), site = torch::randint(K, {6}, torch::kInt64);
   const auto got = head->all_actions(codes, site);
   const auto params = head->named_parameters();
-  const auto W = params["attend"], V = params["value"], b = params["bias"];
-  for (int64_t n = 0; n < 4; ++n)
+  const auto V = params["value"], b = params["bias"];
+  // The signed offset on one axis, in [-side/2, side/2).
+  auto signed_offset = [&](int64_t to, int64_t from) { return ((to - from + side / 2) % side + side) % side - side / 2; };
+  for (int64_t n = 0; n < 6; ++n)
     for (int64_t a = 0; a < A; ++a) {
       const int64_t t = site[n].item<int64_t>() / side, f = site[n].item<int64_t>() % side;
-      std::vector<double> w(S);
-      double z = 0, sum = 0;
+      double sum = b[a].item<double>();
       for (int64_t p = 0; p < S; ++p) {
-        const int64_t dt = ((p / grid - t) % side + side) % side, df = ((p % grid - f) % side + side) % side;
-        w[p] = std::exp(W[dt * side + df][a].item<double>());
-        z += w[p];
+        const int64_t dy = signed_offset(p / grid, t), dx = signed_offset(p % grid, f);
+        if (dy < -window || dy >= window || dx < -window || dx >= window) continue;
+        sum += V[(dy + window) * W + dx + window][codes[n][p].item<int64_t>()][a].item<double>();
       }
-      for (int64_t p = 0; p < S; ++p) sum += w[p] / z * V[p][codes[n][p].item<int64_t>()][a].item<double>();
-      EXPECT_NEAR(got[n][a].item<double>(), sum + b[a].item<double>(), 1e-5) << n << " " << a;
+      EXPECT_NEAR(got[n][a].item<double>(), sum, 1e-5) << n << " " << a;
     }
   EXPECT_NE(error_of([] { ValidityHead(8, 25, 5, 3); }).find("a square number"), std::string::npos);
+  EXPECT_NE(error_of([] { ValidityHead(9, 36, 6, 3, 4); }).find("window radius must be in [1, side / 2]"), std::string::npos);
   EXPECT_NE(error_of([&] { head->forward(codes.narrow(1, 0, 4), site, site); }).find("expected static codes (N, 9)"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { head->all_actions(codes + K, site); }).find("codes and sites must be in [0, 36)"),
             std::string::npos);
 }
 

@@ -12,7 +12,8 @@
 
 namespace gcq {
 
-// All of gcq's options (sections cann, codebook, actions, quantizer, data, model, train, eval).
+// All of gcq's options (sections cann, codebook, actions, quantizer, data, model, validity, train,
+// eval).
 const Schema& schema();
 
 // A resolved config, typed. `json` keeps the resolved JSON (what run folders save).
@@ -23,6 +24,7 @@ struct RunConfig {
   QuantizerOptions quantizer;
   MazeDataOptions data;
   ModelOptions model;
+  ValidityConfig validity;
   TrainOptions train;
   EvalOptions eval;
   Json json;

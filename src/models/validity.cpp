@@ -7,25 +7,31 @@
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "gcq/options.h"
 
 namespace gcq {
 
-ValidityHeadImpl::ValidityHeadImpl(int64_t static_modules, int64_t codes, int64_t side, int64_t actions)
-    : S_(static_modules), K_(codes), side_(side), A_(actions) {
+ValidityHeadImpl::ValidityHeadImpl(int64_t static_modules, int64_t codes, int64_t side, int64_t actions, int64_t window)
+    : S_(static_modules), K_(codes), side_(side), A_(actions), window_(window) {
   const char* op = "gcq::ValidityHead";
   grid_ = static_cast<int64_t>(std::lround(std::sqrt(static_cast<double>(S_))));
   GCQ_CHECK(S_ >= 1 && grid_ * grid_ == S_, op,
             "the static modules must tile a square grid (model.static_modules a square number), got " << S_);
   GCQ_CHECK(grid_ <= side_, op, "a " << grid_ << " x " << grid_ << " grid of static modules does not fit on a torus of side " << side_);
   GCQ_CHECK(K_ == side_ * side_ && A_ >= 1, op, "expected K = side^2 codes and actions >= 1, got K " << K_ << ", side " << side_);
-  attend_ = register_parameter("attend", torch::zeros({side_ * side_, A_}));
-  value_ = register_parameter("value", torch::zeros({S_, K_, A_}));
+  GCQ_CHECK(window_ >= 1 && 2 * window_ <= side_, op,
+            "the window radius must be in [1, side / 2] = [1, " << side_ / 2 << "], got " << window_);
+  const int64_t W = 2 * window_;
+  value_ = register_parameter("value", torch::zeros({W * W, K_, A_}));
   bias_ = register_parameter("bias", torch::zeros({A_}));
-  // offset_index[site][p] = ((py - t) mod side) * side + (px - f) mod side.
+  // The signed offset of module p = (py, px) from site (t, f) on each axis, in [-side/2, side/2).
   auto sites = torch::arange(side_ * side_, torch::kInt64), p = torch::arange(S_, torch::kInt64);
   auto t = sites.div(side_, "floor").unsqueeze(1), f = sites.remainder(side_).unsqueeze(1);
   auto py = p.div(grid_, "floor").unsqueeze(0), px = p.remainder(grid_).unsqueeze(0);
-  offset_index_ = register_buffer("offset_index", (py - t).remainder(side_) * side_ + (px - f).remainder(side_));
+  auto dy = (py - t + side_ / 2).remainder(side_) - side_ / 2, dx = (px - f + side_ / 2).remainder(side_) - side_ / 2;
+  auto in = (dy >= -window_) & (dy < window_) & (dx >= -window_) & (dx < window_);
+  inside_ = register_buffer("inside", in.to(torch::kFloat32));
+  offset_index_ = register_buffer("offset_index", torch::where(in, (dy + window_) * W + (dx + window_), torch::zeros_like(dy)));
 }
 
 torch::Tensor ValidityHeadImpl::all_actions(const torch::Tensor& static_codes, const torch::Tensor& site) {
@@ -33,11 +39,12 @@ torch::Tensor ValidityHeadImpl::all_actions(const torch::Tensor& static_codes, c
   GCQ_CHECK(static_codes.dim() == 2 && static_codes.size(1) == S_ && site.dim() == 1 && site.size(0) == static_codes.size(0),
             op, "expected static codes (N, " << S_ << ") and sites (N), got " << shape_str(static_codes.sizes()) << " and "
                                              << shape_str(site.sizes()));
-  const int64_t N = site.size(0);
-  auto v = value_.index({torch::arange(S_, torch::kInt64).unsqueeze(0), static_codes});  // (N, S, A)
-  auto off = offset_index_.index_select(0, site);                                          // (N, S)
-  auto w = torch::softmax(attend_.index_select(0, off.reshape({-1})).view({N, S_, A_}), 1);  // (N, S, A)
-  return (w * v).sum(1) + bias_;                                                            // (N, A)
+  GCQ_CHECK(static_codes.numel() == 0 || (static_codes.min().item<int64_t>() >= 0 && static_codes.max().item<int64_t>() < K_ &&
+                                          site.min().item<int64_t>() >= 0 && site.max().item<int64_t>() < K_),
+            op, "codes and sites must be in [0, " << K_ << ")");
+  auto off = offset_index_.index_select(0, site);                                      // (N, S)
+  auto v = value_.index({off, static_codes});                                          // (N, S, A)
+  return (v * inside_.index_select(0, site).unsqueeze(2)).sum(1) + bias_;             // (N, A)
 }
 
 torch::Tensor ValidityHeadImpl::forward(const torch::Tensor& static_codes, const torch::Tensor& site,
@@ -95,10 +102,13 @@ Json score_json(const ValidityScore& s) {
 
 Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
   const char* op = "gcq validity";
-  GCQ_CHECK(o.epochs >= 1 && o.batch >= 1 && o.lr > 0 && o.eval_episodes >= 1 && o.episodes >= 0, op,
-            "--epochs, --batch and --eval-episodes must be >= 1, --lr > 0 and --episodes >= 0");
+  GCQ_CHECK(o.epochs >= 1 && o.batch >= 1 && o.lr >= 0 && o.window >= 0 && o.eval_episodes >= 1 && o.episodes >= 0, op,
+            "--epochs, --batch and --eval-episodes must be >= 1, --lr, --window and --episodes >= 0");
   Json cfg;
   auto model = load_world_model(run_dir, &cfg);
+  // The head's options as fitted are the config its file keeps.
+  if (o.window > 0) cfg["validity"]["window"] = o.window;
+  if (o.lr > 0) cfg["validity"]["lr"] = o.lr;
   const auto rc = run_config(cfg);
   const auto dataset = make_dataset(rc);
   const int64_t S = rc.model.static_modules;
@@ -114,8 +124,8 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
   const auto held = validity_data(model, dataset->heldout(false, 0, o.eval_episodes), S, other);
   const auto unseen = validity_data(model, dataset->heldout(true, 0, o.eval_episodes), S, other);
   torch::manual_seed(o.seed);
-  ValidityHead head(S, cb.size(), cb.side(), static_cast<int64_t>(dataset->action_names().size()));
-  torch::optim::Adam opt(head->parameters(), torch::optim::AdamOptions(o.lr));
+  ValidityHead head(S, cb.size(), cb.side(), static_cast<int64_t>(dataset->action_names().size()), rc.validity.window);
+  torch::optim::Adam opt(head->parameters(), torch::optim::AdamOptions(rc.validity.lr));
   const int64_t N = train.site.size(0);
   for (int64_t epoch = 0; epoch < o.epochs; ++epoch) {
     const auto perm = torch::randperm(N, torch::kInt64);
@@ -134,6 +144,7 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
               {"episodes", used},
               {"epochs", o.epochs},
               {"static_from", o.static_from},
+              {"window", rc.validity.window},
               {"seconds", seconds},
               {"training", score_json(score_validity(head, train))},
               {kHeldoutSet, score_json(score_validity(head, held))},
@@ -149,7 +160,10 @@ ValidityHead load_validity(const std::string& run_dir, const GcqWorldModel& mode
   GCQ_CHECK(file_exists(path), "gcq::load_validity", path << ": no move-validity head (fit one with: gcq validity --run " << run_dir << ")");
   const auto& q = model->quantizer();
   const int64_t S = q.action_map().num_modules() - static_cast<int64_t>(q.action_map().moving_modules().size());
-  ValidityHead head(S, q.codebook().size(), q.codebook().side(), q.action_map().num_actions());
+  Json cfg = schema().defaults();
+  schema().merge(cfg, checkpoint_config(path), path);
+  ValidityHead head(S, q.codebook().size(), q.codebook().side(), q.action_map().num_actions(),
+                    run_config(cfg).validity.window);
   load_checkpoint(path, *head, nullptr);
   head->eval();
   return head;

@@ -2,14 +2,14 @@
 // intended action, the log-odds that the action moves the agent (a move into a wall moves
 // nothing). It reads the model's codes only: the static modules, laid on a G x G grid of the
 // code torus (ViT: one per patch, row-major), and the site of the first moving module. Each
-// static module's code gives, per action, a vote for "open"; the votes are weighed by a
-// softmax over the module's offset from the site, one table shared by every site, so what
-// is learned in one place holds in every other (and in worlds never seen).
-//   logit(a) = sum_p softmax_p(W[(p - site) mod side, a]) V[p, code_p, a] + b[a]
+// static module within a window around the site votes, per action, for "open", by its code
+// and its offset from the site; one table serves every site, so what is learned in one place
+// holds in every other (and in worlds never seen):
+//   logit(a) = b[a] + sum_{p : (p - site) in window} V[p - site, code_p, a]
+// with signed offsets in [-window, window) on each axis. A sum of votes, not a softmax over
+// them: a wall drawn across two modules is read from both.
 // Fitted on frozen codes of the training episodes (fit_validity), with the labels the data
 // gives: an intended move whose effective action is a stay was blocked.
-// Left out (next): training it jointly with the world model, prediction from intended
-// actions, and the planner that plans with it.
 #pragma once
 #include <torch/torch.h>
 
@@ -22,8 +22,8 @@ namespace gcq {
 
 class ValidityHeadImpl : public torch::nn::Module {
  public:
-  // static_modules S (a square number), codebook size K, torus side, actions A.
-  ValidityHeadImpl(int64_t static_modules, int64_t codes, int64_t side, int64_t actions);
+  // static_modules S (a square number), codebook size K, torus side, actions A, window radius.
+  ValidityHeadImpl(int64_t static_modules, int64_t codes, int64_t side, int64_t actions, int64_t window = 2);
   // static_codes (N, S) int64, site (N,) int64 code index of the first moving module,
   // action (N,) int64 -> (N,) float log-odds that the action moves the agent.
   torch::Tensor forward(const torch::Tensor& static_codes, const torch::Tensor& site, const torch::Tensor& action);
@@ -33,19 +33,23 @@ class ValidityHeadImpl : public torch::nn::Module {
   int64_t static_modules() const { return S_; }
   int64_t side() const { return side_; }
   int64_t actions() const { return A_; }
+  int64_t window() const { return window_; }
 
  private:
-  int64_t S_, K_, side_, A_, grid_;
-  torch::Tensor attend_, value_, bias_;  // (side * side, A), (S, K, A), (A)
-  torch::Tensor offset_index_;           // (side * side, S): index into attend_ of module p seen from a site
+  int64_t S_, K_, side_, A_, window_, grid_;
+  torch::Tensor value_, bias_;  // (W * W, K, A) with W = 2 window, (A)
+  // (side * side, S): the window offset of module p seen from a site (0 outside the window),
+  // and whether it is inside.
+  torch::Tensor offset_index_, inside_;
 };
 TORCH_MODULE(ValidityHead);
 
 struct ValidityOptions {
   int64_t episodes = 0;  // training episodes to read codes from (0: all)
-  int64_t epochs = 30;
+  int64_t epochs = 20;
+  int64_t window = 0;  // the head's window radius (0: the run's validity.window)
   int64_t batch = 4096;
-  double lr = 0.05;
+  double lr = 0;  // 0: the run's validity.lr
   int64_t eval_episodes = 128;  // held-out and unseen episodes scored
   uint64_t seed = 0;
   // Whose static codes the head learns from: "same" (the frame of the move: judging from the
