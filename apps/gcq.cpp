@@ -323,7 +323,7 @@ struct EvalCommand : Command {
 };
 
 struct PredictCommand : Command {
-  std::string run_dir = "runs/maze", out;
+  std::string run_dir = "runs/maze", out, actions = "auto";
   int64_t episodes = 4, context = 8, horizon = 16;
   bool unseen = false;
   void setup(CLI::App& sub) override {
@@ -333,12 +333,16 @@ struct PredictCommand : Command {
     sub.add_option("--context", context, "context frames L")->capture_default_str();
     sub.add_option("--horizon", horizon, "predicted frames H (at most 16 are drawn)")->capture_default_str();
     sub.add_flag("--unseen", unseen, "use unseen worlds instead of held-out episodes of the training worlds");
+    sub.add_option("--actions", actions,
+                   "the actions given: intended (the model judges which moves succeed), effective (a blocked move given "
+                   "as a stay), or auto (intended when the model judges moves and the data knows them)")
+        ->capture_default_str();
     add_threads();
   }
   int run() override {
     gcq::setup_threads(threads);
     const auto dir = out.empty() ? run_dir + "/predict" : out;
-    std::cout << gcq::predict_strips(run_dir, dir, episodes, context, horizon, unseen) << "\n";
+    std::cout << gcq::predict_strips(run_dir, dir, episodes, context, horizon, unseen, actions) << "\n";
     save_options(app, dir);
     return 0;
   }
@@ -385,7 +389,7 @@ struct PlanCommand : Command {
     for (std::string p; std::getline(ss, p, ',');)
       if (!p.empty()) names.push_back(p);
     const auto dir = out.empty() ? run_dir + "/plan" : out;
-    if (planner_opt->count() == 0 && !gcq::file_exists(run_dir + "/validity.pt")) {
+    if (planner_opt->count() == 0 && !gcq::run_has_validity(run_dir)) {
       // Planners that need the validity head are left out of the default list until it is fitted.
       std::vector<std::string> kept;
       for (const auto& n : names)

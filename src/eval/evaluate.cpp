@@ -257,9 +257,12 @@ Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dat
   const int64_t L = eval.context, H = eval.horizon, batch = eval.batch;
   const auto data = dataset.heldout(unseen, L + H, eval.episodes);
   const int64_t E = std::min<int64_t>(data.episodes(), eval.episodes);
-  HorizonScores rec_s(dataset, L), pred_s(dataset, H), repeat_s(dataset, H);
+  HorizonScores rec_s(dataset, L), pred_s(dataset, H), repeat_s(dataset, H), intended_s(dataset, H);
   CodeFigures codes;
   GcqWorldModel* gcq = model.gcq();
+  // Beside prediction from the effective actions, prediction from the intended ones, where the
+  // model judges moves and the data knows what the agent intended.
+  const bool intended = model.judges_moves() && data.intended.defined();
   for (int64_t e0 = 0; e0 < E; e0 += batch) {
     const int64_t b = std::min(batch, E - e0);
     auto frames = to_chw(data.frames.narrow(0, e0, b));  // (b, L+H, 3, h, w)
@@ -272,6 +275,11 @@ Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dat
     pred_s.add(pred, truth, state.narrow(1, L, H));
     auto repeat = ctx.narrow(1, L - 1, 1).expand_as(truth).contiguous();
     repeat_s.add(repeat, truth, state.narrow(1, L, H));
+    if (intended) {
+      auto chosen = data.intended.narrow(0, e0, b);
+      intended_s.add(model.predict_intended(ctx, chosen.narrow(1, 0, L - 1), chosen.narrow(1, L - 1, H)), truth,
+                     state.narrow(1, L, H));
+    }
     if (gcq) codes.add(*gcq, frames, actions, L);
   }
   const Json r = rec_s.to_json(), p = pred_s.to_json();
@@ -280,6 +288,7 @@ Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dat
               {"psnr_r", mean_of(r["psnr_p"])},
               {"ssim_r", mean_of(r["ssim_p"])},
               {"repeat_last", repeat_s.to_json()}};
+  if (intended) set["intended"] = intended_s.to_json();
   for (const auto& name : dataset.frame_metrics()) set[name + "_r"] = mean_of(r[name + "_p"]);
   for (auto& [k, v] : p.items()) set[k] = v;
   if (gcq) codes.write(*gcq, set);
@@ -287,9 +296,11 @@ Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dat
     if (h <= H) {
       Json at = {{"psnr_p", p["psnr_p"][h - 1]}, {"ssim_p", p["ssim_p"][h - 1]},
                  {"repeat_last_psnr_p", set["repeat_last"]["psnr_p"][h - 1]}};
+      if (intended) at["intended_psnr_p"] = set["intended"]["psnr_p"][h - 1];
       for (const auto& name : dataset.frame_metrics()) {
         at[name + "_p"] = p[name + "_p"][h - 1];
         at["repeat_last_" + name + "_p"] = set["repeat_last"][name + "_p"][h - 1];
+        if (intended) at["intended_" + name + "_p"] = set["intended"][name + "_p"][h - 1];
       }
       set["at_" + std::to_string(h)] = at;
     }
@@ -313,11 +324,15 @@ std::vector<std::pair<std::string, std::string>> write_eval_plots(const Json& me
     const auto& set = metrics[name];
     psnr_plot.series.push_back({name, xs, set["psnr_p"].get<std::vector<double>>()});
     psnr_plot.series.push_back({std::string(name) + " repeat last frame", xs, set["repeat_last"]["psnr_p"].get<std::vector<double>>()});
+    if (set.contains("intended"))
+      psnr_plot.series.push_back({std::string(name) + " intended actions", xs, set["intended"]["psnr_p"].get<std::vector<double>>()});
     ssim_plot.series.push_back({name, xs, set["ssim_p"].get<std::vector<double>>()});
     PlotSpec plot{std::string(name) + ": frame metrics against horizon", "prediction step", "fraction of frames", {}};
     for (const auto& m : rights) {
       plot.series.push_back({m, xs, set[m + "_p"].get<std::vector<double>>()});
       plot.series.push_back({m + ", repeat last frame", xs, set["repeat_last"][m + "_p"].get<std::vector<double>>()});
+      if (set.contains("intended"))
+        plot.series.push_back({m + ", intended actions", xs, set["intended"][m + "_p"].get<std::vector<double>>()});
     }
     plot_lines(out_dir + "/frames_horizon_" + name + ".png", plot);
   }
@@ -361,9 +376,15 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
   Table summary = {head};
   for (const char* name : {kHeldoutSet, kUnseenSet}) {
     const auto& m = metrics[name];
-    for (const bool repeat : {false, true}) {
-      const auto& p = repeat ? m["repeat_last"] : m;
-      std::vector<std::string> row = {name, repeat ? "repeat last frame" : model.label(), std::to_string(m["episodes"].get<int64_t>()),
+    for (const char* row_of : {"model", "intended", "repeat_last"}) {
+      const std::string kind = row_of;
+      if (kind == "intended" && !m.contains("intended")) continue;
+      const bool repeat = kind != "model";  // no reconstruction column
+      const auto& p = kind == "model" ? m : m[kind];
+      const std::string label = kind == "model"      ? model.label() + ", effective actions"
+                                : kind == "intended" ? model.label() + ", intended actions (the model judges moves)"
+                                                     : "repeat last frame";
+      std::vector<std::string> row = {name, label, std::to_string(m["episodes"].get<int64_t>()),
                                       repeat ? "" : fmt(m["psnr_r"]), fmt(p["psnr_p"][0]), fmt(p["psnr_p"][H - 1])};
       for (const auto& f : dataset.frame_metrics()) {
         const bool error = is_error_metric(f);
@@ -386,7 +407,9 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
   }
   report.heading("Reconstruction and prediction");
   report.paragraph(dataset.frame_metrics_help() + " Every figure stands next to the repeat-last-frame predictor (the "
-                   "last context frame, repeated).");
+                   "last context frame, repeated). Effective actions: a move into a wall is given as a stay. Intended "
+                   "actions: the moves the agent chose; the model's move-validity head decides, open loop from the model's "
+                   "own state, which of them move the agent.");
   report.table(summary);
   if (map) report.heading("The cognitive map");
   if (map) report.paragraph("Moving modules, each frame's code read on its own: the fraction of steps whose change of reading "
@@ -423,7 +446,7 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
                   {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});
   }
   report.heading(model.gcq() ? "Predictions and bumps" : "Predictions");
-  predict_strips(model, rc, out_dir, 4, L, std::min<int64_t>(H, 16), false);
+  predict_strips(model, rc, out_dir, 4, L, std::min<int64_t>(H, 16), false, "effective");
   report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
   if (GcqWorldModel* gcq = model.gcq()) {
     const auto data = dataset.heldout(false, L + 8, 1);
@@ -481,21 +504,33 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
 }
 
 std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
-                           int64_t horizon, bool unseen) {
+                           int64_t horizon, bool unseen, const std::string& actions) {
   Json cfg;
   auto model = load_model(run_dir, &cfg);
-  return predict_strips(*model, run_config(cfg), out_dir, episodes, context, horizon, unseen);
+  return predict_strips(*model, run_config(cfg), out_dir, episodes, context, horizon, unseen, actions);
 }
 
 std::string predict_strips(WorldModel& model, const RunConfig& rc, const std::string& out_dir, int64_t episodes,
-                           int64_t context, int64_t horizon, bool unseen) {
+                           int64_t context, int64_t horizon, bool unseen, const std::string& which) {
   torch::NoGradGuard no_grad;
-  GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, "gcq predict", "--context, --horizon and --episodes must be >= 1");
+  const char* op = "gcq predict";
+  GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, op, "--context, --horizon and --episodes must be >= 1");
+  GCQ_CHECK(which == "auto" || which == "intended" || which == "effective", op,
+            "--actions must be auto, intended or effective, got '" << which << "'");
   const auto data = make_dataset(rc)->heldout(unseen, context + horizon, episodes);
+  GCQ_CHECK(which != "intended" || data.intended.defined(), op,
+            "--actions intended: the dataset does not know the intended actions (a folder without intended.npy)");
+  GCQ_CHECK(which != "intended" || model.judges_moves(), op,
+            "--actions intended needs a model that judges moves: fit its move-validity head (gcq validity --run RUN) or "
+            "train it with validity.weight > 0");
+  const bool intended = which == "intended" || (which == "auto" && data.intended.defined() && model.judges_moves());
   make_dirs(out_dir);
   auto frames = to_chw(data.frames.narrow(0, 0, episodes));
-  auto actions = data.actions.narrow(0, 0, episodes);
-  auto pred = model.predict(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1), actions.narrow(1, context - 1, horizon));
+  auto actions = (intended ? data.intended : data.actions).narrow(0, 0, episodes);
+  auto pred = intended ? model.predict_intended(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1),
+                                                actions.narrow(1, context - 1, horizon))
+                       : model.predict(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1),
+                                       actions.narrow(1, context - 1, horizon));
   auto rec = model.reconstruct(frames.narrow(1, 0, context), actions.narrow(1, 0, context - 1));
   const int64_t shown = std::min<int64_t>(horizon, 16), scale = std::max<int64_t>(1, 64 / frames.size(-1));
   std::vector<torch::Tensor> tiles;
@@ -508,7 +543,8 @@ std::string predict_strips(WorldModel& model, const RunConfig& rc, const std::st
   const std::string path = out_dir + (unseen ? "/predict_unseen.png" : "/predict_heldout.png");
   save_png(path, tile(tiles, context + shown, 2));
   return "wrote " + path + ": per episode, top row = decoded context (" + std::to_string(context) +
-         " frames) then predictions, bottom row = ground truth";
+         " frames) then predictions from the " + (intended ? "intended" : "effective") +
+         " actions, bottom row = ground truth";
 }
 
 }  // namespace gcq

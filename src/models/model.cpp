@@ -1,6 +1,8 @@
 // The registry of world models, and loading a run folder's model.
 #include "gcq/models/model.h"
 
+#include "gcq/models/validity.h"
+
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
 #include "gcq/core/config.h"
@@ -27,7 +29,12 @@ std::unique_ptr<WorldModel> make_world_model(const RunConfig& config) {
   return entry_or_fail(world_model_registry(), config.model.kind, "gcq::make_world_model", "model.kind").build(config);
 }
 
-std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out) {
+torch::Tensor WorldModel::predict_intended(const torch::Tensor&, const torch::Tensor&, const torch::Tensor&) {
+  GCQ_CHECK(false, "gcq::WorldModel::predict_intended", "a '" << name() << "' model does not judge which moves succeed");
+  return {};
+}
+
+std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out, bool fitted_head) {
   const std::string ckpt = run_dir + "/checkpoint.pt";
   GCQ_CHECK(file_exists(ckpt), "gcq::load_world_model", ckpt << ": no checkpoint (train with: gcq train --run " << run_dir << ")");
   Json cfg = schema().defaults();
@@ -35,6 +42,8 @@ std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out
   auto model = make_world_model(run_config(cfg));
   load_checkpoint(ckpt, model->module(), nullptr);
   model->module().eval();
+  if (auto* g = model->gcq(); g && fitted_head && !(*g)->owns_validity() && file_exists(run_dir + "/validity.pt"))
+    (*g)->attach_validity(load_validity(run_dir, *g));
   if (cfg_out) *cfg_out = cfg;
   return model;
 }

@@ -105,7 +105,7 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
   GCQ_CHECK(o.epochs >= 1 && o.batch >= 1 && o.lr >= 0 && o.window >= 0 && o.eval_episodes >= 1 && o.episodes >= 0, op,
             "--epochs, --batch and --eval-episodes must be >= 1, --lr, --window and --episodes >= 0");
   Json cfg;
-  auto model = load_world_model(run_dir, &cfg);
+  auto model = load_world_model(run_dir, &cfg, /*fitted_head=*/false);
   // The head's options as fitted are the config its file keeps.
   if (o.window > 0) cfg["validity"]["window"] = o.window;
   if (o.lr > 0) cfg["validity"]["lr"] = o.lr;
@@ -153,6 +153,15 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
   save_checkpoint(run_dir + "/validity.pt", *head, nullptr, {o.epochs, cfg, out});
   save_json(run_dir + "/validity.json", out);
   return out;
+}
+
+bool run_has_validity(const std::string& run_dir) {
+  if (file_exists(run_dir + "/validity.pt")) return true;
+  const std::string ckpt = run_dir + "/checkpoint.pt";
+  if (!file_exists(ckpt)) return false;
+  Json cfg = schema().defaults();
+  schema().merge(cfg, checkpoint_config(ckpt), ckpt);
+  return run_config(cfg).validity.weight > 0;
 }
 
 ValidityHead load_validity(const std::string& run_dir, const GcqWorldModel& model) {

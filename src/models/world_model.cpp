@@ -91,6 +91,12 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   GCQ_CHECK(!placed || fits, op,
             "model.spatial = placed needs the patch grid (" << grid << " x " << grid << ") to fit on the torus ("
                                                              << cb.side() << " x " << cb.side() << " codes)");
+  if (model_options.validity_window > 0) {
+    const auto& map = quantizer_.action_map();
+    const int64_t S = map.num_modules() - static_cast<int64_t>(map.moving_modules().size());
+    validity_ = register_module("validity", ValidityHead(S, cb.size(), cb.side(), map.num_actions(), model_options.validity_window));
+    owns_validity_ = true;
+  }
   if ((model_options.spatial_init || placed) && fits) {
     auto codes = cb.codes().detach().to(torch::kFloat32);
     auto idx = torch::empty({P}, torch::kInt64);
@@ -161,7 +167,7 @@ torch::Tensor GcqWorldModelImpl::decode_codes(const torch::Tensor& codes) {
 }
 
 torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
-                                         const torch::Tensor& future_actions) {
+                                         const torch::Tensor& future_actions, bool intended) {
   const char* op = "gcq::GcqWorldModel::predict";
   GCQ_CHECK(context_frames.dim() == 5 && context_frames.size(1) >= 1, op,
             "context frames must be (B, L, C, H, W) with L >= 1, got " << shape_str(context_frames.sizes()));
@@ -170,23 +176,84 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
             "context actions must be (B, L-1) = (" << B << ", " << L - 1 << "), got " << shape_str(context_actions.sizes()));
   GCQ_CHECK(future_actions.dim() == 2 && future_actions.size(0) == B && future_actions.size(1) >= 1, op,
             "future actions must be (B, H) with H >= 1, got " << shape_str(future_actions.sizes()));
+  GCQ_CHECK(!intended || validity_, op,
+            "prediction from intended actions needs a move-validity head: train with validity.weight > 0, or fit one "
+            "with gcq validity --run RUN");
+  GCQ_CHECK(!intended || !scale_.defined(), op, "prediction from intended actions is not available with a learnable action scale");
   const int64_t H = future_actions.size(1);
-  auto all_actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1);  // (B, L+H-1)
   refresh_codebook();
   if (scale_.defined()) {
     // Fractional shifts have no code index: shift the matched bumps and decode them directly.
+    auto all_actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1);
     auto latents = encode(context_frames);
     auto padded = torch::cat({latents, torch::zeros({B, H, latents.size(2), latents.size(3)}, latents.options())}, 1);
     auto q = quantizer_.forward_scaled(padded, all_actions.to(latents.device()), scale_, L).quantized.narrow(1, L, H);
     auto x = decoder_->forward(q.flatten(0, 1));
     return x.view({B, H, x.size(1), x.size(2), x.size(3)});
   }
-  auto shifts = quantizer_.shifts(all_actions);                                                           // (B, L+H, M, 2)
+  const auto& cb = quantizer_.codebook();
+  const auto& matcher = quantizer_.options().matcher;
   auto latents = encode(context_frames);
-  auto base = match(quantizer_.codebook(), latents, shifts.narrow(1, 0, L).to(latents.device()),
-                    quantizer_.options().matcher);
-  auto codes = trajectory_indices(quantizer_.codebook(), base, shifts.narrow(1, L, H).to(base.device()));  // (B, H, M)
+  auto ctx = context_actions.to(torch::kInt64);
+  torch::Tensor own;  // intended: each context frame's codes, matched alone (B, L, M)
+  if (intended) {
+    torch::NoGradGuard no_grad;
+    auto single = latents.flatten(0, 1).unsqueeze(1);
+    own = match(cb, single, torch::zeros({single.size(0), 1, single.size(2), 2}, torch::kInt64).to(single.device()), matcher)
+              .view({B, L, -1});
+    // Each context move judged from the codes of the frame it starts from.
+    if (L > 1)
+      ctx = judge_open_loop(own.narrow(1, 0, L - 1).flatten(0, 1), ctx.reshape({-1, 1}).to(own.device())).view({B, L - 1}).cpu();
+  }
+  auto ctx_shifts = quantizer_.shifts(ctx);  // (B, L, M, 2)
+  auto base = match(cb, latents, ctx_shifts.to(latents.device()), matcher);
+  auto future = future_actions.to(torch::kInt64);
+  if (intended) {
+    // The future judged open loop: the static codes of the last frame seen (matched alone; the
+    // clip's joint match blends the frames the agent crossed), the bump where the clip's
+    // trajectory has it.
+    auto state = own.select(1, L - 1).clone();
+    const int64_t S = validity_->static_modules();
+    auto last = trajectory_indices(cb, base, ctx_shifts.narrow(1, L - 1, 1).to(base.device())).select(1, 0);  // (B, M)
+    state.narrow(1, S, state.size(1) - S).copy_(last.narrow(1, S, last.size(1) - S));
+    future = judge_open_loop(state, future.to(state.device())).cpu();
+  }
+  auto shifts = quantizer_.shifts(torch::cat({ctx, future}, 1));                                          // (B, L+H, M, 2)
+  auto codes = trajectory_indices(cb, base, shifts.narrow(1, L, H).to(base.device()));  // (B, H, M)
   return decode_codes(codes);
+}
+
+torch::Tensor GcqWorldModelImpl::judge_open_loop(const torch::Tensor& codes, const torch::Tensor& actions) {
+  const char* op = "gcq::GcqWorldModel::judge_open_loop";
+  GCQ_CHECK(validity_, op, "the model has no move-validity head");
+  const int64_t S = validity_->static_modules();
+  GCQ_CHECK(codes.dim() == 2 && codes.size(1) > S && actions.dim() == 2 && actions.size(0) == codes.size(0), op,
+            "expected codes (B, M > " << S << ") and actions (B, H), got " << shape_str(codes.sizes()) << " and "
+                                      << shape_str(actions.sizes()));
+  torch::NoGradGuard no_grad;
+  const auto& cb = quantizer_.codebook();
+  const auto disp = quantizer_.action_map().displacements().to(codes.device());  // (A, M, 2)
+  const int64_t stay = stay_action(disp.cpu());
+  const auto stat = codes.narrow(1, 0, S);
+  auto site = codes.select(1, S).clone();
+  auto out = actions.clone();
+  for (int64_t h = 0; h < actions.size(1); ++h) {
+    const auto a = actions.select(1, h);
+    const auto blocked = (a != stay) & (validity_->forward(stat, site, a) <= 0);
+    const auto eff = torch::where(blocked, torch::full_like(a, stay), a);
+    out.select(1, h).copy_(eff);
+    site = cb.shifted(site, disp.index({eff, S, 0}), disp.index({eff, S, 1}));
+  }
+  return out;
+}
+
+void GcqWorldModelImpl::attach_validity(ValidityHead head) {
+  GCQ_CHECK(!owns_validity_, "gcq::GcqWorldModel::attach_validity", "the model has its own move-validity head");
+  const int64_t S = quantizer_.action_map().num_modules() - static_cast<int64_t>(quantizer_.action_map().moving_modules().size());
+  GCQ_CHECK(head->static_modules() == S && head->side() == quantizer_.codebook().side() &&
+                head->actions() == quantizer_.action_map().num_actions(),
+            "gcq::GcqWorldModel::attach_validity", "the head does not fit the model (static modules, torus side or actions)");
+  validity_ = std::move(head);
 }
 
 ActionMap model_action_map(const Dataset& data, const ModelOptions& m) {
@@ -230,7 +297,8 @@ GcqWorldModel build_world_model(const RunConfig& rc) {
   const auto& m = rc.model;
   const auto data = make_dataset(rc);
   return GcqWorldModel(backbone_config_for(rc, *data), Codebook(rc.codebook), model_action_map(*data, m), rc.quantizer,
-                       WorldModelOptions{m.latent_norm, m.spatial_init, m.codes, m.action_scale == "learnable"});
+                       WorldModelOptions{m.latent_norm, m.spatial_init, m.codes, m.action_scale == "learnable",
+                                         rc.validity.weight > 0 ? rc.validity.window : 0});
 }
 
 torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
@@ -251,8 +319,8 @@ ActionMap model_action_map(const Json& cfg) { return model_action_map(run_config
 BackboneConfig backbone_config(const Json& cfg) { return backbone_config(run_config(cfg)); }
 GcqWorldModel build_world_model(const Json& cfg) { return build_world_model(run_config(cfg)); }
 
-GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out) {
-  auto model = load_model(run_dir, cfg_out);
+GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out, bool fitted_head) {
+  auto model = load_model(run_dir, cfg_out, fitted_head);
   GCQ_CHECK(model->gcq(), "gcq::load_world_model",
             run_dir << ": a '" << model->name() << "' model has no GCQ codes, which this command reads");
   return *model->gcq();

@@ -17,9 +17,8 @@ PlanEpisode plan_with_model(GcqWorldModel& model, const ActionMap& map, Environm
                       model_code_drawer(model), model_sequence_reader(model), judge);
 }
 
-MoveJudge run_move_judge(const std::string& run_dir, const GcqWorldModel& model) {
-  if (!file_exists(run_dir + "/validity.pt")) return nullptr;
-  return model_move_judge(load_validity(run_dir, model));
+MoveJudge run_move_judge(const GcqWorldModel& model) {
+  return model->validity() ? model_move_judge(model->validity()) : nullptr;
 }
 
 namespace {
@@ -53,7 +52,7 @@ Json evaluate_planning(const std::string& run_dir, const std::string& out_dir, i
   GCQ_CHECK(pairs >= 1, op, "--pairs must be >= 1, got " << pairs);
   auto [model, rc, env] = plan_setup(run_dir, data);
   const auto map = model_action_map(rc);
-  const auto judge = run_move_judge(run_dir, model);
+  const auto judge = run_move_judge(model);
   make_dirs(out_dir);
   Json metrics = {{"run", run_dir}, {"pairs", pairs}, {"max_steps", max_steps}, {"world", env->describe()},
                   {"greedy_context", context}, {"greedy_goal_read", options.goal_read},
@@ -138,7 +137,7 @@ Json plan_single(const std::string& run_dir, const std::string& out_png, uint64_
   const char* op = "gcq plan";
   auto [model, rc, env] = plan_setup(run_dir, Json::object());
   const auto map = model_action_map(rc);
-  const auto judge = run_move_judge(run_dir, model);
+  const auto judge = run_move_judge(model);
   auto goal = load_png(goal_png);  // (H, W, C) uint8; errors name the file
   env->reset_world(world);
   const auto seen = env->observation();

@@ -36,11 +36,14 @@ std::string default_featnet_path();
 // eval.inception names a weights file.
 std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const EvalOptions& eval);
 
-// Writes PNG strips (context | prediction | ground truth) of a few held-out episodes.
+// Writes PNG strips (context | prediction | ground truth) of a few held-out episodes,
+// predicted from their `actions`: "intended" (the model judges moves; an error when the model
+// has no move-validity head or the data no intended actions), "effective", or "auto"
+// (intended where both are there).
 std::string predict_strips(const std::string& run_dir, const std::string& out_dir, int64_t episodes, int64_t context,
-                           int64_t horizon, bool unseen);
+                           int64_t horizon, bool unseen, const std::string& actions = "auto");
 // The same with a loaded model (eval mode) and its config.
 std::string predict_strips(WorldModel& model, const RunConfig& config, const std::string& out_dir, int64_t episodes,
-                           int64_t context, int64_t horizon, bool unseen);
+                           int64_t context, int64_t horizon, bool unseen, const std::string& actions = "auto");
 
 }  // namespace gcq

@@ -28,6 +28,12 @@ class WorldModel {
   // the first h future actions only.
   virtual torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
                                 const torch::Tensor& future_actions) = 0;
+  // The same from the agent's intended actions (context and future): the model decides at
+  // each step whether a move moves the agent, open loop from its own state. Only for models
+  // that judge moves (judges_moves()); the others give an error.
+  virtual bool judges_moves() { return false; }
+  virtual torch::Tensor predict_intended(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                                         const torch::Tensor& future_actions);
   // The parameters and buffers (checkpoints); the model's own networks.
   virtual torch::nn::Module& module() = 0;
   // The GCQ model behind it (code-level figures, planning); nullptr for a model without
@@ -49,8 +55,10 @@ std::vector<std::string> world_model_names();
 // The entry model.kind names, built from the config.
 std::unique_ptr<WorldModel> make_world_model(const RunConfig& config);
 // A run folder's model: its checkpoint's config (over the defaults, into cfg_out when
-// given), the model built from it and its weights, in eval mode. Errors name the file.
-std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out = nullptr);
+// given), the model built from it and its weights, in eval mode. A GCQ model without its own
+// move-validity head gets the one fitted after training (run_dir/validity.pt) when there is
+// one and fitted_head is set. Errors name the file.
+std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out = nullptr, bool fitted_head = true);
 
 // The GCQ world model behind the interface.
 class GcqWorld : public WorldModel {
@@ -64,6 +72,11 @@ class GcqWorld : public WorldModel {
   torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
                         const torch::Tensor& future_actions) override {
     return model_->predict(context_frames, context_actions, future_actions);
+  }
+  bool judges_moves() override { return static_cast<bool>(model_->validity()); }
+  torch::Tensor predict_intended(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                                 const torch::Tensor& future_actions) override {
+    return model_->predict(context_frames, context_actions, future_actions, /*intended=*/true);
   }
   torch::nn::Module& module() override { return *model_; }
   GcqWorldModel* gcq() override { return &model_; }

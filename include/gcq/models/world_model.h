@@ -9,6 +9,7 @@
 #include <string>
 
 #include "gcq/cann/codebook.h"
+#include "gcq/models/validity_head.h"
 #include "gcq/nets/backbones.h"
 #include "gcq/options.h"
 #include "gcq/quantizers/gcq.h"
@@ -61,6 +62,9 @@ struct WorldModelOptions {
   // moves are the method.
   std::string codes = "fixed";
   bool learnable_scale = false;
+  // > 0: the model has its own move-validity head of this window radius, trained with it
+  // (validity.weight > 0) and saved in its checkpoint.
+  int64_t validity_window = 0;
 };
 
 struct WorldModelOutput {
@@ -88,8 +92,21 @@ class GcqWorldModelImpl : public torch::nn::Module {
   torch::Tensor decode_codes(const torch::Tensor& codes);
   // From L context frames and their L-1 actions, the H frames after `future` actions (B, H).
   // Call it in eval mode: in training mode LatentNorm normalises over this batch.
+  // intended: the actions are the agent's intended ones, and the model decides whether each
+  // move moves the agent, with its move-validity head: in the context from each frame's own
+  // codes, in the future open loop from its own state (the static codes of the last frame
+  // seen, the bump where its moves so far put it). Needs a head (validity()).
   torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
-                        const torch::Tensor& future_actions);
+                        const torch::Tensor& future_actions, bool intended = false);
+  // The effective actions the head makes of intended ones, from codes (B, M) of the state
+  // before the first action and actions (B, H), open loop: (B, H).
+  torch::Tensor judge_open_loop(const torch::Tensor& codes, const torch::Tensor& actions);
+
+  // The move-validity head: the model's own (trained with it, in its checkpoint), or one
+  // fitted after it and attached (attach_validity); nullptr without one.
+  ValidityHead validity() const { return validity_; }
+  bool owns_validity() const { return owns_validity_; }
+  void attach_validity(ValidityHead head);
 
   // Recomputes the LatentNorm's statistics from frames (B, T, C, H, W), in chunks of
   // `batch` clips (a no-op without LatentNorm). Leaves the model in eval mode.
@@ -107,6 +124,8 @@ class GcqWorldModelImpl : public torch::nn::Module {
   LatentNorm norm_{nullptr};
   GcqQuantizer quantizer_;
   torch::Tensor codes_, scale_;  // ablation parameters (undefined for the method)
+  ValidityHead validity_{nullptr};
+  bool owns_validity_ = false;
 
   // Rebuilds the quantizer's codebook around the learnable codes, so its cached norms
   // follow the optimizer's updates.
@@ -130,6 +149,6 @@ GcqWorldModel build_world_model(const RunConfig& config);
 ActionMap model_action_map(const nlohmann::json& cfg);
 BackboneConfig backbone_config(const nlohmann::json& cfg);
 GcqWorldModel build_world_model(const nlohmann::json& cfg);
-GcqWorldModel load_world_model(const std::string& run_dir, nlohmann::json* cfg_out = nullptr);
+GcqWorldModel load_world_model(const std::string& run_dir, nlohmann::json* cfg_out = nullptr, bool fitted_head = true);
 
 }  // namespace gcq

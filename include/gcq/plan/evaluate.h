@@ -15,8 +15,9 @@ namespace gcq {
 // and the model's drawing).
 PlanEpisode plan_with_model(GcqWorldModel& model, const ActionMap& map, Environment& env, const torch::Tensor& goal_observation,
                          const PlanOptions& options, const MoveJudge& judge = nullptr);
-// The judge of the run's validity head (run_dir/validity.pt), or an empty one when it has none.
-MoveJudge run_move_judge(const std::string& run_dir, const GcqWorldModel& model);
+// The judge of the model's move-validity head (its own, or the one fitted after training and
+// attached by load_world_model), or an empty one when it has none.
+MoveJudge run_move_judge(const GcqWorldModel& model);
 
 // `pairs` start/goal pairs in training worlds and as many in unseen worlds, for each planner;
 // writes metrics.json, report.html and route PNGs into out_dir. `data` overrides the run's
