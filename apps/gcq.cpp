@@ -178,7 +178,7 @@ struct Command {
 
 // actions.* is not a world-model option: the world model builds its action map from the
 // dataset's moves and model.static_modules / model.moving_modules.
-const std::vector<std::string> kRunSections = {"cann", "codebook", "quantizer", "data", "model", "train", "eval"};
+const std::vector<std::string> kRunSections = {"cann", "codebook", "quantizer", "data", "model", "validity", "train", "eval"};
 
 struct CannCommand : Command {
   ConfigFlags flags{"gcq cann", {"cann"}, "it simulates the CANN alone"};
@@ -441,8 +441,16 @@ struct InverseCommand : Command {
     const auto m = gcq::evaluate_inverse(run_dir, dir, episodes);
     save_options(app, dir);
     for (const char* set : {gcq::kHeldoutSet, gcq::kUnseenSet})
+    {
       std::printf("%s: actions recovered %.1f%% (moves only %.1f%%)\n", set, 100 * m[set]["accuracy"].get<double>(),
                   100 * m[set]["accuracy_moves"].get<double>());
+      if (!m[set].contains("intended")) continue;
+      const auto& q = m[set]["intended"];
+      auto pct = [](const gcq::Json& v) { return v.is_number() ? gcq::fmt(100 * v.get<double>(), 1) + "%" : std::string("n/a (no head)"); };
+      std::printf("%s, intended actions: moves that moved recovered %s; blocked moves seen as no move %s, reported blocked %s; stays %s\n",
+                  set, pct(q["moves_recovered"]).c_str(), pct(q["blocked_seen_as_no_move"]).c_str(),
+                  pct(q["blocked_reported"]).c_str(), pct(q["stays_recovered"]).c_str());
+    }
     std::fflush(stdout);
     std::cout << "-> " << dir << "/metrics.json and transfer_*.png\n";
     return 0;
@@ -467,13 +475,17 @@ struct ValidityCommand : Command {
   int run() override {
     gcq::setup_threads(threads);
     const auto r = gcq::fit_validity(run_dir, options);
-    for (const char* set : {"training", gcq::kHeldoutSet, gcq::kUnseenSet}) {
-      const auto& s = r[set];
-      std::printf("%s: moves judged right %.2f%% of %lld intended moves; blocked: precision %.2f%%, recall %.2f%% (%lld blocked)\n",
-                  set, 100 * s["accuracy"].get<double>(), static_cast<long long>(s["transitions"].get<int64_t>()),
-                  100 * s["blocked_precision"].get<double>(), 100 * s["blocked_recall"].get<double>(),
-                  static_cast<long long>(s["blocked"].get<int64_t>()));
-    }
+    auto print = [](const gcq::Json& scores, const std::string& who) {
+      for (const char* set : {"training", gcq::kHeldoutSet, gcq::kUnseenSet}) {
+        const auto& s = scores[set];
+        std::printf("%s, %s: moves judged right %.2f%% of %lld intended moves; blocked: precision %.2f%%, recall %.2f%% (%lld blocked)\n",
+                    who.c_str(), set, 100 * s["accuracy"].get<double>(), static_cast<long long>(s["transitions"].get<int64_t>()),
+                    100 * s["blocked_precision"].get<double>(), 100 * s["blocked_recall"].get<double>(),
+                    static_cast<long long>(s["blocked"].get<int64_t>()));
+      }
+    };
+    print(r, "fitted on frozen codes");
+    if (r.contains("trained_with_model")) print(r["trained_with_model"], "trained with the model");
     std::fflush(stdout);
     std::cout << "-> " << run_dir << "/validity.pt and validity.json (" << gcq::fmt(r["seconds"].get<double>(), 1) << " s)\n";
     return 0;

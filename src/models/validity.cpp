@@ -150,6 +150,13 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
               {kHeldoutSet, score_json(score_validity(head, held))},
               {kUnseenSet, score_json(score_validity(head, unseen))},
               {"note", "intended moves only; blocked: the effective action was a stay. The head reads frozen codes."}};
+  if (model->owns_validity()) {
+    // The head the model trained with itself, scored on the same transitions.
+    auto own = model->validity();
+    out["trained_with_model"] = {{"training", score_json(score_validity(own, train))},
+                                 {kHeldoutSet, score_json(score_validity(own, held))},
+                                 {kUnseenSet, score_json(score_validity(own, unseen))}};
+  }
   save_checkpoint(run_dir + "/validity.pt", *head, nullptr, {o.epochs, cfg, out});
   save_json(run_dir + "/validity.json", out);
   return out;

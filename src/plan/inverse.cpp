@@ -48,12 +48,48 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
     const int64_t E = std::min<int64_t>(episodes, data.episodes()), A = map.num_actions();
     auto confusion = torch::zeros({A, A}, torch::kInt64);
     std::vector<torch::Tensor> recovered;
+    // Against the intended actions (where the data knows them): a move that moved is
+    // identifiable and must be recovered; a blocked move shows no change, and the model reports
+    // it as such when it recovers no move and its head judges the intended move blocked from
+    // the frame's codes (the steps without a visible move are "stay, or one of the moves the
+    // head judges blocked").
+    const bool intended = data.intended.defined();
+    const bool judges = intended && model->validity();
+    const int64_t stay = stay_action(map.displacements());
+    double moved_n = 0, moved_ok = 0, blocked_n = 0, blocked_stay = 0, blocked_reported = 0, stays_n = 0, stays_ok = 0;
+    double still_n = 0, still_set = 0;  // steps recovered as no move; the size of their set of candidates
     for (int64_t e = 0; e < E; ++e) {
       auto codes = frame_codes(model, data.frames[e]);
       auto r = recover_actions(cb, map, codes);
       recovered.push_back(r);
       auto truth = data.actions[e];
       for (int64_t t = 0; t < r.size(0); ++t) confusion[truth[t].item<int64_t>()][r[t].item<int64_t>()] += 1;
+      if (!intended) continue;
+      torch::Tensor blocked_judged;  // (T-1, A): the head judges the action blocked before step t
+      if (judges) {
+        auto head = model->validity();
+        const int64_t S = head->static_modules();
+        auto before = codes.narrow(0, 0, codes.size(0) - 1);
+        blocked_judged = head->all_actions(before.narrow(1, 0, S), before.select(1, S)) <= 0;
+      }
+      for (int64_t t = 0; t < r.size(0); ++t) {
+        const int64_t i = data.intended[e][t].item<int64_t>(), f = truth[t].item<int64_t>(), got = r[t].item<int64_t>();
+        if (got == stay) {
+          still_n += 1;
+          still_set += 1 + (judges ? (blocked_judged[t].sum().item<double>() - blocked_judged[t][stay].item<double>()) : 0);
+        }
+        if (i == stay) {
+          stays_n += 1;
+          stays_ok += got == stay;
+        } else if (f == i) {
+          moved_n += 1;
+          moved_ok += got == i;
+        } else {
+          blocked_n += 1;
+          blocked_stay += got == stay;
+          blocked_reported += got == stay && judges && blocked_judged[t][i].item<bool>();
+        }
+      }
     }
     const double correct = confusion.diagonal().sum().item<double>(), total = confusion.sum().item<double>();
     const double moves_total = confusion.slice(0, 1).sum().item<double>();
@@ -88,11 +124,24 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
                     {"accuracy_moves", moves_total > 0 ? moves_correct / moves_total : std::nan("")},
                     {"confusion", conf},
                     {"transfer_png", png}};
+    auto ratio = [](double a, double b) { return b > 0 ? a / b : std::nan(""); };
+    if (intended)
+      metrics[set]["intended"] = {
+          {"moves_that_moved", moved_n},
+          {"moves_recovered", ratio(moved_ok, moved_n)},
+          {"blocked_moves", blocked_n},
+          {"blocked_seen_as_no_move", ratio(blocked_stay, blocked_n)},
+          {"blocked_reported", judges ? Json(ratio(blocked_reported, blocked_n)) : Json(nullptr)},
+          {"stays", stays_n},
+          {"stays_recovered", ratio(stays_ok, stays_n)},
+          {"no_move_candidates", judges ? Json(ratio(still_set, still_n)) : Json(nullptr)}};
   }
   save_json(out_dir + "/metrics.json", metrics);
   HtmlReport report("gcq inverse: " + run_dir);
   report.paragraph("Actions recovered between neighbouring frames (repeated goal-minus-current steps until none helps), "
-                   "against the effective actions (a blocked move is 'stay').");
+                   "against the effective actions (a blocked move is 'stay'), and against the intended ones: a move that "
+                   "moved is identifiable; a blocked one shows no change, and is reported as blocked when no move is "
+                   "recovered and the model's move-validity head judges that move blocked from the frame's codes.");
   for (const char* set : {kHeldoutSet, kUnseenSet}) {
     const auto& m = metrics[set];
     report.heading(set);
@@ -107,6 +156,17 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
       for (int64_t j = 0; j < A; ++j) c.back().push_back(std::to_string(m["confusion"][i][j].get<int64_t>()));
     }
     report.table(c, "confusion of actions");
+    if (m.contains("intended")) {
+      const auto& q = m["intended"];
+      auto pct = [](const Json& v) { return v.is_number() ? fmt(100 * v.get<double>(), 1) + "%" : std::string("(no head)"); };
+      report.table({{"intended moves that moved: recovered", "blocked moves: no move seen", "blocked moves: reported blocked",
+                     "stays recovered", "candidates per no-move step"},
+                    {pct(q["moves_recovered"]) + " of " + fmt(q["moves_that_moved"], 0),
+                     pct(q["blocked_seen_as_no_move"]) + " of " + fmt(q["blocked_moves"], 0), pct(q["blocked_reported"]),
+                     pct(q["stays_recovered"]) + " of " + fmt(q["stays"], 0),
+                     q["no_move_candidates"].is_number() ? fmt(q["no_move_candidates"], 2) : "(no head)"}},
+                   "against the intended actions");
+    }
     if (!m["transfer_png"].get<std::string>().empty())
       report.image(m["transfer_png"].get<std::string>(), "action transfer: given sequence (top) | transferred sequence (bottom)");
   }

@@ -70,6 +70,45 @@ torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& la
   return torch::nn::functional::cross_entropy(logits.flatten(0, 2), target);
 }
 
+// The move-validity head's loss on a batch, when it trains with the model: each frame's codes
+// matched alone (the head reads single frames, as prediction and planning give it), the static
+// ones taken from the frame half a clip away (the world seen with the agent elsewhere), and
+// every intended move labelled by whether the effective action moved. The head reads code
+// indices, so its gradient reaches only the head.
+struct ValidityStep {
+  torch::Tensor loss;
+  double accuracy = 0;
+};
+static ValidityStep validity_step(GcqWorldModel& model, const torch::Tensor& latents, const torch::Tensor& intended,
+                           const torch::Tensor& effective, int64_t stay) {
+  auto head = model->validity();
+  const int64_t B = latents.size(0), T = latents.size(1), S = head->static_modules();
+  torch::Tensor codes;
+  {
+    torch::NoGradGuard no_grad;
+    auto single = latents.flatten(0, 1).unsqueeze(1);
+    codes = match(model->quantizer().codebook(), single,
+                  torch::zeros({single.size(0), 1, single.size(2), 2}, torch::kInt64).to(single.device()),
+                  model->quantizer().options().matcher)
+                .view({B, T, -1})
+                .narrow(1, 0, T - 1)
+                .cpu();  // (B, T-1, M): the state before each step
+  }
+  auto other = (torch::arange(T - 1, torch::kInt64) + (T - 1) / 2).remainder(T - 1);
+  auto stat = codes.narrow(2, 0, S).index_select(1, other).reshape({-1, S});
+  auto site = codes.select(2, S).reshape({-1});
+  auto chosen = intended.reshape({-1}), keep = chosen != stay;
+  ValidityStep r;
+  if (keep.sum().item<int64_t>() == 0) {
+    r.loss = torch::zeros({}, head->parameters()[0].options());
+    return r;
+  }
+  auto moved = (effective.reshape({-1}) != stay).index({keep}).to(torch::kFloat32);
+  auto logits = head->forward(stat.index({keep}), site.index({keep}), chosen.index({keep}));
+  r.loss = torch::binary_cross_entropy_with_logits(logits, moved);
+  r.accuracy = ((logits > 0).to(torch::kFloat32) == moved).to(torch::kFloat64).mean().item<double>();
+  return r;
+}
 
 TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
   const char* op = "gcq train";
@@ -82,14 +121,23 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
             run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
   torch::manual_seed(tr.seed);
   auto model = build_world_model(rc);
-  torch::optim::Adam opt(model->parameters(), torch::optim::AdamOptions(tr.lr));
+  // With its own move-validity head (validity.weight > 0), the model trains it beside itself:
+  // a second parameter group at validity.lr, outside the schedule and the gradient clip.
+  ValidityHead head = model->owns_validity() ? model->validity() : nullptr;
+  std::vector<torch::Tensor> main_params;
+  for (const auto& p : model->named_parameters())
+    if (!head || p.key().rfind("validity.", 0) != 0) main_params.push_back(p.value());
+  torch::optim::Adam opt(main_params, torch::optim::AdamOptions(tr.lr));
+  if (head)
+    opt.add_param_group(torch::optim::OptimizerParamGroup(
+        head->parameters(), std::make_unique<torch::optim::AdamOptions>(rc.validity.lr)));
   MetricsLog log(run_dir + "/metrics.jsonl");
   int64_t step = 0;
   if (resume) {
     GCQ_CHECK(file_exists(ckpt), op, ckpt << ": no checkpoint to resume from (run without --resume to start)");
     Json saved = schema().defaults();  // options added since the checkpoint was written take their defaults
     schema().merge(saved, checkpoint_config(ckpt), ckpt);
-    auto diffs = config_differences(saved, cfg, {"cann", "codebook", "model", "data", "train", "quantizer"});
+    auto diffs = config_differences(saved, cfg, {"cann", "codebook", "model", "data", "train", "quantizer", "validity"});
     if (!diffs.empty()) {
       std::string all;
       for (const auto& d : diffs) all += "\n  " + d;
@@ -118,6 +166,11 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   GCQ_CHECK(span <= L, op, "train.clip_span = " << span << " must be at most data.steps = " << L);
   GCQ_CHECK(span == T || rc.model.action_scale == "fixed", op,
             "train.clip_span > train.clip needs the fixed action scale (model.action_scale = learnable shifts by actions)");
+  GCQ_CHECK(!head || data.intended.defined(), op,
+            "validity.weight > 0: the head learns from intended against effective actions, and the training episodes have "
+            "no intended actions (a dataset folder written without intended.npy)");
+  GCQ_CHECK(!head || span == T, op, "validity.weight > 0 needs consecutive clips (train.clip_span 0)");
+  const int64_t stay = stay_action(model->quantizer().action_map().displacements());
   const double beta = tr.beta, change_weight = tr.change_weight;
   const double gamma = tr.gamma, action_noise = tr.action_noise;
   const double rare_weight = tr.rare_weight, frame_tie = tr.frame_tie;
@@ -142,7 +195,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   const auto t0 = std::chrono::steady_clock::now();
   while (step < steps) {
     const double lr = lr_at(tr, step);
-    for (auto& g : opt.param_groups()) static_cast<torch::optim::AdamOptions&>(g.options()).lr(lr);
+    static_cast<torch::optim::AdamOptions&>(opt.param_groups()[0].options()).lr(lr);
     // A clip: T frames of one episode within a window of `span` frames, the first at the
     // window's start; consecutive when span == T, else the others drawn at random (sorted), so
     // the agent moves farther within a clip and the shifts sum the actions between frames.
@@ -157,6 +210,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     auto w_idx = start.unsqueeze(1) + torch::arange(span - 1, torch::kInt64).unsqueeze(0);  // (B, span-1)
     auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                         // (B, T, 3, H, W)
     auto a = data.actions.index({ep.unsqueeze(1), w_idx});                                // (B, span-1)
+    const auto effective = a;  // before any label noise: what the head learns from
     if (action_noise > 0) {
       // Label noise (rebuttal's experiment): a corrupted label is another action, uniformly.
       auto flip = torch::rand(a.sizes()) < action_noise;
@@ -185,9 +239,14 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       tie = frame_tie_loss(model, out.latents, out.quant.codes.detach(), moving);
       loss = loss + frame_tie * tie;
     }
+    ValidityStep judged;
+    if (head) {
+      judged = validity_step(model, out.latents.detach(), data.intended.index({ep.unsqueeze(1), w_idx}), effective, stay);
+      loss = loss + rc.validity.weight * judged.loss;
+    }
     opt.zero_grad();
     loss.backward();
-    torch::nn::utils::clip_grad_norm_(model->parameters(), tr.grad_clip);
+    torch::nn::utils::clip_grad_norm_(main_params, tr.grad_clip);
     opt.step();
     ++step;
     if (step % log_every == 0 || step == steps) {
@@ -204,6 +263,10 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
                    {"codes_used", usage.used}, {"code_perplexity", usage.perplexity}, {"seconds", secs}};
       if (out.quant.codebook_loss.defined()) line["codebook_loss"] = out.quant.codebook_loss.item<double>();
       if (tie.defined()) line["frame_tie"] = tie.item<double>();
+      if (judged.loss.defined()) {
+        line["validity_loss"] = judged.loss.item<double>();
+        line["validity_accuracy"] = judged.accuracy;
+      }
       if (model->action_scale().defined()) {
         auto sc = model->action_scale().detach();
         line["action_scale_moving"] = sc.narrow(0, rc.model.static_modules, rc.model.moving_modules).mean().item<double>();
