@@ -32,9 +32,12 @@ RunConfig small_config(const std::string& kind = "gcq") {
 
 // A hand-built model: "perfect" draws the truth (the episodes evaluate_set draws, taken in the
 // order it asks for them; the context must match them), "repeat" repeats the last context frame.
+// With `judges`, it also predicts from intended actions (the truth again, checking that it is
+// given the episodes' intended actions).
 class HandBuilt : public WorldModel {
  public:
-  HandBuilt(std::string kind, Episodes episodes) : kind_(std::move(kind)), episodes_(std::move(episodes)) {}
+  HandBuilt(std::string kind, Episodes episodes, bool judges = false)
+      : kind_(std::move(kind)), episodes_(std::move(episodes)), judges_(judges) {}
   std::string name() const override { return kind_; }
   std::string label() const override { return kind_; }
   torch::Tensor reconstruct(const torch::Tensor& frames, const torch::Tensor&) override { return frames.clone(); }
@@ -46,12 +49,25 @@ class HandBuilt : public WorldModel {
     cursor_ += b;
     return truth.narrow(1, L, H);
   }
+  bool judges_moves() override { return judges_; }
+  torch::Tensor predict_intended(const torch::Tensor& context, const torch::Tensor& context_actions,
+                                 const torch::Tensor& future) override {
+    const int64_t b = context.size(0), L = context.size(1), H = future.size(1);
+    auto truth = to_chw(episodes_.frames.narrow(0, intended_cursor_, b));
+    const auto chosen = episodes_.intended.narrow(0, intended_cursor_, b);
+    EXPECT_TRUE(torch::equal(truth.narrow(1, 0, L), context)) << "episodes asked out of order";
+    EXPECT_TRUE(torch::equal(chosen.narrow(1, 0, L - 1), context_actions)) << "not the intended actions";
+    EXPECT_TRUE(torch::equal(chosen.narrow(1, L - 1, H), future)) << "not the intended actions";
+    intended_cursor_ += b;
+    return truth.narrow(1, L, H);
+  }
   torch::nn::Module& module() override { return module_; }
 
  private:
   std::string kind_;
   Episodes episodes_;
-  int64_t cursor_ = 0;
+  bool judges_ = false;
+  int64_t cursor_ = 0, intended_cursor_ = 0;
   torch::nn::Module module_;
 };
 
@@ -148,6 +164,18 @@ TEST(Evaluation, KnownAnswersOfAPerfectAndARepeatingModel) {
     // Models without GCQ codes have no map section.
     EXPECT_FALSE(p.contains("map"));
     EXPECT_FALSE(p.contains("codes_used"));
+    // Models that do not judge moves have no intended row; one that does gets it beside the
+    // effective one (perfect again here: PSNR at its cap, every object right at every step).
+    EXPECT_FALSE(p.contains("intended"));
+    HandBuilt judging("perfect", episodes, /*judges=*/true);
+    const auto j = evaluate_set(judging, rc.eval, *ds, unseen);
+    ASSERT_TRUE(j.contains("intended"));
+    for (int64_t h = 0; h < H; ++h) {
+      EXPECT_DOUBLE_EQ(j["intended"]["psnr_p"][h].get<double>(), 100.0) << "step " << h + 1;
+      for (const auto& name : ds->frame_metrics())
+        EXPECT_DOUBLE_EQ(j["intended"][name + "_p"][h].get<double>(), is_error_metric(name) ? 0.0 : 1.0) << name;
+    }
+    EXPECT_DOUBLE_EQ(j["at_1"]["intended_agent_accuracy_p"].get<double>(), 1.0);
   }
   // A GCQ model does.
   torch::manual_seed(0);

@@ -1,11 +1,17 @@
 // The move-validity head: its forward against a loop over modules, a rule it must learn from
-// random codes (walls read at a fixed offset from the site, the same at every site), and the
-// fit on a trained run's frozen codes with its files and errors.
+// random codes (walls read at a fixed offset from the site, the same at every site), the fit
+// on a trained run's frozen codes with its files and errors, open-loop judging against a
+// step-by-step loop, prediction from intended actions, and the head trained with the model.
 #include <gtest/gtest.h>
 
+#include <cmath>
 #include <filesystem>
+#include <fstream>
 
 #include "gcq/core/checkpoint.h"
+#include "gcq/core/io.h"
+#include "gcq/eval/evaluate.h"
+#include "gcq/models/model.h"
 #include "gcq/models/validity.h"
 #include "gcq/train/train.h"
 #include "test_util.h"
@@ -121,4 +127,150 @@ TEST(Validity, FitsOnATrainedRunAndLoadsBack) {
   EXPECT_NE(error_of([&] { load_validity(run + "/none", model); }).find("no move-validity head"), std::string::npos);
   EXPECT_NE(error_of([&] { fit_validity(run, ValidityOptions{0, 0}); }).find("--epochs"), std::string::npos);
   fs::remove_all(run);
+}
+
+namespace {
+
+Json tiny_config(const Json& extra = Json::object()) {
+  Json cfg = schema().defaults();
+  schema().merge(cfg,
+                 {{"cann", {{"n", 4}}},
+                  {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
+                  {"model", {{"static_modules", 4}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
+                  {"train", {{"steps", 4}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}}}},
+                 "test");
+  if (!extra.empty()) schema().merge(cfg, extra, "test");
+  return cfg;
+}
+
+// A head for `model` that judges by its bias alone: log-odds bias[a] for action a anywhere.
+ValidityHead bias_head(const GcqWorldModel& model, const std::vector<double>& bias) {
+  const auto& q = model->quantizer();
+  const int64_t S = q.action_map().num_modules() - static_cast<int64_t>(q.action_map().moving_modules().size());
+  ValidityHead head(S, q.codebook().size(), q.codebook().side(), q.action_map().num_actions());
+  head->named_parameters()["bias"].data().copy_(torch::tensor(bias, torch::kFloat32));
+  head->eval();
+  return head;
+}
+
+}  // namespace
+
+// judge_open_loop against a plain loop: one state, one step at a time, the site moved by the
+// scalar torus shift of the first moving module's displacement.
+TEST(Validity, OpenLoopJudgingEqualsTheStepByStepLoop) {
+  torch::manual_seed(3);
+  auto model = build_world_model(tiny_config());
+  model->eval();
+  auto head = bias_head(model, {0, 0, 0, 0, 0});
+  for (auto& p : head->parameters()) p.data().normal_();
+  model->attach_validity(head);
+  const auto& cb = model->quantizer().codebook();
+  const auto disp = model->quantizer().action_map().displacements();
+  const int64_t B = 5, H = 12, S = head->static_modules(), M = model->quantizer().action_map().num_modules();
+  const auto codes = torch::randint(cb.size(), {B, M}, torch::kInt64);
+  const auto actions = torch::randint(disp.size(0), {B, H}, torch::kInt64);
+  const auto got = model->judge_open_loop(codes, actions);
+  const int64_t stay = stay_action(disp);
+  int64_t blocked = 0;
+  for (int64_t b = 0; b < B; ++b) {
+    int64_t site = codes[b][S].item<int64_t>();
+    for (int64_t h = 0; h < H; ++h) {
+      const int64_t a = actions[b][h].item<int64_t>();
+      torch::NoGradGuard no_grad;
+      const double logit =
+          head->forward(codes[b].narrow(0, 0, S).unsqueeze(0), torch::tensor({site}), torch::tensor({a}))[0].item<double>();
+      const int64_t eff = (a != stay && logit <= 0) ? stay : a;
+      blocked += eff != a;
+      EXPECT_EQ(got[b][h].item<int64_t>(), eff) << b << " " << h;
+      site = cb.shifted(site, disp[eff][S][0].item<int64_t>(), disp[eff][S][1].item<int64_t>());
+    }
+  }
+  EXPECT_GT(blocked, 0);
+  EXPECT_LT(blocked, B * H);
+}
+
+// Prediction from intended actions does what the head says: a head that calls every move open
+// predicts as the same actions given as effective; one that blocks a single action predicts as
+// if that action were a stay; without a head it is an error.
+TEST(Validity, PredictionFromIntendedActionsFollowsTheHead) {
+  torch::manual_seed(4);
+  const auto cfg = tiny_config();
+  auto model = build_world_model(cfg);
+  model->eval();
+  torch::NoGradGuard no_grad;
+  const auto data = make_dataset(run_config(cfg))->heldout(false, 9, 3);
+  const auto ctx = to_chw(data.frames.narrow(1, 0, 3));
+  const auto ctx_a = data.intended.narrow(1, 0, 2), fut = data.intended.narrow(1, 2, 6);
+  EXPECT_NE(error_of([&] { model->predict(ctx, ctx_a, fut, /*intended=*/true); }).find("needs a move-validity head"),
+            std::string::npos);
+  model->attach_validity(bias_head(model, {5, 5, 5, 5, 5}));
+  EXPECT_TRUE(torch::equal(model->predict(ctx, ctx_a, fut, true), model->predict(ctx, ctx_a, fut)));
+  const int64_t blocked_action = 1;
+  ASSERT_TRUE((fut == blocked_action).any().item<bool>() || (ctx_a == blocked_action).any().item<bool>());
+  model->attach_validity(bias_head(model, {5, -5, 5, 5, 5}));
+  auto as_stay = [&](const torch::Tensor& a) { return torch::where(a == blocked_action, torch::zeros_like(a), a); };
+  EXPECT_TRUE(torch::equal(model->predict(ctx, ctx_a, fut, true), model->predict(ctx, as_stay(ctx_a), as_stay(fut))));
+  // Through the interface, and the strips' errors.
+  GcqWorld world(model);
+  EXPECT_TRUE(world.judges_moves());
+  EXPECT_TRUE(torch::equal(world.predict_intended(ctx, ctx_a, fut), model->predict(ctx, as_stay(ctx_a), as_stay(fut))));
+  GcqWorld blind(build_world_model(cfg));
+  EXPECT_FALSE(blind.judges_moves());
+  const auto out = gcq::test::temp_dir("validity_strips");
+  EXPECT_NE(error_of([&] { predict_strips(blind, run_config(cfg), out, 2, 2, 3, false, "intended"); })
+                .find("--actions intended needs a model that judges moves"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { predict_strips(blind, run_config(cfg), out, 2, 2, 3, false, "both"); })
+                .find("--actions must be auto, intended or effective, got 'both'"),
+            std::string::npos);
+  EXPECT_EQ(error_of([&] { predict_strips(blind, run_config(cfg), out, 2, 2, 3, false, "auto"); }), "");
+  fs::remove_all(out);
+}
+
+// validity.weight > 0: the head trains with the model, lives in its checkpoint and config, is
+// what prediction and planning use, and is scored by gcq validity beside the fitted one.
+TEST(Validity, TrainsWithTheModelAndLivesInItsCheckpoint) {
+  const auto cfg = tiny_config({{"validity", {{"weight", 1.0}}}, {"train", {{"steps", 6}}}});
+  const auto run = gcq::test::temp_dir("validity_joint");
+  train_world_model(cfg, run, false);
+  std::ifstream log(run + "/metrics.jsonl");
+  std::string last, line;
+  while (std::getline(log, line)) last = line;
+  const auto row = Json::parse(last);
+  EXPECT_TRUE(row.contains("validity_loss"));
+  EXPECT_TRUE(std::isfinite(row["validity_loss"].get<double>()));
+  EXPECT_TRUE(run_has_validity(run));
+  auto loaded = load_model(run);
+  ASSERT_TRUE(loaded->gcq());
+  EXPECT_TRUE((*loaded->gcq())->owns_validity());
+  EXPECT_TRUE(loaded->judges_moves());
+  const auto params = loaded->module().named_parameters();
+  EXPECT_TRUE(params.contains("validity.value"));
+  // It was trained: the weights moved from their zero start.
+  EXPECT_GT(params["validity.value"].abs().sum().item<double>(), 0.0);
+  ValidityOptions o;
+  o.epochs = 2;
+  o.eval_episodes = 4;
+  const auto r = fit_validity(run, o);
+  ASSERT_TRUE(r.contains("trained_with_model"));
+  EXPECT_GT(r["trained_with_model"][kHeldoutSet]["transitions"].get<int64_t>(), 0);
+  // The model's own head stays the one it uses, fitted head or not.
+  auto again = load_world_model(run);
+  EXPECT_TRUE(again->owns_validity());
+  // Resuming with another head weight is a config change.
+  auto other = cfg;
+  other["validity"]["weight"] = 2.0;
+  other["train"]["steps"] = 8;
+  EXPECT_NE(error_of([&] { train_world_model(other, run, true); }).find("validity.weight"), std::string::npos);
+  fs::remove_all(run);
+  // Without intended actions in the data it cannot learn.
+  const auto dir = gcq::test::temp_dir("validity_no_intended");
+  make_dataset(run_config(cfg))->save(dir);
+  fs::remove(dir + "/intended.npy");
+  auto from_folder = cfg;
+  from_folder["data"]["dir"] = dir;
+  const auto run2 = gcq::test::temp_dir("validity_joint2");
+  EXPECT_NE(error_of([&] { train_world_model(from_folder, run2, false); }).find("no intended actions"), std::string::npos);
+  fs::remove_all(dir);
+  fs::remove_all(run2);
 }
