@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Installs what gcq needs, builds it, and runs the main job: trains the GCQ world model on the
-# built-in 2D maze (runs/maze), evaluates prediction out to 128 steps on held-out episodes and
-# unseen mazes (the first evaluation trains the FD-gcqnet feature network once, into the cache
-# folder: $GCQ_CACHE, else $XDG_CACHE_HOME/gcq, else ~/.cache/gcq), writes prediction strips,
-# reads actions back (inverse model), fits the move-validity head and plans to goals; each evaluation writes a
-# self-contained report.html. Idempotent: a finished run is evaluated again, an interrupted
+# built-in 2D maze (runs/maze), fits the move-validity head (which intended moves succeed), evaluates prediction out to 128
+# steps on held-out episodes and unseen mazes, from effective and from intended actions (the
+# first evaluation trains the FD-gcqnet feature network once, into the cache folder:
+# $GCQ_CACHE, else $XDG_CACHE_HOME/gcq, else ~/.cache/gcq), writes prediction strips, reads
+# actions back (inverse model) and plans to goals; each evaluation writes a self-contained
+# report.html. Idempotent: a finished run is evaluated again, an interrupted
 # one resumes.
 #
 #   ./scripts/run.sh [--quick] [gcq train options, e.g. --train.steps 200]
@@ -51,11 +52,12 @@ if [ -f "$run/checkpoint.pt" ]; then
 else
   "$gcq" train --run "$run" ${train_opts[@]+"${train_opts[@]}"} "$@"
 fi
+"$gcq" validity --run "$run" ${validity_opts[@]+"${validity_opts[@]}"}
 "$gcq" eval --run "$run" ${eval_opts[@]+"${eval_opts[@]}"}
 "$gcq" predict --run "$run" ${predict_opts[@]+"${predict_opts[@]}"}
 "$gcq" predict --run "$run" --unseen ${predict_opts[@]+"${predict_opts[@]}"}
+"$gcq" predict --run "$run" --unseen --actions effective ${predict_opts[@]+"${predict_opts[@]}"}
 "$gcq" inverse --run "$run" ${inverse_opts[@]+"${inverse_opts[@]}"}
-"$gcq" validity --run "$run" ${validity_opts[@]+"${validity_opts[@]}"}
 "$gcq" plan --run "$run" ${plan_opts[@]+"${plan_opts[@]}"}
 "$gcq" cann --out "$run/cann" >/dev/null
 echo "reports: $run/eval/report.html $run/plan/report.html $run/inverse/report.html"

@@ -74,11 +74,14 @@ TEST(FirstUse, QuickMainJobRunsFromACleanState) {
   const auto env = "GCQ_SKIP_SETUP=1 GCQ_BUILD_DIR=" + build + " GCQ_RUN=" + dir + "/run GCQ_CACHE=" + dir + "/cache";
   const auto r = test::shell(env + " " + std::string(GCQ_SOURCE_DIR) + "/scripts/run.sh --quick");
   ASSERT_EQ(r.code, 0) << r.out.substr(r.out.size() > 4000 ? r.out.size() - 4000 : 0);
-  for (const char* f : {"checkpoint.pt", "eval/report.html", "eval/metrics.json", "predict/predict_heldout.png",
-                        "predict/predict_unseen.png", "inverse/report.html", "plan/report.html", "cann/bump.png"})
+  for (const char* f : {"checkpoint.pt", "eval/report.html", "eval/metrics.json", "predict/predict_heldout_intended.png",
+                        "predict/predict_unseen_intended.png", "predict/predict_unseen.png", "validity.pt", "inverse/report.html", "plan/report.html", "cann/bump.png"})
     EXPECT_TRUE(file_exists(dir + "/run/" + f)) << f;
   EXPECT_TRUE(file_exists(dir + "/cache/gcqnet-v1.pt"));
   EXPECT_NE(r.out.find("reports: " + dir + "/run/eval/report.html"), std::string::npos);
+  // The head fitted first, evaluation and the inverse model report intended actions too.
+  EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")["unseen_worlds"].contains("intended"));
+  EXPECT_TRUE(load_json(dir + "/run/inverse/metrics.json")["unseen_worlds"]["intended"]["blocked_reported"].is_number());
   fs::remove_all(dir);
 }
 

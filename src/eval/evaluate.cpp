@@ -540,7 +540,8 @@ std::string predict_strips(WorldModel& model, const RunConfig& rc, const std::st
     for (int64_t h = 0; h < shown; ++h) tiles.push_back(upscale(to_hwc(pred[e][h]), scale));
     for (int64_t t = 0; t < context + shown; ++t) tiles.push_back(upscale(to_hwc(frames[e][t]), scale));
   }
-  const std::string path = out_dir + (unseen ? "/predict_unseen.png" : "/predict_heldout.png");
+  const std::string path =
+      out_dir + (unseen ? "/predict_unseen" : "/predict_heldout") + (intended ? "_intended.png" : ".png");
   save_png(path, tile(tiles, context + shown, 2));
   return "wrote " + path + ": per episode, top row = decoded context (" + std::to_string(context) +
          " frames) then predictions from the " + (intended ? "intended" : "effective") +
