@@ -227,10 +227,10 @@ TEST(Validity, PredictionFromIntendedActionsFollowsTheHead) {
   fs::remove_all(out);
 }
 
-// validity.weight > 0: the head trains with the model, lives in its checkpoint and config, is
+// validity.joint: the head trains with the model, lives in its checkpoint and config, is
 // what prediction and planning use, and is scored by gcq validity beside the fitted one.
 TEST(Validity, TrainsWithTheModelAndLivesInItsCheckpoint) {
-  const auto cfg = tiny_config({{"validity", {{"weight", 1.0}}}, {"train", {{"steps", 6}}}});
+  const auto cfg = tiny_config({{"validity", {{"joint", true}}}, {"train", {{"steps", 6}}}});
   const auto run = gcq::test::temp_dir("validity_joint");
   train_world_model(cfg, run, false);
   std::ifstream log(run + "/metrics.jsonl");
@@ -257,11 +257,11 @@ TEST(Validity, TrainsWithTheModelAndLivesInItsCheckpoint) {
   // The model's own head stays the one it uses, fitted head or not.
   auto again = load_world_model(run);
   EXPECT_TRUE(again->owns_validity());
-  // Resuming with another head weight is a config change.
+  // Resuming without the head is a config change.
   auto other = cfg;
-  other["validity"]["weight"] = 2.0;
+  other["validity"]["joint"] = false;
   other["train"]["steps"] = 8;
-  EXPECT_NE(error_of([&] { train_world_model(other, run, true); }).find("validity.weight"), std::string::npos);
+  EXPECT_NE(error_of([&] { train_world_model(other, run, true); }).find("validity.joint"), std::string::npos);
   fs::remove_all(run);
   // Without intended actions in the data it cannot learn.
   const auto dir = gcq::test::temp_dir("validity_no_intended");

@@ -522,7 +522,7 @@ std::string predict_strips(WorldModel& model, const RunConfig& rc, const std::st
             "--actions intended: the dataset does not know the intended actions (a folder without intended.npy)");
   GCQ_CHECK(which != "intended" || model.judges_moves(), op,
             "--actions intended needs a model that judges moves: fit its move-validity head (gcq validity --run RUN) or "
-            "train it with validity.weight > 0");
+            "train it with validity.joint");
   const bool intended = which == "intended" || (which == "auto" && data.intended.defined() && model.judges_moves());
   make_dirs(out_dir);
   auto frames = to_chw(data.frames.narrow(0, 0, episodes));

@@ -168,7 +168,7 @@ bool run_has_validity(const std::string& run_dir) {
   if (!file_exists(ckpt)) return false;
   Json cfg = schema().defaults();
   schema().merge(cfg, checkpoint_config(ckpt), ckpt);
-  return run_config(cfg).validity.weight > 0;
+  return run_config(cfg).validity.joint;
 }
 
 ValidityHead load_validity(const std::string& run_dir, const GcqWorldModel& model) {

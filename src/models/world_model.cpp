@@ -177,7 +177,7 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
   GCQ_CHECK(future_actions.dim() == 2 && future_actions.size(0) == B && future_actions.size(1) >= 1, op,
             "future actions must be (B, H) with H >= 1, got " << shape_str(future_actions.sizes()));
   GCQ_CHECK(!intended || validity_, op,
-            "prediction from intended actions needs a move-validity head: train with validity.weight > 0, or fit one "
+            "prediction from intended actions needs a move-validity head: train with validity.joint, or fit one "
             "with gcq validity --run RUN");
   GCQ_CHECK(!intended || !scale_.defined(), op, "prediction from intended actions is not available with a learnable action scale");
   const int64_t H = future_actions.size(1);
@@ -298,7 +298,7 @@ GcqWorldModel build_world_model(const RunConfig& rc) {
   const auto data = make_dataset(rc);
   return GcqWorldModel(backbone_config_for(rc, *data), Codebook(rc.codebook), model_action_map(*data, m), rc.quantizer,
                        WorldModelOptions{m.latent_norm, m.spatial_init, m.codes, m.action_scale == "learnable",
-                                         rc.validity.weight > 0 ? rc.validity.window : 0});
+                                         rc.validity.joint ? rc.validity.window : 0});
 }
 
 torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {

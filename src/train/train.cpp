@@ -121,7 +121,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
             run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
   torch::manual_seed(tr.seed);
   auto model = build_world_model(rc);
-  // With its own move-validity head (validity.weight > 0), the model trains it beside itself:
+  // With its own move-validity head (validity.joint), the model trains it beside itself:
   // a second parameter group at validity.lr, outside the schedule and the gradient clip.
   ValidityHead head = model->owns_validity() ? model->validity() : nullptr;
   std::vector<torch::Tensor> main_params;
@@ -167,9 +167,9 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   GCQ_CHECK(span == T || rc.model.action_scale == "fixed", op,
             "train.clip_span > train.clip needs the fixed action scale (model.action_scale = learnable shifts by actions)");
   GCQ_CHECK(!head || data.intended.defined(), op,
-            "validity.weight > 0: the head learns from intended against effective actions, and the training episodes have "
+            "validity.joint: the head learns from intended against effective actions, and the training episodes have "
             "no intended actions (a dataset folder written without intended.npy)");
-  GCQ_CHECK(!head || span == T, op, "validity.weight > 0 needs consecutive clips (train.clip_span 0)");
+  GCQ_CHECK(!head || span == T, op, "validity.joint needs consecutive clips (train.clip_span 0)");
   const int64_t stay = stay_action(model->quantizer().action_map().displacements());
   const double beta = tr.beta, change_weight = tr.change_weight;
   const double gamma = tr.gamma, action_noise = tr.action_noise;
@@ -242,7 +242,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     ValidityStep judged;
     if (head) {
       judged = validity_step(model, out.latents.detach(), data.intended.index({ep.unsqueeze(1), w_idx}), effective, stay);
-      loss = loss + rc.validity.weight * judged.loss;
+      loss = loss + judged.loss;
     }
     opt.zero_grad();
     loss.backward();

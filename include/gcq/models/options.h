@@ -62,11 +62,11 @@ struct ModelOptions {
 };
 
 // The move-validity head's options (validity.*): its window, and whether it trains with the
-// world model (weight > 0: its loss joins training's, and the head is part of checkpoint.pt)
-// or is fitted after it on frozen codes (gcq validity, into validity.pt).
+// world model (joint: the head is part of the model and of checkpoint.pt) or is fitted after
+// it on frozen codes (gcq validity, into validity.pt).
 struct ValidityConfig {
   int64_t window = 2;
-  double weight = 0.0;
+  bool joint = false;
   double lr = 0.05;
 
   template <class V>
@@ -75,10 +75,10 @@ struct ValidityConfig {
       "radius of the static modules around the agent's site that the head reads (torus units; offsets in "
       "[-window, window) on each axis)",
       int_in(1, 2048));
-    v(weight, "weight",
-      "weight of the head's loss when it trains with the world model (its gradient reaches only the head: it reads "
-      "code indices); 0: fit it after training (gcq validity)",
-      number_in(0, 1e6));
+    v(joint, "joint",
+      "train the head with the world model, on each batch's codes (its loss reaches only the head: it reads code "
+      "indices); false: fit it after training (gcq validity)",
+      boolean());
     v(lr, "lr", "the head's learning rate (Adam), in training and in gcq validity", number_in(0, 10, true));
   }
 };

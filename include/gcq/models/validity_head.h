@@ -8,7 +8,7 @@
 // with signed offsets in [-window, window) on each axis. A sum of votes, not a softmax over
 // them: a wall drawn across two modules is read from both.
 // Learned from the labels the data gives (an intended move whose effective action is a stay
-// was blocked): with the world model (validity.weight > 0: part of its checkpoint) or after
+// was blocked): with the world model (validity.joint: part of its checkpoint) or after
 // it on frozen codes (gcq validity: run/validity.pt).
 #pragma once
 #include <torch/torch.h>

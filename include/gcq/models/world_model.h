@@ -63,7 +63,7 @@ struct WorldModelOptions {
   std::string codes = "fixed";
   bool learnable_scale = false;
   // > 0: the model has its own move-validity head of this window radius, trained with it
-  // (validity.weight > 0) and saved in its checkpoint.
+  // (validity.joint) and saved in its checkpoint.
   int64_t validity_window = 0;
 };
 
