@@ -123,6 +123,10 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
   predict_strips(run, run + "/predict", 2, 3, 4, true);
   auto strip = load_png(run + "/predict/predict_unseen.png");
   EXPECT_GT(strip.size(1), strip.size(0));
+  // A checkpoint without a move-validity head cannot predict from intended actions.
+  EXPECT_NE(gcq::test::error_of([&] { predict_strips(run, run + "/predict", 2, 3, 4, true, "intended"); })
+                .find("/checkpoint.pt has no move-validity head"),
+            std::string::npos);
   fs::remove_all(run);
 }
 

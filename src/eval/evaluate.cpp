@@ -507,6 +507,9 @@ std::string predict_strips(const std::string& run_dir, const std::string& out_di
                            int64_t horizon, bool unseen, const std::string& actions) {
   Json cfg;
   auto model = load_model(run_dir, &cfg);
+  GCQ_CHECK(actions != "intended" || model->judges_moves(), "gcq predict",
+            run_dir << "/checkpoint.pt has no move-validity head and " << run_dir
+                    << "/validity.pt does not exist: --actions intended needs one (gcq validity --run " << run_dir << ")");
   return predict_strips(*model, run_config(cfg), out_dir, episodes, context, horizon, unseen, actions);
 }
 
