@@ -93,7 +93,10 @@ TEST(Validity, LearnsARuleReadAtAnOffsetFromTheSite) {
   EXPECT_EQ(o.blocked_recall, 0.0);
 }
 
-TEST(Validity, FitsOnATrainedRunAndLoadsBack) {
+namespace {
+
+// A tiny maze run's config (2 x 2 static modules on a 4 x 4 torus), with `extra` merged over it.
+Json tiny_config(const Json& extra = Json::object()) {
   Json cfg = schema().defaults();
   schema().merge(cfg,
                  {{"cann", {{"n", 4}}},
@@ -101,6 +104,14 @@ TEST(Validity, FitsOnATrainedRunAndLoadsBack) {
                   {"model", {{"static_modules", 4}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
                   {"train", {{"steps", 4}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}}}},
                  "test");
+  if (!extra.empty()) schema().merge(cfg, extra, "test");
+  return cfg;
+}
+
+}  // namespace
+
+TEST(Validity, FitsOnATrainedRunAndLoadsBack) {
+  const Json cfg = tiny_config();
   const auto run = gcq::test::temp_dir("validity_run");
   train_world_model(cfg, run, false);
   ValidityOptions o;
@@ -129,19 +140,8 @@ TEST(Validity, FitsOnATrainedRunAndLoadsBack) {
   fs::remove_all(run);
 }
 
-namespace {
 
-Json tiny_config(const Json& extra = Json::object()) {
-  Json cfg = schema().defaults();
-  schema().merge(cfg,
-                 {{"cann", {{"n", 4}}},
-                  {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
-                  {"model", {{"static_modules", 4}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
-                  {"train", {{"steps", 4}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}}}},
-                 "test");
-  if (!extra.empty()) schema().merge(cfg, extra, "test");
-  return cfg;
-}
+namespace {
 
 // A head for `model` that judges by its bias alone: log-odds bias[a] for action a anywhere.
 ValidityHead bias_head(const GcqWorldModel& model, const std::vector<double>& bias) {
