@@ -34,6 +34,9 @@ add_library(gcq
   src/cann/cann.cpp
   src/cann/codebook.cpp
   src/quantizers/gcq.cpp
+  src/quantizers/quantizer.cpp
+  src/quantizers/vq.cpp
+  src/quantizers/fsq.cpp
   src/core/checkpoint.cpp
   src/data/maze.cpp
   src/data/dataset.cpp
@@ -93,6 +96,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_dataset.cpp
     tests/test_models.cpp
     tests/test_validity.cpp
+    tests/test_quantizers.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)

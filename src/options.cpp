@@ -17,6 +17,8 @@ const Schema& schema() {
     std::vector<std::string> matchers = {"auto"};
     for (const auto& m : matcher_names()) matchers.push_back(m);
     declare_section<QuantizerOptions>(s, "quantizer", matchers);  // method §4
+    declare_section<VqOptions>(s, "vq");
+    declare_section<FsqOptions>(s, "fsq");
     declare_section<MazeDataOptions>(s, "data", dataset_names());
     declare_section<ModelOptions>(s, "model", backbone_names(), world_model_names());
     declare_section<ValidityConfig>(s, "validity");
@@ -34,6 +36,8 @@ RunConfig run_config(const Json& resolved) {
   rc.codebook.cann = rc.cann;
   rc.actions = read_section<ActionOptions>(resolved, "actions");
   rc.quantizer = read_section<QuantizerOptions>(resolved, "quantizer");
+  rc.vq = read_section<VqOptions>(resolved, "vq");
+  rc.fsq = read_section<FsqOptions>(resolved, "fsq");
   rc.data = read_section<MazeDataOptions>(resolved, "data");
   rc.model = read_section<ModelOptions>(resolved, "model");
   rc.validity = read_section<ValidityConfig>(resolved, "validity");

@@ -8,12 +8,13 @@
 #include "gcq/eval/options.h"
 #include "gcq/models/options.h"
 #include "gcq/quantizers/gcq.h"
+#include "gcq/quantizers/options.h"
 #include "gcq/train/options.h"
 
 namespace gcq {
 
-// All of gcq's options (sections cann, codebook, actions, quantizer, data, model, validity, train,
-// eval).
+// All of gcq's options (sections cann, codebook, actions, quantizer, vq, fsq, data, model,
+// validity, train, eval).
 const Schema& schema();
 
 // A resolved config, typed. `json` keeps the resolved JSON (what run folders save).
@@ -22,6 +23,8 @@ struct RunConfig {
   CodebookConfig codebook;  // codebook.cann is cann
   ActionOptions actions;
   QuantizerOptions quantizer;
+  VqOptions vq;
+  FsqOptions fsq;
   MazeDataOptions data;
   ModelOptions model;
   ValidityConfig validity;
