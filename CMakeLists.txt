@@ -49,6 +49,7 @@ add_library(gcq
   src/models/world_model.cpp
   src/models/model.cpp
   src/models/validity.cpp
+  src/models/tokenizer.cpp
   src/eval/map_metrics.cpp
   src/plan/planner.cpp
   src/plan/code_state.cpp

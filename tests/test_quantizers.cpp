@@ -2,12 +2,16 @@
 // quantizer (shapes, straight-through gradient, indices that decode to the output,
 // determinism in eval mode), and each per-vector quantizer against what it promises: VQ's
 // nearest codes, EMA update, k-means start, dead-code restarts and cosine codebook, FSQ's
-// levels, index layout and surrogate gradient.
+// levels, index layout and surrogate gradient; and the per-frame tokenizer with each of them.
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <set>
 
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/io.h"
+#include "gcq/data/dataset.h"
+#include "gcq/models/tokenizer.h"
 #include "gcq/quantizers/fsq.h"
 #include "gcq/quantizers/quantizer.h"
 #include "gcq/quantizers/vq.h"
@@ -247,4 +251,52 @@ TEST(Quantizers, FsqLevelsIndicesAndGradient) {
   // D != d: projected in and back.
   FiniteScalarQuantizer wide(7, o);
   EXPECT_EQ(wide.quantize(torch::randn({2, 3, 4, 7}), {}).quantized.sizes(), (std::vector<int64_t>{2, 3, 4, 7}));
+}
+
+// The per-frame tokenizer with each quantizer: it learns (the loss falls on a few maze frames),
+// its codes decode to its reconstruction, and its checkpoint gives the same decoding back.
+TEST(Quantizers, TokenizerLearnsWithEveryQuantizerAndRoundTrips) {
+  const auto rc = small_config();
+  const auto data = make_dataset(rc)->training();
+  const auto frames = to_chw(data.frames.narrow(0, 0, 4).narrow(1, 0, 4));  // (4, 4, 3, 16, 16)
+  BackboneConfig b;
+  b.image = 16;
+  b.codes = 4;
+  b.code_dim = 16;
+  b.width = 32;
+  b.depth = 1;
+  b.heads = 2;
+  b.patch = 8;
+  for (const auto& info : quantizer_registry()) {
+    SCOPED_TRACE(info.name);
+    torch::manual_seed(0);
+    Tokenizer tok(b, make_quantizer(info.name, rc, 16, 4));
+    torch::optim::Adam opt(tok->parameters(), torch::optim::AdamOptions(3e-3));
+    tok->train();
+    double first = 0, last = 0;
+    for (int step = 0; step < 40; ++step) {
+      const auto out = tok->forward(frames);
+      const auto loss = tok->loss(out, frames, 0.25);
+      if (step == 0) first = loss.item<double>();
+      last = loss.item<double>();
+      opt.zero_grad();
+      loss.backward();
+      opt.step();
+    }
+    EXPECT_LT(last, 0.8 * first) << first << " -> " << last;
+    tok->eval();
+    torch::NoGradGuard no_grad;
+    const auto out = tok->forward(frames);
+    const auto codes = tok->encode_indices(frames);
+    EXPECT_TRUE(torch::equal(codes, out.quant.indices));
+    EXPECT_TRUE(torch::allclose(tok->decode_indices(codes), out.frames, 1e-5, 1e-5));
+    const auto path = gcq::test::temp_dir("tokenizer_" + info.name) + ".pt";
+    save_checkpoint(path, *tok, nullptr, {40, rc.json, {}});
+    torch::manual_seed(1);
+    Tokenizer back(b, make_quantizer(info.name, rc, 16, 4));
+    load_checkpoint(path, *back, nullptr);
+    back->eval();
+    EXPECT_TRUE(torch::allclose(back->decode_indices(codes), out.frames, 1e-6, 1e-6));
+    std::remove(path.c_str());
+  }
 }
