@@ -50,6 +50,7 @@ add_library(gcq
   src/models/model.cpp
   src/models/validity.cpp
   src/models/tokenizer.cpp
+  src/models/two_stage.cpp
   src/eval/map_metrics.cpp
   src/plan/planner.cpp
   src/plan/code_state.cpp

@@ -178,7 +178,7 @@ struct Command {
 
 // actions.* is not a world-model option: the world model builds its action map from the
 // dataset's moves and model.static_modules / model.moving_modules.
-const std::vector<std::string> kRunSections = {"cann", "codebook", "quantizer", "data", "model", "validity", "train", "eval"};
+const std::vector<std::string> kRunSections = {"cann", "codebook", "quantizer", "vq", "fsq", "data", "model", "validity", "baseline", "train", "eval"};
 
 struct CannCommand : Command {
   ConfigFlags flags{"gcq cann", {"cann"}, "it simulates the CANN alone"};

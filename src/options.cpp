@@ -22,6 +22,7 @@ const Schema& schema() {
     declare_section<MazeDataOptions>(s, "data", dataset_names());
     declare_section<ModelOptions>(s, "model", backbone_names(), world_model_names());
     declare_section<ValidityConfig>(s, "validity");
+    declare_section<BaselineOptions>(s, "baseline");
     declare_section<TrainOptions>(s, "train");
     declare_section<EvalOptions>(s, "eval");
     return s;
@@ -41,6 +42,7 @@ RunConfig run_config(const Json& resolved) {
   rc.data = read_section<MazeDataOptions>(resolved, "data");
   rc.model = read_section<ModelOptions>(resolved, "model");
   rc.validity = read_section<ValidityConfig>(resolved, "validity");
+  rc.baseline = read_section<BaselineOptions>(resolved, "baseline");
   rc.train = read_section<TrainOptions>(resolved, "train");
   rc.eval = read_section<EvalOptions>(resolved, "eval");
   rc.json = resolved;

@@ -6,12 +6,14 @@
 #include <gtest/gtest.h>
 
 #include <filesystem>
+#include <fstream>
 #include <set>
 
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/io.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/models/model.h"
+#include "gcq/train/train.h"
 #include "test_util.h"
 
 using namespace gcq;
@@ -186,5 +188,54 @@ TEST(Evaluation, KnownAnswersOfAPerfectAndARepeatingModel) {
   EXPECT_GE(g["codes_used"].get<int64_t>(), 1);
   RunConfig bad = rc;
   bad.model.kind = "none";
-  EXPECT_NE(error_of([&] { make_world_model(bad); }).find("model.kind must be one of 'gcq', got 'none'"), std::string::npos);
+  EXPECT_NE(error_of([&] { make_world_model(bad); }).find("model.kind must be one of 'gcq', 'vq-unet', 'vq-transformer', got 'none'"), std::string::npos);
+}
+
+// The two-stage baselines train through train_world_model: the tokenizer first, then the
+// dynamics on its frozen codes (the tokenizer no longer changes), with checkpoints that
+// resume to the same run, and they evaluate through the interface.
+TEST(TwoStage, TrainsInTwoStagesResumesAndEvaluates) {
+  for (const std::string kind : {"vq-unet", "vq-transformer"}) {
+    SCOPED_TRACE(kind);
+    auto rc = small_config(kind);
+    Json cfg = rc.json;
+    schema().merge(cfg,
+                   {{"train", {{"steps", 8}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}, {"checkpoint_every", 3}}},
+                    {"baseline", {{"tokenizer_steps", 4}, {"width", 16}, {"heads", 2}, {"depth", 1}, {"channels", 8}}},
+                    {"vq", {{"codes", 32}}}},
+                   "test");
+    const auto run = gcq::test::temp_dir("two_stage_" + kind), cut = run + "_cut";
+    train_world_model(cfg, run, false, 4);  // stage one only
+    auto after_one = load_model(run);
+    train_world_model(cfg, run, true);
+    std::vector<Json> lines;
+    std::ifstream in(run + "/metrics.jsonl");
+    for (std::string l; std::getline(in, l);) lines.push_back(Json::parse(l));
+    ASSERT_EQ(lines.size(), 4u);
+    EXPECT_EQ(lines[0]["stage"], "tokenizer");
+    EXPECT_TRUE(lines[0].contains("codes_used"));
+    EXPECT_EQ(lines[3]["stage"], "dynamics");
+    // Interrupted after step 5 (in stage two) and resumed: the same final weights.
+    train_world_model(cfg, cut, false, 5);
+    train_world_model(cfg, cut, true);
+    auto a = load_model(run), b = load_model(cut);
+    for (const auto& p : a->module().named_parameters())
+      EXPECT_TRUE(torch::equal(p.value(), b->module().named_parameters()[p.key()])) << p.key();
+    EXPECT_EQ(a->name(), kind);
+    // Stage two leaves the tokenizer exactly as stage one did; the dynamics model moved.
+    bool dynamics_moved = false;
+    for (const auto& p : a->module().named_parameters()) {
+      const bool same = torch::equal(p.value(), after_one->module().named_parameters()[p.key()]);
+      if (p.key().rfind("tokenizer.", 0) == 0) EXPECT_TRUE(same) << p.key();
+      else dynamics_moved = dynamics_moved || !same;
+    }
+    EXPECT_TRUE(dynamics_moved);
+    const auto ds = make_dataset(run_config(cfg));
+    auto eval = run_config(cfg).eval;
+    const auto m = evaluate_set(*a, eval, *ds, true);
+    EXPECT_EQ(m["psnr_p"].size(), static_cast<size_t>(eval.horizon));
+    EXPECT_FALSE(m.contains("map"));
+    fs::remove_all(run);
+    fs::remove_all(cut);
+  }
 }

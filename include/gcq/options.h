@@ -14,7 +14,7 @@
 namespace gcq {
 
 // All of gcq's options (sections cann, codebook, actions, quantizer, vq, fsq, data, model,
-// validity, train, eval).
+// validity, baseline, train, eval).
 const Schema& schema();
 
 // A resolved config, typed. `json` keeps the resolved JSON (what run folders save).
@@ -28,6 +28,7 @@ struct RunConfig {
   MazeDataOptions data;
   ModelOptions model;
   ValidityConfig validity;
+  BaselineOptions baseline;
   TrainOptions train;
   EvalOptions eval;
   Json json;

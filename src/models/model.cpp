@@ -1,24 +1,31 @@
 // The registry of world models, and loading a run folder's model.
 #include "gcq/models/model.h"
 
-#include "gcq/models/validity.h"
-
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
 #include "gcq/core/config.h"
 #include "gcq/core/io.h"
+#include "gcq/models/two_stage.h"
+#include "gcq/models/validity.h"
 
 namespace gcq {
 
 namespace {
 
 std::unique_ptr<WorldModel> make_gcq(const RunConfig& config) { return std::make_unique<GcqWorld>(build_world_model(config)); }
+std::unique_ptr<WorldModel> make_vq_unet(const RunConfig& config) { return std::make_unique<TwoStageWorld>("vq-unet", config); }
+std::unique_ptr<WorldModel> make_vq_transformer(const RunConfig& config) {
+  return std::make_unique<TwoStageWorld>("vq-transformer", config);
+}
 
 }  // namespace
 
 const std::vector<WorldModelInfo>& world_model_registry() {
   static const std::vector<WorldModelInfo> registry = {
       {"gcq", "GCQ (method §4-6): one action-conditioned match of the clip against CANN bump codes", make_gcq},
+      {"vq-unet", "two-stage baseline: a per-frame tokenizer (baseline.quantizer), then a UNet on its code grid", make_vq_unet},
+      {"vq-transformer", "two-stage baseline: a per-frame tokenizer, then a causal Transformer over code and action tokens",
+       make_vq_transformer},
   };
   return registry;
 }

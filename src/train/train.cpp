@@ -12,6 +12,8 @@
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/data/dataset.h"
+#include "gcq/models/two_stage.h"
+#include "gcq/quantizers/quantizer.h"
 #include "gcq/eval/metrics.h"
 
 namespace gcq {
@@ -110,6 +112,139 @@ static ValidityStep validity_step(GcqWorldModel& model, const torch::Tensor& lat
   return r;
 }
 
+// The config sections a checkpoint's run must share with the config it resumes with.
+const std::vector<std::string> kResumeSections = {"cann", "codebook", "model", "data", "train", "quantizer",
+                                                  "validity", "baseline", "vq", "fsq"};
+
+// Starts a run folder, or resumes its checkpoint (whose config must match): the step reached
+// into *step. Returns true when the run had already reached train.steps (nothing to train).
+bool open_run(const Json& cfg, const std::string& run_dir, bool resume, torch::nn::Module& model,
+              torch::optim::Optimizer& opt, MetricsLog& log, int64_t* step) {
+  const char* op = "gcq train";
+  const std::string ckpt = run_dir + "/checkpoint.pt";
+  *step = 0;
+  if (!resume) {
+    save_json(run_dir + "/config.json", cfg);
+    std::remove((run_dir + "/metrics.jsonl").c_str());
+    return false;
+  }
+  GCQ_CHECK(file_exists(ckpt), op, ckpt << ": no checkpoint to resume from (run without --resume to start)");
+  Json saved = schema().defaults();  // options added since the checkpoint was written take their defaults
+  schema().merge(saved, checkpoint_config(ckpt), ckpt);
+  auto diffs = config_differences(saved, cfg, kResumeSections);
+  if (!diffs.empty()) {
+    std::string all;
+    for (const auto& d : diffs) all += "\n  " + d;
+    fail(op, ckpt + ": the checkpoint was written with another config (checkpoint vs now):" + all);
+  }
+  *step = load_checkpoint(ckpt, model, &opt).step;
+  if (*step >= run_config(cfg).train.steps) return true;
+  log.truncate_after(*step);
+  return false;
+}
+
+// The two-stage baselines (models/two_stage.h) through the same run folders, checkpoints,
+// resume and metrics: the first baseline.tokenizer_steps steps train the tokenizer (frames
+// reconstructed one by one: MSE, commitment, codebook loss), the rest the dynamics model on
+// the frozen tokenizer's codes (cross-entropy of each next frame's codes, teacher-forced).
+// Each stage has its own warm-up and cosine schedule.
+TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
+  const char* op = "gcq train";
+  const RunConfig rc = run_config(cfg);
+  const TrainOptions& tr = rc.train;
+  auto world = make_world_model(rc);
+  auto* two = dynamic_cast<TwoStageWorld*>(world.get());
+  GCQ_CHECK(two, op, "model.kind '" << rc.model.kind << "' has no trainer");
+  auto tokenizer = two->tokenizer();
+  // One optimizer, a group per stage: the group not training has learning rate 0, so the
+  // tokenizer stays exactly as stage one left it (Adam's momentum would move it otherwise).
+  torch::optim::Adam opt(tokenizer->parameters(), torch::optim::AdamOptions(tr.lr));
+  opt.add_param_group(torch::optim::OptimizerParamGroup(two->dynamics().parameters(),
+                                                        std::make_unique<torch::optim::AdamOptions>(tr.lr)));
+  MetricsLog log(run_dir + "/metrics.jsonl");
+  int64_t step = 0;
+  if (open_run(cfg, run_dir, resume, world->module(), opt, log, &step)) {
+    TrainSummary done;
+    done.step = step;
+    done.already_finished = true;
+    return done;
+  }
+  const auto dataset = make_dataset(rc);
+  const auto data = dataset->training();
+  const int64_t steps = tr.steps, B = tr.batch, T = tr.clip, E = data.episodes(), L = data.steps();
+  GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
+  GCQ_CHECK(tr.clip_span == 0 || tr.clip_span == T, op, "the two-stage models train on consecutive clips (train.clip_span 0)");
+  const int64_t first_stage = std::min(rc.baseline.tokenizer_steps, steps);
+  std::cerr << "gcq train: " << world->label() << ", " << parameter_count(*tokenizer) << " tokenizer + "
+            << parameter_count(two->dynamics()) << " dynamics parameters; " << first_stage << " tokenizer steps, then "
+            << steps - first_stage << " dynamics steps of " << B << " clips x " << T << " frames"
+            << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string()) << "\n";
+  TrainSummary summary;
+  ProgressBar bar(steps, step);
+  std::vector<torch::Tensor> window_codes;
+  const auto t0 = std::chrono::steady_clock::now();
+  while (step < steps) {
+    const bool tokenizing = step < first_stage;
+    TrainOptions stage = tr;
+    stage.steps = tokenizing ? first_stage : steps - first_stage;
+    const double lr = lr_at(stage, tokenizing ? step : step - first_stage);
+    static_cast<torch::optim::AdamOptions&>(opt.param_groups()[0].options()).lr(tokenizing ? lr : 0.0);
+    static_cast<torch::optim::AdamOptions&>(opt.param_groups()[1].options()).lr(tokenizing ? 0.0 : lr);
+    auto ep = torch::randint(E, {B}, torch::kInt64);
+    auto start = torch::randint(L - T + 1, {B}, torch::kInt64);
+    auto t_idx = start.unsqueeze(1) + torch::arange(T, torch::kInt64).unsqueeze(0);
+    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                   // (B, T, 3, H, W)
+    auto a = data.actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)});      // (B, T-1)
+    torch::Tensor loss, frames;
+    if (tokenizing) {
+      tokenizer->train();
+      const auto out = tokenizer->forward(x);
+      loss = tokenizer->loss(out, x, tr.beta);
+      frames = out.frames.detach();
+      window_codes.push_back(out.quant.indices.detach().cpu());
+    } else {
+      tokenizer->eval();
+      two->dynamics().train();
+      loss = two->dynamics_loss(tokenizer->encode_indices(x), a);
+    }
+    opt.zero_grad();
+    loss.backward();
+    torch::nn::utils::clip_grad_norm_(world->module().parameters(), tr.grad_clip);
+    opt.step();
+    ++step;
+    if (step % tr.log_every == 0 || step == steps || step == first_stage) {
+      const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      summary.loss = loss.item<double>();
+      Json line = {{"step", step}, {"stage", tokenizing ? "tokenizer" : "dynamics"}, {"loss", summary.loss},
+                   {"lr", lr}, {"seconds", secs}};
+      if (tokenizing) {
+        summary.psnr = psnr(frames.flatten(0, 1), x.flatten(0, 1)).mean().item<double>();
+        const auto counts = torch::bincount(torch::cat(window_codes).flatten(), {}, tokenizer->quantizer().codebook_size());
+        const auto usage = usage_stats(counts);
+        window_codes.clear();
+        line["psnr"] = summary.psnr;
+        line["codes_used"] = usage.used;
+        line["code_perplexity"] = usage.perplexity;
+        line["dead_codes"] = usage.dead;
+      }
+      log.append(line);
+      char stats[128];
+      std::snprintf(stats, sizeof stats, "%s loss %.4f", tokenizing ? "tokenizer" : "dynamics", summary.loss);
+      bar.update(step, stats, static_cast<double>(B));
+    }
+    const bool stop = stop_at > 0 && step >= stop_at;
+    if (step % tr.checkpoint_every == 0 || step == steps || step == first_stage || stop) {
+      save_checkpoint(run_dir + "/checkpoint.pt", world->module(), &opt, {step, cfg, {}});
+      if (tokenizing) write_samples(run_dir + "/samples.png", x, frames);
+    }
+    if (stop) break;
+  }
+  bar.finish();
+  summary.step = step;
+  summary.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return summary;
+}
+
 TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
   const char* op = "gcq train";
   torch::AutoGradMode enable_grad(true);  // whatever guard the caller holds
@@ -120,6 +255,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   GCQ_CHECK(resume || !file_exists(ckpt), op,
             run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
   torch::manual_seed(tr.seed);
+  if (rc.model.kind != "gcq") return train_two_stage(cfg, run_dir, resume, stop_at);
   auto model = build_world_model(rc);
   // With its own move-validity head (validity.joint), the model trains it beside itself:
   // a second parameter group at validity.lr, outside the schedule and the gradient clip.
@@ -133,27 +269,11 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
         head->parameters(), std::make_unique<torch::optim::AdamOptions>(rc.validity.lr)));
   MetricsLog log(run_dir + "/metrics.jsonl");
   int64_t step = 0;
-  if (resume) {
-    GCQ_CHECK(file_exists(ckpt), op, ckpt << ": no checkpoint to resume from (run without --resume to start)");
-    Json saved = schema().defaults();  // options added since the checkpoint was written take their defaults
-    schema().merge(saved, checkpoint_config(ckpt), ckpt);
-    auto diffs = config_differences(saved, cfg, {"cann", "codebook", "model", "data", "train", "quantizer", "validity"});
-    if (!diffs.empty()) {
-      std::string all;
-      for (const auto& d : diffs) all += "\n  " + d;
-      fail(op, ckpt + ": the checkpoint was written with another config (checkpoint vs now):" + all);
-    }
-    step = load_checkpoint(ckpt, *model, &opt).step;
-    if (step >= tr.steps) {
-      TrainSummary done;
-      done.step = step;
-      done.already_finished = true;
-      return done;
-    }
-    log.truncate_after(step);
-  } else {
-    save_json(run_dir + "/config.json", cfg);
-    std::remove((run_dir + "/metrics.jsonl").c_str());
+  if (open_run(cfg, run_dir, resume, *model, opt, log, &step)) {
+    TrainSummary done;
+    done.step = step;
+    done.already_finished = true;
+    return done;
   }
 
   const auto dataset = make_dataset(rc);

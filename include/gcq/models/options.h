@@ -83,4 +83,32 @@ struct ValidityConfig {
   }
 };
 
+// The two-stage baselines' options (baseline.*): a per-frame tokenizer (the model.* backbone
+// with a per-vector quantizer), then a dynamics model on its frozen codes (models/two_stage.h).
+struct BaselineOptions {
+  std::string quantizer = "vq";
+  int64_t tokenizer_steps = 600;
+  int64_t channels = 64;
+  int64_t action_dim = 16;
+  int64_t width = 128;
+  int64_t depth = 2;
+  int64_t heads = 4;
+  int64_t context = 8;
+
+  template <class V>
+  void visit(V& v) {
+    v(quantizer, "quantizer", "the tokenizer's quantizer: vq or fsq (their options: vq.*, fsq.*)", one_of({"vq", "fsq"}));
+    v(tokenizer_steps, "tokenizer_steps",
+      "the first this many of train.steps train the tokenizer (stage one); the rest train the dynamics model on its "
+      "frozen codes",
+      int_in(1, 100000000));
+    v(channels, "channels", "vq-unet: channels of the UNet", int_in(4, 4096));
+    v(action_dim, "action_dim", "the action embedding's size (vq-unet: tiled over the grid; both models)", int_in(1, 4096));
+    v(width, "width", "vq-transformer: token width", int_in(8, 4096));
+    v(depth, "depth", "vq-transformer: blocks", int_in(1, 64));
+    v(heads, "heads", "vq-transformer: attention heads", int_in(1, 64));
+    v(context, "context", "vq-transformer: frames of history it attends to (older ones are dropped)", int_in(1, 4096));
+  }
+};
+
 }  // namespace gcq

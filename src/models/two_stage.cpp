@@ -1,0 +1,192 @@
+// The two-stage world models: tokenizer, then a UNet or a causal Transformer on its codes.
+#include "gcq/models/two_stage.h"
+
+#include <cmath>
+
+#include "gcq/core/common.h"
+#include "gcq/data/dataset.h"
+#include "gcq/models/world_model.h"
+
+namespace gcq {
+
+namespace {
+
+int64_t square_side(int64_t modules, const char* op) {
+  const auto g = static_cast<int64_t>(std::lround(std::sqrt(static_cast<double>(modules))));
+  GCQ_CHECK(g * g == modules, op, "the code grid must be square (model.static_modules + model.moving_modules = "
+                                      << modules << " is not a square number)");
+  return g;
+}
+
+// Actions (B, t) tiled over a g x g grid: (B t, E, g, g).
+torch::Tensor tiled(torch::nn::Embedding& embed, const torch::Tensor& actions, int64_t g) {
+  auto e = embed->forward(actions.reshape({-1}));  // (B t, E)
+  return e.view({e.size(0), e.size(1), 1, 1}).expand({e.size(0), e.size(1), g, g});
+}
+
+// One pre-norm Transformer block with an additive attention mask.
+struct MaskedBlockImpl : torch::nn::Module {
+  MaskedBlockImpl(int64_t width, int64_t heads) : heads(heads) {
+    n1 = register_module("norm1", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
+    qkv = register_module("qkv", torch::nn::Linear(width, 3 * width));
+    proj = register_module("proj", torch::nn::Linear(width, width));
+    n2 = register_module("norm2", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
+    fc1 = register_module("fc1", torch::nn::Linear(width, 2 * width));
+    fc2 = register_module("fc2", torch::nn::Linear(2 * width, width));
+  }
+  torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& mask) {  // x (B, N, W), mask (N, N) additive
+    const int64_t B = x.size(0), N = x.size(1), W = x.size(2), dh = W / heads;
+    auto h = qkv->forward(n1->forward(x)).view({B, N, 3, heads, dh}).permute({2, 0, 3, 1, 4});  // (3, B, h, N, dh)
+    auto att = torch::softmax(torch::matmul(h[0], h[1].transpose(-1, -2)) / std::sqrt(double(dh)) + mask, -1);
+    auto y = torch::matmul(att, h[2]).permute({0, 2, 1, 3}).reshape({B, N, W});
+    auto z = x + proj->forward(y);
+    return z + fc2->forward(torch::gelu(fc1->forward(n2->forward(z))));
+  }
+  int64_t heads;
+  torch::nn::LayerNorm n1{nullptr}, n2{nullptr};
+  torch::nn::Linear qkv{nullptr}, proj{nullptr}, fc1{nullptr}, fc2{nullptr};
+};
+TORCH_MODULE(MaskedBlock);
+
+}  // namespace
+
+LatentUNetImpl::LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t modules, int64_t actions, int64_t C,
+                               int64_t E)
+    : quantizer_(std::move(quantizer)) {
+  const char* op = "gcq::LatentUNet";
+  grid_ = square_side(modules, op);
+  K_ = quantizer_->codebook_size();
+  const int64_t D = quantizer_->dim(), groups = C % 8 == 0 ? 8 : 1;
+  using torch::nn::Conv2dOptions;
+  action_ = register_module("action", torch::nn::Embedding(actions, E));
+  in_ = register_module("in", torch::nn::Conv2d(Conv2dOptions(D + E, C, 1)));
+  enc_ = register_module("enc", torch::nn::Conv2d(Conv2dOptions(C, C, 3).padding(1)));
+  down_ = register_module("down", torch::nn::Conv2d(Conv2dOptions(C, 2 * C, 3).stride(2).padding(1)));
+  mid_ = register_module("mid", torch::nn::Conv2d(Conv2dOptions(2 * C + E, 2 * C, 3).padding(1)));
+  up_ = register_module("up", torch::nn::Conv2d(Conv2dOptions(2 * C + C, C, 3).padding(1)));
+  out_ = register_module("out", torch::nn::Conv2d(Conv2dOptions(C, K_, 1)));
+  n1_ = register_module("norm1", torch::nn::GroupNorm(groups, C));
+  n2_ = register_module("norm2", torch::nn::GroupNorm(groups, C));
+  n3_ = register_module("norm3", torch::nn::GroupNorm(groups, 2 * C));
+  n4_ = register_module("norm4", torch::nn::GroupNorm(groups, C));
+}
+
+torch::Tensor LatentUNetImpl::forward(const torch::Tensor& codes, const torch::Tensor& actions) {
+  GCQ_CHECK(codes.dim() == 3 && codes.size(2) == grid_ * grid_ && actions.dim() == 2 &&
+                actions.sizes() == codes.sizes().slice(0, 2),
+            "gcq::LatentUNet", "expected codes (B, t, " << grid_ * grid_ << ") and actions (B, t), got "
+                                                        << shape_str(codes.sizes()) << " and " << shape_str(actions.sizes()));
+  const int64_t B = codes.size(0), t = codes.size(1), g = grid_;
+  torch::Tensor z;
+  {
+    torch::NoGradGuard no_grad;  // the tokenizer's codes are frozen in stage two
+    z = quantizer_->decode(codes).reshape({B * t, g, g, -1}).permute({0, 3, 1, 2});  // (B t, D, g, g)
+  }
+  const auto a = tiled(action_, actions, g);
+  auto x = torch::silu(n1_->forward(in_->forward(torch::cat({z, a}, 1))));
+  auto skip = torch::silu(n2_->forward(enc_->forward(x)));
+  auto h = down_->forward(skip);  // (B t, 2C, ceil(g/2), ceil(g/2))
+  h = torch::silu(n3_->forward(mid_->forward(torch::cat({h, tiled(action_, actions, h.size(2))}, 1))));
+  h = torch::nn::functional::interpolate(
+      h, torch::nn::functional::InterpolateFuncOptions().size(std::vector<int64_t>{g, g}).mode(torch::kNearest));
+  h = torch::silu(n4_->forward(up_->forward(torch::cat({h, skip}, 1))));
+  return out_->forward(h).permute({0, 2, 3, 1}).reshape({B, t, g * g, K_});
+}
+
+CodeTransformerImpl::CodeTransformerImpl(int64_t K, int64_t M, int64_t A, int64_t width, int64_t depth, int64_t heads,
+                                         int64_t context)
+    : K_(K), M_(M), width_(width), heads_(heads), context_(context) {
+  GCQ_CHECK(width % heads == 0, "gcq::CodeTransformer", "baseline.width = " << width << " must be a multiple of baseline.heads = " << heads);
+  code_ = register_module("code", torch::nn::Embedding(K, width));
+  action_ = register_module("action", torch::nn::Embedding(A, width));
+  slot_ = register_parameter("slot", 0.02 * torch::randn({M + 1, width}));
+  frame_ = register_parameter("frame", 0.02 * torch::randn({context, width}));
+  blocks_ = register_module("blocks", torch::nn::ModuleList());
+  for (int64_t i = 0; i < depth; ++i) blocks_->push_back(MaskedBlock(width, heads));
+  norm_ = register_module("norm", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
+  head_ = register_module("head", torch::nn::Linear(width, K));
+}
+
+torch::Tensor CodeTransformerImpl::forward(const torch::Tensor& codes, const torch::Tensor& actions) {
+  GCQ_CHECK(codes.dim() == 3 && codes.size(2) == M_ && actions.dim() == 2 && actions.sizes() == codes.sizes().slice(0, 2),
+            "gcq::CodeTransformer", "expected codes (B, t, " << M_ << ") and actions (B, t), got "
+                                                            << shape_str(codes.sizes()) << " and " << shape_str(actions.sizes()));
+  const int64_t B = codes.size(0), t = codes.size(1), S = M_ + 1;
+  // Frames beyond the window are answered from windows of their own, so that every output
+  // sees at most `context` frames, as in a rollout.
+  if (t > context_) {
+    std::vector<torch::Tensor> parts = {forward(codes.narrow(1, 0, context_), actions.narrow(1, 0, context_))};
+    for (int64_t f = context_; f < t; ++f)
+      parts.push_back(forward(codes.narrow(1, f - context_ + 1, context_), actions.narrow(1, f - context_ + 1, context_))
+                          .narrow(1, context_ - 1, 1));
+    return torch::cat(parts, 1);
+  }
+  auto tokens = torch::cat({code_->forward(codes), action_->forward(actions).unsqueeze(2)}, 2);  // (B, t, M + 1, W)
+  tokens = tokens + slot_.view({1, 1, S, width_}) + frame_.narrow(0, 0, t).view({1, t, 1, width_});
+  auto x = tokens.view({B, t * S, width_});
+  // Block-causal: a token sees every token of its own frame and of the frames before.
+  const auto frame_of = torch::arange(t * S, torch::kInt64).div(S, "floor");
+  const auto mask = torch::where(frame_of.unsqueeze(0) <= frame_of.unsqueeze(1), torch::zeros({}), torch::full({}, -1e9))
+                        .to(x.device());
+  for (const auto& block : *blocks_) x = block->as<MaskedBlockImpl>()->forward(x, mask);
+  x = norm_->forward(x).view({B, t, S, width_}).narrow(2, 0, M_);  // the code positions
+  return head_->forward(x);                                          // (B, t, M, K)
+}
+
+TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc) : kind_(kind) {
+  const char* op = "gcq::TwoStageWorld";
+  const auto data = make_dataset(rc);
+  auto backbone = backbone_config(rc);
+  const int64_t M = backbone.codes, A = static_cast<int64_t>(data->action_names().size());
+  auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);
+  net_ = std::make_shared<torch::nn::Module>();
+  tokenizer_ = net_->register_module("tokenizer", Tokenizer(backbone, quantizer));
+  const auto& b = rc.baseline;
+  if (kind == "vq-unet") {
+    dynamics_ = std::make_shared<LatentUNetImpl>(quantizer, M, A, b.channels, b.action_dim);
+  } else {
+    GCQ_CHECK(kind == "vq-transformer", op, "unknown two-stage model '" << kind << "'");
+    dynamics_ = std::make_shared<CodeTransformerImpl>(quantizer->codebook_size(), M, A, b.width, b.depth, b.heads, b.context);
+  }
+  net_->register_module("dynamics", dynamics_);
+}
+
+std::string TwoStageWorld::label() const { return kind_ == "vq-unet" ? "VQ+UNet" : "VQ+Transformer"; }
+
+torch::Tensor TwoStageWorld::reconstruct(const torch::Tensor& frames, const torch::Tensor&) {
+  return tokenizer_->forward(frames).frames;
+}
+
+torch::Tensor TwoStageWorld::predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                                     const torch::Tensor& future_actions) {
+  const char* op = "gcq::TwoStageWorld::predict";
+  GCQ_CHECK(context_frames.dim() == 5 && context_frames.size(1) >= 1, op,
+            "context frames must be (B, L, C, H, W) with L >= 1, got " << shape_str(context_frames.sizes()));
+  const int64_t B = context_frames.size(0), L = context_frames.size(1);
+  GCQ_CHECK(context_actions.dim() == 2 && context_actions.size(0) == B && context_actions.size(1) == L - 1 &&
+                future_actions.dim() == 2 && future_actions.size(0) == B && future_actions.size(1) >= 1,
+            op, "expected context actions (B, L-1) and future actions (B, H >= 1), got "
+                    << shape_str(context_actions.sizes()) << " and " << shape_str(future_actions.sizes()));
+  torch::NoGradGuard no_grad;
+  const int64_t H = future_actions.size(1), C = dynamics_->context();
+  auto codes = tokenizer_->encode_indices(context_frames);                                          // (B, L, M)
+  auto actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1);  // (B, L+H-1)
+  std::vector<torch::Tensor> predicted;
+  for (int64_t h = 0; h < H; ++h) {
+    const int64_t now = L + h;  // frames known so far; the next is predicted from the last C of them
+    const int64_t first = std::max<int64_t>(0, now - C);
+    auto logits = dynamics_->forward(codes.narrow(1, first, now - first), actions.narrow(1, first, now - first));
+    auto next = logits.select(1, logits.size(1) - 1).argmax(-1).unsqueeze(1);  // (B, 1, M)
+    predicted.push_back(next);
+    codes = torch::cat({codes, next}, 1);
+  }
+  return tokenizer_->decode_indices(torch::cat(predicted, 1));
+}
+
+torch::Tensor TwoStageWorld::dynamics_loss(const torch::Tensor& codes, const torch::Tensor& actions) {
+  const int64_t T = codes.size(1);
+  auto logits = dynamics_->forward(codes.narrow(1, 0, T - 1), actions);  // (B, T-1, M, K)
+  return torch::nn::functional::cross_entropy(logits.reshape({-1, logits.size(-1)}), codes.narrow(1, 1, T - 1).reshape({-1}));
+}
+
+}  // namespace gcq
