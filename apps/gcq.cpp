@@ -312,9 +312,14 @@ struct EvalCommand : Command {
         if (s.contains(h))
           std::cout << " | H=" << h + 3 << ": PSNRp " << gcq::fmt(s[h]["psnr_p"].get<double>(), 2) << " dB"
                     << figures(s[h], "", "_p") << " (repeat last frame: " << gcq::fmt(s[h]["repeat_last_psnr_p"].get<double>(), 2)
-                    << " dB" << figures(s[h], "repeat_last_", "_p") << ")";
-      std::cout << " | map: moves exact " << gcq::fmt(100 * s["map"]["moves_exact"].get<double>(), 1) << "%, stays exact "
-                << gcq::fmt(100 * s["map"]["stays_exact"].get<double>(), 1) << "%\n";
+                    << " dB" << figures(s[h], "repeat_last_", "_p") << ")"
+                    << (s.contains("intended") ? " (intended actions: " + gcq::fmt(s[h]["intended_psnr_p"].get<double>(), 2) +
+                                                     " dB" + figures(s[h], "intended_", "_p") + ")"
+                                               : std::string());
+      if (s.contains("map"))  // the GCQ codes' figures
+        std::cout << " | map: moves exact " << gcq::fmt(100 * s["map"]["moves_exact"].get<double>(), 1) << "%, stays exact "
+                  << gcq::fmt(100 * s["map"]["stays_exact"].get<double>(), 1) << "%";
+      std::cout << "\n";
     }
     std::fflush(stdout);
     std::cout << "(PSNR: " << m["psnr"].get<std::string>() << ") -> " << dir << "/metrics.json\n";

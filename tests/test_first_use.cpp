@@ -165,5 +165,26 @@ TEST(ErrorLine, TheProgramPrintsOneLineNamingTheCommand) {
   fs::remove_all(dir);
 }
 
+// The two-stage baselines through the commands: gcq train --model.kind, then gcq eval (no
+// map figures: they are GCQ's), and gcq plan refuses them (planning reads GCQ codes).
+TEST(FirstUse, TwoStageBaselinesTrainAndEvaluateThroughTheCommands) {
+  const auto dir = temp_dir("two_stage_cli");
+  const auto cfg = write_tiny_config(dir);
+  for (const std::string kind : {"vq-unet", "vq-transformer"}) {
+    const auto run = dir + "/" + kind;
+    auto r = gcq_cli("train --config " + cfg + " --run " + run + " --model.kind " + kind +
+                     " --baseline.tokenizer_steps 2 --baseline.width 16 --baseline.heads 2 --baseline.channels 8");
+    ASSERT_EQ(r.code, 0) << r.out;
+    r = gcq_cli("eval --run " + run + " --eval.fd false");
+    ASSERT_EQ(r.code, 0) << r.out;
+    EXPECT_EQ(r.out.find("map: moves exact"), std::string::npos) << r.out;
+    EXPECT_TRUE(file_exists(run + "/eval/report.html"));
+    r = gcq_cli("plan --run " + run + " --pairs 1 --planner map");
+    EXPECT_NE(r.code, 0);
+    EXPECT_NE(r.out.find("has no GCQ codes"), std::string::npos) << r.out;
+  }
+  fs::remove_all(dir);
+}
+
 }  // namespace
 }  // namespace gcq

@@ -137,6 +137,10 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc) : kin
   const char* op = "gcq::TwoStageWorld";
   const auto data = make_dataset(rc);
   auto backbone = backbone_config(rc);
+  // The codes per frame: baseline.codes, or one per patch (the model.* split into static and
+  // moving modules is GCQ's).
+  const int64_t side = backbone.name == "resnet" ? backbone.image >> backbone.stages : backbone.image / backbone.patch;
+  backbone.codes = rc.baseline.codes > 0 ? rc.baseline.codes : std::max<int64_t>(1, side * side);
   const int64_t M = backbone.codes, A = static_cast<int64_t>(data->action_names().size());
   auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);
   net_ = std::make_shared<torch::nn::Module>();

@@ -87,6 +87,7 @@ struct ValidityConfig {
 // with a per-vector quantizer), then a dynamics model on its frozen codes (models/two_stage.h).
 struct BaselineOptions {
   std::string quantizer = "vq";
+  int64_t codes = 0;
   int64_t tokenizer_steps = 600;
   int64_t channels = 64;
   int64_t action_dim = 16;
@@ -98,6 +99,10 @@ struct BaselineOptions {
   template <class V>
   void visit(V& v) {
     v(quantizer, "quantizer", "the tokenizer's quantizer: vq or fsq (their options: vq.*, fsq.*)", one_of({"vq", "fsq"}));
+    v(codes, "codes",
+      "codes per frame M (a square number: vq-unet lays them on a grid); 0: one per patch of the backbone "
+      "((data.image / model.patch)^2; resnet: its final feature map)",
+      int_in(0, 4096));
     v(tokenizer_steps, "tokenizer_steps",
       "the first this many of train.steps train the tokenizer (stage one); the rest train the dynamics model on its "
       "frozen codes",
