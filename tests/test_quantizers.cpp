@@ -12,6 +12,7 @@
 #include "gcq/core/io.h"
 #include "gcq/data/dataset.h"
 #include "gcq/models/tokenizer.h"
+#include "gcq/models/world_model.h"
 #include "gcq/quantizers/fsq.h"
 #include "gcq/quantizers/quantizer.h"
 #include "gcq/quantizers/vq.h"
@@ -40,13 +41,14 @@ TEST(Quantizers, EveryRegisteredQuantizerConforms) {
   ASSERT_GE(quantizer_registry().size(), 3u);
   std::set<std::string> names;
   const auto rc = small_config();
+  const auto map = model_action_map(rc);
   const int64_t B = 3, T = 4, M = 4, D = 16;
   for (const auto& info : quantizer_registry()) {
     SCOPED_TRACE(info.name);
     EXPECT_TRUE(names.insert(info.name).second) << "duplicate name";
     EXPECT_FALSE(info.help.empty());
     torch::manual_seed(0);
-    auto q = make_quantizer(info.name, rc, D, M);
+    auto q = make_quantizer(info.name, rc, D, M, &map);
     EXPECT_EQ(q->name(), info.name);
     EXPECT_EQ(q->dim(), D);
     const int64_t K = q->codebook_size();
@@ -84,12 +86,12 @@ TEST(Quantizers, EveryRegisteredQuantizerConforms) {
               std::string::npos);
   }
   // GCQ's clip costs one base code per module; the per-vector quantizers one code per vector.
-  auto gcq = make_quantizer("gcq", rc, D, M), vq = make_quantizer("vq", rc, D, M);
+  auto gcq = make_quantizer("gcq", rc, D, M, &map), vq = make_quantizer("vq", rc, D, M);
   EXPECT_DOUBLE_EQ(gcq->bits_per_clip(T, M), M * std::log2(16.0));
   EXPECT_DOUBLE_EQ(vq->bits_per_clip(T, M), T * M * std::log2(16.0));
-  EXPECT_NE(error_of([&] { make_quantizer("pq", rc, D, M); }).find("the quantizer must be one of 'gcq', 'vq', 'fsq', got 'pq'"),
+  EXPECT_NE(error_of([&] { make_quantizer("pq", rc, D, M, &map); }).find("the quantizer must be one of 'gcq', 'vq', 'fsq', got 'pq'"),
             std::string::npos);
-  EXPECT_NE(error_of([&] { make_quantizer("gcq", rc, 9, M); }).find("asked for D = 9"), std::string::npos);
+  EXPECT_NE(error_of([&] { make_quantizer("gcq", rc, 9, M, &map); }).find("asked for D = 9"), std::string::npos);
 }
 
 // The nearest code by brute force, per vector.
@@ -257,6 +259,7 @@ TEST(Quantizers, FsqLevelsIndicesAndGradient) {
 // its codes decode to its reconstruction, and its checkpoint gives the same decoding back.
 TEST(Quantizers, TokenizerLearnsWithEveryQuantizerAndRoundTrips) {
   const auto rc = small_config();
+  const auto map = model_action_map(rc);
   const auto data = make_dataset(rc)->training();
   const auto frames = to_chw(data.frames.narrow(0, 0, 4).narrow(1, 0, 4));  // (4, 4, 3, 16, 16)
   BackboneConfig b;
@@ -270,7 +273,7 @@ TEST(Quantizers, TokenizerLearnsWithEveryQuantizerAndRoundTrips) {
   for (const auto& info : quantizer_registry()) {
     SCOPED_TRACE(info.name);
     torch::manual_seed(0);
-    Tokenizer tok(b, make_quantizer(info.name, rc, 16, 4));
+    Tokenizer tok(b, make_quantizer(info.name, rc, 16, 4, &map));
     torch::optim::Adam opt(tok->parameters(), torch::optim::AdamOptions(3e-3));
     tok->train();
     double first = 0, last = 0;
@@ -293,7 +296,7 @@ TEST(Quantizers, TokenizerLearnsWithEveryQuantizerAndRoundTrips) {
     const auto path = gcq::test::temp_dir("tokenizer_" + info.name) + ".pt";
     save_checkpoint(path, *tok, nullptr, {40, rc.json, {}});
     torch::manual_seed(1);
-    Tokenizer back(b, make_quantizer(info.name, rc, 16, 4));
+    Tokenizer back(b, make_quantizer(info.name, rc, 16, 4, &map));
     load_checkpoint(path, *back, nullptr);
     back->eval();
     EXPECT_TRUE(torch::allclose(back->decode_indices(codes), out.frames, 1e-6, 1e-6));

@@ -142,7 +142,7 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc) : kin
   const int64_t side = backbone.name == "resnet" ? backbone.image >> backbone.stages : backbone.image / backbone.patch;
   backbone.codes = rc.baseline.codes > 0 ? rc.baseline.codes : std::max<int64_t>(1, side * side);
   const int64_t M = backbone.codes, A = static_cast<int64_t>(data->action_names().size());
-  auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);
+  auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);  // vq or fsq: no actions
   net_ = std::make_shared<torch::nn::Module>();
   tokenizer_ = net_->register_module("tokenizer", Tokenizer(backbone, quantizer));
   const auto& b = rc.baseline;

@@ -4,7 +4,6 @@
 #include <cmath>
 
 #include "gcq/core/common.h"
-#include "gcq/models/world_model.h"
 #include "gcq/quantizers/fsq.h"
 #include "gcq/quantizers/gcq.h"
 #include "gcq/quantizers/vq.h"
@@ -51,21 +50,22 @@ class GcqSequenceQuantizer : public Quantizer {
   GcqQuantizer q_;
 };
 
-std::shared_ptr<Quantizer> make_gcq(const RunConfig& rc, int64_t dim, int64_t modules) {
+std::shared_ptr<Quantizer> make_gcq(const RunConfig& rc, int64_t dim, int64_t modules, const ActionMap* actions) {
+  GCQ_CHECK(actions, "quantizer gcq", "GCQ needs the action map that moves its modules");
   Codebook cb(rc.codebook);
-  auto map = model_action_map(rc);
+  const ActionMap& map = *actions;
   GCQ_CHECK(dim == cb.dim() && modules == map.num_modules(), "quantizer gcq",
             "the codebook has D = cann.n^2 = " << cb.dim() << " and the action map " << map.num_modules()
                                                << " modules (model.static_modules + model.moving_modules); asked for D = "
                                                << dim << " and " << modules << " modules");
-  return std::make_shared<GcqSequenceQuantizer>(GcqQuantizer(std::move(cb), std::move(map), rc.quantizer));
+  return std::make_shared<GcqSequenceQuantizer>(GcqQuantizer(std::move(cb), map, rc.quantizer));
 }
 
-std::shared_ptr<Quantizer> make_vq(const RunConfig& rc, int64_t dim, int64_t) {
+std::shared_ptr<Quantizer> make_vq(const RunConfig& rc, int64_t dim, int64_t, const ActionMap*) {
   return std::make_shared<VectorQuantizer>(dim, rc.vq);
 }
 
-std::shared_ptr<Quantizer> make_fsq(const RunConfig& rc, int64_t dim, int64_t) {
+std::shared_ptr<Quantizer> make_fsq(const RunConfig& rc, int64_t dim, int64_t, const ActionMap*) {
   return std::make_shared<FiniteScalarQuantizer>(dim, rc.fsq);
 }
 
@@ -83,8 +83,9 @@ const std::vector<QuantizerInfo>& quantizer_registry() {
 
 std::vector<std::string> quantizer_names() { return entry_names(quantizer_registry()); }
 
-std::shared_ptr<Quantizer> make_quantizer(const std::string& name, const RunConfig& config, int64_t dim, int64_t modules) {
-  return entry_or_fail(quantizer_registry(), name, "gcq::make_quantizer", "the quantizer").make(config, dim, modules);
+std::shared_ptr<Quantizer> make_quantizer(const std::string& name, const RunConfig& config, int64_t dim, int64_t modules,
+                                          const ActionMap* actions) {
+  return entry_or_fail(quantizer_registry(), name, "gcq::make_quantizer", "the quantizer").make(config, dim, modules, actions);
 }
 
 UsageStats usage_stats(const torch::Tensor& counts) {

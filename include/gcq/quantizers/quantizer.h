@@ -41,19 +41,21 @@ class Quantizer : public torch::nn::Module {
 };
 
 // What a quantizer is built for: D numbers per vector and M vectors per frame, from the
-// config's sections (quantizer.*, vq.*, fsq.*; GCQ also reads the codebook and the dataset's
-// action map).
+// config's sections (quantizer.*, vq.*, fsq.*). GCQ also reads the codebook (cann.*,
+// codebook.*) and needs the action map that moves its modules (the world model's, from the
+// dataset: models/world_model.h's model_action_map); the others ignore it.
 struct QuantizerInfo {
   std::string name;
   std::string help;
-  std::shared_ptr<Quantizer> (*make)(const RunConfig& config, int64_t dim, int64_t modules);
+  std::shared_ptr<Quantizer> (*make)(const RunConfig& config, int64_t dim, int64_t modules, const ActionMap* actions);
 };
 
 // Every quantizer. Adding one: a file with its class, one line in this table (quantizer.cpp);
 // the conformance test covers it.
 const std::vector<QuantizerInfo>& quantizer_registry();
 std::vector<std::string> quantizer_names();
-std::shared_ptr<Quantizer> make_quantizer(const std::string& name, const RunConfig& config, int64_t dim, int64_t modules);
+std::shared_ptr<Quantizer> make_quantizer(const std::string& name, const RunConfig& config, int64_t dim, int64_t modules,
+                                          const ActionMap* actions = nullptr);
 
 // Code usage over a window of indices (any shape, values in [0, K)): codes used, perplexity
 // (exp of the entropy of the usage distribution) and dead codes (never used in the window).
