@@ -117,8 +117,9 @@ const std::vector<std::string> kResumeSections = {"cann", "codebook", "model", "
                                                   "validity", "baseline", "vq", "fsq"};
 
 // Starts a run folder, or resumes its checkpoint (whose config must match): the step reached
-// into *step. Returns true when the run had already reached train.steps (nothing to train).
-bool open_run(const Json& cfg, const std::string& run_dir, bool resume, torch::nn::Module& model,
+// into *step. Returns true when the run had already reached train.steps (nothing to train:
+// the trainer returns finished_run(step)).
+static bool open_run(const Json& cfg, const std::string& run_dir, bool resume, torch::nn::Module& model,
               torch::optim::Optimizer& opt, MetricsLog& log, int64_t* step) {
   const char* op = "gcq train";
   const std::string ckpt = run_dir + "/checkpoint.pt";
@@ -148,7 +149,14 @@ bool open_run(const Json& cfg, const std::string& run_dir, bool resume, torch::n
 // reconstructed one by one: MSE, commitment, codebook loss), the rest the dynamics model on
 // the frozen tokenizer's codes (cross-entropy of each next frame's codes, teacher-forced).
 // Each stage has its own warm-up and cosine schedule.
-TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
+static TrainSummary finished_run(int64_t step) {
+  TrainSummary done;
+  done.step = step;
+  done.already_finished = true;
+  return done;
+}
+
+static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
   const char* op = "gcq train";
   const RunConfig rc = run_config(cfg);
   const TrainOptions& tr = rc.train;
@@ -163,12 +171,7 @@ TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir, bool r
                                                         std::make_unique<torch::optim::AdamOptions>(tr.lr)));
   MetricsLog log(run_dir + "/metrics.jsonl");
   int64_t step = 0;
-  if (open_run(cfg, run_dir, resume, world->module(), opt, log, &step)) {
-    TrainSummary done;
-    done.step = step;
-    done.already_finished = true;
-    return done;
-  }
+  if (open_run(cfg, run_dir, resume, world->module(), opt, log, &step)) return finished_run(step);
   const auto dataset = make_dataset(rc);
   const auto data = dataset->training();
   const int64_t steps = tr.steps, B = tr.batch, T = tr.clip, E = data.episodes(), L = data.steps();
@@ -269,12 +272,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
         head->parameters(), std::make_unique<torch::optim::AdamOptions>(rc.validity.lr)));
   MetricsLog log(run_dir + "/metrics.jsonl");
   int64_t step = 0;
-  if (open_run(cfg, run_dir, resume, *model, opt, log, &step)) {
-    TrainSummary done;
-    done.step = step;
-    done.already_finished = true;
-    return done;
-  }
+  if (open_run(cfg, run_dir, resume, *model, opt, log, &step)) return finished_run(step);
 
   const auto dataset = make_dataset(rc);
   const auto data = dataset->training();
