@@ -3,7 +3,7 @@
 // open-loop prediction from a context, on frames (B, T, C, H, W) in [0, 1] and actions
 // (B, T-1) int64. A model whose codes are GCQ's also gives its GcqWorldModel, for the
 // code-level figures (the map, the bumps, code usage) and for planning, which reads codes.
-// One file per world model: world_model.h (GCQ); the two-stage baselines are next.
+// One file per world model: world_model.h (GCQ), two_stage.h (VQ+UNet, VQ+Transformer).
 #pragma once
 #include <torch/torch.h>
 

@@ -2,7 +2,6 @@
 // It is the first stage of the two-stage world models the paper compares against (a VQ-VAE,
 // then a dynamics model on its codes), and the static (T = 1) comparison of GCQ, VQ-VAE and
 // FSQ on reconstruction. GCQ here matches every frame alone (a clip of one frame, no actions).
-// Left out (next): the dynamics models (UNet, Transformer) and their training command.
 #pragma once
 #include <torch/torch.h>
 
