@@ -45,8 +45,10 @@ torch::Tensor TokenizerImpl::decode_indices(const torch::Tensor& indices) {
   return x.view({indices.size(0), indices.size(1), x.size(1), x.size(2), x.size(3)});
 }
 
-torch::Tensor TokenizerImpl::loss(const TokenizerOutput& out, const torch::Tensor& frames, double beta) const {
-  auto l = (out.frames - frames).pow(2).mean() + beta * out.quant.commitment;
+torch::Tensor TokenizerImpl::loss(const TokenizerOutput& out, const torch::Tensor& frames, double beta,
+                                  const torch::Tensor& weights) const {
+  auto err = (out.frames - frames).pow(2);
+  auto l = (weights.defined() ? weights * err : err).mean() + beta * out.quant.commitment;
   if (out.quant.codebook_loss.defined()) l = l + out.quant.codebook_loss;
   return l;
 }

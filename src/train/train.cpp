@@ -55,6 +55,15 @@ torch::Tensor rarity_weight(const torch::Tensor& x) {  // x (B, T, 3, H, W) in [
   return (r / r.mean()).unsqueeze(2);
 }
 
+// Per-pixel weights (B, T, 1, H, W), mean 1 per clip, of the reconstruction loss: pixels that
+// change within the clip (the agent) weigh 1 + change_weight times their mean change, so the
+// decoder draws what moves, plus rare_weight times their colour's rarity.
+torch::Tensor reconstruction_weights(const torch::Tensor& x, double change_weight, double rare_weight) {
+  auto w = 1.0 + change_weight * (x - x.mean(1, true)).abs().mean(2, true);
+  if (rare_weight > 0) w = w + rare_weight * rarity_weight(x);
+  return w / w.mean({1, 2, 3, 4}, true);
+}
+
 // The frame tie: a cross-entropy that asks each frame's own reading of a moving module (the
 // code nearest its latent, matched alone) to be the clip's trajectory code for that frame.
 // The clip match sums evidence over frames, so it can be right while single frames are not;
@@ -202,7 +211,9 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
     if (tokenizing) {
       tokenizer->train();
       const auto out = tokenizer->forward(x);
-      loss = tokenizer->loss(out, x, tr.beta);
+      // The reconstruction weighted as GCQ's is (train.change_weight, train.rare_weight), so
+      // that both draw the small objects with the same emphasis.
+      loss = tokenizer->loss(out, x, tr.beta, reconstruction_weights(x, tr.change_weight, tr.rare_weight));
       frames = out.frames.detach();
       window_codes.push_back(out.quant.indices.detach().cpu());
     } else {
@@ -345,11 +356,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       out = model->forward(x, a, context);
     }
     window_codes.push_back(out.quant.indices.detach().cpu());
-    // Weight pixels that change within the clip (the agent) so the decoder draws what moves.
-    auto w = 1.0 + change_weight * (x - x.mean(1, true)).abs().mean(2, true);
-    if (rare_weight > 0) w = w + rare_weight * rarity_weight(x);
-    w = w / w.mean({1, 2, 3, 4}, true);
-    auto rec = (w * (out.frames - x).pow(2)).mean();
+    auto rec = (reconstruction_weights(x, change_weight, rare_weight) * (out.frames - x).pow(2)).mean();
     auto loss = rec + beta * out.quant.commitment;
     if (out.quant.codebook_loss.defined()) loss = loss + gamma * out.quant.codebook_loss;
     torch::Tensor tie;

@@ -26,9 +26,10 @@ class TokenizerImpl : public torch::nn::Module {
   // The codes of frames (B, T, M), and frames back from codes (the dynamics models' input and output).
   torch::Tensor encode_indices(const torch::Tensor& frames);
   torch::Tensor decode_indices(const torch::Tensor& indices);
-  // The training loss: mean squared reconstruction error + beta commitment + the codebook loss
-  // (when the quantizer has one).
-  torch::Tensor loss(const TokenizerOutput& out, const torch::Tensor& frames, double beta) const;
+  // The training loss: mean squared reconstruction error (per pixel `weights` (B, T, 1, H, W)
+  // when given) + beta commitment + the codebook loss (when the quantizer has one).
+  torch::Tensor loss(const TokenizerOutput& out, const torch::Tensor& frames, double beta,
+                     const torch::Tensor& weights = {}) const;
 
   Quantizer& quantizer() { return *quantizer_; }
   Encoder encoder() const { return encoder_; }

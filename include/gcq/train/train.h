@@ -21,6 +21,10 @@ namespace gcq {
 // cross-entropy of each frame's own reading of the moving modules against the clip's
 // trajectory codes, latents (B, T, M, D), codes (B, T, M), moving (Mv,) module indices.
 torch::Tensor rarity_weight(const torch::Tensor& x);
+// The reconstruction loss's per-pixel weights (B, T, 1, H, W), mean 1 per clip: 1 +
+// change_weight times the pixel's mean change within the clip, plus rare_weight times its
+// colour's rarity (GCQ's training and the baselines' tokenizer).
+torch::Tensor reconstruction_weights(const torch::Tensor& x, double change_weight, double rare_weight);
 torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& latents, const torch::Tensor& codes,
                              const torch::Tensor& moving);
 
