@@ -198,9 +198,7 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
   torch::Tensor own;  // intended: each context frame's codes, matched alone (B, L, M)
   if (intended) {
     torch::NoGradGuard no_grad;
-    auto single = latents.flatten(0, 1).unsqueeze(1);
-    own = match(cb, single, torch::zeros({single.size(0), 1, single.size(2), 2}, torch::kInt64).to(single.device()), matcher)
-              .view({B, L, -1});
+    own = match_frames(cb, latents, matcher);
     // Each context move judged from the codes of the frame it starts from.
     if (L > 1)
       ctx = judge_open_loop(own.narrow(1, 0, L - 1).flatten(0, 1), ctx.reshape({-1, 1}).to(own.device())).view({B, L - 1}).cpu();
@@ -311,8 +309,7 @@ torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
   model->eval();
   auto x = (frames.scalar_type() == torch::kUInt8 ? to_chw(frames) : frames.permute({0, 3, 1, 2})).unsqueeze(1).contiguous();
   auto latents = model->encode(x);  // (N, 1, M, D)
-  auto shifts = torch::zeros({x.size(0), 1, latents.size(2), 2}, torch::kInt64);
-  return match(model->quantizer().codebook(), latents, shifts, model->quantizer().options().matcher);  // (N, M)
+  return match_frames(model->quantizer().codebook(), latents, model->quantizer().options().matcher).select(1, 0);  // (N, M)
 }
 
 ActionMap model_action_map(const Json& cfg) { return model_action_map(run_config(cfg)); }

@@ -162,6 +162,13 @@ std::string auto_matcher(const Codebook& cb, const torch::Tensor& shifts) {
   return sep ? "separable" : "dense";
 }
 
+torch::Tensor match_frames(const Codebook& cb, const torch::Tensor& latents, const std::string& matcher) {
+  GCQ_CHECK(latents.dim() == 4, "gcq::match_frames", "latents must be (B, T, M, D), got " << shape_str(latents.sizes()));
+  const auto single = latents.flatten(0, 1).unsqueeze(1);  // (B T, 1, M, D): clips of one frame
+  const auto none = torch::zeros({single.size(0), 1, single.size(2), 2}, torch::kInt64).to(single.device());
+  return match(cb, single, none, matcher).view({latents.size(0), latents.size(1), latents.size(2)});
+}
+
 torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, const torch::Tensor& shifts,
                     const std::string& matcher) {
   const char* op = "gcq::match";

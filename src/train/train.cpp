@@ -93,15 +93,11 @@ struct ValidityStep {
 static ValidityStep validity_step(GcqWorldModel& model, const torch::Tensor& latents, const torch::Tensor& intended,
                            const torch::Tensor& effective, int64_t stay) {
   auto head = model->validity();
-  const int64_t B = latents.size(0), T = latents.size(1), S = head->static_modules();
+  const int64_t T = latents.size(1), S = head->static_modules();
   torch::Tensor codes;
   {
     torch::NoGradGuard no_grad;
-    auto single = latents.flatten(0, 1).unsqueeze(1);
-    codes = match(model->quantizer().codebook(), single,
-                  torch::zeros({single.size(0), 1, single.size(2), 2}, torch::kInt64).to(single.device()),
-                  model->quantizer().options().matcher)
-                .view({B, T, -1})
+    codes = match_frames(model->quantizer().codebook(), latents, model->quantizer().options().matcher)
                 .narrow(1, 0, T - 1)
                 .cpu();  // (B, T-1, M): the state before each step
   }

@@ -44,6 +44,9 @@ std::string auto_matcher(const Codebook& codebook, const torch::Tensor& shifts);
 torch::Tensor match(const Codebook& codebook, const torch::Tensor& latents, const torch::Tensor& shifts,
                     const std::string& matcher = "auto");
 
+// Each frame matched on its own (no shifts): latents (B, T, M, D) -> codes (B, T, M).
+torch::Tensor match_frames(const Codebook& codebook, const torch::Tensor& latents, const std::string& matcher = "auto");
+
 // Eq. 9's code indices: base (B, M), shifts (B, T, M, 2) -> (B, T, M) index of e_{k + D_t}.
 torch::Tensor trajectory_indices(const Codebook& codebook, const torch::Tensor& base, const torch::Tensor& shifts);
 
