@@ -65,6 +65,7 @@ add_library(gcq
   src/eval/evaluate.cpp
   src/train/train.cpp
   src/experiments/experiment.cpp
+  src/experiments/compare.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})

@@ -5,6 +5,7 @@
 #include <CLI/CLI.hpp>
 
 #include <algorithm>
+#include <cmath>
 #include <iostream>
 #include <map>
 #include <memory>
@@ -273,8 +274,9 @@ struct TrainCommand : Command {
                 << cfg["train"]["steps"] << "); nothing to do. To train longer, start a new --run folder.\n";
       return 0;
     }
-    std::cout << "trained " << r.step << " steps in " << r.seconds << " s: loss " << r.loss << ", PSNR " << r.psnr
-              << " dB (training batch) -> " << run_dir << "\n";
+    std::cout << "trained " << r.step << " steps in " << r.seconds << " s: loss " << r.loss;
+    if (!std::isnan(r.psnr)) std::cout << ", PSNR " << r.psnr << " dB (training batch)";
+    std::cout << " -> " << run_dir << "\n";
     return 0;
   }
 };

@@ -63,6 +63,7 @@ class HandBuilt : public WorldModel {
     intended_cursor_ += b;
     return truth.narrow(1, L, H);
   }
+  double bits_per_clip(int64_t frames) override { return 8.0 * frames; }
   torch::nn::Module& module() override { return module_; }
 
  private:

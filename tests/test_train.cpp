@@ -114,7 +114,7 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
   EXPECT_EQ(fd["floor_p"].size(), 3u);
   EXPECT_GE(fd["fd_r"].get<double>(), 0.0);
   EXPECT_GE(fd["noise"].get<double>(), 0.0);  // (noise >> reconstruction needs trained nets: test_features.cpp)
-  EXPECT_DOUBLE_EQ(m["bits_per_clip"]["per_frame_vq"].get<double>(), 7 * m["bits_per_clip"]["gcq"].get<double>());
+  EXPECT_DOUBLE_EQ(m["bits_per_clip"]["per_frame_vq"].get<double>(), 7 * m["bits_per_clip"]["model"].get<double>());
   EXPECT_TRUE(fs::exists(run + "/eval/metrics.json"));
   EXPECT_TRUE(fs::exists(run + "/eval/report.html"));
   EXPECT_TRUE(fs::exists(run + "/eval/bumps.png"));

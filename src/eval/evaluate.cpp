@@ -65,6 +65,7 @@ Json fd_metrics(WorldModel& model, const RunConfig& rc, const Dataset& dataset, 
   const int64_t n = std::min({E, data.episodes(), other.episodes()});
   const int64_t K = static_cast<int64_t>(horizons.size());
   std::vector<std::vector<torch::Tensor>> pred(K), truth(K), real(K);
+  std::vector<torch::Tensor> last;  // the last context frame: the repeat-last-frame baseline
   std::vector<torch::Tensor> rec0, truth0, real0;
   for (int64_t e0 = 0; e0 < n; e0 += batch) {
     const int64_t b = std::min(batch, n - e0);
@@ -75,6 +76,7 @@ Json fd_metrics(WorldModel& model, const RunConfig& rc, const Dataset& dataset, 
     rec0.push_back(model.reconstruct(ctx, actions.narrow(1, 0, L - 1)).select(1, 0));
     truth0.push_back(frames.select(1, 0));
     real0.push_back(others.select(1, 0));
+    last.push_back(frames.select(1, L - 1));
     auto p = model.predict(ctx, actions.narrow(1, 0, L - 1), actions.narrow(1, L - 1, H));
     for (int64_t k = 0; k < K; ++k) {
       const int64_t h = horizons[k];
@@ -87,7 +89,9 @@ Json fd_metrics(WorldModel& model, const RunConfig& rc, const Dataset& dataset, 
   for (const auto& net : nets) {
     auto feats = [&](const std::vector<torch::Tensor>& xs) { return net->features(torch::cat(xs)); };
     Json m = {{"features", net->name()}, {"label", net->fd_label()}, {"samples", n}, {"horizons", horizons}};
-    std::vector<double> fd_p, floor_p, kid_p, kid_p_std;
+    std::vector<double> fd_p, floor_p, kid_p, kid_p_std, fd_repeat, kid_repeat;
+    const auto f_last = feats(last);
+    const auto s_last = feature_stats(f_last);
     for (int64_t k = 0; k < K; ++k) {
       const auto ft = feats(truth[k]), fp = feats(pred[k]);
       const auto st = feature_stats(ft);
@@ -96,12 +100,16 @@ Json fd_metrics(WorldModel& model, const RunConfig& rc, const Dataset& dataset, 
       const auto kid = kernel_inception_distance(fp, ft, 20, std::max<int64_t>(2, n / 2), 0);
       kid_p.push_back(kid.mean);
       kid_p_std.push_back(kid.std);
+      fd_repeat.push_back(frechet_distance(s_last, st));
+      kid_repeat.push_back(kernel_inception_distance(f_last, ft, 20, std::max<int64_t>(2, n / 2), 0).mean);
     }
     auto ft0 = feats(truth0);
     m["fd_p"] = fd_p;
     m["floor_p"] = floor_p;
     m["kid_p"] = kid_p;
     m["kid_p_std"] = kid_p_std;
+    m["fd_repeat_last"] = fd_repeat;
+    m["kid_repeat_last"] = kid_repeat;
     m["fd_r"] = frechet_distance(feats(rec0), ft0);
     m["floor_r"] = frechet_distance(feats(real0), ft0);
     // The other end of the scale: uniform noise images against the true frames.
@@ -348,6 +356,7 @@ std::vector<std::pair<std::string, std::string>> write_eval_plots(const Json& me
       const auto& mine = metrics[name]["fd"][net];
       plot.series.push_back({name, hx, mine["fd_p"].get<std::vector<double>>()});
       plot.series.push_back({std::string(name) + " real-vs-real floor", hx, mine["floor_p"].get<std::vector<double>>()});
+      plot.series.push_back({std::string(name) + " repeat last frame", hx, mine["fd_repeat_last"].get<std::vector<double>>()});
     }
     const std::string png = out_dir + "/fd_horizon_" + net + ".png";
     plot_lines(png, plot);
@@ -424,12 +433,14 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
                      "distance between true frames and true frames of other episodes, with as many samples.");
     for (const char* name : {kHeldoutSet, kUnseenSet})
       for (auto& [net, m] : metrics[name]["fd"].items()) {
-        Table t = {{"horizon", m["label"].get<std::string>() + " p", "floor", "KID p (x1000)"}};
+        Table t = {{"horizon", m["label"].get<std::string>() + " p", "floor", "KID p (x1000)", "repeat last frame",
+                    "KID repeat last (x1000)"}};
         for (size_t k = 0; k < m["horizons"].size(); ++k)
           t.push_back({std::to_string(m["horizons"][k].get<int64_t>()), fmt(m["fd_p"][k], 3), fmt(m["floor_p"][k], 3),
-                       fmt(1000 * m["kid_p"][k].get<double>(), 2) + " +- " + fmt(1000 * m["kid_p_std"][k].get<double>(), 2)});
-        t.push_back({"reconstruction", fmt(m["fd_r"], 3), fmt(m["floor_r"], 3), ""});
-        t.push_back({"uniform noise images", fmt(m["noise"], 3), "", ""});
+                       fmt(1000 * m["kid_p"][k].get<double>(), 2) + " +- " + fmt(1000 * m["kid_p_std"][k].get<double>(), 2),
+                       fmt(m["fd_repeat_last"][k], 3), fmt(1000 * m["kid_repeat_last"][k].get<double>(), 2)});
+        t.push_back({"reconstruction", fmt(m["fd_r"], 3), fmt(m["floor_r"], 3), "", "", ""});
+        t.push_back({"uniform noise images", fmt(m["noise"], 3), "", "", "", ""});
         report.table(t, std::string(name) + ", " + net + ", " + std::to_string(m["samples"].get<int64_t>()) + " samples");
       }
     for (const auto& [png, cap] : fd_pngs) report.image(png, cap);
@@ -442,8 +453,11 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
                  name + ": the dataset's frame metrics of the predictions and of repeating the last frame");
   if (metrics.contains("bits_per_clip")) {
     report.heading("Bits per clip");
-    report.table({{"clip of T frames", "GCQ (M log2 K)", "per-frame VQ (T M log2 K)"},
-                  {std::to_string(L + H), fmt(metrics["bits_per_clip"]["gcq"], 0), fmt(metrics["bits_per_clip"]["per_frame_vq"], 0)}});
+    const auto& bits = metrics["bits_per_clip"];
+    Table t = {{"clip of T frames", model.label() + (model.gcq() ? " (M log2 K)" : " (T M log2 K)")},
+               {std::to_string(L + H), fmt(bits["model"], 0)}};
+    if (bits.contains("per_frame_vq")) t[0].push_back("per-frame VQ, same M and K (T M log2 K)"), t[1].push_back(fmt(bits["per_frame_vq"], 0));
+    report.table(t);
   }
   report.heading(model.gcq() ? "Predictions and bumps" : "Predictions");
   predict_strips(model, rc, out_dir, 4, L, std::min<int64_t>(H, 16), false, "effective");
@@ -488,14 +502,14 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
     for (const char* name : {kHeldoutSet, kUnseenSet})  // every net, from one pass over the episodes
       metrics[name]["fd"] = fd_metrics(*model, rc, *dataset, std::string(name) == kUnseenSet, fd_h, nets);
   }
+  // Bits per clip: GCQ stores one base index per module for the whole clip given the actions;
+  // a per-frame tokenizer every frame's codes.
+  metrics["bits_per_clip"] = {{"frames", L + H}, {"model", model->bits_per_clip(L + H)}};
   if (GcqWorldModel* gcq = model->gcq()) {
-  // Bits per clip: GCQ stores one base index per module for the whole clip given the actions.
-  const int64_t M = rc.model.static_modules + rc.model.moving_modules;
-  const int64_t Kc = (*gcq)->quantizer().codebook().size();
-  metrics["bits_per_clip"] = {{"frames", L + H},
-                              {"gcq", bits_per_clip(M, Kc, L + H, false)},
-                              {"per_frame_vq", bits_per_clip(M, Kc, L + H, true)},
-                              {"note", "M log2 K per clip given the actions, against T M log2 K for per-frame VQ with the same M codes of K entries"}};
+    const int64_t M = rc.model.static_modules + rc.model.moving_modules;
+    metrics["bits_per_clip"]["per_frame_vq"] = bits_per_clip(M, (*gcq)->quantizer().codebook().size(), L + H, true);
+    metrics["bits_per_clip"]["note"] =
+        "M log2 K per clip given the actions, against T M log2 K for per-frame VQ with the same M codes of K entries";
   }
   save_json(out_dir + "/metrics.json", metrics);
   const auto fd_pngs = write_eval_plots(metrics, *dataset, out_dir);

@@ -1,6 +1,8 @@
 // gcq experiment: variants, their runs and evaluations, and the tables next to the paper's.
 #include "gcq/experiments/experiment.h"
 
+#include "parts.h"
+
 #include <filesystem>
 #include <iostream>
 #include <sstream>
@@ -11,6 +13,7 @@
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/eval/evaluate.h"
+#include "gcq/models/model.h"
 #include "gcq/nets/backbones.h"
 #include "gcq/plan/evaluate.h"
 #include "gcq/plan/inverse.h"
@@ -45,7 +48,10 @@ std::vector<Variant> scaling_variants(bool full) {
   return v;
 }
 
-// Trains a variant (resuming an interrupted run, skipping a finished one).
+}  // namespace
+
+namespace experiment_parts {
+
 void train_variant(const Json& cfg, const std::string& dir) {
   const bool have = file_exists(dir + "/checkpoint.pt");
   std::cerr << "gcq experiment: " << (have ? "resuming " : "training ") << dir << "\n";
@@ -56,7 +62,6 @@ bool newer(const std::string& a, const std::string& b) {
   return file_exists(a) && file_exists(b) && fs::last_write_time(a) >= fs::last_write_time(b);
 }
 
-// gcq eval's metrics for a run, cached in out_dir (recomputed when the checkpoint is newer).
 Json eval_cached(const std::string& run, const std::string& out_dir, const Json& eval_cfg) {
   const auto path = out_dir + "/metrics.json";
   if (newer(path, run + "/checkpoint.pt")) {
@@ -69,6 +74,12 @@ Json eval_cached(const std::string& run, const std::string& out_dir, const Json&
   save_json(path, m);
   return m;
 }
+
+}  // namespace experiment_parts
+
+using namespace experiment_parts;
+
+namespace {
 
 double mean(const Json& a, int64_t upto = -1) {
   double s = 0;
@@ -98,8 +109,6 @@ Json summarize(const Json& m, const std::string& set) {
   return out;
 }
 
-std::string pct(const Json& v) { return fmt(100 * v.get<double>(), 1) + "%"; }
-std::string num(const Json& j, const char* k, int d = 2) { return j.contains(k) ? fmt(j[k].get<double>(), d) : "n/a"; }
 
 // A row per variant: what it is, then the summary of one evaluation set.
 Table variant_table(const std::vector<Variant>& vs, const Json& results, const std::string& set, const std::string& axis,
@@ -116,7 +125,13 @@ Table variant_table(const std::vector<Variant>& vs, const Json& results, const s
   return t;
 }
 
-// Markdown with pipe tables -> report tables and paragraphs.
+}  // namespace
+
+namespace experiment_parts {
+
+std::string pct(const Json& v) { return fmt(100 * v.get<double>(), 1) + "%"; }
+std::string num(const Json& j, const char* k, int d) { return j.contains(k) ? fmt(j[k].get<double>(), d) : "n/a"; }
+
 void add_markdown(HtmlReport& report, const std::string& text) {
   std::istringstream in(text);
   std::string line;
@@ -150,29 +165,20 @@ void add_markdown(HtmlReport& report, const std::string& text) {
 }
 
 int64_t run_parameters(const std::string& run) {
-  auto model = load_world_model(run);
-  return parameter_count(*model);
+  auto model = load_model(run, nullptr, /*fitted_head=*/false);
+  return parameter_count(model->module());
 }
 
-}  // namespace
+}  // namespace experiment_parts
 
-// What an experiment writes: results.json, results.md and report.html, built up as it runs.
-struct Writeup {
-  Json results;
-  HtmlReport report;
-  std::ostringstream md;
-  std::vector<PlotSpec> plots;
-  Table held, unseen;  // our rows, per evaluation set
-
-  void emit_tables() {
-    md << "## Ours: held-out episodes of the training worlds\n\n" << markdown_table(held) << "\n## Ours: unseen worlds\n\n"
-       << markdown_table(unseen);
-    report.heading("Held-out episodes of the training worlds");
-    report.table(held);
-    report.heading("Unseen worlds");
-    report.table(unseen);
-  }
-};
+void Writeup::emit_tables() {
+  md << "## Ours: held-out episodes of the training worlds\n\n" << markdown_table(held) << "\n## Ours: unseen worlds\n\n"
+     << markdown_table(unseen);
+  report.heading("Held-out episodes of the training worlds");
+  report.table(held);
+  report.heading("Unseen worlds");
+  report.table(unseen);
+}
 
 namespace {
 
@@ -431,6 +437,11 @@ const std::vector<Experiment>& experiment_registry() {
        "| seen goals | 97 | 93 | 68 |\n| unseen goals | 91 | 88 | 65 |\n\n"
        "Fig. 4A/B show prediction quality improving with model size; the text gives no numbers.\n",
        200, scaling_variants, nullptr, plan_variant, write_scaling},
+      {"compare", "GCQ against the two-stage world models VQ+UNet and VQ+Transformer (method §7)", "model",
+       "| Paper (rebuttal; Google Street View) FIDp at step | 1 | 2 | 4 | 8 | 16 | 32 |\n|---|---|---|---|---|---|---|\n"
+       "| VQ+UNet (96M) | 51 | 78 | 115 | 149 | 159 | 164 |\n| VQ+Transformer (121M) | 61 | 64 | 71 | 79 | 88 | 111 |\n"
+       "| GCQ (112M) | 42 | 44 | 43 | 44 | 44 | 44 |\n",
+       300, nullptr, nullptr, nullptr, nullptr, compare_world_models, 128},
   };
   return e;
 }
@@ -462,6 +473,7 @@ Json experiment_base_config(const std::string& name, const std::string& preset) 
     // pred-length reads steps 1 .. 32 (the rebuttal's table); the others predict 128 steps.
     over = {{"eval", {{"episodes", 64}, {"horizon", ex.sweep == pred_length_sweep ? 32 : 128}, {"fd_episodes", 256}}}};
   }
+  if (ex.horizon > 0) over["eval"]["horizon"] = ex.horizon;
   schema().merge(cfg, over, "experiment preset " + preset);
   return cfg;
 }
@@ -480,7 +492,8 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
        << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR. FD-gcqnet: "
        << "Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's FIDs), with the "
        << "real-vs-real floor.\n\n";
-  if (ex.sweep) single_model_sweep(opt, ex, cfg, out, H, w);
+  if (ex.whole) ex.whole(opt, ex, cfg, out, H, w);
+  else if (ex.sweep) single_model_sweep(opt, ex, cfg, out, H, w);
   else per_variant_runs(opt, ex, ex.variants(opt.preset == "full"), cfg, out, H, w);
   const auto text = finish_writeup(ex, out, w);
   std::cout << text << "\nwrote " << out << "/results.md, results.json and report.html\n";

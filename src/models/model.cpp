@@ -5,10 +5,16 @@
 #include "gcq/core/common.h"
 #include "gcq/core/config.h"
 #include "gcq/core/io.h"
+#include "gcq/eval/metrics.h"
 #include "gcq/models/two_stage.h"
 #include "gcq/models/validity.h"
 
 namespace gcq {
+
+double GcqWorld::bits_per_clip(int64_t frames) {
+  const auto& q = model_->quantizer();
+  return gcq::bits_per_clip(q.action_map().num_modules(), q.codebook().size(), frames, /*per_frame=*/false);
+}
 
 namespace {
 

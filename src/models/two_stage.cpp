@@ -56,7 +56,7 @@ LatentUNetImpl::LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t mod
   const char* op = "gcq::LatentUNet";
   grid_ = square_side(modules, op);
   K_ = quantizer_->codebook_size();
-  const int64_t D = quantizer_->dim(), groups = C % 8 == 0 ? 8 : 1;
+  const int64_t D = quantizer_->dim(), groups = C % 8 == 0 ? 8 : C % 4 == 0 ? 4 : 1;
   using torch::nn::Conv2dOptions;
   action_ = register_module("action", torch::nn::Embedding(actions, E));
   in_ = register_module("in", torch::nn::Conv2d(Conv2dOptions(D + E, C, 1)));
@@ -133,7 +133,8 @@ torch::Tensor CodeTransformerImpl::forward(const torch::Tensor& codes, const tor
   return head_->forward(x);                                          // (B, t, M, K)
 }
 
-TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc) : kind_(kind) {
+TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
+    : kind_(kind), intended_(rc.baseline.actions == "intended") {
   const char* op = "gcq::TwoStageWorld";
   const auto data = make_dataset(rc);
   auto backbone = backbone_config(rc);
@@ -142,6 +143,7 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc) : kin
   const int64_t side = backbone.name == "resnet" ? backbone.image >> backbone.stages : backbone.image / backbone.patch;
   backbone.codes = rc.baseline.codes > 0 ? rc.baseline.codes : std::max<int64_t>(1, side * side);
   const int64_t M = backbone.codes, A = static_cast<int64_t>(data->action_names().size());
+  modules_ = M;
   auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);  // vq or fsq: no actions
   net_ = std::make_shared<torch::nn::Module>();
   tokenizer_ = net_->register_module("tokenizer", Tokenizer(backbone, quantizer));
@@ -185,6 +187,18 @@ torch::Tensor TwoStageWorld::predict(const torch::Tensor& context_frames, const 
     codes = torch::cat({codes, next}, 1);
   }
   return tokenizer_->decode_indices(torch::cat(predicted, 1));
+}
+
+torch::Tensor TwoStageWorld::predict_intended(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                                              const torch::Tensor& future_actions) {
+  GCQ_CHECK(intended_, "gcq::TwoStageWorld::predict_intended",
+            label() << " was trained on the effective actions (baseline.actions effective): it cannot judge intended moves");
+  // Trained on the intended actions, its dynamics model learned from data which moves move.
+  return predict(context_frames, context_actions, future_actions);
+}
+
+double TwoStageWorld::bits_per_clip(int64_t frames) {
+  return tokenizer_->quantizer().bits_per_clip(frames, modules_);
 }
 
 torch::Tensor TwoStageWorld::dynamics_loss(const torch::Tensor& codes, const torch::Tensor& actions) {

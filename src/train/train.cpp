@@ -149,6 +149,64 @@ static bool open_run(const Json& cfg, const std::string& run_dir, bool resume, t
   return false;
 }
 
+// The training seconds a resumed run had logged before (its last line), so that the logged
+// seconds count the whole run.
+static double seconds_before(const MetricsLog& log) {
+  const auto rows = log.read();
+  return rows.empty() ? 0.0 : rows.back().value("seconds", 0.0);
+}
+
+// Stage one taken from another two-stage run (baseline.tokenizer): that run's tokenizer
+// options must be this run's and its tokenizer stage done; its tokenizer's parameters and
+// buffers are copied into `two`. Errors name the run, the checkpoint and what differs.
+static void reuse_tokenizer(const Json& cfg, const RunConfig& rc, TwoStageWorld& two) {
+  const char* op = "gcq train";
+  const std::string src = rc.baseline.tokenizer, ckpt = src + "/checkpoint.pt";
+  GCQ_CHECK(file_exists(ckpt), op, "baseline.tokenizer = " << src << ": " << ckpt << " does not exist (train that run first)");
+  Json theirs = schema().defaults();
+  schema().merge(theirs, checkpoint_config(ckpt), ckpt);
+  const RunConfig their = run_config(theirs);
+  GCQ_CHECK(their.model.kind != "gcq", op,
+            "baseline.tokenizer = " << src << " is a GCQ run (model.kind gcq): it has no per-frame tokenizer");
+  GCQ_CHECK(their.baseline.tokenizer.empty(), op,
+            "baseline.tokenizer = " << src << " reuses the tokenizer of " << their.baseline.tokenizer << ": name that run");
+  // What the tokenizer is made of and trained on.
+  auto tokenizer_part = [](const Json& c) {
+    Json m = c["model"];
+    m.erase("kind");
+    return Json{{"model", m}, {"data", c["data"]}, {"vq", c["vq"]}, {"fsq", c["fsq"]},
+                {"baseline", {{"quantizer", c["baseline"]["quantizer"]}, {"codes", c["baseline"]["codes"]}}}};
+  };
+  const auto diffs = config_differences(tokenizer_part(theirs), tokenizer_part(cfg),
+                                        {"model", "data", "vq", "fsq", "baseline"});
+  if (!diffs.empty()) {
+    std::string all;
+    for (const auto& d : diffs) all += "\n  " + d;
+    fail(op, "baseline.tokenizer = " + src + ": its tokenizer was built or trained with other options (that run vs this one):" + all);
+  }
+  auto source = make_world_model(their);
+  const int64_t reached = load_checkpoint(ckpt, source->module(), nullptr).step;
+  GCQ_CHECK(reached >= std::min(their.baseline.tokenizer_steps, their.train.steps), op,
+            "baseline.tokenizer = " << src << ": its tokenizer stage is not done (step " << reached << " of "
+                                    << their.baseline.tokenizer_steps << "; resume that run first)");
+  auto* from = dynamic_cast<TwoStageWorld*>(source.get());
+  torch::NoGradGuard no_grad;
+  const auto src_params = from->tokenizer()->named_parameters(), src_buffers = from->tokenizer()->named_buffers();
+  auto copy = [&](const torch::OrderedDict<std::string, torch::Tensor>& mine,
+                  const torch::OrderedDict<std::string, torch::Tensor>& given) {
+    for (const auto& t : mine) {
+      const auto* g = given.find(t.key());
+      GCQ_CHECK(g && g->sizes() == t.value().sizes(), op,
+                ckpt << ": tokenizer tensor '" << t.key() << "' is "
+                     << (g ? shape_str(g->sizes()) : std::string("missing")) << ", this run's tokenizer expects "
+                     << shape_str(t.value().sizes()));
+      t.value().copy_(*g);
+    }
+  };
+  copy(two.tokenizer()->named_parameters(), src_params);
+  copy(two.tokenizer()->named_buffers(), src_buffers);
+}
+
 // The two-stage baselines (models/two_stage.h) through the same run folders, checkpoints,
 // resume and metrics: the first baseline.tokenizer_steps steps train the tokenizer (frames
 // reconstructed one by one: MSE, commitment, codebook loss), the rest the dynamics model on
@@ -177,20 +235,30 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
   MetricsLog log(run_dir + "/metrics.jsonl");
   int64_t step = 0;
   if (open_run(cfg, run_dir, resume, world->module(), opt, log, &step)) return finished_run(step);
+  const bool reused = !rc.baseline.tokenizer.empty();
+  if (reused && step == 0) reuse_tokenizer(cfg, rc, *two);  // a resumed run has it in its checkpoint
   const auto dataset = make_dataset(rc);
   const auto data = dataset->training();
   const int64_t steps = tr.steps, B = tr.batch, T = tr.clip, E = data.episodes(), L = data.steps();
   GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
   GCQ_CHECK(tr.clip_span == 0 || tr.clip_span == T, op, "the two-stage models train on consecutive clips (train.clip_span 0)");
-  const int64_t first_stage = std::min(rc.baseline.tokenizer_steps, steps);
-  std::cerr << "gcq train: " << world->label() << ", " << parameter_count(*tokenizer) << " tokenizer + "
+  const bool intended = rc.baseline.actions == "intended";
+  GCQ_CHECK(!intended || data.intended.defined(), op,
+            "baseline.actions intended: the training episodes have no intended actions (a dataset folder written "
+            "without intended.npy)");
+  const auto& actions = intended ? data.intended : data.actions;
+  const int64_t first_stage = reused ? 0 : std::min(rc.baseline.tokenizer_steps, steps);
+  std::cerr << "gcq train: " << world->label() << ", " << parameter_count(*tokenizer) << " tokenizer"
+            << (reused ? " (from " + rc.baseline.tokenizer + ")" : std::string()) << " + "
             << parameter_count(two->dynamics()) << " dynamics parameters; " << first_stage << " tokenizer steps, then "
             << steps - first_stage << " dynamics steps of " << B << " clips x " << T << " frames"
             << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string()) << "\n";
   TrainSummary summary;
+  summary.psnr = std::nan("");
   ProgressBar bar(steps, step);
   std::vector<torch::Tensor> window_codes;
   const auto t0 = std::chrono::steady_clock::now();
+  const double before = step > 0 ? seconds_before(log) : 0.0;
   while (step < steps) {
     const bool tokenizing = step < first_stage;
     TrainOptions stage = tr;
@@ -202,7 +270,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
     auto start = torch::randint(L - T + 1, {B}, torch::kInt64);
     auto t_idx = start.unsqueeze(1) + torch::arange(T, torch::kInt64).unsqueeze(0);
     auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                   // (B, T, 3, H, W)
-    auto a = data.actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)});      // (B, T-1)
+    auto a = actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)});           // (B, T-1)
     torch::Tensor loss, frames;
     if (tokenizing) {
       tokenizer->train();
@@ -223,7 +291,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
     opt.step();
     ++step;
     if (step % tr.log_every == 0 || step == steps || step == first_stage) {
-      const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      const double secs = before + std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       summary.loss = loss.item<double>();
       Json line = {{"step", step}, {"stage", tokenizing ? "tokenizer" : "dynamics"}, {"loss", summary.loss},
                    {"lr", lr}, {"seconds", secs}};
@@ -318,6 +386,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   ProgressBar bar(steps, step);
   std::vector<torch::Tensor> window_codes;
   const auto t0 = std::chrono::steady_clock::now();
+  const double before = step > 0 ? seconds_before(log) : 0.0;
   while (step < steps) {
     const double lr = lr_at(tr, step);
     static_cast<torch::optim::AdamOptions&>(opt.param_groups()[0].options()).lr(lr);
@@ -375,7 +444,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       const double p = psnr(out.frames.detach().flatten(0, 1), x.flatten(0, 1)).mean().item<double>();
       summary.loss = loss.item<double>();
       summary.psnr = p;
-      const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      const double secs = before + std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       // Codebook usage over the window since the last line: distinct base codes per module.
       const auto usage = code_usage(torch::cat(window_codes), model->quantizer().codebook().size());
       window_codes.clear();

@@ -13,7 +13,9 @@
 // pipeline and the direction of an effect hold, not the paper's numbers); "full" trains every
 // variant as long as the default run. Config flags given on the command line apply to every
 // variant (a variant's own setting wins for the key it varies).
-// Left out: the two-stage baselines' rows (not built yet), other datasets.
+//   compare      GCQ against the two-stage baselines VQ+UNet and VQ+Transformer (method §7): prediction
+//                against the horizon, parameters, bits and training time (compare.cpp)
+// Left out: other datasets.
 #pragma once
 #include <string>
 #include <vector>
@@ -54,6 +56,12 @@ struct Experiment {
   void (*after_eval)(const ExperimentOptions& opt, const std::string& dir, Json& r);
   // After the variants' tables: its own paragraphs, tables and plots (may be nullptr).
   void (*write_more)(const Experiment& ex, const std::vector<Variant>& vs, Writeup& w);
+  // An experiment of its own shape (variants and sweep nullptr): it trains, evaluates and
+  // writes its tables and plots into w (compare: several kinds of world model).
+  void (*whole)(const ExperimentOptions& opt, const Experiment& ex, const Json& cfg, const std::string& out, int64_t H,
+                Writeup& w) = nullptr;
+  // Its evaluation horizon in both presets (0: the presets' own).
+  int64_t horizon = 0;
 };
 
 // Every experiment. Adding one: its variants (or sweep) and write-up parts, and one line in

@@ -34,6 +34,9 @@ class WorldModel {
   virtual bool judges_moves() { return false; }
   virtual torch::Tensor predict_intended(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
                                          const torch::Tensor& future_actions);
+  // Bits that identify a clip of `frames` frames given its actions (the quantizer's
+  // bits_per_clip: M log2 K for GCQ, T M log2 K for a per-frame tokenizer).
+  virtual double bits_per_clip(int64_t frames) = 0;
   // The parameters and buffers (checkpoints); the model's own networks.
   virtual torch::nn::Module& module() = 0;
   // The GCQ model behind it (code-level figures, planning); nullptr for a model without
@@ -78,6 +81,7 @@ class GcqWorld : public WorldModel {
                                  const torch::Tensor& future_actions) override {
     return model_->predict(context_frames, context_actions, future_actions, /*intended=*/true);
   }
+  double bits_per_clip(int64_t frames) override;  // M log2 K: one base code per module
   torch::nn::Module& module() override { return *model_; }
   GcqWorldModel* gcq() override { return &model_; }
 

@@ -89,9 +89,13 @@ struct BaselineOptions {
   std::string quantizer = "vq";
   int64_t codes = 0;
   int64_t tokenizer_steps = 600;
-  int64_t channels = 64;
+  std::string tokenizer;  // a run folder whose trained tokenizer stage two starts from
+  std::string actions = "effective";
+  // The defaults keep each model within 20% of GCQ's parameters at the default model.*
+  // (GCQ 0.90 M; VQ+UNet 1.04 M, VQ+Transformer 1.04 M: the same backbone, plus dynamics).
+  int64_t channels = 36;
   int64_t action_dim = 16;
-  int64_t width = 128;
+  int64_t width = 80;
   int64_t depth = 2;
   int64_t heads = 4;
   int64_t context = 8;
@@ -107,6 +111,14 @@ struct BaselineOptions {
       "the first this many of train.steps train the tokenizer (stage one); the rest train the dynamics model on its "
       "frozen codes",
       int_in(1, 100000000));
+    v(tokenizer, "tokenizer",
+      "reuse the tokenizer of this two-stage run folder (its stage one done) and train only the dynamics model; its "
+      "tokenizer options (model.*, data.*, baseline.quantizer, baseline.codes, vq.*, fsq.*) must equal this run's",
+      text("a run folder"));
+    v(actions, "actions",
+      "the actions the dynamics model reads: effective (the moves that happened) or intended (the agent's choices: "
+      "the model then learns from data which moves walls block; needs a dataset with intended actions)",
+      one_of({"effective", "intended"}));
     v(channels, "channels", "vq-unet: channels of the UNet", int_in(4, 4096));
     v(action_dim, "action_dim", "the action embedding's size (vq-unet: tiled over the grid; both models)", int_in(1, 4096));
     v(width, "width", "vq-transformer: token width", int_in(8, 4096));

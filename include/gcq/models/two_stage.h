@@ -73,6 +73,12 @@ class TwoStageWorld : public WorldModel {
   torch::Tensor reconstruct(const torch::Tensor& frames, const torch::Tensor& actions) override;
   torch::Tensor predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
                         const torch::Tensor& future_actions) override;
+  // With baseline.actions intended its dynamics model reads the agent's intended actions (and
+  // learned from data which moves walls block): it predicts from them as from any actions.
+  bool judges_moves() override { return intended_; }
+  torch::Tensor predict_intended(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
+                                 const torch::Tensor& future_actions) override;
+  double bits_per_clip(int64_t frames) override;  // T M log2 K: every frame's codes
   torch::nn::Module& module() override { return *net_; }  // "tokenizer.*" and "dynamics.*"
 
   Tokenizer tokenizer() const { return tokenizer_; }
@@ -83,6 +89,8 @@ class TwoStageWorld : public WorldModel {
 
  private:
   std::string kind_;
+  bool intended_;
+  int64_t modules_ = 0;
   std::shared_ptr<torch::nn::Module> net_;
   Tokenizer tokenizer_{nullptr};
   std::shared_ptr<DynamicsImpl> dynamics_;

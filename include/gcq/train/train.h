@@ -30,7 +30,7 @@ torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& la
 
 struct TrainSummary {
   int64_t step = 0;
-  double loss = 0, psnr = 0;  // last logged values
+  double loss = 0, psnr = 0;  // last logged values (psnr: NaN when no frames were drawn, as in stage two)
   double seconds = 0;
   bool already_finished = false;  // resumed a run that had reached train.steps: nothing trained
 };
