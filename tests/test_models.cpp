@@ -240,3 +240,71 @@ TEST(TwoStage, TrainsInTwoStagesResumesAndEvaluates) {
     fs::remove_all(cut);
   }
 }
+
+TEST(TwoStage, ReusesATokenizerLearnsFromIntendedActionsAndRefusesMismatchedStages) {
+  auto rc = small_config("vq-unet");
+  Json cfg = rc.json;
+  schema().merge(cfg,
+                 {{"train", {{"steps", 4}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}, {"checkpoint_every", 4}}},
+                  {"baseline", {{"tokenizer_steps", 2}, {"width", 16}, {"heads", 2}, {"depth", 1}, {"channels", 8}}},
+                  {"vq", {{"codes", 32}}}},
+                 "test");
+  const auto src = gcq::test::temp_dir("reuse_src"), dst = gcq::test::temp_dir("reuse_dst");
+  fs::remove_all(dst);
+  train_world_model(cfg, src, false);
+  // A Transformer on the UNet run's tokenizer, trained on the intended actions: no tokenizer
+  // stage, the tokenizer exactly the source's, and it predicts from intended actions.
+  Json t = cfg;
+  schema().merge(t, {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"tokenizer", src}, {"actions", "intended"}}}}, "test");
+  train_world_model(t, dst, false);
+  for (const auto& line : MetricsLog(dst + "/metrics.jsonl").read()) EXPECT_EQ(line["stage"], "dynamics");
+  auto from = load_model(src), reused = load_model(dst);
+  for (const auto& p : from->module().named_parameters())
+    if (p.key().rfind("tokenizer.", 0) == 0)
+      EXPECT_TRUE(torch::equal(p.value(), reused->module().named_parameters()[p.key()])) << p.key();
+  for (const auto& b : from->module().named_buffers())
+    if (b.key().rfind("tokenizer.", 0) == 0)
+      EXPECT_TRUE(torch::equal(b.value(), reused->module().named_buffers()[b.key()])) << b.key();
+  EXPECT_FALSE(from->judges_moves());
+  EXPECT_TRUE(reused->judges_moves());
+  const auto ds = make_dataset(run_config(t));
+  const auto m = evaluate_set(*reused, run_config(t).eval, *ds, false);
+  ASSERT_TRUE(m.contains("intended"));
+  EXPECT_EQ(m["intended"]["psnr_p"].size(), 5u);
+  const auto data = ds->heldout(false, 9, 2);
+  auto ctx = to_chw(data.frames).narrow(1, 0, 3);
+  EXPECT_NE(error_of([&] { from->predict_intended(ctx, data.intended.narrow(1, 0, 2), data.intended.narrow(1, 2, 4)); })
+                .find("trained on the effective actions"),
+            std::string::npos);
+
+  // Stage two on another tokenizer, or on a run that has none: errors that say which.
+  auto refused = [&](const Json& over, const std::string& expect) {
+    Json c = t;
+    schema().merge(c, over, "test");
+    fs::remove_all(dst);
+    const auto e = error_of([&] { train_world_model(c, dst, false); });
+    EXPECT_NE(e.find(expect), std::string::npos) << e;
+  };
+  refused({{"vq", {{"codes", 64}}}}, "vq.codes: 32 vs 64");  // a codebook of another size
+  refused({{"model", {{"width", 24}}}}, "model.width");
+  refused({{"baseline", {{"tokenizer", src + "_none"}}}}, "does not exist");
+  Json g = rc.json;
+  schema().merge(g, {{"model", {{"kind", "gcq"}}}, {"train", {{"steps", 1}, {"batch", 2}, {"clip", 4}, {"warmup", 1}}}}, "test");
+  const auto gcq_run = gcq::test::temp_dir("reuse_gcq");
+  train_world_model(g, gcq_run, false);
+  refused({{"baseline", {{"tokenizer", gcq_run}}}}, "is a GCQ run");
+  // Stage one cut short: its tokenizer is not done.
+  const auto cut = gcq::test::temp_dir("reuse_cut");
+  fs::remove_all(cut);
+  train_world_model(cfg, cut, false, 1);
+  refused({{"baseline", {{"tokenizer", cut}}}}, "its tokenizer stage is not done");
+  // A checkpoint whose codebook has another size than the config's: the loader names the tensor.
+  Json other = cfg;
+  schema().merge(other, {{"vq", {{"codes", 64}}}}, "test");
+  auto wrong = make_world_model(run_config(other));
+  const auto e = error_of([&] { load_checkpoint(src + "/checkpoint.pt", wrong->module(), nullptr); });
+  EXPECT_NE(e.find("is (32, "), std::string::npos) << e;
+  EXPECT_NE(e.find("expects (64, "), std::string::npos) << e;
+  EXPECT_NE(e.find("another config"), std::string::npos) << e;
+  for (const auto& d : {src, dst, gcq_run, cut}) fs::remove_all(d);
+}

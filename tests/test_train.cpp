@@ -322,6 +322,49 @@ TEST(Experiment, VariantsTrainEvaluateAndResume) {
   fs::remove_all(out);
 }
 
+TEST(Experiment, CompareTrainsEveryWorldModelAndTabulatesThemAgainstTheHorizon) {
+  const auto out = tmp("compare");
+  fs::create_directories(out);
+  GcqNetTrainOptions fo;
+  fo.limit = 256;
+  fo.epochs = 1;
+  train_gcqnet(out + "/gcqnet.pt", fo);
+  auto cfg = experiment_base_config("compare", "quick");
+  EXPECT_EQ(run_config(cfg).eval.horizon, 128);
+  schema().merge(cfg, tiny_config(), "test");
+  cfg["train"]["steps"] = 3;
+  cfg["model"]["static_modules"] = 4;  // the move-validity head tiles them on a square
+  cfg["eval"]["fd_episodes"] = 8;
+  cfg["eval"]["featnet"] = out + "/gcqnet.pt";
+  ExperimentOptions ex{"compare", "quick", out + "/cmp", ""};
+  const auto r = run_experiment(ex, cfg);
+  for (const char* id : {"gcq", "vq-unet", "vq-transformer", "vq-unet-intended", "vq-transformer-intended"}) {
+    ASSERT_TRUE(r["models"].contains(id)) << id;
+    EXPECT_GT(r["models"][id]["parameters"].get<int64_t>(), 0) << id;
+    EXPECT_GT(r["models"][id]["seconds"].get<double>(), 0) << id;
+  }
+  // GCQ's bits: M log2 K for the clip; the tokenizer's: every frame's codes.
+  EXPECT_LT(r["models"]["gcq"]["bits_per_clip"].get<double>(), r["models"]["vq-unet"]["bits_per_clip"].get<double>());
+  // The baselines' tokenizer steps, then their dynamics steps; the reused tokenizer's time counts.
+  const auto unet = MetricsLog(out + "/cmp/vq-unet/metrics.jsonl").read();
+  EXPECT_EQ(unet.back()["step"], 6);
+  EXPECT_EQ(unet[2]["stage"], "tokenizer");
+  EXPECT_EQ(unet.back()["stage"], "dynamics");
+  EXPECT_GT(r["models"]["vq-transformer"]["seconds"].get<double>(),
+            MetricsLog(out + "/cmp/vq-transformer/metrics.jsonl").read().back()["seconds"].get<double>());
+  const auto md = load_text(out + "/cmp/results.md");
+  for (const char* s : {"| VQ+UNet |", "| VQ+Transformer |", "| repeat last frame |", "| real-vs-real floor |",
+                        "Strict agent accuracy", "from the intended actions", "GCQ: strict agent (%)",
+                        "VQ+UNet (trained on intended actions): PSNR (dB)", "The paper's figures", "| VQ+UNet (96M) | 51 |"})
+    EXPECT_NE(md.find(s), std::string::npos) << s;
+  const bool matched = r["parameters_within_20_percent"];
+  EXPECT_NE(md.find(matched ? "within 20% of GCQ's for every model" : "NOT within 20%"), std::string::npos);
+  const auto stamp = fs::last_write_time(out + "/cmp/vq-transformer/eval/metrics.json");
+  run_experiment(ex, cfg);  // everything reused
+  EXPECT_EQ(fs::last_write_time(out + "/cmp/vq-transformer/eval/metrics.json"), stamp);
+  fs::remove_all(out);
+}
+
 // Conformance of every registered experiment: a title, an axis and the paper's figures;
 // either variants (unique ids, labels, overrides the schema accepts, in quick and full) or a
 // sweep over one model; base configs for both presets; names in the registry's order.
@@ -335,7 +378,8 @@ TEST(Experiment, EveryRegisteredExperimentConforms) {
     EXPECT_FALSE(ex.axis.empty());
     EXPECT_FALSE(ex.paper.empty());
     EXPECT_GE(ex.quick_steps, 1);
-    EXPECT_NE(ex.variants == nullptr, ex.sweep == nullptr) << "variants or a sweep, not both";
+    EXPECT_EQ((ex.variants != nullptr) + (ex.sweep != nullptr) + (ex.whole != nullptr), 1)
+        << "variants, a sweep or a whole experiment of its own: one of them";
     for (const char* preset : {"quick", "full"}) {
       auto cfg = experiment_base_config(ex.name, preset);
       const auto rc = run_config(cfg);

@@ -127,10 +127,16 @@ std::vector<std::pair<std::string, std::string>> training_plots(const std::strin
   if (!file_exists(path)) return pngs;
   const auto rows = MetricsLog(path).read();
   PlotSeries psnr_s{"training batch PSNR", {}, {}}, used_s{"distinct base codes (all modules) since the last line", {}, {}};
+  PlotSeries dyn_s{"cross-entropy of the next frame's codes", {}, {}};  // a two-stage model's stage two
   for (const auto& r : rows) {
     const double st = r.value("step", 0.0);
-    psnr_s.x.push_back(st), psnr_s.y.push_back(r.value("psnr", std::nan("")));
+    if (r.contains("psnr")) psnr_s.x.push_back(st), psnr_s.y.push_back(r["psnr"].get<double>());
     if (r.contains("codes_used")) used_s.x.push_back(st), used_s.y.push_back(r["codes_used"].get<double>());
+    if (r.value("stage", "") == "dynamics") dyn_s.x.push_back(st), dyn_s.y.push_back(r.value("loss", std::nan("")));
+  }
+  if (dyn_s.x.size() >= 2) {
+    plot_lines(out_dir + "/train_dynamics.png", {"Training curve of the dynamics model", "step", "loss", {dyn_s}});
+    pngs.emplace_back(out_dir + "/train_dynamics.png", "Training curve of the dynamics model (stage two)");
   }
   if (psnr_s.x.size() >= 2) {
     plot_lines(out_dir + "/train_psnr.png", {"Training curve", "step", "PSNR (dB)", {psnr_s}});
