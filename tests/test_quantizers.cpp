@@ -248,6 +248,14 @@ TEST(Quantizers, FsqLevelsIndicesAndGradient) {
   auto surrogate = grid.clone().set_requires_grad(true);
   fsq.unbound(fsq.bound(surrogate)).sum().backward();
   EXPECT_TRUE(torch::allclose(latents.grad(), surrogate.grad(), 1e-5, 1e-6));
+  // Two levels (no level at the centre): finite, both codes reached, z = 0 on their boundary.
+  FsqOptions two;
+  two.levels = "2,5";
+  FiniteScalarQuantizer binary(2, two);
+  const auto bq = binary.quantize(grid, {});
+  EXPECT_TRUE(torch::isfinite(bq.quantized).all().item<bool>());
+  EXPECT_EQ(std::get<0>(at::_unique(bq.indices.flatten())).size(0), 10);
+  EXPECT_NEAR(binary.bound(torch::zeros({1, 2})).select(1, 0).item<double>(), -0.5, 1e-6);
   EXPECT_NE(error_of([] { FiniteScalarQuantizer(2, FsqOptions{"4,x"}); }).find("fsq.levels"), std::string::npos);
   EXPECT_NE(error_of([] { FiniteScalarQuantizer(2, FsqOptions{"1,3"}); }).find("integers in [2, 65536]"), std::string::npos);
   // D != d: projected in and back.

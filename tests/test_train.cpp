@@ -365,6 +365,28 @@ TEST(Experiment, CompareTrainsEveryWorldModelAndTabulatesThemAgainstTheHorizon) 
   fs::remove_all(out);
 }
 
+TEST(Experiment, StaticComparesQuantizersAtEqualBitsOnSingleFrames) {
+  const auto out = tmp("static");
+  auto cfg = experiment_base_config("static", "quick");
+  schema().merge(cfg, tiny_config(), "test");
+  cfg["train"]["steps"] = 2;
+  ExperimentOptions ex{"static", "quick", out, ""};
+  const auto r = run_experiment(ex, cfg);
+  // tiny_config: 4 modules, K = (cann.n)^2 = 16 codes: 16 bits per image for each.
+  for (const char* id : {"gcq", "vq", "fsq"}) {
+    ASSERT_TRUE(r["models"].contains(id)) << id;
+    const auto& s = r["models"][id]["unseen_worlds"];
+    EXPECT_DOUBLE_EQ(s["bits_per_image"].get<double>(), 16.0) << id;
+    EXPECT_EQ(s["codebook_size"], 16) << id;
+    EXPECT_GE(s["codes_used"].get<int64_t>(), 1) << id;
+    EXPECT_GT(s["psnr"].get<double>(), 0) << id;
+  }
+  EXPECT_EQ(run_config(load_json(out + "/gcq/config.json")).train.clip, 1);  // GCQ on single frames
+  EXPECT_EQ(run_config(load_json(out + "/fsq/config.json")).fsq.levels, "4,4");  // the most even levels of K = 16
+  EXPECT_NE(load_text(out + "/results.md").find("| FSQ (levels 4,4) |"), std::string::npos);
+  fs::remove_all(out);
+}
+
 // Conformance of every registered experiment: a title, an axis and the paper's figures;
 // either variants (unique ids, labels, overrides the schema accepts, in quick and full) or a
 // sweep over one model; base configs for both presets; names in the registry's order.

@@ -1,4 +1,5 @@
-// gcq experiment compare: GCQ against the two-stage world models of method §7, side by side.
+// gcq experiment compare: GCQ against the two-stage world models of method §7, side by side;
+// and gcq experiment static: GCQ against VQ-VAE and FSQ on single frames at equal bits.
 // - GCQ trains train.steps steps; its move-validity head is fitted after it (the intended rows).
 // - VQ+UNet trains its tokenizer for as many steps as GCQ trains, then its UNet for as many
 //   again; VQ+Transformer reuses that tokenizer (baseline.tokenizer) and trains its Transformer
@@ -10,13 +11,17 @@
 //   real-vs-real floor), beside parameters, bits per clip and training time.
 #include <algorithm>
 #include <cmath>
+#include <functional>
 #include <iostream>
 #include <map>
 
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
 #include "gcq/data/dataset.h"
+#include "gcq/eval/metrics.h"
+#include "gcq/models/two_stage.h"
 #include "gcq/models/validity.h"
+#include "gcq/quantizers/quantizer.h"
 #include "parts.h"
 
 namespace gcq {
@@ -253,6 +258,146 @@ void compare_world_models(const ExperimentOptions& opt, const Experiment&, const
     if (file_exists(png)) w.report.image(png, e.label + ": context, then predictions against the truth (held-out episodes)");
   }
   w.results["training_steps"] = S;
+}
+
+namespace {
+
+// FSQ levels of 2..8 whose product is exactly K, so that FSQ has the codebook size of the
+// others: the fewest dimensions, then the most even levels (K = 256: 8,8,4; K = 16: 4,4);
+// empty when K has a prime factor above 8.
+std::string fsq_levels_for(int64_t K) {
+  std::vector<int64_t> best, now;
+  std::function<void(int64_t, int64_t)> search = [&](int64_t rest, int64_t top) {
+    if (rest == 1) {
+      if (best.empty() || now.size() < best.size() || (now.size() == best.size() && now.back() > best.back())) best = now;
+      return;
+    }
+    for (int64_t l = std::min<int64_t>(top, 8); l >= 2; --l)
+      if (rest % l == 0) {
+        now.push_back(l);
+        search(rest / l, l);
+        now.pop_back();
+      }
+  };
+  if (K >= 2) search(K, 8);
+  std::string out;
+  for (size_t i = 0; i < best.size(); ++i) out += (i ? "," : "") + std::to_string(best[i]);
+  return out;
+}
+
+// Single frames of held-out or unseen episodes, each reconstructed alone: PSNR, SSIM, the
+// dataset's frame metrics and the code usage.
+Json static_scores(const std::string& run, const RunConfig& rc, bool unseen, int64_t episodes) {
+  torch::NoGradGuard no_grad;
+  auto model = load_model(run, nullptr, false);
+  const auto dataset = make_dataset(rc);
+  const auto data = dataset->heldout(unseen, 4, episodes);
+  const int64_t N = data.episodes() * data.frames.size(1), batch = 64;
+  const auto frames = data.frames.flatten(0, 1);  // (N, H, W, C) uint8
+  const auto state = data.state.flatten(0, 1);
+  double psnr_sum = 0, ssim_sum = 0;
+  std::map<std::string, double> frame_sums;
+  std::vector<torch::Tensor> codes;
+  int64_t K = 0;
+  for (int64_t i = 0; i < N; i += batch) {
+    const int64_t b = std::min(batch, N - i);
+    const auto x = to_chw(frames.narrow(0, i, b)).unsqueeze(1);  // (b, 1, C, H, W)
+    const auto rec = model->reconstruct(x, torch::zeros({b, 0}, torch::kInt64));
+    psnr_sum += psnr(rec.squeeze(1), x.squeeze(1)).sum().item<double>();
+    ssim_sum += ssim(rec.squeeze(1), x.squeeze(1)).sum().item<double>();
+    for (const auto& [name, v] : dataset->score(to_hwc(rec), to_hwc(x), state.narrow(0, i, b).unsqueeze(1)))
+      frame_sums[name] += v.sum().item<double>();
+    if (GcqWorldModel* g = model->gcq()) {
+      codes.push_back(frame_codes(*g, frames.narrow(0, i, b)));
+      K = (*g)->quantizer().codebook().size();
+    } else {
+      auto* two = dynamic_cast<TwoStageWorld*>(model.get());
+      codes.push_back(two->tokenizer()->encode_indices(x));
+      K = two->tokenizer()->quantizer().codebook_size();
+    }
+  }
+  const auto usage = usage_stats(torch::bincount(torch::cat(codes).flatten(), {}, K));
+  Json out = {{"frames", N}, {"psnr", psnr_sum / N}, {"ssim", ssim_sum / N}, {"codes_used", usage.used},
+              {"code_perplexity", usage.perplexity}, {"codebook_size", K}, {"bits_per_image", model->bits_per_clip(1)}};
+  for (const auto& [name, v] : frame_sums) out[name] = v / N;
+  return out;
+}
+
+}  // namespace
+
+void static_quantizers(const ExperimentOptions& opt, const Experiment&, const Json& cfg, const std::string& out, int64_t,
+                       Writeup& w) {
+  const RunConfig rc = run_config(cfg);
+  const int64_t S = rc.train.steps, M = rc.model.static_modules + rc.model.moving_modules;
+  const int64_t K = Codebook(rc.codebook).size();
+  const std::string levels = fsq_levels_for(K);
+  GCQ_CHECK(!levels.empty(), "gcq experiment static",
+            "no FSQ levels of 2..8 multiply to GCQ's codebook size K = " << K << " (choose cann.n and codebook.resolution so "
+                                                                          "that K has no prime factor above 8)");
+  // Equal bits per image: M codes of K entries each (GCQ's modules and codebook). Equal frames
+  // per step: GCQ's clips of one frame, train.batch x train.clip of them. Equal loss: no
+  // change weight (a single frame has no change), the same rarity weight.
+  const int64_t frames_per_step = rc.train.batch * rc.train.clip;
+  const Json tokenizer = {{"model", {{"kind", "vq-transformer"}}}, {"train", {{"steps", S}, {"change_weight", 0.0}}},
+                          {"baseline", {{"tokenizer_steps", S}, {"codes", M}, {"tokenizer", ""}}}};
+  struct Arm {
+    std::string id, label;
+    Json overrides;
+  };
+  std::vector<Arm> arms = {
+      {"gcq", "GCQ (fixed bump codes, one frame: T = 1)",
+       {{"model", {{"kind", "gcq"}}}, {"train", {{"clip", 1}, {"batch", frames_per_step}, {"change_weight", 0.0}}}}},
+      {"vq", "VQ-VAE (learned codebook; EMA, k-means start, restarts)", tokenizer},
+      {"fsq", "FSQ (levels " + levels + ")", tokenizer}};
+  schema().merge(arms[1].overrides, {{"baseline", {{"quantizer", "vq"}}}, {"vq", {{"codes", K}}}}, "static vq");
+  schema().merge(arms[2].overrides, {{"baseline", {{"quantizer", "fsq"}}}, {"fsq", {{"levels", levels}}}}, "static fsq");
+  const int64_t episodes = opt.preset == "full" ? 256 : 64;
+  Json& rows = w.results["models"];
+  for (const auto& a : arms) {
+    Json acfg = cfg;
+    schema().merge(acfg, a.overrides, "experiment static, " + a.id);
+    const std::string dir = out + "/" + a.id;
+    train_variant(acfg, dir);
+    const auto path = dir + "/static.json";
+    Json r;
+    if (newer(path, dir + "/checkpoint.pt") && load_json(path).value("episodes", 0) == episodes) {
+      r = load_json(path);
+    } else {
+      std::cerr << "gcq experiment: scoring single frames of " << dir << "\n";
+      r = {{"episodes", episodes}};
+      for (bool unseen : {false, true}) r[eval_set_name(unseen)] = static_scores(dir, run_config(acfg), unseen, episodes);
+      save_json(path, r);
+    }
+    const auto log = MetricsLog(dir + "/metrics.jsonl").read();
+    r["label"] = a.label;
+    r["seconds"] = log.empty() ? 0.0 : log.back().value("seconds", 0.0);
+    auto model = load_model(dir, nullptr, false);
+    auto* two = dynamic_cast<TwoStageWorld*>(model.get());
+    r["parameters"] = two ? parameter_count(*two->tokenizer()) : parameter_count(model->module());
+    rows[a.id] = r;
+  }
+  const bool frame_metrics = rows["gcq"][kHeldoutSet].contains("agent_accuracy");
+  w.md << "Single frames, each encoded and decoded alone. Every quantizer has " << M << " codes of " << K
+       << " entries per image: " << fmt(M * std::log2(double(K)), 0) << " bits. " << S << " training steps of "
+       << frames_per_step << " frames each; the same reconstruction loss (rarity weight, no change weight). "
+       << "Parameters: encoder and decoder (and for FSQ its two projections).\n\n";
+  for (const char* set : {kHeldoutSet, kUnseenSet}) {
+    Table t = {{"quantizer", "parameters", "bits per image", "PSNR (dB)", "SSIM", "codes used (of K)", "code perplexity",
+                "training (s)"}};
+    if (frame_metrics) t[0].insert(t[0].begin() + 5, "agent (strict)");
+    for (const auto& a : arms) {
+      const auto& r = rows[a.id];
+      const auto& s = r[set];
+      t.push_back({a.label, std::to_string(r["parameters"].get<int64_t>()), fmt(s["bits_per_image"], 0), fmt(s["psnr"], 2),
+                   fmt(s["ssim"], 4), std::to_string(s["codes_used"].get<int64_t>()) + " / " + std::to_string(K),
+                   fmt(s["code_perplexity"], 1), fmt(r["seconds"], 0)});
+      if (frame_metrics) t.back().insert(t.back().begin() + 5, pct(s["agent_accuracy"]));
+    }
+    const std::string title = std::string(set) == kHeldoutSet ? "held-out episodes of the training worlds" : "unseen worlds";
+    w.md << "## Ours: " << title << " (" << rows["gcq"][set]["frames"].get<int64_t>() << " frames)\n\n" << markdown_table(t) << "\n";
+    w.report.heading("Ours: " + title);
+    w.report.table(t);
+  }
 }
 
 }  // namespace gcq

@@ -442,6 +442,10 @@ const std::vector<Experiment>& experiment_registry() {
        "| VQ+UNet (96M) | 51 | 78 | 115 | 149 | 159 | 164 |\n| VQ+Transformer (121M) | 61 | 64 | 71 | 79 | 88 | 111 |\n"
        "| GCQ (112M) | 42 | 44 | 43 | 44 | 44 | 44 |\n",
        300, nullptr, nullptr, nullptr, nullptr, compare_world_models, 128},
+      {"static", "GCQ against VQ-VAE and FSQ on single frames at equal bits per image (T = 1)", "quantizer",
+       "The paper (appendix) compares per-frame quantization against the bump codebook with VQ-VAE on ImageNet and "
+       "reports \"minimal degradation\"; the text gives no numbers, so none are quoted here.\n",
+       300, nullptr, nullptr, nullptr, nullptr, static_quantizers, 0},
   };
   return e;
 }
@@ -489,9 +493,11 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
             HtmlReport("gcq experiment " + opt.name + " (" + opt.preset + "): " + ex.title), {}, {}, {}, {}};
   w.md << "# " << ex.title << "\n\n`gcq experiment " << opt.name << " --preset " << opt.preset << "`, dataset " << rc.data.name << " ("
        << rc.data.image << " px frames), "
-       << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR. FD-gcqnet: "
-       << "Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's FIDs), with the "
-       << "real-vs-real floor.\n\n";
+       << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR.";
+  if (ex.whole != static_quantizers)
+    w.md << " FD-gcqnet: Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's "
+         << "FIDs), with the real-vs-real floor.";
+  w.md << "\n\n";
   if (ex.whole) ex.whole(opt, ex, cfg, out, H, w);
   else if (ex.sweep) single_model_sweep(opt, ex, cfg, out, H, w);
   else per_variant_runs(opt, ex, ex.variants(opt.preset == "full"), cfg, out, H, w);

@@ -43,4 +43,8 @@ void add_markdown(HtmlReport& report, const std::string& text);
 void compare_world_models(const ExperimentOptions& opt, const Experiment& ex, const Json& cfg, const std::string& out,
                           int64_t H, Writeup& w);
 
+// gcq experiment static (compare.cpp): GCQ, VQ-VAE and FSQ on single frames at equal bits.
+void static_quantizers(const ExperimentOptions& opt, const Experiment& ex, const Json& cfg, const std::string& out,
+                       int64_t H, Writeup& w);
+
 }  // namespace gcq

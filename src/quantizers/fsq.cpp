@@ -40,7 +40,9 @@ FiniteScalarQuantizer::FiniteScalarQuantizer(int64_t dim, const FsqOptions& o) :
     const double h = (L - 1) * (1 - 1e-3) / 2, off = L % 2 == 0 ? 0.5 : 0.0;
     half.push_back(h);
     offset.push_back(off);
-    shift.push_back(std::atanh(off / h));
+    // The shift puts z = 0 on a level. With two levels there is none at the centre (atanh of
+    // off / h > 1 is undefined): z = 0 then sits on the boundary between them.
+    shift.push_back(off < h ? std::atanh(off / h) : 0.0);
   }
   half_ = register_buffer("half", torch::tensor(half, torch::kFloat32));
   offset_ = register_buffer("offset", torch::tensor(offset, torch::kFloat32));

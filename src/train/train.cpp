@@ -354,7 +354,8 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   const int64_t num_actions = static_cast<int64_t>(dataset->action_names().size());
   const int64_t steps = tr.steps, B = tr.batch, T = tr.clip;
   const int64_t E = data.episodes(), L = data.steps();
-  GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
+  GCQ_CHECK(T >= 1 && T <= L, op, "train.clip = " << T << " must be in [1, data.steps = " << L << "]");
+  GCQ_CHECK(T >= 2 || !head, op, "validity.joint needs clips of 2 or more frames (train.clip)");
   const int64_t span = std::max(T, tr.clip_span);
   GCQ_CHECK(span <= L, op, "train.clip_span = " << span << " must be at most data.steps = " << L);
   GCQ_CHECK(span == T || rc.model.action_scale == "fixed", op,

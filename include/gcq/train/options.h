@@ -31,7 +31,7 @@ struct TrainOptions {
     const double inf = std::numeric_limits<double>::infinity();
     v(steps, "steps", "optimizer steps", int_in(1, 100000000));
     v(batch, "batch", "clips per step", int_in(1, 4096));
-    v(clip, "clip", "frames per clip", int_in(2, 4096));
+    v(clip, "clip", "frames per clip (GCQ: 1 trains on single frames, the static setting; the two-stage models need 2 or more)", int_in(1, 4096));
     v(clip_span, "clip_span",
       "frames a clip spans: its train.clip frames are drawn from a window this long (sorted, the first at its "
       "start); at most train.clip (0): consecutive frames",
