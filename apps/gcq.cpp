@@ -562,7 +562,7 @@ const std::vector<CommandInfo> kCommands = {
     {"validity", "fit the move-validity head on the model's frozen codes (which intended moves succeed)", make<ValidityCommand>},
     {"plan", "planning evaluation: reach goal observations in training and unseen worlds", make<PlanCommand>},
     {"inverse", "inverse model: recover actions from observation sequences; action transfer", make<InverseCommand>},
-    {"experiment", "run one of the paper's GCQ experiments: tables next to the paper's, report.html", make<ExperimentCommand>},
+    {"experiment", "run one of the paper's experiments (GCQ's, and GCQ against the baselines): tables next to the paper's, report.html", make<ExperimentCommand>},
     {"featnet", "train the gcqnet-v1 feature network behind FD-gcqnet (Fashion-MNIST)", make<FeatnetCommand>},
 };
 

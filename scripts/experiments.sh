@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Runs every GCQ experiment (gcq experiment NAME) with one preset and collects their
+# Runs every experiment (gcq experiment NAME) with one preset and collects their
 # results.md files into one Markdown file. Usage: scripts/experiments.sh [quick|full] [OUT.md]
 # Set up first (scripts/setup.sh). Each experiment resumes where an interrupted one stopped.
 set -euo pipefail
@@ -13,7 +13,7 @@ mkdir -p runs/experiments
   echo "# GCQ experiments ($preset preset)"
   echo
 } > "$out.tmp"
-for name in codes init-length pred-length action-noise scaling; do
+for name in codes init-length pred-length action-noise scaling compare static; do
   extra=()
   # pred-length evaluates the model that init-length trained.
   [ "$name" = pred-length ] && extra=(--run "runs/experiments/init-length-$preset/base")

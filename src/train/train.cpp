@@ -117,9 +117,14 @@ static ValidityStep validity_step(GcqWorldModel& model, const torch::Tensor& lat
   return r;
 }
 
-// The config sections a checkpoint's run must share with the config it resumes with.
-const std::vector<std::string> kResumeSections = {"cann", "codebook", "model", "data", "train", "quantizer",
-                                                  "validity", "baseline", "vq", "fsq"};
+// The config sections a checkpoint's run must share with the config it resumes with: those
+// its kind of model reads (GCQ: its codebook, quantizer and head; the two-stage models: their
+// tokenizer's quantizer and their dynamics model).
+const std::vector<std::string>& resume_sections(const std::string& kind) {
+  static const std::vector<std::string> gcq = {"cann", "codebook", "model", "data", "train", "quantizer", "validity"};
+  static const std::vector<std::string> two_stage = {"model", "data", "train", "baseline", "vq", "fsq"};
+  return kind == "gcq" ? gcq : two_stage;
+}
 
 // Starts a run folder, or resumes its checkpoint (whose config must match): the step reached
 // into *step. Returns true when the run had already reached train.steps (nothing to train:
@@ -137,7 +142,7 @@ static bool open_run(const Json& cfg, const std::string& run_dir, bool resume, t
   GCQ_CHECK(file_exists(ckpt), op, ckpt << ": no checkpoint to resume from (run without --resume to start)");
   Json saved = schema().defaults();  // options added since the checkpoint was written take their defaults
   schema().merge(saved, checkpoint_config(ckpt), ckpt);
-  auto diffs = config_differences(saved, cfg, kResumeSections);
+  auto diffs = config_differences(saved, cfg, resume_sections(run_config(cfg).model.kind));
   if (!diffs.empty()) {
     std::string all;
     for (const auto& d : diffs) all += "\n  " + d;
