@@ -13,6 +13,7 @@
 #include "gcq/core/io.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/models/model.h"
+#include "gcq/models/two_stage.h"
 #include "gcq/train/train.h"
 #include "test_util.h"
 
@@ -307,4 +308,24 @@ TEST(TwoStage, ReusesATokenizerLearnsFromIntendedActionsAndRefusesMismatchedStag
   EXPECT_NE(e.find("expects (64, "), std::string::npos) << e;
   EXPECT_NE(e.find("another config"), std::string::npos) << e;
   for (const auto& d : {src, dst, gcq_run, cut}) fs::remove_all(d);
+}
+
+// The Transformer's outputs against the obvious reference: frame f's logits from the frames
+// of its own window alone (the last `context` frames up to f), one call per frame. Within the
+// window this checks the block-causal mask (later frames change nothing); beyond it, the
+// windows of their own.
+TEST(TwoStage, TransformerLogitsEqualOneWindowPerFrame) {
+  torch::manual_seed(3);
+  const int64_t K = 11, M = 4, A = 5, C = 3, B = 2, T = 7;
+  CodeTransformerImpl net(K, M, A, 16, 2, 2, C);
+  net.eval();
+  torch::NoGradGuard no_grad;
+  const auto codes = torch::randint(K, {B, T, M}, torch::kInt64), actions = torch::randint(A, {B, T}, torch::kInt64);
+  const auto all = net.forward(codes, actions);  // (B, T, M, K)
+  ASSERT_EQ(all.sizes(), torch::IntArrayRef({B, T, M, K}));
+  for (int64_t f = 0; f < T; ++f) {
+    const int64_t first = std::max<int64_t>(0, f - C + 1), n = f - first + 1;
+    const auto own = net.forward(codes.narrow(1, first, n), actions.narrow(1, first, n)).select(1, n - 1);
+    EXPECT_TRUE(torch::allclose(all.select(1, f), own, 1e-5, 1e-5)) << "frame " << f;
+  }
 }
