@@ -14,6 +14,7 @@
 #include "gcq/eval/evaluate.h"
 #include "gcq/models/model.h"
 #include "gcq/models/two_stage.h"
+#include "gcq/quantizers/vq.h"
 #include "gcq/train/train.h"
 #include "test_util.h"
 
@@ -328,4 +329,20 @@ TEST(TwoStage, TransformerLogitsEqualOneWindowPerFrame) {
     const auto own = net.forward(codes.narrow(1, first, n), actions.narrow(1, first, n)).select(1, n - 1);
     EXPECT_TRUE(torch::allclose(all.select(1, f), own, 1e-5, 1e-5)) << "frame " << f;
   }
+}
+
+// An untrained UNet predicts that nothing changes: each cell's most likely next code is its
+// current one (its change starts at zero, and its logits are distances to the codes).
+TEST(TwoStage, AnUntrainedUNetPredictsNoChange) {
+  torch::manual_seed(5);
+  VqOptions o;
+  o.codes = 16;
+  o.kmeans_init = false;
+  auto vq = std::make_shared<VectorQuantizer>(6, o);
+  LatentUNetImpl unet(vq, 9, 5, 8, 4);
+  torch::NoGradGuard no_grad;
+  const auto codes = torch::randint(16, {2, 3, 9}, torch::kInt64), actions = torch::randint(5, {2, 3}, torch::kInt64);
+  const auto logits = unet.forward(codes, actions);
+  ASSERT_EQ(logits.sizes(), torch::IntArrayRef({2, 3, 9, 16}));
+  EXPECT_TRUE(torch::equal(logits.argmax(-1), codes));
 }

@@ -346,12 +346,16 @@ TEST(Experiment, CompareTrainsEveryWorldModelAndTabulatesThemAgainstTheHorizon) 
   // GCQ's bits: M log2 K for the clip; the tokenizer's: every frame's codes.
   EXPECT_LT(r["models"]["gcq"]["bits_per_clip"].get<double>(), r["models"]["vq-unet"]["bits_per_clip"].get<double>());
   // The baselines' tokenizer steps, then their dynamics steps; the reused tokenizer's time counts.
-  const auto unet = MetricsLog(out + "/cmp/vq-unet/metrics.jsonl").read();
-  EXPECT_EQ(unet.back()["step"], 6);
-  EXPECT_EQ(unet[2]["stage"], "tokenizer");
-  EXPECT_EQ(unet.back()["stage"], "dynamics");
-  EXPECT_GT(r["models"]["vq-transformer"]["seconds"].get<double>(),
-            MetricsLog(out + "/cmp/vq-transformer/metrics.jsonl").read().back()["seconds"].get<double>());
+  const auto tokenizer = MetricsLog(out + "/cmp/tokenizer/metrics.jsonl").read();
+  EXPECT_EQ(tokenizer.back()["step"], 3);
+  EXPECT_EQ(tokenizer.back()["stage"], "tokenizer");
+  for (const char* id : {"vq-unet", "vq-transformer", "vq-unet-intended", "vq-transformer-intended"}) {
+    const auto own = MetricsLog(out + "/cmp/" + id + "/metrics.jsonl").read();
+    EXPECT_EQ(own.front()["stage"], "dynamics") << id;
+    EXPECT_NEAR(r["models"][id]["seconds"].get<double>(),
+                own.back()["seconds"].get<double>() + tokenizer.back()["seconds"].get<double>(), 1e-9)
+        << id;
+  }
   const auto md = load_text(out + "/cmp/results.md");
   for (const char* s : {"| VQ+UNet |", "| VQ+Transformer |", "| repeat last frame |", "| real-vs-real floor |",
                         "Strict agent accuracy", "from the intended actions", "GCQ: strict agent (%)",

@@ -1,11 +1,11 @@
 // gcq experiment compare: GCQ against the two-stage world models of method §7, side by side;
 // and gcq experiment static: GCQ against VQ-VAE and FSQ on single frames at equal bits.
 // - GCQ trains train.steps steps; its move-validity head is fitted after it (the intended rows).
-// - VQ+UNet trains its tokenizer for as many steps as GCQ trains, then its UNet for as many
-//   again; VQ+Transformer reuses that tokenizer (baseline.tokenizer) and trains its Transformer
-//   for as many steps. With intended actions in the data, both dynamics models are trained
-//   once more on the intended actions (baseline.actions intended): they learn from data which
-//   moves walls block, as GCQ's head does.
+// - The baselines' tokenizer trains for as many steps as GCQ (DIR/tokenizer: stage one alone);
+//   VQ+UNet and VQ+Transformer reuse it (baseline.tokenizer) and train their dynamics models
+//   for as many steps again. With intended actions in the data, both dynamics models are
+//   trained once more on the intended actions (baseline.actions intended): they learn from
+//   data which moves walls block, as GCQ's head does.
 // - Every model is evaluated with gcq eval's metrics to eval.horizon (128), and the write-up
 //   puts them against the horizon with the repeat-last-frame row (and the feature distances'
 //   real-vs-real floor), beside parameters, bits per clip and training time.
@@ -89,13 +89,18 @@ void compare_world_models(const ExperimentOptions& opt, const Experiment&, const
   const RunConfig rc = run_config(cfg);
   const int64_t S = rc.train.steps;
   const bool has_intended = make_dataset(rc)->training().intended.defined();
-  const std::string tok = out + "/vq-unet";
+  // The baselines' tokenizer: stage one alone, reused by every dynamics model.
+  const std::string tok = out + "/tokenizer";
+  {
+    Json tcfg = cfg;
+    schema().merge(tcfg, {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer_steps", S}, {"tokenizer", ""}}}}, "tokenizer");
+    train_variant(tcfg, tok);
+  }
   std::vector<Entrant> entrants = {
       {"gcq", "GCQ", {{"model", {{"kind", "gcq"}}}}, "", false},
       {"vq-unet", "VQ+UNet",
-       {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer_steps", S}, {"tokenizer", ""}, {"actions", "effective"}}},
-        {"train", {{"steps", 2 * S}}}},
-       "", false},
+       {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "effective"}}}, {"train", {{"steps", S}}}},
+       tok, false},
       {"vq-transformer", "VQ+Transformer",
        {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "effective"}}}, {"train", {{"steps", S}}}},
        tok, false}};
@@ -148,8 +153,8 @@ void compare_world_models(const ExperimentOptions& opt, const Experiment&, const
   const bool agent = std::find(fmetrics.begin(), fmetrics.end(), "agent_accuracy") != fmetrics.end();
   const int64_t L = rc.eval.context;
   w.md << "Each model: " << S << " steps for GCQ; the baselines' tokenizer " << S << " steps, then each dynamics model "
-       << S << " steps on its frozen codes (the Transformers and the intended-action models reuse VQ+UNet's tokenizer, "
-       << "whose time their training time includes). Context " << L << " frames, then " << H
+       << S << " steps on its frozen codes (one tokenizer for all of them; its time is in each one's training time). "
+       << "Context " << L << " frames, then " << H
        << " predicted open loop from the actions alone; rollouts feed predicted codes back. Strict agent accuracy: "
        << "exactly one agent, in the right cell. Parameters "
        << (matched ? "within 20% of GCQ's for every model." : "NOT within 20% of GCQ's for every model (see the table).")

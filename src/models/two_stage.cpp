@@ -2,6 +2,7 @@
 #include "gcq/models/two_stage.h"
 
 #include <cmath>
+#include <limits>
 
 #include "gcq/core/common.h"
 #include "gcq/data/dataset.h"
@@ -64,7 +65,13 @@ LatentUNetImpl::LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t mod
   down_ = register_module("down", torch::nn::Conv2d(Conv2dOptions(C, 2 * C, 3).stride(2).padding(1)));
   mid_ = register_module("mid", torch::nn::Conv2d(Conv2dOptions(2 * C + E, 2 * C, 3).padding(1)));
   up_ = register_module("up", torch::nn::Conv2d(Conv2dOptions(2 * C + C, C, 3).padding(1)));
-  out_ = register_module("out", torch::nn::Conv2d(Conv2dOptions(C, K_, 1)));
+  // The next grid as the current one plus a change, zero at the start: an untrained UNet
+  // predicts that nothing changes.
+  out_ = register_module("out", torch::nn::Conv2d(Conv2dOptions(C, D, 1)));
+  torch::NoGradGuard no_grad;
+  out_->weight.zero_();
+  out_->bias.zero_();
+  log_scale_ = register_parameter("log_scale", torch::full({}, std::log(4.0)));
   n1_ = register_module("norm1", torch::nn::GroupNorm(groups, C));
   n2_ = register_module("norm2", torch::nn::GroupNorm(groups, C));
   n3_ = register_module("norm3", torch::nn::GroupNorm(groups, 2 * C));
@@ -90,7 +97,19 @@ torch::Tensor LatentUNetImpl::forward(const torch::Tensor& codes, const torch::T
   h = torch::nn::functional::interpolate(
       h, torch::nn::functional::InterpolateFuncOptions().size(std::vector<int64_t>{g, g}).mode(torch::kNearest));
   h = torch::silu(n4_->forward(up_->forward(torch::cat({h, skip}, 1))));
-  return out_->forward(h).permute({0, 2, 3, 1}).reshape({B, t, g * g, K_});
+  const auto next = (z + out_->forward(h)).permute({0, 2, 3, 1}).reshape({B, t, g * g, -1});  // (B, t, M, D)
+  // Logits: minus the squared distance to each code, in units of the codebook's mean
+  // nearest-neighbour distance^2, times a learned scale.
+  torch::Tensor book, unit;
+  {
+    torch::NoGradGuard no_grad;
+    book = quantizer_->decode(torch::arange(K_, torch::kInt64).to(next.device()));  // (K, D)
+    auto d2 = (book.unsqueeze(1) - book.unsqueeze(0)).pow(2).sum(-1);
+    d2.diagonal().fill_(std::numeric_limits<float>::infinity());
+    unit = std::get<0>(d2.min(1)).clamp_min(1e-12).mean();
+  }
+  const auto dist = (next.pow(2).sum(-1, true) - 2 * torch::matmul(next, book.t()) + book.pow(2).sum(-1)).clamp_min(0);  // (B, t, M, K)
+  return -dist / unit * log_scale_.exp();
 }
 
 CodeTransformerImpl::CodeTransformerImpl(int64_t K, int64_t M, int64_t A, int64_t width, int64_t depth, int64_t heads,

@@ -2,9 +2,11 @@
 // tokenizer (models/tokenizer.h, VQ-VAE by default), then a dynamics model trained on its
 // frozen codes that predicts the next frame's codes, fed back in rollouts (autoregressive).
 // - vq-unet: a UNet maps the current frame's code grid (the tokenizer's quantized latents,
-//   M = g x g vectors laid on a g x g grid) and the action to logits over the K codes of each
-//   cell of the next frame. The action is embedded and injected as in LAPO: tiled over the
-//   grid and concatenated at the input and at the bottleneck.
+//   M = g x g vectors laid on a g x g grid) and the action to the next frame's latent grid:
+//   the current grid plus a predicted change (zero at initialisation). Each cell's logits over
+//   the K codes are minus its squared distances to them (scaled by a learned factor), so the
+//   nearest code is the prediction. The action is embedded and injected as in LAPO: tiled over
+//   the grid and concatenated at the input and at the bottleneck.
 // - vq-transformer: a causal Transformer over the history of code tokens and actions (each
 //   frame's M code tokens, then its action's token; IRIS / TransDreamer style). The next
 //   frame's M codes are read from frame t's code positions in one pass (block-causal attention:
@@ -45,6 +47,7 @@ class LatentUNetImpl : public DynamicsImpl {
   torch::nn::Embedding action_{nullptr};
   torch::nn::Conv2d in_{nullptr}, enc_{nullptr}, down_{nullptr}, mid_{nullptr}, up_{nullptr}, out_{nullptr};
   torch::nn::GroupNorm n1_{nullptr}, n2_{nullptr}, n3_{nullptr}, n4_{nullptr};
+  torch::Tensor log_scale_;  // the logits' scale
 };
 
 class CodeTransformerImpl : public DynamicsImpl {
