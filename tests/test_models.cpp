@@ -14,6 +14,8 @@
 #include "gcq/eval/evaluate.h"
 #include "gcq/models/model.h"
 #include "gcq/models/two_stage.h"
+#include "gcq/plan/evaluate.h"
+#include "gcq/plan/inverse.h"
 #include "gcq/quantizers/vq.h"
 #include "gcq/train/train.h"
 #include "test_util.h"
@@ -308,6 +310,10 @@ TEST(TwoStage, ReusesATokenizerLearnsFromIntendedActionsAndRefusesMismatchedStag
   EXPECT_NE(e.find("is (32, "), std::string::npos) << e;
   EXPECT_NE(e.find("expects (64, "), std::string::npos) << e;
   EXPECT_NE(e.find("another config"), std::string::npos) << e;
+  // Planning and inverse modeling read GCQ codes: a baseline is refused, saying so.
+  for (const auto& e : {error_of([&] { evaluate_planning(src, src + "/plan", 1, {"greedy"}, PlanOptions{}); }),
+                        error_of([&] { evaluate_inverse(src, src + "/inverse", 2); })})
+    EXPECT_NE(e.find("a 'vq-unet' model has no GCQ codes"), std::string::npos) << e;
   for (const auto& d : {src, dst, gcq_run, cut}) fs::remove_all(d);
 }
 
