@@ -9,8 +9,9 @@
 // evaluated with gcq eval's metrics (cached in DIR/<variant>/eval). The experiment writes
 // DIR/results.json, DIR/results.md (our table next to the paper's figures, marked as the
 // paper's, on its datasets and sizes) and the self-contained DIR/report.html.
-// Presets: "quick" fits in 30 minutes on 2 CPU cores (few training steps: a check that the
-// pipeline and the direction of an effect hold, not the paper's numbers); "full" trains every
+// Presets: "quick" fits in 30 minutes on 2 CPU cores, compare in about an hour (few training
+// steps: a check that the pipeline and the direction of an effect hold, not the paper's
+// numbers); "full" trains every
 // variant as long as the default run. Config flags given on the command line apply to every
 // variant (a variant's own setting wins for the key it varies).
 //   compare      GCQ against the two-stage baselines VQ+UNet and VQ+Transformer (method §7): prediction
