@@ -104,12 +104,13 @@ torch::Tensor LatentUNetImpl::forward(const torch::Tensor& codes, const torch::T
   {
     torch::NoGradGuard no_grad;
     book = quantizer_->decode(torch::arange(K_, torch::kInt64).to(next.device()));  // (K, D)
-    auto d2 = (book.unsqueeze(1) - book.unsqueeze(0)).pow(2).sum(-1);
+    const auto norms = book.pow(2).sum(-1);
+    auto d2 = (norms.unsqueeze(1) - 2 * torch::matmul(book, book.t()) + norms.unsqueeze(0)).clamp_min(0);  // (K, K)
     d2.diagonal().fill_(std::numeric_limits<float>::infinity());
     unit = std::get<0>(d2.min(1)).clamp_min(1e-12).mean();
   }
-  const auto dist = (next.pow(2).sum(-1, true) - 2 * torch::matmul(next, book.t()) + book.pow(2).sum(-1)).clamp_min(0);  // (B, t, M, K)
-  return -dist / unit * log_scale_.exp();
+  const auto dist = (next.pow(2).sum(-1, true) - 2 * torch::matmul(next, book.t()) + book.pow(2).sum(-1)).clamp_min(0);
+  return -dist / unit * log_scale_.exp();  // (B, t, M, K)
 }
 
 CodeTransformerImpl::CodeTransformerImpl(int64_t K, int64_t M, int64_t A, int64_t width, int64_t depth, int64_t heads,
