@@ -78,6 +78,18 @@ class HandBuilt : public WorldModel {
   torch::nn::Module module_;
 };
 
+// A tiny two-stage run: `steps` in all, the first `tokenizer_steps` for the tokenizer.
+Json two_stage_config(const std::string& kind, int64_t steps, int64_t tokenizer_steps, int64_t checkpoint_every) {
+  Json cfg = small_config(kind).json;
+  schema().merge(cfg,
+                 {{"train", {{"steps", steps}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1},
+                             {"checkpoint_every", checkpoint_every}}},
+                  {"baseline", {{"tokenizer_steps", tokenizer_steps}, {"width", 16}, {"heads", 2}, {"depth", 1}, {"channels", 8}}},
+                  {"vq", {{"codes", 32}}}},
+                 "test");
+  return cfg;
+}
+
 }  // namespace
 
 TEST(Models, EveryRegisteredWorldModelConforms) {
@@ -202,13 +214,7 @@ TEST(Evaluation, KnownAnswersOfAPerfectAndARepeatingModel) {
 TEST(TwoStage, TrainsInTwoStagesResumesAndEvaluates) {
   for (const std::string kind : {"vq-unet", "vq-transformer"}) {
     SCOPED_TRACE(kind);
-    auto rc = small_config(kind);
-    Json cfg = rc.json;
-    schema().merge(cfg,
-                   {{"train", {{"steps", 8}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}, {"checkpoint_every", 3}}},
-                    {"baseline", {{"tokenizer_steps", 4}, {"width", 16}, {"heads", 2}, {"depth", 1}, {"channels", 8}}},
-                    {"vq", {{"codes", 32}}}},
-                   "test");
+    Json cfg = two_stage_config(kind, 8, 4, 3);
     const auto run = gcq::test::temp_dir("two_stage_" + kind), cut = run + "_cut";
     train_world_model(cfg, run, false, 4);  // stage one only
     auto after_one = load_model(run);
@@ -246,13 +252,8 @@ TEST(TwoStage, TrainsInTwoStagesResumesAndEvaluates) {
 }
 
 TEST(TwoStage, ReusesATokenizerLearnsFromIntendedActionsAndRefusesMismatchedStages) {
-  auto rc = small_config("vq-unet");
-  Json cfg = rc.json;
-  schema().merge(cfg,
-                 {{"train", {{"steps", 4}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}, {"checkpoint_every", 4}}},
-                  {"baseline", {{"tokenizer_steps", 2}, {"width", 16}, {"heads", 2}, {"depth", 1}, {"channels", 8}}},
-                  {"vq", {{"codes", 32}}}},
-                 "test");
+  const auto rc = small_config("vq-unet");
+  Json cfg = two_stage_config("vq-unet", 4, 2, 4);
   const auto src = gcq::test::temp_dir("reuse_src"), dst = gcq::test::temp_dir("reuse_dst");
   fs::remove_all(dst);
   train_world_model(cfg, src, false);

@@ -38,6 +38,14 @@ Json tiny_config() {
   return cfg;
 }
 
+// A feature network trained on 256 images for one epoch: enough for the experiments' FD rows.
+void train_tiny_gcqnet(const std::string& path) {
+  GcqNetTrainOptions fo;
+  fo.limit = 256;
+  fo.epochs = 1;
+  train_gcqnet(path, fo);
+}
+
 std::string load_text(const std::string& path) {
   std::ifstream f(path);
   return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
@@ -286,10 +294,7 @@ TEST(Experiment, VariantsTrainEvaluateAndResume) {
   // written, and a second call reuses the finished runs and evaluations instead of redoing them.
   const auto out = tmp("experiment");
   fs::create_directories(out);
-  GcqNetTrainOptions fo;
-  fo.limit = 256;
-  fo.epochs = 1;
-  train_gcqnet(out + "/gcqnet.pt", fo);
+  train_tiny_gcqnet(out + "/gcqnet.pt");
   auto cfg = experiment_base_config("codes", "quick");
   schema().merge(cfg, tiny_config(), "test");
   cfg["eval"]["fd_episodes"] = 8;
@@ -325,10 +330,7 @@ TEST(Experiment, VariantsTrainEvaluateAndResume) {
 TEST(Experiment, CompareTrainsEveryWorldModelAndTabulatesThemAgainstTheHorizon) {
   const auto out = tmp("compare");
   fs::create_directories(out);
-  GcqNetTrainOptions fo;
-  fo.limit = 256;
-  fo.epochs = 1;
-  train_gcqnet(out + "/gcqnet.pt", fo);
+  train_tiny_gcqnet(out + "/gcqnet.pt");
   auto cfg = experiment_base_config("compare", "quick");
   EXPECT_EQ(run_config(cfg).eval.horizon, 128);
   schema().merge(cfg, tiny_config(), "test");

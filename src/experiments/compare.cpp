@@ -292,11 +292,9 @@ std::string fsq_levels_for(int64_t K) {
 
 // Single frames of held-out or unseen episodes, each reconstructed alone: PSNR, SSIM, the
 // dataset's frame metrics and the code usage.
-Json static_scores(const std::string& run, const RunConfig& rc, bool unseen, int64_t episodes) {
+Json static_scores(WorldModel& model, const Dataset& dataset, bool unseen, int64_t episodes) {
   torch::NoGradGuard no_grad;
-  auto model = load_model(run, nullptr, false);
-  const auto dataset = make_dataset(rc);
-  const auto data = dataset->heldout(unseen, 4, episodes);
+  const auto data = dataset.heldout(unseen, 4, episodes);
   const int64_t N = data.episodes() * data.frames.size(1), batch = 64;
   const auto frames = data.frames.flatten(0, 1);  // (N, H, W, C) uint8
   const auto state = data.state.flatten(0, 1);
@@ -307,23 +305,23 @@ Json static_scores(const std::string& run, const RunConfig& rc, bool unseen, int
   for (int64_t i = 0; i < N; i += batch) {
     const int64_t b = std::min(batch, N - i);
     const auto x = to_chw(frames.narrow(0, i, b)).unsqueeze(1);  // (b, 1, C, H, W)
-    const auto rec = model->reconstruct(x, torch::zeros({b, 0}, torch::kInt64));
+    const auto rec = model.reconstruct(x, torch::zeros({b, 0}, torch::kInt64));
     psnr_sum += psnr(rec.squeeze(1), x.squeeze(1)).sum().item<double>();
     ssim_sum += ssim(rec.squeeze(1), x.squeeze(1)).sum().item<double>();
-    for (const auto& [name, v] : dataset->score(to_hwc(rec), to_hwc(x), state.narrow(0, i, b).unsqueeze(1)))
+    for (const auto& [name, v] : dataset.score(to_hwc(rec), to_hwc(x), state.narrow(0, i, b).unsqueeze(1)))
       frame_sums[name] += v.sum().item<double>();
-    if (GcqWorldModel* g = model->gcq()) {
+    if (GcqWorldModel* g = model.gcq()) {
       codes.push_back(frame_codes(*g, frames.narrow(0, i, b)));
       K = (*g)->quantizer().codebook().size();
     } else {
-      auto* two = dynamic_cast<TwoStageWorld*>(model.get());
+      auto* two = dynamic_cast<TwoStageWorld*>(&model);
       codes.push_back(two->tokenizer()->encode_indices(x));
       K = two->tokenizer()->quantizer().codebook_size();
     }
   }
   const auto usage = usage_stats(torch::bincount(torch::cat(codes).flatten(), {}, K));
   Json out = {{"frames", N}, {"psnr", psnr_sum / N}, {"ssim", ssim_sum / N}, {"codes_used", usage.used},
-              {"code_perplexity", usage.perplexity}, {"codebook_size", K}, {"bits_per_image", model->bits_per_clip(1)}};
+              {"code_perplexity", usage.perplexity}, {"codebook_size", K}, {"bits_per_image", model.bits_per_clip(1)}};
   for (const auto& [name, v] : frame_sums) out[name] = v / N;
   return out;
 }
@@ -364,19 +362,20 @@ void static_quantizers(const ExperimentOptions& opt, const Experiment&, const Js
     const std::string dir = out + "/" + a.id;
     train_variant(acfg, dir);
     const auto path = dir + "/static.json";
+    auto model = load_model(dir, nullptr, false);
     Json r;
     if (newer(path, dir + "/checkpoint.pt") && load_json(path).value("episodes", 0) == episodes) {
       r = load_json(path);
     } else {
       std::cerr << "gcq experiment: scoring single frames of " << dir << "\n";
       r = {{"episodes", episodes}};
-      for (bool unseen : {false, true}) r[eval_set_name(unseen)] = static_scores(dir, run_config(acfg), unseen, episodes);
+      const auto dataset = make_dataset(run_config(acfg));
+      for (bool unseen : {false, true}) r[eval_set_name(unseen)] = static_scores(*model, *dataset, unseen, episodes);
       save_json(path, r);
     }
     const auto log = MetricsLog(dir + "/metrics.jsonl").read();
     r["label"] = a.label;
     r["seconds"] = log.empty() ? 0.0 : log.back().value("seconds", 0.0);
-    auto model = load_model(dir, nullptr, false);
     auto* two = dynamic_cast<TwoStageWorld*>(model.get());
     r["parameters"] = two ? parameter_count(*two->tokenizer()) : parameter_count(model->module());
     rows[a.id] = r;
