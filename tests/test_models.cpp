@@ -7,6 +7,7 @@
 
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <set>
 
 #include "gcq/core/checkpoint.h"
@@ -352,4 +353,18 @@ TEST(TwoStage, AnUntrainedUNetPredictsNoChange) {
   const auto logits = unet.forward(codes, actions);
   ASSERT_EQ(logits.sizes(), torch::IntArrayRef({2, 3, 9, 16}));
   EXPECT_TRUE(torch::equal(logits.argmax(-1), codes));
+  // The logits' fast distances (matmul expansion) against the obvious ones: every cell's
+  // latent minus every code, squared and summed, in units of the mean nearest-neighbour
+  // distance^2, times the starting scale 4.
+  const auto book = vq->decode(torch::arange(16, torch::kInt64));           // (16, 6)
+  const auto pair = (book.unsqueeze(1) - book.unsqueeze(0)).pow(2).sum(-1);  // (16, 16)
+  double unit = 0;
+  for (int64_t k = 0; k < 16; ++k) {
+    double best = std::numeric_limits<double>::infinity();
+    for (int64_t j = 0; j < 16; ++j)
+      if (j != k) best = std::min(best, pair[k][j].item<double>());
+    unit += best / 16;
+  }
+  const auto direct = (vq->decode(codes).unsqueeze(-2) - book).pow(2).sum(-1);  // (2, 3, 9, 16)
+  EXPECT_TRUE(torch::allclose(logits, -4.0 * direct / unit, 1e-4, 1e-4));
 }
