@@ -5,6 +5,7 @@
 #include <png.h>
 #include <sys/wait.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -331,7 +332,10 @@ void plot_lines(const std::string& png_path, const PlotSpec& spec) {
       g << "set output " << gp_quote(tmp) << "\n";
       g << "set title " << gp_quote(spec.title) << "\n";
       g << "set xlabel " << gp_quote(spec.xlabel) << "\nset ylabel " << gp_quote(spec.ylabel) << "\n";
-      g << "set grid\nset key outside right\n";
+      // Long labels beside the plot would squeeze it to a sliver: they go below it instead.
+      size_t longest = 0;
+      for (const auto& s : spec.series) longest = std::max(longest, s.label.size());
+      g << "set grid\n" << (longest > 28 ? "set key outside below\n" : "set key outside right\n");
       if (spec.logy) g << "set logscale y\n";
       g << "plot ";
       for (size_t i = 0; i < spec.series.size(); ++i)
