@@ -20,6 +20,7 @@ endif()
 
 find_package(Torch REQUIRED)
 find_package(PNG REQUIRED)
+find_package(JPEG REQUIRED)
 find_package(nlohmann_json REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(Threads REQUIRED)
@@ -41,6 +42,7 @@ add_library(gcq
   src/data/maze.cpp
   src/data/dataset.cpp
   src/data/maze_data.cpp
+  src/data/photo.cpp
   src/nets/attention.cpp
   src/nets/backbones.cpp
   src/eval/metrics.cpp
@@ -68,7 +70,7 @@ add_library(gcq
   src/experiments/compare.cpp
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})
+target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG JPEG::JPEG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})
 target_compile_options(gcq PUBLIC ${TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(gcq PUBLIC include/gcq/core/pch.h)
 

@@ -11,7 +11,8 @@ packages=(
   libblas-dev                                # cblas_sgemm for the fused attention
   libgtest-dev libgmock-dev libbenchmark-dev # tests and benchmarks
   libcli11-dev nlohmann-json3-dev            # command line, configs
-  libpng-dev zlib1g-dev                      # images
+  libpng-dev libjpeg-dev zlib1g-dev          # images
+  plasma-workspace-wallpapers                # the photo world's default photographs
   gnuplot-nox                                # plots
   chromium fonts-dejavu-core                 # the HTML report test renders in headless Chromium
   dataset-fashion-mnist                      # training data of the FD-gcqnet feature network

@@ -19,7 +19,7 @@ const Schema& schema() {
     declare_section<QuantizerOptions>(s, "quantizer", matchers);  // method §4
     declare_section<VqOptions>(s, "vq");
     declare_section<FsqOptions>(s, "fsq");
-    declare_section<MazeDataOptions>(s, "data", dataset_names());
+    declare_section<DataOptions>(s, "data", dataset_names());
     declare_section<ModelOptions>(s, "model", backbone_names(), world_model_names());
     declare_section<ValidityConfig>(s, "validity");
     declare_section<BaselineOptions>(s, "baseline");
@@ -39,7 +39,7 @@ RunConfig run_config(const Json& resolved) {
   rc.quantizer = read_section<QuantizerOptions>(resolved, "quantizer");
   rc.vq = read_section<VqOptions>(resolved, "vq");
   rc.fsq = read_section<FsqOptions>(resolved, "fsq");
-  rc.data = read_section<MazeDataOptions>(resolved, "data");
+  rc.data = read_section<DataOptions>(resolved, "data");
   rc.model = read_section<ModelOptions>(resolved, "model");
   rc.validity = read_section<ValidityConfig>(resolved, "validity");
   rc.baseline = read_section<BaselineOptions>(resolved, "baseline");

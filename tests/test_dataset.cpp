@@ -18,10 +18,15 @@ using gcq::test::error_of;
 
 namespace {
 
-// A small config of the dataset `name`: few, short episodes.
+// A small config of the dataset `name`: six short episodes (the photo world: on three
+// generated photographs, one of them held out).
 RunConfig small_config(const std::string& name) {
   Json cfg = schema().defaults();
   schema().merge(cfg, {{"data", {{"name", name}, {"mazes", 3}, {"episodes_per_maze", 2}, {"steps", 6}}}}, "test");
+  if (name == "photo")
+    schema().merge(cfg, {{"data", {{"images", gcq::test::photo_folder(3)}, {"heldout_images", 1},
+                                   {"episodes_per_image", 3}, {"positions", 4}, {"world", 96}}}},
+                   "test");
   return run_config(cfg);
 }
 
@@ -30,17 +35,21 @@ bool same_frames(const Episodes& a, int64_t e, const Episodes& b, int64_t f) {
   return torch::equal(a.frames[e], b.frames[f]);
 }
 
-// The site change an action's move makes ("stay", "+theta", "-phi", ...): {dtheta, dphi}.
+// The site change a group's move makes ("stay", "+theta", "-phi", ...): {dtheta, dphi}.
 std::array<int64_t, 2> move_of(const std::string& move) {
   if (move == "stay") return {0, 0};
   const int64_t sign = move[0] == '+' ? 1 : -1;
   return move.substr(1) == "theta" ? std::array<int64_t, 2>{sign, 0} : std::array<int64_t, 2>{0, sign};
 }
 
+bool is_stay(const std::vector<std::string>& moves) {
+  return std::all_of(moves.begin(), moves.end(), [](const std::string& m) { return m == "stay"; });
+}
+
 // The environment's conformance: observations of the dataset's frame shape, deterministic
-// pairs, states read back from observations, every action moving the agent's site by its
-// move on the torus (or not at all, when blocked), and distances that change by at most one
-// per step.
+// pairs, states read back from observations, every action moving each group's site by its
+// move on the torus (side 16, the default's; or not at all, when blocked), and distances
+// that change by at most one per step.
 void check_environment(const Dataset& ds, Environment& env) {
   const int64_t H = ds.image(), C = ds.channels();
   const auto moves = ds.action_moves();
@@ -65,15 +74,19 @@ void check_environment(const Dataset& ds, Environment& env) {
       std::vector<WorldState> route = {start};
       int64_t d = env.distance();
       for (int64_t t = 0; t < 12; ++t) {
-        const int64_t a = (t * 7 + i) % static_cast<int64_t>(moves.size());
-        const auto before = env.site(env.agent());
+        const int64_t a = (t * 3 + i) % static_cast<int64_t>(moves.size());  // every action, for A prime to 3
+        const auto before = env.sites(env.agent());
         const auto seen = env.step(a);
-        const auto after = env.site(env.agent());
+        const auto after = env.sites(env.agent());
         EXPECT_TRUE(torch::equal(seen, env.observation()));
-        const auto step = move_of(moves[a]);
+        ASSERT_EQ(before.size(), moves[a].size());
         const bool stayed = before == after;
-        EXPECT_TRUE(stayed || (after[0] - before[0] == step[0] && after[1] - before[1] == step[1]))
-            << "action " << a << " (" << moves[a] << ")";
+        bool moved_by_map = true;
+        for (size_t g = 0; g < before.size(); ++g) {
+          const auto step = move_of(moves[a][g]);
+          for (int axis : {0, 1}) moved_by_map &= (after[g][axis] - before[g][axis] - step[axis]) % 16 == 0;
+        }
+        EXPECT_TRUE(stayed || moved_by_map) << "action " << a;
         moved[a] += !stayed;
         EXPECT_LE(std::abs(env.distance() - d), 1);
         d = env.distance();
@@ -85,10 +98,10 @@ void check_environment(const Dataset& ds, Environment& env) {
       EXPECT_EQ(picture.scalar_type(), torch::kUInt8);
     }
   for (size_t a = 0; a < moves.size(); ++a) {
-    if (moves[a] == "stay") {
+    if (is_stay(moves[a])) {
       EXPECT_EQ(moved[a], 0) << "stay moved the agent";
     } else {
-      EXPECT_GT(moved[a], 0) << "action " << a << " (" << moves[a] << ") never moved the agent";
+      EXPECT_GT(moved[a], 0) << "action " << a << " never moved the agent";
     }
   }
   EXPECT_NE(error_of([&] { env.parse_state("not a state", "--start"); }).find("--start"), std::string::npos);
@@ -105,7 +118,8 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     const auto rc = small_config(info.name);
     const auto ds = make_dataset(rc);
     EXPECT_EQ(ds->name(), info.name);
-    const auto names = ds->action_names(), moves = ds->action_moves();
+    const auto names = ds->action_names();
+    const auto moves = ds->action_moves();
     ASSERT_EQ(names.size(), moves.size());
     const auto map = model_action_map(*ds, rc.model);  // the world model's map accepts its moves
     EXPECT_EQ(map.num_actions(), static_cast<int64_t>(moves.size()));
@@ -127,7 +141,7 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     if (train.intended.defined()) {
       EXPECT_EQ(train.intended.sizes(), train.actions.sizes());
       int64_t stay = 0;
-      while (moves[stay] != "stay") ++stay;
+      while (!is_stay(moves[stay])) ++stay;
       EXPECT_TRUE(((train.actions == train.intended) | (train.actions == stay)).all().item<bool>());
       EXPECT_TRUE(train.slice(1, 2).intended.defined());
     }
@@ -185,6 +199,8 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     EXPECT_NE(summary.find("3 episodes x 5 frames"), std::string::npos) << summary;
     EXPECT_NE(error_of([&] { write_preview(*ds, dir + "/p.png", 0, 5, false); }).find("--episodes must be in [1, 64]"),
               std::string::npos);
+    std::filesystem::remove_all(dir);
+    if (info.name != "maze") continue;  // the maze alone has a folder format
     // A saved folder loads back (data.dir) as the same training episodes.
     const auto summary_save = ds->save(dir + "/folder");
     EXPECT_NE(summary_save.find(dir + "/folder"), std::string::npos) << summary_save;

@@ -1,4 +1,5 @@
-// Helpers shared by the test suites: capture a gcq::Error's message, make a scratch folder.
+// Helpers shared by the test suites: capture a gcq::Error's message, make a scratch folder,
+// generate photographs.
 #pragma once
 #include <sys/wait.h>
 #include <unistd.h>
@@ -6,9 +7,11 @@
 #include <cstdio>
 
 #include <filesystem>
+#include <random>
 #include <string>
 
 #include "gcq/core/common.h"
+#include "gcq/core/io.h"
 
 namespace gcq::test {
 
@@ -29,6 +32,30 @@ inline std::string temp_dir(const std::string& name) {
   std::filesystem::remove_all(p);
   std::filesystem::create_directories(p);
   return p.string();
+}
+
+// A generated photograph, uint8 (height, width, 3): a coarse field of random colours,
+// smoothly interpolated, with fine noise on top, so that no two views of it are alike.
+inline torch::Tensor generated_photo(uint64_t seed, int64_t width = 160, int64_t height = 120) {
+  std::mt19937_64 rng(seed);
+  auto coarse = torch::empty({1, 3, 4, 5}, torch::kFloat32);
+  for (int64_t i = 0; i < coarse.numel(); ++i) coarse.data_ptr<float>()[i] = static_cast<float>(rng() % 256);
+  auto field = torch::upsample_bilinear2d(coarse, {height, width}, true).squeeze(0).permute({1, 2, 0}).contiguous();
+  auto* px = field.data_ptr<float>();
+  for (int64_t i = 0; i < field.numel(); ++i) px[i] += static_cast<float>(rng() % 49) - 24.0f;
+  return field.round().clamp(0, 255).to(torch::kUInt8);
+}
+
+// A folder of `n` generated photographs (PNG, 160 x 120), made once per process.
+inline std::string photo_folder(int n) {
+  const auto dir = std::filesystem::temp_directory_path() /
+                   ("gcq_test_photos" + std::to_string(n) + "_" + std::to_string(::getpid()));
+  if (!std::filesystem::exists(dir / "done")) {
+    std::filesystem::create_directories(dir);
+    for (int i = 0; i < n; ++i) save_png((dir / ("photo" + std::to_string(i) + ".png")).string(), generated_photo(1000 + i));
+    save_json((dir / "done").string(), nlohmann::json::object());
+  }
+  return dir.string();
 }
 
 struct Run {

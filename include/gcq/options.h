@@ -25,7 +25,7 @@ struct RunConfig {
   QuantizerOptions quantizer;
   VqOptions vq;
   FsqOptions fsq;
-  MazeDataOptions data;
+  DataOptions data;
   ModelOptions model;
   ValidityConfig validity;
   BaselineOptions baseline;

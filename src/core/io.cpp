@@ -2,7 +2,9 @@
 // for the dtypes gcq uses; anything else is an error that says what was found.
 #include "gcq/core/io.h"
 
+#include <jpeglib.h>
 #include <png.h>
+#include <setjmp.h>
 #include <sys/wait.h>
 
 #include <algorithm>
@@ -207,7 +209,9 @@ torch::Tensor load_png(const std::string& path) {
     std::fclose(fp);
     fail(op, path + ": not a PNG file");
   }
-  png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr, nullptr);
+  // Warnings (an sRGB profile libpng dislikes, say) are not the user's concern; errors jump.
+  png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr,
+                                           [](png_structp, png_const_charp) {});
   png_infop info = png ? png_create_info_struct(png) : nullptr;
   torch::Tensor out;
   if (!png || !info || setjmp(png_jmpbuf(png))) {
@@ -235,6 +239,78 @@ torch::Tensor load_png(const std::string& path) {
   png_destroy_read_struct(&png, &info, nullptr);
   std::fclose(fp);
   return out;
+}
+
+namespace {
+
+// libjpeg reports errors through error_exit (and warnings, such as a truncated scan, through
+// emit_message with level -1); both jump back with the message, so that a damaged file is an
+// error, never a silently grey image.
+struct JpegError {
+  jpeg_error_mgr mgr;
+  jmp_buf jump;
+  char message[JMSG_LENGTH_MAX];
+};
+
+void jpeg_fail(j_common_ptr cinfo) {
+  auto* err = reinterpret_cast<JpegError*>(cinfo->err);
+  (*cinfo->err->format_message)(cinfo, err->message);
+  longjmp(err->jump, 1);
+}
+
+void jpeg_message(j_common_ptr cinfo, int level) {
+  if (level < 0) jpeg_fail(cinfo);  // a warning: corrupt or truncated data
+}
+
+}  // namespace
+
+torch::Tensor load_jpeg(const std::string& path) {
+  const char* op = "gcq::load_jpeg";
+  FILE* fp = std::fopen(path.c_str(), "rb");
+  GCQ_CHECK(fp, op, path << ": cannot open the file");
+  jpeg_decompress_struct cinfo;
+  JpegError err;
+  cinfo.err = jpeg_std_error(&err.mgr);
+  err.mgr.error_exit = jpeg_fail;
+  err.mgr.emit_message = jpeg_message;
+  torch::Tensor out;
+  if (setjmp(err.jump)) {
+    jpeg_destroy_decompress(&cinfo);
+    std::fclose(fp);
+    fail(op, path + ": corrupt or truncated JPEG (" + err.message + ")");
+  }
+  jpeg_create_decompress(&cinfo);
+  jpeg_stdio_src(&cinfo, fp);
+  jpeg_read_header(&cinfo, TRUE);
+  if (cinfo.jpeg_color_space == JCS_CMYK || cinfo.jpeg_color_space == JCS_YCCK) {
+    jpeg_destroy_decompress(&cinfo);
+    std::fclose(fp);
+    fail(op, path + ": a CMYK JPEG; expected RGB or greyscale");
+  }
+  cinfo.out_color_space = cinfo.num_components == 1 ? JCS_GRAYSCALE : JCS_RGB;
+  jpeg_start_decompress(&cinfo);
+  const int64_t h = cinfo.output_height, w = cinfo.output_width, c = cinfo.output_components;
+  out = torch::empty({h, w, c}, torch::kUInt8);
+  while (cinfo.output_scanline < cinfo.output_height) {
+    JSAMPROW row = out.data_ptr<uint8_t>() + static_cast<size_t>(cinfo.output_scanline) * w * c;
+    jpeg_read_scanlines(&cinfo, &row, 1);
+  }
+  jpeg_finish_decompress(&cinfo);
+  jpeg_destroy_decompress(&cinfo);
+  std::fclose(fp);
+  return out;
+}
+
+torch::Tensor load_image(const std::string& path) {
+  const char* op = "gcq::load_image";
+  std::ifstream in(path, std::ios::binary);
+  GCQ_CHECK(in, op, path << ": cannot open the file");
+  unsigned char sig[8] = {0};
+  in.read(reinterpret_cast<char*>(sig), 8);
+  const auto got = in.gcount();
+  if (got == 8 && png_sig_cmp(sig, 0, 8) == 0) return load_png(path);
+  if (got >= 3 && sig[0] == 0xFF && sig[1] == 0xD8 && sig[2] == 0xFF) return load_jpeg(path);
+  fail(op, path + ": not a PNG or JPEG file (its first bytes are neither signature)");
 }
 
 torch::Tensor colormap(const torch::Tensor& values, double lo, double hi) {

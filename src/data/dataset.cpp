@@ -1,12 +1,14 @@
 // The registry of datasets.
 #include "gcq/data/dataset.h"
 
+#include <algorithm>
 #include <filesystem>
 #include <sstream>
 
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/data/maze_data.h"
+#include "gcq/data/photo.h"
 
 namespace gcq {
 
@@ -37,7 +39,8 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
   auto actions = data.actions.narrow(0, 0, n);
   int64_t moving = 0;
   for (int64_t a = 0; a < static_cast<int64_t>(moves.size()); ++a)
-    if (moves[a] != "stay") moving += actions.eq(a).sum().item<int64_t>();
+    if (std::any_of(moves[a].begin(), moves[a].end(), [](const std::string& m) { return m != "stay"; }))
+      moving += actions.eq(a).sum().item<int64_t>();
   std::ostringstream os;
   os << "preview: " << n << " episodes x " << frames << " frames of " << ds.name() << " ("
      << (unseen ? "unseen worlds" : "training worlds, held-out episodes") << ") at " << ds.image() << "x" << ds.image()
@@ -50,6 +53,10 @@ const std::vector<DatasetInfo>& dataset_registry() {
   static const std::vector<DatasetInfo> registry = {
       {"maze", "the built-in 2D maze: random walks of an agent (red) toward nothing in particular, a goal (green)",
        make_maze_data},
+      {"photo",
+       "street-view-like navigation on photographs: partial views around lattice positions, rotated to one of "
+       "data.headings headings; moves north/south/east/west and left/right turns",
+       make_photo_data},
   };
   return registry;
 }

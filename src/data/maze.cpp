@@ -14,6 +14,7 @@
 
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "gcq/data/draws.h"
 
 namespace gcq {
 
@@ -26,18 +27,6 @@ constexpr int kFormatVersion = 1;
 const char* const kFormatName = "gcq-maze-dataset";
 constexpr int64_t kRowStep[kMazeActions] = {0, -1, 1, 0, 0};
 constexpr int64_t kColStep[kMazeActions] = {0, 0, 0, -1, 1};
-
-// Uniform in [0, n), n >= 1, by rejection: the accepted range [2^64 mod n, 2^64) holds a
-// whole number of copies of [0, n).
-uint64_t draw_below(std::mt19937_64& rng, uint64_t n) {
-  const uint64_t threshold = (0 - n) % n;
-  for (;;) {
-    const uint64_t x = rng();
-    if (x >= threshold) return x % n;
-  }
-}
-
-double draw_unit(std::mt19937_64& rng) { return static_cast<double>(rng() >> 11) * 0x1.0p-53; }  // [0, 1)
 
 uint64_t splitmix64(uint64_t x) {
   x += 0x9E3779B97F4A7C15ull;
@@ -805,7 +794,7 @@ torch::Tensor wall_pixel_errors(const torch::Tensor& decoded, const torch::Tenso
   return out.view(decoded.sizes().slice(0, decoded.dim() - 3));
 }
 
-MazeDatasetConfig train_data_config(const MazeDataOptions& o) {
+MazeDatasetConfig train_data_config(const DataOptions& o) {
   MazeDatasetConfig d;
   d.maze = {o.cells, o.image, o.loops};
   d.mazes = o.mazes;
@@ -818,7 +807,7 @@ MazeDatasetConfig train_data_config(const MazeDataOptions& o) {
   return d;
 }
 
-MazeDatasetConfig heldout_data_config(const MazeDataOptions& o, bool unseen_mazes, int64_t steps, int64_t episodes) {
+MazeDatasetConfig heldout_data_config(const DataOptions& o, bool unseen_mazes, int64_t steps, int64_t episodes) {
   GCQ_CHECK(episodes >= 1, "gcq::heldout_data_config", "episodes must be >= 1, got " << episodes);
   MazeDatasetConfig d = train_data_config(o);
   d.steps = steps > 0 ? steps : d.steps;
@@ -834,7 +823,7 @@ MazeDatasetConfig heldout_data_config(const MazeDataOptions& o, bool unseen_maze
   return d;
 }
 
-MazeDataset training_dataset(const MazeDataOptions& o) {
+MazeDataset training_dataset(const DataOptions& o) {
   if (o.dir.empty()) return generate_maze_dataset(train_data_config(o));
   auto data = load_maze_dataset(o.dir);  // errors name the file
   GCQ_CHECK(data.config.maze.cells == o.cells && data.config.maze.image == o.image, "gcq train",

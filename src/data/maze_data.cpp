@@ -19,7 +19,7 @@ namespace {
 
 class MazeData : public Dataset {
  public:
-  explicit MazeData(const MazeDataOptions& options)
+  explicit MazeData(const DataOptions& options)
       : options_(options), geometry_(maze_geometry(train_data_config(options).maze)) {}
 
   std::string name() const override { return "maze"; }
@@ -29,7 +29,9 @@ class MazeData : public Dataset {
     return std::vector<std::string>(kMazeActionNames, kMazeActionNames + kMazeActions);
   }
   // Rows run along theta, columns along phi.
-  std::vector<std::string> action_moves() const override { return {"stay", "-theta", "+theta", "-phi", "+phi"}; }
+  std::vector<std::vector<std::string>> action_moves() const override {
+    return {{"stay"}, {"-theta"}, {"+theta"}, {"-phi"}, {"+phi"}};
+  }
   Episodes training() const override { return maze_episodes(training_dataset(options_)); }
   Episodes heldout(bool unseen, int64_t steps, int64_t episodes, int64_t draw) const override {
     auto d = heldout_data_config(options_, unseen, steps, episodes);
@@ -79,7 +81,7 @@ class MazeData : public Dataset {
   }
 
  private:
-  MazeDataOptions options_;
+  DataOptions options_;
   MazeGeometry geometry_;
 };
 
@@ -125,9 +127,9 @@ WorldState MazeWorld::read_state(const torch::Tensor& observation, const std::st
   return {at.cell.row, at.cell.col};
 }
 
-std::array<int64_t, 2> MazeWorld::site(const WorldState& state) const {
-  const Cell c = cell_of(state, "gcq::MazeWorld::site");
-  return {c.row, c.col};
+std::vector<std::array<int64_t, 2>> MazeWorld::sites(const WorldState& state) const {
+  const Cell c = cell_of(state, "gcq::MazeWorld::sites");
+  return {{c.row, c.col}};
 }
 
 WorldState MazeWorld::parse_state(const std::string& text, const std::string& option) const {

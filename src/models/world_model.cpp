@@ -255,9 +255,13 @@ void GcqWorldModelImpl::attach_validity(ValidityHead head) {
 }
 
 ActionMap model_action_map(const Dataset& data, const ModelOptions& m) {
-  Json table = Json::array();
-  for (const auto& move : data.action_moves()) table.push_back({move});
-  return action_map_from_json({{"groups", 1}, {"static", m.static_modules}, {"table", table}},
+  const auto moves = data.action_moves();
+  GCQ_CHECK(!moves.empty() && !moves[0].empty(), "gcq::model_action_map", "dataset '" << data.name() << "' has no actions");
+  const auto groups = static_cast<int64_t>(moves[0].size());
+  GCQ_CHECK(m.moving_modules % groups == 0, "gcq::model_action_map",
+            "model.moving_modules = " << m.moving_modules << " must split evenly over dataset '" << data.name() << "''s "
+                                      << groups << " action groups");
+  return action_map_from_json({{"groups", groups}, {"static", m.static_modules}, {"table", moves}},
                               m.static_modules + m.moving_modules);
 }
 

@@ -124,9 +124,14 @@ CodeReader perfect_code_reader(const Environment& env, const Codebook& cb, const
   return [&env, &cb, groups = map.module_group](const torch::Tensor& frames) {
     auto out = torch::zeros({frames.size(0), static_cast<int64_t>(groups.size())}, torch::kInt64);
     for (int64_t i = 0; i < frames.size(0); ++i) {
-      const auto s = env.site(env.read_state(frames[i], "perfect codes"));
+      const auto s = env.sites(env.read_state(frames[i], "perfect codes"));
       for (size_t m = 0; m < groups.size(); ++m)
-        if (groups[m] >= 0) out[i][static_cast<int64_t>(m)] = cb.shifted(0, s[0], s[1]);
+        if (groups[m] >= 0) {
+          GCQ_CHECK(groups[m] < static_cast<int64_t>(s.size()), "gcq plan",
+                    "the action map has more action groups than the environment has sites (" << s.size() << ")");
+          const auto& at = s[static_cast<size_t>(groups[m])];
+          out[i][static_cast<int64_t>(m)] = cb.shifted(0, at[0], at[1]);
+        }
     }
     return out;
   };

@@ -1,5 +1,6 @@
-// Files in and out: .npy arrays, PNG images (libpng), JSON, and line plots drawn by
-// gnuplot (Debian's gnuplot-nox, pngcairo terminal). Every writer is atomic.
+// Files in and out: .npy arrays, PNG images (libpng), JPEG images in (libjpeg), JSON, and
+// line plots drawn by gnuplot (Debian's gnuplot-nox, pngcairo terminal). Every writer is
+// atomic.
 // Left out: .npz archives and HDF5 (the datasets that need them bring their readers).
 #pragma once
 #include <torch/torch.h>
@@ -18,6 +19,10 @@ void save_npy(const std::string& path, const torch::Tensor& t);
 // PNG. save_png takes (H, W), (H, W, 3) or (H, W, 4), uint8, or float in [0, 1] (clamped).
 void save_png(const std::string& path, const torch::Tensor& image);
 torch::Tensor load_png(const std::string& path);  // uint8 (H, W, C), C in {1, 3, 4}
+// JPEG (libjpeg): uint8 (H, W, C), C in {1, 3}; CMYK, corrupt and truncated files are errors.
+torch::Tensor load_jpeg(const std::string& path);
+// PNG or JPEG, told by the file's signature.
+torch::Tensor load_image(const std::string& path);
 
 // Image helpers, all on uint8 (H, W, 3) unless said otherwise.
 torch::Tensor to_rgb8(const torch::Tensor& image);   // float [0,1] or uint8, (H,W)/(H,W,C)/(C,H,W) -> (H,W,3)

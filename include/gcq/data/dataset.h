@@ -35,8 +35,9 @@ class Dataset {
   virtual int64_t image() const = 0;  // H = W
   virtual int64_t channels() const = 0;
   virtual std::vector<std::string> action_names() const = 0;
-  // Each action's move of the moving modules (one action group): stay, +theta, -theta, +phi, -phi.
-  virtual std::vector<std::string> action_moves() const = 0;
+  // Each action's move of each action group (A rows of G moves; the world model splits its
+  // moving modules evenly over the G groups): stay, +theta, -theta, +phi, -phi.
+  virtual std::vector<std::vector<std::string>> action_moves() const = 0;
   virtual Episodes training() const = 0;
   // `episodes` episodes of `steps` frames (0: as many as training episodes have): new episodes
   // of the training worlds, or of unseen ones. Draw k > 0 gives as many other episodes of the

@@ -39,9 +39,9 @@ class Environment {
   // none. It reads pixels: for perfect-code ceilings and for scoring goal images, never for
   // deciding.
   virtual WorldState read_state(const torch::Tensor& observation, const std::string& source) const = 0;
-  // The state's site on the code torus, {theta, phi}: where the action map's moves take the
-  // moving modules from the origin (what perfect codes put them at).
-  virtual std::array<int64_t, 2> site(const WorldState& state) const = 0;
+  // The state's site on the code torus of each action group, {theta, phi}: where the action
+  // map's moves take that group's modules from the origin (what perfect codes put them at).
+  virtual std::vector<std::array<int64_t, 2>> sites(const WorldState& state) const = 0;
   // A state from text (the --start option of `gcq plan`); errors name `option`.
   virtual WorldState parse_state(const std::string& text, const std::string& option) const = 0;
   // The world with the agent at `start` and `route` drawn over it, (H', W', 3) uint8.

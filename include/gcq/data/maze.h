@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "gcq/core/config.h"
+#include "gcq/data/options.h"
 
 namespace gcq {
 
@@ -240,45 +241,15 @@ double wall_pixel_error(const torch::Tensor& decoded, const torch::Tensor& truth
 torch::Tensor wall_pixel_errors(const torch::Tensor& decoded, const torch::Tensor& truth, const MazeGeometry& geometry);
 
 
-// The data.* options: the built-in maze's training episodes (or a saved dataset folder).
-struct MazeDataOptions {
-  std::string name = "maze";  // the dataset (data/dataset.h's registry); data.* below are the maze's
-  std::string dir;
-  int64_t cells = 7;
-  int64_t image = 32;
-  double loops = 0.0;
-  int64_t mazes = 200;
-  int64_t episodes_per_maze = 8;
-  int64_t steps = 48;
-  double stay_prob = 0.1;
-  double momentum = 0.5;
-  int64_t seed = 0;
-
-  // datasets: the registered names (data/dataset.h), passed in by the schema.
-  template <class V>
-  void visit(V& v, const std::vector<std::string>& datasets = {"maze"}) {
-    v(name, "name", "dataset: " + join_names(datasets), one_of(datasets));
-    v(dir, "dir", "train on a saved dataset folder (gcq dataset) instead of generating one", text("a folder path"));
-    v(cells, "cells", "maze size in cells", int_in(3, 64));
-    v(image, "image", "frame side in pixels", int_in(8, 512));
-    v(loops, "loops", "fraction of extra inner walls removed (0 = perfect maze)", number_in(0, 1));
-    v(mazes, "mazes", "training mazes (seeds 0 ..)", int_in(1, 1000));
-    v(episodes_per_maze, "episodes_per_maze", "random-walk episodes per training maze", int_in(1, 100000));
-    v(steps, "steps", "frames per training episode", int_in(2, 100000));
-    v(stay_prob, "stay_prob", "random walk: probability of staying", number_in(0, 1));
-    v(momentum, "momentum", "random walk: probability of repeating the last move", number_in(0, 1));
-    v(seed, "seed", "seed of episode placement and walks", int_in(0, 1 << 30));
-  }
-};
 
 // The datasets of the options: training episodes, and `episodes` new episodes of the
 // training mazes or of unseen mazes (seeds from kMazeUnseenSeedBegin), `steps` frames each
 // (0: data.steps).
-MazeDatasetConfig train_data_config(const MazeDataOptions& options);
-MazeDatasetConfig heldout_data_config(const MazeDataOptions& options, bool unseen_mazes, int64_t steps, int64_t episodes);
+MazeDatasetConfig train_data_config(const DataOptions& options);
+MazeDatasetConfig heldout_data_config(const DataOptions& options, bool unseen_mazes, int64_t steps, int64_t episodes);
 
 // The training episodes: loaded from data.dir when set (its maze size and image size must
 // match the options), else generated.
-MazeDataset training_dataset(const MazeDataOptions& options);
+MazeDataset training_dataset(const DataOptions& options);
 
 }  // namespace gcq

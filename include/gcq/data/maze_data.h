@@ -32,7 +32,7 @@ class MazeWorld : public Environment {
   void set_goal(const WorldState& state) override;
   int64_t distance() const override;
   WorldState read_state(const torch::Tensor& observation, const std::string& source) const override;
-  std::array<int64_t, 2> site(const WorldState& state) const override;
+  std::vector<std::array<int64_t, 2>> sites(const WorldState& state) const override;
   WorldState parse_state(const std::string& text, const std::string& option) const override;
   torch::Tensor draw_route(const WorldState& start, const std::vector<WorldState>& route) override;
   std::string describe() const override;

@@ -1,0 +1,63 @@
+// The data.* options of the built-in datasets: which dataset, the episodes' length and
+// random walk (every dataset), the maze's (cells, loops, mazes) and the photo world's
+// (images, positions, headings, view, world).
+#pragma once
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "gcq/core/config.h"
+
+namespace gcq {
+
+struct DataOptions {
+  std::string name = "maze";  // the dataset (data/dataset.h's registry)
+  std::string dir;
+  int64_t cells = 7;
+  int64_t image = 32;
+  double loops = 0.0;
+  int64_t mazes = 200;
+  int64_t episodes_per_maze = 8;
+  int64_t steps = 48;
+  double stay_prob = 0.1;
+  double momentum = 0.5;
+  int64_t seed = 0;
+  // The photo world (data/photo.h).
+  std::string images;  // a photograph or a folder of them; empty: the default photographs
+  int64_t positions = 8;
+  int64_t headings = 16;
+  int64_t view = 48;
+  int64_t world = 128;
+  int64_t heldout_images = 4;
+  int64_t episodes_per_image = 96;
+
+  // datasets: the registered names (data/dataset.h), passed in by the schema.
+  template <class V>
+  void visit(V& v, const std::vector<std::string>& datasets = {"maze"}) {
+    v(name, "name", "dataset: " + join_names(datasets), one_of(datasets));
+    v(dir, "dir", "train on a saved dataset folder (gcq dataset) instead of generating one", text("a folder path"));
+    v(cells, "cells", "maze: size in cells", int_in(3, 64));
+    v(image, "image", "frame side in pixels", int_in(8, 512));
+    v(loops, "loops", "maze: fraction of extra inner walls removed (0 = perfect maze)", number_in(0, 1));
+    v(mazes, "mazes", "maze: training mazes (seeds 0 ..)", int_in(1, 1000));
+    v(episodes_per_maze, "episodes_per_maze", "maze: random-walk episodes per training maze", int_in(1, 100000));
+    v(steps, "steps", "frames per training episode", int_in(2, 100000));
+    v(stay_prob, "stay_prob", "random walk: probability of staying", number_in(0, 1));
+    v(momentum, "momentum", "random walk: probability of repeating the last move", number_in(0, 1));
+    v(seed, "seed", "seed of episode placement and walks", int_in(0, 1 << 30));
+    v(images, "images",
+      "photo: a PNG/JPEG photograph or a folder of them (searched recursively); empty: the photographs of "
+      "Debian's plasma-workspace-wallpapers",
+      text("a file or folder path"));
+    v(positions, "positions", "photo: standing positions per side of the square lattice", int_in(2, 64));
+    v(headings, "headings", "photo: headings H (a turn is 360/H degrees; H = the torus side returns the codes)",
+      int_in(2, 360));
+    v(view, "view", "photo: the side of the square a view sees, in pixels of the photo's square", int_in(4, 4096));
+    v(world, "world", "photo: the photo's central square, resized to this many pixels per side", int_in(16, 4096));
+    v(heldout_images, "heldout_images", "photo: the last photos (in name order) held out as unseen worlds",
+      int_in(1, 1000));
+    v(episodes_per_image, "episodes_per_image", "photo: random-walk episodes per training photo", int_in(1, 100000));
+  }
+};
+
+}  // namespace gcq
