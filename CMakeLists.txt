@@ -99,6 +99,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_first_use.cpp
     tests/test_map_metrics.cpp
     tests/test_dataset.cpp
+    tests/test_photo.cpp
     tests/test_models.cpp
     tests/test_validity.cpp
     tests/test_quantizers.cpp

@@ -318,6 +318,15 @@ struct EvalCommand : Command {
                     << (s.contains("intended") ? " (intended actions: " + gcq::fmt(s[h]["intended_psnr_p"].get<double>(), 2) +
                                                      " dB" + figures(s[h], "intended_", "_p") + ")"
                                                : std::string());
+      if (s.contains("full_turn")) {  // the agent turns: prediction through a full turn
+        const auto& ft = s["full_turn"];
+        const int64_t R = ft["turns"].get<int64_t>();
+        std::cout << " | full turn (" << R << " left turns): PSNRp " << gcq::fmt(ft["psnr_p"][R - 1].get<double>(), 2) << " dB";
+        for (const auto& n : names)
+          std::cout << ", " << n << " " << gcq::fmt(100 * ft[n + "_p"][R - 1].get<double>(), 1) << "%";
+        if (s["psnr_p"].size() >= static_cast<size_t>(R))
+          std::cout << " (the episode's own " << R << " steps: " << gcq::fmt(s["psnr_p"][R - 1].get<double>(), 2) << " dB)";
+      }
       if (s.contains("map"))  // the GCQ codes' figures
         std::cout << " | map: moves exact " << gcq::fmt(100 * s["map"]["moves_exact"].get<double>(), 1) << "%, stays exact "
                   << gcq::fmt(100 * s["map"]["stays_exact"].get<double>(), 1) << "%";

@@ -35,14 +35,16 @@ inline std::string temp_dir(const std::string& name) {
 }
 
 // A generated photograph, uint8 (height, width, 3): a coarse field of random colours,
-// smoothly interpolated, with fine noise on top, so that no two views of it are alike.
-inline torch::Tensor generated_photo(uint64_t seed, int64_t width = 160, int64_t height = 120) {
+// smoothly interpolated, with fine noise of +-noise levels on top, so that no two views of
+// it are alike.
+inline torch::Tensor generated_photo(uint64_t seed, int64_t width = 160, int64_t height = 120, int noise = 24) {
   std::mt19937_64 rng(seed);
   auto coarse = torch::empty({1, 3, 4, 5}, torch::kFloat32);
   for (int64_t i = 0; i < coarse.numel(); ++i) coarse.data_ptr<float>()[i] = static_cast<float>(rng() % 256);
   auto field = torch::upsample_bilinear2d(coarse, {height, width}, true).squeeze(0).permute({1, 2, 0}).contiguous();
   auto* px = field.data_ptr<float>();
-  for (int64_t i = 0; i < field.numel(); ++i) px[i] += static_cast<float>(rng() % 49) - 24.0f;
+  for (int64_t i = 0; i < field.numel() && noise > 0; ++i)
+    px[i] += static_cast<float>(rng() % (2 * noise + 1)) - static_cast<float>(noise);
   return field.round().clamp(0, 255).to(torch::kUInt8);
 }
 

@@ -209,9 +209,11 @@ torch::Tensor load_png(const std::string& path) {
     std::fclose(fp);
     fail(op, path + ": not a PNG file");
   }
-  // Warnings (an sRGB profile libpng dislikes, say) are not the user's concern; errors jump.
-  png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr,
-                                           [](png_structp, png_const_charp) {});
+  // Quiet: warnings (an sRGB profile libpng dislikes, say) are not the user's concern, and
+  // an error jumps back to the one-line error below.
+  png_structp png = png_create_read_struct(
+      PNG_LIBPNG_VER_STRING, nullptr, [](png_structp p, png_const_charp) { png_longjmp(p, 1); },
+      [](png_structp, png_const_charp) {});
   png_infop info = png ? png_create_info_struct(png) : nullptr;
   torch::Tensor out;
   if (!png || !info || setjmp(png_jmpbuf(png))) {

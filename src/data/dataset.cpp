@@ -17,6 +17,10 @@ Episodes Episodes::slice(int64_t first, int64_t count) const {
           intended.defined() ? intended.narrow(0, first, count) : torch::Tensor()};
 }
 
+Episodes Dataset::full_turn(const Episodes&, int64_t) const {
+  fail("gcq::Dataset::full_turn", "dataset '" + name() + "' has no turns");
+}
+
 std::string Dataset::save(const std::string&) const {
   fail("gcq dataset", "dataset '" + name() + "' has no folder format to write");
 }

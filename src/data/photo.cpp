@@ -359,6 +359,33 @@ class PhotoData : public Dataset {
            "position, whatever its heading.";
   }
   std::unique_ptr<Environment> environment() const override;
+  int64_t turn_period() const override { return geometry_.headings; }
+  Episodes full_turn(const Episodes& from, int64_t frame) const override {
+    const auto& w = worlds();
+    GCQ_CHECK(from.state.defined() && from.state.dim() == 3 && from.state.size(2) == 4 && frame >= 0 &&
+                  frame < from.steps(),
+              "gcq::photo full_turn", "expected photo-world episodes (state (E, L, 4)) and a frame in [0, L), got state "
+                                          << shape_str(from.state.sizes()) << " and frame " << frame);
+    const int64_t E = from.episodes(), T = geometry_.headings + 1, n = geometry_.image;
+    Episodes out;
+    out.frames = torch::empty({E, T, n, n, 3}, torch::kUInt8);
+    out.actions = torch::full({E, T - 1}, 5, torch::kInt64);  // left
+    out.intended = out.actions.clone();
+    out.state = torch::empty({E, T, 4}, torch::kInt64);
+    for (int64_t e = 0; e < E; ++e) {
+      const auto s = from.state[e][frame];
+      const int64_t p = s[0].item<int64_t>();
+      GCQ_CHECK(p >= 0 && p < static_cast<int64_t>(w.size()), "gcq::photo full_turn",
+                "episode " << e << " names photograph " << p << " of " << w.size());
+      Pose pose{s[1].item<int64_t>(), s[2].item<int64_t>(), s[3].item<int64_t>()};
+      for (int64_t t = 0; t < T; ++t) {
+        w[static_cast<size_t>(p)].render_into(out.frames[e][t].data_ptr<uint8_t>(), pose);
+        out.state[e][t].copy_(torch::tensor({p, pose.row, pose.col, pose.heading}, torch::kInt64));
+        pose = w[static_cast<size_t>(p)].move(pose, 5);
+      }
+    }
+    return out;
+  }
 
   const std::vector<PhotoWorld>& worlds() const {
     std::call_once(loaded_, [this] {

@@ -277,6 +277,11 @@ Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dat
   // Beside prediction from the effective actions, prediction from the intended ones, where the
   // model judges moves and the data knows what the agent intended.
   const bool intended = model.judges_moves() && data.intended.defined();
+  // Where the agent turns: a full turn from the last context frame, whose truth ends on the
+  // frame it began from; beside it, the same number of the episode's own steps (pred_s).
+  const int64_t R = dataset.turn_period();
+  const auto turn = R > 0 ? dataset.full_turn(data.slice(0, E), L - 1) : Episodes{};
+  HorizonScores turn_s(dataset, R), turn_repeat_s(dataset, R);
   for (int64_t e0 = 0; e0 < E; e0 += batch) {
     const int64_t b = std::min(batch, E - e0);
     auto frames = to_chw(data.frames.narrow(0, e0, b));  // (b, L+H, 3, h, w)
@@ -295,6 +300,12 @@ Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dat
                      state.narrow(1, L, H));
     }
     if (gcq) codes.add(*gcq, frames, actions, L);
+    if (R > 0) {
+      auto turned = to_chw(turn.frames.narrow(0, e0, b)).narrow(1, 1, R);  // (b, R, 3, h, w)
+      auto turned_state = turn.state.narrow(0, e0, b).narrow(1, 1, R);
+      turn_s.add(model.predict(ctx, actions.narrow(1, 0, L - 1), turn.actions.narrow(0, e0, b)), turned, turned_state);
+      turn_repeat_s.add(ctx.narrow(1, L - 1, 1).expand_as(turned).contiguous(), turned, turned_state);
+    }
   }
   const Json r = rec_s.to_json(), p = pred_s.to_json();
   Json set = {{"episodes", E},
@@ -303,6 +314,12 @@ Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dat
               {"ssim_r", mean_of(r["ssim_p"])},
               {"repeat_last", repeat_s.to_json()}};
   if (intended) set["intended"] = intended_s.to_json();
+  if (R > 0) {
+    Json ft = turn_s.to_json();
+    ft["turns"] = R;
+    ft["repeat_last"] = turn_repeat_s.to_json();
+    set["full_turn"] = ft;
+  }
   for (const auto& name : dataset.frame_metrics()) set[name + "_r"] = mean_of(r[name + "_p"]);
   for (auto& [k, v] : p.items()) set[k] = v;
   if (gcq) codes.write(*gcq, set);
@@ -432,6 +449,32 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
                    "frames whose reading equals the trajectory code of the context match (in context, and beyond it, "
                    "where predictions use those codes).");
   if (map) report.table(map_table);
+  if (metrics[kHeldoutSet].contains("full_turn")) {
+    const int64_t R = metrics[kHeldoutSet]["full_turn"]["turns"].get<int64_t>();
+    report.heading("Prediction through a full turn");
+    report.paragraph("From the last context frame, " + std::to_string(R) + " left turns: the last of them shows the "
+                     "frame the turn began from, which repeating the last frame gets exactly. Beside it, prediction of "
+                     "the episode's own next " + std::to_string(R) + " steps (where the horizon reaches that far).");
+    std::vector<std::string> head = {"set", "predictor", "PSNRp half turn", "PSNRp full turn"};
+    for (const auto& f : dataset.frame_metrics()) head.insert(head.end(), {f + " half turn", f + " full turn"});
+    Table t = {head};
+    for (const char* name : {kHeldoutSet, kUnseenSet}) {
+      const auto& ft = metrics[name]["full_turn"];
+      const auto& m = metrics[name];
+      auto row = [&](const std::string& label, const Json& p, int64_t steps) {
+        std::vector<std::string> r = {name, label, fmt(p["psnr_p"][steps / 2 - 1]), fmt(p["psnr_p"][steps - 1])};
+        for (const auto& f : dataset.frame_metrics()) r.insert(r.end(), {pct(p[f + "_p"][steps / 2 - 1]), pct(p[f + "_p"][steps - 1])});
+        t.push_back(r);
+      };
+      row(model.label() + ", " + std::to_string(R) + " left turns", ft, R);
+      row("repeat last frame, the same turns", ft["repeat_last"], R);
+      if (H >= R) {
+        row(model.label() + ", the episode's own " + std::to_string(R) + " steps", m, R);
+        row("repeat last frame, the episode's own steps", m["repeat_last"], R);
+      }
+    }
+    report.table(t);
+  }
   if (fd) {
     report.heading("Feature distances");
     report.paragraph("FD-gcqnet is the Frechet distance on the project's own gcqnet-v1 features (Fashion-MNIST-trained; "

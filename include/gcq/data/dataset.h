@@ -55,6 +55,12 @@ class Dataset {
   // The patch grid's phase (pixels) that puts each of the dataset's cells in one patch of
   // side `patch`; 0 when it has no such grid.
   virtual int64_t patch_phase(int64_t patch) const { return 0; }
+  // For datasets whose agent turns (the photo world): the turns that bring a view back to
+  // itself (0: it does not turn), and, from each episode's frame `frame`, that many turns
+  // left: frames, actions (the turn's id), state and intended of `period + 1` frames, the
+  // first the episode's own frame `frame`.
+  virtual int64_t turn_period() const { return 0; }
+  virtual Episodes full_turn(const Episodes& from, int64_t frame) const;
   // A world to act in, with the training worlds of training() and unseen ones; nullptr when
   // the dataset's actions are not moves in a world (planning needs one).
   virtual std::unique_ptr<Environment> environment() const { return nullptr; }

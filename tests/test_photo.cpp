@@ -1,0 +1,254 @@
+// The photo world: views against an obvious reference (grid_sample over the photo), a full
+// turn returning the view and the GCQ model's codes, moves and borders, the photo list, the
+// JPEG reader, and bad input.
+#include <gtest/gtest.h>
+#include <jpeglib.h>
+
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+
+#include "gcq/core/io.h"
+#include "gcq/data/photo.h"
+#include "gcq/models/model.h"
+#include "gcq/options.h"
+#include "test_util.h"
+
+using namespace gcq;
+using gcq::test::error_of;
+
+namespace {
+
+DataOptions small_options() {
+  DataOptions o;
+  o.name = "photo";
+  o.image = 16;
+  o.view = 24;
+  o.world = 64;
+  o.positions = 4;
+  o.headings = 16;
+  return o;
+}
+
+PhotoWorld small_world(const DataOptions& o = small_options()) {
+  return PhotoWorld(photo_square(gcq::test::generated_photo(7), o.world, "generated"), photo_geometry(o), "generated");
+}
+
+// The obvious view: torch's grid_sample (bilinear, pixel centres) at the rotated view's
+// pixel positions, written out from the geometry's definition.
+torch::Tensor reference_view(const PhotoWorld& w, const Pose& p) {
+  const auto& g = w.geometry();
+  const double a = 2 * M_PI * p.heading / g.headings;
+  const double cx = g.margin + p.col * g.spacing, cy = g.margin + p.row * g.spacing;
+  auto grid = torch::empty({1, g.image, g.image, 2}, torch::kFloat64);
+  for (int64_t i = 0; i < g.image; ++i)
+    for (int64_t j = 0; j < g.image; ++j) {
+      const double u = (j + 0.5 - g.image / 2.0) * g.view / g.image, v = (i + 0.5 - g.image / 2.0) * g.view / g.image;
+      const double x = cx + u * std::cos(a) + v * std::sin(a), y = cy - u * std::sin(a) + v * std::cos(a);
+      grid[0][i][j][0] = 2 * x / g.world - 1;  // align_corners = false: -1 and 1 are the outer edges
+      grid[0][i][j][1] = 2 * y / g.world - 1;
+    }
+  auto img = w.square().permute({2, 0, 1}).unsqueeze(0).to(torch::kFloat64);
+  auto out = torch::grid_sampler(img, grid, 0, 0, false);  // bilinear, zeros, align_corners false
+  return out.squeeze(0).permute({1, 2, 0}).round().clamp(0, 255).to(torch::kUInt8);
+}
+
+// A JPEG of an (H, W, 3) uint8 image at `quality`, by libjpeg.
+void write_jpeg(const std::string& path, const torch::Tensor& image, int quality = 95) {
+  jpeg_compress_struct c;
+  jpeg_error_mgr err;
+  c.err = jpeg_std_error(&err);
+  jpeg_create_compress(&c);
+  FILE* f = std::fopen(path.c_str(), "wb");
+  jpeg_stdio_dest(&c, f);
+  c.image_width = static_cast<JDIMENSION>(image.size(1));
+  c.image_height = static_cast<JDIMENSION>(image.size(0));
+  c.input_components = 3;
+  c.in_color_space = JCS_RGB;
+  jpeg_set_defaults(&c);
+  jpeg_set_quality(&c, quality, TRUE);
+  jpeg_start_compress(&c, TRUE);
+  auto img = image.contiguous();
+  while (c.next_scanline < c.image_height) {
+    JSAMPROW row = img.data_ptr<uint8_t>() + static_cast<size_t>(c.next_scanline) * image.size(1) * 3;
+    jpeg_write_scanlines(&c, &row, 1);
+  }
+  jpeg_finish_compress(&c);
+  std::fclose(f);
+  jpeg_destroy_compress(&c);
+}
+
+std::string bytes_of(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return {std::istreambuf_iterator<char>(in), {}};
+}
+
+void write_bytes(const std::string& path, const std::string& bytes) { std::ofstream(path, std::ios::binary) << bytes; }
+
+}  // namespace
+
+TEST(Photo, ViewsMatchTheGridSampleReference) {
+  const auto w = small_world();
+  for (const Pose& p : {Pose{0, 0, 0}, Pose{3, 1, 5}, Pose{2, 3, 11}, Pose{1, 2, 15}}) {
+    const auto mine = w.render(p).to(torch::kInt32), ref = reference_view(w, p).to(torch::kInt32);
+    EXPECT_LE((mine - ref).abs().max().item<int>(), 1) << "pose " << p.row << "," << p.col << "," << p.heading;
+  }
+  // A quarter turn left (4 of 16) faces west: what the north view showed on its left is now
+  // ahead, the north view turned clockwise on the page.
+  const auto north = w.render({1, 1, 0}), west = w.render({1, 1, 4});
+  EXPECT_LE((torch::rot90(north, -1, {0, 1}).to(torch::kInt32) - west.to(torch::kInt32)).abs().max().item<int>(), 1);
+}
+
+TEST(Photo, AFullTurnReturnsTheViewAndMovesStopAtTheBorder) {
+  const auto w = small_world();
+  Pose p{2, 1, 3};
+  const auto start = w.render(p);
+  for (int k = 0; k < 16; ++k) {
+    p = w.move(p, 5);
+    if (k < 15) EXPECT_FALSE(torch::equal(w.render(p), start)) << "after " << k + 1 << " turns";
+  }
+  EXPECT_EQ(p, (Pose{2, 1, 3}));
+  EXPECT_TRUE(torch::equal(w.render(p), start));
+  EXPECT_EQ(w.move({2, 1, 0}, 6), (Pose{2, 1, 15}));  // right from north wraps
+  // North at row 0 and west at column 0 are blocked (a stay); east and south open.
+  EXPECT_FALSE(w.open({0, 0, 7}, 1));
+  EXPECT_FALSE(w.open({0, 0, 7}, 4));
+  EXPECT_EQ(w.move({0, 0, 7}, 1), (Pose{0, 0, 7}));
+  EXPECT_EQ(w.move({0, 0, 7}, 2), (Pose{1, 0, 7}));
+  EXPECT_EQ(w.move({0, 0, 7}, 3), (Pose{0, 1, 7}));
+  EXPECT_EQ(w.distance({0, 0, 1}, {3, 2, 15}), 3 + 2 + 2);
+  // Every pose's view is its own: the nearest view of a view is its pose, at distance 0.
+  for (int64_t i = 0; i < w.geometry().poses(); i += 37) {
+    const auto q = w.geometry().pose(i);
+    const auto [found, rms] = w.nearest(w.render(q));
+    EXPECT_EQ(found, q);
+    EXPECT_EQ(rms, 0.0);
+  }
+}
+
+TEST(Photo, TheModelsCodesComeBackAfterAFullTurn) {
+  // An untrained GCQ model on the photo world: H = 16 left turns move the heading group once
+  // round the 16-lattice torus, so the predicted frame after them is the decoded frame of the
+  // codes the turn began from (what a stay predicts), exactly; half a turn is not.
+  Json cfg = schema().defaults();
+  schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", gcq::test::photo_folder(3)}, {"heldout_images", 1},
+                                 {"episodes_per_image", 2}, {"positions", 4}, {"world", 96}, {"steps", 6}}},
+                       {"model", {{"width", 32}, {"depth", 1}}}},
+                 "test");
+  const auto rc = run_config(cfg);
+  torch::manual_seed(0);
+  auto model = make_world_model(rc);
+  model->module().eval();
+  const auto data = make_dataset(rc);
+  EXPECT_EQ(data->turn_period(), 16);
+  const auto eps = data->heldout(false, 4, 2);
+  const auto turn = data->full_turn(eps, 3);
+  ASSERT_EQ(turn.steps(), 17);
+  EXPECT_TRUE(torch::equal(turn.frames.select(1, 0), eps.frames.select(1, 3)));
+  EXPECT_TRUE(torch::equal(turn.frames.select(1, 16), turn.frames.select(1, 0)));
+  EXPECT_FALSE(torch::equal(turn.frames.select(1, 8), turn.frames.select(1, 0)));
+  auto ctx = to_chw(eps.frames), ctx_a = eps.actions;
+  const auto turned = model->predict(ctx, ctx_a, turn.actions);
+  const auto stayed = model->predict(ctx, ctx_a, torch::zeros({2, 1}, torch::kInt64));
+  EXPECT_TRUE(torch::equal(turned.select(1, 15), stayed.select(1, 0)));
+  EXPECT_FALSE(torch::equal(turned.select(1, 7), stayed.select(1, 0)));
+  // With 12 headings on the 16-torus the turn does not come back (the period must match).
+  Json off = cfg;
+  off["data"]["headings"] = 12;
+  const auto rc12 = run_config(off);
+  torch::manual_seed(0);
+  auto model12 = make_world_model(rc12);
+  model12->module().eval();
+  const auto d12 = make_dataset(rc12);
+  const auto e12 = d12->heldout(false, 4, 2);
+  const auto t12 = d12->full_turn(e12, 3);
+  EXPECT_FALSE(torch::equal(model12->predict(to_chw(e12.frames), e12.actions, t12.actions).select(1, 11),
+                            model12->predict(to_chw(e12.frames), e12.actions, torch::zeros({2, 1}, torch::kInt64)).select(1, 0)));
+}
+
+TEST(Photo, PhotoFilesTakeOneImagePerWallpaperAndEveryOtherImage) {
+  const auto dir = gcq::test::temp_dir("photo_files");
+  namespace fs = std::filesystem;
+  for (const char* name : {"Alpha", "Beta"}) {
+    fs::create_directories(dir + "/" + name + "/contents/images");
+    fs::create_directories(dir + "/" + name + "/contents/images_dark");
+  }
+  const auto img = gcq::test::generated_photo(1, 40, 30);
+  for (const char* f : {"Alpha/contents/images/1080x1920.png", "Alpha/contents/images/5120x2880.png",
+                        "Alpha/contents/images/2560x1600.png", "Alpha/contents/images_dark/2560x1600.png",
+                        "Alpha/contents/screenshot.png", "Beta/contents/images/800x600.png", "loose.png"})
+    save_png(dir + "/" + f, img);
+  fs::create_directories(dir + "/more");
+  write_jpeg(dir + "/more/b.jpg", img);
+  write_bytes(dir + "/notes.txt", "not an image");
+  const auto files = photo_files(dir);
+  const std::vector<std::string> expected = {dir + "/Alpha/contents/images/2560x1600.png",
+                                             dir + "/Beta/contents/images/800x600.png", dir + "/loose.png",
+                                             dir + "/more/b.jpg"};
+  EXPECT_EQ(files, expected);
+  EXPECT_EQ(photo_files(dir + "/loose.png"), std::vector<std::string>{dir + "/loose.png"});
+  EXPECT_NE(error_of([&] { photo_files(dir + "/missing"); }).find(dir + "/missing does not exist"), std::string::npos);
+  EXPECT_NE(error_of([&] { photo_files(dir + "/notes.txt"); }).find("is not a .png, .jpg or .jpeg file"), std::string::npos);
+  fs::create_directories(dir + "/empty");
+  EXPECT_NE(error_of([&] { photo_files(dir + "/empty"); }).find("no .png, .jpg or .jpeg files in " + dir + "/empty"),
+            std::string::npos);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(Photo, JpegLoadsAndDamagedFilesAreErrorsNamingThem) {
+  const auto dir = gcq::test::temp_dir("jpeg");
+  const auto img = gcq::test::generated_photo(3, 48, 32, 0);  // smooth: JPEG keeps it close
+  const auto path = dir + "/p.jpg";
+  write_jpeg(path, img, 98);
+  const auto back = load_image(path);
+  ASSERT_EQ(back.sizes(), img.sizes());
+  // Lossy, but close: mean absolute error a level or two.
+  EXPECT_LT((back.to(torch::kFloat32) - img.to(torch::kFloat32)).abs().mean().item<double>(), 3.0);
+  EXPECT_TRUE(torch::equal(load_jpeg(path), back));
+  const auto bytes = bytes_of(path);
+  // Truncated at a spread of offsets, the header's included: an error naming the file.
+  for (size_t cut : {size_t{2}, size_t{20}, size_t{200}, bytes.size() / 2, bytes.size() - 2}) {
+    write_bytes(dir + "/cut.jpg", bytes.substr(0, cut));
+    const auto e = error_of([&] { load_image(dir + "/cut.jpg"); });
+    EXPECT_NE(e.find(dir + "/cut.jpg"), std::string::npos) << "cut at " << cut << ": " << e;
+  }
+  // Flipped bytes in the header's markers.
+  for (size_t at : {size_t{3}, size_t{6}, size_t{30}}) {
+    auto flipped = bytes;
+    flipped[at] = static_cast<char>(flipped[at] ^ 0xFF);
+    write_bytes(dir + "/flip.jpg", flipped);
+    try {
+      load_image(dir + "/flip.jpg");  // some flips leave a decodable file: then it must load
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find(dir + "/flip.jpg"), std::string::npos) << e.what();
+    }
+  }
+  write_bytes(dir + "/text.png", "hello, not a picture");
+  EXPECT_NE(error_of([&] { load_image(dir + "/text.png"); }).find("not a PNG or JPEG file"), std::string::npos);
+  save_png(dir + "/ok.png", img);
+  const auto png = bytes_of(dir + "/ok.png");
+  write_bytes(dir + "/cut.png", png.substr(0, png.size() / 2));
+  EXPECT_NE(error_of([&] { load_image(dir + "/cut.png"); }).find("corrupt or truncated PNG"), std::string::npos);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(Photo, BadOptionsAndPhotosAreClearErrors) {
+  auto o = small_options();
+  o.world = 30;
+  EXPECT_NE(error_of([&] { photo_geometry(o); }).find("needs data.world >= 37, got 30"), std::string::npos);
+  const auto tiny = gcq::test::generated_photo(2, 50, 40);
+  EXPECT_NE(error_of([&] { photo_square(tiny, 64, "tiny.png"); }).find("tiny.png: the photograph is 50x40 pixels"),
+            std::string::npos);
+  // A grey photograph becomes three equal channels; an alpha channel is dropped.
+  const auto grey = photo_square(tiny.narrow(2, 0, 1).contiguous(), 32, "grey");
+  EXPECT_TRUE(torch::equal(grey.select(2, 0), grey.select(2, 2)));
+  EXPECT_EQ(photo_square(torch::cat({tiny, tiny.narrow(2, 0, 1)}, 2), 32, "rgba").size(2), 3);
+  // One photograph and one held out leaves nothing to train on.
+  const auto dir = gcq::test::temp_dir("one_photo");
+  save_png(dir + "/only.png", gcq::test::generated_photo(4));
+  Json cfg = schema().defaults();
+  schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", dir}, {"heldout_images", 1}}}}, "test");
+  EXPECT_NE(error_of([&] { make_dataset(run_config(cfg))->training(); }).find("leaves none to train on"), std::string::npos);
+  std::filesystem::remove_all(dir);
+}
