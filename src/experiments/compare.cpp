@@ -328,6 +328,9 @@ Json static_scores(WorldModel& model, const Dataset& dataset, bool unseen, int64
 
 }  // namespace
 
+// The static comparison's FSQ learning rate (see static_quantizers).
+constexpr double kFsqLr = 7e-4;
+
 void static_quantizers(const ExperimentOptions& opt, const Experiment&, const Json& cfg, const std::string& out, int64_t,
                        Writeup& w) {
   const RunConfig rc = run_config(cfg);
@@ -351,9 +354,14 @@ void static_quantizers(const ExperimentOptions& opt, const Experiment&, const Js
       {"gcq", "GCQ (fixed bump codes, one frame: T = 1)",
        {{"model", {{"kind", "gcq"}}}, {"train", {{"clip", 1}, {"batch", frames_per_step}, {"change_weight", 0.0}}}}},
       {"vq", "VQ-VAE (learned codebook; EMA, k-means start, restarts)", tokenizer},
-      {"fsq", "FSQ (levels " + levels + ")", tokenizer}};
+      {"fsq", "FSQ (levels " + levels + ", learning rate " + fmt(kFsqLr, 4) + ")", tokenizer}};
   schema().merge(arms[1].overrides, {{"baseline", {{"quantizer", "vq"}}}, {"vq", {{"codes", K}}}}, "static vq");
-  schema().merge(arms[2].overrides, {{"baseline", {{"quantizer", "fsq"}}}, {"fsq", {{"levels", levels}}}}, "static fsq");
+  // FSQ at its own learning rate: at the shared 1e-3 its bounded dimensions saturate and the
+  // codes collapse (3 of 256 by step 130); a sweep at the quick preset gave 3e-4: 25.5 dB,
+  // 5e-4: 28.4 dB, 7e-4: 29.6 dB (training batch, step 300; docs/experiments.md).
+  schema().merge(arms[2].overrides,
+                 {{"baseline", {{"quantizer", "fsq"}}}, {"fsq", {{"levels", levels}}}, {"train", {{"lr", kFsqLr}}}},
+                 "static fsq");
   const int64_t episodes = opt.preset == "full" ? 256 : 64;
   Json& rows = w.results["models"];
   for (const auto& a : arms) {
