@@ -43,6 +43,7 @@ add_library(gcq
   src/data/dataset.cpp
   src/data/maze_data.cpp
   src/data/photo.cpp
+  src/data/episodes.cpp
   src/nets/attention.cpp
   src/nets/backbones.cpp
   src/eval/metrics.cpp

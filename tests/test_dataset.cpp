@@ -10,6 +10,7 @@
 #include "gcq/core/io.h"
 
 #include "gcq/data/dataset.h"
+#include "gcq/data/episodes.h"
 #include "gcq/models/world_model.h"
 #include "test_util.h"
 
@@ -18,16 +19,34 @@ using gcq::test::error_of;
 
 namespace {
 
-// A small config of the dataset `name`: six short episodes (the photo world: on three
-// generated photographs, one of them held out).
-RunConfig small_config(const std::string& name) {
+// The photo world on three generated photographs, one of them held out.
+Json small_photo_config(int64_t episodes_per_image, int64_t steps) {
+  Json cfg = schema().defaults();
+  schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", gcq::test::photo_folder(3)}, {"heldout_worlds", 1},
+                                 {"episodes_per_image", episodes_per_image}, {"steps", steps}, {"positions", 4},
+                                 {"world", 96}}}},
+                 "test");
+  return cfg;
+}
+
+// A small config of the dataset `name`, with its training episodes' count and length: six
+// short episodes; an episode folder: the one the photo world writes, 16 episodes of 9
+// frames per photograph (24 train, 8 held out, 16 in the unseen world).
+struct Small {
+  RunConfig rc;
+  int64_t episodes, steps;
+};
+Small small_config(const std::string& name) {
   Json cfg = schema().defaults();
   schema().merge(cfg, {{"data", {{"name", name}, {"mazes", 3}, {"episodes_per_maze", 2}, {"steps", 6}}}}, "test");
-  if (name == "photo")
-    schema().merge(cfg, {{"data", {{"images", gcq::test::photo_folder(3)}, {"heldout_images", 1},
-                                   {"episodes_per_image", 3}, {"positions", 4}, {"world", 96}}}},
-                   "test");
-  return run_config(cfg);
+  if (name == "photo") return {run_config(small_photo_config(3, 6)), 6, 6};
+  if (name == "episodes") {
+    const auto dir = gcq::test::temp_dir("episode_folder");
+    make_dataset(run_config(small_photo_config(16, 9)))->save(dir);
+    schema().merge(cfg, {{"data", {{"dir", dir}, {"heldout_worlds", 1}}}}, "test");
+    return {run_config(cfg), 24, 9};
+  }
+  return {run_config(cfg), 6, 6};
 }
 
 // Episodes e of a and f of b show the same frames.
@@ -115,7 +134,8 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
   ASSERT_FALSE(dataset_registry().empty());
   for (const auto& info : dataset_registry()) {
     SCOPED_TRACE(info.name);
-    const auto rc = small_config(info.name);
+    const auto small = small_config(info.name);
+    const auto& rc = small.rc;
     const auto ds = make_dataset(rc);
     EXPECT_EQ(ds->name(), info.name);
     const auto names = ds->action_names();
@@ -126,8 +146,8 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
 
     const auto train = ds->training();
     const int64_t E = train.episodes(), L = train.steps(), H = ds->image(), C = ds->channels();
-    EXPECT_EQ(E, 6);
-    EXPECT_EQ(L, 6);
+    EXPECT_EQ(E, small.episodes);
+    EXPECT_EQ(L, small.steps);
     EXPECT_EQ(train.frames.sizes(), torch::IntArrayRef({E, L, H, H, C}));
     EXPECT_EQ(train.frames.scalar_type(), torch::kUInt8);
     EXPECT_EQ(train.actions.sizes(), torch::IntArrayRef({E, L - 1}));
@@ -200,8 +220,20 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     EXPECT_NE(error_of([&] { write_preview(*ds, dir + "/p.png", 0, 5, false); }).find("--episodes must be in [1, 64]"),
               std::string::npos);
     std::filesystem::remove_all(dir);
-    if (info.name != "maze") continue;  // the maze alone has a folder format
-    // A saved folder loads back (data.dir) as the same training episodes.
+    if (info.name == "episodes") continue;  // a folder already
+    if (info.name != "maze") {
+      // An episode folder whose first episodes are the training episodes.
+      const auto summary_save = ds->save(dir + "/folder");
+      EXPECT_NE(summary_save.find(dir + "/folder"), std::string::npos) << summary_save;
+      const auto f = load_episode_folder(dir + "/folder");
+      EXPECT_TRUE(torch::equal(f.episodes.frames.narrow(0, 0, E), train.frames));
+      EXPECT_TRUE(torch::equal(f.episodes.actions.narrow(0, 0, E), train.actions));
+      EXPECT_EQ(f.actions, names);
+      EXPECT_EQ(f.moves, moves);
+      std::filesystem::remove_all(dir);
+      continue;
+    }
+    // A saved folder loads back (data.dir) as the same training episodes (the maze's format).
     const auto summary_save = ds->save(dir + "/folder");
     EXPECT_NE(summary_save.find(dir + "/folder"), std::string::npos) << summary_save;
     Json from_dir = rc.json;

@@ -9,6 +9,7 @@
 
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "gcq/data/dataset.h"
 #include "gcq/eval/features.h"
 #include "gcq/options.h"
 #include "test_util.h"
@@ -183,6 +184,36 @@ TEST(FirstUse, TwoStageBaselinesTrainAndEvaluateThroughTheCommands) {
     EXPECT_NE(r.code, 0);
     EXPECT_NE(r.out.find("has no GCQ codes"), std::string::npos) << r.out;
   }
+  fs::remove_all(dir);
+}
+
+// The photo world through the commands: a preview of the default photographs (Debian's
+// wallpapers, installed by setup), then on generated photographs: train, eval (with the full
+// turn), plan; and its episodes written as a folder that trains as data.name episodes.
+TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
+  const auto dir = temp_dir("photo_cli");
+  auto r = gcq_cli("preview --data.name photo --out " + dir + "/default.png --episodes 2 --frames 4");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_EQ(load_png(dir + "/default.png").size(0), 2 * 128 + 3 * 2);
+  const auto cfg = write_tiny_config(dir);
+  const std::string photo = " --data.name photo --data.images " + test::photo_folder(3) +
+                            " --data.heldout_worlds 1 --data.view 24 --data.world 64 --data.positions 4 --data.headings 4";
+  r = gcq_cli("train --config " + cfg + " --run " + dir + "/run" + photo + " --data.episodes_per_image 4");
+  ASSERT_EQ(r.code, 0) << r.out;
+  r = gcq_cli("eval --run " + dir + "/run --eval.fd false");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("full turn (4 left turns)"), std::string::npos) << r.out;
+  EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")[kUnseenSet].contains("full_turn"));
+  r = gcq_cli("plan --run " + dir + "/run --pairs 1 --planner map --max-steps 5");
+  ASSERT_EQ(r.code, 0) << r.out;
+  r = gcq_cli("dataset" + photo + " --data.image 16 --data.steps 10 --data.episodes_per_image 8 --out " + dir + "/folder");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("(3 worlds, 7 actions, 2 action groups)"), std::string::npos) << r.out;
+  r = gcq_cli("train --config " + cfg + " --run " + dir + "/own --data.name episodes --data.dir " + dir +
+              "/folder --data.heldout_worlds 1");
+  ASSERT_EQ(r.code, 0) << r.out;
+  r = gcq_cli("eval --run " + dir + "/own --eval.fd false");
+  ASSERT_EQ(r.code, 0) << r.out;
   fs::remove_all(dir);
 }
 

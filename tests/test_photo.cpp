@@ -1,6 +1,6 @@
 // The photo world: views against an obvious reference (grid_sample over the photo), a full
 // turn returning the view and the GCQ model's codes, moves and borders, the photo list, the
-// JPEG reader, and bad input.
+// JPEG reader, and bad input; the episode folder: round trip, splits, damaged folders.
 #include <gtest/gtest.h>
 #include <jpeglib.h>
 
@@ -10,7 +10,9 @@
 #include <fstream>
 
 #include "gcq/core/io.h"
+#include "gcq/data/episodes.h"
 #include "gcq/data/photo.h"
+#include "gcq/models/world_model.h"
 #include "gcq/models/model.h"
 #include "gcq/options.h"
 #include "test_util.h"
@@ -132,7 +134,7 @@ TEST(Photo, TheModelsCodesComeBackAfterAFullTurn) {
   // round the 16-lattice torus, so the predicted frame after them is the decoded frame of the
   // codes the turn began from (what a stay predicts), exactly; half a turn is not.
   Json cfg = schema().defaults();
-  schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", gcq::test::photo_folder(3)}, {"heldout_images", 1},
+  schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", gcq::test::photo_folder(3)}, {"heldout_worlds", 1},
                                  {"episodes_per_image", 2}, {"positions", 4}, {"world", 96}, {"steps", 6}}},
                        {"model", {{"width", 32}, {"depth", 1}}}},
                  "test");
@@ -248,7 +250,116 @@ TEST(Photo, BadOptionsAndPhotosAreClearErrors) {
   const auto dir = gcq::test::temp_dir("one_photo");
   save_png(dir + "/only.png", gcq::test::generated_photo(4));
   Json cfg = schema().defaults();
-  schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", dir}, {"heldout_images", 1}}}}, "test");
+  schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", dir}, {"heldout_worlds", 1}}}}, "test");
   EXPECT_NE(error_of([&] { make_dataset(run_config(cfg))->training(); }).find("leaves none to train on"), std::string::npos);
+  std::filesystem::remove_all(dir);
+}
+
+namespace {
+
+// A small valid episode folder: 6 episodes of 5 frames in 3 worlds, two action groups.
+EpisodeFolder small_folder() {
+  EpisodeFolder f;
+  f.name = "test";
+  f.actions = {"stay", "go", "turn"};
+  f.moves = {{"stay", "stay"}, {"+theta", "stay"}, {"stay", "-phi"}};
+  f.state_names = {"x"};
+  const int64_t E = 6, L = 5;
+  f.episodes.frames = torch::randint(0, 256, {E, L, 16, 16, 3}, torch::kUInt8);
+  f.episodes.intended = torch::randint(0, 3, {E, L - 1}, torch::kInt64);
+  f.episodes.actions = f.episodes.intended.clone();
+  f.episodes.actions[0][1] = 0;  // a blocked move
+  f.episodes.state = torch::arange(E * L, torch::kInt64).view({E, L, 1});
+  f.worlds = torch::tensor({0, 0, 1, 1, 2, 2}, torch::kInt64);
+  return f;
+}
+
+}  // namespace
+
+TEST(Episodes, AFolderRoundTripsAndTrainsThroughTheDataset) {
+  const auto dir = gcq::test::temp_dir("episodes_ok");
+  const auto f = small_folder();
+  save_episode_folder(dir, f);
+  const auto g = load_episode_folder(dir);
+  EXPECT_TRUE(torch::equal(g.episodes.frames, f.episodes.frames));
+  EXPECT_TRUE(torch::equal(g.episodes.actions, f.episodes.actions));
+  EXPECT_TRUE(torch::equal(g.episodes.intended, f.episodes.intended));
+  EXPECT_TRUE(torch::equal(g.episodes.state, f.episodes.state));
+  EXPECT_TRUE(torch::equal(g.worlds, f.worlds));
+  EXPECT_EQ(g.moves, f.moves);
+  // As a dataset: world 2 unseen; of worlds 0 and 1 (two episodes each) all train (one in
+  // four is held out: none here), so held-out episodes of the training worlds are an error.
+  Json cfg = schema().defaults();
+  schema().merge(cfg, {{"data", {{"name", "episodes"}, {"dir", dir}, {"image", 16}, {"heldout_worlds", 1}}}}, "test");
+  const auto ds = make_dataset(run_config(cfg));
+  EXPECT_EQ(ds->training().episodes(), 4);
+  EXPECT_TRUE(torch::equal(ds->heldout(true, 0, 8).frames, f.episodes.frames.narrow(0, 4, 2)));
+  EXPECT_NE(error_of([&] { ds->heldout(false, 0, 2); }).find("0 held-out episode(s), too few"), std::string::npos);
+  EXPECT_NE(error_of([&] { ds->heldout(true, 6, 2); }).find("its episodes have 5 frames; 6 were asked for"),
+            std::string::npos);
+  const auto map = model_action_map(*ds, run_config(cfg).model);
+  EXPECT_EQ(map.num_groups, 2);
+  cfg["data"]["image"] = 32;
+  EXPECT_NE(error_of([&] { make_dataset(run_config(cfg)); }).find("set data.image = 16"), std::string::npos);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(Episodes, DamagedFoldersAreErrorsNamingTheFile) {
+  const auto dir = gcq::test::temp_dir("episodes_bad");
+  auto expect_error = [&](const std::string& what, const std::string& needle) {
+    const auto e = error_of([&] { load_episode_folder(dir); });
+    EXPECT_NE(e.find(needle), std::string::npos) << what << ": " << e;
+  };
+  auto fresh = [&] {
+    std::filesystem::remove_all(dir);
+    save_episode_folder(dir, small_folder());
+  };
+  fresh();
+  std::filesystem::remove(dir + "/meta.json");
+  expect_error("no meta.json", dir + "/meta.json: missing");
+  fresh();
+  auto meta = load_json(dir + "/meta.json");
+  meta["version"] = 9;
+  save_json(dir + "/meta.json", meta);
+  expect_error("version", "format version 9");
+  fresh();
+  meta = load_json(dir + "/meta.json");
+  meta["moves"][1][0] = "sideways";
+  save_json(dir + "/meta.json", meta);
+  expect_error("bad move", "has move 'sideways'");
+  fresh();
+  meta = load_json(dir + "/meta.json");
+  meta["moves"][0][0] = "+phi";
+  save_json(dir + "/meta.json", meta);
+  expect_error("no stay", "no action stays");
+  fresh();
+  meta = load_json(dir + "/meta.json");
+  meta["frames"] = 7;
+  save_json(dir + "/meta.json", meta);
+  expect_error("shape", dir + "/frames.npy: shape (6, 5, 16, 16, 3), expected (6, 7, 16, 16, 3)");
+  fresh();
+  save_npy(dir + "/actions.npy", torch::zeros({6, 4}, torch::kInt32));
+  expect_error("dtype", dir + "/actions.npy: dtype int32, expected int64");
+  fresh();
+  auto a = torch::zeros({6, 4}, torch::kInt64);
+  a[2][3] = 7;
+  save_npy(dir + "/actions.npy", a);
+  save_npy(dir + "/intended.npy", a);
+  expect_error("action outside", "episode 2, step 3: action 7 is outside the 3 actions");
+  fresh();
+  auto want = load_npy(dir + "/intended.npy"), got = want.clone();
+  want[1][2] = 1, got[1][2] = 2;
+  save_npy(dir + "/intended.npy", want);
+  save_npy(dir + "/actions.npy", got);
+  expect_error("effective vs intended", "episode 1, step 2: effective action 2 is neither the intended action 1");
+  // A truncated array, at its header and in its data.
+  for (size_t cut : {size_t{5}, size_t{60}, size_t{2000}}) {
+    fresh();
+    std::ifstream in(dir + "/frames.npy", std::ios::binary);
+    const std::string bytes{std::istreambuf_iterator<char>(in), {}};
+    in.close();
+    std::ofstream(dir + "/frames.npy", std::ios::binary | std::ios::trunc) << bytes.substr(0, cut);
+    expect_error("truncated at " + std::to_string(cut), dir + "/frames.npy");
+  }
   std::filesystem::remove_all(dir);
 }

@@ -7,6 +7,7 @@
 
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "gcq/data/episodes.h"
 #include "gcq/data/maze_data.h"
 #include "gcq/data/photo.h"
 
@@ -61,6 +62,8 @@ const std::vector<DatasetInfo>& dataset_registry() {
        "street-view-like navigation on photographs: partial views around lattice positions, rotated to one of "
        "data.headings headings; moves north/south/east/west and left/right turns",
        make_photo_data},
+      {"episodes", "your own episodes: an episode folder (data.dir; docs/datasets.md) with its actions and their moves",
+       make_episodes_data},
   };
   return registry;
 }

@@ -15,6 +15,7 @@
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/data/draws.h"
+#include "gcq/data/episodes.h"
 
 namespace gcq {
 
@@ -307,7 +308,7 @@ class PhotoData : public Dataset {
   }
   Episodes heldout(bool unseen, int64_t steps, int64_t episodes, int64_t draw) const override {
     const auto& w = worlds();
-    const int64_t first = unseen ? training_photos() : 0, count = unseen ? options_.heldout_images : training_photos();
+    const int64_t first = unseen ? training_photos() : 0, count = unseen ? options_.heldout_worlds : training_photos();
     std::vector<int64_t> photos;
     for (int64_t e = 0; e < episodes; ++e) photos.push_back(first + e % count);
     return walks(photos, steps > 0 ? steps : options_.steps, 1 + static_cast<uint64_t>(draw), w);
@@ -359,6 +360,23 @@ class PhotoData : public Dataset {
            "position, whatever its heading.";
   }
   std::unique_ptr<Environment> environment() const override;
+  // An episode folder (data.name episodes) of the training episodes, then as many of the
+  // unseen photographs' as each training photograph has: worlds are photograph indices, so
+  // the folder's last data.heldout_worlds worlds are these unseen ones.
+  std::string save(const std::string& dir) const override {
+    const auto train = training();
+    const auto unseen = heldout(true, options_.steps, options_.episodes_per_image * options_.heldout_worlds, 0);
+    EpisodeFolder f;
+    f.name = "photo";
+    f.actions = action_names();
+    f.moves = action_moves();
+    f.state_names = {"photo", "row", "col", "heading"};
+    f.episodes = {torch::cat({train.frames, unseen.frames}), torch::cat({train.actions, unseen.actions}),
+                  torch::cat({train.state, unseen.state}), torch::cat({train.intended, unseen.intended})};
+    f.worlds = f.episodes.state.select(2, 0).select(1, 0).contiguous();
+    save_episode_folder(dir, f);
+    return describe_episode_folder(f, dir);
+  }
   int64_t turn_period() const override { return geometry_.headings; }
   Episodes full_turn(const Episodes& from, int64_t frame) const override {
     const auto& w = worlds();
@@ -390,15 +408,15 @@ class PhotoData : public Dataset {
   const std::vector<PhotoWorld>& worlds() const {
     std::call_once(loaded_, [this] {
       const auto files = photo_files(options_.images);
-      GCQ_CHECK(static_cast<int64_t>(files.size()) > options_.heldout_images, "gcq photo world",
-                "data.images gives " << files.size() << " photograph(s); data.heldout_images = " << options_.heldout_images
+      GCQ_CHECK(static_cast<int64_t>(files.size()) > options_.heldout_worlds, "gcq photo world",
+                "data.images gives " << files.size() << " photograph(s); data.heldout_worlds = " << options_.heldout_worlds
                                      << " held out as unseen worlds leaves none to train on (give more photographs or "
-                                        "lower data.heldout_images)");
+                                        "lower data.heldout_worlds)");
       for (const auto& f : files) worlds_.emplace_back(cached_square(f, geometry_.world), geometry_, f);
     });
     return worlds_;
   }
-  int64_t training_photos() const { return static_cast<int64_t>(worlds().size()) - options_.heldout_images; }
+  int64_t training_photos() const { return static_cast<int64_t>(worlds().size()) - options_.heldout_worlds; }
   const DataOptions& options() const { return options_; }
   const PhotoGeometry& geometry() const { return geometry_; }
 

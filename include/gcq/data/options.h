@@ -28,7 +28,7 @@ struct DataOptions {
   int64_t headings = 16;
   int64_t view = 48;
   int64_t world = 128;
-  int64_t heldout_images = 4;
+  int64_t heldout_worlds = 4;
   int64_t episodes_per_image = 96;
 
   // datasets: the registered names (data/dataset.h), passed in by the schema.
@@ -54,7 +54,8 @@ struct DataOptions {
       int_in(2, 360));
     v(view, "view", "photo: the side of the square a view sees, in pixels of the photo's square", int_in(4, 4096));
     v(world, "world", "photo: the photo's central square, resized to this many pixels per side", int_in(16, 4096));
-    v(heldout_images, "heldout_images", "photo: the last photos (in name order) held out as unseen worlds",
+    v(heldout_worlds, "heldout_worlds",
+      "photo, episodes: the last worlds (photographs in name order; world ids) held out as unseen worlds",
       int_in(1, 1000));
     v(episodes_per_image, "episodes_per_image", "photo: random-walk episodes per training photo", int_in(1, 100000));
   }

@@ -1,0 +1,46 @@
+// The episode folder: the user's own observation–action data, in a documented format
+// (docs/datasets.md), and the dataset that trains on it (data.name episodes, data.dir
+// FOLDER). Any built-in dataset but the maze writes its training episodes in it
+// (gcq dataset); the maze keeps its own folder format.
+//
+//   meta.json     {"format": "gcq-episodes", "version": 1, "name": where it came from,
+//                  "episodes": E, "frames": L, "image": H (= W),
+//                  "actions": [A names], "moves": [[G moves] per action] (stay, +theta,
+//                  -theta, +phi, -phi: the action map), "state": [S names] (may be empty)}
+//   frames.npy    uint8 (E, L, H, H, 3)
+//   actions.npy   int64 (E, L-1): the effective action from frame t to t+1
+//   intended.npy  int64 (E, L-1), optional: the action chosen (a blocked move's effective
+//                 action is a stay, an action whose moves are all "stay")
+//   worlds.npy    int64 (E), optional: each episode's world (default: one world each)
+//   state.npy     int64 (E, L, S), optional: the state meta.json names
+//
+// meta.json is removed first and written last, so an interrupted save leaves a folder that
+// fails to load, never one that loads wrong.
+#pragma once
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "gcq/data/dataset.h"
+
+namespace gcq {
+
+struct EpisodeFolder {
+  std::string name;                              // the dataset it came from
+  std::vector<std::string> actions;              // (A) names
+  std::vector<std::vector<std::string>> moves;   // (A, G)
+  std::vector<std::string> state_names;          // (S)
+  Episodes episodes;                             // frames, actions, intended (optional), state (E, L, S)
+  torch::Tensor worlds;                          // int64 (E)
+};
+
+void save_episode_folder(const std::string& dir, const EpisodeFolder& folder);
+// Errors name the file and what was expected and found: missing files, dtypes, shapes,
+// actions outside the map, an effective action that is neither the intended one nor a stay.
+EpisodeFolder load_episode_folder(const std::string& dir);
+// A summary of a folder for gcq dataset: episodes, frames, worlds, actions.
+std::string describe_episode_folder(const EpisodeFolder& folder, const std::string& dir);
+
+std::unique_ptr<Dataset> make_episodes_data(const RunConfig& config);
+
+}  // namespace gcq
