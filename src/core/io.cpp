@@ -57,6 +57,29 @@ std::string header_field(const std::string& h, const std::string& key) {
 
 }  // namespace
 
+std::string npy_dtype_name(torch::ScalarType t) {
+  switch (t) {
+    case torch::kUInt8: return "uint8";
+    case torch::kInt8: return "int8";
+    case torch::kInt16: return "int16";
+    case torch::kInt32: return "int32";
+    case torch::kInt64: return "int64";
+    case torch::kFloat32: return "float32";
+    case torch::kFloat64: return "float64";
+    case torch::kBool: return "bool";
+    default: return dtype_str(t);
+  }
+}
+
+void check_array(const char* op, const std::string& name, const torch::Tensor& t, torch::ScalarType dtype,
+                 const std::vector<int64_t>& shape, const std::string& why) {
+  GCQ_CHECK(t.defined(), op, name << ": missing (undefined tensor)");
+  GCQ_CHECK(t.scalar_type() == dtype, op,
+            name << ": dtype " << npy_dtype_name(t.scalar_type()) << ", expected " << npy_dtype_name(dtype));
+  GCQ_CHECK(t.sizes() == torch::IntArrayRef(shape), op,
+            name << ": shape " << shape_str(t.sizes()) << ", expected " << shape_str(shape) << " " << why);
+}
+
 torch::Tensor load_npy(const std::string& path) {
   const char* op = "gcq::load_npy";
   std::ifstream f(path, std::ios::binary);

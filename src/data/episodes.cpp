@@ -17,28 +17,6 @@ namespace {
 constexpr const char* kFormat = "gcq-episodes";
 constexpr int kVersion = 1;
 
-std::string dtype_name(torch::ScalarType t) {
-  switch (t) {
-    case torch::kUInt8: return "uint8";
-    case torch::kInt8: return "int8";
-    case torch::kInt16: return "int16";
-    case torch::kInt32: return "int32";
-    case torch::kInt64: return "int64";
-    case torch::kFloat32: return "float32";
-    case torch::kFloat64: return "float64";
-    case torch::kBool: return "bool";
-    default: return std::string(c10::toString(t));
-  }
-}
-
-void expect(const std::string& path, const torch::Tensor& t, torch::ScalarType dtype, const std::vector<int64_t>& shape,
-            const std::string& why) {
-  const char* op = "gcq episodes";
-  GCQ_CHECK(t.scalar_type() == dtype, op, path << ": dtype " << dtype_name(t.scalar_type()) << ", expected " << dtype_name(dtype));
-  GCQ_CHECK(t.sizes() == torch::IntArrayRef(shape), op,
-            path << ": shape " << shape_str(t.sizes()) << ", expected " << shape_str(shape) << " (" << why << ")");
-}
-
 std::vector<std::string> strings(const Json& j, const std::string& where) {
   GCQ_CHECK(j.is_array(), "gcq episodes", where << ": expected a list of strings, got " << j.dump());
   std::vector<std::string> out;
@@ -148,6 +126,7 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
   const auto A = static_cast<int64_t>(f.actions.size()), S = static_cast<int64_t>(f.state_names.size());
   const std::string why = "meta.json: " + std::to_string(E) + " episodes of " + std::to_string(L) + " frames of " +
                           std::to_string(H) + "x" + std::to_string(H);
+  const std::string why_p = "(" + why + ")";
   auto array = [&](const std::string& file, bool required) {
     const auto path = dir + "/" + file;
     if (!file_exists(path)) {
@@ -158,9 +137,9 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
   };
   auto& ep = f.episodes;
   ep.frames = array("frames.npy", true);
-  expect(dir + "/frames.npy", ep.frames, torch::kUInt8, {E, L, H, H, 3}, why);
+  check_array(op, dir + "/frames.npy", ep.frames, torch::kUInt8, {E, L, H, H, 3}, why_p);
   ep.actions = array("actions.npy", true);
-  expect(dir + "/actions.npy", ep.actions, torch::kInt64, {E, L - 1}, why);
+  check_array(op, dir + "/actions.npy", ep.actions, torch::kInt64, {E, L - 1}, why_p);
   auto in_range = [&](const torch::Tensor& a, const std::string& path) {
     const auto bad = (a < 0) | (a >= A);
     if (!bad.any().item<bool>()) return;
@@ -172,7 +151,7 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
   in_range(ep.actions, dir + "/actions.npy");
   ep.intended = array("intended.npy", false);
   if (ep.intended.defined()) {
-    expect(dir + "/intended.npy", ep.intended, torch::kInt64, {E, L - 1}, why);
+    check_array(op, dir + "/intended.npy", ep.intended, torch::kInt64, {E, L - 1}, why_p);
     in_range(ep.intended, dir + "/intended.npy");
     const auto bad = (ep.actions != ep.intended) & (ep.actions != stay_of(f));
     if (bad.any().item<bool>()) {
@@ -184,11 +163,12 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
     }
   }
   f.worlds = array("worlds.npy", false);
-  if (f.worlds.defined()) expect(dir + "/worlds.npy", f.worlds, torch::kInt64, {E}, why);
+  if (f.worlds.defined()) check_array(op, dir + "/worlds.npy", f.worlds, torch::kInt64, {E}, why_p);
   else f.worlds = torch::arange(E, torch::kInt64);
   ep.state = array("state.npy", false);
   if (ep.state.defined()) {
-    expect(dir + "/state.npy", ep.state, torch::kInt64, {E, L, S}, why + ", and the " + std::to_string(S) + " state names");
+    check_array(op, dir + "/state.npy", ep.state, torch::kInt64, {E, L, S},
+                "(" + why + ", and the " + std::to_string(S) + " state names)");
   } else {
     GCQ_CHECK(S == 0, op, dir << "/state.npy: missing, but meta.json names " << S << " state values");
     ep.state = torch::zeros({E, L, 0}, torch::kInt64);

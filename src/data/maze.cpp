@@ -154,30 +154,6 @@ int nearest_palette(const T* px) {
   return best;
 }
 
-// numpy's names, which is what a user inspecting the .npy files sees.
-std::string dtype_name(torch::ScalarType t) {
-  switch (t) {
-    case torch::kUInt8: return "uint8";
-    case torch::kInt8: return "int8";
-    case torch::kInt16: return "int16";
-    case torch::kInt32: return "int32";
-    case torch::kInt64: return "int64";
-    case torch::kFloat32: return "float32";
-    case torch::kFloat64: return "float64";
-    case torch::kBool: return "bool";
-    default: return dtype_str(t);
-  }
-}
-
-void expect_array(const char* op, const std::string& name, const torch::Tensor& t, torch::ScalarType dtype,
-                  const std::vector<int64_t>& shape, const std::string& why) {
-  GCQ_CHECK(t.defined(), op, name << ": missing (undefined tensor)");
-  GCQ_CHECK(t.scalar_type() == dtype, op,
-            name << ": dtype " << dtype_name(t.scalar_type()) << ", expected " << dtype_name(dtype));
-  GCQ_CHECK(t.sizes() == torch::IntArrayRef(shape), op,
-            name << ": shape " << shape_str(t.sizes()) << ", expected " << shape_str(shape) << " " << why);
-}
-
 struct ArrayFile {
   const char* file;
   torch::Tensor MazeDataset::*member;
@@ -577,7 +553,7 @@ void save_maze_dataset(const std::string& dir, const MazeDataset& ds) {
   check_maze_dataset_config(ds.config);
   const std::string why = shape_reason(ds.config, "the dataset's config");
   for (const auto& f : kArrayFiles)
-    expect_array(op, std::string("dataset.") + f.file, ds.*f.member, f.dtype, expected_shape(f.file, ds.config), why);
+    check_array(op, std::string("dataset.") + f.file, ds.*f.member, f.dtype, expected_shape(f.file, ds.config), why);
   make_dirs(dir);
   const std::string meta_path = dir + "/meta.json";
   std::error_code ec;
@@ -637,7 +613,7 @@ MazeDataset load_maze_dataset(const std::string& dir) {
     if (std::string(f.file) == "intended.npy" && !file_exists(path)) continue;
     GCQ_CHECK(file_exists(path), op, path << ": missing; the dataset folder is incomplete: " << regenerate);
     ds.*f.member = load_npy(path);
-    expect_array(op, path, ds.*f.member, f.dtype, expected_shape(f.file, ds.config), why);
+    check_array(op, path, ds.*f.member, f.dtype, expected_shape(f.file, ds.config), why);
   }
   if (ds.intended.defined()) {
     // An effective action is the intended one, or a stay (the move was blocked).

@@ -15,6 +15,13 @@ namespace gcq {
 // uint8 and bool; saves any of those. Errors name the file and what was found.
 torch::Tensor load_npy(const std::string& path);
 void save_npy(const std::string& path, const torch::Tensor& t);
+// numpy's name of a dtype ("uint8", "int64", ...), which is what a user inspecting the .npy
+// files sees.
+std::string npy_dtype_name(torch::ScalarType t);
+// An array read from `name` must have `dtype` and `shape`; the error says so, with `why`
+// (where the expected shape comes from) after it.
+void check_array(const char* op, const std::string& name, const torch::Tensor& t, torch::ScalarType dtype,
+                 const std::vector<int64_t>& shape, const std::string& why);
 
 // PNG. save_png takes (H, W), (H, W, 3) or (H, W, 4), uint8, or float in [0, 1] (clamped).
 void save_png(const std::string& path, const torch::Tensor& image);
