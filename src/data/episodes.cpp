@@ -3,6 +3,7 @@
 
 #include <filesystem>
 #include <map>
+#include <mutex>
 #include <set>
 #include <sstream>
 
@@ -187,12 +188,30 @@ std::string describe_episode_folder(const EpisodeFolder& f, const std::string& d
 
 namespace {
 
+// The folders already read in this process (a dataset is made several times a command),
+// by folder and meta.json's time.
+std::shared_ptr<const EpisodeFolder> cached_folder(const std::string& dir) {
+  static std::mutex mutex;
+  static std::map<std::string, std::shared_ptr<const EpisodeFolder>> cache;
+  std::error_code ec;
+  const auto stamp = std::filesystem::last_write_time(dir + "/meta.json", ec);
+  const std::string key = dir + "@" + std::to_string(ec ? 0 : stamp.time_since_epoch().count());
+  {
+    std::lock_guard<std::mutex> lock(mutex);
+    if (const auto it = cache.find(key); it != cache.end()) return it->second;
+  }
+  auto folder = std::make_shared<const EpisodeFolder>(load_episode_folder(dir));
+  std::lock_guard<std::mutex> lock(mutex);
+  cache[key] = folder;
+  return folder;
+}
+
 // The folder as a dataset. Unseen worlds: the episodes of the last data.heldout_worlds world
 // ids. Held-out episodes of the training worlds: each training world's episodes number 3, 7,
 // 11, ... (one in four, in file order); the others train.
 class EpisodesData : public Dataset {
  public:
-  explicit EpisodesData(const DataOptions& o) : dir_(o.dir), folder_(load_episode_folder(o.dir)) {
+  explicit EpisodesData(const DataOptions& o) : dir_(o.dir), shared_(cached_folder(o.dir)), folder_(*shared_) {
     const char* op = "gcq episodes";
     GCQ_CHECK(folder_.episodes.frames.size(2) == o.image, op,
               dir_ << ": frames are " << folder_.episodes.frames.size(2) << " pixels a side; set data.image = "
@@ -251,7 +270,8 @@ class EpisodesData : public Dataset {
   }
 
   std::string dir_;
-  EpisodeFolder folder_;
+  std::shared_ptr<const EpisodeFolder> shared_;
+  const EpisodeFolder& folder_;
   std::vector<int64_t> training_, heldout_, unseen_;
 };
 
