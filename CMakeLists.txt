@@ -44,6 +44,7 @@ add_library(gcq
   src/data/maze_data.cpp
   src/data/photo.cpp
   src/data/episodes.cpp
+  src/data/shapes.cpp
   src/nets/attention.cpp
   src/nets/backbones.cpp
   src/eval/metrics.cpp

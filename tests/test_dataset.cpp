@@ -20,10 +20,10 @@ using gcq::test::error_of;
 namespace {
 
 // The photo world on three generated photographs, one of them held out.
-Json small_photo_config(int64_t episodes_per_image, int64_t steps) {
+Json small_photo_config(int64_t episodes_per_world, int64_t steps) {
   Json cfg = schema().defaults();
   schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", gcq::test::photo_folder(3)}, {"heldout_worlds", 1},
-                                 {"episodes_per_image", episodes_per_image}, {"steps", steps}, {"positions", 4},
+                                 {"episodes_per_world", episodes_per_world}, {"steps", steps}, {"positions", 4},
                                  {"world", 96}}}},
                  "test");
   return cfg;
@@ -31,7 +31,8 @@ Json small_photo_config(int64_t episodes_per_image, int64_t steps) {
 
 // A small config of the dataset `name`, with its training episodes' count and length: six
 // short episodes; an episode folder: the one the photo world writes, 16 episodes of 9
-// frames per photograph (24 train, 8 held out, 16 in the unseen world).
+// frames per photograph (24 train, 8 held out, 16 in the unseen world); the shapes: one
+// episode per training world.
 struct Small {
   RunConfig rc;
   int64_t episodes, steps;
@@ -40,6 +41,10 @@ Small small_config(const std::string& name) {
   Json cfg = schema().defaults();
   schema().merge(cfg, {{"data", {{"name", name}, {"mazes", 3}, {"episodes_per_maze", 2}, {"steps", 6}}}}, "test");
   if (name == "photo") return {run_config(small_photo_config(3, 6)), 6, 6};
+  if (name == "shapes") {  // one episode per world: 4 shapes x 12 training orientations
+    schema().merge(cfg, {{"data", {{"episodes_per_world", 1}}}}, "test");
+    return {run_config(cfg), 48, 6};
+  }
   if (name == "episodes") {
     const auto dir = gcq::test::temp_dir("episode_folder");
     make_dataset(run_config(small_photo_config(16, 9)))->save(dir);

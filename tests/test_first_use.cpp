@@ -198,7 +198,7 @@ TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
   const auto cfg = write_tiny_config(dir);
   const std::string photo = " --data.name photo --data.images " + test::photo_folder(3) +
                             " --data.heldout_worlds 1 --data.view 24 --data.world 64 --data.positions 4 --data.headings 4";
-  r = gcq_cli("train --config " + cfg + " --run " + dir + "/run" + photo + " --data.episodes_per_image 4");
+  r = gcq_cli("train --config " + cfg + " --run " + dir + "/run" + photo + " --data.episodes_per_world 4");
   ASSERT_EQ(r.code, 0) << r.out;
   r = gcq_cli("eval --run " + dir + "/run --eval.fd false");
   ASSERT_EQ(r.code, 0) << r.out;
@@ -206,7 +206,7 @@ TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
   EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")[kUnseenSet].contains("full_turn"));
   r = gcq_cli("plan --run " + dir + "/run --pairs 1 --planner map --max-steps 5");
   ASSERT_EQ(r.code, 0) << r.out;
-  r = gcq_cli("dataset" + photo + " --data.image 16 --data.steps 10 --data.episodes_per_image 8 --out " + dir + "/folder");
+  r = gcq_cli("dataset" + photo + " --data.image 16 --data.steps 10 --data.episodes_per_world 8 --out " + dir + "/folder");
   ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_NE(r.out.find("(3 worlds, 7 actions, 2 action groups)"), std::string::npos) << r.out;
   r = gcq_cli("train --config " + cfg + " --run " + dir + "/own --data.name episodes --data.dir " + dir +

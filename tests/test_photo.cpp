@@ -1,6 +1,7 @@
 // The photo world: views against an obvious reference (grid_sample over the photo), a full
 // turn returning the view and the GCQ model's codes, moves and borders, the photo list, the
-// JPEG reader, and bad input; the episode folder: round trip, splits, damaged folders.
+// JPEG reader, and bad input; the episode folder: round trip, splits, damaged folders; the
+// 3DShapes-like scenes: factor steps, renders, factor metrics.
 #include <gtest/gtest.h>
 #include <jpeglib.h>
 
@@ -12,6 +13,7 @@
 #include "gcq/core/io.h"
 #include "gcq/data/episodes.h"
 #include "gcq/data/photo.h"
+#include "gcq/data/shapes.h"
 #include "gcq/models/world_model.h"
 #include "gcq/models/model.h"
 #include "gcq/options.h"
@@ -135,7 +137,7 @@ TEST(Photo, TheModelsCodesComeBackAfterAFullTurn) {
   // codes the turn began from (what a stay predicts), exactly; half a turn is not.
   Json cfg = schema().defaults();
   schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", gcq::test::photo_folder(3)}, {"heldout_worlds", 1},
-                                 {"episodes_per_image", 2}, {"positions", 4}, {"world", 96}, {"steps", 6}}},
+                                 {"episodes_per_world", 2}, {"positions", 4}, {"world", 96}, {"steps", 6}}},
                        {"model", {{"width", 32}, {"depth", 1}}}},
                  "test");
   const auto rc = run_config(cfg);
@@ -362,4 +364,44 @@ TEST(Episodes, DamagedFoldersAreErrorsNamingTheFile) {
     expect_error("truncated at " + std::to_string(cut), dir + "/frames.npy");
   }
   std::filesystem::remove_all(dir);
+}
+
+TEST(Shapes, StepsWrapHuesStopTheScaleAndEveryFactorShows) {
+  ShapeFactors f = {9, 0, 9, 7, 0, 3};
+  EXPECT_EQ(shape_step(f, 1)[2], 0);  // object hue + wraps
+  EXPECT_EQ(shape_step(f, 5)[0], 0);  // floor hue + wraps
+  EXPECT_EQ(shape_step(f, 8)[1], 9);  // wall hue - wraps
+  EXPECT_FALSE(shape_step_open(f, 3));  // scale + at its top
+  EXPECT_EQ(shape_step(f, 3), f);
+  EXPECT_EQ(shape_step(f, 4)[3], 6);
+  for (int a = 0; a < kShapeActions; ++a) EXPECT_EQ(shape_step(f, a)[4], 0) << "shape never walks";
+  // Every value of every factor draws a different scene (the sphere and the cylinder look
+  // alike at every orientation: orientation is checked on the cube).
+  for (int k = 0; k < kShapeFactors; ++k) {
+    std::vector<torch::Tensor> seen;
+    for (int64_t v = 0; v < kShapeFactorSizes[k]; ++v) {
+      ShapeFactors g = {2, 5, 7, 3, 0, 6};
+      g[k] = v;
+      const auto img = render_shape_scene(32, g);
+      for (const auto& s : seen) EXPECT_FALSE(torch::equal(s, img)) << kShapeFactorNames[k] << " " << v;
+      seen.push_back(img);
+    }
+  }
+  // The factor metrics: a frame drawn with the object's hue one step off is read wrong there
+  // (and so are all four factors together); the truth is read right.
+  Json cfg = schema().defaults();
+  schema().merge(cfg, {{"data", {{"name", "shapes"}, {"episodes_per_world", 1}, {"steps", 3}}}}, "test");
+  const auto ds = make_dataset(run_config(cfg));
+  const auto eps = ds->heldout(false, 3, 4);
+  auto wrong = eps.frames.clone();
+  for (int64_t e = 0; e < 4; ++e)
+    for (int64_t t = 0; t < 3; ++t) {
+      ShapeFactors g;
+      for (int k = 0; k < kShapeFactors; ++k) g[k] = eps.state[e][t][k].item<int64_t>();
+      wrong[e][t].copy_(render_shape_scene(32, shape_step(g, 1)));
+    }
+  const auto m = ds->score(wrong, eps.frames, eps.state);
+  EXPECT_EQ(m.at("object_accuracy").sum().item<double>(), 0.0);
+  EXPECT_EQ(m.at("factors_accuracy").sum().item<double>(), 0.0);
+  EXPECT_EQ(ds->score(eps.frames, eps.frames, eps.state).at("factors_accuracy").mean().item<double>(), 1.0);
 }

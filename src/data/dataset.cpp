@@ -10,6 +10,7 @@
 #include "gcq/data/episodes.h"
 #include "gcq/data/maze_data.h"
 #include "gcq/data/photo.h"
+#include "gcq/data/shapes.h"
 
 namespace gcq {
 
@@ -62,6 +63,10 @@ const std::vector<DatasetInfo>& dataset_registry() {
        "street-view-like navigation on photographs: partial views around lattice positions, rotated to one of "
        "data.headings headings; moves north/south/east/west and left/right turns",
        make_photo_data},
+      {"shapes",
+       "3DShapes-like scenes: a shape on a floor before a wall; actions step the object's hue or scale, or the "
+       "floor's or the wall's hue",
+       make_shapes_data},
       {"episodes", "your own episodes: an episode folder (data.dir; docs/datasets.md) with its actions and their moves",
        make_episodes_data},
   };

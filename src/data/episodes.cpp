@@ -186,6 +186,23 @@ std::string describe_episode_folder(const EpisodeFolder& f, const std::string& d
   return os.str();
 }
 
+std::string save_dataset_folder(const Dataset& ds, const std::string& dir, const Episodes& train,
+                                const torch::Tensor& train_worlds, const Episodes& unseen,
+                                const torch::Tensor& unseen_worlds, std::vector<std::string> state_names) {
+  GCQ_CHECK(train_worlds.max().item<int64_t>() < unseen_worlds.min().item<int64_t>(), "gcq dataset",
+            "the unseen worlds' ids must come after the training worlds'");
+  EpisodeFolder f;
+  f.name = ds.name();
+  f.actions = ds.action_names();
+  f.moves = ds.action_moves();
+  f.state_names = std::move(state_names);
+  f.episodes = {torch::cat({train.frames, unseen.frames}), torch::cat({train.actions, unseen.actions}),
+                torch::cat({train.state, unseen.state}), torch::cat({train.intended, unseen.intended})};
+  f.worlds = torch::cat({train_worlds, unseen_worlds}).contiguous();
+  save_episode_folder(dir, f);
+  return describe_episode_folder(f, dir);
+}
+
 namespace {
 
 // The folders already read in this process (a dataset is made several times a command),

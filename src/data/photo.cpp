@@ -303,7 +303,7 @@ class PhotoData : public Dataset {
     const auto& w = worlds();
     std::vector<int64_t> photos;
     for (int64_t p = 0; p < training_photos(); ++p)
-      for (int64_t k = 0; k < options_.episodes_per_image; ++k) photos.push_back(p);
+      for (int64_t k = 0; k < options_.episodes_per_world; ++k) photos.push_back(p);
     return walks(photos, options_.steps, 0, w);
   }
   Episodes heldout(bool unseen, int64_t steps, int64_t episodes, int64_t draw) const override {
@@ -365,17 +365,9 @@ class PhotoData : public Dataset {
   // the folder's last data.heldout_worlds worlds are these unseen ones.
   std::string save(const std::string& dir) const override {
     const auto train = training();
-    const auto unseen = heldout(true, options_.steps, options_.episodes_per_image * options_.heldout_worlds, 0);
-    EpisodeFolder f;
-    f.name = "photo";
-    f.actions = action_names();
-    f.moves = action_moves();
-    f.state_names = {"photo", "row", "col", "heading"};
-    f.episodes = {torch::cat({train.frames, unseen.frames}), torch::cat({train.actions, unseen.actions}),
-                  torch::cat({train.state, unseen.state}), torch::cat({train.intended, unseen.intended})};
-    f.worlds = f.episodes.state.select(2, 0).select(1, 0).contiguous();
-    save_episode_folder(dir, f);
-    return describe_episode_folder(f, dir);
+    const auto unseen = heldout(true, options_.steps, options_.episodes_per_world * options_.heldout_worlds, 0);
+    auto photo = [](const Episodes& e) { return e.state.select(2, 0).select(1, 0).contiguous(); };
+    return save_dataset_folder(*this, dir, train, photo(train), unseen, photo(unseen), {"photo", "row", "col", "heading"});
   }
   int64_t turn_period() const override { return geometry_.headings; }
   Episodes full_turn(const Episodes& from, int64_t frame) const override {

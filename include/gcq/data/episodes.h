@@ -40,6 +40,12 @@ void save_episode_folder(const std::string& dir, const EpisodeFolder& folder);
 EpisodeFolder load_episode_folder(const std::string& dir);
 // A summary of a folder for gcq dataset: episodes, frames, worlds, actions.
 std::string describe_episode_folder(const EpisodeFolder& folder, const std::string& dir);
+// A built-in dataset's save(): its training episodes, then `unseen` episodes of its unseen
+// worlds, with their world ids (the unseen ones must be the largest, so that the folder's
+// last data.heldout_worlds worlds are they) and state names. Returns the summary.
+std::string save_dataset_folder(const Dataset& dataset, const std::string& dir, const Episodes& train,
+                                const torch::Tensor& train_worlds, const Episodes& unseen,
+                                const torch::Tensor& unseen_worlds, std::vector<std::string> state_names);
 
 std::unique_ptr<Dataset> make_episodes_data(const RunConfig& config);
 

@@ -29,7 +29,7 @@ struct DataOptions {
   int64_t view = 48;
   int64_t world = 128;
   int64_t heldout_worlds = 4;
-  int64_t episodes_per_image = 96;
+  int64_t episodes_per_world = 96;
 
   // datasets: the registered names (data/dataset.h), passed in by the schema.
   template <class V>
@@ -57,7 +57,8 @@ struct DataOptions {
     v(heldout_worlds, "heldout_worlds",
       "photo, episodes: the last worlds (photographs in name order; world ids) held out as unseen worlds",
       int_in(1, 1000));
-    v(episodes_per_image, "episodes_per_image", "photo: random-walk episodes per training photo", int_in(1, 100000));
+    v(episodes_per_world, "episodes_per_world", "photo, shapes: random-walk episodes per training world (photograph; shape and orientation)",
+      int_in(1, 100000));
   }
 };
 
