@@ -212,7 +212,8 @@ TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
   r = gcq_cli("train --config " + cfg + " --run " + dir + "/own --data.name episodes --data.dir " + dir +
               "/folder --data.heldout_worlds 1");
   ASSERT_EQ(r.code, 0) << r.out;
-  r = gcq_cli("eval --run " + dir + "/own --eval.fd false");
+  // The folder's episodes are 10 frames long: the evaluation must fit in them.
+  r = gcq_cli("eval --run " + dir + "/own --eval.fd false --eval.context 3 --eval.horizon 4");
   ASSERT_EQ(r.code, 0) << r.out;
   fs::remove_all(dir);
 }

@@ -389,7 +389,7 @@ TEST(Experiment, StaticComparesQuantizersAtEqualBitsOnSingleFrames) {
   }
   EXPECT_EQ(run_config(load_json(out + "/gcq/config.json")).train.clip, 1);  // GCQ on single frames
   EXPECT_EQ(run_config(load_json(out + "/fsq/config.json")).fsq.levels, "4,4");  // the most even levels of K = 16
-  EXPECT_NE(load_text(out + "/results.md").find("| FSQ (levels 4,4) |"), std::string::npos);
+  EXPECT_NE(load_text(out + "/results.md").find("| FSQ (levels 4,4, learning rate 0.0007) |"), std::string::npos);
   fs::remove_all(out);
 }
 

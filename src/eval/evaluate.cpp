@@ -365,7 +365,7 @@ std::vector<std::pair<std::string, std::string>> write_eval_plots(const Json& me
       if (set.contains("intended"))
         plot.series.push_back({m + ", intended actions", xs, set["intended"][m + "_p"].get<std::vector<double>>()});
     }
-    plot_lines(out_dir + "/frames_horizon_" + name + ".png", plot);
+    if (!rights.empty()) plot_lines(out_dir + "/frames_horizon_" + name + ".png", plot);  // none: an episode folder
   }
   plot_lines(out_dir + "/psnr_horizon.png", psnr_plot);
   plot_lines(out_dir + "/ssim_horizon.png", ssim_plot);
@@ -498,8 +498,9 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
   report.image(out_dir + "/psnr_horizon.png", "Prediction PSNR against horizon");
   report.image(out_dir + "/ssim_horizon.png", "Prediction SSIM against horizon");
   for (const std::string name : {kHeldoutSet, kUnseenSet})
-    report.image(out_dir + "/frames_horizon_" + name + ".png",
-                 name + ": the dataset's frame metrics of the predictions and of repeating the last frame");
+    if (file_exists(out_dir + "/frames_horizon_" + name + ".png"))
+      report.image(out_dir + "/frames_horizon_" + name + ".png",
+                   name + ": the dataset's frame metrics of the predictions and of repeating the last frame");
   if (metrics.contains("bits_per_clip")) {
     report.heading("Bits per clip");
     const auto& bits = metrics["bits_per_clip"];
@@ -512,7 +513,7 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
   predict_strips(model, rc, out_dir, 4, L, std::min<int64_t>(H, 16), false, "effective");
   report.image(out_dir + "/predict_heldout.png", "Held-out episodes: top row decoded context then predictions, bottom row ground truth");
   if (GcqWorldModel* gcq = model.gcq()) {
-    const auto data = dataset.heldout(false, L + 8, 1);
+    const auto data = dataset.heldout(false, L + std::min<int64_t>(H, 8), 1);  // what the evaluation itself reads
     bump_image(*gcq, rc, data, L, out_dir + "/bumps.png");
     report.image(out_dir + "/bumps.png", "Matched CANN bumps of the moving modules (rows), frame by frame (columns; the first " +
                                              std::to_string(L) + " matched, the rest shifted by the actions), above the frames");
