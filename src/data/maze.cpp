@@ -52,10 +52,8 @@ void place(const Maze& maze, std::mt19937_64& rng, Cell& agent, Cell& goal) {
 
 // The random-walk policy of MazeDatasetConfig.
 int draw_action(const Maze& maze, Cell agent, int previous, const MazeDatasetConfig& config, std::mt19937_64& rng) {
-  if (draw_unit(rng) < config.stay_prob) return 0;
-  if (config.momentum > 0 && previous != 0 && maze.open(agent, previous) && draw_unit(rng) < config.momentum)
-    return previous;
-  return 1 + static_cast<int>(draw_below(rng, 4));
+  return draw_walk_action(rng, config.stay_prob, config.momentum, previous, kMazeActions,
+                          [&](int a) { return maze.open(agent, a); });
 }
 
 void fill_tile(uint8_t* image, const MazeGeometry& g, int64_t tile_row, int64_t tile_col, Rgb colour) {

@@ -273,12 +273,9 @@ namespace {
 
 // ---------------------------------------------------------------------------- the dataset
 
-// The walk's next intended action: stay with probability stay_prob; else repeat the previous
-// action with probability momentum when it is open; else any of the six others, blocked or not.
 int draw_action(const PhotoWorld& world, const Pose& pose, int previous, const DataOptions& o, std::mt19937_64& rng) {
-  if (draw_unit(rng) < o.stay_prob) return 0;
-  if (o.momentum > 0 && previous != 0 && world.open(pose, previous) && draw_unit(rng) < o.momentum) return previous;
-  return 1 + static_cast<int>(draw_below(rng, kPhotoActions - 1));
+  return draw_walk_action(rng, o.stay_prob, o.momentum, previous, kPhotoActions,
+                          [&](int a) { return world.open(pose, a); });
 }
 
 class PhotoData : public Dataset {

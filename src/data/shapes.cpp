@@ -286,14 +286,8 @@ class ShapesData : public Dataset {
         render_shape_scene(frames + (e * L + t) * S * S * 3, S, f);
         std::copy(f.begin(), f.end(), st + (e * L + t) * kShapeFactors);
         if (t + 1 == L) break;
-        int a = 0;
-        if (draw_unit(rng) >= options_.stay_prob) {
-          if (options_.momentum > 0 && previous != 0 && shape_step_open(f, previous) &&
-              draw_unit(rng) < options_.momentum)
-            a = previous;
-          else
-            a = 1 + static_cast<int>(draw_below(rng, kShapeActions - 1));
-        }
+        const int a = draw_walk_action(rng, options_.stay_prob, options_.momentum, previous, kShapeActions,
+                                       [&](int b) { return shape_step_open(f, b); });
         const int eff = shape_step_open(f, a) ? a : 0;
         want[e * (L - 1) + t] = a;
         act[e * (L - 1) + t] = eff;
