@@ -45,6 +45,7 @@ add_library(gcq
   src/data/photo.cpp
   src/data/episodes.cpp
   src/data/shapes.cpp
+  src/data/images.cpp
   src/nets/attention.cpp
   src/nets/backbones.cpp
   src/eval/metrics.cpp
@@ -102,6 +103,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_map_metrics.cpp
     tests/test_dataset.cpp
     tests/test_photo.cpp
+    tests/test_images.cpp
     tests/test_models.cpp
     tests/test_validity.cpp
     tests/test_quantizers.cpp

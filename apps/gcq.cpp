@@ -63,10 +63,19 @@ struct ConfigFlags {
                            ->group("Config options");
   }
 
-  // base (the defaults unless given) <- config file <- flags
+  // base (the defaults unless given, with the chosen dataset's own) <- config file <- flags
   Json resolve(Json base = nullptr) const {
+    if (!base.is_null()) return resolve_over(std::move(base));
+    Json cfg = resolve_over(gcq::schema().defaults());
+    const Json own = gcq::dataset_defaults(cfg["data"]["name"].get<std::string>());
+    if (own.empty()) return cfg;
+    Json with = gcq::schema().defaults();
+    gcq::schema().merge(with, own, "the defaults of data.name " + cfg["data"]["name"].get<std::string>());
+    return resolve_over(std::move(with));
+  }
+
+  Json resolve_over(Json cfg) const {
     const auto& s = gcq::schema();
-    Json cfg = base.is_null() ? s.defaults() : std::move(base);
     if (!config_file.empty()) {
       const Json before = cfg;
       s.merge(cfg, gcq::load_json(config_file), config_file);
@@ -297,6 +306,18 @@ struct EvalCommand : Command {
     save_options(app, dir, {{"eval", given["eval"]}});
     // One line per set: in context, then H = 1 / 32 / 128 beside the repeat-last-frame row, in
     // the dataset's own frame metrics (errors as percentages too), then the map.
+    if (m.value("static", false)) {  // single images: reconstruction alone, beside the mean training image
+      for (const char* set : {gcq::kHeldoutSet, gcq::kUnseenSet}) {
+        const auto& s = m[set];
+        std::cout << set << ": " << s["frames"] << " images, PSNR " << gcq::fmt(s["psnr"].get<double>(), 2)
+                  << " dB, SSIM " << gcq::fmt(s["ssim"].get<double>(), 3) << ", codes used " << s["codes_used"] << " of "
+                  << s["codebook_size"] << " (perplexity " << gcq::fmt(s["code_perplexity"].get<double>(), 1) << "), "
+                  << gcq::fmt(s["bits_per_image"].get<double>(), 0) << " bits per image (mean training image: "
+                  << gcq::fmt(s["mean_image"]["psnr"].get<double>(), 2) << " dB)\n";
+      }
+      std::cout << "-> " << dir << "/metrics.json, " << dir << "/report.html\n";
+      return 0;
+    }
     const auto names = m["frame_metrics"].get<std::vector<std::string>>();
     auto figures = [&](const Json& at, const std::string& prefix, const std::string& suffix) {
       std::string out;

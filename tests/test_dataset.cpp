@@ -11,6 +11,7 @@
 
 #include "gcq/data/dataset.h"
 #include "gcq/data/episodes.h"
+#include "gcq/data/images.h"
 #include "gcq/models/world_model.h"
 #include "test_util.h"
 
@@ -50,6 +51,20 @@ Small small_config(const std::string& name) {
     make_dataset(run_config(small_photo_config(16, 9)))->save(dir);
     schema().merge(cfg, {{"data", {{"dir", dir}, {"heldout_worlds", 1}}}}, "test");
     return {run_config(cfg), 24, 9};
+  }
+  // Single images: one-frame episodes, the training images of the training classes.
+  if (name == "fashion_mnist") {
+    schema().merge(cfg, {{"data", {{"limit", 120}, {"heldout_worlds", 2}}}}, "test");
+    const auto labels = load_fashion_mnist(kFashionMnistDir, "train", 120).labels;
+    return {run_config(cfg), (labels < 8).sum().item<int64_t>(), 1};
+  }
+  if (name == "cifar10") {  // 5 batches of 50 records, labels cycling: 40 of a batch in the 8 training classes
+    schema().merge(cfg, {{"data", {{"dir", gcq::test::cifar_folder(50)}, {"heldout_worlds", 2}}}}, "test");
+    return {run_config(cfg), 5 * 40, 1};
+  }
+  if (name == "image_folder") {  // 4 classes of 40 images (every tenth a test image), two classes unseen
+    schema().merge(cfg, {{"data", {{"images", gcq::test::class_folder(4, 40)}, {"heldout_worlds", 2}}}}, "test");
+    return {run_config(cfg), 2 * 36, 1};
   }
   return {run_config(cfg), 6, 6};
 }
@@ -157,8 +172,10 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     EXPECT_EQ(train.frames.scalar_type(), torch::kUInt8);
     EXPECT_EQ(train.actions.sizes(), torch::IntArrayRef({E, L - 1}));
     EXPECT_EQ(train.actions.scalar_type(), torch::kInt64);
-    EXPECT_GE(train.actions.min().item<int64_t>(), 0);
-    EXPECT_LT(train.actions.max().item<int64_t>(), map.num_actions());
+    if (train.actions.numel() > 0) {  // single images have no steps
+      EXPECT_GE(train.actions.min().item<int64_t>(), 0);
+      EXPECT_LT(train.actions.max().item<int64_t>(), map.num_actions());
+    }
     EXPECT_EQ(train.state.size(0), E);
     EXPECT_EQ(train.state.size(1), L);
     // Intended actions, where the dataset knows them: the effective action is the intended
@@ -181,7 +198,7 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     for (bool unseen : {false, true}) {
       const auto held = ds->heldout(unseen, 9, 4), other = ds->heldout(unseen, 9, 4, 1);
       EXPECT_EQ(held.episodes(), 4);
-      EXPECT_EQ(held.steps(), 9);
+      EXPECT_EQ(held.steps(), ds->is_static() ? 1 : 9);  // single images: one frame whatever is asked
       EXPECT_EQ(ds->heldout(unseen, 0, 2).steps(), L);  // steps 0: the training length
       for (int64_t e = 0; e < 4; ++e) {
         for (int64_t f = 0; f < E; ++f)
@@ -221,11 +238,11 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     const int64_t side = H * std::max<int64_t>(1, 128 / H);
     EXPECT_EQ(png.size(0), 3 * side + 4 * 2);
     EXPECT_EQ(png.size(1), 5 * side + 6 * 2);
-    EXPECT_NE(summary.find("3 episodes x 5 frames"), std::string::npos) << summary;
+    EXPECT_NE(summary.find(ds->is_static() ? "15 single images" : "3 episodes x 5 frames"), std::string::npos) << summary;
     EXPECT_NE(error_of([&] { write_preview(*ds, dir + "/p.png", 0, 5, false); }).find("--episodes must be in [1, 64]"),
               std::string::npos);
     std::filesystem::remove_all(dir);
-    if (info.name == "episodes") continue;  // a folder already
+    if (info.name == "episodes" || ds->is_static()) continue;  // a folder already; single images have none
     if (info.name != "maze") {
       // An episode folder whose first episodes are the training episodes.
       const auto summary_save = ds->save(dir + "/folder");

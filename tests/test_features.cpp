@@ -320,7 +320,7 @@ TEST(FeaturesTest, FashionMnistReadsAndChecks) {
   bad_magic[3] = 0x01;
   write_gz(dir + "/t10k-images-idx3-ubyte.gz", bad_magic);
   msg = error_of([&] { gcq::load_fashion_mnist(dir, "t10k"); });
-  EXPECT_NE(msg.find("t10k-images-idx3-ubyte.gz: IDX magic number 2049, expected 2051"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("t10k-images-idx3-ubyte.gz: holds (3), expected images (N, 28, 28)"), std::string::npos) << msg;
 
   write_gz(dir + "/t10k-images-idx3-ubyte.gz", std::vector<uint8_t>(img.begin(), img.end() - 100));
   msg = error_of([&] { gcq::load_fashion_mnist(dir, "t10k"); });

@@ -7,6 +7,7 @@
 #include <cstdio>
 
 #include <filesystem>
+#include <fstream>
 #include <random>
 #include <string>
 
@@ -55,6 +56,55 @@ inline std::string photo_folder(int n) {
   if (!std::filesystem::exists(dir / "done")) {
     std::filesystem::create_directories(dir);
     for (int i = 0; i < n; ++i) save_png((dir / ("photo" + std::to_string(i) + ".png")).string(), generated_photo(1000 + i));
+    save_json((dir / "done").string(), nlohmann::json::object());
+  }
+  return dir.string();
+}
+
+// A generated 32 x 32 image of class `label`: the class sets the coarse colours' mean, the
+// seed the rest.
+inline torch::Tensor class_image(uint64_t seed, int64_t label, int64_t side = 32) {
+  auto img = generated_photo(seed * 131 + static_cast<uint64_t>(label), side, side, 12).to(torch::kInt32);
+  return (img / 2 + static_cast<int32_t>(label * 12)).clamp(0, 255).to(torch::kUInt8);
+}
+
+// A CIFAR-10 folder of generated batches (data_batch_1..5.bin, test_batch.bin) of `records`
+// records each, labels cycling 0..9; made once per process.
+inline std::string cifar_folder(int64_t records) {
+  const auto dir = std::filesystem::temp_directory_path() /
+                   ("gcq_test_cifar" + std::to_string(records) + "_" + std::to_string(::getpid()));
+  if (!std::filesystem::exists(dir / "done")) {
+    std::filesystem::create_directories(dir);
+    for (int b = 0; b <= 5; ++b) {
+      std::string bytes;
+      for (int64_t r = 0; r < records; ++r) {
+        const int64_t label = r % 10;
+        const auto chw = class_image(static_cast<uint64_t>(b * 100000 + r), label).permute({2, 0, 1}).contiguous();
+        bytes.push_back(static_cast<char>(label));
+        bytes.append(reinterpret_cast<const char*>(chw.data_ptr<uint8_t>()), 3 * 32 * 32);
+      }
+      const auto name = b == 0 ? std::string("test_batch.bin") : "data_batch_" + std::to_string(b) + ".bin";
+      std::ofstream((dir / name).string(), std::ios::binary) << bytes;
+    }
+    save_json((dir / "done").string(), nlohmann::json::object());
+  }
+  return dir.string();
+}
+
+// A folder of `classes` class folders of `per_class` generated PNGs (40 x 48: not square),
+// made once per process.
+inline std::string class_folder(int classes, int per_class) {
+  const auto dir = std::filesystem::temp_directory_path() / ("gcq_test_classes" + std::to_string(classes) + "x" +
+                                                             std::to_string(per_class) + "_" + std::to_string(::getpid()));
+  if (!std::filesystem::exists(dir / "done")) {
+    for (int c = 0; c < classes; ++c) {
+      const auto sub = dir / ("class" + std::to_string(c));
+      std::filesystem::create_directories(sub);
+      for (int i = 0; i < per_class; ++i) {
+        auto img = generated_photo(static_cast<uint64_t>(7000 + c * 1000 + i), 40, 48, 12);
+        save_png((sub / ("img" + std::to_string(100 + i) + ".png")).string(), img);
+      }
+    }
     save_json((dir / "done").string(), nlohmann::json::object());
   }
   return dir.string();

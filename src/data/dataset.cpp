@@ -8,6 +8,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/data/episodes.h"
+#include "gcq/data/images.h"
 #include "gcq/data/maze_data.h"
 #include "gcq/data/photo.h"
 #include "gcq/data/shapes.h"
@@ -31,12 +32,14 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
   const char* op = "gcq preview";
   GCQ_CHECK(episodes >= 1 && episodes <= 64, op, "--episodes must be in [1, 64], got " << episodes);
   GCQ_CHECK(frames >= 2 && frames <= 256, op, "--frames must be in [2, 256], got " << frames);
-  const auto data = ds.heldout(unseen, frames, episodes);
-  const int64_t n = std::min(episodes, data.episodes());
+  // Single images: as many images as the grid has cells, in its rows.
+  const auto data = ds.is_static() ? ds.heldout(unseen, 1, episodes * frames) : ds.heldout(unseen, frames, episodes);
+  const int64_t n = ds.is_static() ? episodes : std::min(episodes, data.episodes());
   const int64_t factor = std::max<int64_t>(1, 128 / ds.image());
   std::vector<torch::Tensor> images;
   for (int64_t e = 0; e < n; ++e)
-    for (int64_t t = 0; t < frames; ++t) images.push_back(upscale(data.frames[e][t], factor));
+    for (int64_t t = 0; t < frames; ++t)
+      images.push_back(upscale(ds.is_static() ? data.frames[e * frames + t][0] : data.frames[e][t], factor));
   const auto parent = std::filesystem::path(png_path).parent_path();
   if (!parent.empty()) make_dirs(parent.string());
   save_png(png_path, tile(images, frames, 2, 255));
@@ -48,12 +51,23 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
     if (std::any_of(moves[a].begin(), moves[a].end(), [](const std::string& m) { return m != "stay"; }))
       moving += actions.eq(a).sum().item<int64_t>();
   std::ostringstream os;
+  if (ds.is_static()) {
+    os << "preview: " << n * frames << " single images of " << ds.name() << " ("
+       << (unseen ? "unseen worlds" : "test images of the training worlds") << ") at " << ds.image() << "x" << ds.image()
+       << " px, shown x" << factor << " -> " << png_path;
+    return os.str();
+  }
   os << "preview: " << n << " episodes x " << frames << " frames of " << ds.name() << " ("
      << (unseen ? "unseen worlds" : "training worlds, held-out episodes") << ") at " << ds.image() << "x" << ds.image()
      << " px, shown x" << factor << "; a move on " << (100 * moving) / std::max<int64_t>(1, actions.numel())
      << "% of steps -> " << png_path;
   return os.str();
 }
+
+// Single images: clips of one frame, as many frames a step as the maze default (16 x 8), no
+// change weight (one frame has no change); two of the ten classes unseen.
+const Json kStaticDefaults = {{"train", {{"clip", 1}, {"batch", 128}, {"change_weight", 0.0}}},
+                               {"data", {{"heldout_worlds", 2}}}};
 
 const std::vector<DatasetInfo>& dataset_registry() {
   static const std::vector<DatasetInfo> registry = {
@@ -69,6 +83,14 @@ const std::vector<DatasetInfo>& dataset_registry() {
        make_shapes_data},
       {"episodes", "your own episodes: an episode folder (data.dir; docs/datasets.md) with its actions and their moves",
        make_episodes_data},
+      {"fashion_mnist",
+       "single images (T = 1): Fashion-MNIST from Debian's dataset-fashion-mnist (or data.dir), padded to 32 x 32",
+       make_fashion_mnist_data, kStaticDefaults},
+      {"cifar10", "single images (T = 1): CIFAR-10's binary batches in data.dir", make_cifar10_data, kStaticDefaults},
+      {"image_folder",
+       "single images (T = 1): a folder of PNG/JPEG images in class folders (data.images; ImageNet style, "
+       "optionally under train/ and val/)",
+       make_image_folder_data, kStaticDefaults},
   };
   return registry;
 }
@@ -77,6 +99,12 @@ std::vector<std::string> dataset_names() { return entry_names(dataset_registry()
 
 std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
   return entry_or_fail(dataset_registry(), config.data.name, "gcq::make_dataset", "data.name").make(config);
+}
+
+Json dataset_defaults(const std::string& name) {
+  for (const auto& d : dataset_registry())
+    if (d.name == name) return d.defaults;
+  return Json::object();
 }
 
 }  // namespace gcq

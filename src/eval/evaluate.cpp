@@ -14,6 +14,8 @@
 #include "gcq/data/dataset.h"
 #include "gcq/eval/map_metrics.h"
 #include "gcq/eval/metrics.h"
+#include "gcq/models/two_stage.h"
+#include "gcq/models/world_model.h"
 
 namespace gcq {
 
@@ -525,6 +527,114 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
   report.write(out_dir + "/report.html");
 }
 
+Json static_scores(WorldModel& model, const Dataset& dataset, bool unseen, int64_t images) {
+  torch::NoGradGuard no_grad;
+  // Single images: all of the set's (then the first `images`), none twice.
+  const auto data = dataset.is_static() ? dataset.heldout(unseen, 1, 0) : dataset.heldout(unseen, 4, (images + 3) / 4);
+  const int64_t N = std::min(images, data.episodes() * data.frames.size(1)), batch = 64;
+  const auto frames = data.frames.flatten(0, 1).narrow(0, 0, N);  // (N, H, W, C) uint8
+  const auto state = data.state.flatten(0, 1).narrow(0, 0, N);
+  double psnr_sum = 0, ssim_sum = 0;
+  std::map<std::string, double> frame_sums;
+  std::vector<torch::Tensor> codes;
+  int64_t K = 0;
+  auto* two = dynamic_cast<TwoStageWorld*>(&model);
+  GcqWorldModel* g = model.gcq();
+  GCQ_CHECK(g || two, "gcq::static_scores", "model '" << model.label() << "' reads no per-image codes");
+  for (int64_t i = 0; i < N; i += batch) {
+    const int64_t b = std::min(batch, N - i);
+    const auto x = to_chw(frames.narrow(0, i, b)).unsqueeze(1);  // (b, 1, C, H, W)
+    const auto rec = model.reconstruct(x, torch::zeros({b, 0}, torch::kInt64));
+    psnr_sum += psnr(rec.squeeze(1), x.squeeze(1)).sum().item<double>();
+    ssim_sum += ssim(rec.squeeze(1), x.squeeze(1)).sum().item<double>();
+    for (const auto& [name, v] : dataset.score(to_hwc(rec), to_hwc(x), state.narrow(0, i, b).unsqueeze(1)))
+      frame_sums[name] += v.sum().item<double>();
+    if (g) {
+      codes.push_back(frame_codes(*g, frames.narrow(0, i, b)));
+      K = (*g)->quantizer().codebook().size();
+    } else {
+      codes.push_back(two->tokenizer()->encode_indices(x));
+      K = two->tokenizer()->quantizer().codebook_size();
+    }
+  }
+  const auto usage = usage_stats(torch::bincount(torch::cat(codes).flatten(), {}, K));
+  Json out = {{"frames", N}, {"psnr", psnr_sum / N}, {"ssim", ssim_sum / N}, {"codes_used", usage.used},
+              {"code_perplexity", usage.perplexity}, {"codebook_size", K}, {"bits_per_image", model.bits_per_clip(1)}};
+  for (const auto& [name, v] : frame_sums) out[name] = v / N;
+  return out;
+}
+
+namespace {
+
+// gcq eval of a dataset of single images: reconstruction of each set's test images beside
+// the mean training image (the best constant picture in squared error), a grid of images
+// over their reconstructions, report.html.
+Json evaluate_static(WorldModel& model, const RunConfig& rc, const Dataset& dataset, const std::string& run_dir,
+                     const std::string& out_dir) {
+  torch::NoGradGuard no_grad;
+  const int64_t N = rc.eval.images;
+  Json metrics = {{"psnr", "dB, mean over images of the per-image PSNR, data range 1"},
+                  {"ssim", "Gaussian 11x11, sigma 1.5, K1 0.01, K2 0.03"},
+                  {"static", true},
+                  {"images", N},
+                  {"frame_metrics", dataset.frame_metrics()},
+                  {"run", run_dir}};
+  const auto mean = to_chw(dataset.training().frames.to(torch::kFloat32).mean(0, true).div(255.0));  // (1,1,C,H,W)
+  std::vector<torch::Tensor> grid;
+  constexpr int64_t kShown = 12;
+  for (bool unseen : {false, true}) {
+    Json set = static_scores(model, dataset, unseen, N);
+    const auto data = dataset.heldout(unseen, 1, set["frames"].get<int64_t>());
+    const auto truth = to_chw(data.frames.flatten(0, 1)).unsqueeze(1);  // (N, 1, C, H, W)
+    const auto constant = mean.squeeze(0).expand_as(truth.squeeze(1));
+    set["mean_image"] = {{"psnr", psnr(constant, truth.squeeze(1)).mean().item<double>()},
+                         {"ssim", ssim(constant.contiguous(), truth.squeeze(1)).mean().item<double>()}};
+    set["worlds"] = unseen ? "unseen worlds (classes never trained on)" : "test images of the training worlds";
+    metrics[eval_set_name(unseen)] = set;
+    const int64_t n = std::min<int64_t>(kShown, truth.size(0));
+    const auto shown = truth.narrow(0, 0, n);
+    const auto rec = model.reconstruct(shown, torch::zeros({n, 0}, torch::kInt64));
+    const int64_t factor = std::max<int64_t>(1, 64 / dataset.image());
+    for (const auto& row : {shown, rec})
+      for (int64_t i = 0; i < kShown; ++i)
+        grid.push_back(upscale(to_rgb8(i < n ? row[i][0] : torch::ones_like(row[0][0])), factor));
+  }
+  const int64_t M = rc.model.static_modules + rc.model.moving_modules;
+  metrics["bits_per_image"] = model.bits_per_clip(1);
+  if (GcqWorldModel* g = model.gcq())
+    metrics["bits_note"] = std::to_string(M) + " modules x log2 " + std::to_string((*g)->quantizer().codebook().size());
+  save_json(out_dir + "/metrics.json", metrics);
+  save_png(out_dir + "/reconstructions.png", tile(grid, kShown, 2, 255));
+
+  HtmlReport report("gcq eval: " + run_dir);
+  report.paragraph(dataset.name() + ": single images, each encoded and decoded alone (a one-frame clip). PSNR is the "
+                   "mean over images of the per-image PSNR (data range 1); SSIM: Gaussian window 11x11, sigma 1.5. The "
+                   "mean training image is the best constant picture in squared error: a model must beat it by far.");
+  Table t = {{"set", "reconstructed by", "images", "PSNR (dB)", "SSIM", "codes used (of K)", "code perplexity",
+              "bits per image"}};
+  for (const char* name : {kHeldoutSet, kUnseenSet}) {
+    const auto& s = metrics[name];
+    t.push_back({name, model.label(), std::to_string(s["frames"].get<int64_t>()), fmt(s["psnr"]), fmt(s["ssim"], 3),
+                 std::to_string(s["codes_used"].get<int64_t>()) + " of " + std::to_string(s["codebook_size"].get<int64_t>()),
+                 fmt(s["code_perplexity"], 1), fmt(s["bits_per_image"], 0)});
+    t.push_back({name, "the mean training image", "", fmt(s["mean_image"]["psnr"]), fmt(s["mean_image"]["ssim"], 3), "",
+                 "", ""});
+  }
+  report.heading("Reconstruction");
+  report.table(t);
+  report.image(out_dir + "/reconstructions.png",
+               "Test images of the training worlds (first row) over their reconstructions (second), then of the unseen "
+               "worlds (third) over theirs (fourth)");
+  const auto curves = training_plots(run_dir, out_dir);
+  if (!curves.empty()) report.heading("Training");
+  for (const auto& [png, cap] : curves) report.image(png, cap);
+  report.json(metrics, "metrics.json");
+  report.write(out_dir + "/report.html");
+  return metrics;
+}
+
+}  // namespace
+
 Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir, const Json& overrides) {
   Json cfg;
   auto model = load_model(run_dir, &cfg);
@@ -534,12 +644,13 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   const int64_t L = rc.eval.context, H = rc.eval.horizon;
   GCQ_CHECK(L >= 1 && H >= 1, "gcq eval", "eval.context and eval.horizon must be >= 1");
   make_dirs(out_dir);
+  const auto dataset = make_dataset(rc);
+  if (dataset->is_static()) return evaluate_static(*model, rc, *dataset, run_dir, out_dir);
   Json metrics = {{"psnr", "dB, mean over images of the per-image PSNR, data range 1"},
                   {"ssim", "Gaussian 11x11, sigma 1.5, K1 0.01, K2 0.03"},
                   {"context", L},
                   {"horizon", H},
                   {"run", run_dir}};
-  const auto dataset = make_dataset(rc);
   metrics["frame_metrics"] = dataset->frame_metrics();
   for (bool unseen : {false, true})
     metrics[eval_set_name(unseen)] = evaluate_set(*model, rc.eval, *dataset, unseen);
@@ -584,7 +695,11 @@ std::string predict_strips(WorldModel& model, const RunConfig& rc, const std::st
   GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, op, "--context, --horizon and --episodes must be >= 1");
   GCQ_CHECK(which == "auto" || which == "intended" || which == "effective", op,
             "--actions must be auto, intended or effective, got '" << which << "'");
-  const auto data = make_dataset(rc)->heldout(unseen, context + horizon, episodes);
+  const auto dataset = make_dataset(rc);
+  GCQ_CHECK(!dataset->is_static(), "gcq predict",
+            "data.name " << rc.data.name << " holds single images: there is nothing to predict (gcq eval scores their "
+                                            "reconstruction)");
+  const auto data = dataset->heldout(unseen, context + horizon, episodes);
   GCQ_CHECK(which != "intended" || data.intended.defined(), op,
             "--actions intended: the dataset does not know the intended actions (a folder without intended.npy)");
   GCQ_CHECK(which != "intended" || model.judges_moves(), op,

@@ -2,7 +2,6 @@
 // with their files. See features.h for the definitions and decisions.
 #include "gcq/eval/features.h"
 
-#include <zlib.h>
 
 #include <algorithm>
 #include <chrono>
@@ -395,44 +394,6 @@ bool ends_with(const std::string& s, const std::string& tail) {
   return s.size() >= tail.size() && s.compare(s.size() - tail.size(), tail.size(), tail) == 0;
 }
 
-// ---------------------------------------------------------------------------- IDX files
-
-struct GzFile {
-  gzFile f = nullptr;
-  ~GzFile() {
-    if (f) gzclose(f);
-  }
-};
-
-// Reads exactly n bytes or fails naming the file and what was being read.
-void gz_read_exact(GzFile& gz, void* dst, int64_t n, const std::string& path, const char* what) {
-  auto* p = static_cast<char*>(dst);
-  int64_t done = 0;
-  while (done < n) {
-    const unsigned chunk = static_cast<unsigned>(std::min<int64_t>(n - done, 1 << 26));
-    const int got = gzread(gz.f, p + done, chunk);
-    if (got <= 0) break;
-    done += got;
-  }
-  GCQ_CHECK(done == n, "gcq::load_fashion_mnist",
-            path << ": truncated or not gzip: expected " << n << " bytes of " << what << ", got " << done);
-}
-
-uint32_t gz_read_u32be(GzFile& gz, const std::string& path) {
-  unsigned char b[4];
-  gz_read_exact(gz, b, 4, path, "IDX header");
-  return (uint32_t(b[0]) << 24) | (uint32_t(b[1]) << 16) | (uint32_t(b[2]) << 8) | uint32_t(b[3]);
-}
-
-void gz_open(GzFile& gz, const std::string& path) {
-  const char* op = "gcq::load_fashion_mnist";
-  GCQ_CHECK(file_exists(path), op,
-            path << ": not found; install Fashion-MNIST with `apt-get install dataset-fashion-mnist` "
-                    "(or point data_dir at a folder holding its four .gz files)");
-  gz.f = gzopen(path.c_str(), "rb");
-  GCQ_CHECK(gz.f != nullptr, op, path << ": cannot open for reading");
-}
-
 // ---------------------------------------------------------------------------- gcqnet file
 
 torch::Tensor eval_accuracy_batch(GcqNet& net, const torch::Tensor& images) {  // (B, 28, 28) uint8 -> (B,) argmax
@@ -569,42 +530,6 @@ std::unique_ptr<FeatureExtractor> make_inception(uint64_t seed) {
     if (ends_with(p.key(), "conv.weight"))
       torch::nn::init::kaiming_normal_(p.value(), 0, torch::kFanIn, torch::kReLU);
   return std::make_unique<InceptionExtractor>(net, kInceptionSpec);
-}
-
-// ---------------------------------------------------------------------------- Fashion-MNIST
-
-FashionMnist load_fashion_mnist(const std::string& dir, const std::string& split, int64_t limit) {
-  const char* op = "gcq::load_fashion_mnist";
-  GCQ_CHECK(split == "train" || split == "t10k", op, "split '" << split << "', expected 'train' or 't10k'");
-  GCQ_CHECK(limit >= 0, op, "limit = " << limit << ", expected >= 0 (0: all)");
-  const std::string img_path = dir + "/" + split + "-images-idx3-ubyte.gz";
-  const std::string lab_path = dir + "/" + split + "-labels-idx1-ubyte.gz";
-  GzFile gi, gl;
-  gz_open(gi, img_path);
-  gz_open(gl, lab_path);
-
-  const uint32_t img_magic = gz_read_u32be(gi, img_path);
-  GCQ_CHECK(img_magic == 0x803, op,
-            img_path << ": IDX magic number " << img_magic << ", expected 2051 (unsigned bytes, 3 dimensions)");
-  const int64_t n = gz_read_u32be(gi, img_path), rows = gz_read_u32be(gi, img_path), cols = gz_read_u32be(gi, img_path);
-  GCQ_CHECK(rows == 28 && cols == 28, op, img_path << ": images are " << rows << "x" << cols << ", expected 28x28");
-  const uint32_t lab_magic = gz_read_u32be(gl, lab_path);
-  GCQ_CHECK(lab_magic == 0x801, op,
-            lab_path << ": IDX magic number " << lab_magic << ", expected 2049 (unsigned bytes, 1 dimension)");
-  const int64_t n_labels = gz_read_u32be(gl, lab_path);
-  GCQ_CHECK(n == n_labels, op, img_path << " holds " << n << " images but " << lab_path << " " << n_labels << " labels");
-  GCQ_CHECK(n >= 1, op, img_path << ": holds no images");
-
-  const int64_t count = limit > 0 ? std::min(limit, n) : n;
-  FashionMnist d;
-  d.images = torch::empty({count, 28, 28}, torch::kUInt8);
-  gz_read_exact(gi, d.images.data_ptr<uint8_t>(), count * 28 * 28, img_path, "pixels");
-  auto labels = torch::empty({count}, torch::kUInt8);
-  gz_read_exact(gl, labels.data_ptr<uint8_t>(), count, lab_path, "labels");
-  const int64_t bad = (labels >= 10).sum().item<int64_t>();
-  GCQ_CHECK(bad == 0, op, lab_path << ": " << bad << " labels outside 0..9");
-  d.labels = labels.to(torch::kLong);
-  return d;
 }
 
 // ---------------------------------------------------------------------------- gcqnet training and files

@@ -18,6 +18,7 @@
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
 #include "gcq/data/dataset.h"
+#include "gcq/eval/evaluate.h"
 #include "gcq/eval/metrics.h"
 #include "gcq/models/two_stage.h"
 #include "gcq/models/validity.h"
@@ -290,42 +291,6 @@ std::string fsq_levels_for(int64_t K) {
   return out;
 }
 
-// Single frames of held-out or unseen episodes, each reconstructed alone: PSNR, SSIM, the
-// dataset's frame metrics and the code usage.
-Json static_scores(WorldModel& model, const Dataset& dataset, bool unseen, int64_t episodes) {
-  torch::NoGradGuard no_grad;
-  const auto data = dataset.heldout(unseen, 4, episodes);
-  const int64_t N = data.episodes() * data.frames.size(1), batch = 64;
-  const auto frames = data.frames.flatten(0, 1);  // (N, H, W, C) uint8
-  const auto state = data.state.flatten(0, 1);
-  double psnr_sum = 0, ssim_sum = 0;
-  std::map<std::string, double> frame_sums;
-  std::vector<torch::Tensor> codes;
-  int64_t K = 0;
-  for (int64_t i = 0; i < N; i += batch) {
-    const int64_t b = std::min(batch, N - i);
-    const auto x = to_chw(frames.narrow(0, i, b)).unsqueeze(1);  // (b, 1, C, H, W)
-    const auto rec = model.reconstruct(x, torch::zeros({b, 0}, torch::kInt64));
-    psnr_sum += psnr(rec.squeeze(1), x.squeeze(1)).sum().item<double>();
-    ssim_sum += ssim(rec.squeeze(1), x.squeeze(1)).sum().item<double>();
-    for (const auto& [name, v] : dataset.score(to_hwc(rec), to_hwc(x), state.narrow(0, i, b).unsqueeze(1)))
-      frame_sums[name] += v.sum().item<double>();
-    if (GcqWorldModel* g = model.gcq()) {
-      codes.push_back(frame_codes(*g, frames.narrow(0, i, b)));
-      K = (*g)->quantizer().codebook().size();
-    } else {
-      auto* two = dynamic_cast<TwoStageWorld*>(&model);
-      codes.push_back(two->tokenizer()->encode_indices(x));
-      K = two->tokenizer()->quantizer().codebook_size();
-    }
-  }
-  const auto usage = usage_stats(torch::bincount(torch::cat(codes).flatten(), {}, K));
-  Json out = {{"frames", N}, {"psnr", psnr_sum / N}, {"ssim", ssim_sum / N}, {"codes_used", usage.used},
-              {"code_perplexity", usage.perplexity}, {"codebook_size", K}, {"bits_per_image", model.bits_per_clip(1)}};
-  for (const auto& [name, v] : frame_sums) out[name] = v / N;
-  return out;
-}
-
 }  // namespace
 
 // The static comparison's FSQ learning rate (see static_quantizers).
@@ -378,7 +343,7 @@ void static_quantizers(const ExperimentOptions& opt, const Experiment&, const Js
       std::cerr << "gcq experiment: scoring single frames of " << dir << "\n";
       r = {{"episodes", episodes}};
       const auto dataset = make_dataset(run_config(acfg));
-      for (bool unseen : {false, true}) r[eval_set_name(unseen)] = static_scores(*model, *dataset, unseen, episodes);
+      for (bool unseen : {false, true}) r[eval_set_name(unseen)] = static_scores(*model, *dataset, unseen, 4 * episodes);
       save_json(path, r);
     }
     const auto log = MetricsLog(dir + "/metrics.jsonl").read();

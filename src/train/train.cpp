@@ -245,7 +245,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
   const auto dataset = make_dataset(rc);
   const auto data = dataset->training();
   const int64_t steps = tr.steps, B = tr.batch, T = tr.clip, E = data.episodes(), L = data.steps();
-  GCQ_CHECK(T >= 2 && T <= L, op, "train.clip = " << T << " must be in [2, data.steps = " << L << "]");
+  GCQ_CHECK(T >= 1 && T <= L, op, "train.clip = " << T << " must be in [1, data.steps = " << L << "]");
   GCQ_CHECK(tr.clip_span == 0 || tr.clip_span == T, op, "the two-stage models train on consecutive clips (train.clip_span 0)");
   const bool intended = rc.baseline.actions == "intended";
   GCQ_CHECK(!intended || data.intended.defined(), op,
@@ -253,6 +253,10 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
             "without intended.npy)");
   const auto& actions = intended ? data.intended : data.actions;
   const int64_t first_stage = reused ? 0 : std::min(rc.baseline.tokenizer_steps, steps);
+  GCQ_CHECK(T >= 2 || first_stage == steps, op,
+            "train.clip = 1 trains a tokenizer alone: the dynamics stage needs clips of 2 or more frames (set "
+            "baseline.tokenizer_steps = train.steps = "
+                << steps << " for single images, or train.clip >= 2)");
   std::cerr << "gcq train: " << world->label() << ", " << parameter_count(*tokenizer) << " tokenizer"
             << (reused ? " (from " + rc.baseline.tokenizer + ")" : std::string()) << " + "
             << parameter_count(two->dynamics()) << " dynamics parameters; " << first_stage << " tokenizer steps, then "

@@ -34,6 +34,9 @@ class Dataset {
   virtual std::string name() const = 0;
   virtual int64_t image() const = 0;  // H = W
   virtual int64_t channels() const = 0;
+  // Single images (fashion_mnist, cifar10, image_folder): episodes of one frame whatever
+  // heldout() is asked, one action (the stay); evaluation scores reconstruction alone.
+  virtual bool is_static() const { return false; }
   virtual std::vector<std::string> action_names() const = 0;
   // Each action's move of each action group (A rows of G moves; the world model splits its
   // moving modules evenly over the G groups): stay, +theta, -theta, +phi, -phi.
@@ -41,7 +44,9 @@ class Dataset {
   virtual Episodes training() const = 0;
   // `episodes` episodes of `steps` frames (0: as many as training episodes have): new episodes
   // of the training worlds, or of unseen ones. Draw k > 0 gives as many other episodes of the
-  // same distribution (the real-vs-real floor of feature distances).
+  // same distribution (the real-vs-real floor of feature distances). A dataset of single
+  // images gives one-frame episodes whatever `steps` asks, and all of the set's images for
+  // `episodes` 0.
   virtual Episodes heldout(bool unseen, int64_t steps, int64_t episodes, int64_t draw = 0) const = 0;
   // The names of score()'s metrics, in report order: each is a fraction per frame, "right"
   // metrics (higher is better) first; names ending in "_error" are errors.
@@ -85,6 +90,9 @@ struct DatasetInfo {
   std::string name;
   std::string help;
   std::unique_ptr<Dataset> (*make)(const RunConfig&);
+  // The dataset's own defaults, over the schema's and under a config file's and the command
+  // line's (for single images: one-frame clips).
+  Json defaults = Json::object();
 };
 
 // Every dataset. Adding one: a file with its class and factory, one line in this table
@@ -93,6 +101,8 @@ const std::vector<DatasetInfo>& dataset_registry();
 std::vector<std::string> dataset_names();
 // The dataset config.data.name names.
 std::unique_ptr<Dataset> make_dataset(const RunConfig& config);
+// The defaults of dataset `name` (an empty object for an unknown name).
+Json dataset_defaults(const std::string& name);
 
 // A PNG grid of `episodes` held-out episodes (rows) of `frames` frames (columns), of the
 // training worlds or of unseen ones, upscaled to be visible (gcq preview). Returns a summary.

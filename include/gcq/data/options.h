@@ -30,12 +30,16 @@ struct DataOptions {
   int64_t world = 128;
   int64_t heldout_worlds = 4;
   int64_t episodes_per_world = 96;
+  int64_t limit = 0;  // single images: the most images read of each split (0: all)
 
   // datasets: the registered names (data/dataset.h), passed in by the schema.
   template <class V>
   void visit(V& v, const std::vector<std::string>& datasets = {"maze"}) {
     v(name, "name", "dataset: " + join_names(datasets), one_of(datasets));
-    v(dir, "dir", "train on a saved dataset folder (gcq dataset) instead of generating one", text("a folder path"));
+    v(dir, "dir",
+      "maze, episodes: a saved dataset folder (gcq dataset) to train on; cifar10: the folder of its binary batches; "
+      "fashion_mnist: the folder of its four .gz files (empty: Debian's dataset-fashion-mnist)",
+      text("a folder path"));
     v(cells, "cells", "maze: size in cells", int_in(3, 64));
     v(image, "image", "frame side in pixels", int_in(8, 512));
     v(loops, "loops", "maze: fraction of extra inner walls removed (0 = perfect maze)", number_in(0, 1));
@@ -47,7 +51,7 @@ struct DataOptions {
     v(seed, "seed", "seed of episode placement and walks", int_in(0, 1 << 30));
     v(images, "images",
       "photo: a PNG/JPEG photograph or a folder of them (searched recursively); empty: the photographs of "
-      "Debian's plasma-workspace-wallpapers",
+      "Debian's plasma-workspace-wallpapers. image_folder: the folder of class folders",
       text("a file or folder path"));
     v(positions, "positions", "photo: standing positions per side of the square lattice", int_in(2, 64));
     v(headings, "headings", "photo: headings H (a turn is 360/H degrees; H = the torus side returns the codes)",
@@ -55,10 +59,13 @@ struct DataOptions {
     v(view, "view", "photo: the side of the square a view sees, in pixels of the photo's square", int_in(4, 4096));
     v(world, "world", "photo: the photo's central square, resized to this many pixels per side", int_in(16, 4096));
     v(heldout_worlds, "heldout_worlds",
-      "photo, episodes: the last worlds (photographs in name order; world ids) held out as unseen worlds",
+      "photo, episodes, single images: the last worlds (photographs in name order; world ids; classes) held out as "
+      "unseen worlds",
       int_in(1, 1000));
     v(episodes_per_world, "episodes_per_world", "photo, shapes: random-walk episodes per training world (photograph; shape and orientation)",
       int_in(1, 100000));
+    v(limit, "limit", "fashion_mnist, cifar10, image_folder: the most images read of each split (0: all)",
+      int_in(0, 100000000));
   }
 };
 

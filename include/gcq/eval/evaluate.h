@@ -15,7 +15,10 @@
 
 namespace gcq {
 
-// Evaluates prediction on held-out episodes of the training worlds and on unseen worlds: PSNR
+// For a dataset of single images (Dataset::is_static): reconstruction alone (static_scores of
+// eval.images test images per set, beside the mean training image), a grid of images and
+// their reconstructions, report.html.
+// Otherwise, evaluates prediction on held-out episodes of the training worlds and on unseen worlds: PSNR
 // (per image, range 1), SSIM and the dataset's frame metrics per horizon step, each beside the
 // repeat-last-frame row; for GCQ codes, codebook usage and the map;
 // with eval.fd, FD-gcqnet (and FID with eval.inception) and KID at eval.fd_horizons with the
@@ -28,6 +31,12 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
 // the repeat-last-frame row, scored by PSNR, SSIM and the dataset's frame metrics; with GCQ
 // codes, also code usage and the map's equivariance over all frames.
 Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dataset, bool unseen);
+
+// Single images, each encoded and decoded alone as a one-frame clip: `images` frames of the
+// held-out episodes (of one frame each for a dataset of single images, else of four) or of
+// unseen worlds, scored by PSNR, SSIM and the dataset's frame metrics, with the code usage
+// (codes used of K, perplexity) and bits per image.
+Json static_scores(WorldModel& model, const Dataset& dataset, bool unseen, int64_t images);
 
 // The gcqnet-v1 weights used when eval.featnet is empty: $GCQ_CACHE/gcqnet-v1.pt, else
 // $XDG_CACHE_HOME/gcq/..., else ~/.cache/gcq/... (trained there on first use).

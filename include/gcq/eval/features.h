@@ -67,6 +67,8 @@
 #include <string>
 #include <vector>
 
+#include "gcq/data/images.h"
+
 namespace gcq {
 
 // ---------------------------------------------------------------------------- Frechet distance
@@ -131,22 +133,13 @@ std::unique_ptr<FeatureExtractor> load_feature_extractor(const std::string& name
 
 // ---------------------------------------------------------------------------- gcqnet
 
-struct FashionMnist {
-  torch::Tensor images;  // (N, 28, 28) uint8
-  torch::Tensor labels;  // (N,) int64 in [0, 10)
-};
-// split "train" or "t10k": reads {split}-images-idx3-ubyte.gz and {split}-labels-idx1-ubyte.gz
-// from dir with zlib, checking magic numbers, sizes and labels; limit > 0 reads only the first
-// `limit` images. A missing file is an error that says to apt-get install dataset-fashion-mnist.
-FashionMnist load_fashion_mnist(const std::string& dir, const std::string& split, int64_t limit = 0);
-
 struct GcqNetTrainOptions {
   int64_t epochs = 2;
   int64_t batch = 128;
   double lr = 1e-3;
   uint64_t seed = 0;
   int64_t limit = 0;  // 0: all 60k training images; else the first `limit` (and at most that many test images)
-  std::string data_dir = "/usr/share/datasets/fashion-mnist";
+  std::string data_dir = kFashionMnistDir;
 };
 
 struct GcqNetTrainReport {

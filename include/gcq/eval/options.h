@@ -11,6 +11,7 @@ struct EvalOptions {
   int64_t context = 8;
   int64_t horizon = 128;
   int64_t episodes = 256;
+  int64_t images = 1000;
   int64_t batch = 8;
   bool fd = true;
   int64_t fd_episodes = 256;
@@ -23,6 +24,8 @@ struct EvalOptions {
     v(context, "context", "context frames L matched before predicting", int_in(1, 100000));
     v(horizon, "horizon", "predicted frames H", int_in(1, 100000));
     v(episodes, "episodes", "episodes per evaluation set", int_in(1, 100000));
+    v(images, "images", "single images (fashion_mnist, cifar10, image_folder): test images scored per set",
+      int_in(1, 1000000));
     v(batch, "batch", "episodes per evaluation batch", int_in(1, 4096));
     v(fd, "fd", "measure feature distances (FD-gcqnet; FID with eval.inception)", boolean());
     v(fd_episodes, "fd_episodes", "episodes (samples per horizon) for the feature distances", int_in(2, 1000000));
