@@ -17,10 +17,12 @@
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/data/dataset.h"
+#include "gcq/data/episodes.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/features.h"
 #include "gcq/experiments/experiment.h"
 #include "gcq/models/validity.h"
+#include "gcq/models/world_model.h"
 #include "gcq/options.h"
 #include "gcq/plan/evaluate.h"
 #include "gcq/plan/inverse.h"
@@ -261,6 +263,67 @@ struct PreviewCommand : Command {
   int run() override {  // resolve() sets the threads
     std::cout << gcq::write_preview(*gcq::make_dataset(gcq::run_config(flags.resolve())), out, episodes, frames, unseen)
               << "\n";
+    return 0;
+  }
+};
+
+// gcq data inspect | validate | preview | convert: one ConfigFlags (data.*) per action.
+struct DataCommand : Command {
+  ConfigFlags inspect{"gcq data inspect", {"data"}, "it describes the dataset of data.*"},
+      validate{"gcq data validate", {"data", "model"}, "it checks the dataset of data.* against the world model's map"},
+      preview{"gcq data preview", {"data"}, "it draws episodes of data.*"},
+      convert{"gcq data convert", {"data"}, "it writes the dataset of data.*"};
+  CLI::App *inspect_app = nullptr, *validate_app = nullptr, *preview_app = nullptr, *convert_app = nullptr;
+  std::string preview_out = "out/preview.png", convert_out, frames = "npy";
+  int64_t episodes = 4, columns = 12;
+  bool unseen = false;
+  void setup(CLI::App& sub) override {
+    sub.require_subcommand(1);
+    inspect_app = sub.add_subcommand("inspect", "describe the dataset: frames, actions and their moves, splits, steps");
+    validate_app = sub.add_subcommand(
+        "validate", "read every file and episode of the dataset and check it against the world model's action map");
+    preview_app = sub.add_subcommand("preview", "write a PNG grid of the dataset's episodes");
+    convert_app = sub.add_subcommand(
+        "convert", "write the dataset as an episode folder (data.name episodes reads it), frames as .npy or PNG files");
+    inspect.add_to(inspect_app);
+    validate.add_to(validate_app);
+    preview.add_to(preview_app);
+    convert.add_to(convert_app);
+    preview_app->add_option("--out", preview_out, "output PNG")->capture_default_str();
+    preview_app->add_option("--episodes", episodes, "episodes (rows)")->capture_default_str();
+    preview_app->add_option("--frames", columns, "frames per episode (columns)")->capture_default_str();
+    preview_app->add_flag("--unseen", unseen, "episodes of unseen worlds instead of held-out episodes");
+    convert_app->add_option("--out", convert_out, "output folder")->required();
+    convert_app->add_option("--frames", frames, "frames as one frames.npy or as PNG files (frames/EEEEEE/TTTT.png)")
+        ->check(CLI::IsMember({"npy", "png"}))
+        ->capture_default_str();
+  }
+  int run() override {
+    if (inspect_app->parsed()) {
+      std::cout << gcq::describe_dataset(*gcq::make_dataset(gcq::run_config(inspect.resolve()))) << "\n";
+    } else if (validate_app->parsed()) {
+      // Every file is read and checked as the dataset is made; then the world model's map.
+      const auto rc = gcq::run_config(validate.resolve());
+      const auto ds = gcq::make_dataset(rc);
+      const auto map = gcq::model_action_map(*ds, rc.model);
+      for (bool u : {false, true}) ds->heldout(u, ds->is_static() ? 1 : 0, ds->is_static() ? 0 : 1);
+      std::cout << gcq::describe_dataset(*ds) << "\nvalid: " << ds->name() << "'s " << map.num_actions()
+                << " actions map onto " << rc.model.moving_modules << " moving modules\n";
+    } else if (preview_app->parsed()) {
+      std::cout << gcq::write_preview(*gcq::make_dataset(gcq::run_config(preview.resolve())), preview_out, episodes,
+                                      columns, unseen)
+                << "\n";
+    } else {
+      const auto rc = gcq::run_config(convert.resolve());
+      const auto ds = gcq::make_dataset(rc);
+      GCQ_CHECK(frames == "npy" || rc.data.name != "maze", "gcq data convert",
+                "the maze's folder format keeps its frames in frames.npy (--frames png is for episode folders)");
+      std::cout << ds->save(convert_out) << "\n";
+      if (frames == "png") {  // the folder rewritten with a PNG a frame
+        gcq::save_episode_folder(convert_out, gcq::load_episode_folder(convert_out), "png");
+        std::cout << "frames as PNG files -> " << convert_out << "/frames/\n";
+      }
+    }
     return 0;
   }
 };
@@ -584,6 +647,7 @@ const std::vector<CommandInfo> kCommands = {
     {"cann", "simulate the CANN and write PNG images of its bump dynamics", make<CannCommand>},
     {"codebook", "write the K x D bump codebook of a configuration as .npy", make<CodebookCommand>},
     {"quantize", "quantize latents (B,T,M,D) .npy with actions (B,T-1) .npy", make<QuantizeCommand>},
+    {"data", "inspect, validate, preview and convert datasets (gcq data inspect --data.name photo)", make<DataCommand>},
     {"dataset", "write the dataset's training episodes as a folder that data.dir loads", make<DatasetCommand>},
     {"preview", "write a PNG grid of the dataset's episodes", make<PreviewCommand>},
     {"train", "train a world model (model.kind) on the dataset (data.name; the built-in maze by default) into a run folder", make<TrainCommand>},

@@ -306,6 +306,90 @@ TEST(Episodes, AFolderRoundTripsAndTrainsThroughTheDataset) {
   std::filesystem::remove_all(dir);
 }
 
+// Frames as PNG files (frames/EEEEEE/TTTT.png): the same episodes as frames.npy; each save
+// leaves one form; a missing or mis-sized frame file is an error naming it; JPEG frames read.
+TEST(Episodes, FramesAsImageFilesRoundTrip) {
+  const auto dir = gcq::test::temp_dir("episodes_png");
+  const auto f = small_folder();
+  save_episode_folder(dir, f, "png");
+  EXPECT_FALSE(std::filesystem::exists(dir + "/frames.npy"));
+  EXPECT_TRUE(std::filesystem::exists(dir + "/frames/000005/0004.png"));
+  EXPECT_EQ(load_json(dir + "/meta.json")["frame_files"], "png");
+  EXPECT_TRUE(torch::equal(load_png(frame_file(dir, 3, 2, "png")), f.episodes.frames[3][2]));
+  EXPECT_TRUE(torch::equal(load_episode_folder(dir).episodes.frames, f.episodes.frames));
+  save_episode_folder(dir, f);  // back to frames.npy: the PNGs go
+  EXPECT_FALSE(std::filesystem::exists(dir + "/frames"));
+  EXPECT_TRUE(torch::equal(load_episode_folder(dir).episodes.frames, f.episodes.frames));
+
+  save_episode_folder(dir, f, "png");
+  std::filesystem::remove(frame_file(dir, 1, 3, "png"));
+  auto msg = error_of([&] { load_episode_folder(dir); });
+  EXPECT_NE(msg.find(frame_file(dir, 1, 3, "png") + ": missing; meta.json's frame_files \"png\""), std::string::npos)
+      << msg;
+  save_png(frame_file(dir, 1, 3, "png"), torch::zeros({16, 12, 3}, torch::kUInt8));
+  msg = error_of([&] { load_episode_folder(dir); });
+  EXPECT_NE(msg.find(frame_file(dir, 1, 3, "png") + ": 12x16 pixels, expected 16x16"), std::string::npos) << msg;
+  save_png(frame_file(dir, 1, 3, "png"), torch::zeros({16, 16, 1}, torch::kUInt8));  // gray reads as RGB
+  EXPECT_EQ(load_episode_folder(dir).episodes.frames[1][3].sum().item<int64_t>(), 0);
+  auto meta = load_json(dir + "/meta.json");
+  meta["frame_files"] = "tiff";
+  save_json(dir + "/meta.json", meta);
+  msg = error_of([&] { load_episode_folder(dir); });
+  EXPECT_NE(msg.find("'frame_files' must be \"npy\", \"png\" or \"jpg\", got \"tiff\""), std::string::npos) << msg;
+  // JPEG frames: what a user's own pipeline may write.
+  const auto jdir = gcq::test::temp_dir("episodes_jpg");
+  save_episode_folder(jdir, f);
+  std::filesystem::remove(jdir + "/frames.npy");
+  for (int64_t e = 0; e < f.episodes.episodes(); ++e)
+    for (int64_t t = 0; t < f.episodes.steps(); ++t) {
+      std::filesystem::create_directories(std::filesystem::path(frame_file(jdir, e, t, "jpg")).parent_path());
+      write_jpeg(frame_file(jdir, e, t, "jpg"), f.episodes.frames[e][t]);
+    }
+  meta = load_json(jdir + "/meta.json");
+  meta["frame_files"] = "jpg";
+  save_json(jdir + "/meta.json", meta);
+  const auto j = load_episode_folder(jdir);
+  EXPECT_TRUE(torch::equal(j.episodes.frames[2][1], load_jpeg(frame_file(jdir, 2, 1, "jpg"))));
+  EXPECT_TRUE(torch::equal(j.episodes.actions, f.episodes.actions));
+  std::filesystem::remove_all(dir);
+  std::filesystem::remove_all(jdir);
+}
+
+#ifdef GCQ_CLI_PATH
+// gcq data: inspect describes, validate reads everything and checks the map (exit 1 and the
+// error otherwise), preview draws, convert writes an episode folder (PNG frames) that trains.
+TEST(Episodes, TheDataCommandInspectsValidatesPreviewsAndConverts) {
+  const auto dir = gcq::test::temp_dir("data_command");
+  const std::string shapes = "--data.name shapes --data.episodes_per_world 4 --data.steps 9 --threads 2";
+  auto r = gcq::test::gcq_cli("data inspect " + shapes);
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("actions: 9, on 2 action groups: stay [stay stay], object_hue+ [+theta stay]"), std::string::npos)
+      << r.out;
+  EXPECT_NE(r.out.find("training: 192 episodes of 9 frames"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("% blocked (intended move, effective stay)"), std::string::npos) << r.out;
+  r = gcq::test::gcq_cli("data convert " + shapes + " --frames png --out " + dir + "/folder");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_TRUE(std::filesystem::exists(dir + "/folder/frames/000000/0008.png"));
+  const std::string folder = "--data.name episodes --data.dir " + dir + "/folder --data.heldout_worlds 12 --threads 2";
+  r = gcq::test::gcq_cli("data validate " + folder);
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("valid: episodes's 9 actions map onto"), std::string::npos) << r.out;
+  r = gcq::test::gcq_cli("data preview " + folder + " --episodes 2 --frames 3 --out " + dir + "/p.png");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_EQ(load_png(dir + "/p.png").size(0), 2 * 128 + 3 * 2);
+  r = gcq::test::gcq_cli("train " + folder + " --train.steps 2 --train.batch 2 --run " + dir + "/run");
+  ASSERT_EQ(r.code, 0) << r.out;
+  // Damage: a frame file gone; validate names it and fails.
+  std::filesystem::remove(frame_file(dir + "/folder", 7, 4, "png"));
+  r = gcq::test::gcq_cli("data validate " + folder);
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find(frame_file(dir + "/folder", 7, 4, "png") + ": missing"), std::string::npos) << r.out;
+  r = gcq::test::gcq_cli("data convert --data.name maze --frames png --out " + dir + "/maze");
+  EXPECT_NE(r.out.find("the maze's folder format keeps its frames in frames.npy"), std::string::npos) << r.out;
+  std::filesystem::remove_all(dir);
+}
+#endif
+
 TEST(Episodes, DamagedFoldersAreErrorsNamingTheFile) {
   const auto dir = gcq::test::temp_dir("episodes_bad");
   auto expect_error = [&](const std::string& what, const std::string& needle) {

@@ -7,6 +7,7 @@
 
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "gcq/core/report.h"
 #include "gcq/data/episodes.h"
 #include "gcq/data/images.h"
 #include "gcq/data/maze_data.h"
@@ -68,6 +69,46 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
 // change weight (one frame has no change); two of the ten classes unseen.
 const Json kStaticDefaults = {{"train", {{"clip", 1}, {"batch", 128}, {"change_weight", 0.0}}},
                                {"data", {{"heldout_worlds", 2}}}};
+
+std::string describe_dataset(const Dataset& ds) {
+  std::ostringstream os;
+  const auto names = ds.action_names();
+  const auto moves = ds.action_moves();
+  os << "dataset: " << ds.name() << (ds.is_static() ? " (single images)" : "") << "\n";
+  os << "frames: " << ds.image() << "x" << ds.image() << " px, " << ds.channels() << " channels\n";
+  os << "actions: " << names.size() << ", on " << (moves.empty() ? 0 : moves[0].size()) << " action group"
+     << (moves.size() && moves[0].size() == 1 ? "" : "s") << ":";
+  for (size_t a = 0; a < names.size(); ++a) {
+    os << (a ? ", " : " ") << names[a] << " [";
+    for (size_t g = 0; g < moves[a].size(); ++g) os << (g ? " " : "") << moves[a][g];
+    os << "]";
+  }
+  os << "\n";
+  const auto train = ds.training();
+  os << "training: " << train.episodes() << " episodes of " << train.steps() << " frame" << (train.steps() == 1 ? "" : "s")
+     << "\n";
+  for (bool unseen : {false, true}) {
+    const auto e = ds.is_static() ? ds.heldout(unseen, 1, 0) : ds.heldout(unseen, 0, 4);
+    os << eval_set_name(unseen) << ": "
+       << (ds.is_static() ? std::to_string(e.episodes()) + " images" : "episodes of " + std::to_string(e.steps()) + " frames")
+       << "\n";
+  }
+  if (train.actions.numel() > 0) {
+    int64_t stays = 0;
+    for (size_t a = 0; a < moves.size(); ++a)
+      if (std::all_of(moves[a].begin(), moves[a].end(), [](const std::string& m) { return m == "stay"; }))
+        stays += train.actions.eq(static_cast<int64_t>(a)).sum().item<int64_t>();
+    const double n = static_cast<double>(train.actions.numel());
+    os << "steps: " << fmt(100 * (1 - stays / n), 1) << "% move, " << fmt(100 * stays / n, 1) << "% stay";
+    if (train.intended.defined())
+      os << ", " << fmt(100 * train.intended.ne(train.actions).sum().item<double>() / n, 1)
+         << "% blocked (intended move, effective stay)";
+    os << "\n";
+  }
+  const auto metrics = ds.frame_metrics();
+  os << "frame metrics: " << (metrics.empty() ? std::string("none (PSNR, SSIM)") : join_names(metrics));
+  return os.str();
+}
 
 const std::vector<DatasetInfo>& dataset_registry() {
   static const std::vector<DatasetInfo> registry = {

@@ -66,8 +66,16 @@ int64_t stay_of(const EpisodeFolder& f) {
 
 }  // namespace
 
-void save_episode_folder(const std::string& dir, const EpisodeFolder& f) {
+std::string frame_file(const std::string& dir, int64_t e, int64_t t, const std::string& ext) {
+  char name[64];
+  std::snprintf(name, sizeof name, "/frames/%06lld/%04lld.", static_cast<long long>(e), static_cast<long long>(t));
+  return dir + name + ext;
+}
+
+void save_episode_folder(const std::string& dir, const EpisodeFolder& f, const std::string& frame_files) {
   const char* op = "gcq::save_episode_folder";
+  GCQ_CHECK(frame_files == "npy" || frame_files == "png", op,
+            "frame files '" << frame_files << "', expected npy or png");
   check_actions(f, "the dataset's actions");
   const auto& ep = f.episodes;
   GCQ_CHECK(ep.frames.defined() && ep.frames.dim() == 5 && ep.frames.size(2) == ep.frames.size(3) && ep.frames.size(4) == 3,
@@ -79,20 +87,26 @@ void save_episode_folder(const std::string& dir, const EpisodeFolder& f) {
   std::error_code ec;
   std::filesystem::remove(meta_path, ec);
   GCQ_CHECK(!ec, op, meta_path << ": cannot remove the old file: " << ec.message());
-  save_npy(dir + "/frames.npy", ep.frames.contiguous());
+  // The other form of the frames goes, so that the folder holds one.
+  if (frame_files == "npy") {
+    std::filesystem::remove_all(dir + "/frames", ec);
+    save_npy(dir + "/frames.npy", ep.frames.contiguous());
+  } else {
+    std::filesystem::remove(dir + "/frames.npy", ec);
+    for (int64_t e = 0; e < E; ++e) {
+      make_dirs(std::filesystem::path(frame_file(dir, e, 0, "png")).parent_path().string());
+      for (int64_t t = 0; t < L; ++t) save_png(frame_file(dir, e, t, "png"), ep.frames[e][t]);
+    }
+  }
   save_npy(dir + "/actions.npy", ep.actions.contiguous());
   if (ep.intended.defined()) save_npy(dir + "/intended.npy", ep.intended.contiguous());
   if (f.worlds.defined()) save_npy(dir + "/worlds.npy", f.worlds.contiguous());
   if (S > 0) save_npy(dir + "/state.npy", ep.state.contiguous());
-  save_json(meta_path, {{"format", kFormat},
-                        {"version", kVersion},
-                        {"name", f.name},
-                        {"episodes", E},
-                        {"frames", L},
-                        {"image", H},
-                        {"actions", f.actions},
-                        {"moves", f.moves},
-                        {"state", f.state_names}});
+  Json meta = {{"format", kFormat}, {"version", kVersion}, {"name", f.name},           {"episodes", E},
+               {"frames", L},        {"image", H},           {"actions", f.actions},  {"moves", f.moves},
+               {"state", f.state_names}};
+  if (frame_files != "npy") meta["frame_files"] = frame_files;
+  save_json(meta_path, meta);
 }
 
 EpisodeFolder load_episode_folder(const std::string& dir) {
@@ -137,8 +151,26 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
     return load_npy(path);
   };
   auto& ep = f.episodes;
-  ep.frames = array("frames.npy", true);
-  check_array(op, dir + "/frames.npy", ep.frames, torch::kUInt8, {E, L, H, H, 3}, why_p);
+  const auto& files = meta.contains("frame_files") ? meta["frame_files"] : Json("npy");
+  GCQ_CHECK(files == "npy" || files == "png" || files == "jpg", op,
+            meta_path << ": 'frame_files' must be \"npy\", \"png\" or \"jpg\", got " << files.dump());
+  if (files == "npy") {
+    ep.frames = array("frames.npy", true);
+    check_array(op, dir + "/frames.npy", ep.frames, torch::kUInt8, {E, L, H, H, 3}, why_p);
+  } else {
+    ep.frames = torch::empty({E, L, H, H, 3}, torch::kUInt8);
+    for (int64_t e = 0; e < E; ++e)
+      for (int64_t t = 0; t < L; ++t) {
+        const auto path = frame_file(dir, e, t, files.get<std::string>());
+        GCQ_CHECK(file_exists(path), op,
+                  path << ": missing; meta.json's frame_files " << files.dump() << " needs a file per frame " << why_p);
+        const auto img = load_image(path);
+        GCQ_CHECK(img.size(0) == H && img.size(1) == H, op,
+                  path << ": " << img.size(1) << "x" << img.size(0) << " pixels, expected " << H << "x" << H << " "
+                       << why_p);
+        ep.frames[e][t] = to_rgb8(img);
+      }
+  }
   ep.actions = array("actions.npy", true);
   check_array(op, dir + "/actions.npy", ep.actions, torch::kInt64, {E, L - 1}, why_p);
   auto in_range = [&](const torch::Tensor& a, const std::string& path) {
@@ -188,7 +220,8 @@ std::string describe_episode_folder(const EpisodeFolder& f, const std::string& d
 
 std::string save_dataset_folder(const Dataset& ds, const std::string& dir, const Episodes& train,
                                 const torch::Tensor& train_worlds, const Episodes& unseen,
-                                const torch::Tensor& unseen_worlds, std::vector<std::string> state_names) {
+                                const torch::Tensor& unseen_worlds, std::vector<std::string> state_names,
+                                const std::string& frame_files) {
   GCQ_CHECK(train_worlds.max().item<int64_t>() < unseen_worlds.min().item<int64_t>(), "gcq dataset",
             "the unseen worlds' ids must come after the training worlds'");
   EpisodeFolder f;
@@ -199,7 +232,7 @@ std::string save_dataset_folder(const Dataset& ds, const std::string& dir, const
   f.episodes = {torch::cat({train.frames, unseen.frames}), torch::cat({train.actions, unseen.actions}),
                 torch::cat({train.state, unseen.state}), torch::cat({train.intended, unseen.intended})};
   f.worlds = torch::cat({train_worlds, unseen_worlds}).contiguous();
-  save_episode_folder(dir, f);
+  save_episode_folder(dir, f, frame_files);
   return describe_episode_folder(f, dir);
 }
 
@@ -273,6 +306,13 @@ class EpisodesData : public Dataset {
   }
   std::string frame_metrics_help() const override {
     return "An episode folder has no frame metrics of its own: PSNR and SSIM only.";
+  }
+  // The folder as read, every episode and world (gcq data convert).
+  std::string save(const std::string& dir) const override {
+    GCQ_CHECK(std::filesystem::weakly_canonical(dir) != std::filesystem::weakly_canonical(dir_), "gcq dataset",
+              "--out " << dir << " is the folder being read (data.dir); write to another folder");
+    save_episode_folder(dir, folder_);
+    return describe_episode_folder(folder_, dir);
   }
 
  private:

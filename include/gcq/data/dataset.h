@@ -104,6 +104,11 @@ std::unique_ptr<Dataset> make_dataset(const RunConfig& config);
 // The defaults of dataset `name` (an empty object for an unknown name).
 Json dataset_defaults(const std::string& name);
 
+// What gcq data inspect prints of a dataset: its frames, actions with their moves, the
+// training, held-out and unseen episodes, how often a step moves or is blocked, its frame
+// metrics.
+std::string describe_dataset(const Dataset& dataset);
+
 // A PNG grid of `episodes` held-out episodes (rows) of `frames` frames (columns), of the
 // training worlds or of unseen ones, upscaled to be visible (gcq preview). Returns a summary.
 std::string write_preview(const Dataset& dataset, const std::string& png_path, int64_t episodes, int64_t frames,

@@ -7,7 +7,9 @@
 //                  "episodes": E, "frames": L, "image": H (= W),
 //                  "actions": [A names], "moves": [[G moves] per action] (stay, +theta,
 //                  -theta, +phi, -phi: the action map), "state": [S names] (may be empty)}
-//   frames.npy    uint8 (E, L, H, H, 3)
+//   frames.npy    uint8 (E, L, H, H, 3); or, with "frame_files": "png" (or "jpg") in
+//                 meta.json, frames/EEEEEE/TTTT.png: episode E's frame T, H x H, RGB (gray
+//                 and RGBA files are read as RGB)
 //   actions.npy   int64 (E, L-1): the effective action from frame t to t+1
 //   intended.npy  int64 (E, L-1), optional: the action chosen (a blocked move's effective
 //                 action is a stay, an action whose moves are all "stay")
@@ -34,7 +36,9 @@ struct EpisodeFolder {
   torch::Tensor worlds;                          // int64 (E)
 };
 
-void save_episode_folder(const std::string& dir, const EpisodeFolder& folder);
+// frame_files "npy" (frames.npy) or "png" (one PNG a frame under frames/); the other form is
+// removed.
+void save_episode_folder(const std::string& dir, const EpisodeFolder& folder, const std::string& frame_files = "npy");
 // Errors name the file and what was expected and found: missing files, dtypes, shapes,
 // actions outside the map, an effective action that is neither the intended one nor a stay.
 EpisodeFolder load_episode_folder(const std::string& dir);
@@ -45,7 +49,10 @@ std::string describe_episode_folder(const EpisodeFolder& folder, const std::stri
 // last data.heldout_worlds worlds are they) and state names. Returns the summary.
 std::string save_dataset_folder(const Dataset& dataset, const std::string& dir, const Episodes& train,
                                 const torch::Tensor& train_worlds, const Episodes& unseen,
-                                const torch::Tensor& unseen_worlds, std::vector<std::string> state_names);
+                                const torch::Tensor& unseen_worlds, std::vector<std::string> state_names,
+                                const std::string& frame_files = "npy");
+// The path of episode e's frame t in a folder of frame files ("png" or "jpg").
+std::string frame_file(const std::string& dir, int64_t e, int64_t t, const std::string& ext);
 
 std::unique_ptr<Dataset> make_episodes_data(const RunConfig& config);
 
