@@ -65,14 +65,21 @@ struct ConfigFlags {
                            ->group("Config options");
   }
 
-  // base (the defaults unless given, with the chosen dataset's own) <- config file <- flags
+  // The defaults <- the chosen dataset's own <- base (an experiment's preset: where it differs
+  // from the defaults) <- config file <- flags.
   Json resolve(Json base = nullptr) const {
-    if (!base.is_null()) return resolve_over(std::move(base));
-    Json cfg = resolve_over(gcq::schema().defaults());
-    const Json own = gcq::dataset_defaults(cfg["data"]["name"].get<std::string>());
+    const auto& s = gcq::schema();
+    if (base.is_null()) base = s.defaults();
+    Json cfg = resolve_over(base);
+    const std::string name = cfg["data"]["name"].get<std::string>();
+    const Json own = gcq::dataset_defaults(name);
     if (own.empty()) return cfg;
-    Json with = gcq::schema().defaults();
-    gcq::schema().merge(with, own, "the defaults of data.name " + cfg["data"]["name"].get<std::string>());
+    Json with = s.defaults();
+    s.merge(with, own, "the defaults of data.name " + name);
+    std::vector<std::pair<std::string, std::string>> preset;
+    for (const auto& o : s.options())
+      if (gcq::config_at(base, o.key) != o.value) preset.emplace_back(o.key, gcq::config_at(base, o.key).dump());
+    s.apply(with, preset, "the experiment's preset");
     return resolve_over(std::move(with));
   }
 

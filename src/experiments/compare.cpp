@@ -309,8 +309,11 @@ void static_quantizers(const ExperimentOptions& opt, const Experiment&, const Js
   // per step: GCQ's clips of one frame, train.batch x train.clip of them. Equal loss: no
   // change weight (a single frame has no change), the same rarity weight.
   const int64_t frames_per_step = rc.train.batch * rc.train.clip;
-  const Json tokenizer = {{"model", {{"kind", "vq-transformer"}}}, {"train", {{"steps", S}, {"change_weight", 0.0}}},
-                          {"baseline", {{"tokenizer_steps", S}, {"codes", M}, {"tokenizer", ""}}}};
+  Json tokenizer = {{"model", {{"kind", "vq-transformer"}}}, {"train", {{"steps", S}, {"change_weight", 0.0}}},
+                    {"baseline", {{"tokenizer_steps", S}, {"codes", M}, {"tokenizer", ""}}}};
+  // A dataset of single images has episodes of one frame: the tokenizers take as many
+  // single frames a step.
+  if (make_dataset(rc)->is_static()) tokenizer["train"].update({{"clip", 1}, {"batch", frames_per_step}});
   struct Arm {
     std::string id, label;
     Json overrides;
