@@ -131,6 +131,62 @@ TEST(Photo, AFullTurnReturnsTheViewAndMovesStopAtTheBorder) {
   }
 }
 
+// The pose and position metrics against loops over every pose's view in double precision:
+// frames blended between their true view and another pose's, with noise, so that some read
+// right and some wrong.
+TEST(Photo, PoseMetricsMatchALoopOverEveryView) {
+  DataOptions o = small_options();
+  o.images = gcq::test::photo_folder(3);
+  o.heldout_worlds = 1;
+  o.episodes_per_world = 2;
+  o.steps = 5;
+  RunConfig rc = run_config(schema().defaults());
+  rc.data = o;
+  const auto ds = make_dataset(rc);
+  const auto eps = ds->heldout(false, 5, 4);
+  std::vector<PhotoWorld> worlds;
+  for (const auto& f : photo_files(o.images))
+    worlds.emplace_back(photo_square(load_image(f), o.world, f), photo_geometry(o), f);
+  const auto& g = worlds[0].geometry();
+  torch::manual_seed(5);
+  auto frames = eps.frames.to(torch::kFloat32).div(255.0);
+  const int64_t E = frames.size(0), T = frames.size(1);
+  for (int64_t e = 0; e < E; ++e)
+    for (int64_t t = 0; t < T; ++t) {
+      const auto& w = worlds[static_cast<size_t>(eps.state[e][t][0].item<int64_t>())];
+      const auto other = w.render(g.pose((e * 7 + t * 13) % g.poses())).to(torch::kFloat32).div(255.0);
+      const double mix = 0.15 * static_cast<double>((e + t) % 5);  // 0 .. 0.6 of the other view
+      frames[e][t] = ((1 - mix) * frames[e][t] + mix * other + 0.05 * torch::randn_like(other)).clamp(0, 1);
+    }
+  const auto m = ds->score(frames, eps.frames, eps.state);
+  int64_t right = 0;
+  for (int64_t e = 0; e < E; ++e)
+    for (int64_t t = 0; t < T; ++t) {
+      const auto s = eps.state[e][t];
+      const auto& w = worlds[static_cast<size_t>(s[0].item<int64_t>())];
+      const Pose truth{s[1].item<int64_t>(), s[2].item<int64_t>(), s[3].item<int64_t>()};
+      const auto x = frames[e][t].to(torch::kFloat64);
+      double own = 0, best = std::numeric_limits<double>::infinity();
+      int64_t nearest = -1;
+      std::vector<double> d(static_cast<size_t>(g.poses()));
+      for (int64_t i = 0; i < g.poses(); ++i) {
+        d[static_cast<size_t>(i)] = (x - w.render(g.pose(i)).to(torch::kFloat64).div(255.0)).pow(2).sum().item<double>();
+        if (d[static_cast<size_t>(i)] < best) best = d[static_cast<size_t>(i)], nearest = i;
+      }
+      own = d[static_cast<size_t>(g.pose_index(truth))];
+      bool pose_right = true;
+      for (int64_t i = 0; i < g.poses(); ++i)
+        if (i != g.pose_index(truth) && d[static_cast<size_t>(i)] < own) pose_right = false;
+      const Pose near = g.pose(nearest);
+      const bool place_right = near.row == truth.row && near.col == truth.col;
+      EXPECT_EQ(m.at("pose_accuracy")[e][t].item<double>(), pose_right ? 1.0 : 0.0) << e << "," << t;
+      EXPECT_EQ(m.at("position_accuracy")[e][t].item<double>(), place_right ? 1.0 : 0.0) << e << "," << t;
+      right += pose_right;
+    }
+  EXPECT_GT(right, 0);
+  EXPECT_LT(right, E * T);  // the blends make some poses wrong: the test tells them apart
+}
+
 TEST(Photo, TheModelsCodesComeBackAfterAFullTurn) {
   // An untrained GCQ model on the photo world: H = 16 left turns move the heading group once
   // round the 16-lattice torus, so the predicted frame after them is the decoded frame of the
