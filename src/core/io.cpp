@@ -1,5 +1,6 @@
 // .npy, PNG, JSON and gnuplot line plots. The .npy reader accepts what numpy.save writes
-// for the dtypes gcq uses; anything else is an error that says what was found.
+// for the dtypes gcq uses; anything else is an error that says what was found. Its header
+// parser also reads the members of .npz archives (core/npz.cpp).
 #include "gcq/core/io.h"
 
 #include <jpeglib.h>
@@ -80,45 +81,39 @@ void check_array(const char* op, const std::string& name, const torch::Tensor& t
             name << ": shape " << shape_str(t.sizes()) << ", expected " << shape_str(shape) << " " << why);
 }
 
-torch::Tensor load_npy(const std::string& path) {
-  const char* op = "gcq::load_npy";
-  std::ifstream f(path, std::ios::binary);
-  GCQ_CHECK(f.good(), op, path << ": cannot open the file");
+NpyHeader read_npy_header(const std::function<int64_t(char*, int64_t)>& read, const std::string& where,
+                          const char* op) {
   char magic[8];
-  f.read(magic, 8);
-  GCQ_CHECK(f.gcount() == 8 && std::memcmp(magic, "\x93NUMPY", 6) == 0, op,
-            path << ": not a .npy file (bad magic bytes)");
+  GCQ_CHECK(read(magic, 8) == 8 && std::memcmp(magic, "\x93NUMPY", 6) == 0, op,
+            where << ": not a .npy file (bad magic bytes)");
   const int major = static_cast<unsigned char>(magic[6]);
-  GCQ_CHECK(major >= 1 && major <= 3, op, path << ": unsupported .npy format version " << major);
-  uint32_t hlen = 0;
-  if (major == 1) {
-    unsigned char b[2];
-    f.read(reinterpret_cast<char*>(b), 2);
-    hlen = b[0] | (b[1] << 8);
-  } else {
-    unsigned char b[4];
-    f.read(reinterpret_cast<char*>(b), 4);
-    hlen = b[0] | (b[1] << 8) | (b[2] << 16) | (static_cast<uint32_t>(b[3]) << 24);
-  }
-  GCQ_CHECK(f.good() && hlen < (1u << 20), op, path << ": truncated or corrupt header");
+  GCQ_CHECK(major >= 1 && major <= 3, op, where << ": unsupported .npy format version " << major);
+  const int64_t len_bytes = major == 1 ? 2 : 4;
+  unsigned char b[4] = {0, 0, 0, 0};
+  GCQ_CHECK(read(reinterpret_cast<char*>(b), len_bytes) == len_bytes, op, where << ": truncated or corrupt header");
+  const uint32_t hlen = b[0] | (b[1] << 8) | (b[2] << 16) | (static_cast<uint32_t>(b[3]) << 24);
+  GCQ_CHECK(hlen < (1u << 20), op, where << ": truncated or corrupt header");
   std::string header(hlen, '\0');
-  f.read(header.data(), hlen);
-  GCQ_CHECK(f.gcount() == static_cast<std::streamsize>(hlen), op, path << ": truncated header");
+  GCQ_CHECK(read(header.data(), hlen) == static_cast<int64_t>(hlen), op, where << ": truncated header");
 
-  const std::string descr = header_field(header, "descr");
+  NpyHeader out;
+  out.data_offset = 8 + len_bytes + hlen;
+  out.descr = header_field(header, "descr");
   const std::string order = header_field(header, "fortran_order");
   const std::string shape_s = header_field(header, "shape");
-  GCQ_CHECK(!descr.empty() && !shape_s.empty(), op, path << ": header lacks 'descr' or 'shape': " << header);
+  GCQ_CHECK(!out.descr.empty() && !shape_s.empty(), op,
+            where << ": header lacks 'descr' or 'shape': "
+                  << first_line(header.substr(0, header.find_last_not_of(" \n") + 1)));
   GCQ_CHECK(order.find("False") != std::string::npos, op,
-            path << ": Fortran-ordered arrays are not supported; save with numpy.ascontiguousarray");
-  torch::ScalarType type = torch::kFloat32;
+            where << ": Fortran-ordered arrays are not supported; save with numpy.ascontiguousarray");
   bool found = false;
   for (const auto& t : kNpyTypes)
-    if (descr == t.descr) type = t.type, found = true;
-  GCQ_CHECK(found, op, path << ": dtype '" << descr
-                            << "' is not supported (expected one of <f4 <f8 |i1 <i2 <i4 <i8 |u1 |b1)");
-  std::vector<int64_t> shape;
+    if (out.descr == t.descr) out.dtype = t.type, found = true;
+  GCQ_CHECK(found, op, where << ": dtype '" << out.descr
+                             << "' is not supported (expected one of <f4 <f8 |i1 <i2 <i4 <i8 |u1 |b1)");
   {
+    GCQ_CHECK(shape_s.size() >= 2 && shape_s.front() == '(' && shape_s.back() == ')', op,
+              where << ": cannot parse shape " << shape_s);
     std::string s = shape_s.substr(1, shape_s.size() - 2);
     size_t p = 0;
     while (p < s.size()) {
@@ -127,22 +122,46 @@ torch::Tensor load_npy(const std::string& path) {
       size_t e = s.find(',', p);
       std::string tok = s.substr(p, e == std::string::npos ? std::string::npos : e - p);
       try {
-        long long v = std::stoll(tok);
-        GCQ_CHECK(v >= 0, op, path << ": negative dimension in shape " << shape_s);
-        shape.push_back(v);
+        size_t used = 0;
+        long long v = std::stoll(tok, &used);
+        GCQ_CHECK(v >= 0, op, where << ": negative dimension in shape " << shape_s);
+        GCQ_CHECK(tok.find_first_not_of(" L", used) == std::string::npos, op,
+                  where << ": cannot parse shape " << shape_s);
+        out.shape.push_back(v);
       } catch (const std::logic_error&) {
-        fail(op, path + ": cannot parse shape " + shape_s);
+        fail(op, where + ": cannot parse shape " + shape_s);
       }
       if (e == std::string::npos) break;
       p = e + 1;
     }
   }
-  auto t = torch::empty(shape, torch::TensorOptions().dtype(type));
-  const auto bytes = static_cast<std::streamsize>(t.numel() * t.element_size());
+  const int64_t item = static_cast<int64_t>(c10::elementSize(out.dtype));
+  out.numel = 1;
+  for (const int64_t d : out.shape) {
+    GCQ_CHECK(d == 0 || out.numel <= ((int64_t{1} << 62) / item) / d, op,
+              where << ": shape " << shape_s << " of " << out.descr << " is too large (2^62 bytes or more)");
+    out.numel *= d;
+  }
+  out.data_bytes = out.numel * item;
+  return out;
+}
+
+torch::Tensor load_npy(const std::string& path) {
+  const char* op = "gcq::load_npy";
+  std::ifstream f(path, std::ios::binary);
+  GCQ_CHECK(f.good(), op, path << ": cannot open the file");
+  const auto header = read_npy_header(
+      [&](char* dst, int64_t n) {
+        f.read(dst, n);
+        return static_cast<int64_t>(f.gcount());
+      },
+      path, op);
+  auto t = torch::empty(header.shape, torch::TensorOptions().dtype(header.dtype));
+  const auto bytes = static_cast<std::streamsize>(header.data_bytes);
   f.read(static_cast<char*>(t.data_ptr()), bytes);
   GCQ_CHECK(f.gcount() == bytes, op,
-            path << ": truncated data: shape " << shape_s << " of " << descr << " needs " << bytes
-                 << " bytes, the file has " << f.gcount());
+            path << ": truncated data: shape " << shape_str(header.shape) << " of " << header.descr << " needs "
+                 << bytes << " bytes, the file has " << f.gcount());
   return t;
 }
 

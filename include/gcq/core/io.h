@@ -1,10 +1,13 @@
 // Files in and out: .npy arrays, PNG images (libpng), JPEG images in (libjpeg), JSON, and
 // line plots drawn by gnuplot (Debian's gnuplot-nox, pngcairo terminal). Every writer is
 // atomic.
-// Left out: .npz archives and HDF5 (the datasets that need them bring their readers).
+// Left out: HDF5 (the dataset that needs it brings its reader); .npz members are read by
+// core/npz.h with this file's .npy header parser.
 #pragma once
 #include <torch/torch.h>
 
+#include <cstdint>
+#include <functional>
 #include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
@@ -14,6 +17,21 @@ namespace gcq {
 // .npy, format versions 1-3, little-endian, C order. Loads float32/64, int8/16/32/64,
 // uint8 and bool; saves any of those. Errors name the file and what was found.
 torch::Tensor load_npy(const std::string& path);
+// A .npy header: the array's dtype and shape, and where its data starts.
+struct NpyHeader {
+  torch::ScalarType dtype = torch::kUInt8;
+  std::string descr;           // as written: "|u1", "<f4", ...
+  std::vector<int64_t> shape;
+  int64_t data_offset = 0;     // bytes from the magic to the data
+  int64_t numel = 0;
+  int64_t data_bytes = 0;      // numel * the element's size (below 2^62, checked)
+};
+// Parses a .npy header read through `read(dst, n)`, which gives the next n bytes and returns
+// how many it gave (fewer at the end). Errors (from op) start with `where` (the file, and
+// the member of an archive): bad magic, version, truncated header, a dict without descr or
+// shape, Fortran order, unsupported dtypes, shapes that do not parse or overflow.
+NpyHeader read_npy_header(const std::function<int64_t(char*, int64_t)>& read, const std::string& where,
+                          const char* op = "gcq::load_npy");
 void save_npy(const std::string& path, const torch::Tensor& t);
 // numpy's name of a dtype ("uint8", "int64", ...), which is what a user inspecting the .npy
 // files sees.
