@@ -26,10 +26,14 @@ find_package(CLI11 REQUIRED)
 find_package(Threads REQUIRED)
 find_package(ZLIB REQUIRED)
 find_package(BLAS REQUIRED)  # cblas_sgemm for the fused attention (libblas.so.3: OpenBLAS via Debian's alternatives)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(HDF5 REQUIRED IMPORTED_TARGET hdf5)        # the real 3dshapes.h5 (Debian's serial HDF5)
+pkg_check_modules(MINIZIP REQUIRED IMPORTED_TARGET minizip)  # MPI3D's .npz archives
 
 add_library(gcq
   src/core/common.cpp
   src/core/io.cpp
+  src/core/npz.cpp
   src/core/config.cpp
   src/options.cpp
   src/cann/cann.cpp
@@ -45,6 +49,9 @@ add_library(gcq
   src/data/photo.cpp
   src/data/episodes.cpp
   src/data/shapes.cpp
+  src/data/shapes_file.cpp
+  src/data/factor_walk.cpp
+  src/data/mpi3d.cpp
   src/nets/attention.cpp
   src/nets/backbones.cpp
   src/eval/metrics.cpp
@@ -73,6 +80,7 @@ add_library(gcq
 )
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG JPEG::JPEG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})
+target_link_libraries(gcq PRIVATE PkgConfig::HDF5 PkgConfig::MINIZIP)
 target_compile_options(gcq PUBLIC ${TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(gcq PUBLIC include/gcq/core/pch.h)
 
@@ -105,9 +113,11 @@ if(GCQ_BUILD_TESTS)
     tests/test_models.cpp
     tests/test_validity.cpp
     tests/test_quantizers.cpp
+    tests/test_factor_files.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
-  target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main)
+  # The tests write small HDF5 and .npz files of their own.
+  target_link_libraries(gcq_tests PRIVATE gcq GTest::gtest GTest::gtest_main PkgConfig::HDF5 PkgConfig::MINIZIP)
   target_precompile_headers(gcq_tests REUSE_FROM gcq)
   target_compile_definitions(gcq_tests PRIVATE
     GCQ_CLI_PATH="$<TARGET_FILE:gcq_cli>" GCQ_SOURCE_DIR="${CMAKE_CURRENT_SOURCE_DIR}")

@@ -12,6 +12,7 @@ packages=(
   libgtest-dev libgmock-dev libbenchmark-dev # tests and benchmarks
   libcli11-dev nlohmann-json3-dev            # command line, configs
   libpng-dev libjpeg-dev zlib1g-dev          # images
+  libhdf5-dev libminizip-dev                 # the real 3DShapes file (HDF5), MPI3D's .npz archives
   plasma-workspace-wallpapers                # the photo world's default photographs
   gnuplot-nox                                # plots
   chromium fonts-dejavu-core                 # the HTML report test renders in headless Chromium

@@ -12,6 +12,7 @@
 #include "gcq/data/dataset.h"
 #include "gcq/data/episodes.h"
 #include "gcq/models/world_model.h"
+#include "factor_files.h"
 #include "test_util.h"
 
 using namespace gcq;
@@ -45,6 +46,13 @@ Small small_config(const std::string& name) {
     schema().merge(cfg, {{"data", {{"episodes_per_world", 1}}}}, "test");
     return {run_config(cfg), 48, 6};
   }
+  if (name == "mpi3d") {  // a generated archive: 6 training worlds (objects), one episode each
+    schema().merge(cfg, {{"data", {{"file", gcq::test::shared_test_file("mpi3d.npz")},
+                                   {"factors", gcq::test::kMpi3dTestFactors}, {"image", 16},
+                                   {"episodes_per_world", 1}}}},
+                   "test");
+    return {run_config(cfg), 6, 6};
+  }
   if (name == "episodes") {
     const auto dir = gcq::test::temp_dir("episode_folder");
     make_dataset(run_config(small_photo_config(16, 9)))->save(dir);
@@ -52,6 +60,16 @@ Small small_config(const std::string& name) {
     return {run_config(cfg), 24, 9};
   }
   return {run_config(cfg), 6, 6};
+}
+
+// The shapes dataset on a generated file in the real 3dshapes.h5 layout (factor sizes
+// 3, 2, 3, 3, 2, 5): 8 training worlds, one episode each.
+Small small_shapes_file_config() {
+  Json cfg = schema().defaults();
+  schema().merge(cfg, {{"data", {{"name", "shapes"}, {"file", gcq::test::shared_test_file("3dshapes.h5")},
+                                 {"image", 16}, {"episodes_per_world", 1}, {"steps", 6}}}},
+                 "test");
+  return {run_config(cfg), 8, 6};
 }
 
 // Episodes e of a and f of b show the same frames.
@@ -137,12 +155,20 @@ void check_environment(const Dataset& ds, Environment& env) {
 
 TEST(Dataset, EveryRegisteredDatasetConforms) {
   ASSERT_FALSE(dataset_registry().empty());
-  for (const auto& info : dataset_registry()) {
-    SCOPED_TRACE(info.name);
-    const auto small = small_config(info.name);
+  // Every registered dataset, and the file-backed variants of those that have one.
+  struct Case {
+    std::string name, label;
+    Small small;
+  };
+  std::vector<Case> cases;
+  for (const auto& info : dataset_registry()) cases.push_back({info.name, info.name, small_config(info.name)});
+  cases.push_back({"shapes", "shapes (3dshapes.h5)", small_shapes_file_config()});
+  for (const auto& c : cases) {
+    SCOPED_TRACE(c.label);
+    const auto& small = c.small;
     const auto& rc = small.rc;
     const auto ds = make_dataset(rc);
-    EXPECT_EQ(ds->name(), info.name);
+    EXPECT_EQ(ds->name(), c.name);
     const auto names = ds->action_names();
     const auto moves = ds->action_moves();
     ASSERT_EQ(names.size(), moves.size());
@@ -215,7 +241,7 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
 
     // The preview: episodes (rows) of frames (columns), upscaled to at least 128 px with
     // 2 px of padding around and between them.
-    const auto dir = gcq::test::temp_dir("preview_" + info.name);
+    const auto dir = gcq::test::temp_dir("preview_" + c.name);
     const auto summary = write_preview(*ds, dir + "/sub/preview.png", 3, 5, true);
     const auto png = load_png(dir + "/sub/preview.png");
     const int64_t side = H * std::max<int64_t>(1, 128 / H);
@@ -225,8 +251,8 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     EXPECT_NE(error_of([&] { write_preview(*ds, dir + "/p.png", 0, 5, false); }).find("--episodes must be in [1, 64]"),
               std::string::npos);
     std::filesystem::remove_all(dir);
-    if (info.name == "episodes") continue;  // a folder already
-    if (info.name != "maze") {
+    if (c.name == "episodes") continue;  // a folder already
+    if (c.name != "maze") {
       // An episode folder whose first episodes are the training episodes.
       const auto summary_save = ds->save(dir + "/folder");
       EXPECT_NE(summary_save.find(dir + "/folder"), std::string::npos) << summary_save;

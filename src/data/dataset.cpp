@@ -9,6 +9,7 @@
 #include "gcq/core/io.h"
 #include "gcq/data/episodes.h"
 #include "gcq/data/maze_data.h"
+#include "gcq/data/mpi3d.h"
 #include "gcq/data/photo.h"
 #include "gcq/data/shapes.h"
 
@@ -64,9 +65,13 @@ const std::vector<DatasetInfo>& dataset_registry() {
        "data.headings headings; moves north/south/east/west and left/right turns",
        make_photo_data},
       {"shapes",
-       "3DShapes-like scenes: a shape on a floor before a wall; actions step the object's hue or scale, or the "
-       "floor's or the wall's hue",
+       "3DShapes scenes (built-in renderer, or the real 3dshapes.h5 with data.file): a shape on a floor before a "
+       "wall; actions step the object's hue or scale, or the floor's or the wall's hue",
        make_shapes_data},
+      {"mpi3d",
+       "MPI3D (data.file: its .npz): an object on a robot arm; actions move the arm's two axes, or the camera's "
+       "height and the background colour",
+       make_mpi3d_data},
       {"episodes", "your own episodes: an episode folder (data.dir; docs/datasets.md) with its actions and their moves",
        make_episodes_data},
   };

@@ -1,6 +1,6 @@
 // The data.* options of the built-in datasets: which dataset, the episodes' length and
-// random walk (every dataset), the maze's (cells, loops, mazes) and the photo world's
-// (images, positions, headings, view, world).
+// random walk (every dataset), the maze's (cells, loops, mazes), the photo world's
+// (images, positions, headings, view, world) and the factor files' (file, factors).
 #pragma once
 #include <cstdint>
 #include <string>
@@ -30,6 +30,9 @@ struct DataOptions {
   int64_t world = 128;
   int64_t heldout_worlds = 4;
   int64_t episodes_per_world = 96;
+  // The factor-walk datasets' files (data/shapes.h, data/mpi3d.h).
+  std::string file;     // shapes: 3dshapes.h5 (empty: the renderer); mpi3d: the .npz
+  std::string factors;  // mpi3d: "a,b,c,d,e,f,g", a layout other than the published ones
 
   // datasets: the registered names (data/dataset.h), passed in by the schema.
   template <class V>
@@ -57,8 +60,36 @@ struct DataOptions {
     v(heldout_worlds, "heldout_worlds",
       "photo, episodes: the last worlds (photographs in name order; world ids) held out as unseen worlds",
       int_in(1, 1000));
-    v(episodes_per_world, "episodes_per_world", "photo, shapes: random-walk episodes per training world (photograph; shape and orientation)",
+    v(episodes_per_world, "episodes_per_world",
+      "photo, shapes, mpi3d: random-walk episodes per training world (photograph; shape and orientation; object)",
       int_in(1, 100000));
+    v(file, "file",
+      "shapes: the real 3dshapes.h5 (HDF5); mpi3d: the .npz file; empty for shapes: the built-in renderer",
+      text("a file path"));
+    v(factors, "factors",
+      "mpi3d: the factor sizes \"a,b,c,d,e,f,g\" (object colour, shape, size, camera height, background colour, "
+      "horizontal axis, vertical axis) of an archive in neither published layout; their product is its image "
+      "count. Empty: told by the count (460800 or 1036800 images)",
+      [](const Json& j) -> std::string {
+        const std::string want = "empty or seven comma-separated integers >= 1 (\"4,4,2,3,3,40,40\")";
+        if (!j.is_string()) return want;
+        const std::string s = j.get<std::string>();
+        if (s.empty()) return "";
+        int sizes = 0;
+        bool digit = false;
+        for (size_t i = 0; i <= s.size(); ++i) {
+          if (i == s.size() || s[i] == ',') {
+            if (!digit) return want;
+            ++sizes, digit = false;
+          } else if (s[i] >= '0' && s[i] <= '9') {
+            if (!digit && s[i] == '0' && (i + 1 == s.size() || s[i + 1] == ',')) return want;
+            digit = true;
+          } else if (s[i] != ' ') {
+            return want;
+          }
+        }
+        return sizes == 7 ? "" : want;
+      });
   }
 };
 
