@@ -11,6 +11,7 @@
 #include "gcq/data/episodes.h"
 #include "gcq/data/images.h"
 #include "gcq/data/maze_data.h"
+#include "gcq/data/mpi3d.h"
 #include "gcq/data/photo.h"
 #include "gcq/data/shapes.h"
 
@@ -119,9 +120,13 @@ const std::vector<DatasetInfo>& dataset_registry() {
        "data.headings headings; moves north/south/east/west and left/right turns",
        make_photo_data},
       {"shapes",
-       "3DShapes-like scenes: a shape on a floor before a wall; actions step the object's hue or scale, or the "
-       "floor's or the wall's hue",
+       "3DShapes scenes (built-in renderer, or the real 3dshapes.h5 with data.file): a shape on a floor before a "
+       "wall; actions step the object's hue or scale, or the floor's or the wall's hue",
        make_shapes_data},
+      {"mpi3d",
+       "MPI3D (data.file: its .npz): an object on a robot arm; actions move the arm's two axes, or the camera's "
+       "height and the background colour",
+       make_mpi3d_data},
       {"episodes", "your own episodes: an episode folder (data.dir; docs/datasets.md) with its actions and their moves",
        make_episodes_data},
       {"fashion_mnist",
@@ -139,6 +144,14 @@ const std::vector<DatasetInfo>& dataset_registry() {
 std::vector<std::string> dataset_names() { return entry_names(dataset_registry()); }
 
 std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
+  const auto& d = config.data;
+  const bool files = d.name == "shapes" || d.name == "mpi3d", images = dataset_defaults(d.name) == kStaticDefaults;
+  GCQ_CHECK(d.file.empty() || files, "gcq::make_dataset",
+            "data.file is read by data.name shapes and mpi3d, not by " << d.name << " (got '" << d.file << "')");
+  GCQ_CHECK(d.factors.empty() || d.name == "mpi3d", "gcq::make_dataset",
+            "data.factors is read by data.name mpi3d, not by " << d.name);
+  GCQ_CHECK(d.limit == 0 || images, "gcq::make_dataset",
+            "data.limit is read by the single-image datasets (fashion_mnist, cifar10, image_folder), not by " << d.name);
   return entry_or_fail(dataset_registry(), config.data.name, "gcq::make_dataset", "data.name").make(config);
 }
 
