@@ -142,11 +142,7 @@ void FactorWalkSpec::check() const {
 }
 
 uint64_t factor_walk_seed(uint64_t dataset_seed, uint64_t stream, int64_t world, int64_t episode) {
-  uint64_t x = dataset_seed * 0xD1B54A32D192ED03ull ^ (stream + 7) * 0xBF58476D1CE4E5B9ull;
-  x ^= static_cast<uint64_t>(world) * 0x94D049BB133111EBull + static_cast<uint64_t>(episode);
-  x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ull;
-  x = (x ^ (x >> 27)) * 0x94D049BB133111EBull;
-  return x ^ (x >> 31);
+  return episode_seed(0xD1B54A32D192ED03ull, 7, dataset_seed, stream, world, episode);
 }
 
 // ---------------------------------------------------------------------------- the dataset

@@ -261,12 +261,7 @@ std::pair<Pose, double> PhotoWorld::nearest(const torch::Tensor& frame) const {
 }
 
 uint64_t photo_episode_seed(uint64_t dataset_seed, uint64_t stream, int64_t photo, int64_t episode) {
-  // splitmix64-style mixing of the four numbers.
-  uint64_t x = dataset_seed * 0x9E3779B97F4A7C15ull ^ (stream + 1) * 0xBF58476D1CE4E5B9ull;
-  x ^= static_cast<uint64_t>(photo) * 0x94D049BB133111EBull + static_cast<uint64_t>(episode);
-  x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ull;
-  x = (x ^ (x >> 27)) * 0x94D049BB133111EBull;
-  return x ^ (x >> 31);
+  return episode_seed(0x9E3779B97F4A7C15ull, 1, dataset_seed, stream, photo, episode);
 }
 
 namespace {

@@ -21,6 +21,18 @@ inline uint64_t draw_below(std::mt19937_64& rng, uint64_t n) {
 // Uniform in [0, 1), from the top 53 bits.
 inline double draw_unit(std::mt19937_64& rng) { return static_cast<double>(rng() >> 11) * 0x1.0p-53; }
 
+// An episode's seed: splitmix64-style mixing of the dataset's seed, a stream (training,
+// held-out draws), a world and the episode's number in it. `salt` and `offset` keep the
+// datasets' seeds apart.
+inline uint64_t episode_seed(uint64_t salt, uint64_t offset, uint64_t dataset_seed, uint64_t stream, int64_t world,
+                             int64_t episode) {
+  uint64_t x = dataset_seed * salt ^ (stream + offset) * 0xBF58476D1CE4E5B9ull;
+  x ^= static_cast<uint64_t>(world) * 0x94D049BB133111EBull + static_cast<uint64_t>(episode);
+  x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ull;
+  x = (x ^ (x >> 27)) * 0x94D049BB133111EBull;
+  return x ^ (x >> 31);
+}
+
 // The random walks' next intended action, of `actions` with 0 the stay: stay with
 // probability stay_prob; else repeat `previous` with probability momentum when it is a move
 // and open(previous); else any of the others, blocked or not.
