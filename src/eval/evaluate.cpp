@@ -579,7 +579,12 @@ Json evaluate_static(WorldModel& model, const RunConfig& rc, const Dataset& data
                   {"images", N},
                   {"frame_metrics", dataset.frame_metrics()},
                   {"run", run_dir}};
-  const auto mean = to_chw(dataset.training().frames.to(torch::kFloat32).mean(0, true).div(255.0));  // (1,1,C,H,W)
+  // The mean training image, summed in chunks (a float copy of every image would be large).
+  const auto train = dataset.training().frames;  // (N, 1, H, W, C) uint8
+  auto sum = torch::zeros(train.sizes().slice(1), torch::kFloat64);
+  for (int64_t i = 0; i < train.size(0); i += 4096)
+    sum += train.narrow(0, i, std::min<int64_t>(4096, train.size(0) - i)).to(torch::kFloat64).sum(0);
+  const auto mean = to_chw(sum.div(255.0 * train.size(0)).to(torch::kFloat32).unsqueeze(0));  // (1, 1, C, H, W)
   std::vector<torch::Tensor> grid;
   constexpr int64_t kShown = 12;
   for (bool unseen : {false, true}) {
