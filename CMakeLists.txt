@@ -43,6 +43,7 @@ add_library(gcq
   src/quantizers/vq.cpp
   src/quantizers/fsq.cpp
   src/core/checkpoint.cpp
+  src/core/distributed.cpp
   src/data/maze.cpp
   src/data/dataset.cpp
   src/data/maze_data.cpp
@@ -116,6 +117,8 @@ if(GCQ_BUILD_TESTS)
     tests/test_validity.cpp
     tests/test_quantizers.cpp
     tests/test_factor_files.cpp
+    tests/test_reliability.cpp
+    tests/test_distributed.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   # The tests write small HDF5 and .npz files of their own.

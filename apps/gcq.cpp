@@ -14,6 +14,7 @@
 #include "gcq/cann/cann.h"
 #include "gcq/cann/codebook.h"
 #include "gcq/core/common.h"
+#include "gcq/core/distributed.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/data/dataset.h"
@@ -340,14 +341,22 @@ struct TrainCommand : Command {
                     "the world model builds its action map from the dataset's moves and model.*_modules"};
   std::string run_dir = "runs/maze";
   bool resume = false;
+  double dist_timeout = 120;
   void setup(CLI::App& sub) override {
     flags.add_to(&sub);
     sub.add_option("--run", run_dir, "run folder (config, checkpoint, metrics)")->capture_default_str();
     sub.add_flag("--resume", resume, "continue the run folder's checkpoint");
+    sub.add_option("--dist-timeout", dist_timeout,
+                   "data-parallel (torchrun): seconds a rank waits on the others before it ends with an error")
+        ->capture_default_str()
+        ->check(CLI::PositiveNumber);
   }
   int run() override {
     const auto cfg = flags.resolve();
+    // Launched by torchrun (or with its variables set by hand or from Slurm's): data-parallel.
+    gcq::dist::init_from_environment(dist_timeout);
     const auto r = gcq::train_world_model(cfg, run_dir, resume);
+    if (gcq::dist::rank() != 0) return 0;
     if (r.already_finished) {
       std::cout << "gcq train: " << run_dir << " is already trained (step " << r.step << " of train.steps = "
                 << cfg["train"]["steps"] << "); nothing to do. To train longer, start a new --run folder.\n";
@@ -686,10 +695,14 @@ int main(int argc, char** argv) {
   } catch (const CLI::ParseError& e) {
     return app.exit(e);
   }
+  gcq::install_stop_handlers();  // SIGINT/SIGTERM: training saves a checkpoint and stops
   for (auto& c : commands) {
     if (!c->app->parsed()) continue;
     try {
       return c->run();
+    } catch (const gcq::Interrupted& e) {
+      std::cerr << "gcq " << c->app->get_name() << ": " << e.what() << "\n";
+      return 128 + e.signal();
     } catch (const std::exception& e) {
       if (const char* env = std::getenv("GCQ_DEBUG"); env && *env && std::string(env) != "0") debug = true;
       std::cerr << gcq::error_line("gcq " + c->app->get_name(), e, debug) << "\n";

@@ -13,6 +13,7 @@ packages=(
   libcli11-dev nlohmann-json3-dev            # command line, configs
   libpng-dev libjpeg-dev zlib1g-dev          # images
   libhdf5-dev libminizip-dev                 # the real 3DShapes file (HDF5), MPI3D's .npz archives
+  libgloo-dev                                # data-parallel training: the headers of c10d's Gloo process group
   plasma-workspace-wallpapers                # the photo world's default photographs
   gnuplot-nox                                # plots
   chromium fonts-dejavu-core                 # the HTML report test renders in headless Chromium

@@ -23,7 +23,9 @@ void write_bytes(const std::string& path, const std::string& bytes, bool gz) {
   if (gz) {
     gzFile f = gzopen(path.c_str(), "wb");
     ASSERT_NE(f, nullptr);
-    if (!bytes.empty()) ASSERT_EQ(gzwrite(f, bytes.data(), static_cast<unsigned>(bytes.size())), int(bytes.size()));
+    if (!bytes.empty()) {
+      ASSERT_EQ(gzwrite(f, bytes.data(), static_cast<unsigned>(bytes.size())), int(bytes.size()));
+    }
     gzclose(f);
   } else {
     std::ofstream(path, std::ios::binary) << bytes;

@@ -266,11 +266,13 @@ TEST(TwoStage, ReusesATokenizerLearnsFromIntendedActionsAndRefusesMismatchedStag
   for (const auto& line : MetricsLog(dst + "/metrics.jsonl").read()) EXPECT_EQ(line["stage"], "dynamics");
   auto from = load_model(src), reused = load_model(dst);
   for (const auto& p : from->module().named_parameters())
-    if (p.key().rfind("tokenizer.", 0) == 0)
+    if (p.key().rfind("tokenizer.", 0) == 0) {
       EXPECT_TRUE(torch::equal(p.value(), reused->module().named_parameters()[p.key()])) << p.key();
+    }
   for (const auto& b : from->module().named_buffers())
-    if (b.key().rfind("tokenizer.", 0) == 0)
+    if (b.key().rfind("tokenizer.", 0) == 0) {
       EXPECT_TRUE(torch::equal(b.value(), reused->module().named_buffers()[b.key()])) << b.key();
+    }
   EXPECT_FALSE(from->judges_moves());
   EXPECT_TRUE(reused->judges_moves());
   const auto ds = make_dataset(run_config(t));

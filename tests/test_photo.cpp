@@ -110,7 +110,9 @@ TEST(Photo, AFullTurnReturnsTheViewAndMovesStopAtTheBorder) {
   const auto start = w.render(p);
   for (int k = 0; k < 16; ++k) {
     p = w.move(p, 5);
-    if (k < 15) EXPECT_FALSE(torch::equal(w.render(p), start)) << "after " << k + 1 << " turns";
+    if (k < 15) {
+      EXPECT_FALSE(torch::equal(w.render(p), start)) << "after " << k + 1 << " turns";
+    }
   }
   EXPECT_EQ(p, (Pose{2, 1, 3}));
   EXPECT_TRUE(torch::equal(w.render(p), start));
@@ -211,8 +213,11 @@ TEST(Photo, TheModelsCodesComeBackAfterAFullTurn) {
   auto ctx = to_chw(eps.frames), ctx_a = eps.actions;
   const auto turned = model->predict(ctx, ctx_a, turn.actions);
   const auto stayed = model->predict(ctx, ctx_a, torch::zeros({2, 1}, torch::kInt64));
-  EXPECT_TRUE(torch::equal(turned.select(1, 15), stayed.select(1, 0)));
-  EXPECT_FALSE(torch::equal(turned.select(1, 7), stayed.select(1, 0)));
+  // The same codes decoded in batches of 16 and of 1 frame: equal up to the rounding of
+  // matrix products whose blocking follows the batch (OpenBLAS's kernels for some CPUs).
+  const double back = (turned.select(1, 15) - stayed.select(1, 0)).abs().max().item<double>();
+  EXPECT_LT(back, 1e-5) << "the frame after a full turn";
+  EXPECT_GT((turned.select(1, 7) - stayed.select(1, 0)).abs().max().item<double>(), 1e-2) << "half a turn";
   // With 12 headings on the 16-torus the turn does not come back (the period must match).
   Json off = cfg;
   off["data"]["headings"] = 12;
@@ -223,8 +228,9 @@ TEST(Photo, TheModelsCodesComeBackAfterAFullTurn) {
   const auto d12 = make_dataset(rc12);
   const auto e12 = d12->heldout(false, 4, 2);
   const auto t12 = d12->full_turn(e12, 3);
-  EXPECT_FALSE(torch::equal(model12->predict(to_chw(e12.frames), e12.actions, t12.actions).select(1, 11),
-                            model12->predict(to_chw(e12.frames), e12.actions, torch::zeros({2, 1}, torch::kInt64)).select(1, 0)));
+  const auto after12 = model12->predict(to_chw(e12.frames), e12.actions, t12.actions).select(1, 11);
+  const auto stay12 = model12->predict(to_chw(e12.frames), e12.actions, torch::zeros({2, 1}, torch::kInt64)).select(1, 0);
+  EXPECT_GT((after12 - stay12).abs().max().item<double>(), 1e-2);
 }
 
 TEST(Photo, PhotoFilesTakeOneImagePerWallpaperAndEveryOtherImage) {

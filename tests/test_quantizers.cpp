@@ -75,7 +75,9 @@ TEST(Quantizers, EveryRegisteredQuantizerConforms) {
     ASSERT_TRUE(latents.grad().defined());
     EXPECT_TRUE(torch::isfinite(latents.grad()).all().item<bool>());
     EXPECT_GT(latents.grad().abs().sum().item<double>(), 0.0);
-    if (info.name != "fsq") EXPECT_TRUE(torch::allclose(latents.grad(), w)) << "the identity to the latents";
+    if (info.name != "fsq") {
+      EXPECT_TRUE(torch::allclose(latents.grad(), w)) << "the identity to the latents";
+    }
     // Deterministic in eval mode.
     const auto again = q->quantize(latents.detach(), actions);
     EXPECT_TRUE(torch::equal(again.indices, out.indices));
@@ -156,7 +158,9 @@ TEST(Quantizers, VqEmaStepEqualsTheFormula) {
   EXPECT_TRUE(torch::allclose(buffers["embed"], m / smoothed.unsqueeze(1), 1e-5, 1e-5));
   // A code nobody chose stays where it was (up to the smoothing).
   for (int64_t k = 0; k < 4; ++k)
-    if (!(idx == k).any().item<bool>()) EXPECT_TRUE(torch::allclose(buffers["embed"][k], e0[k], 1e-3, 1e-3)) << k;
+    if (!(idx == k).any().item<bool>()) {
+      EXPECT_TRUE(torch::allclose(buffers["embed"][k], e0[k], 1e-3, 1e-3)) << k;
+    }
   EXPECT_FALSE(out.codebook_loss.defined());
 }
 

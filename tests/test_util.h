@@ -1,10 +1,18 @@
 // Helpers shared by the test suites: capture a gcq::Error's message, make a scratch folder,
 // generate photographs.
 #pragma once
+#include <fcntl.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <chrono>
+#include <csignal>
 #include <cstdio>
+#include <functional>
+#include <iterator>
+#include <map>
+#include <thread>
+#include <vector>
 
 #include <filesystem>
 #include <fstream>
@@ -125,6 +133,77 @@ inline Run shell(const std::string& cmd) {
   const int status = pclose(p);
   return {WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status), out};
 }
+
+// A program as a child process, its stdout and stderr appended to `log`, with `env` added to
+// the environment; `in_child` runs in the child before exec (limits, credentials:
+// async-signal-safe calls only). A child still running when the object goes is killed.
+class Child {
+ public:
+  Child(std::vector<std::string> argv, std::string log, const std::map<std::string, std::string>& env = {},
+        const std::function<void()>& in_child = {})
+      : log_(std::move(log)) {
+    std::vector<char*> args;
+    for (auto& a : argv) args.push_back(a.data());
+    args.push_back(nullptr);
+    std::vector<std::string> vars;
+    for (char** e = environ; *e; ++e) vars.emplace_back(*e);
+    for (const auto& kv : env) vars.push_back(kv.first + "=" + kv.second);
+    std::vector<char*> envp;
+    for (auto& v : vars) envp.push_back(v.data());
+    envp.push_back(nullptr);
+    pid_ = ::fork();
+    if (pid_ == 0) {
+      const int fd = ::open(log_.c_str(), O_WRONLY | O_CREAT | O_APPEND, 0666);
+      ::dup2(fd, 1);
+      ::dup2(fd, 2);
+      if (in_child) in_child();
+      ::execve(args[0], args.data(), envp.data());
+      ::_exit(127);
+    }
+  }
+  ~Child() {
+    if (pid_ > 0 && code_ < 0) {
+      ::kill(pid_, SIGKILL);
+      ::waitpid(pid_, nullptr, 0);
+    }
+  }
+  Child(const Child&) = delete;
+  Child& operator=(const Child&) = delete;
+
+  pid_t pid() const { return pid_; }
+  // The exit status (128 + the signal when a signal ended it), or -1 while it runs.
+  int poll() {
+    if (code_ >= 0) return code_;
+    int status = 0;
+    if (::waitpid(pid_, &status, WNOHANG) != pid_) return -1;
+    code_ = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+    return code_;
+  }
+  // Waits at most `seconds`; a child still running then is killed and 999 returned.
+  int wait(double seconds = 300) {
+    const auto end = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+    while (poll() < 0) {
+      if (std::chrono::steady_clock::now() > end) {
+        ::kill(pid_, SIGKILL);
+        ::waitpid(pid_, nullptr, 0);
+        code_ = 999;
+        break;
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    }
+    return code_;
+  }
+  void signal(int sig) const { ::kill(pid_, sig); }
+  std::string output() const {
+    std::ifstream f(log_);
+    return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  }
+
+ private:
+  std::string log_;
+  pid_t pid_ = -1;
+  int code_ = -1;
+};
 
 #ifdef GCQ_CLI_PATH
 // Runs the gcq program with arguments, after `env` (e.g. "GCQ_CACHE=/tmp/x").

@@ -1,11 +1,15 @@
 // Checkpoints through LibTorch's archives, written to a temporary file and renamed.
 #include "gcq/core/checkpoint.h"
 
+#include <fcntl.h>
+#include <sys/file.h>
 #include <unistd.h>
 
+#include <cerrno>
 #include <cstdio>
 #include <cstring>
 #include <fstream>
+#include <thread>
 #include <iostream>
 
 #include "gcq/core/common.h"
@@ -62,12 +66,29 @@ void save_checkpoint(const std::string& path, torch::nn::Module& model, torch::o
   archive.write("gcq.config", string_tensor(state.config.dump()));
   archive.write("gcq.extra", string_tensor(state.extra.dump()));
   atomic_write_file(path, [&](const std::string& tmp) {
+    FILE* f = std::fopen(tmp.c_str(), "wb");
+    GCQ_CHECK(f, "gcq::save_checkpoint", path << ": cannot open for writing: " << std::strerror(errno));
+    // The archive goes through our writes, which report every byte taken: LibTorch's writer,
+    // told of a short write, throws from its destructor (finishing the archive), which ends
+    // the process. The first error (a full disk, a file-size limit) is reported afterwards.
+    int err = 0;
+    // A slow disk, for the kill -9 test: a pause of N ms after the first piece.
+    const int64_t delay_ms = failpoint("checkpoint.write_delay_ms");
+    int64_t pieces = 0;
     try {
-      archive.save_to(tmp);
+      archive.save_to([&](const void* data, size_t n) -> size_t {
+        if (err == 0 && n > 0 && std::fwrite(data, 1, n, f) != n) err = errno ? errno : EIO;
+        if (delay_ms > 0 && pieces++ == 0) std::this_thread::sleep_for(std::chrono::milliseconds(delay_ms));
+        return n;
+      });
     } catch (const c10::Error& e) {
-      fail("gcq::save_checkpoint", path + ": write failed: " + e.what_without_backtrace());
+      std::fclose(f);
+      fail("gcq::save_checkpoint", path + ": write failed (" + first_line(e.what_without_backtrace()) + ")");
     }
-  });
+    if (std::fflush(f) != 0 && err == 0) err = errno;
+    if (std::fclose(f) != 0 && err == 0) err = errno;
+    GCQ_CHECK(err == 0, "gcq::save_checkpoint", path << ": write failed (" << std::strerror(err) << ")");
+  }, /*durable=*/true);
 }
 
 nlohmann::json checkpoint_config(const std::string& path) {
@@ -160,6 +181,39 @@ void MetricsLog::truncate_after(int64_t step) const {
     for (const auto& r : rows)
       if (!r.contains("step") || r["step"].get<int64_t>() <= step) f << r.dump() << "\n";
   });
+}
+
+// ---------------------------------------------------------------------------- run lock
+
+RunLock::RunLock(const std::string& dir, const char* op) {
+  const std::string path = dir + "/.lock";
+  // The folder itself must take new files (atomic writes make a temporary beside each).
+  GCQ_CHECK(::access(dir.c_str(), W_OK) == 0, op, dir << ": cannot write to the run folder (" << std::strerror(errno) << ")");
+  fd_ = ::open(path.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0644);
+  GCQ_CHECK(fd_ >= 0, op, dir << ": cannot write to the run folder (" << std::strerror(errno) << ")");
+  if (::flock(fd_, LOCK_EX | LOCK_NB) != 0) {
+    const int err = errno;
+    char owner[32] = {0};
+    const ssize_t n = ::pread(fd_, owner, sizeof owner - 1, 0);
+    ::close(fd_);
+    fd_ = -1;
+    std::string who = n > 0 ? std::string(owner, static_cast<size_t>(n)) : std::string();
+    while (!who.empty() && (who.back() == '\n' || who.back() == ' ')) who.pop_back();
+    GCQ_CHECK(err != EWOULDBLOCK, op,
+              dir << " is in use by another gcq process" << (who.empty() ? std::string() : " (pid " + who + ")")
+                  << ": wait for it to end, or choose another folder");
+    fail(op, dir + ": cannot lock the run folder (" + std::strerror(err) + ")");
+  }
+  const std::string pid = std::to_string(::getpid()) + "\n";
+  if (::ftruncate(fd_, 0) != 0 || ::pwrite(fd_, pid.data(), pid.size(), 0) != static_cast<ssize_t>(pid.size())) {
+    ::close(fd_);
+    fd_ = -1;
+    fail(op, dir + ": cannot write to the run folder (" + std::strerror(errno) + ")");
+  }
+}
+
+RunLock::~RunLock() {
+  if (fd_ >= 0) ::close(fd_);  // closing releases the lock; the file stays (removing it would race a new owner)
 }
 
 // ---------------------------------------------------------------------------- progress

@@ -2,10 +2,15 @@
 #include "gcq/core/common.h"
 
 #include <dlfcn.h>
+#include <fcntl.h>
 #include <malloc.h>
 #include <unistd.h>
 
 #include <climits>
+#include <atomic>
+#include <cerrno>
+#include <csignal>
+#include <cstring>
 
 #include <cstdio>
 #include <cstdlib>
@@ -49,10 +54,30 @@ static std::string tmp_name(const std::string& path) {
   return path + ".tmp." + std::to_string(::getpid());
 }
 
-void atomic_write_file(const std::string& path, const std::function<void(const std::string&)>& write) {
+namespace {
+
+// fsync of a file or folder; false when the system refuses.
+bool sync_path(const std::string& path, bool directory) {
+  const int fd = ::open(path.c_str(), (directory ? O_RDONLY | O_DIRECTORY : O_RDONLY) | O_CLOEXEC);
+  if (fd < 0) return false;
+  const bool ok = ::fsync(fd) == 0;
+  ::close(fd);
+  return ok;
+}
+
+std::string parent_of(const std::string& path) {
+  const auto p = std::filesystem::path(path).parent_path();
+  return p.empty() ? "." : p.string();
+}
+
+}  // namespace
+
+void atomic_write_file(const std::string& path, const std::function<void(const std::string&)>& write, bool durable) {
   const std::string tmp = tmp_name(path);
   try {
     write(tmp);
+    if (durable && !sync_path(tmp, false))
+      fail("gcq::atomic_write", path + ": cannot flush the new file to the disk: " + std::strerror(errno));
   } catch (...) {
     std::remove(tmp.c_str());
     throw;
@@ -63,16 +88,96 @@ void atomic_write_file(const std::string& path, const std::function<void(const s
     std::remove(tmp.c_str());
     fail("gcq::atomic_write", path + ": cannot rename the temporary file into place: " + ec.message());
   }
+  if (durable) sync_path(parent_of(path), true);  // the rename itself; some filesystems refuse: not an error
 }
 
-void atomic_write(const std::string& path, const std::function<void(std::ostream&)>& write) {
+void atomic_write(const std::string& path, const std::function<void(std::ostream&)>& write, bool durable) {
   atomic_write_file(path, [&](const std::string& tmp) {
     std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    GCQ_CHECK(f.good(), "gcq::atomic_write", path << ": cannot open for writing");
+    GCQ_CHECK(f.good(), "gcq::atomic_write", path << ": cannot open for writing: " << std::strerror(errno));
     write(f);
     f.flush();
-    GCQ_CHECK(f.good(), "gcq::atomic_write", path << ": write failed (disk full?)");
-  });
+    GCQ_CHECK(f.good(), "gcq::atomic_write", path << ": write failed (disk full?): " << std::strerror(errno));
+    f.close();
+    GCQ_CHECK(!f.fail(), "gcq::atomic_write", path << ": write failed (disk full?): " << std::strerror(errno));
+  }, durable);
+}
+
+int remove_stale_temporaries(const std::string& dir, const std::vector<std::string>& names) {
+  std::error_code ec;
+  int removed = 0;
+  for (const auto& entry : std::filesystem::directory_iterator(dir, ec)) {
+    const std::string file = entry.path().filename().string();
+    for (const auto& name : names) {
+      const std::string prefix = name + ".tmp.";
+      if (file.rfind(prefix, 0) != 0) continue;
+      const std::string pid = file.substr(prefix.size());
+      if (pid.empty() || pid.find_first_not_of("0123456789") != std::string::npos) continue;
+      const long p = std::strtol(pid.c_str(), nullptr, 10);
+      if (p == ::getpid() || (::kill(static_cast<pid_t>(p), 0) == 0 || errno == EPERM)) continue;  // alive
+      if (std::filesystem::remove(entry.path(), ec)) ++removed;
+    }
+  }
+  return removed;
+}
+
+// ---------------------------------------------------------------------------- stopping
+
+namespace {
+
+volatile std::sig_atomic_t g_stop_signal = 0;
+std::atomic<int> g_listeners{0};
+
+extern "C" void on_stop_signal(int sig) {
+  if (g_listeners.load() == 0 || g_stop_signal != 0) {
+    std::signal(sig, SIG_DFL);  // nobody to stop cleanly, or asked twice: end as the signal would
+    std::raise(sig);
+    return;
+  }
+  g_stop_signal = sig;
+  static const char msg[] = "\ngcq: stopping after this step and saving the state (signal again to stop at once)\n";
+  const ssize_t ignored = ::write(2, msg, sizeof msg - 1);
+  (void)ignored;
+}
+
+}  // namespace
+
+void install_stop_handlers() {
+  struct sigaction sa {};
+  sa.sa_handler = on_stop_signal;
+  sigemptyset(&sa.sa_mask);
+  sa.sa_flags = SA_RESTART;  // a system call under way finishes; the loop checks between steps
+  sigaction(SIGINT, &sa, nullptr);
+  sigaction(SIGTERM, &sa, nullptr);
+  // A file-size limit (ulimit -f) makes writes fail with EFBIG, reported as write errors,
+  // instead of killing the process.
+  std::signal(SIGXFSZ, SIG_IGN);
+}
+
+int stop_signal() { return g_stop_signal; }
+
+StopListening::StopListening() { ++g_listeners; }
+StopListening::~StopListening() { --g_listeners; }
+
+std::string signal_name(int signal) {
+  switch (signal) {
+    case SIGINT: return "SIGINT";
+    case SIGTERM: return "SIGTERM";
+    default: return "signal " + std::to_string(signal);
+  }
+}
+
+int64_t failpoint(const std::string& name) {
+  const char* env = std::getenv("GCQ_FAILPOINT");
+  if (!env || !*env) return 0;
+  std::stringstream all(env);
+  std::string item;
+  while (std::getline(all, item, ',')) {
+    const auto colon = item.find(':');
+    if (item.substr(0, colon) != name) continue;
+    return colon == std::string::npos ? 1 : std::strtoll(item.c_str() + colon + 1, nullptr, 10);
+  }
+  return 0;
 }
 
 void make_dirs(const std::string& path) {

@@ -55,7 +55,11 @@ namespace experiment_parts {
 void train_variant(const Json& cfg, const std::string& dir) {
   const bool have = file_exists(dir + "/checkpoint.pt");
   std::cerr << "gcq experiment: " << (have ? "resuming " : "training ") << dir << "\n";
-  train_world_model(cfg, dir, have);
+  try {
+    train_world_model(cfg, dir, have);
+  } catch (const Interrupted& e) {
+    throw Interrupted(e.signal(), std::string(e.what()) + " (the same gcq experiment command goes on from there)");
+  }
 }
 
 bool newer(const std::string& a, const std::string& b) {
@@ -487,6 +491,7 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
   const auto& ex = find_experiment(opt.name);
   const std::string out = opt.out_dir.empty() ? "runs/experiments/" + opt.name + "-" + opt.preset : opt.out_dir;
   make_dirs(out);
+  const RunLock lock(out, "gcq experiment");  // one experiment a folder; its runs lock their own
   const RunConfig rc = run_config(cfg);
   const int64_t H = rc.eval.horizon;
   Writeup w{{{"experiment", opt.name}, {"title", ex.title}, {"preset", opt.preset}, {"variants", Json::object()}},

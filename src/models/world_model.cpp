@@ -7,6 +7,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/data/dataset.h"
+#include "gcq/core/distributed.h"
 #include "gcq/models/model.h"
 #include "gcq/options.h"
 
@@ -27,8 +28,17 @@ torch::Tensor LatentNormImpl::forward(const torch::Tensor& all) {
   const auto& s = all;
   torch::Tensor mean, var;
   if (is_training() && s.size(0) > 1) {
-    mean = s.mean(0);
-    var = s.var(0, /*unbiased=*/false);
+    if (dist::reduce_statistics()) {
+      // Data-parallel: the statistics of the whole batch, every rank's share in them, as one
+      // process with the whole batch would have them (the gradient reaches every share).
+      auto n = torch::full({1}, static_cast<double>(s.size(0)), s.options());
+      dist::all_reduce_sum({n});
+      mean = dist::all_sum(s.sum(0)) / n;
+      var = dist::all_sum((s - mean).pow(2).sum(0)) / n;
+    } else {
+      mean = s.mean(0);
+      var = s.var(0, /*unbiased=*/false);
+    }
     torch::NoGradGuard no_grad;
     const double m = calibrating_ >= 0 ? 1.0 / static_cast<double>(++calibrating_) : momentum_;
     running_mean_.mul_(1 - m).add_(mean.detach(), m);
@@ -48,6 +58,7 @@ void GcqWorldModelImpl::calibrate(const torch::Tensor& frames, int64_t batch) {
             "frames must be (B, T, C, H, W) and batch >= 2, got " << shape_str(frames.sizes()) << " and " << batch);
   if (norm_) {
     torch::NoGradGuard no_grad;
+    const dist::LocalStatistics local;  // every rank calibrates on the same frames
     train();
     norm_->begin_calibration();
     for (int64_t b0 = 0; b0 + batch <= frames.size(0); b0 += batch) encode(frames.narrow(0, b0, batch));

@@ -3,12 +3,14 @@
 #include "gcq/train/train.h"
 
 #include <chrono>
+#include <csignal>
 #include <cmath>
 #include <numeric>
 #include <iostream>
 
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
+#include "gcq/core/distributed.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/data/dataset.h"
@@ -41,6 +43,57 @@ double lr_at(const TrainOptions& t, int64_t step) {
   return floor + 0.5 * (lr - floor) * (1 + std::cos(M_PI * std::min(1.0, p)));
 }
 
+// Where a run stands on disk, for the messages of a run that stops early.
+struct RunState {
+  std::string dir;
+  int64_t saved = -1;  // the step of the checkpoint on disk; -1 before the first one
+  int64_t steps = 0;
+  std::string kept() const {
+    return saved < 0 ? "no checkpoint was written yet" : dir + "/checkpoint.pt keeps step " + std::to_string(saved);
+  }
+};
+
+// A loss or gradient that is not finite ends the run before the optimizer takes it, so the
+// checkpoint on disk stays the last good state. The failpoint train.nan_loss makes one.
+double finite_loss(torch::Tensor& loss, int64_t step, const RunState& run, const TrainOptions& tr) {
+  if (failpoint("train.nan_loss") == step) loss = loss * std::nan("");
+  double v = loss.item<double>();
+  if (dist::active()) {  // every rank stops, not the one whose share went bad alone
+    auto all = torch::tensor({v}, torch::kFloat64);
+    dist::all_reduce_sum({all});
+    v = all.item<double>() / dist::world();
+  }
+  if (!std::isfinite(v))
+    fail("gcq train", "step " + std::to_string(step) + ": the loss is " + std::to_string(v) + "; stopped before the update. " +
+                          run.kept() + " (resume with a lower train.lr, now " + std::to_string(tr.lr) +
+                          ", or a longer train.warmup)");
+  return v;
+}
+
+void check_gradient(double norm, int64_t step, const RunState& run) {
+  if (!std::isfinite(norm))
+    fail("gcq train", "step " + std::to_string(step) + ": the gradient norm is " + std::to_string(norm) +
+                          "; stopped before the update. " + run.kept() + " (resume with a lower train.lr)");
+}
+
+// Whether to stop for a signal after this step: data-parallel, all ranks stop at the same
+// step when any one was signalled (torchrun passes a signal to every rank, not at once).
+int agreed_stop_signal() {
+  const int sig = stop_signal();
+  if (!dist::active()) return sig;
+  auto flag = torch::tensor({static_cast<double>(sig)}, torch::kFloat64);
+  dist::all_reduce_sum({flag});
+  return flag.item<double>() > 0 ? (sig ? sig : SIGTERM) : 0;
+}
+
+// After a step whose state is saved: a stop signal (SIGINT, SIGTERM) ends the run.
+void stop_if_signalled(const RunState& run, int sig) {
+  if (sig)
+    throw Interrupted(sig, "stopped by " + signal_name(sig) + " at step " + std::to_string(run.saved) + " of " +
+                               std::to_string(run.steps) + ": " + run.dir +
+                               "/checkpoint.pt is written; --resume continues the run");
+}
+
 }  // namespace
 
 // Per-pixel weight (B, T, 1, H, W), mean 1, that grows as a pixel's colour gets rarer in the
@@ -50,6 +103,15 @@ double lr_at(const TrainOptions& t, int64_t step) {
 torch::Tensor rarity_weight(const torch::Tensor& x) {  // x (B, T, 3, H, W) in [0, 1]
   auto q = (x.detach() * 3.999).floor().clamp(0, 3).to(torch::kInt64);
   auto bin = q.select(2, 0) * 16 + q.select(2, 1) * 4 + q.select(2, 2);  // (B, T, H, W)
+  if (dist::reduce_statistics()) {  // data-parallel: the whole batch's frequencies and mean
+    auto counts = torch::bincount(bin.flatten(), {}, 64).to(torch::kFloat64);
+    const double pixels = static_cast<double>(bin.numel()) * dist::world();
+    dist::all_reduce_sum({counts});
+    auto r = (counts / pixels).to(torch::kFloat32).index_select(0, bin.flatten()).rsqrt().view(bin.sizes());
+    auto total = r.sum().to(torch::kFloat64).reshape({1});
+    dist::all_reduce_sum({total});
+    return (r / (total / pixels).to(torch::kFloat32)).unsqueeze(2);
+  }
   auto freq = torch::bincount(bin.flatten(), {}, 64).to(torch::kFloat32) / static_cast<double>(bin.numel());
   auto r = freq.index_select(0, bin.flatten()).rsqrt().view(bin.sizes());
   return (r / r.mean()).unsqueeze(2);
@@ -133,8 +195,10 @@ static bool open_run(const Json& cfg, const std::string& run_dir, bool resume, t
               torch::optim::Optimizer& opt, MetricsLog& log, int64_t* step) {
   const char* op = "gcq train";
   const std::string ckpt = run_dir + "/checkpoint.pt";
+  const bool lead = dist::rank() == 0;  // data-parallel, the other ranks only read the folder
   *step = 0;
   if (!resume) {
+    if (!lead) return false;
     save_json(run_dir + "/config.json", cfg);
     std::remove((run_dir + "/metrics.jsonl").c_str());
     return false;
@@ -150,7 +214,7 @@ static bool open_run(const Json& cfg, const std::string& run_dir, bool resume, t
   }
   *step = load_checkpoint(ckpt, model, &opt).step;
   if (*step >= run_config(cfg).train.steps) return true;
-  log.truncate_after(*step);
+  if (lead) log.truncate_after(*step);
   return false;
 }
 
@@ -268,6 +332,8 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
   std::vector<torch::Tensor> window_codes;
   const auto t0 = std::chrono::steady_clock::now();
   const double before = step > 0 ? seconds_before(log) : 0.0;
+  RunState state{run_dir, step > 0 ? step : -1, steps};
+  StopListening listening;
   while (step < steps) {
     const bool tokenizing = step < first_stage;
     TrainOptions stage = tr;
@@ -294,9 +360,10 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
       two->dynamics().train();
       loss = two->dynamics_loss(tokenizer->encode_indices(x), a);
     }
+    finite_loss(loss, step + 1, state, tr);
     opt.zero_grad();
     loss.backward();
-    torch::nn::utils::clip_grad_norm_(world->module().parameters(), tr.grad_clip);
+    check_gradient(torch::nn::utils::clip_grad_norm_(world->module().parameters(), tr.grad_clip), step + 1, state);
     opt.step();
     ++step;
     if (step % tr.log_every == 0 || step == steps || step == first_stage) {
@@ -319,11 +386,14 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
       std::snprintf(stats, sizeof stats, "%s loss %.4f", tokenizing ? "tokenizer" : "dynamics", summary.loss);
       bar.update(step, stats, static_cast<double>(B));
     }
-    const bool stop = stop_at > 0 && step >= stop_at;
+    const int signal = stop_signal();
+    const bool stop = (stop_at > 0 && step >= stop_at) || signal;
     if (step % tr.checkpoint_every == 0 || step == steps || step == first_stage || stop) {
       save_checkpoint(run_dir + "/checkpoint.pt", world->module(), &opt, {step, cfg, {}});
+      state.saved = step;
       if (tokenizing) write_samples(run_dir + "/samples.png", x, frames);
     }
+    stop_if_signalled(state, signal);
     if (stop) break;
   }
   bar.finish();
@@ -338,11 +408,24 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   const RunConfig rc = run_config(cfg);
   const TrainOptions& tr = rc.train;
   make_dirs(run_dir);
+  // One trainer a folder, until this returns or the process ends; data-parallel, the lead
+  // rank (0) holds it and alone writes the folder.
+  const bool lead = dist::rank() == 0;
+  std::unique_ptr<RunLock> lock;
+  if (lead) {
+    lock = std::make_unique<RunLock>(run_dir, op);
+    remove_stale_temporaries(run_dir, {"checkpoint.pt", "metrics.jsonl", "config.json", "samples.png"});
+  }
   const std::string ckpt = run_dir + "/checkpoint.pt";
   GCQ_CHECK(resume || !file_exists(ckpt), op,
             run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
   torch::manual_seed(tr.seed);
-  if (rc.model.kind != "gcq") return train_two_stage(cfg, run_dir, resume, stop_at);
+  if (rc.model.kind != "gcq") {
+    GCQ_CHECK(!dist::active(), op,
+              "data-parallel training covers model.kind gcq; the two-stage baselines (" << rc.model.kind
+                                                                                       << ") train in one process");
+    return train_two_stage(cfg, run_dir, resume, stop_at);
+  }
   auto model = build_world_model(rc);
   // With its own move-validity head (validity.joint), the model trains it beside itself:
   // a second parameter group at validity.lr, outside the schedule and the gradient clip.
@@ -380,14 +463,20 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
   const bool prefix = tr.prefix;
   const int64_t log_every = tr.log_every, ckpt_every = tr.checkpoint_every;
-  std::cerr << "gcq train: " << parameter_count(*model->encoder()) << " encoder + " << parameter_count(*model->decoder())
+  const int64_t G = dist::world() * B, share = dist::rank() * B;  // the whole batch; this rank's first row
+  if (lead)
+    std::cerr << "gcq train: " << parameter_count(*model->encoder()) << " encoder + " << parameter_count(*model->decoder())
             << " decoder parameters (" << rc.model.backbone << "), " << E
             << " episodes of " << L << " frames, " << steps << " steps of " << B << " clips x " << T << " frames"
-            << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string()) << "\n";
+            << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string())
+              << (dist::active() ? ", data-parallel over " + std::to_string(dist::world()) + " ranks (" +
+                                       std::to_string(G) + " clips a step)"
+                                 : std::string())
+              << "\n";
 
   // Clips for the LatentNorm statistics saved with each checkpoint: fixed (no RNG drawn, so
   // a resumed run sees the same random stream), spread over the episodes.
-  const int64_t calib_clips = std::min<int64_t>(E, 16 * B);
+  const int64_t calib_clips = std::min<int64_t>(E, 16 * G);
   const auto calib_ep = torch::linspace(0, E - 1, calib_clips).to(torch::kInt64);
   const auto calib = to_chw(data.frames.index_select(0, calib_ep).narrow(1, 0, T));
 
@@ -397,24 +486,25 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   std::vector<torch::Tensor> window_codes;
   const auto t0 = std::chrono::steady_clock::now();
   const double before = step > 0 ? seconds_before(log) : 0.0;
+  RunState state{run_dir, step > 0 ? step : -1, steps};
+  StopListening listening;
   while (step < steps) {
     const double lr = lr_at(tr, step);
     static_cast<torch::optim::AdamOptions&>(opt.param_groups()[0].options()).lr(lr);
     // A clip: T frames of one episode within a window of `span` frames, the first at the
     // window's start; consecutive when span == T, else the others drawn at random (sorted), so
     // the agent moves farther within a clip and the shifts sum the actions between frames.
-    auto ep = torch::randint(E, {B}, torch::kInt64);
-    auto start = torch::randint(L - span + 1, {B}, torch::kInt64);
-    auto offsets = torch::arange(T, torch::kInt64).unsqueeze(0).expand({B, T});
+    // Data-parallel, every rank draws the whole batch of G = ranks x B clips (the same random
+    // stream as one process with batch G) and trains on its share, rows [rank B, rank B + B).
+    auto ep = torch::randint(E, {G}, torch::kInt64);
+    auto start = torch::randint(L - span + 1, {G}, torch::kInt64);
+    auto offsets = torch::arange(T, torch::kInt64).unsqueeze(0).expand({G, T});
     if (span > T) {
-      torch::Tensor later = std::get<0>(torch::rand({B, span - 1}).argsort(1, false).narrow(1, 0, T - 1).sort(1)) + 1;
-      offsets = torch::cat({torch::zeros({B, 1}, torch::kInt64), later}, 1);  // (B, T), first 0
+      torch::Tensor later = std::get<0>(torch::rand({G, span - 1}).argsort(1, false).narrow(1, 0, T - 1).sort(1)) + 1;
+      offsets = torch::cat({torch::zeros({G, 1}, torch::kInt64), later}, 1);  // (G, T), first 0
     }
-    auto t_idx = start.unsqueeze(1) + offsets;                                            // (B, T)
-    auto w_idx = start.unsqueeze(1) + torch::arange(span - 1, torch::kInt64).unsqueeze(0);  // (B, span-1)
-    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                         // (B, T, 3, H, W)
-    auto a = data.actions.index({ep.unsqueeze(1), w_idx});                                // (B, span-1)
-    const auto effective = a;  // before any label noise: what the head learns from
+    auto w_idx = start.unsqueeze(1) + torch::arange(span - 1, torch::kInt64).unsqueeze(0);  // (G, span-1)
+    auto a = data.actions.index({ep.unsqueeze(1), w_idx});                                // (G, span-1)
     if (action_noise > 0) {
       // Label noise (rebuttal's experiment): a corrupted label is another action, uniformly.
       auto flip = torch::rand(a.sizes()) < action_noise;
@@ -422,6 +512,13 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       a = torch::where(flip, other, a);
     }
     const int64_t context = prefix ? torch::randint(1, T + 1, {1}).item<int64_t>() : 0;
+    ep = ep.narrow(0, share, B);
+    offsets = offsets.narrow(0, share, B);
+    w_idx = w_idx.narrow(0, share, B);
+    a = a.narrow(0, share, B);
+    auto t_idx = start.narrow(0, share, B).unsqueeze(1) + offsets;                       // (B, T)
+    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                         // (B, T, 3, H, W)
+    const auto effective = data.actions.index({ep.unsqueeze(1), w_idx});  // before label noise: what the head learns from
     WorldModelOutput out;
     if (span > T) {
       auto shifts = model->quantizer().shifts(a);  // (B, span, M, 2)
@@ -444,22 +541,31 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       judged = validity_step(model, out.latents.detach(), data.intended.index({ep.unsqueeze(1), w_idx}), effective, stay);
       loss = loss + judged.loss;
     }
+    finite_loss(loss, step + 1, state, tr);
     opt.zero_grad();
     loss.backward();
-    torch::nn::utils::clip_grad_norm_(main_params, tr.grad_clip);
+    dist::average_gradients(model->parameters());
+    check_gradient(torch::nn::utils::clip_grad_norm_(main_params, tr.grad_clip), step + 1, state);
     opt.step();
     ++step;
     if (step % log_every == 0 || step == steps) {
       torch::NoGradGuard ng;
-      const double p = psnr(out.frames.detach().flatten(0, 1), x.flatten(0, 1)).mean().item<double>();
-      summary.loss = loss.item<double>();
+      // Data-parallel, the logged figures are the means over the ranks' shares (the whole
+      // batch's); code usage is the lead's share.
+      auto figures = torch::stack({loss.detach(), rec.detach(), out.quant.commitment.detach(),
+                                   psnr(out.frames.detach().flatten(0, 1), x.flatten(0, 1)).mean()})
+                         .to(torch::kFloat64);
+      dist::all_reduce_sum({figures});
+      figures = figures / static_cast<double>(dist::world());
+      const double p = figures[3].item<double>();
+      summary.loss = figures[0].item<double>();
       summary.psnr = p;
       const double secs = before + std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       // Codebook usage over the window since the last line: distinct base codes per module.
       const auto usage = code_usage(torch::cat(window_codes), model->quantizer().codebook().size());
       window_codes.clear();
-      Json line = {{"step", step}, {"loss", summary.loss}, {"rec", rec.item<double>()},
-                   {"commitment", out.quant.commitment.item<double>()}, {"psnr", p}, {"lr", lr}, {"context", context},
+      Json line = {{"step", step}, {"loss", summary.loss}, {"rec", figures[1].item<double>()},
+                   {"commitment", figures[2].item<double>()}, {"psnr", p}, {"lr", lr}, {"context", context},
                    {"codes_used", usage.used}, {"code_perplexity", usage.perplexity}, {"seconds", secs}};
       if (out.quant.codebook_loss.defined()) line["codebook_loss"] = out.quant.codebook_loss.item<double>();
       if (tie.defined()) line["frame_tie"] = tie.item<double>();
@@ -471,21 +577,28 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
         auto sc = model->action_scale().detach();
         line["action_scale_moving"] = sc.narrow(0, rc.model.static_modules, rc.model.moving_modules).mean().item<double>();
       }
-      log.append(line);
-      char stats[128];
-      std::snprintf(stats, sizeof stats, "loss %.4f psnr %.2f dB", summary.loss, p);
-      bar.update(step, stats, static_cast<double>(B));
+      if (lead) {
+        log.append(line);
+        char stats[128];
+        std::snprintf(stats, sizeof stats, "loss %.4f psnr %.2f dB", summary.loss, p);
+        bar.update(step, stats, static_cast<double>(G));
+      }
     }
-    const bool stop = stop_at > 0 && step >= stop_at;
+    const int signal = agreed_stop_signal();
+    const bool stop = (stop_at > 0 && step >= stop_at) || signal;
     if (step % ckpt_every == 0 || step == steps || stop) {
-      model->calibrate(calib, std::max<int64_t>(B, 2));
+      model->calibrate(calib, std::max<int64_t>(G, 2));
       model->train();
-      save_checkpoint(ckpt, *model, &opt, {step, cfg, {}});
-      write_samples(run_dir + "/samples.png", x, out.frames.detach());
+      if (lead) {
+        save_checkpoint(ckpt, *model, &opt, {step, cfg, {}});
+        write_samples(run_dir + "/samples.png", x, out.frames.detach());
+      }
+      state.saved = step;
     }
+    stop_if_signalled(state, signal);
     if (stop) break;
   }
-  bar.finish();
+  if (lead) bar.finish();
   summary.step = step;
   summary.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   return summary;

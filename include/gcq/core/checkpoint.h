@@ -44,6 +44,21 @@ class MetricsLog {
   std::string path_;
 };
 
+// An exclusive lock on a run folder for as long as the object lives: DIR/.lock, holding
+// the owner's pid, locked with flock, so the system releases it however the process ends
+// (kill -9 included). A second process that locks the same folder fails with an error that
+// names the folder and the owner; a folder that cannot be written fails here, before any work.
+class RunLock {
+ public:
+  RunLock(const std::string& dir, const char* op);
+  ~RunLock();
+  RunLock(const RunLock&) = delete;
+  RunLock& operator=(const RunLock&) = delete;
+
+ private:
+  int fd_ = -1;
+};
+
 // "step 120/900 [=====>    ] loss 0.0123 | 14.2 clips/s | ETA 04:31", redrawn in place on
 // a terminal, one line every `every` seconds otherwise.
 class ProgressBar {

@@ -7,6 +7,7 @@
 #include <sstream>
 #include <stdexcept>
 #include <string>
+#include <vector>
 
 namespace gcq {
 
@@ -46,9 +47,46 @@ std::string dtype_str(torch::ScalarType t);
 
 // Writes `path` by writing `path.tmp.<pid>` first and renaming it over `path`, so a
 // reader never sees a half-written file and an interrupted write leaves the old one.
-void atomic_write(const std::string& path, const std::function<void(std::ostream&)>& write);
+// `durable` also flushes the file and its folder to the disk (fsync) before returning, so
+// the new file survives a power cut too (checkpoints).
+void atomic_write(const std::string& path, const std::function<void(std::ostream&)>& write, bool durable = false);
 // Same, for writers that need a file name (libpng, gnuplot): `write(tmp_path)`.
-void atomic_write_file(const std::string& path, const std::function<void(const std::string&)>& write);
+void atomic_write_file(const std::string& path, const std::function<void(const std::string&)>& write,
+                       bool durable = false);
+// Removes what atomic writes of `names` in `dir` left behind when their process died
+// (NAME.tmp.<pid> of processes no longer running). Returns how many files it removed.
+int remove_stale_temporaries(const std::string& dir, const std::vector<std::string>& names);
+
+// Stopping cleanly on SIGINT and SIGTERM. install_stop_handlers() (once, at program start)
+// turns the first such signal into a request that a long loop sees between its steps: the
+// loop holds a StopListening while it runs and polls stop_signal(); it saves its state and
+// throws Interrupted. With no loop listening, or at a second signal, the signal ends the
+// process as it would by default.
+void install_stop_handlers();
+int stop_signal();  // 0, or the signal that asked to stop
+class StopListening {
+ public:
+  StopListening();
+  ~StopListening();
+  StopListening(const StopListening&) = delete;
+  StopListening& operator=(const StopListening&) = delete;
+};
+// Thrown by a loop that stopped for a signal once its state is on disk; the program prints
+// the message (what was kept, how to go on) and exits with 128 + the signal.
+class Interrupted : public Error {
+ public:
+  Interrupted(int signal, const std::string& msg) : Error(msg), signal_(signal) {}
+  int signal() const { return signal_; }
+
+ private:
+  int signal_;
+};
+std::string signal_name(int signal);  // "SIGINT"
+
+// Fault injection for the tests of failure paths: GCQ_FAILPOINT=NAME:N (comma-separated for
+// several) makes failpoint(NAME) return N, else 0. The trainer reads "train.nan_loss" (the
+// loss of step N made NaN). Never set in normal use.
+int64_t failpoint(const std::string& name);
 
 // Creates a directory and its parents; fails with the path when that is impossible.
 void make_dirs(const std::string& path);

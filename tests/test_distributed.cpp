@@ -1,0 +1,257 @@
+// Data-parallel training on localhost: two gcq processes (ranks) joined through c10d's
+// TCPStore and Gloo train the model that one process trains with their whole batch; a rank
+// that dies ends the other with an error, not a hang; a stopped two-rank run resumes to the
+// uninterrupted one; torchrun launches it. The launch variables are checked first.
+#include <gtest/gtest.h>
+
+#include <fcntl.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <csignal>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <map>
+#include <thread>
+
+#include "gcq/core/checkpoint.h"
+#include "gcq/core/common.h"
+#include "gcq/core/distributed.h"
+#include "gcq/core/io.h"
+#include "gcq/models/world_model.h"
+#include "gcq/train/train.h"
+#include "test_util.h"
+
+using namespace gcq;
+using gcq::test::error_of;
+namespace fs = std::filesystem;
+
+namespace {
+
+Json tiny_config(int64_t steps, int64_t batch) {
+  Json cfg = schema().defaults();
+  Json over = {{"cann", {{"n", 4}}},
+               {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 4}, {"steps", 10}}},
+               {"model", {{"static_modules", 2}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
+               {"train",
+                {{"steps", steps}, {"batch", batch}, {"clip", 4}, {"log_every", 1}, {"warmup", 2},
+                 {"checkpoint_every", 3}}}};
+  schema().merge(cfg, over, "test");
+  return cfg;
+}
+
+std::string fresh_dir(const std::string& name) {
+  auto p = fs::temp_directory_path() / ("gcq_dist_" + name + "_" + std::to_string(::getpid()));
+  fs::remove_all(p);
+  fs::create_directories(p);
+  return p.string();
+}
+
+int free_port() {
+  const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in a{};
+  a.sin_family = AF_INET;
+  a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  a.sin_port = 0;
+  ::bind(fd, reinterpret_cast<sockaddr*>(&a), sizeof a);
+  socklen_t n = sizeof a;
+  ::getsockname(fd, reinterpret_cast<sockaddr*>(&a), &n);
+  ::close(fd);
+  return ntohs(a.sin_port);
+}
+
+std::vector<std::string> train_argv(const std::string& run, const std::string& config, bool resume) {
+  std::vector<std::string> a = {GCQ_CLI_PATH, "train", "--threads", "1", "--run", run, "--config", config,
+                                "--dist-timeout", "20"};
+  if (resume) a.push_back("--resume");
+  return a;
+}
+
+std::map<std::string, std::string> rank_env(int rank, int world, int port) {
+  return {{"RANK", std::to_string(rank)},   {"WORLD_SIZE", std::to_string(world)},
+          {"LOCAL_RANK", std::to_string(rank)}, {"MASTER_ADDR", "127.0.0.1"},
+          {"MASTER_PORT", std::to_string(port)}, {"GLOO_SOCKET_IFNAME", "lo"}};
+}
+
+// Two ranks of `gcq train` into `run`; their exit codes (999: still running after `seconds`).
+std::pair<int, int> train_two_ranks(const std::string& run, const std::string& config, bool resume,
+                                    const std::string& logs, double seconds = 300) {
+  const int port = free_port();
+  test::Child r0(train_argv(run, config, resume), logs + ".rank0.log", rank_env(0, 2, port));
+  test::Child r1(train_argv(run, config, resume), logs + ".rank1.log", rank_env(1, 2, port));
+  const int c0 = r0.wait(seconds), c1 = r1.wait(seconds);
+  if (c0 != 0 || c1 != 0) ADD_FAILURE() << "rank 0:\n" << r0.output() << "\nrank 1:\n" << r1.output();
+  return {c0, c1};
+}
+
+torch::OrderedDict<std::string, torch::Tensor> parameters_of(const std::string& run, const Json& cfg) {
+  auto model = build_world_model(run_config(cfg));
+  load_checkpoint(run + "/checkpoint.pt", *model, nullptr);
+  torch::OrderedDict<std::string, torch::Tensor> out;
+  for (const auto& p : model->named_parameters()) out.insert(p.key(), p.value().detach().clone());
+  for (const auto& b : model->named_buffers()) out.insert(b.key(), b.value().detach().clone());
+  return out;
+}
+
+int64_t logged_steps(const std::string& run) {
+  const auto rows = MetricsLog(run + "/metrics.jsonl").read();
+  return rows.empty() ? 0 : rows.back()["step"].get<int64_t>();
+}
+
+}  // namespace
+
+TEST(Distributed, TheLaunchVariablesAreChecked) {
+  auto env_of = [](std::map<std::string, std::string> vars) {
+    return [vars](const char* k) -> const char* {
+      auto it = vars.find(k);
+      return it == vars.end() ? nullptr : it->second.c_str();
+    };
+  };
+  EXPECT_EQ(dist::launch_environment(env_of({})).world, 1);
+  const auto e = dist::launch_environment(
+      env_of({{"RANK", "1"}, {"WORLD_SIZE", "4"}, {"LOCAL_RANK", "1"}, {"MASTER_ADDR", "node0"}, {"MASTER_PORT", "29500"},
+              {"TORCHELASTIC_USE_AGENT_STORE", "True"}}));
+  EXPECT_EQ(e.rank, 1);
+  EXPECT_EQ(e.world, 4);
+  EXPECT_EQ(e.addr, "node0");
+  EXPECT_EQ(e.port, 29500);
+  EXPECT_TRUE(e.agent_store);
+  EXPECT_NE(error_of([&] { dist::launch_environment(env_of({{"WORLD_SIZE", "2"}, {"RANK", "0"}})); })
+                .find("MASTER_ADDR is not set"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] {
+              dist::launch_environment(env_of({{"WORLD_SIZE", "2"}, {"RANK", "2"}, {"MASTER_ADDR", "h"}, {"MASTER_PORT", "1"}}));
+            }).find("RANK = '2': expected an integer in [0, 1]"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { dist::launch_environment(env_of({{"WORLD_SIZE", "two"}})); }).find("WORLD_SIZE = 'two'"),
+            std::string::npos);
+  EXPECT_FALSE(dist::active());
+}
+
+TEST(Distributed, TwoRanksTrainTheModelOneProcessTrainsWithTheirWholeBatch) {
+  // Two ranks of batch 2 against one process of batch 4: the same clips (every rank draws the
+  // whole batch and takes its share), LatentNorm's and the rarity weight's statistics over the
+  // whole batch, gradients averaged. Equal up to the order of floating-point sums.
+  const auto dir = fresh_dir("equal");
+  const auto single = tiny_config(6, 4), split = tiny_config(6, 2);
+  save_json(dir + "/single.json", single);
+  save_json(dir + "/split.json", split);
+  {
+    test::Child one(train_argv(dir + "/one", dir + "/single.json", false), dir + "/one.log");
+    ASSERT_EQ(one.wait(300), 0) << one.output();
+  }
+  const auto codes = train_two_ranks(dir + "/two", dir + "/split.json", false, dir + "/two");
+  ASSERT_EQ(codes.first, 0);
+  ASSERT_EQ(codes.second, 0);
+  const auto la = MetricsLog(dir + "/one/metrics.jsonl").read(), lb = MetricsLog(dir + "/two/metrics.jsonl").read();
+  ASSERT_EQ(la.size(), 6u);
+  ASSERT_EQ(lb.size(), 6u) << "rank 0 alone logs";
+  // The losses are the sharp check: step 1's already differs when a batch statistic is a
+  // share's instead of the whole batch's, the later ones when the gradients are not averaged.
+  double loss_gap = 0;
+  for (size_t i = 0; i < la.size(); ++i) {
+    const double a = la[i]["loss"], b = lb[i]["loss"];
+    EXPECT_NEAR(a, b, 1e-4 * std::abs(a)) << "step " << i + 1;
+    loss_gap = std::max(loss_gap, std::abs(a - b) / std::abs(a));
+  }
+  const auto pa = parameters_of(dir + "/one", single), pb = parameters_of(dir + "/two", split);
+  // Adam turns the rounding noise of gradients that are zero but for rounding (a bias just
+  // before LatentNorm, which takes the batch mean away) into whole steps, so single
+  // parameters may differ by a few learning-rate steps; measured against how far training
+  // moved the parameters, the two runs must agree.
+  torch::manual_seed(single["train"]["seed"].get<int64_t>());  // the trainer's start
+  auto start = build_world_model(run_config(single));
+  double diff = 0, moved = 0, worst = 0;
+  std::string where;
+  for (const auto& p : start->named_parameters()) {
+    const auto d = pa[p.key()] - pb[p.key()];
+    diff += d.pow(2).sum().item<double>();
+    moved += (pa[p.key()] - p.value()).pow(2).sum().item<double>();
+    if (d.abs().max().item<double>() > worst) worst = d.abs().max().item<double>(), where = p.key();
+  }
+  const double relative = std::sqrt(diff / moved);
+  EXPECT_LT(relative, 0.1) << "the runs' parameters differ by this fraction of how far training moved them";
+  std::cout << "[ distributed ] 2 ranks x batch 2 vs 1 process x batch 4: losses differ by at most " << loss_gap
+            << " (relative); parameters by " << relative
+            << " of their movement; largest difference " << worst << " (" << where << ")\n";
+  fs::remove_all(dir);
+}
+
+TEST(Distributed, ARankThatDiesEndsTheOthersWithAnError) {
+  const auto dir = fresh_dir("die");
+  save_json(dir + "/cfg.json", tiny_config(100000, 2));
+  const int port = free_port();
+  test::Child r0(train_argv(dir + "/run", dir + "/cfg.json", false), dir + "/rank0.log", rank_env(0, 2, port));
+  test::Child r1(train_argv(dir + "/run", dir + "/cfg.json", false), dir + "/rank1.log", rank_env(1, 2, port));
+  const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(300);
+  while (logged_steps(dir + "/run") < 2 && r0.poll() < 0 && std::chrono::steady_clock::now() < end)
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  ASSERT_GE(logged_steps(dir + "/run"), 2) << r0.output() << r1.output();
+  ::kill(r1.pid(), SIGKILL);
+  r1.wait(10);
+  const auto t0 = std::chrono::steady_clock::now();
+  const int code = r0.wait(60);
+  const double took = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  EXPECT_EQ(code, 1) << r0.output();
+  EXPECT_NE(r0.output().find("a collective with the other ranks failed"), std::string::npos) << r0.output();
+  std::cout << "[ distributed ] rank 0 ended " << took << " s after rank 1 was killed\n";
+  fs::remove_all(dir);
+}
+
+TEST(Distributed, AStoppedTwoRankRunResumesToTheUninterruptedOne) {
+  // SIGTERM reaches one rank; both stop at the same step (they agree each step), rank 0 writes
+  // the checkpoint, and two ranks resumed from it end bit-identical to two that ran through.
+  const auto dir = fresh_dir("resume");
+  const auto cfg = tiny_config(12, 2);
+  save_json(dir + "/cfg.json", cfg);
+  const auto through = train_two_ranks(dir + "/through", dir + "/cfg.json", false, dir + "/through");
+  ASSERT_EQ(through.first, 0);
+  {
+    const int port = free_port();
+    test::Child r0(train_argv(dir + "/stopped", dir + "/cfg.json", false), dir + "/s0.log", rank_env(0, 2, port));
+    test::Child r1(train_argv(dir + "/stopped", dir + "/cfg.json", false), dir + "/s1.log", rank_env(1, 2, port));
+    const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(300);
+    while (logged_steps(dir + "/stopped") < 4 && r0.poll() < 0 && std::chrono::steady_clock::now() < end)
+      std::this_thread::sleep_for(std::chrono::milliseconds(2));
+    ::kill(r1.pid(), SIGTERM);
+    EXPECT_EQ(r1.wait(60), 128 + SIGTERM) << r1.output();
+    EXPECT_EQ(r0.wait(60), 128 + SIGTERM) << r0.output();
+    EXPECT_NE(r0.output().find("stopped by SIGTERM at step"), std::string::npos) << r0.output();
+  }
+  auto model = build_world_model(run_config(cfg));
+  const int64_t at = load_checkpoint(dir + "/stopped/checkpoint.pt", *model, nullptr).step;
+  EXPECT_GE(at, 4);
+  EXPECT_LT(at, 12);
+  const auto resumed = train_two_ranks(dir + "/stopped", dir + "/cfg.json", true, dir + "/resumed");
+  ASSERT_EQ(resumed.first, 0);
+  const auto pa = parameters_of(dir + "/through", cfg), pb = parameters_of(dir + "/stopped", cfg);
+  for (const auto& p : pa) EXPECT_TRUE(torch::equal(p.value(), pb[p.key()])) << p.key();
+  fs::remove_all(dir);
+}
+
+TEST(Distributed, TorchrunLaunchesTheRanks) {
+  const auto found = test::shell("command -v torchrun");
+  if (found.code != 0) GTEST_SKIP() << "torchrun (Debian's python3-torch) is not installed";
+  const auto dir = fresh_dir("torchrun");
+  const auto cfg = tiny_config(4, 2);
+  save_json(dir + "/cfg.json", cfg);
+  // Debian 12's torchrun fails at start under its default output options; --redirects and
+  // --tee with a --log_dir avoid that path (docs/distributed.md).
+  const auto r = test::shell("GLOO_SOCKET_IFNAME=lo torchrun --nnodes 1 --nproc_per_node 2 --master_port " +
+                             std::to_string(free_port()) + " --redirects 2 --tee 2 --log_dir " + dir +
+                             "/logs --no_python " + GCQ_CLI_PATH + " train --threads 1 --run " + dir +
+                             "/run --config " + dir + "/cfg.json --dist-timeout 20");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("data-parallel over 2 ranks"), std::string::npos) << r.out;
+  EXPECT_EQ(logged_steps(dir + "/run"), 4);
+  const auto manual = train_two_ranks(dir + "/manual", dir + "/cfg.json", false, dir + "/manual");
+  ASSERT_EQ(manual.first, 0);
+  const auto pa = parameters_of(dir + "/run", cfg), pb = parameters_of(dir + "/manual", cfg);
+  for (const auto& p : pa) EXPECT_TRUE(torch::equal(p.value(), pb[p.key()])) << p.key();
+  fs::remove_all(dir);
+}
