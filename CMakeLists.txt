@@ -30,6 +30,13 @@ find_package(PkgConfig REQUIRED)
 pkg_check_modules(HDF5 REQUIRED IMPORTED_TARGET hdf5)        # the real 3dshapes.h5 (Debian's serial HDF5)
 pkg_check_modules(MINIZIP REQUIRED IMPORTED_TARGET minizip)  # MPI3D's .npz archives
 
+# The fuzz build (clang): only the loaders and their fuzz targets (fuzz/CMakeLists.txt).
+option(GCQ_FUZZ "Build the libFuzzer targets of the file loaders (clang) instead of gcq" OFF)
+if(GCQ_FUZZ)
+  add_subdirectory(fuzz)
+  return()
+endif()
+
 add_library(gcq
   src/core/common.cpp
   src/core/io.cpp
