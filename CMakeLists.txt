@@ -123,6 +123,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_validity.cpp
     tests/test_quantizers.cpp
     tests/test_factor_files.cpp
+    tests/test_fuzz_regressions.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   # The tests write small HDF5 and .npz files of their own.

@@ -38,20 +38,17 @@ target_link_libraries(gcq_loaders PUBLIC
   Threads::Threads ${BLAS_LIBRARIES} PkgConfig::HDF5 PkgConfig::MINIZIP)
 target_precompile_headers(gcq_loaders PUBLIC ${PROJECT_SOURCE_DIR}/include/gcq/core/pch.h)
 
-# One fuzzing program for every target (fuzz/targets.h), run as fuzz_<target>: links to it.
-add_executable(fuzz_gcq fuzz_main.cpp)
+# One fuzzing program for every target (fuzz/targets.h), run as fuzz_<target>: links to it;
+# as fuzz_seeds it writes the seed corpora (fuzz/seeds.cpp, with the tests' HDF5 and zip
+# writers).
+add_executable(fuzz_gcq fuzz_main.cpp seeds.cpp)
+target_include_directories(fuzz_gcq PRIVATE ${PROJECT_SOURCE_DIR}/tests)
 # The loaders as objects, so that all of them are in before libgcq.a is searched: a symbol
 # of theirs always comes from the instrumented copy.
 target_link_libraries(fuzz_gcq PRIVATE gcq_loaders)
 target_link_options(fuzz_gcq PRIVATE -fsanitize=fuzzer)
 target_precompile_headers(fuzz_gcq REUSE_FROM gcq_loaders)
-foreach(t npy npz png jpeg idx cifar shapes_h5 checkpoint episodes config)
+foreach(t npy npz png jpeg idx cifar shapes_h5 checkpoint episodes config seeds)
   add_custom_command(TARGET fuzz_gcq POST_BUILD
     COMMAND ${CMAKE_COMMAND} -E create_symlink fuzz_gcq ${CMAKE_CURRENT_BINARY_DIR}/fuzz_${t})
 endforeach()
-
-# The seed corpora's writer (fuzz/seeds.cpp), with the tests' HDF5 and zip writers.
-add_executable(fuzz_seeds seeds.cpp)
-target_include_directories(fuzz_seeds PRIVATE ${PROJECT_SOURCE_DIR}/tests)
-target_link_libraries(fuzz_seeds PRIVATE gcq_loaders)
-target_precompile_headers(fuzz_seeds REUSE_FROM gcq_loaders)

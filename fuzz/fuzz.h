@@ -60,6 +60,9 @@ inline std::vector<std::string> split(const std::string& in, const std::string& 
   return parts;
 }
 
+// Writes every target's seed corpus into dir/<target>/ (fuzz/seeds.cpp).
+void write_seeds(const std::string& dir);
+
 // Runs f; gcq::Error is a clean refusal, anything else aborts with what escaped.
 template <class F>
 int expect_clean(F&& f) {

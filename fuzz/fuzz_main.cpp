@@ -1,6 +1,7 @@
 // The fuzzing program: one binary for every target of targets.h, which one told by the name
 // it is run under (fuzz_npy, fuzz_config, ...: links to it) or by GCQ_FUZZ_TARGET. An input
-// may be refused only with gcq::Error; anything else escaping aborts (expect_clean).
+// may be refused only with gcq::Error; anything else escaping aborts (expect_clean). Run as
+// fuzz_seeds DIR, it writes the seed corpora and exits.
 #include <cstdio>
 #include <cstdlib>
 
@@ -15,6 +16,15 @@ extern "C" int LLVMFuzzerInitialize(int* argc, char*** argv) {
   if (name.empty()) {
     name = std::filesystem::path((*argv)[0]).filename().string();
     if (name.rfind("fuzz_", 0) == 0) name = name.substr(5);
+  }
+  if (name == "seeds") {
+    if (*argc != 2) {
+      std::fprintf(stderr, "usage: fuzz_seeds DIR (writes DIR/<target>/ for every fuzz target)\n");
+      std::exit(2);
+    }
+    gcq::setup_threads(1);
+    gcq::fuzz::write_seeds((*argv)[1]);
+    std::exit(0);
   }
   target = gcq::fuzz::find_target(name);
   if (!target) {

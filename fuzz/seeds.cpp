@@ -1,11 +1,13 @@
-// Writes the fuzz targets' seed corpora, small valid files made by gcq's own writers (and, for
+// The fuzz targets' seed corpora: small valid files made by gcq's own writers (and, for
 // JPEG, IDX, CIFAR-10, HDF5 and .npz, which gcq only reads, by libjpeg, zlib and the tests'
-// HDF5 and zip writers): seeds DIR writes DIR/<target>/.
+// HDF5 and zip writers). fuzz_seeds DIR (the fuzzing program under that name) writes
+// DIR/<target>/.
 #include <jpeglib.h>
 #include <zlib.h>
 
 #include <cstdio>
-#include <iostream>
+
+#include "fuzz.h"
 
 #include "factor_files.h"
 #include "gcq/core/checkpoint.h"
@@ -67,13 +69,10 @@ void write_gz(const std::string& path, const std::string& bytes) {
 
 }  // namespace
 
-int main(int argc, char** argv) {
-  if (argc != 2) {
-    std::cerr << "usage: seeds DIR (writes DIR/<target>/ for every fuzz target)\n";
-    return 2;
-  }
-  gcq::setup_threads(1);
-  const fs::path out = argv[1];
+namespace gcq::fuzz {
+
+void write_seeds(const std::string& to) {
+  const fs::path out = to;
   auto dir = [&](const char* target) {
     fs::create_directories(out / target);
     return out / target;
@@ -167,6 +166,6 @@ int main(int argc, char** argv) {
   write_file_bytes((config / "flags").string(),
                    std::string("{\"train\": {\"steps\": 3}}") + '\0' + "train.steps 4\ndata.name episodes\ncann.n 16");
   write_file_bytes((config / "defaults").string(), gcq::schema().defaults().dump());
-  std::cout << "seeds: wrote " << out.string() << "/{npy,npz,png,jpeg,idx,cifar,shapes_h5,checkpoint,episodes,config}\n";
-  return 0;
 }
+
+}  // namespace gcq::fuzz

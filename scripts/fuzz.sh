@@ -38,9 +38,10 @@ cmake --build "$fuzz_build"
 
 mkdir -p "$out/logs"
 rm -rf "$out/seeds"
-"$fuzz_build/fuzz/fuzz_seeds" "$out/seeds" >/dev/null
+"$fuzz_build/fuzz/fuzz_seeds" "$out/seeds"
 export GCQ_THREADS=1
 export ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1}
+export LSAN_OPTIONS=${LSAN_OPTIONS:-suppressions=$PWD/fuzz/lsan.supp}
 export UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1:halt_on_error=1}
 
 status=0
@@ -52,7 +53,9 @@ for t in $targets; do
   before=$(find "$out/artifacts/$t" -type f | wc -l)
   start=$(date +%s.%N)
   rc=0
-  "$fuzz_build/fuzz/fuzz_$t" -max_total_time="$seconds" -rss_limit_mb=2048 -timeout=10 -print_final_stats=1 \
+  # Full unwinding for the targets whose libraries' leaks fuzz/lsan.supp names (slower).
+  case "$t" in checkpoint|shapes_h5) unwind=fast_unwind_on_malloc=0 ;; *) unwind=fast_unwind_on_malloc=1 ;; esac
+  ASAN_OPTIONS="$ASAN_OPTIONS:$unwind" "$fuzz_build/fuzz/fuzz_$t" -max_total_time="$seconds" -rss_limit_mb=2048 -timeout=10 -print_final_stats=1 \
     -artifact_prefix="$out/artifacts/$t/" "${dirs[@]}" >"$out/logs/$t.log" 2>&1 || rc=$?
   end=$(date +%s.%N)
   execs=$(awk '/stat::number_of_executed_units/ {print $2}' "$out/logs/$t.log" | tail -1)

@@ -9,6 +9,7 @@
 #include <iostream>
 
 #include "gcq/core/common.h"
+#include "gcq/core/io.h"
 
 namespace gcq {
 
@@ -29,10 +30,14 @@ torch::serialize::InputArchive open_archive(const std::string& path) {
   const char* op = "gcq::load_checkpoint";
   GCQ_CHECK(std::ifstream(path).good(), op, path << ": cannot open the checkpoint");
   torch::serialize::InputArchive archive;
+  // LibTorch's reader throws c10::Error, and for some damaged archives std::out_of_range
+  // (std::unordered_map::at in the unpickler) and the like.
   try {
     archive.load_from(path);
   } catch (const c10::Error& e) {
     fail(op, path + ": not a gcq checkpoint, or truncated/corrupt (" + std::string(e.what_without_backtrace()).substr(0, 200) + ")");
+  } catch (const std::exception& e) {
+    fail(op, path + ": not a gcq checkpoint, or truncated/corrupt (" + first_line(e.what()) + ")");
   }
   return archive;
 }
@@ -40,7 +45,31 @@ torch::serialize::InputArchive open_archive(const std::string& path) {
 std::string read_string(torch::serialize::InputArchive& archive, const std::string& key, const std::string& path) {
   torch::Tensor t;
   GCQ_CHECK(archive.try_read(key, t), "gcq::load_checkpoint", path << ": missing '" << key << "': not a gcq checkpoint");
+  GCQ_CHECK(t.scalar_type() == torch::kUInt8 && t.dim() == 1, "gcq::load_checkpoint",
+            path << ": '" << key << "' is " << dtype_str(t.scalar_type()) << " " << shape_str(t.sizes())
+                 << ", expected uint8 text: not a gcq checkpoint");
   return tensor_string(t);
+}
+
+nlohmann::json read_json(torch::serialize::InputArchive& archive, const std::string& key, const std::string& path) {
+  return parse_json(read_string(archive, key, path), path + ": '" + key + "'", "gcq::load_checkpoint");
+}
+
+// LibTorch's errors past the archive's opening (an entry of another kind than gcq wrote, an
+// optimizer state that does not fit; c10::Error or a standard exception) become one gcq
+// error naming the file.
+template <class F>
+auto torch_guarded(const std::string& path, F&& f) -> decltype(f()) {
+  try {
+    return f();
+  } catch (const Error&) {
+    throw;
+  } catch (const c10::Error& e) {
+    fail("gcq::load_checkpoint", path + ": a damaged checkpoint, or not gcq's (LibTorch: " +
+                                     first_line(e.what_without_backtrace()) + ")");
+  } catch (const std::exception& e) {
+    fail("gcq::load_checkpoint", path + ": a damaged checkpoint, or not gcq's (" + first_line(e.what()) + ")");
+  }
 }
 
 }  // namespace
@@ -70,17 +99,15 @@ void save_checkpoint(const std::string& path, torch::nn::Module& model, torch::o
   });
 }
 
-nlohmann::json checkpoint_config(const std::string& path) {
-  auto archive = open_archive(path);
-  return nlohmann::json::parse(read_string(archive, "gcq.config", path));
-}
+namespace {
 
-CheckpointState load_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer) {
+CheckpointState load_checkpoint_unguarded(const std::string& path, torch::nn::Module& model,
+                                          torch::optim::Optimizer* optimizer) {
   const char* op = "gcq::load_checkpoint";
   auto archive = open_archive(path);
   CheckpointState state;
-  state.config = nlohmann::json::parse(read_string(archive, "gcq.config", path));
-  state.extra = nlohmann::json::parse(read_string(archive, "gcq.extra", path));
+  state.config = read_json(archive, "gcq.config", path);
+  state.extra = read_json(archive, "gcq.extra", path);
   torch::Tensor step, rng;
   GCQ_CHECK(archive.try_read("gcq.step", step) && archive.try_read("gcq.rng", rng), op, path << ": missing step or RNG state");
   state.step = step.item<int64_t>();
@@ -106,6 +133,17 @@ CheckpointState load_checkpoint(const std::string& path, torch::nn::Module& mode
   auto gen = at::detail::getDefaultCPUGenerator();
   gen.set_state(rng);
   return state;
+}
+
+}  // namespace
+
+nlohmann::json checkpoint_config(const std::string& path) {
+  auto archive = open_archive(path);
+  return torch_guarded(path, [&] { return read_json(archive, "gcq.config", path); });
+}
+
+CheckpointState load_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer) {
+  return torch_guarded(path, [&] { return load_checkpoint_unguarded(path, model, optimizer); });
 }
 
 std::vector<std::string> config_differences(const nlohmann::json& a, const nlohmann::json& b,

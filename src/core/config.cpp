@@ -5,6 +5,7 @@
 #include <limits>
 
 #include "gcq/core/common.h"
+#include "gcq/core/io.h"
 
 namespace gcq {
 
@@ -106,10 +107,21 @@ void Schema::apply(Json& base, const std::vector<std::pair<std::string, std::str
   for (const auto& [key, text] : overrides) {
     const OptionSpec* o = find(key);
     GCQ_CHECK(o, "gcq::config", source << ": unknown option '" << key << "'");
+    GCQ_CHECK(json_depth(text) <= kMaxJsonDepth, "gcq::config",
+              source << ": --" << key << ": JSON nested " << json_depth(text) << " levels deep, expected at most "
+                     << kMaxJsonDepth);
     Json v = Json::parse(text, nullptr, /*allow_exceptions=*/false);
     if (v.is_discarded()) v = text;
     // Strings that look like numbers stay strings where the option is a string.
     if (o->value.is_string() && !v.is_string()) v = text;
+    // A config is saved as JSON, which holds text only as UTF-8.
+    if (v.is_string()) {
+      try {
+        (void)v.dump();
+      } catch (const Json::type_error&) {
+        fail("gcq::config", source + ": --" + key + " must be UTF-8 text, got bytes that are not");
+      }
+    }
     const std::string bad = o->check ? o->check(v) : "";
     GCQ_CHECK(bad.empty(), "gcq::config", source << ": --" << key << " must be " << bad << ", got '" << text << "'");
     *slot(base, key) = v;

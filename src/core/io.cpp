@@ -156,6 +156,12 @@ torch::Tensor load_npy(const std::string& path) {
         return static_cast<int64_t>(f.gcount());
       },
       path, op);
+  std::error_code ec;
+  const auto file_bytes = static_cast<int64_t>(std::filesystem::file_size(path, ec));
+  GCQ_CHECK(!ec && file_bytes - header.data_offset >= header.data_bytes, op,
+            path << ": truncated data: shape " << shape_str(header.shape) << " of " << header.descr << " needs "
+                 << header.data_bytes << " bytes, the file has " << (ec ? 0 : file_bytes - header.data_offset)
+                 << " after its header");
   auto t = torch::empty(header.shape, torch::TensorOptions().dtype(header.dtype));
   const auto bytes = static_cast<std::streamsize>(header.data_bytes);
   f.read(static_cast<char*>(t.data_ptr()), bytes);
@@ -253,19 +259,35 @@ torch::Tensor load_png(const std::string& path) {
   }
   // Quiet: warnings (an sRGB profile libpng dislikes, say) are not the user's concern, and
   // an error jumps back to the one-line error below.
+  char message[128] = "";
   png_structp png = png_create_read_struct(
-      PNG_LIBPNG_VER_STRING, nullptr, [](png_structp p, png_const_charp) { png_longjmp(p, 1); },
+      PNG_LIBPNG_VER_STRING, message,
+      [](png_structp p, png_const_charp msg) {
+        std::snprintf(static_cast<char*>(png_get_error_ptr(p)), 128, "%s", msg);
+        png_longjmp(p, 1);
+      },
       [](png_structp, png_const_charp) {});
   png_infop info = png ? png_create_info_struct(png) : nullptr;
+  // Objects with destructors are made before setjmp: libpng's longjmp skips the destructors
+  // of those made after it (a leak, and undefined behaviour).
   torch::Tensor out;
+  std::vector<png_bytep> rows;
   if (!png || !info || setjmp(png_jmpbuf(png))) {
     png_destroy_read_struct(&png, &info, nullptr);
     std::fclose(fp);
-    fail(op, path + ": corrupt or truncated PNG");
+    fail(op, path + ": corrupt or truncated PNG" + (message[0] ? std::string(" (libpng: ") + message + ")" : ""));
   }
   png_init_io(png, fp);
   png_set_sig_bytes(png, 8);
+  png_set_user_limits(png, kMaxImageSide, kMaxImageSide);  // libpng refuses a larger header itself
   png_read_info(png, info);
+  const int64_t ih = png_get_image_height(png, info), iw = png_get_image_width(png, info);
+  if (ih * iw > kMaxImagePixels) {
+    png_destroy_read_struct(&png, &info, nullptr);
+    std::fclose(fp);
+    fail(op, path + ": " + std::to_string(iw) + " x " + std::to_string(ih) + " pixels, more than the " +
+                 std::to_string(kMaxImagePixels) + " an image may have");
+  }
   png_set_strip_16(png);
   png_set_packing(png);
   png_set_palette_to_rgb(png);
@@ -277,7 +299,7 @@ torch::Tensor load_png(const std::string& path) {
   const int w = static_cast<int>(png_get_image_width(png, info));
   const int c = png_get_channels(png, info);
   out = torch::empty({h, w, c}, torch::kUInt8);
-  std::vector<png_bytep> rows(h);
+  rows.assign(static_cast<size_t>(h), nullptr);
   for (int y = 0; y < h; ++y) rows[y] = out.data_ptr<uint8_t>() + static_cast<size_t>(y) * w * c;
   png_read_image(png, rows.data());
   png_destroy_read_struct(&png, &info, nullptr);
@@ -330,6 +352,13 @@ torch::Tensor load_jpeg(const std::string& path) {
     jpeg_destroy_decompress(&cinfo);
     std::fclose(fp);
     fail(op, path + ": a CMYK JPEG; expected RGB or greyscale");
+  }
+  const int64_t ih = cinfo.image_height, iw = cinfo.image_width;
+  if (ih * iw > kMaxImagePixels) {
+    jpeg_destroy_decompress(&cinfo);
+    std::fclose(fp);
+    fail(op, path + ": " + std::to_string(iw) + " x " + std::to_string(ih) + " pixels, more than the " +
+                 std::to_string(kMaxImagePixels) + " an image may have");
   }
   cinfo.out_color_space = cinfo.num_components == 1 ? JCS_GRAYSCALE : JCS_RGB;
   jpeg_start_decompress(&cinfo);
@@ -402,14 +431,41 @@ torch::Tensor tile(const std::vector<torch::Tensor>& images, int64_t cols, int64
 
 // ---------------------------------------------------------------------------- json
 
-nlohmann::json load_json(const std::string& path) {
-  std::ifstream f(path);
-  GCQ_CHECK(f.good(), "gcq::load_json", path << ": cannot open the file");
-  try {
-    return nlohmann::json::parse(f);
-  } catch (const nlohmann::json::parse_error& e) {
-    fail("gcq::load_json", path + ": not valid JSON: " + e.what());
+int json_depth(const std::string& text) {
+  int depth = 0, deepest = 0;
+  bool in_string = false, escaped = false;
+  for (const char c : text) {
+    if (in_string) {
+      if (escaped) escaped = false;
+      else if (c == '\\') escaped = true;
+      else if (c == '"') in_string = false;
+    } else if (c == '"') {
+      in_string = true;
+    } else if (c == '[' || c == '{') {
+      deepest = std::max(deepest, ++depth);
+    } else if (c == ']' || c == '}') {
+      --depth;
+    }
   }
+  return deepest;
+}
+
+nlohmann::json parse_json(const std::string& text, const std::string& where, const char* op) {
+  const int depth = json_depth(text);
+  GCQ_CHECK(depth <= kMaxJsonDepth, op,
+            where << ": JSON nested " << depth << " levels deep, expected at most " << kMaxJsonDepth);
+  try {
+    return nlohmann::json::parse(text);
+  } catch (const nlohmann::json::exception& e) {  // parse_error, and out_of_range for numbers past double's range
+    fail(op, where + ": not valid JSON: " + e.what());
+  }
+}
+
+nlohmann::json load_json(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  GCQ_CHECK(f.good(), "gcq::load_json", path << ": cannot open the file");
+  const std::string text(std::istreambuf_iterator<char>(f), {});
+  return parse_json(text, path);
 }
 
 void save_json(const std::string& path, const nlohmann::json& j) {

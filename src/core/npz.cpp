@@ -98,15 +98,17 @@ NpzArray::NpzArray(const std::string& path, const std::string& name, const char*
     GCQ_CHECK(info.uncompressed_size / 1032 <= info.compressed_size + 1024, op,
               where_ << ": claims " << info.uncompressed_size << " bytes inflated from " << info.compressed_size
                      << ": a damaged central directory");
-    data_.resize(static_cast<size_t>(size));
+    // The buffer grows with what inflates, not with what the directory claims.
     int64_t got = 0;
     while (got < size) {
-      const unsigned chunk = static_cast<unsigned>(std::min<int64_t>(size - got, 1 << 30));
+      const unsigned chunk = static_cast<unsigned>(std::min<int64_t>(size - got, 1 << 26));
+      data_.resize(static_cast<size_t>(got + chunk));
       const int r = unzReadCurrentFile(zip.file, data_.data() + got, chunk);
       GCQ_CHECK(r >= 0, op, where_ << ": damaged compressed data (inflating failed after " << got << " bytes)");
       if (r == 0) break;
       got += r;
     }
+    data_.resize(static_cast<size_t>(got));
     GCQ_CHECK(got == size, op,
               where_ << ": truncated compressed data: inflated " << got << " of " << size << " bytes");
     GCQ_CHECK(unzCloseCurrentFile(zip.file) == UNZ_OK, op,

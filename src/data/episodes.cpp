@@ -116,7 +116,7 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
   GCQ_CHECK(file_exists(meta_path), op,
             meta_path << ": missing; " << dir << " is not an episode folder (docs/datasets.md), or its save was interrupted");
   const auto meta = load_json(meta_path);
-  GCQ_CHECK(meta.is_object() && meta.value("format", "") == kFormat, op,
+  GCQ_CHECK(meta.is_object() && meta.contains("format") && meta["format"] == kFormat, op,
             meta_path << ": not an episode folder's description (expected \"format\": \"" << kFormat << "\")");
   GCQ_CHECK(meta.contains("version") && meta["version"] == kVersion, op,
             meta_path << ": format version " << (meta.contains("version") ? meta["version"].dump() : "missing")
@@ -131,7 +131,10 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
   };
   const int64_t E = count("episodes", 1), L = count("frames", 2), H = count("image", 8);
   EpisodeFolder f;
-  f.name = meta.value("name", "");
+  if (meta.contains("name")) {
+    GCQ_CHECK(meta["name"].is_string(), op, meta_path << ": 'name' must be a string, got " << meta["name"].dump());
+    f.name = meta["name"].get<std::string>();
+  }
   f.actions = strings(meta["actions"], meta_path + ": 'actions'");
   GCQ_CHECK(meta["moves"].is_array(), op, meta_path << ": 'moves' must be a list of move lists, got " << meta["moves"].dump());
   for (size_t a = 0; a < meta["moves"].size(); ++a)
@@ -158,7 +161,9 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
     ep.frames = array("frames.npy", true);
     check_array(op, dir + "/frames.npy", ep.frames, torch::kUInt8, {E, L, H, H, 3}, why_p);
   } else {
-    ep.frames = torch::empty({E, L, H, H, 3}, torch::kUInt8);
+    // Frames are read before the array that holds them is made: meta.json's counts alone
+    // allocate nothing.
+    std::vector<torch::Tensor> frames;
     for (int64_t e = 0; e < E; ++e)
       for (int64_t t = 0; t < L; ++t) {
         const auto path = frame_file(dir, e, t, files.get<std::string>());
@@ -168,8 +173,9 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
         GCQ_CHECK(img.size(0) == H && img.size(1) == H, op,
                   path << ": " << img.size(1) << "x" << img.size(0) << " pixels, expected " << H << "x" << H << " "
                        << why_p);
-        ep.frames[e][t] = to_rgb8(img);
+        frames.push_back(to_rgb8(img));
       }
+    ep.frames = torch::stack(frames).view({E, L, H, H, 3});
   }
   ep.actions = array("actions.npy", true);
   check_array(op, dir + "/actions.npy", ep.actions, torch::kInt64, {E, L - 1}, why_p);

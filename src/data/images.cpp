@@ -77,6 +77,19 @@ torch::Tensor load_idx(const std::string& path, int64_t limit) {
               path << ": IDX dimension " << d << " is " << shape.back() << ", expected 1.." << (d ? 65536 : 1 << 30));
   }
   if (limit > 0) shape[0] = std::min(shape[0], limit);
+  // What the header claims must fit the file: its bytes as they are, or, gzip-compressed,
+  // deflate's best ratio (1032:1) of them.
+  int64_t claimed = 1;
+  for (const int64_t d : shape) claimed = claimed > (int64_t{1} << 40) / d ? int64_t{1} << 41 : claimed * d;
+  std::error_code ec;
+  const auto file_bytes = static_cast<int64_t>(std::filesystem::file_size(path, ec));
+  const bool gzipped = gzdirect(gz.f) == 0;
+  const int64_t most = gzipped ? 1032 * file_bytes : file_bytes - (4 + 4 * dims);
+  GCQ_CHECK(claimed <= kMaxIdxBytes && claimed <= most, op,
+            path << ": IDX dimensions " << shape_str(shape) << " claim " << claimed << " bytes, more than "
+                 << (claimed > kMaxIdxBytes ? "the " + std::to_string(kMaxIdxBytes) + " an IDX file may hold"
+                                            : std::string("the ") + (gzipped ? "gzip-compressed " : "") + "file's " +
+                                                  std::to_string(file_bytes) + " bytes can hold"));
   auto out = torch::empty(shape, torch::kUInt8);
   gz.read(out.data_ptr<uint8_t>(), out.numel(), "data", 4 + 4 * dims, op);
   return out;
@@ -134,6 +147,9 @@ ImageSet load_cifar10(const std::string& dir, bool test, int64_t limit) {
               f << ": " << bytes << " bytes, expected a whole number of " << kRecord
                 << "-byte records (a label byte and 3 x 32 x 32 pixel bytes; 10000 records a batch)");
     int64_t n = bytes / kRecord;
+    GCQ_CHECK(n <= kMaxCifarRecords, op,
+              f << ": " << n << " records, more than the " << kMaxCifarRecords
+                << " a batch may hold (CIFAR-10's batches hold 10000)");
     if (limit > 0) n = std::min(n, limit - total);
     std::vector<uint8_t> buf(static_cast<size_t>(n * kRecord));
     std::ifstream in(f, std::ios::binary);

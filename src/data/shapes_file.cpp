@@ -186,6 +186,15 @@ ShapesFile open_uncached(const std::string& path, int64_t S) {
             kOp,
             path << ": member 'labels' is " << labels.type_name << " " << labels.dims_str() << ", expected float64 ("
                  << N << ", " << kShapeFactors << "): one row of factor values per image");
+  // The members' shapes must fit the file, stored or deflated (HDF5's usual filter; its best
+  // ratio is 1032:1): a damaged header allocates nothing for bytes the file cannot hold.
+  struct stat st;
+  GCQ_CHECK(::stat(path.c_str(), &st) == 0, kOp, path << ": cannot read the file's size");
+  const int64_t claimed = N * H * H * 3 + N * kShapeFactors * 8;
+  GCQ_CHECK(claimed / 1032 <= static_cast<int64_t>(st.st_size), kOp,
+            path << ": members 'images' " << images.dims_str() << " and 'labels' " << labels.dims_str() << " claim "
+                 << claimed << " bytes, more than 1032 times the file's " << st.st_size
+                 << " (the most deflate compresses): a damaged file");
   std::vector<double> rows(static_cast<size_t>(N * kShapeFactors));
   GCQ_CHECK(H5Dread(labels.set.get(), H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, rows.data()) >= 0, kOp,
             path << ": member 'labels': reading failed (HDF5: " << h5_message() << "); the file is damaged");

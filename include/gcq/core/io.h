@@ -15,7 +15,8 @@
 namespace gcq {
 
 // .npy, format versions 1-3, little-endian, C order. Loads float32/64, int8/16/32/64,
-// uint8 and bool; saves any of those. Errors name the file and what was found.
+// uint8 and bool; saves any of those. Errors name the file and what was found; a header
+// whose shape needs more bytes than the file holds is refused before allocating.
 torch::Tensor load_npy(const std::string& path);
 // A .npy header: the array's dtype and shape, and where its data starts.
 struct NpyHeader {
@@ -41,6 +42,12 @@ std::string npy_dtype_name(torch::ScalarType t);
 void check_array(const char* op, const std::string& name, const torch::Tensor& t, torch::ScalarType dtype,
                  const std::vector<int64_t>& shape, const std::string& why);
 
+// The largest image load_png and load_jpeg decode: 2^26 pixels (8192 x 8192), and at most
+// 65536 pixels a side; a file whose header claims more is refused before anything is
+// allocated for it.
+inline constexpr int64_t kMaxImagePixels = int64_t{1} << 26;
+inline constexpr int64_t kMaxImageSide = 65536;
+
 // PNG. save_png takes (H, W), (H, W, 3) or (H, W, 4), uint8, or float in [0, 1] (clamped).
 void save_png(const std::string& path, const torch::Tensor& image);
 torch::Tensor load_png(const std::string& path);  // uint8 (H, W, C), C in {1, 3, 4}
@@ -57,6 +64,15 @@ torch::Tensor upscale(const torch::Tensor& image, int64_t factor);          // n
 torch::Tensor tile(const std::vector<torch::Tensor>& images, int64_t cols, int64_t pad = 2,
                    uint8_t background = 255);
 
+// JSON nested deeper than kMaxJsonDepth (arrays and objects) is refused when read: nlohmann
+// parses and destroys iteratively, but copies, compares and dumps recursively, and 100000
+// levels overflow the stack.
+inline constexpr int kMaxJsonDepth = 256;
+// The deepest nesting of arrays and objects in JSON text (brackets in strings not counted).
+int json_depth(const std::string& text);
+// Parses JSON text named `where` in errors (from op): not valid JSON (with nlohmann's
+// message), or nested deeper than kMaxJsonDepth.
+nlohmann::json parse_json(const std::string& text, const std::string& where, const char* op = "gcq::load_json");
 nlohmann::json load_json(const std::string& path);
 void save_json(const std::string& path, const nlohmann::json& j);
 

@@ -18,7 +18,10 @@ namespace gcq {
 
 // An IDX file (gzip-compressed or raw) of unsigned bytes: uint8 with the file's dimensions
 // (1 to 4); limit > 0 reads only the first `limit` items. Errors name the file and the
-// header field or the byte count expected and found.
+// header field or the byte count expected and found. Dimensions that claim more than
+// kMaxIdxBytes, or more than the file can hold (its size; gzip-compressed, 1032 times it),
+// are refused before allocating.
+inline constexpr int64_t kMaxIdxBytes = int64_t{1} << 34;
 torch::Tensor load_idx(const std::string& path, int64_t limit = 0);
 
 struct FashionMnist {
@@ -40,6 +43,8 @@ struct ImageSet {
 // CIFAR-10's binary version: data_batch_1.bin .. data_batch_5.bin (training) or
 // test_batch.bin (test) in dir (or its cifar-10-batches-bin folder), records of a label byte
 // and 3072 pixel bytes (3 x 32 x 32, channel-major); limit > 0: the first `limit` images.
+// A batch of more than kMaxCifarRecords records (3 GiB) is refused before it is read.
+inline constexpr int64_t kMaxCifarRecords = int64_t{1} << 20;
 ImageSet load_cifar10(const std::string& dir, bool test, int64_t limit = 0);
 
 // An image folder: class folders of PNG/JPEG images (ImageNet style), optionally under
