@@ -273,6 +273,19 @@ TEST(FuzzRegressions, ForeignErrorsBecomeGcqErrors) {
     a.write("gcq.step", torch::zeros({3}, torch::kInt64));
     a.save_to(dir + "/bad_step.pt");
   }
+  // One damaged byte (LibTorch reads no CRC; a damaged pickle can make it allocate
+  // gigabytes: fuzz_checkpoint's oom input).
+  {
+    torch::nn::Linear model(2, 3);
+    CheckpointState state;
+    state.config = {{"marker", "abcdefgh"}};
+    save_checkpoint(dir + "/flipped.pt", *model, nullptr, state);
+    auto bytes = read_bytes(dir + "/flipped.pt");
+    bytes[bytes.find("abcdefgh") + 3] = 'X';
+    write_bytes(dir + "/flipped.pt", bytes);
+    const auto msg = error_of([&] { checkpoint_config(dir + "/flipped.pt"); });
+    EXPECT_TRUE(has(msg, "flipped.pt: a damaged checkpoint: member") && has(msg, "its CRC does not match")) << msg;
+  }
   torch::nn::Linear model(2, 3);
   const auto step = error_of([&] { load_checkpoint(dir + "/bad_step.pt", *model, nullptr); });
   EXPECT_TRUE(has(step, "bad_step.pt: a damaged checkpoint, or not gcq's (LibTorch:")) << step;
