@@ -12,6 +12,7 @@
 #include <fstream>
 
 #include "../fuzz/targets.h"
+#include "factor_files.h"
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/io.h"
 #include "gcq/data/episodes.h"
@@ -118,6 +119,17 @@ TEST(Limits, NpyShapeBeyondTheFileIsRefusedBeforeAllocating) {
   fs::remove_all(dir);
 }
 
+TEST(Limits, NpzMemberShapeBeyondTheArchiveIsRefused) {
+  const auto dir = temp_dir("limits_npz");
+  for (const bool deflated : {false, true}) {
+    const auto path = dir + (deflated ? "/deflated.npz" : "/stored.npz");
+    test::write_zip(path, {{"images.npy", test::npy_bytes("|u1", {int64_t{1} << 40}, "0123456789")}}, deflated);
+    const auto msg = error_of([&] { NpzArray(path, "images"); });
+    EXPECT_TRUE(has(msg, "member 'images.npy': truncated data: the .npy header says (1099511627776) uint8")) << msg;
+  }
+  fs::remove_all(dir);
+}
+
 TEST(Limits, IdxDimensionsBeyondTheFileAreRefused) {
   const auto dir = temp_dir("limits_idx");
   // Raw: (2^30, 65536, 65536) claims 2^62 bytes from a 16-byte file.
@@ -190,7 +202,8 @@ TEST(Limits, PngDimensionsAreCappedBeforeDecoding) {
   EXPECT_TRUE(has(msg, "huge.png: 60000 x 60000 pixels, more than the 67108864 an image may have")) << msg;
   write_bytes(dir + "/wide.png", png_header(100000, 1));
   msg = error_of([&] { load_image(dir + "/wide.png"); });
-  EXPECT_TRUE(has(msg, "wide.png: corrupt or truncated PNG (libpng: Image width exceeds user limit")) << msg;
+  // Past 65536 a side libpng's own user limit refuses the header.
+  EXPECT_TRUE(has(msg, "wide.png: corrupt or truncated PNG (libpng: Invalid IHDR data)")) << msg;
   fs::remove_all(dir);
 }
 
@@ -218,9 +231,11 @@ TEST(FuzzRegressions, DamagedPngLeaksNothing) {
   const auto dir = temp_dir("png_leak");
   write_bytes(dir + "/cut.png", png_header(1, 60000));  // its image data ends at once
   EXPECT_TRUE(has(error_of([&] { load_png(dir + "/cut.png"); }), "corrupt or truncated PNG"));
-  const auto before = mallinfo2().uordblks;
+  // Bytes in use, from the heap and from mmap (where blocks this large go).
+  auto in_use = [] { return mallinfo2().uordblks + mallinfo2().hblkhd; };
+  const auto before = in_use();
   for (int i = 0; i < 100; ++i) error_of([&] { load_png(dir + "/cut.png"); });
-  const auto after = mallinfo2().uordblks;
+  const auto after = in_use();
   EXPECT_LT(after, before + (size_t{4} << 20)) << "100 failed loads kept " << (after - before) << " bytes";
   fs::remove_all(dir);
 }
