@@ -34,6 +34,12 @@ extern "C" int LLVMFuzzerInitialize(int* argc, char*** argv) {
     std::exit(2);
   }
   gcq::setup_threads(1);
+  // The scratch folder goes at exit; made first, so that its name outlives the handler.
+  gcq::fuzz::scratch_dir();
+  std::atexit([] {
+    std::error_code ec;
+    std::filesystem::remove_all(gcq::fuzz::scratch_dir(), ec);
+  });
   return 0;
 }
 

@@ -7,6 +7,7 @@
 # hang, abort, leak or out-of-memory keeps its input in build-fuzz/out/artifacts/<target>/
 # and makes the exit status nonzero.
 #   scripts/fuzz.sh [SECONDS]      GCQ_FUZZ_TARGETS="npy png" scripts/fuzz.sh 10: some targets
+#   GCQ_FUZZ_BASE=path/libgcq.a scripts/fuzz.sh: over that archive, without building build/
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-60}
@@ -28,12 +29,18 @@ if [ ${#missing[@]} -gt 0 ]; then
   "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}"
 fi
 
-if [ ! -f "$build/build.ninja" ]; then
-  cmake -S . -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
+# The rest of gcq comes from the normal build's libgcq.a (fuzz/CMakeLists.txt), or from the
+# archive GCQ_FUZZ_BASE names (used as it is).
+base=${GCQ_FUZZ_BASE:-}
+if [ -z "$base" ]; then
+  if [ ! -f "$build/build.ninja" ]; then
+    cmake -S . -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
+  fi
+  cmake --build "$build" --target gcq
+  base=$PWD/$build/libgcq.a
 fi
-cmake --build "$build" --target gcq
 cmake -S . -B "$fuzz_build" -G Ninja -DCMAKE_BUILD_TYPE=Release -DCMAKE_CXX_COMPILER=clang++ -DGCQ_FUZZ=ON \
-  -DGCQ_FUZZ_BASE="$PWD/$build/libgcq.a" >/dev/null
+  -DGCQ_FUZZ_BASE="$base" >/dev/null
 cmake --build "$fuzz_build"
 
 mkdir -p "$out/logs"
