@@ -139,7 +139,8 @@ TEST(Limits, IdxDimensionsBeyondTheFileAreRefused) {
   // Raw, 1000 bytes claimed, 10 there.
   write_bytes(dir + "/short.idx", std::string("\x00\x00\x08\x01", 4) + be32(1000) + "0123456789");
   msg = error_of([&] { load_idx(dir + "/short.idx"); });
-  EXPECT_TRUE(has(msg, "claim 1000 bytes, more than the file's 18 bytes can hold")) << msg;
+  EXPECT_TRUE(has(msg, "short.idx: truncated or damaged at byte 18: IDX dimensions (1000) claim 1000 bytes of data from "
+                       "byte 8, the file has 10")) << msg;
   // gzip-compressed: 10^9 bytes claimed from a file of some 40 bytes (more than 1032:1).
   const std::string body = std::string("\x00\x00\x08\x01", 4) + be32(1000000000) + "0123456789";
   gzFile gz = gzopen((dir + "/big.idx.gz").c_str(), "wb");
@@ -299,7 +300,7 @@ TEST(FuzzRegressions, ForeignErrorsBecomeGcqErrors) {
     bytes[bytes.find("abcdefgh") + 3] = 'X';
     write_bytes(dir + "/flipped.pt", bytes);
     const auto msg = error_of([&] { checkpoint_config(dir + "/flipped.pt"); });
-    EXPECT_TRUE(has(msg, "flipped.pt: a damaged checkpoint: member") && has(msg, "its CRC does not match")) << msg;
+    EXPECT_TRUE(has(msg, "flipped.pt: a corrupt checkpoint: member") && has(msg, "its CRC does not match")) << msg;
   }
   torch::nn::Linear model(2, 3);
   const auto step = error_of([&] { load_checkpoint(dir + "/bad_step.pt", *model, nullptr); });

@@ -32,7 +32,8 @@ std::string tensor_string(const torch::Tensor& t) {
 // first (minizip), so that a damaged file is refused before LibTorch reads it.
 void check_crcs(const std::string& path, const char* op) {
   unzFile zip = unzOpen64(path.c_str());
-  GCQ_CHECK(zip, op, path << ": not a gcq checkpoint (not a zip archive, or truncated: no central directory at its end)");
+  GCQ_CHECK(zip, op,
+            path << ": not a gcq checkpoint, or truncated/corrupt (not a zip archive: no central directory at its end)");
   std::vector<char> buf(1 << 16);
   std::string bad;
   int rc = unzGoToFirstFile(zip);
@@ -49,8 +50,8 @@ void check_crcs(const std::string& path, const char* op) {
     if (r != UNZ_OK) bad = std::string(name) + (r == UNZ_CRCERROR ? ": its CRC does not match" : ": unreadable");
   }
   unzClose(zip);
-  GCQ_CHECK(bad.empty(), op, path << ": a damaged checkpoint: member " << bad);
-  GCQ_CHECK(rc == UNZ_END_OF_LIST_OF_FILE, op, path << ": a damaged checkpoint (its zip directory cannot be read)");
+  GCQ_CHECK(bad.empty(), op, path << ": a corrupt checkpoint: member " << bad);
+  GCQ_CHECK(rc == UNZ_END_OF_LIST_OF_FILE, op, path << ": a corrupt checkpoint (its zip directory cannot be read)");
 }
 
 torch::serialize::InputArchive open_archive(const std::string& path) {

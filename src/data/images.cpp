@@ -85,11 +85,16 @@ torch::Tensor load_idx(const std::string& path, int64_t limit) {
   const auto file_bytes = static_cast<int64_t>(std::filesystem::file_size(path, ec));
   const bool gzipped = gzdirect(gz.f) == 0;
   const int64_t most = gzipped ? 1032 * file_bytes : file_bytes - (4 + 4 * dims);
-  GCQ_CHECK(claimed <= kMaxIdxBytes && claimed <= most, op,
-            path << ": IDX dimensions " << shape_str(shape) << " claim " << claimed << " bytes, more than "
-                 << (claimed > kMaxIdxBytes ? "the " + std::to_string(kMaxIdxBytes) + " an IDX file may hold"
-                                            : std::string("the ") + (gzipped ? "gzip-compressed " : "") + "file's " +
-                                                  std::to_string(file_bytes) + " bytes can hold"));
+  GCQ_CHECK(claimed <= kMaxIdxBytes, op,
+            path << ": IDX dimensions " << shape_str(shape) << " claim " << claimed << " bytes, more than the "
+                 << kMaxIdxBytes << " an IDX file may hold");
+  GCQ_CHECK(gzipped || claimed <= most, op,
+            path << ": truncated or damaged at byte " << file_bytes << ": IDX dimensions " << shape_str(shape)
+                 << " claim " << claimed << " bytes of data from byte " << 4 + 4 * dims << ", the file has "
+                 << std::max<int64_t>(most, 0));
+  GCQ_CHECK(!gzipped || claimed <= most, op,
+            path << ": IDX dimensions " << shape_str(shape) << " claim " << claimed
+                 << " bytes, more than the gzip-compressed file's " << file_bytes << " bytes can hold");
   auto out = torch::empty(shape, torch::kUInt8);
   gz.read(out.data_ptr<uint8_t>(), out.numel(), "data", 4 + 4 * dims, op);
   return out;
