@@ -18,6 +18,21 @@ if(GCQ_CCACHE)
       ${GCQ_CCACHE})
 endif()
 
+# Sanitizers for gcq's own code (LibTorch and the system libraries stay uninstrumented):
+# -DGCQ_SANITIZE=address,undefined; scripts/test.sh --sanitize builds and runs the suite this way.
+set(GCQ_SANITIZE "" CACHE STRING "Sanitizers to build with (-fsanitize=...), e.g. address,undefined; empty for none")
+if(GCQ_SANITIZE)
+  # Undefined behaviour aborts instead of printing and going on, so it fails the test that meets it.
+  # -g1 gives the stack traces file and line at little cost in build time.
+  add_compile_options(-fsanitize=${GCQ_SANITIZE} -fno-omit-frame-pointer -g1)
+  add_link_options(-fsanitize=${GCQ_SANITIZE})
+  if(GCQ_SANITIZE MATCHES "undefined")
+    # GCC's "undefined" leaves out float-to-integer conversions of out-of-range values: added here.
+    add_compile_options(-fsanitize=float-cast-overflow -fno-sanitize-recover=undefined,float-cast-overflow)
+    add_link_options(-fsanitize=float-cast-overflow)
+  endif()
+endif()
+
 find_package(Torch REQUIRED)
 find_package(PNG REQUIRED)
 find_package(JPEG REQUIRED)

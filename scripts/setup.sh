@@ -39,5 +39,6 @@ if command -v update-alternatives >/dev/null; then
 fi
 
 build=${GCQ_BUILD_DIR:-build}
-cmake -S . -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
+# GCQ_SANITIZE (e.g. address,undefined; scripts/test.sh --sanitize sets it) builds with sanitizers.
+cmake -S . -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=Release ${GCQ_SANITIZE:+-DGCQ_SANITIZE=$GCQ_SANITIZE} >/dev/null
 cmake --build "$build"
