@@ -63,6 +63,7 @@ add_library(gcq
   src/models/validity.cpp
   src/models/tokenizer.cpp
   src/models/two_stage.cpp
+  src/models/export.cpp
   src/eval/map_metrics.cpp
   src/plan/planner.cpp
   src/plan/code_state.cpp
@@ -116,6 +117,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_validity.cpp
     tests/test_quantizers.cpp
     tests/test_factor_files.cpp
+    tests/test_export.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   # The tests write small HDF5 and .npz files of their own.

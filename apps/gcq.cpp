@@ -21,6 +21,7 @@
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/features.h"
 #include "gcq/experiments/experiment.h"
+#include "gcq/models/export.h"
 #include "gcq/models/validity.h"
 #include "gcq/models/world_model.h"
 #include "gcq/options.h"
@@ -638,6 +639,25 @@ struct FeatnetCommand : Command {
   }
 };
 
+struct ExportCommand : Command {
+  std::string run_dir = "runs/maze", out, format = "auto";
+  void setup(CLI::App& sub) override {
+    sub.add_option("--run", run_dir, "run folder")->capture_default_str();
+    sub.add_option("--out", out, "output file (default: RUN/export.npz, or RUN/export.safetensors)");
+    sub.add_option("--format", format, "npz, safetensors, or auto (safetensors when --out ends in .safetensors)")
+        ->capture_default_str();
+    add_threads();
+  }
+  int run() override {
+    gcq::setup_threads(threads);
+    const auto s = gcq::export_run(run_dir, out, format);
+    std::cout << "exported " << s.tensors << " tensors (" << s.scalars << " values) and the resolved config ("
+              << (s.format == "npz" ? "members config.json and export.json" : "__metadata__ config.json and export.json")
+              << ") -> " << s.path << "\n";
+    return 0;
+  }
+};
+
 template <class C>
 std::unique_ptr<Command> make() {
   return std::make_unique<C>();
@@ -664,6 +684,7 @@ const std::vector<CommandInfo> kCommands = {
     {"plan", "planning evaluation: reach goal observations in training and unseen worlds", make<PlanCommand>},
     {"inverse", "inverse model: recover actions from observation sequences; action transfer", make<InverseCommand>},
     {"experiment", "run one of the paper's experiments (GCQ's, and GCQ against the baselines): tables next to the paper's, report.html", make<ExperimentCommand>},
+    {"export", "write a trained run's weights and resolved config as .npz (numpy) or .safetensors", make<ExportCommand>},
     {"featnet", "train the gcqnet-v1 feature network behind FD-gcqnet (Fashion-MNIST)", make<FeatnetCommand>},
 };
 

@@ -16,6 +16,7 @@
 #include <fstream>
 
 #include "gcq/core/common.h"
+#include "gcq/core/npz.h"
 
 namespace gcq {
 
@@ -165,13 +166,11 @@ torch::Tensor load_npy(const std::string& path) {
   return t;
 }
 
-void save_npy(const std::string& path, const torch::Tensor& tensor) {
-  const char* op = "gcq::save_npy";
-  auto t = tensor.detach().to(torch::kCPU).contiguous();
+std::string npy_header(const torch::Tensor& t, const std::string& where) {
   const char* descr = nullptr;
   for (const auto& d : kNpyTypes)
     if (d.type == t.scalar_type()) descr = d.descr;
-  GCQ_CHECK(descr, op, path << ": cannot save dtype " << dtype_str(t.scalar_type()));
+  GCQ_CHECK(descr, "gcq::save_npy", where << ": cannot save dtype " << dtype_str(t.scalar_type()));
   std::string header = std::string("{'descr': '") + descr + "', 'fortran_order': False, 'shape': (";
   for (int64_t i = 0; i < t.dim(); ++i) header += std::to_string(t.size(i)) + ", ";
   if (t.dim() > 1) header.resize(header.size() - 2);
@@ -180,11 +179,15 @@ void save_npy(const std::string& path, const torch::Tensor& tensor) {
   // Pad so that magic (6) + version (2) + length (2) + header is a multiple of 64.
   while ((10 + header.size() + 1) % 64 != 0) header += ' ';
   header += '\n';
+  const uint16_t n = static_cast<uint16_t>(header.size());
+  const char len[2] = {static_cast<char>(n & 0xff), static_cast<char>(n >> 8)};
+  return std::string("\x93NUMPY\x01\x00", 8) + std::string(len, 2) + header;
+}
+
+void save_npy(const std::string& path, const torch::Tensor& tensor) {
+  auto t = tensor.detach().to(torch::kCPU).contiguous();
+  const std::string header = npy_header(t, path);
   atomic_write(path, [&](std::ostream& f) {
-    f.write("\x93NUMPY\x01\x00", 8);
-    const uint16_t n = static_cast<uint16_t>(header.size());
-    const char len[2] = {static_cast<char>(n & 0xff), static_cast<char>(n >> 8)};
-    f.write(len, 2);
     f.write(header.data(), static_cast<std::streamsize>(header.size()));
     f.write(static_cast<const char*>(t.data_ptr()), static_cast<std::streamsize>(t.numel() * t.element_size()));
   });

@@ -1,15 +1,18 @@
 // .npz members through minizip (core/npz.h). minizip finds the member in the central
 // directory and parses its local header; a stored member's bytes are then read straight
 // from the archive with pread, so that a 12 GB archive costs what the rows asked for.
+// save_npz writes stored members through minizip's zip half.
 #include "gcq/core/npz.h"
 
 #include <fcntl.h>
 #include <minizip/unzip.h>
+#include <minizip/zip.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <cstring>
+#include <set>
 
 #include "gcq/core/common.h"
 
@@ -158,6 +161,52 @@ void NpzArray::read_rows(int64_t first, int64_t count, void* dst) const {
   GCQ_CHECK(got == n, op_,
             where_ << ": read " << got << " of " << n << " bytes at row " << first
                    << " (the archive shrank or cannot be read)");
+}
+
+void save_npz(const std::string& path, const std::vector<std::pair<std::string, torch::Tensor>>& arrays) {
+  const char* op = "gcq::save_npz";
+  std::set<std::string> seen;
+  for (const auto& a : arrays) {
+    GCQ_CHECK(!a.first.empty(), op, path << ": an array without a name");
+    GCQ_CHECK(seen.insert(a.first).second, op, path << ": the array name '" << a.first << "' is given twice");
+    GCQ_CHECK(a.second.defined(), op, path << ": array '" << a.first << "' is undefined");
+  }
+  atomic_write_file(path, [&](const std::string& tmp) {
+    zipFile zf = zipOpen64(tmp.c_str(), APPEND_STATUS_CREATE);
+    GCQ_CHECK(zf, op, path << ": cannot open for writing (does its folder exist, and may it be written?)");
+    bool closed = false;
+    auto close_all = [&] {
+      if (!closed) zipClose(zf, nullptr), closed = true;
+    };
+    try {
+      for (const auto& a : arrays) {
+        const auto t = a.second.detach().to(torch::kCPU).contiguous();
+        const std::string member = a.first + ".npy", header = npy_header(t, path + ": member '" + member + "'");
+        const int64_t data = t.numel() * t.element_size();
+        const int zip64 = static_cast<int64_t>(header.size()) + data >= 0xffffffffLL ? 1 : 0;
+        zip_fileinfo info;
+        std::memset(&info, 0, sizeof info);
+        GCQ_CHECK(zipOpenNewFileInZip64(zf, member.c_str(), &info, nullptr, 0, nullptr, 0, nullptr, 0, 0, zip64) == ZIP_OK,
+                  op, path << ": cannot start member '" << member << "'");
+        auto write = [&](const char* p, int64_t n) {
+          while (n > 0) {
+            const unsigned chunk = static_cast<unsigned>(std::min<int64_t>(n, 1 << 30));
+            GCQ_CHECK(zipWriteInFileInZip(zf, p, chunk) == ZIP_OK, op,
+                      path << ": write failed in member '" << member << "' (disk full?)");
+            p += chunk, n -= chunk;
+          }
+        };
+        write(header.data(), static_cast<int64_t>(header.size()));
+        write(static_cast<const char*>(t.data_ptr()), data);
+        GCQ_CHECK(zipCloseFileInZip(zf) == ZIP_OK, op, path << ": cannot finish member '" << member << "'");
+      }
+      closed = true;
+      GCQ_CHECK(zipClose(zf, nullptr) == ZIP_OK, op, path << ": cannot write the archive's directory (disk full?)");
+    } catch (...) {
+      close_all();
+      throw;
+    }
+  });
 }
 
 }  // namespace gcq

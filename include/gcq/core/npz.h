@@ -1,7 +1,8 @@
 // One array of a .npz archive (numpy.savez, numpy.savez_compressed) read through minizip,
 // without reading the archive whole: a stored member by random access at its data offset
 // (the real datasets' archives are many gigabytes), a deflated one inflated into memory
-// once. The member's .npy header goes through io.h's parser. Left out: writing archives.
+// once. The member's .npy header goes through io.h's parser. Writing: save_npz, stored
+// members only (as numpy.savez; left out: compressed archives).
 #pragma once
 #include <torch/torch.h>
 
@@ -43,5 +44,15 @@ class NpzArray {
   std::vector<uint8_t> data_;    // a deflated member: the whole inflated .npy
   int64_t row_bytes_ = 0;
 };
+
+// The .npy bytes before the data of contiguous CPU tensor t (format version 1, header padded
+// to 64 bytes; save_npy writes the same); `where` names the file in the error for an
+// unsupported dtype. Defined with io.h's .npy code.
+std::string npy_header(const torch::Tensor& t, const std::string& where);
+
+// Writes `arrays` as an .npz archive, as numpy.savez does: one stored member "name.npy" per
+// array, in the order given, each with its own dtype and shape (C order), atomically. Empty
+// or repeated names are an error, and so is a file that cannot be written.
+void save_npz(const std::string& path, const std::vector<std::pair<std::string, torch::Tensor>>& arrays);
 
 }  // namespace gcq
