@@ -128,6 +128,23 @@ if(GCQ_BUILD_TESTS)
   add_dependencies(gcq_tests gcq_cli)
   include(GoogleTest)
   gtest_discover_tests(gcq_tests DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
+  # The Python reference (python/gcq_reference.py) against the C++ model: gcq_pyref_cases
+  # writes exports, batches and C++ outputs; tests/test_pyref.py checks them (skipped, exit
+  # 77, when python3 cannot import torch). Debian's python3 first: python3-torch is its.
+  add_executable(gcq_pyref_cases tests/pyref_cases.cpp)
+  target_include_directories(gcq_pyref_cases PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
+  target_link_libraries(gcq_pyref_cases PRIVATE gcq)
+  target_precompile_headers(gcq_pyref_cases REUSE_FROM gcq)
+  add_dependencies(gcq_tests gcq_pyref_cases)
+  find_program(GCQ_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  find_program(GCQ_PYTHON3 python3)
+  if(GCQ_PYTHON3)
+    add_test(NAME PyRef.AgreesWithCpp
+             COMMAND ${GCQ_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/tests/test_pyref.py
+                     $<TARGET_FILE:gcq_pyref_cases> ${CMAKE_CURRENT_BINARY_DIR}/pyref_cases)
+    set_tests_properties(PyRef.AgreesWithCpp PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 600)
+  endif()
 endif()
 
 option(GCQ_BUILD_BENCH "Build the benchmarks" ON)

@@ -81,6 +81,19 @@ torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& la
   return torch::nn::functional::cross_entropy(logits.flatten(0, 2), target);
 }
 
+GcqLoss gcq_loss(const GcqWorldModel& model, const torch::Tensor& x, const WorldModelOutput& out, const TrainOptions& tr,
+                 const torch::Tensor& moving) {
+  GcqLoss r;
+  r.rec = (reconstruction_weights(x, tr.change_weight, tr.rare_weight) * (out.frames - x).pow(2)).mean();
+  r.loss = r.rec + tr.beta * out.quant.commitment;
+  if (out.quant.codebook_loss.defined()) r.loss = r.loss + tr.gamma * out.quant.codebook_loss;
+  if (tr.frame_tie > 0) {
+    r.tie = frame_tie_loss(model, out.latents, out.quant.codes.detach(), moving);
+    r.loss = r.loss + tr.frame_tie * r.tie;
+  }
+  return r;
+}
+
 // The move-validity head's loss on a batch, when it trains with the model: each frame's codes
 // matched alone (the head reads single frames, as prediction and planning give it), the static
 // ones taken from the frame half a clip away (the world seen with the agent elsewhere), and
@@ -374,9 +387,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
             "no intended actions (a dataset folder written without intended.npy)");
   GCQ_CHECK(!head || span == T, op, "validity.joint needs consecutive clips (train.clip_span 0)");
   const int64_t stay = stay_action(model->quantizer().action_map().displacements());
-  const double beta = tr.beta, change_weight = tr.change_weight;
-  const double gamma = tr.gamma, action_noise = tr.action_noise;
-  const double rare_weight = tr.rare_weight, frame_tie = tr.frame_tie;
+  const double action_noise = tr.action_noise;
   const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
   const bool prefix = tr.prefix;
   const int64_t log_every = tr.log_every, ckpt_every = tr.checkpoint_every;
@@ -431,14 +442,9 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       out = model->forward(x, a, context);
     }
     window_codes.push_back(out.quant.indices.detach().cpu());
-    auto rec = (reconstruction_weights(x, change_weight, rare_weight) * (out.frames - x).pow(2)).mean();
-    auto loss = rec + beta * out.quant.commitment;
-    if (out.quant.codebook_loss.defined()) loss = loss + gamma * out.quant.codebook_loss;
-    torch::Tensor tie;
-    if (frame_tie > 0) {
-      tie = frame_tie_loss(model, out.latents, out.quant.codes.detach(), moving);
-      loss = loss + frame_tie * tie;
-    }
+    const auto terms = gcq_loss(model, x, out, tr, moving);
+    auto loss = terms.loss;
+    const auto &rec = terms.rec, &tie = terms.tie;
     ValidityStep judged;
     if (head) {
       judged = validity_step(model, out.latents.detach(), data.intended.index({ep.unsqueeze(1), w_idx}), effective, stay);

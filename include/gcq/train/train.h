@@ -28,6 +28,16 @@ torch::Tensor reconstruction_weights(const torch::Tensor& x, double change_weigh
 torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& latents, const torch::Tensor& codes,
                              const torch::Tensor& moving);
 
+// The GCQ training step's loss on clips x (B, T, 3, H, W) and the model's output for them:
+// rec (the weighted reconstruction) + beta * commitment (Eq. 10), + gamma * the codebook term
+// (the ablations' Eq. 12), + frame_tie * tie. moving: the moving modules (Mv,). The validity
+// head's loss (validity.joint) is added by the trainer. tie is undefined when frame_tie = 0.
+struct GcqLoss {
+  torch::Tensor loss, rec, tie;
+};
+GcqLoss gcq_loss(const GcqWorldModel& model, const torch::Tensor& x, const WorldModelOutput& out, const TrainOptions& tr,
+                 const torch::Tensor& moving);
+
 struct TrainSummary {
   int64_t step = 0;
   double loss = 0, psnr = 0;  // last logged values (psnr: NaN when no frames were drawn, as in stage two)

@@ -1,0 +1,503 @@
+# An independent PyTorch reference of gcq's GCQ world model and its default training step:
+# the bump codebook (Eq. 4), the backbones (vit, resnet, hybrid), LatentNorm, the quantizer
+# (Eqs. 8-10, straight-through) and train.cpp's loss (weighted reconstruction, beta * commitment,
+# the frame tie), re-typed from the method and the C++ semantics. It loads a `gcq export` .npz.
+# Left out: prediction, planning, the ablations (learnable codes or action scale), the move-
+# validity head, the two-stage baselines, and speed (matching is the plain gather form).
+import json
+import math
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+# ------------------------------------------------------------------------------ export file
+
+def load_export(path):
+    """(tensors: dict name -> torch.Tensor, config: dict, meta: dict) of a gcq export .npz."""
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    for key in ("config.json", "export.json"):
+        if key not in arrays:
+            raise ValueError(f"[gcq_reference.load_export] {path}: no member '{key}.npy'; is it a gcq export?")
+    config = json.loads(arrays.pop("config.json").tobytes().decode())
+    meta = json.loads(arrays.pop("export.json").tobytes().decode())
+    if meta.get("format") != "gcq-export-1":
+        raise ValueError(f"[gcq_reference.load_export] {path}: export format {meta.get('format')!r}, expected 'gcq-export-1'")
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}, config, meta
+
+
+# ------------------------------------------------------------------------------ codebook
+
+def inhibition_k(cann):
+    """k of the CANN: given, or derived from the ratio 32 pi a^2 k / (J^2 rho) (rho = N^2 / (2 pi)^2)."""
+    rho = cann["n"] ** 2 / (2 * math.pi) ** 2
+    if cann["k"] > 0:
+        return cann["k"], rho
+    return cann["inhibition"] * cann["J"] ** 2 * rho / (32 * math.pi * cann["a"] ** 2), rho
+
+
+def bump_codebook(config):
+    """The K x D codes (float32) of config's cann/codebook sections: code (i, j) is the Gaussian bump
+    centred at lattice site (i, j) / r, neuron (x, y) at angle -pi + 2 pi x / N, wrapped distances."""
+    cann, cb = config["cann"], config["codebook"]
+    n, r, a = cann["n"], cb["resolution"], cann["a"]
+    side = n * r
+    if cb["amplitude"] == "peak":
+        amp = cb["peak"]
+    else:  # Eq. 4's firing-rate amplitude A
+        k, rho = inhibition_k(cann)
+        ratio = 32 * math.pi * a * a * k / (cann["J"] ** 2 * rho)
+        amp = (1 + math.sqrt(max(0.0, 1 - ratio))) / (4 * math.pi * a * a * k * rho)
+    neurons = torch.arange(n, dtype=torch.float64) * (2 * math.pi / n) - math.pi
+    centres = torch.arange(side, dtype=torch.float64) * (2 * math.pi / side) - math.pi
+    d = torch.remainder(neurons[None, :] - centres[:, None] + math.pi, 2 * math.pi) - math.pi  # (side, N), wrapped
+    g = torch.exp(-d * d / (2 * a * a))
+    codes = amp * g[:, None, :, None] * g[None, :, None, :]  # (side, side, N, N)
+    codes = codes.reshape(side * side, n * n).float()
+    # Codes of one sub-neuron class (i mod r, j mod r) are exact rolls of each other: one norm per
+    # class, so that exact ties in the matching stay exact (as gcq computes them).
+    cls = codes.view(n, r, n, r, n * n)[0, :, 0].pow(2).sum(-1)  # (r, r)
+    norms = cls.view(1, r, 1, r).expand(n, r, n, r).reshape(side * side).contiguous()
+    return codes, norms, side
+
+
+# ------------------------------------------------------------------------------ transformer
+
+class Attention(nn.Module):
+    def __init__(self, width, heads):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+
+    def forward(self, x):  # (N, T, W)
+        N, T, W = x.shape
+        h, dh = self.heads, W // self.heads
+        q, k, v = self.qkv(x).view(N, T, 3, h, dh).permute(2, 0, 3, 1, 4)  # each (N, h, T, dh)
+        att = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(dh), dim=-1)
+        return self.proj((att @ v).transpose(1, 2).reshape(N, T, W))
+
+
+class Block(nn.Module):  # pre-LN
+    def __init__(self, c):
+        super().__init__()
+        W = c["width"]
+        self.ln1 = nn.LayerNorm(W)
+        self.attn = Attention(W, c["heads"])
+        self.ln2 = nn.LayerNorm(W)
+        self.fc1 = nn.Linear(W, c["mlp_ratio"] * W)
+        self.fc2 = nn.Linear(c["mlp_ratio"] * W, W)
+
+    def forward(self, x):
+        x = x + self.attn(self.ln1(x))
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
+
+
+class Transformer(nn.Module):
+    def __init__(self, c):
+        super().__init__()
+        self.blocks = nn.ModuleList([Block(c) for _ in range(c["depth"])])
+        self.ln = nn.LayerNorm(c["width"])
+
+    def forward(self, x):
+        for b in self.blocks:
+            x = b(x)
+        return self.ln(x)
+
+
+class CodeReadout(nn.Module):
+    """Tokens (N, P, W) -> codes (N, M, D). M >= P: code p is patch p's token; the M - P others are
+    spatial read-outs ('placed': a softmax heat map over patches times a fixed placement (P, D);
+    'learned': per-patch scores through (M - P, P, D)). M < P: M learned queries attend with the patches."""
+
+    def __init__(self, tokens, c):
+        super().__init__()
+        M, W, D = c["codes"], c["width"], c["code_dim"]
+        self.aligned = M >= tokens
+        self.placed = c["spatial"] == "placed"
+        self.extra = M - tokens if self.aligned else M
+        self.pos = nn.Parameter(torch.zeros(1, tokens, W))
+        if not self.aligned:
+            self.queries = nn.Parameter(torch.zeros(1, M, W))
+        if self.aligned and self.extra > 0:
+            self.spot = nn.Linear(W, self.extra)
+            if self.placed:
+                self.register_buffer("placement", torch.zeros(tokens, D))
+            else:
+                self.to_code = nn.Parameter(torch.zeros(self.extra, tokens, D))
+        self.transformer = Transformer(c)
+        self.head = nn.Linear(W, D)
+
+    def forward(self, tokens):
+        N, P, _ = tokens.shape
+        if not self.aligned:
+            x = self.transformer(torch.cat([tokens + self.pos, self.queries.expand(N, -1, -1)], 1))
+            return self.head(x[:, P:])
+        x = self.transformer(tokens + self.pos)  # (N, P, W)
+        codes = self.head(x)  # (N, P, D)
+        if self.extra == 0:
+            return codes
+        if self.placed:
+            heat = torch.softmax(self.spot(x), dim=1)  # (N, P, E), each column sums to 1 over patches
+            spatial = heat.transpose(1, 2) @ self.placement  # (N, E, D)
+        else:
+            spatial = torch.einsum("npe,epd->ned", self.spot(x), self.to_code)
+        return torch.cat([codes, spatial], 1)
+
+
+class CodeWriteIn(nn.Module):
+    """Codes (N, M, D) -> patch tokens (N, P, W), the mirror of CodeReadout ('placed': each patch reads
+    the spatial codes at its site's 3 x 3 window, given by the int64 buffer window (P * 9,))."""
+
+    def __init__(self, tokens, c):
+        super().__init__()
+        M, W, D = c["codes"], c["width"], c["code_dim"]
+        self.aligned = M >= tokens
+        self.placed = c["spatial"] == "placed"
+        self.patches = tokens
+        self.extra = M - tokens if self.aligned else 0
+        self.add_module("in", nn.Linear(D, W))
+        self.code_pos = nn.Parameter(torch.zeros(1, tokens if self.aligned else M, W))
+        if not self.aligned:
+            self.queries = nn.Parameter(torch.zeros(1, tokens, W))
+        if self.extra > 0 and self.placed:
+            self.register_buffer("window", torch.zeros(tokens * 9, dtype=torch.int64))
+            self.place = nn.Linear(self.extra * 9, W)
+        elif self.extra > 0:
+            self.to_map = nn.Parameter(torch.zeros(self.extra, D, tokens))
+            self.place = nn.Linear(self.extra, W)
+        self.transformer = Transformer(c)
+
+    def forward(self, z):
+        N, M, _ = z.shape
+        lin = getattr(self, "in")
+        if not self.aligned:
+            x = torch.cat([lin(z) + self.code_pos, self.queries.expand(N, -1, -1)], 1)
+            return self.transformer(x)[:, M:]
+        P, E = self.patches, self.extra
+        x = lin(z[:, :P]) + self.code_pos
+        if E > 0 and self.placed:
+            local = z[:, P:].index_select(2, self.window)  # (N, E, P * 9)
+            x = x + self.place(local.view(N, E, P, 9).permute(0, 2, 1, 3).reshape(N, P, E * 9))
+        elif E > 0:
+            x = x + self.place(torch.einsum("ned,edp->npe", z[:, P:], self.to_map))
+        return self.transformer(x)
+
+
+# ------------------------------------------------------------------------------ convolutions
+
+def group_norm(ch):
+    return nn.GroupNorm(math.gcd(ch, 8), ch)
+
+
+def conv(cin, cout, k, stride=1):
+    return nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2)
+
+
+class ResBlock(nn.Module):  # pre-activation: skip(x) + conv(silu(gn(conv(silu(gn(x))))))
+    def __init__(self, cin, cout, stride):
+        super().__init__()
+        self.gn1 = group_norm(cin)
+        self.conv1 = conv(cin, cout, 3, stride)
+        self.gn2 = group_norm(cout)
+        self.conv2 = conv(cout, cout, 3)
+        self.skip = conv(cin, cout, 1, stride) if cin != cout or stride != 1 else None
+
+    def forward(self, x):
+        h = self.conv1(F.silu(self.gn1(x)))
+        h = self.conv2(F.silu(self.gn2(h)))
+        return (self.skip(x) if self.skip is not None else x) + h
+
+
+class Upsample2(nn.Module):
+    def forward(self, x):
+        return F.interpolate(x, scale_factor=2.0, mode="nearest")
+
+
+def stage_channels(c, stages):
+    return [c["base_channels"] << s for s in range(stages)]
+
+
+def conv_down(c, ch):
+    layers, cur = [conv(c["channels"], c["base_channels"], 3)], c["base_channels"]
+    for out in ch:
+        layers.append(ResBlock(cur, out, 2))
+        layers += [ResBlock(out, out, 1) for _ in range(1, c["res_blocks"])]
+        cur = out
+    return nn.Sequential(*layers, group_norm(cur), nn.SiLU())
+
+
+def conv_up(c, ch):
+    layers, cur = [], ch[-1] if ch else c["base_channels"]
+    for s in range(len(ch) - 1, -1, -1):
+        out = ch[s - 1] if s > 0 else c["base_channels"]
+        layers += [Upsample2(), ResBlock(cur, out, 1)]
+        layers += [ResBlock(out, out, 1) for _ in range(1, c["res_blocks"])]
+        cur = out
+    return nn.Sequential(*layers, group_norm(cur), nn.SiLU(), conv(cur, c["channels"], 3))
+
+
+def tokens_of(f):  # (N, W, h, w) -> (N, h w, W)
+    return f.flatten(2).transpose(1, 2)
+
+
+def map_of(t, side):  # (N, h w, W) -> (N, W, h, w)
+    return t.transpose(1, 2).reshape(t.shape[0], t.shape[2], side, side)
+
+
+# ------------------------------------------------------------------------------ backbones
+
+class Encoder(nn.Module):
+    """Frames (N, C, H, W) in [0, 1] -> latents (N, M, D); rolled by `shift` pixels first."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.c = c
+        name, side = c["name"], c["image"] // c["patch"]
+        if name == "vit":
+            self.embed = nn.Conv2d(c["channels"], c["width"], c["patch"], stride=c["patch"])
+            self.readout = CodeReadout(side * side, c)
+        elif name == "hybrid":
+            ch = stage_channels(c, int(round(math.log2(c["patch"]))))
+            self.down = conv_down(c, ch)
+            self.embed = conv(ch[-1] if ch else c["base_channels"], c["width"], 1)
+            self.readout = CodeReadout(side * side, c)
+        elif name == "resnet":
+            ch = stage_channels(c, c["stages"])
+            s = c["image"] >> c["stages"]
+            self.down = conv_down(c, ch)
+            self.narrow = conv(ch[-1], c["base_channels"], 1)
+            self.fc = nn.Linear(c["base_channels"] * s * s, c["codes"] * c["code_dim"])
+        else:
+            raise ValueError(f"[gcq_reference.Encoder] unknown backbone '{name}'")
+
+    def forward(self, x):
+        c = self.c
+        if c["shift"]:
+            x = torch.roll(x, (c["shift"], c["shift"]), (2, 3))
+        if c["name"] == "vit":
+            return self.readout(tokens_of(self.embed(x)))
+        if c["name"] == "hybrid":
+            return self.readout(tokens_of(self.embed(self.down(x))))
+        return self.fc(self.narrow(self.down(x)).flatten(1)).view(x.shape[0], c["codes"], c["code_dim"])
+
+
+class Decoder(nn.Module):
+    """Codes (N, M, D) -> frames (N, C, H, W) in [0, 1] (sigmoid of logits rolled back by `shift`)."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.c = c
+        name, side = c["name"], c["image"] // c["patch"]
+        if name == "vit":
+            self.write_in = CodeWriteIn(side * side, c)
+            self.head = nn.Linear(c["width"], c["patch"] ** 2 * c["channels"])
+        elif name == "hybrid":
+            ch = stage_channels(c, int(round(math.log2(c["patch"]))))
+            self.write_in = CodeWriteIn(side * side, c)
+            self.unembed = nn.Linear(c["width"], ch[-1] if ch else c["base_channels"])
+            self.up = conv_up(c, ch)
+        elif name == "resnet":
+            ch = stage_channels(c, c["stages"])
+            s = c["image"] >> c["stages"]
+            self.fc = nn.Linear(c["codes"] * c["code_dim"], c["base_channels"] * s * s)
+            self.widen = conv(c["base_channels"], ch[-1], 1)
+            self.up = conv_up(c, ch)
+        else:
+            raise ValueError(f"[gcq_reference.Decoder] unknown backbone '{name}'")
+
+    def logits(self, z):
+        c = self.c
+        if c["name"] == "vit":
+            side = c["image"] // c["patch"]
+            y = F.pixel_shuffle(map_of(self.head(self.write_in(z)), side), c["patch"])
+        elif c["name"] == "hybrid":
+            y = self.up(map_of(self.unembed(self.write_in(z)), c["image"] // c["patch"]))
+        else:
+            s = c["image"] >> c["stages"]
+            y = self.up(self.widen(self.fc(z.flatten(1)).view(z.shape[0], c["base_channels"], s, s)))
+        return torch.roll(y, (-c["shift"], -c["shift"]), (2, 3)) if c["shift"] else y
+
+    def forward(self, z):
+        return torch.sigmoid(self.logits(z))
+
+
+# ------------------------------------------------------------------------------ LatentNorm
+
+class LatentNorm(nn.Module):
+    """The first Mn modules of s (N, M, D) normalised per neuron over the batch (training) or with
+    running statistics (eval), then given the codebook's per-neuron mean and spread; the rest pass."""
+
+    def __init__(self, modules, dim):
+        super().__init__()
+        self.register_buffer("running_mean", torch.zeros(modules, dim))
+        self.register_buffer("running_var", torch.ones(modules, dim))
+        self.register_buffer("code_mean", torch.zeros(dim))
+        self.register_buffer("code_std", torch.ones(dim))
+        self.momentum = 0.1
+
+    def forward(self, s):
+        Mn = self.running_mean.shape[0]
+        head, rest = s[:, :Mn], s[:, Mn:]
+        if self.training and s.shape[0] > 1:
+            mean, var = head.mean(0), head.var(0, unbiased=False)
+            with torch.no_grad():
+                self.running_mean.mul_(1 - self.momentum).add_(mean.detach(), alpha=self.momentum)
+                self.running_var.mul_(1 - self.momentum).add_(var.detach(), alpha=self.momentum)
+        else:
+            mean, var = self.running_mean, self.running_var
+        out = (head - mean) * torch.rsqrt(var + 1e-5) * self.code_std + self.code_mean
+        return torch.cat([out, rest], 1) if rest.shape[1] > 0 else out
+
+
+# ------------------------------------------------------------------------------ quantizer
+
+def cumulative_shifts(actions, displacements, side):
+    """actions (B, T-1) int64, displacements (A, M, 2) -> (B, T, M, 2) shifts, frame 0 unshifted, mod side."""
+    steps = displacements[actions]  # (B, T-1, M, 2)
+    zero = torch.zeros_like(steps[:, :1])
+    return torch.remainder(torch.cat([zero, steps.cumsum(1)], 1), side)
+
+
+def shifted_index(k, dt, dp, side):
+    """Code index of k moved by (dt, dp) lattice steps on the torus."""
+    return torch.remainder(k // side + dt, side) * side + torch.remainder(k % side + dp, side)
+
+
+def match(latents, shifts, codes, norms, side):
+    """Eq. 8: base index (B, M) minimising sum_t |s_t - e_{i + D_t}|^2, i.e. maximising
+    sum_t <s_t, e_{i + D_t}> - |e|^2 / 2; ties go to the lowest index (torch.argmax's first maximum)."""
+    B, T, M, D = latents.shape
+    K = codes.shape[0]
+    with torch.no_grad():
+        c = latents @ codes.t() - 0.5 * norms  # (B, T, M, K)
+        base = torch.arange(K)
+        score = torch.zeros(B, M, K, dtype=latents.dtype)
+        for t in range(T):
+            idx = shifted_index(base.view(1, 1, K), shifts[:, t, :, 0:1], shifts[:, t, :, 1:2], side)  # (B, M, K)
+            score += c[:, t].gather(2, idx)
+        return score.argmax(2)
+
+
+def quantize(latents, shifts, codes, norms, side, context=0):
+    """Eqs. 8-10 with the straight-through estimator: (quantized, indices (B, M), codes (B, T, M),
+    commitment = mean((s - sg[s_hat])^2)). context > 0 matches the first `context` frames only."""
+    T = latents.shape[1]
+    L = context if 0 < context < T else T
+    indices = match(latents[:, :L], shifts[:, :L], codes, norms, side)
+    per_frame = shifted_index(indices[:, None], shifts[..., 0], shifts[..., 1], side)  # (B, T, M)
+    values = codes[per_frame]  # (B, T, M, D)
+    quantized = latents + (values - latents).detach()
+    commitment = (latents - values).pow(2).mean()
+    return quantized, indices, per_frame, commitment
+
+
+# ------------------------------------------------------------------------------ the model
+
+class GcqWorldModel(nn.Module):
+    def __init__(self, config, meta, latent_norm_modules):
+        super().__init__()
+        self.config, self.meta = config, meta
+        bb = meta["backbone"]
+        self.encoder = Encoder(bb)
+        self.decoder = Decoder(bb)
+        if latent_norm_modules > 0:
+            self.latent_norm = LatentNorm(latent_norm_modules, bb["code_dim"])
+        else:
+            self.latent_norm = None
+        codes, norms, side = bump_codebook(config)
+        self.register_buffer("codes", codes, persistent=False)
+        self.register_buffer("norms", norms, persistent=False)
+        self.side = side
+        am = meta["action_map"]
+        self.register_buffer("displacements", torch.tensor(am["displacements"], dtype=torch.int64), persistent=False)
+        self.moving = torch.tensor([m for m, g in enumerate(am["module_group"]) if g >= 0], dtype=torch.int64)
+
+    def encode(self, frames):  # (B, T, C, H, W) -> (B, T, M, D)
+        B, T = frames.shape[:2]
+        z = self.encoder(frames.flatten(0, 1))
+        if self.latent_norm is not None:
+            z = self.latent_norm(z)
+        return z.view(B, T, z.shape[1], z.shape[2])
+
+    def forward(self, frames, actions, context=0):
+        B, T = frames.shape[:2]
+        latents = self.encode(frames)
+        shifts = cumulative_shifts(actions, self.displacements, self.side)
+        quantized, indices, per_frame, commitment = quantize(latents, shifts, self.codes, self.norms, self.side, context)
+        x = self.decoder(quantized.flatten(0, 1))
+        return {"frames": x.view(B, T, *x.shape[1:]), "latents": latents, "quantized": quantized,
+                "indices": indices, "codes": per_frame, "commitment": commitment}
+
+
+def load_model(path):
+    """The GCQ world model of a `gcq export` .npz, its weights loaded (strict: every name must match)."""
+    tensors, config, meta = load_export(path)
+    if meta.get("kind") != "gcq":
+        raise ValueError(f"[gcq_reference.load_model] {path}: a '{meta.get('kind')}' model; the reference covers GCQ only")
+    if config["model"]["codes"] != "fixed" or config["model"]["action_scale"] != "fixed":
+        raise ValueError(f"[gcq_reference.load_model] {path}: the ablations (learnable codes or action scale) are left out")
+    if any(k.startswith("validity.") for k in tensors):
+        raise ValueError(f"[gcq_reference.load_model] {path}: a model with its own validity head is left out")
+    ln = tensors["latent_norm.running_mean"].shape[0] if "latent_norm.running_mean" in tensors else 0
+    model = GcqWorldModel(config, meta, ln)
+    model.load_state_dict(tensors, strict=True)
+    return model
+
+
+# ------------------------------------------------------------------------------ the loss
+
+def rarity_weight(x):
+    """(B, T, 1, H, W), mean 1: 1 / sqrt(frequency in the batch) of each pixel's colour bin (4 levels a channel)."""
+    q = (x.detach() * 3.999).floor().clamp(0, 3).long()
+    bins = q[:, :, 0] * 16 + q[:, :, 1] * 4 + q[:, :, 2]  # (B, T, H, W)
+    freq = torch.bincount(bins.flatten(), minlength=64).float() / bins.numel()
+    r = freq[bins].rsqrt()
+    return (r / r.mean()).unsqueeze(2)
+
+
+def reconstruction_weights(x, change_weight, rare_weight):
+    """(B, T, 1, H, W), mean 1 per clip: 1 + change_weight * mean over channels of |x - clip mean|,
+    plus rare_weight * rarity."""
+    w = 1.0 + change_weight * (x - x.mean(1, keepdim=True)).abs().mean(2, keepdim=True)
+    if rare_weight > 0:
+        w = w + rare_weight * rarity_weight(x)
+    return w / w.mean((1, 2, 3, 4), keepdim=True)
+
+
+def frame_tie_loss(model, latents, per_frame):
+    """Cross-entropy of each frame's own reading of each moving module (logits -|s_t - e_j|^2 / tau,
+    tau a quarter of the squared neighbour distance) against the clip's trajectory code."""
+    e = model.codes
+    nn_dist = (e[0] - e[1]).pow(2).sum().item()  # code 1 is code 0 moved by one step along phi
+    s = latents[:, :, model.moving]  # (B, T, Mv, D)
+    target = per_frame[:, :, model.moving].flatten()
+    logits = (2 * s @ e.t() - model.norms) * (4.0 / nn_dist)
+    return F.cross_entropy(logits.flatten(0, 2), target)
+
+
+def training_loss(model, x, actions, context):
+    """train.cpp's default step: rec + beta * commitment + frame_tie * tie. Returns (loss, parts, output)."""
+    tr = model.config["train"]
+    out = model(x, actions, context)
+    rec = (reconstruction_weights(x, tr["change_weight"], tr["rare_weight"]) * (out["frames"] - x).pow(2)).mean()
+    loss = rec + tr["beta"] * out["commitment"]
+    parts = {"rec": rec, "commitment": out["commitment"]}
+    if tr["frame_tie"] > 0:
+        tie = frame_tie_loss(model, out["latents"], out["codes"].detach())
+        loss = loss + tr["frame_tie"] * tie
+        parts["tie"] = tie
+    return loss, parts, out
+
+
+def train_step(model, optimizer, x, actions, context, grad_clip):
+    """One optimizer step as train.cpp takes it: zero, backward, clip the gradient norm, Adam."""
+    loss, parts, out = training_loss(model, x, actions, context)
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    optimizer.step()
+    return loss, parts, out

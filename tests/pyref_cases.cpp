@@ -1,0 +1,56 @@
+// Writes the agreement cases that tests/test_pyref.py checks the Python reference against:
+// the default model (ViT, placed moving codes, 16 clips x 8 frames) and tiny models that
+// cover the other code paths (learned spatial codes, query codes, ResNet, hybrid, no
+// LatentNorm). Usage: gcq_pyref_cases DIR [CASE ...]; prints each case's folder.
+#include <iostream>
+
+#include "pyref_case.h"
+
+namespace {
+
+struct Case {
+  const char* name;
+  const char* overrides;  // JSON over the defaults
+  int64_t batch, clip, context;
+};
+
+// Small mazes keep the data cheap; the models are what the cases vary.
+const Case kCases[] = {
+    {"vit-default", R"({"data": {"mazes": 16}})", 16, 8, 5},
+    {"vit-learned", R"({"data": {"mazes": 4}, "cann": {"n": 8},
+       "model": {"width": 32, "depth": 1, "heads": 2, "patch": 8, "static_modules": 16, "moving_modules": 4,
+                 "spatial": "learned"}})", 4, 4, 0},
+    {"vit-queries", R"({"data": {"mazes": 4}, "cann": {"n": 8}, "train": {"change_weight": 5, "rare_weight": 0},
+       "model": {"width": 32, "depth": 2, "heads": 4, "patch": 8, "static_modules": 4, "moving_modules": 4}})", 4, 4, 2},
+    {"resnet", R"({"data": {"mazes": 4}, "cann": {"n": 8},
+       "model": {"backbone": "resnet", "base_channels": 8, "stages": 3, "static_modules": 12, "moving_modules": 4}})", 4, 4, 3},
+    {"hybrid", R"({"data": {"mazes": 4}, "cann": {"n": 8},
+       "model": {"backbone": "hybrid", "width": 32, "depth": 1, "heads": 2, "patch": 4, "base_channels": 8}})", 4, 4, 0},
+    {"vit-plain", R"({"data": {"mazes": 4}, "cann": {"n": 8}, "train": {"frame_tie": 0},
+       "model": {"width": 32, "depth": 1, "heads": 2, "patch": 8, "static_modules": 16, "moving_modules": 4,
+                 "latent_norm": false, "patch_shift": 0}})", 4, 4, 0},
+};
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  if (argc < 2) {
+    std::cerr << "usage: gcq_pyref_cases DIR [CASE ...]\n";
+    return 2;
+  }
+  try {
+    gcq::setup_threads(0);
+    const std::string dir = argv[1];
+    for (const auto& c : kCases) {
+      bool wanted = argc == 2;
+      for (int i = 2; i < argc; ++i) wanted = wanted || std::string(argv[i]) == c.name;
+      if (!wanted) continue;
+      gcq::test::write_pyref_case(nlohmann::json::parse(c.overrides), dir + "/" + c.name, 2, c.batch, c.clip, c.context);
+      std::cout << dir << "/" << c.name << "\n";
+    }
+  } catch (const std::exception& e) {
+    std::cerr << "gcq_pyref_cases: error: " << e.what() << "\n";
+    return 1;
+  }
+  return 0;
+}

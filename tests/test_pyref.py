@@ -1,0 +1,200 @@
+# The Python reference (python/gcq_reference.py) against the C++ model: runs gcq_pyref_cases,
+# loads each case's `gcq export` into the reference and checks its outputs, loss, gradients and
+# one Adam step against the C++ ones, at the tolerances in TOL. Exits 77 (CTest's skip) when
+# torch or numpy cannot be imported. Usage: test_pyref.py GCQ_PYREF_CASES WORKDIR [CASE ...].
+# Left out: timing (bench/train_step.py).
+import json
+import os
+import struct
+import subprocess
+import sys
+
+try:
+    import numpy as np
+    import torch
+except ImportError as e:
+    print(f"SKIPPED: python3 cannot import torch/numpy ({e}); install python3-torch python3-numpy")
+    sys.exit(77)
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "python"))
+import gcq_reference as ref  # noqa: E402
+
+# Relative errors are max |py - c| / max |c| over a tensor; absolute ones max |py - c|.
+TOL = {
+    "codebook_abs": 1e-7,
+    "frames_abs": 1e-5,
+    "latents_abs": 1e-4,
+    "loss_rel": 1e-5,
+    "grad_rel": 1e-4,
+    "grad_norm_rel": 1e-5,
+    "adam_abs": 1e-5,  # 1% of the default lr
+}
+# Gradients are judged against the reference run in float64: each tensor's error is max |g - g64|
+# over max(max |g64|, 1e-4 of the model's largest gradient entry), so that a gradient that is zero
+# in exact arithmetic (a bias ahead of a normalisation: LatentNorm, GroupNorm, the placed codes'
+# softmax) is not judged by its rounding noise. C++ passes a tensor when its error is at most
+# grad_rel, or at most 4 times the float32 reference's own (tensors where float32 itself is that far
+# off: behind LatentNorm the step is ill-conditioned; both float32 implementations then differ
+# from float64 by up to 1e-3 relative, and C++ by at most 3.3 times what Python does in the
+# cases below). Adam's first step is lr * g / (|g| + eps): rounding noise on a gradient near zero
+# becomes +-lr, so the step is compared where |g64| > 1e-6 and exceeds 10 times C++'s error there.
+
+
+def max_abs(a, b):
+    return (a.double() - b.double()).abs().max().item() if a.numel() else 0.0
+
+
+def max_rel(a, b):
+    scale = b.double().abs().max().item()
+    return max_abs(a, b) / scale if scale > 0 else max_abs(a, b)
+
+
+def read_safetensors(path):
+    with open(path, "rb") as f:
+        n = struct.unpack("<Q", f.read(8))[0]
+        header = json.loads(f.read(n))
+        data = f.read()
+    dtypes = {"F32": np.float32, "F64": np.float64, "I64": np.int64, "U8": np.uint8}
+    meta = header.pop("__metadata__")
+    out = {}
+    for name, h in header.items():
+        b, e = h["data_offsets"]
+        out[name] = torch.from_numpy(np.frombuffer(data[b:e], dtype=dtypes[h["dtype"]]).reshape(h["shape"]).copy())
+    return out, meta
+
+
+def check_match_literal():
+    """The reference's matching against Eq. 8 written out: every base code's trajectory, its
+    squared distance summed over frames, the first minimum (small random clips, float64)."""
+    config = {"cann": {"n": 6, "k": 0, "inhibition": 0.5, "J": 4, "a": 0.5},
+              "codebook": {"resolution": 2, "amplitude": "peak", "peak": 1.0}}
+    codes, norms, side = ref.bump_codebook(config)
+    codes, norms = codes.double(), norms.double()
+    g = torch.Generator().manual_seed(0)
+    B, T, M, K = 3, 4, 2, codes.shape[0]
+    latents = torch.randn(B, T, M, codes.shape[1], generator=g, dtype=torch.float64)
+    shifts = torch.randint(0, side, (B, T, M, 2), generator=g)
+    got = ref.match(latents, shifts, codes, norms, side)
+    for b in range(B):
+        for m in range(M):
+            cost = [sum(((latents[b, t, m] - codes[ref.shifted_index(torch.tensor(i), shifts[b, t, m, 0], shifts[b, t, m, 1], side)]) ** 2).sum().item()
+                        for t in range(T)) for i in range(K)]
+            if got[b, m].item() != int(np.argmin(cost)):
+                return [f"match: clip {b} module {m}: {got[b, m].item()}, Eq. 8 written out gives {int(np.argmin(cost))}"]
+    return []
+
+
+def check_case(case_dir):
+    worst, failures = {}, []
+
+    def check(what, value, tol_key):
+        worst[what] = max(worst.get(what, 0.0), value)
+        if not value <= TOL[tol_key]:
+            failures.append(f"{what} = {value:.3g} > {TOL[tol_key]:g} ({tol_key})")
+
+    with np.load(os.path.join(case_dir, "case.npz")) as z:
+        c = {k: torch.from_numpy(z[k]) for k in z.files}
+    tensors, config, meta = ref.load_export(os.path.join(case_dir, "export.npz"))
+    model = ref.load_model(os.path.join(case_dir, "export.npz"))
+
+    # The two export formats hold the same tensors and config.
+    st, st_meta = read_safetensors(os.path.join(case_dir, "export.safetensors"))
+    if sorted(st) != sorted(tensors) or any(not torch.equal(st[k], tensors[k]) for k in st):
+        failures.append("export.safetensors and export.npz hold different tensors")
+    if json.loads(st_meta["config.json"]) != config or json.loads(st_meta["export.json"]) != meta:
+        failures.append("export.safetensors and export.npz hold different configs")
+
+    check("codebook", max_abs(model.codes, c["codebook"]), "codebook_abs")
+    if model.latent_norm is not None:
+        check("code_mean", max_abs(model.codes.mean(0), tensors["latent_norm.code_mean"]), "frames_abs")
+        check("code_std", max_abs(model.codes.std(0, unbiased=False), tensors["latent_norm.code_std"]), "frames_abs")
+
+    x, actions, context = c["x"], c["actions"], int(c["context"].item())
+    model.eval()
+    with torch.no_grad():
+        e = model(x, actions, context)
+    check("eval.frames", max_abs(e["frames"], c["eval.frames"]), "frames_abs")
+    check("eval.latents", max_abs(e["latents"], c["eval.latents"]), "latents_abs")
+    if not torch.equal(e["indices"], c["eval.indices"]):
+        failures.append(f"eval indices differ at {(e['indices'] != c['eval.indices']).sum().item()} places")
+
+    model.train()
+    loss, parts, out = ref.training_loss(model, x, actions, context)
+    if not torch.equal(out["indices"], c["indices"]):
+        failures.append(f"indices differ at {(out['indices'] != c['indices']).sum().item()} of {c['indices'].numel()}")
+    if not torch.equal(out["codes"], c["codes"]):
+        failures.append("per-frame codes differ")
+    check("latents", max_abs(out["latents"], c["latents"]), "latents_abs")
+    check("quantized", max_abs(out["quantized"], c["quantized"]), "frames_abs")
+    check("frames", max_abs(out["frames"], c["frames"]), "frames_abs")
+    check("loss", max_rel(loss.detach(), c["loss"]), "loss_rel")
+    for k in ("rec", "commitment", "tie"):
+        if k in parts:
+            check(k, max_rel(parts[k].detach(), c[k]), "loss_rel")
+
+    model.zero_grad()
+    loss.backward()
+    names = [n for n, _ in model.named_parameters()]
+    exact = ref.load_model(os.path.join(case_dir, "export.npz")).double()
+    exact.train()
+    loss64, _, out64 = ref.training_loss(exact, x.double(), actions, context)
+    exact.zero_grad()
+    loss64.backward()
+    g64 = {n: p.grad for n, p in exact.named_parameters()}
+    top = max(g.abs().max().item() for g in g64.values() if g is not None)
+    for n, p in model.named_parameters():
+        if g64[n] is None or "grad." + n not in c:
+            if p.grad is not None and p.grad.abs().max() > 0 or "grad." + n in c:
+                failures.append(f"{n}: a gradient on one side only")
+            continue
+        scale = max(g64[n].abs().max().item(), 1e-4 * top)
+        err_c = (c["grad." + n].double() - g64[n]).abs().max().item() / scale
+        err_py = (p.grad.double() - g64[n]).abs().max().item() / scale
+        worst["grad C++ vs float64"] = max(worst.get("grad C++ vs float64", 0.0), err_c)
+        worst["grad Python float32 vs float64"] = max(worst.get("grad Python float32 vs float64", 0.0), err_py)
+        worst["grad C++ vs Python"] = max(worst.get("grad C++ vs Python", 0.0),
+                                          (c["grad." + n].double() - p.grad.double()).abs().max().item() / scale)
+        if not (err_c <= TOL["grad_rel"] or err_c <= 4 * err_py):
+            failures.append(f"{n}: gradient error {err_c:.3g} against float64 (the float32 reference's: {err_py:.3g})")
+    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config["train"]["grad_clip"])
+    check("grad_norm", max_rel(norm.detach().double(), c["grad_norm"]), "grad_norm_rel")
+    torch.optim.Adam(model.parameters(), lr=config["train"]["lr"]).step()
+    for n, p in model.named_parameters():
+        if g64[n] is None:
+            continue
+        g = g64[n].abs()
+        mask = (g > 1e-6) & (g > 10 * (c["grad." + n].double() - g64[n]).abs())
+        if mask.any():
+            check("after Adam", max_abs(p.detach()[mask], c["after." + n][mask]), "adam_abs")
+    return worst, failures, len(names), sum(p.numel() for p in model.parameters())
+
+
+def main():
+    if len(sys.argv) < 3:
+        print("usage: test_pyref.py GCQ_PYREF_CASES WORKDIR [CASE ...]", file=sys.stderr)
+        return 2
+    program, work = sys.argv[1], sys.argv[2]
+    torch.set_num_threads(1)
+    made = subprocess.run([program, work] + sys.argv[3:], stdout=subprocess.PIPE, text=True)
+    if made.returncode != 0:
+        print(f"test_pyref: error: {program} failed (exit {made.returncode})")
+        return 1
+    bad = 0
+    literal = check_match_literal()
+    print("match vs Eq. 8 written out: " + ("equal" if not literal else "; ".join(literal)))
+    bad += len(literal)
+    for case_dir in made.stdout.split():
+        worst, failures, tensors, scalars = check_case(case_dir)
+        name = os.path.basename(case_dir)
+        figures = ", ".join(f"{k} {v:.2g}" for k, v in worst.items())
+        print(f"{name}: {tensors} parameter tensors ({scalars} values), indices "
+              f"{'equal' if not any('indices' in f for f in failures) else 'DIFFER'}; {figures}")
+        for f in failures:
+            print(f"  FAIL {name}: {f}")
+        bad += len(failures)
+    print("tolerances: " + ", ".join(f"{k} {v:g}" for k, v in TOL.items()))
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
