@@ -50,7 +50,7 @@ const std::string& tiny_run() {
 TEST(Npz, SaveNpzRoundTripsThroughTheReader) {
   const auto dir = test::temp_dir("npz_write");
   const auto f = torch::arange(24, torch::kFloat32).view({2, 3, 4});
-  const auto i = torch::tensor({-5, 7, 1LL << 40}, torch::kInt64);
+  const auto i = torch::tensor({int64_t{-5}, int64_t{7}, int64_t{1} << 40}, torch::kInt64);
   const auto u = torch::tensor({1, 2, 250}, torch::kUInt8);
   const auto scalar = torch::tensor(3.5, torch::kFloat64);
   save_npz(dir + "/a.npz", {{"f", f.transpose(1, 2)}, {"i", i}, {"u", u}, {"s", scalar}, {"dotted.name", f}});
