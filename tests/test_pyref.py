@@ -84,6 +84,24 @@ def check_match_literal():
     return []
 
 
+def tie_note(model, latents, actions, context, mine, theirs):
+    """Eq. 8's scores of both choices in float64, for an error message: a relative gap near float32's
+    epsilon is a near-tie that the two summation orders split differently."""
+    s = latents.double()
+    shifts = ref.cumulative_shifts(actions, model.displacements, model.side)
+    L = context if 0 < context < s.shape[1] else s.shape[1]
+    codes, norms = model.codes.double(), model.norms.double()
+    c = s[:, :L] @ codes.t() - 0.5 * norms  # (B, L, M, K)
+    notes = []
+    for b, m in (mine != theirs).nonzero().tolist()[:3]:
+        def score(i):
+            return sum(c[b, t, m, ref.shifted_index(torch.tensor(i), shifts[b, t, m, 0], shifts[b, t, m, 1], model.side)].item()
+                       for t in range(L))
+        a, o = score(mine[b, m].item()), score(theirs[b, m].item())
+        notes.append(f"clip {b} module {m}: scores (float64) Python {a:.9g}, C++ {o:.9g}, relative gap {abs(a - o) / abs(o):.1e}")
+    return " (" + "; ".join(notes) + ")"
+
+
 def check_case(case_dir):
     worst, failures = {}, []
 
@@ -116,12 +134,14 @@ def check_case(case_dir):
     check("eval.frames", max_abs(e["frames"], c["eval.frames"]), "frames_abs")
     check("eval.latents", max_abs(e["latents"], c["eval.latents"]), "latents_abs")
     if not torch.equal(e["indices"], c["eval.indices"]):
-        failures.append(f"eval indices differ at {(e['indices'] != c['eval.indices']).sum().item()} places")
+        failures.append(f"eval indices differ at {(e['indices'] != c['eval.indices']).sum().item()} places"
+                        + tie_note(model, e["latents"], actions, context, e["indices"], c["eval.indices"]))
 
     model.train()
     loss, parts, out = ref.training_loss(model, x, actions, context)
     if not torch.equal(out["indices"], c["indices"]):
-        failures.append(f"indices differ at {(out['indices'] != c['indices']).sum().item()} of {c['indices'].numel()}")
+        failures.append(f"indices differ at {(out['indices'] != c['indices']).sum().item()} of {c['indices'].numel()}"
+                        + tie_note(model, out["latents"].detach(), actions, context, out["indices"], c["indices"]))
     if not torch.equal(out["codes"], c["codes"]):
         failures.append("per-frame codes differ")
     check("latents", max_abs(out["latents"], c["latents"]), "latents_abs")

@@ -1,0 +1,116 @@
+// The C++ half of the side-by-side training-step benchmark (bench/train_step.py runs both):
+//   bench_train_step write DIR [--backbone vit|resnet|hybrid]  trains a default-config run for
+//       2 steps, exports it and writes DIR/case.npz (tests/pyref_case.h): 16 clips x 8 frames;
+//   bench_train_step time DIR [--threads N] [--steps 10] [--warmup 2]  times the training step
+//       (forward, train.cpp's loss, backward, gradient clip, Adam) on that run and batch and
+//       prints one JSON line: median and mean ms per step, peak RSS (VmHWM). Left out: data loading.
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <fstream>
+#include <iostream>
+
+#include "gcq/core/npz.h"
+#include "gcq/models/model.h"
+#include "pyref_case.h"
+
+namespace {
+
+torch::Tensor read_member(const std::string& path, const std::string& name) {
+  gcq::NpzArray a(path, name, "bench_train_step");
+  auto t = torch::empty(a.header().shape, torch::TensorOptions().dtype(a.header().dtype));
+  const int64_t rows = a.header().shape.empty() ? 1 : a.header().shape[0];
+  if (t.numel() > 0) a.read_rows(0, rows, t.data_ptr());
+  return t;
+}
+
+// This process's peak RSS (VmHWM; getrusage's ru_maxrss would carry the parent's peak across
+// fork and exec).
+double peak_rss_mb() {
+  std::ifstream f("/proc/self/status");
+  std::string line;
+  while (std::getline(f, line))
+    if (line.rfind("VmHWM:", 0) == 0) return std::stod(line.substr(6)) / 1024.0;
+  return std::nan("");
+}
+
+int time_steps(const std::string& dir, int threads, int steps, int warmup) {
+  gcq::setup_threads(threads);
+  gcq::Json cfg;
+  auto world = gcq::load_model(dir + "/run", &cfg, /*fitted_head=*/false);
+  gcq::GcqWorldModel model = *world->gcq();
+  const auto rc = gcq::run_config(cfg);
+  const auto x = read_member(dir + "/case.npz", "x"), a = read_member(dir + "/case.npz", "actions");
+  const int64_t context = read_member(dir + "/case.npz", "context").item<int64_t>();
+  const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
+  model->train();
+  std::vector<torch::Tensor> params = model->parameters();
+  torch::optim::Adam opt(params, torch::optim::AdamOptions(rc.train.lr));
+  const double rss_before = peak_rss_mb();
+  std::vector<double> ms;
+  double first_loss = 0;
+  for (int s = 0; s < warmup + steps; ++s) {
+    const auto t0 = std::chrono::steady_clock::now();
+    const auto out = model->forward(x, a, context);
+    const auto terms = gcq::gcq_loss(model, x, out, rc.train, moving);
+    opt.zero_grad();
+    terms.loss.backward();
+    torch::nn::utils::clip_grad_norm_(params, rc.train.grad_clip);
+    opt.step();
+    const double loss = terms.loss.item<double>();
+    const double t = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    if (s == 0) first_loss = loss;
+    if (s >= warmup) ms.push_back(t);
+  }
+  auto sorted = ms;
+  std::sort(sorted.begin(), sorted.end());
+  double mean = 0;
+  for (double v : ms) mean += v / static_cast<double>(ms.size());
+  std::printf(
+      "{\"impl\": \"c++\", \"threads\": %d, \"steps\": %d, \"ms_median\": %.2f, \"ms_mean\": %.2f, \"first_loss\": %.9g, "
+      "\"rss_before_mb\": %.1f, \"peak_rss_mb\": %.1f, \"parameters\": %lld}\n",
+      threads, steps, sorted[sorted.size() / 2], mean, first_loss, rss_before, peak_rss_mb(),
+      static_cast<long long>(gcq::parameter_count(*model)));
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  const char* usage =
+      "usage: bench_train_step write DIR [--backbone NAME] | time DIR [--threads N] [--steps S] [--warmup W]\n";
+  if (argc < 3) {
+    std::cerr << usage;
+    return 2;
+  }
+  const std::string mode = argv[1], dir = argv[2];
+  std::string backbone = "vit";
+  int threads = 1, steps = 10, warmup = 2;
+  for (int i = 3; i + 1 < argc; i += 2) {
+    const std::string k = argv[i], v = argv[i + 1];
+    if (k == "--backbone") backbone = v;
+    else if (k == "--threads") threads = std::stoi(v);
+    else if (k == "--steps") steps = std::stoi(v);
+    else if (k == "--warmup") warmup = std::stoi(v);
+    else {
+      std::cerr << "bench_train_step: error: unknown option " << k << "\n" << usage;
+      return 2;
+    }
+  }
+  try {
+    if (mode == "write") {
+      gcq::setup_threads(0);
+      // The default config but for the number of mazes (the batch shape is the default's).
+      gcq::test::write_pyref_case({{"data", {{"mazes", 16}}}, {"model", {{"backbone", backbone}}}}, dir, 2, 16, 8, 0);
+      std::cout << dir << "\n";
+      return 0;
+    }
+    if (mode == "time") return time_steps(dir, threads, steps, warmup);
+    std::cerr << usage;
+    return 2;
+  } catch (const std::exception& e) {
+    std::cerr << "bench_train_step: error: " << e.what() << "\n";
+    return 1;
+  }
+}

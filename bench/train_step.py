@@ -1,0 +1,119 @@
+# The side-by-side training-step benchmark, one invocation: for each backbone, bench_train_step
+# writes a default-config case (a run, its export, 16 clips x 8 frames of 32 x 32); the Python
+# reference (python/gcq_reference.py) is checked against it (loss, indices, gradients), then
+# the C++ step and the reference's step are timed at 1 and 2 threads, each in its own process
+# (so each peak RSS is its own). Prints one line per case and the ratio C++ / Python.
+# Usage: train_step.py [--bench build/bench_train_step] [--work DIR] [--backbones vit,resnet,hybrid]
+# Left out: GPU runs; absolute times on shared cores are not claims of speed.
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+def peak_rss_mb():
+    """This process's peak RSS (VmHWM: ru_maxrss would carry the parent's peak across fork and exec)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "python"))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+
+
+def python_worker(case_dir, threads, steps, warmup):
+    import numpy as np
+    import torch
+    import gcq_reference as ref
+
+    torch.set_num_threads(threads)
+    model = ref.load_model(os.path.join(case_dir, "export.npz"))
+    with np.load(os.path.join(case_dir, "case.npz")) as z:
+        x, actions, context = torch.from_numpy(z["x"]), torch.from_numpy(z["actions"]), int(z["context"])
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=model.config["train"]["lr"])
+    grad_clip = model.config["train"]["grad_clip"]
+    rss_before = peak_rss_mb()
+    ms, first_loss = [], None
+    for s in range(warmup + steps):
+        t0 = time.perf_counter()
+        loss, _, _ = ref.train_step(model, opt, x, actions, context, grad_clip)
+        value = loss.item()
+        t = (time.perf_counter() - t0) * 1000
+        if s == 0:
+            first_loss = value
+        if s >= warmup:
+            ms.append(t)
+    ms_sorted = sorted(ms)
+    print(json.dumps({"impl": "python", "threads": threads, "steps": steps, "ms_median": ms_sorted[len(ms) // 2],
+                      "ms_mean": sum(ms) / len(ms), "first_loss": first_loss, "rss_before_mb": rss_before,
+                      "peak_rss_mb": peak_rss_mb(),
+                      "parameters": sum(p.numel() for p in model.parameters())}))
+
+
+def run_json(cmd, env=None):
+    r = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env)
+    if r.returncode != 0:
+        sys.exit(f"train_step: error: {' '.join(cmd)} failed (exit {r.returncode})")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description="C++ vs the Python reference: the GCQ training step")
+    ap.add_argument("--bench", default="build/bench_train_step")
+    ap.add_argument("--work", default="out/bench_train_step")
+    ap.add_argument("--backbones", default="vit")
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--worker", nargs=2, metavar=("CASE_DIR", "THREADS"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        return python_worker(args.worker[0], int(args.worker[1]), args.steps, args.warmup)
+
+    import test_pyref  # the agreement check, at its tolerances
+
+    rows = []
+    for backbone in args.backbones.split(","):
+        case_dir = os.path.join(args.work, backbone)
+        made = subprocess.run([args.bench, "write", case_dir, "--backbone", backbone], stdout=subprocess.PIPE, text=True)
+        if made.returncode != 0:
+            sys.exit(f"train_step: error: {args.bench} write failed (exit {made.returncode})")
+        worst, failures, _, scalars = test_pyref.check_case(case_dir)
+        agree = "agree" if not failures else "DISAGREE: " + "; ".join(failures)
+        print(f"{backbone}: {scalars} parameters; Python vs C++ on one step: loss rel {worst['loss']:.1e}, "
+              f"gradients (worst tensor, tests/test_pyref.py's measure) C++ vs float64 "
+              f"{worst['grad C++ vs float64']:.1e}, float32 Python vs float64 {worst['grad Python float32 vs float64']:.1e}, "
+              f"indices "
+              f"{'equal' if not any('indices' in f for f in failures) else 'DIFFER'} -> {agree}", flush=True)
+        for threads in [int(t) for t in args.threads.split(",")]:
+            common = ["--steps", str(args.steps), "--warmup", str(args.warmup)]
+            c = run_json([args.bench, "time", case_dir, "--threads", str(threads)] + common)
+            worker = [sys.executable, os.path.abspath(__file__), "--worker", case_dir, str(threads)] + common
+            p = run_json(worker)
+            # gcq runs OpenBLAS on one thread when LibTorch has several (setup_threads); plain
+            # PyTorch leaves OpenBLAS's own pool at one thread a core. The same setting for Python:
+            p1 = run_json(worker, dict(os.environ, OPENBLAS_NUM_THREADS="1")) if threads > 1 else None
+            rows.append((backbone, threads, c, p, p1))
+            extra = (f"; Python with OpenBLAS on 1 thread {p1['ms_median']:.1f} ms/step, C++/that "
+                     f"{c['ms_median'] / p1['ms_median']:.2f}" if p1 else "")
+            print(f"{backbone} threads {threads}: C++ {c['ms_median']:.1f} ms/step, Python {p['ms_median']:.1f} ms/step, "
+                  f"C++/Python time {c['ms_median'] / p['ms_median']:.2f}{extra}; peak RSS C++ {c['peak_rss_mb']:.0f} MB, "
+                  f"Python {p['peak_rss_mb']:.0f} MB (first-step loss {c['first_loss']:.6g} / {p['first_loss']:.6g})",
+                  flush=True)
+    print("| backbone | threads | C++ ms/step | Python ms/step | C++/Python time | Python, OpenBLAS 1 thread: ms/step (C++/it) "
+          "| C++ peak RSS MB | Python peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|")
+    for b, t, c, p, p1 in rows:
+        alt = f"{p1['ms_median']:.1f} ({c['ms_median'] / p1['ms_median']:.2f})" if p1 else "-"
+        print(f"| {b} | {t} | {c['ms_median']:.1f} | {p['ms_median']:.1f} | {c['ms_median'] / p['ms_median']:.2f} | {alt} | "
+              f"{c['peak_rss_mb']:.0f} | {p['peak_rss_mb']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
