@@ -33,6 +33,11 @@ if(GCQ_SANITIZE)
   endif()
 endif()
 
+# Position-independent code everywhere: the Python module (python/) links the library into a
+# shared object, and the precompiled header serves every target only when all are compiled
+# alike (-fPIC throughout, not the compiler's default -fPIE for some).
+add_compile_options(-fPIC)
+
 find_package(Torch REQUIRED)
 find_package(PNG REQUIRED)
 find_package(JPEG REQUIRED)
@@ -50,6 +55,15 @@ option(GCQ_FUZZ "Build the libFuzzer targets of the file loaders (clang) instead
 if(GCQ_FUZZ)
   add_subdirectory(fuzz)
   return()
+endif()
+
+# Unity builds: each translation unit pays about 13 s for LibTorch's headers even with the
+# precompiled header, so a fresh build groups sources into a few units (about half the build
+# time on two cores). Configure with -DGCQ_UNITY_BUILD=OFF for quicker one-file rebuilds.
+option(GCQ_UNITY_BUILD "Compile the library and the tests in a few combined translation units" ON)
+if(GCQ_UNITY_BUILD)
+  set(CMAKE_UNITY_BUILD ON)
+  set(CMAKE_UNITY_BUILD_BATCH_SIZE 8)
 endif()
 
 add_library(gcq
@@ -114,6 +128,35 @@ set_target_properties(gcq_cli PROPERTIES OUTPUT_NAME gcq)
 target_link_libraries(gcq_cli PRIVATE gcq CLI11::CLI11)
 target_precompile_headers(gcq_cli REUSE_FROM gcq)
 
+# Debian's python3 first: python3-torch is its (the Python module and the Python tests use it).
+find_program(GCQ_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
+find_program(GCQ_PYTHON3 python3)
+
+# The Python module gcq (python/gcq, docs/python.md): python/module.cpp compiled against the
+# system's PyTorch, which runs on the same LibTorch, into build/python/gcq. Built when Python's
+# headers, pybind11 and PyTorch's libtorch_python are there; not in sanitized builds (an
+# uninstrumented python3 cannot load an instrumented module).
+option(GCQ_PYTHON "Build the Python module (needs python3-dev, pybind11-dev, python3-torch)" ON)
+set(GCQ_PYTHON_MODULE OFF)
+if(GCQ_PYTHON AND GCQ_PYTHON3 AND NOT GCQ_SANITIZE)
+  set(Python3_EXECUTABLE ${GCQ_PYTHON3})
+  find_package(Python3 COMPONENTS Interpreter Development.Module)
+  find_package(pybind11 CONFIG QUIET)
+  find_library(GCQ_TORCH_PYTHON_LIBRARY torch_python HINTS "${TORCH_INSTALL_PREFIX}/lib")
+  if(Python3_FOUND AND pybind11_FOUND AND GCQ_TORCH_PYTHON_LIBRARY)
+    pybind11_add_module(gcq_python MODULE NO_EXTRAS python/module.cpp)
+    set_target_properties(gcq_python PROPERTIES OUTPUT_NAME _gcq
+                          LIBRARY_OUTPUT_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/python/gcq)
+    target_link_libraries(gcq_python PRIVATE gcq ${GCQ_TORCH_PYTHON_LIBRARY})
+    # Its own flags (hidden visibility, Python's headers) rule out the library's precompiled header.
+    set_target_properties(gcq_python PROPERTIES DISABLE_PRECOMPILE_HEADERS ON)
+    configure_file(python/gcq/__init__.py ${CMAKE_CURRENT_BINARY_DIR}/python/gcq/__init__.py COPYONLY)
+    set(GCQ_PYTHON_MODULE ON)
+  else()
+    message(STATUS "gcq: not building the Python module (needs python3-dev, pybind11-dev and python3-torch)")
+  endif()
+endif()
+
 option(GCQ_BUILD_TESTS "Build the test suite" ON)
 if(GCQ_BUILD_TESTS)
   enable_testing()
@@ -169,13 +212,17 @@ if(GCQ_BUILD_TESTS)
   target_link_libraries(gcq_pyref_cases PRIVATE gcq)
   target_precompile_headers(gcq_pyref_cases REUSE_FROM gcq)
   add_dependencies(gcq_tests gcq_pyref_cases)
-  find_program(GCQ_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
-  find_program(GCQ_PYTHON3 python3)
   if(GCQ_PYTHON3)
     add_test(NAME PyRef.AgreesWithCpp
              COMMAND ${GCQ_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/tests/test_pyref.py
                      $<TARGET_FILE:gcq_pyref_cases> ${CMAKE_CURRENT_BINARY_DIR}/pyref_cases)
     set_tests_properties(PyRef.AgreesWithCpp PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 600)
+    # The Python module through a user's eyes (tests/test_python.py): skipped, exit 77, when it
+    # is not built or python3 cannot import torch.
+    add_test(NAME Python.Module
+             COMMAND ${GCQ_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/tests/test_python.py
+                     ${CMAKE_CURRENT_BINARY_DIR}/python $<TARGET_FILE:gcq_cli> ${CMAKE_CURRENT_BINARY_DIR}/python_tests)
+    set_tests_properties(Python.Module PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 600)
   endif()
 endif()
 

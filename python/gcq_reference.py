@@ -358,7 +358,7 @@ class LatentNorm(nn.Module):
 def cumulative_shifts(actions, displacements, side):
     """actions (B, T-1) int64, displacements (A, M, 2) -> (B, T, M, 2) shifts, frame 0 unshifted, mod side."""
     steps = displacements[actions]  # (B, T-1, M, 2)
-    zero = torch.zeros_like(steps[:, :1])
+    zero = torch.zeros(steps.shape[0], 1, *steps.shape[2:], dtype=steps.dtype)  # frame 0 (T = 1 too)
     return torch.remainder(torch.cat([zero, steps.cumsum(1)], 1), side)
 
 

@@ -18,7 +18,8 @@ packages=(
   gnuplot-nox                                # plots
   chromium fonts-dejavu-core                 # the HTML report test renders in headless Chromium
   dataset-fashion-mnist                      # training data of the FD-gcqnet feature network
-  python3-torch python3-numpy                # the Python reference's agreement test (tests/test_pyref.py)
+  python3-torch python3-numpy                # the Python reference (tests/test_pyref.py) and the Python module
+  python3-dev pybind11-dev                   # the Python module gcq (python/)
 )
 
 missing=()

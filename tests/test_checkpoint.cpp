@@ -39,14 +39,14 @@ void train(Net& net, torch::optim::Adam& opt, int steps) {
   }
 }
 
-std::string tmp(const std::string& name) {
+std::string scratch_path(const std::string& name) {
   return (fs::temp_directory_path() / ("gcq_ckpt_" + name + "_" + std::to_string(::getpid()))).string();
 }
 
 }  // namespace
 
 TEST(Checkpoint, ResumeEqualsUninterrupted) {
-  const auto path = tmp("resume") + ".pt";
+  const auto path = scratch_path("resume") + ".pt";
   torch::manual_seed(0);
   Net full;
   torch::optim::Adam opt_full(full->parameters(), torch::optim::AdamOptions(1e-2));
@@ -73,7 +73,7 @@ TEST(Checkpoint, ResumeEqualsUninterrupted) {
 }
 
 TEST(Checkpoint, BadCheckpointsNameTheProblem) {
-  const auto path = tmp("bad") + ".pt";
+  const auto path = scratch_path("bad") + ".pt";
   Net net;
   EXPECT_NE(error_of([&] { load_checkpoint(path, *net, nullptr); }).find("cannot open"), std::string::npos);
   { std::ofstream(path) << "not a checkpoint"; }
@@ -96,7 +96,7 @@ TEST(Checkpoint, ConfigDifferences) {
 }
 
 TEST(MetricsLog, TruncateAfterResume) {
-  MetricsLog log(tmp("log") + ".jsonl");
+  MetricsLog log(scratch_path("log") + ".jsonl");
   for (int s = 1; s <= 5; ++s) log.append({{"step", s}, {"loss", 1.0 / s}});
   log.truncate_after(3);
   log.append({{"step", 4}, {"loss", 0.3}});
@@ -104,5 +104,5 @@ TEST(MetricsLog, TruncateAfterResume) {
   ASSERT_EQ(rows.size(), 4u);
   EXPECT_EQ(rows.back()["step"], 4);
   EXPECT_DOUBLE_EQ(rows.back()["loss"].get<double>(), 0.3);
-  fs::remove(tmp("log") + ".jsonl");
+  fs::remove(scratch_path("log") + ".jsonl");
 }

@@ -33,23 +33,10 @@ namespace fs = std::filesystem;
 
 namespace {
 
-Json tiny_config(int64_t steps, int64_t batch) {
-  Json cfg = schema().defaults();
-  Json over = {{"cann", {{"n", 4}}},
-               {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 4}, {"steps", 10}}},
-               {"model", {{"static_modules", 2}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
-               {"train",
-                {{"steps", steps}, {"batch", batch}, {"clip", 4}, {"log_every", 1}, {"warmup", 2},
-                 {"checkpoint_every", 3}}}};
-  schema().merge(cfg, over, "test");
-  return cfg;
-}
-
-std::string fresh_dir(const std::string& name) {
-  auto p = fs::temp_directory_path() / ("gcq_dist_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(p);
-  fs::create_directories(p);
-  return p.string();
+// The tiny maze run of `steps` steps of global batch `batch`, checkpointing every 3.
+Json distributed_config(int64_t steps, int64_t batch) {
+  return test::tiny_maze_config({{"data", {{"episodes_per_maze", 4}}},
+                                 {"train", {{"steps", steps}, {"batch", batch}, {"checkpoint_every", 3}}}});
 }
 
 int free_port() {
@@ -98,11 +85,6 @@ torch::OrderedDict<std::string, torch::Tensor> parameters_of(const std::string& 
   return out;
 }
 
-int64_t logged_steps(const std::string& run) {
-  const auto rows = MetricsLog(run + "/metrics.jsonl").read();
-  return rows.empty() ? 0 : rows.back()["step"].get<int64_t>();
-}
-
 }  // namespace
 
 TEST(Distributed, TheLaunchVariablesAreChecked) {
@@ -137,8 +119,8 @@ TEST(Distributed, TwoRanksTrainTheModelOneProcessTrainsWithTheirWholeBatch) {
   // Two ranks of batch 2 against one process of batch 4: the same clips (every rank draws the
   // whole batch and takes its share), LatentNorm's and the rarity weight's statistics over the
   // whole batch, gradients averaged. Equal up to the order of floating-point sums.
-  const auto dir = fresh_dir("equal");
-  const auto single = tiny_config(6, 4), split = tiny_config(6, 2);
+  const auto dir = test::temp_dir("equal");
+  const auto single = distributed_config(6, 4), split = distributed_config(6, 2);
   save_json(dir + "/single.json", single);
   save_json(dir + "/split.json", split);
   {
@@ -183,15 +165,15 @@ TEST(Distributed, TwoRanksTrainTheModelOneProcessTrainsWithTheirWholeBatch) {
 }
 
 TEST(Distributed, ARankThatDiesEndsTheOthersWithAnError) {
-  const auto dir = fresh_dir("die");
-  save_json(dir + "/cfg.json", tiny_config(100000, 2));
+  const auto dir = test::temp_dir("die");
+  save_json(dir + "/cfg.json", distributed_config(100000, 2));
   const int port = free_port();
   test::Child r0(train_argv(dir + "/run", dir + "/cfg.json", false), dir + "/rank0.log", rank_env(0, 2, port));
   test::Child r1(train_argv(dir + "/run", dir + "/cfg.json", false), dir + "/rank1.log", rank_env(1, 2, port));
   const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(300);
-  while (logged_steps(dir + "/run") < 2 && r0.poll() < 0 && std::chrono::steady_clock::now() < end)
+  while (test::logged_steps(dir + "/run") < 2 && r0.poll() < 0 && std::chrono::steady_clock::now() < end)
     std::this_thread::sleep_for(std::chrono::milliseconds(10));
-  ASSERT_GE(logged_steps(dir + "/run"), 2) << r0.output() << r1.output();
+  ASSERT_GE(test::logged_steps(dir + "/run"), 2) << r0.output() << r1.output();
   ::kill(r1.pid(), SIGKILL);
   r1.wait(10);
   const auto t0 = std::chrono::steady_clock::now();
@@ -206,8 +188,8 @@ TEST(Distributed, ARankThatDiesEndsTheOthersWithAnError) {
 TEST(Distributed, AStoppedTwoRankRunResumesToTheUninterruptedOne) {
   // SIGTERM reaches one rank; both stop at the same step (they agree each step), rank 0 writes
   // the checkpoint, and two ranks resumed from it end bit-identical to two that ran through.
-  const auto dir = fresh_dir("resume");
-  const auto cfg = tiny_config(12, 2);
+  const auto dir = test::temp_dir("resume");
+  const auto cfg = distributed_config(12, 2);
   save_json(dir + "/cfg.json", cfg);
   const auto through = train_two_ranks(dir + "/through", dir + "/cfg.json", false, dir + "/through");
   ASSERT_EQ(through.first, 0);
@@ -216,7 +198,7 @@ TEST(Distributed, AStoppedTwoRankRunResumesToTheUninterruptedOne) {
     test::Child r0(train_argv(dir + "/stopped", dir + "/cfg.json", false), dir + "/s0.log", rank_env(0, 2, port));
     test::Child r1(train_argv(dir + "/stopped", dir + "/cfg.json", false), dir + "/s1.log", rank_env(1, 2, port));
     const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(300);
-    while (logged_steps(dir + "/stopped") < 4 && r0.poll() < 0 && std::chrono::steady_clock::now() < end)
+    while (test::logged_steps(dir + "/stopped") < 4 && r0.poll() < 0 && std::chrono::steady_clock::now() < end)
       std::this_thread::sleep_for(std::chrono::milliseconds(2));
     ::kill(r1.pid(), SIGTERM);
     EXPECT_EQ(r1.wait(60), 128 + SIGTERM) << r1.output();
@@ -237,8 +219,8 @@ TEST(Distributed, AStoppedTwoRankRunResumesToTheUninterruptedOne) {
 TEST(Distributed, TorchrunLaunchesTheRanks) {
   const auto found = test::shell("command -v torchrun");
   if (found.code != 0) GTEST_SKIP() << "torchrun (Debian's python3-torch) is not installed";
-  const auto dir = fresh_dir("torchrun");
-  const auto cfg = tiny_config(4, 2);
+  const auto dir = test::temp_dir("torchrun");
+  const auto cfg = distributed_config(4, 2);
   save_json(dir + "/cfg.json", cfg);
   // Debian 12's torchrun fails at start under its default output options; --redirects and
   // --tee with a --log_dir avoid that path (docs/distributed.md).
@@ -248,7 +230,7 @@ TEST(Distributed, TorchrunLaunchesTheRanks) {
                              "/run --config " + dir + "/cfg.json --dist-timeout 20");
   ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_NE(r.out.find("data-parallel over 2 ranks"), std::string::npos) << r.out;
-  EXPECT_EQ(logged_steps(dir + "/run"), 4);
+  EXPECT_EQ(test::logged_steps(dir + "/run"), 4);
   const auto manual = train_two_ranks(dir + "/manual", dir + "/cfg.json", false, dir + "/manual");
   ASSERT_EQ(manual.first, 0);
   const auto pa = parameters_of(dir + "/run", cfg), pb = parameters_of(dir + "/manual", cfg);

@@ -45,36 +45,20 @@ TEST(FirstUse, FeatureNetTrainsUnderTheCallersNoGradGuard) {
   fs::remove_all(dir);
 }
 
-TEST(FirstUse, EvalTrainsTheFeatureNetIntoAnEmptyCache) {
-  const auto dir = temp_dir("eval_empty_cache");
-  const auto cfg = write_tiny_config(dir), run = dir + "/run", cache = dir + "/cache";
-  auto r = gcq_cli("train --config " + cfg + " --run " + run);
-  ASSERT_EQ(r.code, 0) << r.out;
-  // GCQ_CACHE points at a folder that does not exist yet; the user's own cache is never read.
-  r = gcq_cli("eval --run " + run, "GCQ_CACHE=" + cache + " HOME=" + dir + "/nohome");
-  ASSERT_EQ(r.code, 0) << r.out;
-  EXPECT_NE(r.out.find("training the FD-gcqnet feature network once into " + cache + "/gcqnet-v1.pt"), std::string::npos)
-      << r.out;
-  EXPECT_TRUE(file_exists(cache + "/gcqnet-v1.pt"));
-  EXPECT_FALSE(fs::exists(dir + "/nohome"));
-  ASSERT_TRUE(file_exists(run + "/eval/report.html"));
-  const auto m = load_json(run + "/eval/metrics.json");
-  EXPECT_TRUE(m["heldout_episodes"]["fd"].contains("gcqnet-v1")) << m["heldout_episodes"].dump();
-  // The second evaluation finds the cached network and trains nothing.
-  r = gcq_cli("eval --run " + run, "GCQ_CACHE=" + cache);
-  ASSERT_EQ(r.code, 0) << r.out;
-  EXPECT_EQ(r.out.find("training the FD-gcqnet"), std::string::npos) << r.out;
-  fs::remove_all(dir);
-}
-
 TEST(FirstUse, QuickMainJobRunsFromACleanState) {
   // The README's first command, ./scripts/run.sh, in its quick form: a fresh run folder and
-  // an empty cache, on the build this test belongs to.
+  // an empty cache, on the build this test belongs to. GCQ_CACHE names a folder that does not
+  // exist yet: the evaluation trains the FD-gcqnet feature network into it on first use, and
+  // the user's own cache (under HOME) is never read.
   const auto dir = temp_dir("quick_main_job");
-  const auto build = fs::path(GCQ_CLI_PATH).parent_path().string();
-  const auto env = "GCQ_SKIP_SETUP=1 GCQ_BUILD_DIR=" + build + " GCQ_RUN=" + dir + "/run GCQ_CACHE=" + dir + "/cache";
+  const auto build = fs::path(GCQ_CLI_PATH).parent_path().string(), cache = dir + "/cache";
+  const auto env = "GCQ_SKIP_SETUP=1 GCQ_BUILD_DIR=" + build + " GCQ_RUN=" + dir + "/run GCQ_CACHE=" + cache +
+                   " HOME=" + dir + "/nohome";
   const auto r = test::shell(env + " " + std::string(GCQ_SOURCE_DIR) + "/scripts/run.sh --quick");
   ASSERT_EQ(r.code, 0) << r.out.substr(r.out.size() > 4000 ? r.out.size() - 4000 : 0);
+  EXPECT_NE(r.out.find("training the FD-gcqnet feature network once into " + cache + "/gcqnet-v1.pt"), std::string::npos)
+      << r.out.substr(r.out.size() > 4000 ? r.out.size() - 4000 : 0);
+  EXPECT_FALSE(fs::exists(dir + "/nohome"));
   for (const char* f : {"checkpoint.pt", "eval/report.html", "eval/metrics.json", "predict/predict_heldout_intended.png",
                         "predict/predict_unseen_intended.png", "predict/predict_unseen.png", "validity.pt", "inverse/report.html", "plan/report.html", "cann/bump.png"})
     EXPECT_TRUE(file_exists(dir + "/run/" + f)) << f;
@@ -83,6 +67,12 @@ TEST(FirstUse, QuickMainJobRunsFromACleanState) {
   // The head fitted first, evaluation and the inverse model report intended actions too.
   EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")["unseen_worlds"].contains("intended"));
   EXPECT_TRUE(load_json(dir + "/run/inverse/metrics.json")["unseen_worlds"]["intended"]["blocked_reported"].is_number());
+  EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")["heldout_episodes"]["fd"].contains("gcqnet-v1"));
+  // A second evaluation finds the cached network and trains nothing.
+  const auto again = gcq_cli("eval --run " + dir + "/run --out " + dir + "/eval2 --eval.episodes 2 --eval.horizon 4 --eval.fd_episodes 16",
+                             "GCQ_CACHE=" + cache);
+  ASSERT_EQ(again.code, 0) << again.out;
+  EXPECT_EQ(again.out.find("training the FD-gcqnet"), std::string::npos) << again.out;
   fs::remove_all(dir);
 }
 

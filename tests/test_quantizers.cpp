@@ -23,7 +23,7 @@ using gcq::test::error_of;
 
 namespace {
 
-RunConfig small_config() {
+RunConfig quantizers_config() {
   Json cfg = schema().defaults();
   schema().merge(cfg,
                  {{"cann", {{"n", 4}}},
@@ -40,7 +40,7 @@ RunConfig small_config() {
 TEST(Quantizers, EveryRegisteredQuantizerConforms) {
   ASSERT_GE(quantizer_registry().size(), 3u);
   std::set<std::string> names;
-  const auto rc = small_config();
+  const auto rc = quantizers_config();
   const auto map = model_action_map(rc);
   const int64_t B = 3, T = 4, M = 4, D = 16;
   for (const auto& info : quantizer_registry()) {
@@ -270,7 +270,7 @@ TEST(Quantizers, FsqLevelsIndicesAndGradient) {
 // The per-frame tokenizer with each quantizer: it learns (the loss falls on a few maze frames),
 // its codes decode to its reconstruction, and its checkpoint gives the same decoding back.
 TEST(Quantizers, TokenizerLearnsWithEveryQuantizerAndRoundTrips) {
-  const auto rc = small_config();
+  const auto rc = quantizers_config();
   const auto map = model_action_map(rc);
   const auto data = make_dataset(rc)->training();
   const auto frames = to_chw(data.frames.narrow(0, 0, 4).narrow(1, 0, 4));  // (4, 4, 3, 16, 16)

@@ -34,24 +34,9 @@ namespace fs = std::filesystem;
 
 namespace {
 
-Json tiny_config(int64_t steps, int64_t checkpoint_every) {
-  Json cfg = schema().defaults();
-  Json over = {{"cann", {{"n", 4}}},
-               {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
-               {"model", {{"static_modules", 2}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
-               {"train",
-                {{"steps", steps}, {"batch", 2}, {"clip", 4}, {"log_every", 1}, {"warmup", 2},
-                 {"checkpoint_every", checkpoint_every}}},
-               {"eval", {{"context", 3}, {"horizon", 4}, {"episodes", 3}, {"batch", 2}}}};
-  schema().merge(cfg, over, "test");
-  return cfg;
-}
-
-std::string fresh_dir(const std::string& name) {
-  auto p = fs::temp_directory_path() / ("gcq_reliability_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(p);
-  fs::create_directories(p);
-  return p.string();
+// The tiny maze run of `steps` steps, checkpointing every `checkpoint_every`.
+Json reliability_config(int64_t steps, int64_t checkpoint_every) {
+  return test::tiny_maze_config({{"train", {{"steps", steps}, {"checkpoint_every", checkpoint_every}}}});
 }
 
 // `gcq ARGS --threads 1` (from `program`, the built one by default) as a child process.
@@ -81,11 +66,6 @@ bool wait_for(Child& child, const std::function<bool()>& ready, bool busy = fals
   }
   ADD_FAILURE() << "timed out waiting on gcq; its output:\n" << child.output();
   return false;
-}
-
-int64_t logged_steps(const std::string& run) {
-  const auto rows = MetricsLog(run + "/metrics.jsonl").read();
-  return rows.empty() ? 0 : rows.back()["step"].get<int64_t>();
 }
 
 bool has_temporary(const std::string& run, const std::string& name) {
@@ -136,8 +116,8 @@ TEST(Reliability, KilledAtRandomMomentsTheRunResumesToTheUninterruptedResult) {
   // written; after every kill the checkpoint loads and at most one checkpoint interval is
   // lost; the run, resumed after each kill, ends bit-identical to an uninterrupted one.
   const int64_t steps = 60, every = 3;
-  const auto cfg = tiny_config(steps, every);
-  const auto dir = fresh_dir("kill");
+  const auto cfg = reliability_config(steps, every);
+  const auto dir = test::temp_dir("kill");
   const auto config = dir + "/tiny.json", full = dir + "/full", killed = dir + "/killed";
   save_json(config, cfg);
   const auto t0 = std::chrono::steady_clock::now();
@@ -166,7 +146,7 @@ TEST(Reliability, KilledAtRandomMomentsTheRunResumesToTheUninterruptedResult) {
       reached = c.poll() < 0;
     } else if (attempt % 3 == 1) {  // a random number of steps after the checkpoint it resumed
       const int64_t k = std::uniform_int_distribution<int64_t>(1, every + 1)(rng);
-      reached = wait_for(c, [&] { return logged_steps(killed) >= std::min(steps - 1, from + k); });
+      reached = wait_for(c, [&] { return test::logged_steps(killed) >= std::min(steps - 1, from + k); });
     } else {  // while a checkpoint is written
       const auto own = killed + "/checkpoint.pt.tmp." + std::to_string(c.pid());
       reached = wait_for(c, [&] { return fs::exists(own); }, /*busy=*/true);
@@ -181,7 +161,7 @@ TEST(Reliability, KilledAtRandomMomentsTheRunResumesToTheUninterruptedResult) {
     ASSERT_EQ(c.wait(), 128 + SIGKILL);
     ++kills;
     if (fs::exists(killed + "/checkpoint.pt.tmp." + std::to_string(c.pid()))) ++during_write;  // this child's
-    const int64_t saved = checkpoint_step(killed, cfg), logged = logged_steps(killed);
+    const int64_t saved = checkpoint_step(killed, cfg), logged = test::logged_steps(killed);
     EXPECT_GE(saved, -1);
     EXPECT_LE(logged - std::max<int64_t>(saved, 0), every) << "more than one checkpoint interval lost";
   }
@@ -195,15 +175,15 @@ TEST(Reliability, KilledAtRandomMomentsTheRunResumesToTheUninterruptedResult) {
 }
 
 TEST(Reliability, SigintAndSigtermStopAfterTheStepWithACheckpoint) {
-  const auto cfg = tiny_config(100000, 100000);
-  const auto dir = fresh_dir("signal");
+  const auto cfg = reliability_config(100000, 100000);
+  const auto dir = test::temp_dir("signal");
   const auto config = dir + "/tiny.json", run = dir + "/run";
   save_json(config, cfg);
   for (int sig : {SIGINT, SIGTERM}) {
     const bool resume = fs::exists(run + "/checkpoint.pt");
     const int64_t before = resume ? checkpoint_step(run, cfg) : 0;
     Child c(train_args(run, config, resume), dir + "/" + signal_name(sig) + ".log");
-    ASSERT_TRUE(wait_for(c, [&] { return logged_steps(run) >= before + 3; })) << c.output();
+    ASSERT_TRUE(wait_for(c, [&] { return test::logged_steps(run) >= before + 3; })) << c.output();
     c.signal(sig);
     ASSERT_EQ(c.wait(60), 128 + sig) << c.output();
     const auto out = c.output();
@@ -211,14 +191,14 @@ TEST(Reliability, SigintAndSigtermStopAfterTheStepWithACheckpoint) {
     EXPECT_NE(out.find("--resume continues the run"), std::string::npos) << out;
     const int64_t saved = checkpoint_step(run, cfg);
     EXPECT_GE(saved, before + 3);
-    EXPECT_EQ(saved, logged_steps(run)) << "the step under way when the signal came is saved";
+    EXPECT_EQ(saved, test::logged_steps(run)) << "the step under way when the signal came is saved";
   }
   fs::remove_all(dir);
 }
 
 TEST(Reliability, ASecondTrainerOnTheSameFolderIsRefusedUntilTheFirstEnds) {
-  const auto cfg = tiny_config(100000, 2);
-  const auto dir = fresh_dir("lock");
+  const auto cfg = reliability_config(100000, 2);
+  const auto dir = test::temp_dir("lock");
   const auto config = dir + "/tiny.json", run = dir + "/run";
   save_json(config, cfg);
   fs::create_directories(run);
@@ -229,7 +209,7 @@ TEST(Reliability, ASecondTrainerOnTheSameFolderIsRefusedUntilTheFirstEnds) {
         << msg;
   }
   Child first(train_args(run, config, false), dir + "/first.log");
-  ASSERT_TRUE(wait_for(first, [&] { return logged_steps(run) >= 1; })) << first.output();
+  ASSERT_TRUE(wait_for(first, [&] { return test::logged_steps(run) >= 1; })) << first.output();
   const auto second = test::gcq_cli("train --threads 1 --run " + run + " --config " + config + " --resume");
   EXPECT_EQ(second.code, 1) << second.out;
   EXPECT_NE(second.out.find(run + " is in use by another gcq process (pid " + std::to_string(first.pid()) + ")"),
@@ -242,15 +222,15 @@ TEST(Reliability, ASecondTrainerOnTheSameFolderIsRefusedUntilTheFirstEnds) {
 }
 
 TEST(Reliability, ANonFiniteLossStopsTheRunAndKeepsTheLastGoodCheckpoint) {
-  const auto cfg = tiny_config(8, 2);
-  const auto dir = fresh_dir("nan");
+  const auto cfg = reliability_config(8, 2);
+  const auto dir = test::temp_dir("nan");
   ::setenv("GCQ_FAILPOINT", "train.nan_loss:5", 1);
   const auto msg = error_of([&] { train_world_model(cfg, dir + "/run", false); });
   ::unsetenv("GCQ_FAILPOINT");
   EXPECT_NE(msg.find("step 5: the loss is nan; stopped before the update"), std::string::npos) << msg;
   EXPECT_NE(msg.find("checkpoint.pt keeps step 4"), std::string::npos) << msg;
   EXPECT_EQ(checkpoint_step(dir + "/run", cfg), 4);
-  EXPECT_EQ(logged_steps(dir + "/run"), 4);
+  EXPECT_EQ(test::logged_steps(dir + "/run"), 4);
   // From the kept checkpoint the run goes on once the cause is gone.
   train_world_model(cfg, dir + "/run", true);
   EXPECT_EQ(checkpoint_step(dir + "/run", cfg), 8);
@@ -268,8 +248,8 @@ TEST(Reliability, ANonFiniteLossStopsTheRunAndKeepsTheLastGoodCheckpoint) {
 
 TEST(Reliability, AFullDiskFailsTheCheckpointWriteAndKeepsTheOldOne) {
   // A file-size limit (ulimit -f) stands for a full disk: writes past it fail with EFBIG.
-  const auto cfg = tiny_config(6, 2);
-  const auto dir = fresh_dir("full");
+  const auto cfg = reliability_config(6, 2);
+  const auto dir = test::temp_dir("full");
   const auto config = dir + "/tiny.json", run = dir + "/run";
   save_json(config, cfg);
   train_world_model(cfg, run, false, 2);
@@ -291,8 +271,8 @@ TEST(Reliability, ARunFolderMadeReadOnlyIsAClearErrorAndKeepsItsCheckpoint) {
   // Root ignores file modes, so as root the child runs as the unprivileged user 65534, from a
   // copy of the program that user can execute.
   const bool root = ::geteuid() == 0;
-  const auto cfg = tiny_config(100000, 2);
-  const auto dir = fresh_dir("readonly");
+  const auto cfg = reliability_config(100000, 2);
+  const auto dir = test::temp_dir("readonly");
   const auto config = dir + "/tiny.json", run = dir + "/run", program = dir + "/gcq";
   save_json(config, cfg);
   fs::copy_file(GCQ_CLI_PATH, program);
@@ -307,7 +287,7 @@ TEST(Reliability, ARunFolderMadeReadOnlyIsAClearErrorAndKeepsItsCheckpoint) {
   };
   {
     Child c(train_args(run, config, false), dir + "/mid.log", as_user, program);
-    ASSERT_TRUE(wait_for(c, [&] { return logged_steps(run) >= 3 && fs::exists(run + "/checkpoint.pt"); })) << c.output();
+    ASSERT_TRUE(wait_for(c, [&] { return test::logged_steps(run) >= 3 && fs::exists(run + "/checkpoint.pt"); })) << c.output();
     ASSERT_EQ(::chmod(run.c_str(), 0555), 0);
     EXPECT_EQ(c.wait(), 1) << c.output();
     const auto out = c.output();
@@ -328,13 +308,13 @@ TEST(Reliability, ARunFolderMadeReadOnlyIsAClearErrorAndKeepsItsCheckpoint) {
 }
 
 TEST(Reliability, AKilledExperimentResumesAndReusesItsFinishedRuns) {
-  const auto dir = fresh_dir("experiment");
+  const auto dir = test::temp_dir("experiment");
   GcqNetTrainOptions fo;
   fo.limit = 256;
   fo.epochs = 1;
   train_gcqnet(dir + "/gcqnet.pt", fo);
   auto cfg = experiment_base_config("codes", "quick");
-  schema().merge(cfg, tiny_config(6, 2), "test");
+  schema().merge(cfg, reliability_config(6, 2), "test");
   cfg["eval"]["fd_episodes"] = 8;
   cfg["eval"]["fd_horizons"] = {1, 4};
   cfg["eval"]["featnet"] = dir + "/gcqnet.pt";
@@ -345,7 +325,7 @@ TEST(Reliability, AKilledExperimentResumesAndReusesItsFinishedRuns) {
   {
     Child c(args, dir + "/first.log");
     ASSERT_TRUE(wait_for(c, [&] {
-      return logged_steps(out + "/fixed") == 6 && fs::exists(out + "/learnable-codes/config.json");
+      return test::logged_steps(out + "/fixed") == 6 && fs::exists(out + "/learnable-codes/config.json");
     })) << c.output();
     c.signal(SIGKILL);
     c.wait();

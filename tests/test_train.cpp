@@ -27,17 +27,6 @@ namespace fs = std::filesystem;
 
 namespace {
 
-Json tiny_config() {
-  Json cfg = schema().defaults();
-  Json over = {{"cann", {{"n", 4}}},
-               {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
-               {"model", {{"static_modules", 2}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
-               {"train", {{"steps", 6}, {"batch", 2}, {"clip", 4}, {"log_every", 1}, {"warmup", 2}}},
-               {"eval", {{"context", 3}, {"horizon", 4}, {"episodes", 3}, {"batch", 2}}}};
-  schema().merge(cfg, over, "test");
-  return cfg;
-}
-
 // A feature network trained on 256 images for one epoch: enough for the experiments' FD rows.
 void train_tiny_gcqnet(const std::string& path) {
   GcqNetTrainOptions fo;
@@ -51,7 +40,7 @@ std::string load_text(const std::string& path) {
   return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
 }
 
-std::string tmp(const std::string& name) {
+std::string fresh_path(const std::string& name) {
   auto p = fs::temp_directory_path() / ("gcq_train_" + name + "_" + std::to_string(::getpid()));
   fs::remove_all(p);
   return p.string();
@@ -60,8 +49,8 @@ std::string tmp(const std::string& name) {
 }  // namespace
 
 TEST(Train, ResumeGivesTheSameRunAsNoInterruption) {
-  const auto cfg = tiny_config();
-  const auto a = tmp("a"), b = tmp("b");
+  const auto cfg = test::tiny_maze_config();
+  const auto a = fresh_path("a"), b = fresh_path("b");
   train_world_model(cfg, a, false);
   train_world_model(cfg, b, false, 3);  // interrupted after step 3
   EXPECT_EQ(MetricsLog(b + "/metrics.jsonl").read().size(), 3u);
@@ -80,8 +69,8 @@ TEST(Train, ResumeGivesTheSameRunAsNoInterruption) {
 }
 
 TEST(Train, EvaluateAndPredictWriteTheirFiles) {
-  const auto cfg = tiny_config();
-  const auto run = tmp("eval");
+  const auto cfg = test::tiny_maze_config();
+  const auto run = fresh_path("eval");
   train_world_model(cfg, run, false);
   // A gcqnet trained on 256 images for one epoch: enough for the plumbing, not for meaning.
   GcqNetTrainOptions fo;
@@ -156,7 +145,7 @@ TEST(Train, RarityWeightFollowsColourFrequency) {
 }
 
 TEST(Train, FrameTieIsLowWhenEachFrameReadsItsTrajectoryCode) {
-  const auto cfg = tiny_config();  // N = 4: K = 16 codes of D = 16
+  const auto cfg = test::tiny_maze_config();  // N = 4: K = 16 codes of D = 16
   auto model = build_world_model(cfg);
   const auto& cb = model->quantizer().codebook();
   const int64_t B = 2, T = 3, M = 4;
@@ -175,28 +164,28 @@ TEST(Train, FrameTieIsLowWhenEachFrameReadsItsTrajectoryCode) {
 }
 
 TEST(Train, SpreadClipsPlacedCodesAndTheNewLossesTrain) {
-  auto cfg = tiny_config();
+  auto cfg = test::tiny_maze_config();
   cfg["model"]["spatial"] = "placed";
   cfg["model"]["static_modules"] = 16;  // 16 x 16 frames, patch 4: 16 patch codes, then 2 placed codes
   cfg["train"]["clip_span"] = 8;
   cfg["train"]["rare_weight"] = 1.0;
   cfg["train"]["frame_tie"] = 0.01;
-  const auto run = tmp("spread");
+  const auto run = fresh_path("spread");
   const auto r = train_world_model(cfg, run, false);
   EXPECT_EQ(r.step, 6);
   EXPECT_TRUE(std::isfinite(r.loss));
   const auto rows = MetricsLog(run + "/metrics.jsonl").read();
   EXPECT_TRUE(rows.back().contains("frame_tie"));
   cfg["train"]["clip_span"] = 11;
-  EXPECT_NE(error_of([&] { train_world_model(cfg, tmp("spread_bad"), false); })
+  EXPECT_NE(error_of([&] { train_world_model(cfg, fresh_path("spread_bad"), false); })
                 .find("train.clip_span = 11 must be at most data.steps = 10"),
             std::string::npos);
   fs::remove_all(run);
 }
 
 TEST(Train, BadRunFoldersAreClearErrors) {
-  auto cfg = tiny_config();
-  const auto run = tmp("bad");
+  auto cfg = test::tiny_maze_config();
+  const auto run = fresh_path("bad");
   train_world_model(cfg, run, false, 1);
   EXPECT_NE(error_of([&] { train_world_model(cfg, run, false); }).find("already holds a checkpoint"), std::string::npos);
   auto other = cfg;
@@ -204,13 +193,13 @@ TEST(Train, BadRunFoldersAreClearErrors) {
   auto msg = error_of([&] { train_world_model(other, run, true); });
   EXPECT_NE(msg.find("model.width: 16 vs 32"), std::string::npos) << msg;
   EXPECT_NE(error_of([&] { load_world_model(run + "/nothing"); }).find("no checkpoint"), std::string::npos);
-  EXPECT_NE(error_of([&] { train_world_model(cfg, tmp("empty"), true); }).find("no checkpoint to resume"), std::string::npos);
+  EXPECT_NE(error_of([&] { train_world_model(cfg, fresh_path("empty"), true); }).find("no checkpoint to resume"), std::string::npos);
   fs::remove_all(run);
 }
 
 TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
-  const auto cfg = tiny_config();
-  const auto run = tmp("plan");
+  const auto cfg = test::tiny_maze_config();
+  const auto run = fresh_path("plan");
   train_world_model(cfg, run, false);
   auto p = evaluate_planning(run, run + "/plan", 3, {"greedy", "map", "lrta"}, PlanOptions{"", 6});
   for (const char* set : {"training_worlds", "unseen_worlds"})
@@ -275,8 +264,8 @@ TEST(Train, PlanningAndInverseEvaluationsWriteTheirFiles) {
 }
 
 TEST(Train, DatasetFolderIsUsedAndCheckedAgainstTheConfig) {
-  auto cfg = tiny_config();
-  const auto dir = tmp("dataset");
+  auto cfg = test::tiny_maze_config();
+  const auto dir = fresh_path("dataset");
   const auto data = generate_maze_dataset(train_data_config(run_config(cfg).data));
   save_maze_dataset(dir, data);
   cfg["data"]["dir"] = dir;
@@ -292,11 +281,11 @@ TEST(Train, DatasetFolderIsUsedAndCheckedAgainstTheConfig) {
 TEST(Experiment, VariantsTrainEvaluateAndResume) {
   // Tiny runs of two experiments: every variant gets a row, the tables and the report are
   // written, and a second call reuses the finished runs and evaluations instead of redoing them.
-  const auto out = tmp("experiment");
+  const auto out = fresh_path("experiment");
   fs::create_directories(out);
   train_tiny_gcqnet(out + "/gcqnet.pt");
   auto cfg = experiment_base_config("codes", "quick");
-  schema().merge(cfg, tiny_config(), "test");
+  schema().merge(cfg, test::tiny_maze_config(), "test");
   cfg["eval"]["fd_episodes"] = 8;
   cfg["eval"]["fd_horizons"] = {1, 4};
   cfg["eval"]["featnet"] = out + "/gcqnet.pt";
@@ -328,12 +317,12 @@ TEST(Experiment, VariantsTrainEvaluateAndResume) {
 }
 
 TEST(Experiment, CompareTrainsEveryWorldModelAndTabulatesThemAgainstTheHorizon) {
-  const auto out = tmp("compare");
+  const auto out = fresh_path("compare");
   fs::create_directories(out);
   train_tiny_gcqnet(out + "/gcqnet.pt");
   auto cfg = experiment_base_config("compare", "quick");
   EXPECT_EQ(run_config(cfg).eval.horizon, 128);
-  schema().merge(cfg, tiny_config(), "test");
+  schema().merge(cfg, test::tiny_maze_config(), "test");
   cfg["train"]["steps"] = 3;
   cfg["model"]["static_modules"] = 4;  // the move-validity head tiles them on a square
   cfg["eval"]["fd_episodes"] = 8;
@@ -372,13 +361,13 @@ TEST(Experiment, CompareTrainsEveryWorldModelAndTabulatesThemAgainstTheHorizon) 
 }
 
 TEST(Experiment, StaticComparesQuantizersAtEqualBitsOnSingleFrames) {
-  const auto out = tmp("static");
+  const auto out = fresh_path("static");
   auto cfg = experiment_base_config("static", "quick");
-  schema().merge(cfg, tiny_config(), "test");
+  schema().merge(cfg, test::tiny_maze_config(), "test");
   cfg["train"]["steps"] = 2;
   ExperimentOptions ex{"static", "quick", out, ""};
   const auto r = run_experiment(ex, cfg);
-  // tiny_config: 4 modules, K = (cann.n)^2 = 16 codes: 16 bits per image for each.
+  // tiny_maze_config: 4 modules, K = (cann.n)^2 = 16 codes: 16 bits per image for each.
   for (const char* id : {"gcq", "vq", "fsq"}) {
     ASSERT_TRUE(r["models"].contains(id)) << id;
     const auto& s = r["models"][id]["unseen_worlds"];

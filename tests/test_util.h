@@ -19,8 +19,10 @@
 #include <random>
 #include <string>
 
+#include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "gcq/options.h"
 
 namespace gcq::test {
 
@@ -41,6 +43,28 @@ inline std::string temp_dir(const std::string& name) {
   std::filesystem::remove_all(p);
   std::filesystem::create_directories(p);
   return p.string();
+}
+
+// The tiny maze run that the program's tests train in seconds: 3 x 3 cells, 16-pixel frames,
+// two static and two moving modules on a 4 x 4 torus, a one-layer ViT of width 16, six steps of
+// batch 2; `extra` (a config fragment) is merged over it.
+inline Json tiny_maze_config(const Json& extra = Json::object()) {
+  Json cfg = schema().defaults();
+  schema().merge(cfg,
+                 {{"cann", {{"n", 4}}},
+                  {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
+                  {"model", {{"static_modules", 2}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
+                  {"train", {{"steps", 6}, {"batch", 2}, {"clip", 4}, {"log_every", 1}, {"warmup", 2}}},
+                  {"eval", {{"context", 3}, {"horizon", 4}, {"episodes", 3}, {"batch", 2}}}},
+                 "test");
+  if (!extra.empty()) schema().merge(cfg, extra, "test");
+  return cfg;
+}
+
+// The last step that the run's metrics log records (0 before the first).
+inline int64_t logged_steps(const std::string& run) {
+  const auto rows = MetricsLog(run + "/metrics.jsonl").read();
+  return rows.empty() ? 0 : rows.back()["step"].get<int64_t>();
 }
 
 // A generated photograph, uint8 (height, width, 3): a coarse field of random colours,

@@ -95,15 +95,10 @@ TEST(Validity, LearnsARuleReadAtAnOffsetFromTheSite) {
 
 namespace {
 
-// A tiny maze run's config (2 x 2 static modules on a 4 x 4 torus), with `extra` merged over it.
-Json tiny_config(const Json& extra = Json::object()) {
-  Json cfg = schema().defaults();
-  schema().merge(cfg,
-                 {{"cann", {{"n", 4}}},
-                  {"data", {{"cells", 3}, {"image", 16}, {"mazes", 2}, {"episodes_per_maze", 2}, {"steps", 10}}},
-                  {"model", {{"static_modules", 4}, {"moving_modules", 2}, {"width", 16}, {"depth", 1}, {"heads", 2}}},
-                  {"train", {{"steps", 4}, {"batch", 2}, {"clip", 4}, {"log_every", 2}, {"warmup", 1}}}},
-                 "test");
+// The tiny maze run with 2 x 2 static modules and four steps, `extra` merged over it.
+Json validity_config(const Json& extra = Json::object()) {
+  Json cfg = test::tiny_maze_config({{"model", {{"static_modules", 4}}},
+                                     {"train", {{"steps", 4}, {"log_every", 2}, {"warmup", 1}}}});
   if (!extra.empty()) schema().merge(cfg, extra, "test");
   return cfg;
 }
@@ -111,7 +106,7 @@ Json tiny_config(const Json& extra = Json::object()) {
 }  // namespace
 
 TEST(Validity, FitsOnATrainedRunAndLoadsBack) {
-  const Json cfg = tiny_config();
+  const Json cfg = validity_config();
   const auto run = gcq::test::temp_dir("validity_run");
   train_world_model(cfg, run, false);
   ValidityOptions o;
@@ -159,7 +154,7 @@ ValidityHead bias_head(const GcqWorldModel& model, const std::vector<double>& bi
 // scalar torus shift of the first moving module's displacement.
 TEST(Validity, OpenLoopJudgingEqualsTheStepByStepLoop) {
   torch::manual_seed(3);
-  auto model = build_world_model(tiny_config());
+  auto model = build_world_model(validity_config());
   model->eval();
   auto head = bias_head(model, {0, 0, 0, 0, 0});
   for (auto& p : head->parameters()) p.data().normal_();
@@ -194,7 +189,7 @@ TEST(Validity, OpenLoopJudgingEqualsTheStepByStepLoop) {
 // if that action were a stay; without a head it is an error.
 TEST(Validity, PredictionFromIntendedActionsFollowsTheHead) {
   torch::manual_seed(4);
-  const auto cfg = tiny_config();
+  const auto cfg = validity_config();
   auto model = build_world_model(cfg);
   model->eval();
   torch::NoGradGuard no_grad;
@@ -230,7 +225,7 @@ TEST(Validity, PredictionFromIntendedActionsFollowsTheHead) {
 // validity.joint: the head trains with the model, lives in its checkpoint and config, is
 // what prediction and planning use, and is scored by gcq validity beside the fitted one.
 TEST(Validity, TrainsWithTheModelAndLivesInItsCheckpoint) {
-  const auto cfg = tiny_config({{"validity", {{"joint", true}}}, {"train", {{"steps", 6}}}});
+  const auto cfg = validity_config({{"validity", {{"joint", true}}}, {"train", {{"steps", 6}}}});
   const auto run = gcq::test::temp_dir("validity_joint");
   train_world_model(cfg, run, false);
   std::ifstream log(run + "/metrics.jsonl");

@@ -19,8 +19,7 @@ namespace gcq {
 
 namespace {
 
-constexpr double kPi = 3.14159265358979323846;
-constexpr double kTwoPi = 2.0 * kPi;
+constexpr double kTwoPi = 2.0 * M_PI;
 
 bool positive(double x) { return std::isfinite(x) && x > 0; }
 
@@ -42,7 +41,7 @@ void check_config(const CannConfig& c, const char* op) {
   }
   const double ratio = cann_inhibition_ratio(c);
   const double rho = cann_density(c.n);
-  const double k_max = c.J * c.J * rho / (32.0 * kPi * c.a * c.a);
+  const double k_max = c.J * c.J * rho / (32.0 * M_PI * c.a * c.a);
   GCQ_CHECK(std::isfinite(ratio) && ratio <= 1.0, op,
             "no bump exists: expected the inhibition ratio 32 pi a^2 k / (J^2 rho) <= 1, got ratio = "
                 << ratio << " with k = " << cann_k(c) << ", a = " << c.a << ", J = " << c.J << ", N = " << c.n
@@ -59,7 +58,7 @@ void check_state(const torch::Tensor& t, int64_t n, const char* op, const char* 
 }
 
 // Elementwise wrap into (-pi, pi], the tensor twin of wrap_angle.
-torch::Tensor wrap_tensor(const torch::Tensor& x) { return kPi - torch::remainder(kPi - x, kTwoPi); }
+torch::Tensor wrap_tensor(const torch::Tensor& x) { return M_PI - torch::remainder(M_PI - x, kTwoPi); }
 
 // Circular means of the two marginals: r (B, N, N) -> (B, 2) as (theta, phi).
 torch::Tensor decode_centres(const torch::Tensor& angles, const torch::Tensor& r) {
@@ -87,19 +86,19 @@ double cann_density(int64_t n) { return static_cast<double>(n) * static_cast<dou
 
 double cann_k(const CannConfig& c) {
   if (c.k > 0) return c.k;
-  return c.inhibition * c.J * c.J * cann_density(c.n) / (32.0 * kPi * c.a * c.a);
+  return c.inhibition * c.J * c.J * cann_density(c.n) / (32.0 * M_PI * c.a * c.a);
 }
 
 // Returned as given when k is derived, so that inhibition = 1 is exactly 1 and not 1 + eps.
 double cann_inhibition_ratio(const CannConfig& c) {
   if (!(c.k > 0)) return c.inhibition;
-  return 32.0 * kPi * c.a * c.a * c.k / (c.J * c.J * cann_density(c.n));
+  return 32.0 * M_PI * c.a * c.a * c.k / (c.J * c.J * cann_density(c.n));
 }
 
 double bump_amplitude(const CannConfig& c) {
   check_config(c, "gcq::bump_amplitude");
   const double root = std::sqrt(std::max(0.0, 1.0 - cann_inhibition_ratio(c)));
-  return (1.0 + root) / (4.0 * kPi * c.a * c.a * cann_k(c) * cann_density(c.n));
+  return (1.0 + root) / (4.0 * M_PI * c.a * c.a * cann_k(c) * cann_density(c.n));
 }
 
 double bump_u_amplitude(const CannConfig& c) { return cann_density(c.n) * c.J * bump_amplitude(c) / 2.0; }
@@ -108,7 +107,7 @@ void validate(const CannConfig& c) { check_config(c, "gcq::validate"); }
 
 double wrap_angle(double x) {
   double y = std::remainder(x, kTwoPi);  // [-pi, pi]
-  if (y <= -kPi) y += kTwoPi;
+  if (y <= -M_PI) y += kTwoPi;
   return y;
 }
 
@@ -117,7 +116,7 @@ double wrap_angle(double x) {
 Cann::Cann(const CannConfig& config) : config_(config) {
   check_config(config_, "gcq::Cann");
   const auto f64 = torch::TensorOptions().dtype(torch::kFloat64);
-  angles_ = -kPi + kTwoPi * torch::arange(config_.n, f64) / static_cast<double>(config_.n);  // (N,)
+  angles_ = -M_PI + kTwoPi * torch::arange(config_.n, f64) / static_cast<double>(config_.n);  // (N,)
   // W(x, x') = J / (2 pi a^2) g(theta - theta') g(phi - phi'), so the sum over x' is G r G^T with
   // each G carrying sqrt(J / (2 pi a^2)): two N x N products instead of one N^2 x N^2.
   const auto d = wrap_tensor(angles_.unsqueeze(1) - angles_.unsqueeze(0));  // (N, N)
@@ -210,7 +209,7 @@ int64_t walk_agents(int64_t n) {
 torch::Tensor torus_image(const torch::Tensor& t, double theta, double phi) {
   const int64_t n = t.size(0);
   const double h = kTwoPi / static_cast<double>(n);
-  const int64_t si = n / 2 - std::lround((theta + kPi) / h), sj = n / 2 - std::lround((phi + kPi) / h);
+  const int64_t si = n / 2 - std::lround((theta + M_PI) / h), sj = n / 2 - std::lround((phi + M_PI) / h);
   return t.roll({si, sj}, {0, 1}).t().flip({0}).contiguous();
 }
 
@@ -248,7 +247,7 @@ void draw_torus_path(torch::Tensor& canvas, const std::vector<std::pair<double, 
     const int64_t pieces = 1 + static_cast<int64_t>(std::hypot(dth, dph) * px);
     for (int64_t s = 0; s <= pieces; ++s) {
       const double f = static_cast<double>(s) / pieces;
-      const double t = t0 + f * dth + kPi, p = p0 + f * dph + kPi;  // [0, 2 pi) up to wrapping
+      const double t = t0 + f * dth + M_PI, p = p0 + f * dph + M_PI;  // [0, 2 pi) up to wrapping
       put_pixel(canvas, canvas.size(0) - 1 - static_cast<int64_t>(std::floor(p * px)),
                 static_cast<int64_t>(std::floor(t * px)), c, size);
     }
@@ -300,7 +299,7 @@ Settle settle_from_noise(const Cann& cann, const CannDemoOptions& options, std::
   const double spacing = kTwoPi / static_cast<double>(n);
   const auto f64 = torch::TensorOptions().dtype(torch::kFloat64);
   const auto angles = cann.angles();
-  std::uniform_real_distribution<double> uniform(-kPi, kPi);
+  std::uniform_real_distribution<double> uniform(-M_PI, M_PI);
 
   // (a) A noisy transient input at a random off-lattice centre, then free dynamics. The noise is
   // drawn once, so I is one fixed pattern and Eq. 5's argmax over <e_c, I> is well defined.
@@ -354,7 +353,7 @@ Settle settle_from_noise(const Cann& cann, const CannDemoOptions& options, std::
   // template matching to first order in I; measured over 10 seeds at noise 0.5 the settled centre
   // lay a median 0.17 spacings from the fine argmax, the worst 0.88.
   const int64_t fine_n = 8 * n;
-  const auto fine_angles = -kPi + kTwoPi * torch::arange(fine_n, f64) / static_cast<double>(fine_n);
+  const auto fine_angles = -M_PI + kTwoPi * torch::arange(fine_n, f64) / static_cast<double>(fine_n);
   const auto fine_profiles = cann.axis_profile(fine_angles, cfg.a);  // (8N, N)
   const int64_t fine_best = torch::matmul(torch::matmul(fine_profiles, input), fine_profiles.t()).argmax().item<int64_t>();
   const double fine_theta = fine_angles[fine_best / fine_n].item<double>();
@@ -382,7 +381,7 @@ Walk walk_bump(const Cann& cann, const CannDemoOptions& options, std::mt19937_64
   const auto t_walk = std::chrono::steady_clock::now();
   const double side = kArenaPeriods * kTwoPi;
   const int64_t agents = walk_agents(n);
-  std::uniform_real_distribution<double> in_arena(0.0, side), heading0(-kPi, kPi);
+  std::uniform_real_distribution<double> in_arena(0.0, side), heading0(-M_PI, M_PI);
   std::vector<double> px(agents), py(agents), heading(agents);
   std::vector<double> tor_theta(agents), tor_phi(agents);
   for (int64_t b = 0; b < agents; ++b) {
@@ -406,7 +405,7 @@ Walk walk_bump(const Cann& cann, const CannDemoOptions& options, std::mt19937_64
       double x = px[b] + kSpeed * cfg.dt * std::cos(heading[b]);
       double y = py[b] + kSpeed * cfg.dt * std::sin(heading[b]);
       if (x < 0 || x > side) {
-        heading[b] = kPi - heading[b];
+        heading[b] = M_PI - heading[b];
         x = std::clamp(x, 0.0, side);
       }
       if (y < 0 || y > side) {
@@ -524,8 +523,8 @@ std::string write_demo(const Cann& cann, const CannDemoOptions& options, const S
   for (int64_t i = 0; i < n; ++i)
     for (int64_t j = 0; j < n; ++j) {
       const double f = kCanvas / kTwoPi;
-      put_pixel(canvas, kCanvas - 1 - static_cast<int64_t>((angles[j].item<double>() + kPi) * f),
-                static_cast<int64_t>((angles[i].item<double>() + kPi) * f), {190, 190, 190});
+      put_pixel(canvas, kCanvas - 1 - static_cast<int64_t>((angles[j].item<double>() + M_PI) * f),
+                static_cast<int64_t>((angles[i].item<double>() + M_PI) * f), {190, 190, 190});
     }
   draw_torus_path(canvas, bump_path, {30, 70, 200}, 2);
   draw_torus_path(canvas, input_path, {230, 60, 40}, 1);

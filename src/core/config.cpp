@@ -148,7 +148,7 @@ std::string join_names(const std::vector<std::string>& names, bool quote) {
   return out;
 }
 
-Check boolean() {
+Check true_or_false() {
   return [](const Json& v) -> std::string { return v.is_boolean() ? "" : "true or false"; };
 }
 

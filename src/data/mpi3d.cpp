@@ -25,7 +25,7 @@ const char* const kMpi3dFactorNames[kMpi3dFactors] = {"object_color",     "objec
 
 namespace {
 
-constexpr const char* kOp = "gcq mpi3d";
+constexpr const char* kMpi3dOp = "gcq mpi3d";
 
 // "a,b,c,d,e,f,g" -> seven sizes >= 1; an error naming the option otherwise.
 std::vector<int64_t> parse_factors(const std::string& text, const std::string& where) {
@@ -40,11 +40,11 @@ std::vector<int64_t> parse_factors(const std::string& text, const std::string& w
     } catch (const std::logic_error&) {
       used = 0;
     }
-    GCQ_CHECK(used > 0 && tok.find_first_not_of(' ', used) == std::string::npos && v >= 1, kOp,
+    GCQ_CHECK(used > 0 && tok.find_first_not_of(' ', used) == std::string::npos && v >= 1, kMpi3dOp,
               where << ": data.factors '" << text << "': '" << tok << "' is not a factor size (an integer >= 1)");
     out.push_back(v);
   }
-  GCQ_CHECK(out.size() == kMpi3dFactors, kOp,
+  GCQ_CHECK(out.size() == kMpi3dFactors, kMpi3dOp,
             where << ": data.factors '" << text << "' gives " << out.size() << " sizes; expected " << kMpi3dFactors
                   << " (object colour, object shape, object size, camera height, background colour, horizontal "
                      "axis, vertical axis)");
@@ -70,11 +70,11 @@ struct Mpi3dFile {
 };
 
 Mpi3dFile open_mpi3d(const std::string& path, const std::string& factors, int64_t S) {
-  auto array = std::make_shared<const NpzArray>(path, "images", kOp);
+  auto array = std::make_shared<const NpzArray>(path, "images", kMpi3dOp);
   const auto& h = array->header();
   const auto& d = h.shape;
   GCQ_CHECK(h.dtype == torch::kUInt8 && d.size() == 4 && d[1] == d[2] && d[1] >= 1 && d[1] <= 4096 && d[3] == 3,
-            kOp,
+            kMpi3dOp,
             array->where() << " is " << npy_dtype_name(h.dtype) << " " << shape_str(d)
                            << ", expected uint8 (N, H, H, 3) (the real files: (N, 64, 64, 3))");
   auto sizes = mpi3d_layout(d[0], factors, array->where());
@@ -86,7 +86,7 @@ Mpi3dFile open_mpi3d(const std::string& path, const std::string& factors, int64_
 // time, layout and side (never destroyed, like a cache that lives as long as the process).
 Mpi3dFile cached_mpi3d(const std::string& path, const std::string& factors, int64_t S) {
   struct stat st;
-  GCQ_CHECK(::stat(path.c_str(), &st) == 0 && S_ISREG(st.st_mode), kOp,
+  GCQ_CHECK(::stat(path.c_str(), &st) == 0 && S_ISREG(st.st_mode), kMpi3dOp,
             path << ": cannot open the file (no such file); data.file names MPI3D's .npz (mpi3d_real.npz)");
   static std::mutex mutex;
   static auto* opened = new std::map<std::string, Mpi3dFile>;
@@ -111,13 +111,13 @@ std::vector<int64_t> mpi3d_published_layout(int64_t images) {
 std::vector<int64_t> mpi3d_layout(int64_t images, const std::string& factors, const std::string& where) {
   if (!factors.empty()) {
     const auto sizes = parse_factors(factors, where);
-    const int64_t n = factor_count(sizes, kOp, where);
-    GCQ_CHECK(n == images, kOp,
+    const int64_t n = factor_count(sizes, kMpi3dOp, where);
+    GCQ_CHECK(n == images, kMpi3dOp,
               where << ": data.factors '" << factors << "' makes " << n << " images, the archive holds " << images);
     return sizes;
   }
   auto sizes = mpi3d_published_layout(images);
-  GCQ_CHECK(!sizes.empty(), kOp,
+  GCQ_CHECK(!sizes.empty(), kMpi3dOp,
             where << ": " << images
                   << " images match neither published MPI3D layout (460800: 4,4,2,3,3,40,40; 1036800: "
                      "6,6,2,3,3,40,40); give data.factors \"a,b,c,d,e,f,g\" (object colour, shape, size, camera "
@@ -128,8 +128,8 @@ std::vector<int64_t> mpi3d_layout(int64_t images, const std::string& factors, co
 
 std::unique_ptr<Dataset> make_mpi3d_data(const RunConfig& config) {
   const auto& o = config.data;
-  GCQ_CHECK(o.dir.empty(), kOp, "data.dir loads episode folders; mpi3d reads MPI3D's .npz named by data.file");
-  GCQ_CHECK(!o.file.empty(), kOp,
+  GCQ_CHECK(o.dir.empty(), kMpi3dOp, "data.dir loads episode folders; mpi3d reads MPI3D's .npz named by data.file");
+  GCQ_CHECK(!o.file.empty(), kMpi3dOp,
             "data.file is empty: mpi3d reads its images from MPI3D's .npz (--data.file mpi3d_real.npz; "
             "docs/datasets.md)");
   auto file = cached_mpi3d(o.file, o.factors, o.image);

@@ -26,7 +26,6 @@ namespace {
 constexpr int64_t kRowStep[kPhotoActions] = {0, -1, 1, 0, 0, 0, 0};
 constexpr int64_t kColStep[kPhotoActions] = {0, 0, 0, 1, -1, 0, 0};
 constexpr int64_t kTurn[kPhotoActions] = {0, 0, 0, 0, 0, 1, -1};
-constexpr double kPi = 3.14159265358979323846;
 // A frame whose nearest view differs by more than this (RMS, in [0, 1]) shows no pose.
 constexpr double kPoseReadTolerance = 0.02;
 
@@ -180,7 +179,7 @@ PhotoWorld::PhotoWorld(torch::Tensor square, const PhotoGeometry& geometry, std:
   offsets_.resize(static_cast<size_t>(g.headings * n * n * 2));
   const double scale = static_cast<double>(g.view) / n;
   for (int64_t h = 0; h < g.headings; ++h) {
-    const double a = 2 * kPi * static_cast<double>(h) / g.headings, c = std::cos(a), s = std::sin(a);
+    const double a = 2 * M_PI * static_cast<double>(h) / g.headings, c = std::cos(a), s = std::sin(a);
     for (int64_t i = 0; i < n; ++i)
       for (int64_t j = 0; j < n; ++j) {
         const double u = (j + 0.5 - n / 2.0) * scale, v = (i + 0.5 - n / 2.0) * scale;
@@ -534,7 +533,7 @@ class PhotoEnv : public Environment {
     auto pose_dot = [&](const Pose& p, int64_t radius, std::array<uint8_t, 3> rgb) {
       const auto c = centre(p);
       dot(c[0], c[1], radius, rgb);
-      const double a = 2 * kPi * static_cast<double>(p.heading) / geometry_.headings;
+      const double a = 2 * M_PI * static_cast<double>(p.heading) / geometry_.headings;
       for (double t = 0; t <= geometry_.spacing * 0.45; t += 0.5) dot(c[0] - t * std::sin(a), c[1] - t * std::cos(a), 0, rgb);
     };
     for (size_t i = 0; i + 1 < route.size(); ++i) {

@@ -24,7 +24,6 @@ const char* const kShapeActionNames[kShapeActions] = {"stay",       "object_hue+
 
 namespace {
 
-constexpr double kPi = 3.14159265358979323846;
 
 std::array<double, 3> hue_rgb(double h) {  // HSV with S = 0.85, V = 1
   const double s = 0.85, x = h * 6.0;
@@ -92,12 +91,12 @@ ShapeFactors shape_step(const ShapeFactors& f, int action) {
 void render_shape_scene(uint8_t* dst, int64_t S, const ShapeFactors& f) {
   GCQ_CHECK(shape_factors_valid(f), "gcq shapes", "factors outside their ranges");
   const auto floor_c = hue_rgb(f[0] / 10.0), wall_c = hue_rgb(f[1] / 10.0), obj_c = hue_rgb(f[2] / 10.0);
-  const double scale = 0.75 + f[3] * (0.5 / 7.0), angle = (-30.0 + f[5] * (60.0 / 14.0)) * kPi / 180.0;
+  const double scale = 0.75 + f[3] * (0.5 / 7.0), angle = (-30.0 + f[5] * (60.0 / 14.0)) * M_PI / 180.0;
   const double horizon = 0.58 * S, base = 0.80 * S, cx = 0.5 * S, size = 0.30 * S * scale;
   const double ca = std::cos(angle), sa = std::sin(angle);
   // The cube's two visible faces: their widths follow the turn (a + 45 degrees), so every
   // orientation has its own pair.
-  const double turn = angle + kPi / 4, front = 0.75 * std::cos(turn), side = 0.75 * std::sin(turn);
+  const double turn = angle + M_PI / 4, front = 0.75 * std::cos(turn), side = 0.75 * std::sin(turn);
   // 3 x 3 samples a pixel, so that sub-pixel changes of size and turn show.
   constexpr int kSub = 3;
   for (int64_t y = 0; y < S; ++y)
@@ -126,7 +125,7 @@ void render_shape_scene(uint8_t* dst, int64_t S, const ShapeFactors& f) {
             }
             case 1:  // cylinder: shaded across, an elliptic top
               if (v >= 0 && v <= 1 && std::abs(u) <= 0.45)
-                shade = 0.65 + 0.35 * std::cos(u / 0.45 * kPi / 2);
+                shade = 0.65 + 0.35 * std::cos(u / 0.45 * M_PI / 2);
               else if (v > 1 && (u * u) / (0.45 * 0.45) + ((v - 1) * (v - 1)) / (0.12 * 0.12) <= 1)
                 shade = 1.0;
               break;
@@ -139,7 +138,7 @@ void render_shape_scene(uint8_t* dst, int64_t S, const ShapeFactors& f) {
             default: {  // capsule, tilted by the orientation
               const double ru = u * ca + (v - 0.5) * sa, rv = -u * sa + (v - 0.5) * ca;
               const double cv = std::clamp(rv, -0.3, 0.3), d2 = ru * ru + (rv - cv) * (rv - cv);
-              if (d2 <= 0.2 * 0.2) shade = 0.65 + 0.35 * std::cos(ru / 0.2 * kPi / 2);
+              if (d2 <= 0.2 * 0.2) shade = 0.65 + 0.35 * std::cos(ru / 0.2 * M_PI / 2);
             }
           }
           if (shade >= 0) c = {obj_c[0] * shade, obj_c[1] * shade, obj_c[2] * shade};

@@ -19,7 +19,7 @@ namespace gcq {
 
 namespace {
 
-constexpr const char* kOp = "gcq shapes";
+constexpr const char* kShapesFileOp = "gcq shapes";
 
 // Holds the process's HDF5 lock, with HDF5's error printing off (per thread in thread-safe
 // builds of HDF5, so set each time).
@@ -114,18 +114,18 @@ struct Member {
 };
 Member open_member(hid_t file, const std::string& path, const char* name) {
   const std::string where = path + ": member '" + name + "'";
-  GCQ_CHECK(H5Lexists(file, name, H5P_DEFAULT) > 0, kOp,
+  GCQ_CHECK(H5Lexists(file, name, H5P_DEFAULT) > 0, kShapesFileOp,
             path << ": no member '" << name << "' (the file holds " << member_names(file)
                  << "); expected 3DShapes' 'images' and 'labels'");
   Member m;
   m.set = H5Id(H5Dopen2(file, name, H5P_DEFAULT), H5Dclose);
-  GCQ_CHECK(m.set.ok(), kOp, where << ": not a readable dataset (HDF5: " << h5_message() << ")");
+  GCQ_CHECK(m.set.ok(), kShapesFileOp, where << ": not a readable dataset (HDF5: " << h5_message() << ")");
   m.type = H5Id(H5Dget_type(m.set.get()), H5Tclose);
   m.space = H5Id(H5Dget_space(m.set.get()), H5Sclose);
-  GCQ_CHECK(m.type.ok() && m.space.ok(), kOp, where << ": unreadable type or shape (HDF5: " << h5_message() << ")");
+  GCQ_CHECK(m.type.ok() && m.space.ok(), kShapesFileOp, where << ": unreadable type or shape (HDF5: " << h5_message() << ")");
   m.type_name = type_name(m.type.get());
   const int rank = H5Sget_simple_extent_ndims(m.space.get());
-  GCQ_CHECK(rank >= 0 && rank <= 32, kOp, where << ": unreadable shape (HDF5: " << h5_message() << ")");
+  GCQ_CHECK(rank >= 0 && rank <= 32, kShapesFileOp, where << ": unreadable shape (HDF5: " << h5_message() << ")");
   m.dims.resize(static_cast<size_t>(rank));
   H5Sget_simple_extent_dims(m.space.get(), m.dims.data(), nullptr);
   return m;
@@ -152,7 +152,7 @@ class H5Images : public FileFactorImages {
     const bool ok = space.ok() && memory.ok() &&
                     H5Sselect_hyperslab(space.get(), H5S_SELECT_SET, start, nullptr, count, nullptr) >= 0 &&
                     H5Dread(set_.get(), H5T_NATIVE_UINT8, memory.get(), space.get(), H5P_DEFAULT, dst) >= 0;
-    GCQ_CHECK(ok, kOp,
+    GCQ_CHECK(ok, kShapesFileOp,
               path_ << ": member 'images': reading image " << index << " failed (HDF5: " << h5_message()
                     << "); the file is damaged");
   }
@@ -165,38 +165,38 @@ class H5Images : public FileFactorImages {
 
 ShapesFile open_uncached(const std::string& path, int64_t S) {
   H5Lock lock;
-  GCQ_CHECK(H5Fis_hdf5(path.c_str()) > 0, kOp,
+  GCQ_CHECK(H5Fis_hdf5(path.c_str()) > 0, kShapesFileOp,
             path << ": not an HDF5 file (no HDF5 signature); data.file names the real 3dshapes.h5");
   H5Eclear2(H5E_DEFAULT);
   H5Id file(H5Fopen(path.c_str(), H5F_ACC_RDONLY, H5P_DEFAULT), H5Fclose);
-  GCQ_CHECK(file.ok(), kOp, path << ": a damaged or truncated HDF5 file (HDF5: " << h5_message() << ")");
+  GCQ_CHECK(file.ok(), kShapesFileOp, path << ": a damaged or truncated HDF5 file (HDF5: " << h5_message() << ")");
   Member images = open_member(file.get(), path, "images");
   Member labels = open_member(file.get(), path, "labels");
   const auto& d = images.dims;
   GCQ_CHECK(images.type_name == "uint8" && d.size() == 4 && d[1] == d[2] && d[1] >= 1 && d[1] <= 4096 && d[3] == 3,
-            kOp,
+            kShapesFileOp,
             path << ": member 'images' is " << images.type_name << " " << images.dims_str()
                  << ", expected uint8 (N, H, H, 3) (the real file: (480000, 64, 64, 3))");
   const int64_t N = static_cast<int64_t>(d[0]), H = static_cast<int64_t>(d[1]);
-  GCQ_CHECK(N >= 1 && N < (int64_t{1} << 27), kOp,
+  GCQ_CHECK(N >= 1 && N < (int64_t{1} << 27), kShapesFileOp,
             path << ": member 'images' holds " << N << " images; expected 1 to 2^27 (the real file: 480000)");
   const auto& l = labels.dims;
   GCQ_CHECK(labels.type_name == "float64" && l.size() == 2 && static_cast<int64_t>(l[0]) == N &&
                 l[1] == static_cast<hsize_t>(kShapeFactors),
-            kOp,
+            kShapesFileOp,
             path << ": member 'labels' is " << labels.type_name << " " << labels.dims_str() << ", expected float64 ("
                  << N << ", " << kShapeFactors << "): one row of factor values per image");
   // The members' shapes must fit the file, stored or deflated (HDF5's usual filter; its best
   // ratio is 1032:1): a damaged header allocates nothing for bytes the file cannot hold.
   struct stat st;
-  GCQ_CHECK(::stat(path.c_str(), &st) == 0, kOp, path << ": cannot read the file's size");
+  GCQ_CHECK(::stat(path.c_str(), &st) == 0, kShapesFileOp, path << ": cannot read the file's size");
   const int64_t claimed = N * H * H * 3 + N * kShapeFactors * 8;
-  GCQ_CHECK(claimed / 1032 <= static_cast<int64_t>(st.st_size), kOp,
+  GCQ_CHECK(claimed / 1032 <= static_cast<int64_t>(st.st_size), kShapesFileOp,
             path << ": members 'images' " << images.dims_str() << " and 'labels' " << labels.dims_str() << " claim "
                  << claimed << " bytes, more than 1032 times the file's " << st.st_size
                  << " (the most deflate compresses): a damaged file");
   std::vector<double> rows(static_cast<size_t>(N * kShapeFactors));
-  GCQ_CHECK(H5Dread(labels.set.get(), H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, rows.data()) >= 0, kOp,
+  GCQ_CHECK(H5Dread(labels.set.get(), H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, rows.data()) >= 0, kShapesFileOp,
             path << ": member 'labels': reading failed (HDF5: " << h5_message() << "); the file is damaged");
 
   // The factor sizes: the distinct values of each column.
@@ -205,7 +205,7 @@ ShapesFile open_uncached(const std::string& path, int64_t S) {
     auto& v = values[static_cast<size_t>(k)];
     for (int64_t i = 0; i < N; ++i) {
       const double x = rows[static_cast<size_t>(i * kShapeFactors + k)];
-      GCQ_CHECK(std::isfinite(x), kOp,
+      GCQ_CHECK(std::isfinite(x), kShapesFileOp,
                 path << ": member 'labels': row " << i << " has " << x << " for " << kShapeFactorNames[k]
                      << "; expected finite factor values");
       v.push_back(x);
@@ -215,13 +215,13 @@ ShapesFile open_uncached(const std::string& path, int64_t S) {
   }
   std::vector<int64_t> sizes;
   for (const auto& v : values) sizes.push_back(static_cast<int64_t>(v.size()));
-  const int64_t grid = factor_count(sizes, kOp, path + ": member 'labels'");
-  GCQ_CHECK(grid == N, kOp,
+  const int64_t grid = factor_count(sizes, kShapesFileOp, path + ": member 'labels'");
+  GCQ_CHECK(grid == N, kShapesFileOp,
             path << ": member 'labels': the distinct values per factor " << shape_str(sizes) << " make " << grid
                  << " combinations, but there are " << N << " images; expected every combination once");
   if (N == 480000) {
     const std::vector<int64_t> published(kShapeFactorSizes.begin(), kShapeFactorSizes.end());
-    GCQ_CHECK(sizes == published, kOp,
+    GCQ_CHECK(sizes == published, kShapesFileOp,
               path << ": member 'labels': 480000 images with factor sizes " << shape_str(sizes)
                    << "; the published 3DShapes has " << shape_str(published));
   }
@@ -238,7 +238,7 @@ ShapesFile open_uncached(const std::string& path, int64_t S) {
         expected << (j ? ", " : "")
                  << values[static_cast<size_t>(j)][static_cast<size_t>(index[static_cast<size_t>(j)])];
       }
-      fail(kOp, path + ": member 'labels': row " + std::to_string(i) + " is (" + row.str() + "), expected (" +
+      fail(kShapesFileOp, path + ": member 'labels': row " + std::to_string(i) + " is (" + row.str() + "), expected (" +
                     expected.str() + "): the images must be in the C order of the factors (floor hue, wall hue, " +
                     "object hue, scale, shape, orientation), each factor's values ascending");
     }
@@ -255,7 +255,7 @@ ShapesFile open_uncached(const std::string& path, int64_t S) {
 
 ShapesFile open_shapes_file(const std::string& path, int64_t S) {
   struct stat st;
-  GCQ_CHECK(::stat(path.c_str(), &st) == 0 && S_ISREG(st.st_mode), kOp,
+  GCQ_CHECK(::stat(path.c_str(), &st) == 0 && S_ISREG(st.st_mode), kShapesFileOp,
             path << ": cannot open the file (no such file); data.file names the real 3dshapes.h5");
   // A dataset is made several times a command: the checked file is kept, by path, size,
   // time and side.

@@ -417,31 +417,31 @@ struct HybridDecoderImpl : DecoderImpl {
 
 // ------------------------------------------------------------------------------ registry
 
-const char* kOp = "gcq::backbone";
+const char* kBackboneOp = "gcq::backbone";
 
 void check_positive(const char* key, int64_t v) {
-  GCQ_CHECK(v >= 1, kOp, key << " must be >= 1, got " << v);
+  GCQ_CHECK(v >= 1, kBackboneOp, key << " must be >= 1, got " << v);
 }
 
 void check_common(const BackboneConfig& c) {
   check_positive("image", c.image);
-  GCQ_CHECK(c.shift >= 0 && c.shift < c.image, kOp, "shift = " << c.shift << " must be in [0, image = " << c.image << ")");
+  GCQ_CHECK(c.shift >= 0 && c.shift < c.image, kBackboneOp, "shift = " << c.shift << " must be in [0, image = " << c.image << ")");
   check_positive("channels", c.channels);
   check_positive("codes", c.codes);
   check_positive("code_dim", c.code_dim);
 }
 
 void check_transformer(const BackboneConfig& c) {
-  GCQ_CHECK(c.spatial == "learned" || c.spatial == "placed", kOp,
+  GCQ_CHECK(c.spatial == "learned" || c.spatial == "placed", kBackboneOp,
             c.name << ": spatial must be 'learned' or 'placed', got '" << c.spatial << "'");
   check_positive("width", c.width);
   check_positive("depth", c.depth);
   check_positive("heads", c.heads);
   check_positive("patch", c.patch);
   check_positive("mlp_ratio", c.mlp_ratio);
-  GCQ_CHECK(c.width % c.heads == 0, kOp,
+  GCQ_CHECK(c.width % c.heads == 0, kBackboneOp,
             c.name << ": width = " << c.width << " must be divisible by heads = " << c.heads);
-  GCQ_CHECK(c.image % c.patch == 0, kOp,
+  GCQ_CHECK(c.image % c.patch == 0, kBackboneOp,
             c.name << ": patch = " << c.patch << " must divide image = " << c.image);
 }
 
@@ -467,14 +467,14 @@ void check_vit(const BackboneConfig& c) { check_transformer(c); }
 void check_resnet(const BackboneConfig& c) {
   check_conv(c);
   check_positive("stages", c.stages);
-  GCQ_CHECK(c.stages < 31 && c.image % (int64_t(1) << c.stages) == 0, kOp,
+  GCQ_CHECK(c.stages < 31 && c.image % (int64_t(1) << c.stages) == 0, kBackboneOp,
             "resnet: image = " << c.image << " must be divisible by 2^stages (stages = " << c.stages << ")");
 }
 
 void check_hybrid(const BackboneConfig& c) {
   check_transformer(c);
   check_conv(c);
-  GCQ_CHECK(is_power_of_two(c.patch), kOp,
+  GCQ_CHECK(is_power_of_two(c.patch), kBackboneOp,
             "hybrid: patch = " << c.patch << " (the conv stem's downsampling) must be a power of 2");
 }
 
@@ -490,7 +490,7 @@ const std::vector<Backbone>& registry() {
 
 const Backbone& find_backbone(const std::string& name) {
   if (const auto* b = find_entry(registry(), name)) return *b;
-  fail(kOp, "unknown backbone name '" + name + "', known: " + join_names(backbone_names()));
+  fail(kBackboneOp, "unknown backbone name '" + name + "', known: " + join_names(backbone_names()));
 }
 
 std::string sizes_or_undefined(const torch::Tensor& t) { return t.defined() ? shape_str(t.sizes()) : "undefined"; }

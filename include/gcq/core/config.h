@@ -118,7 +118,7 @@ auto entry_or_fail(const Table& table, const std::string& name, const char* op, 
 Check int_in(int64_t lo, int64_t hi);
 Check number_in(double lo, double hi, bool open_lo = false);
 Check one_of(std::vector<std::string> choices);
-Check boolean();
+Check true_or_false();
 Check text(const std::string& what);  // any string; `what` says what it names ("a file path")
 
 }  // namespace gcq

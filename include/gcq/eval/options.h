@@ -27,7 +27,7 @@ struct EvalOptions {
     v(images, "images", "single images (fashion_mnist, cifar10, image_folder): test images scored per set",
       int_in(1, 1000000));
     v(batch, "batch", "episodes per evaluation batch", int_in(1, 4096));
-    v(fd, "fd", "measure feature distances (FD-gcqnet; FID with eval.inception)", boolean());
+    v(fd, "fd", "measure feature distances (FD-gcqnet; FID with eval.inception)", true_or_false());
     v(fd_episodes, "fd_episodes", "episodes (samples per horizon) for the feature distances", int_in(2, 1000000));
     v(fd_horizons, "fd_horizons", "prediction steps at which feature distances are measured", [](const Json& j) -> std::string {
       if (!j.is_array() || j.empty()) return "a non-empty list of positive integers";

@@ -37,7 +37,7 @@ struct ModelOptions {
     v(static_modules, "static_modules", "modules that never move (they carry what stays, e.g. the maze's layout; vit: one per patch)",
       int_in(0, 4096));
     v(moving_modules, "moving_modules", "modules that move with the agent", int_in(1, 4096));
-    v(latent_norm, "latent_norm", "normalise latents over the batch to the codebook's statistics before matching", boolean());
+    v(latent_norm, "latent_norm", "normalise latents over the batch to the codebook's statistics before matching", true_or_false());
     v(spatial, "spatial",
       "moving codes' read-out and write-in (vit, hybrid): 'learned' matrices, or 'placed': a heat map over "
       "patches placed on the torus, written back locally (translation-equivariant by construction)",
@@ -46,7 +46,7 @@ struct ModelOptions {
       "roll frames by this many pixels (down, right) before the encoder and back after the decoder: the phase of "
       "the patch grid; -1: align it with the dataset's cells when one cell spans one patch (the maze), else 0",
       int_in(-1, 4096));
-    v(spatial_init, "spatial_init", "start moving codes' read-out as patch (i, j) -> torus site (i, j)", boolean());
+    v(spatial_init, "spatial_init", "start moving codes' read-out as patch (i, j) -> torus site (i, j)", true_or_false());
     v(codes, "codes", "ablation (Table 2): 'fixed' bump codes (the method) or 'learnable' codes (Eq. 12)",
       one_of({"fixed", "learnable"}));
     v(action_scale, "action_scale", "ablation: 'fixed' (one move per action) or 'learnable' scale per module",
@@ -78,7 +78,7 @@ struct ValidityConfig {
     v(joint, "joint",
       "train the head with the world model, on each batch's codes (its loss reaches only the head: it reads code "
       "indices); false: fit it after training (gcq validity)",
-      boolean());
+      true_or_false());
     v(lr, "lr", "the head's learning rate (Adam), in training and in gcq validity", number_in(0, 10, true));
   }
 };

@@ -23,17 +23,17 @@ struct VqOptions {
   void visit(V& v) {
     v(codes, "codes", "codebook size K", int_in(2, 1 << 20));
     v(ema, "ema", "update the codebook by exponential moving averages of its assigned latents (else by the codebook loss)",
-      boolean());
+      true_or_false());
     v(decay, "decay", "EMA decay", number_in(0, 1));
     v(epsilon, "epsilon", "Laplace smoothing of the EMA cluster sizes", number_in(0, 1, true));
-    v(kmeans_init, "kmeans_init", "start the codebook with k-means on the first training batch's latents", boolean());
+    v(kmeans_init, "kmeans_init", "start the codebook with k-means on the first training batch's latents", true_or_false());
     v(kmeans_iters, "kmeans_iters", "k-means iterations of that start", int_in(1, 1000));
     v(restart_every, "restart_every",
       "training steps in the usage window: at its end, codes used fewer than vq.restart_below times are re-seeded "
       "from the batch's latents (0: never)",
       int_in(0, 100000000));
     v(restart_below, "restart_below", "uses in a window below which a code is dead", int_in(1, 100000000));
-    v(cosine, "cosine", "match by cosine similarity: latents and codes on the unit sphere", boolean());
+    v(cosine, "cosine", "match by cosine similarity: latents and codes on the unit sphere", true_or_false());
   }
 };
 

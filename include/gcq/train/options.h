@@ -51,7 +51,7 @@ struct TrainOptions {
       number_in(0, inf));
     v(gamma, "gamma", "weight of the codebook term of Eq. 12 (learnable codes / action scale only)", number_in(0, inf));
     v(action_noise, "action_noise", "fraction of training action labels replaced by another random action", number_in(0, 1));
-    v(prefix, "prefix", "match on a random prefix of each clip, reconstruct all frames", boolean());
+    v(prefix, "prefix", "match on a random prefix of each clip, reconstruct all frames", true_or_false());
     v(seed, "seed", "seed of initialisation and clip sampling", int_in(0, 1 << 30));
     v(log_every, "log_every", "steps between metrics lines", int_in(1, 1000000));
     v(checkpoint_every, "checkpoint_every", "steps between checkpoints", int_in(1, 100000000));

@@ -1,0 +1,287 @@
+#!/usr/bin/env python3
+"""The Python module `gcq` as a user meets it, checked against the independent reference
+(python/gcq_reference.py) and against its own C++ loops.
+
+    test_python.py BUILD_PYTHON_DIR GCQ_PROGRAM WORKDIR
+
+Exit 77 (skipped) when python3 cannot import torch or the module was not built.
+"""
+import glob
+import json
+import os
+import shutil
+import subprocess
+import sys
+import unittest
+
+if len(sys.argv) != 4:
+    print("usage: test_python.py BUILD_PYTHON_DIR GCQ_PROGRAM WORKDIR", file=sys.stderr)
+    sys.exit(2)
+BUILD_PYTHON, PROGRAM, WORK = sys.argv[1:4]
+del sys.argv[1:]
+
+try:
+    import torch
+except ImportError as e:
+    print(f"test_python: skipped: python3 cannot import torch ({e}); install python3-torch")
+    sys.exit(77)
+if not glob.glob(os.path.join(BUILD_PYTHON, "gcq", "_gcq*.so")):
+    print(f"test_python: skipped: the module is not built in {BUILD_PYTHON}/gcq (needs python3-dev and pybind11-dev)")
+    sys.exit(77)
+sys.path.insert(0, BUILD_PYTHON)
+sys.path.insert(1, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "python"))
+import gcq  # noqa: E402
+import gcq_reference as ref  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def near_tie(latents, shifts, codes, norms, side, context, mine, theirs):
+    """Whether every base index where the two differ is a near-tie of Eq. 8 (relative score gap
+    below 1e-6 in float64): the two summation orders may split those either way."""
+    s = latents.double()
+    L = context if 0 < context < s.shape[1] else s.shape[1]
+    c = s[:, :L] @ codes.double().t() - 0.5 * norms.double()
+    for b, m in (mine != theirs).nonzero().tolist():
+        def score(i):
+            return sum(c[b, t, m, ref.shifted_index(torch.tensor(i), shifts[b, t, m, 0], shifts[b, t, m, 1], side)].item()
+                       for t in range(L))
+        a, o = score(mine[b, m].item()), score(theirs[b, m].item())
+        if abs(a - o) > 1e-6 * max(abs(a), abs(o), 1e-12):
+            return False
+    return True
+
+
+class Quantizer(unittest.TestCase):
+    def setUp(self):
+        torch.manual_seed(0)
+
+    def test_the_codebook_is_the_references_bumps(self):
+        for n, r in [(8, 1), (6, 2)]:
+            cb = gcq.Codebook(n=n, resolution=r)
+            codes, norms, side = ref.bump_codebook(gcq.resolve({"cann": {"n": n}, "codebook": {"resolution": r}}))
+            self.assertEqual((cb.size, cb.dim, cb.side), (codes.shape[0], codes.shape[1], side))
+            self.assertLess((cb.codes - codes).abs().max().item(), 1e-6)
+            self.assertLess((cb.norms - norms).abs().max().item(), 1e-5)
+            k = torch.arange(cb.size)
+            self.assertTrue(torch.equal(cb.shifted(k, torch.tensor(1), torch.tensor(-2)), ref.shifted_index(k, 1, -2, side)))
+
+    def test_the_action_maps_shifts_are_the_references(self):
+        amap = gcq.ActionMap(modules=6, groups=2, static=2)
+        self.assertEqual(amap.num_modules, 6)
+        self.assertEqual(amap.module_group[:2], [-1, -1])
+        self.assertEqual(amap.num_actions, 25)  # the product of two groups' five moves
+        actions = torch.randint(0, amap.num_actions, (3, 7), dtype=torch.int32)
+        mine = amap.cumulative_shifts(actions, 8)
+        theirs = ref.cumulative_shifts(actions.long(), amap.displacements(), 8)
+        self.assertTrue(torch.equal(mine, theirs))
+        self.assertEqual(amap.displacements()[amap.stay].abs().sum().item(), 0)
+
+    def clip(self, q, B=3, T=5, noise=0.05):
+        """Latents near a random trajectory of codes, and its actions."""
+        amap = q.action_map
+        actions = torch.randint(0, amap.num_actions, (B, T - 1))
+        shifts = amap.cumulative_shifts(actions, q.codebook.side)
+        base = torch.randint(0, q.codebook_size, (B, q.modules_count))
+        per_frame = ref.shifted_index(base[:, None], shifts[..., 0], shifts[..., 1], q.codebook.side)
+        latents = q.codebook.codes[per_frame] + noise * torch.randn(B, T, q.modules_count, q.dim)
+        return latents, actions, shifts
+
+    def test_every_matcher_agrees_with_the_reference_and_the_gradient_is_straight_through(self):
+        for matcher in gcq.matchers():
+            q = gcq.GCQ(modules=6, n=8, groups=2, static=2, matcher=matcher, beta=0.3)
+            latents, actions, shifts = self.clip(q)
+            for context in (0, 2):
+                x = latents.clone().requires_grad_(True)
+                quantized, codes, loss = q(x, actions, context=context)
+                rq, ri, rc, rcommit = ref.quantize(latents, shifts, q.codebook.codes, q.codebook.norms, q.codebook.side,
+                                                   context)
+                what = f"matcher {matcher}, context {context}"
+                self.assertTrue(torch.equal(q.last_indices, ri), what)
+                self.assertTrue(torch.equal(codes, rc), what)
+                self.assertLess((quantized - rq).abs().max().item(), 1e-6, what)
+                self.assertAlmostEqual(loss.item(), 0.3 * rcommit.item(), delta=1e-6 * max(1.0, loss.item()))
+                # d/dx of sum(w * quantized) + beta * mean((x - sg[q])^2): w + 2 beta (x - q) / numel.
+                w = torch.randn_like(quantized)
+                ((w * quantized).sum() + loss).backward()
+                expect = w + 2 * 0.3 * (latents - rq.detach()) / latents.numel()
+                self.assertLess((x.grad - expect).abs().max().item(), 1e-6, what)
+                self.assertTrue(torch.equal(q.decode(codes), q.codebook.codes[codes]), what)
+
+    def test_one_frame_clips_need_no_actions(self):
+        q = gcq.GCQ(modules=4, n=8, groups=1, static=2)
+        latents, _, shifts = self.clip(q, T=1)
+        _, codes, _ = q(latents)
+        self.assertTrue(torch.equal(codes, ref.quantize(latents, shifts, q.codebook.codes, q.codebook.norms, 8)[2]))
+
+    def test_it_trains_inside_a_torch_model(self):
+        q = gcq.GCQ(modules=4, n=8, groups=1, static=2)
+        enc, dec = torch.nn.Linear(16, 4 * q.dim), torch.nn.Linear(4 * q.dim, 16)
+        x = torch.randn(2, 3, 16)
+        actions = torch.randint(0, q.action_map.num_actions, (2, 2))
+        quantized, _, loss = q(enc(x).view(2, 3, 4, q.dim), actions)
+        (torch.nn.functional.mse_loss(dec(quantized.flatten(2)), x) + loss).backward()
+        self.assertGreater(enc.weight.grad.abs().sum().item(), 0)  # through the straight-through op
+        self.assertEqual(len(list(q.parameters())), 0)  # the codes are fixed
+        self.assertIn("codebook_size=64", repr(q))
+
+    def test_bad_input_is_a_one_line_error(self):
+        q = gcq.GCQ(modules=4, n=8, groups=1, static=2)
+        cases = [
+            (lambda: q(torch.zeros(2, 3, 5, q.dim), torch.zeros(2, 2, dtype=torch.long)), "modules"),
+            (lambda: q(torch.zeros(2, 3, 4, q.dim), torch.zeros(2, 2)), "integer action ids"),
+            (lambda: q(torch.zeros(2, 3, 4, q.dim)), "actions are required"),
+            (lambda: q(torch.zeros(2, 3, 4, q.dim), torch.full((2, 2), 99, dtype=torch.long)), "99"),
+            (lambda: q(torch.full((2, 3, 4, q.dim), float("nan")), torch.zeros(2, 2, dtype=torch.long)), "NaN"),
+            (lambda: gcq.GCQ(modules=4, cann={"nn": 3}), "cann.nn"),
+            (lambda: gcq.GCQ(modules=4, n=1), "cann.n"),
+            (lambda: q.decode(torch.tensor([[64]])), "[0, 64)"),
+        ]
+        for f, needle in cases:
+            with self.assertRaises(gcq.Error) as e:
+                f()
+            message = str(e.exception)
+            self.assertIn(needle, message)
+            self.assertNotIn("\n", message.strip(), message)
+        with self.assertRaises(TypeError):
+            gcq.GCQ(modules=4, bogus=1)
+
+
+def tiny_run():
+    """A six-step maze run trained by the gcq program, and its export for the reference."""
+    run = os.path.join(WORK, "run")
+    shutil.rmtree(WORK, ignore_errors=True)
+    os.makedirs(WORK)
+    config = {"cann": {"n": 4},
+              "data": {"cells": 3, "image": 16, "mazes": 2, "episodes_per_maze": 2, "steps": 10},
+              "model": {"static_modules": 2, "moving_modules": 2, "width": 16, "depth": 1, "heads": 2},
+              "train": {"steps": 6, "batch": 2, "clip": 4, "log_every": 1, "warmup": 2}}
+    path = os.path.join(WORK, "config.json")
+    with open(path, "w") as f:
+        json.dump(config, f)
+    for args in (["train", "--run", run, "--config", path], ["export", "--run", run, "--out", run + "/export.npz"]):
+        done = subprocess.run([PROGRAM] + args + ["--threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"gcq {args[0]} failed:\n{done.stdout}")
+    return run
+
+
+class WorldModel(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.run_dir = tiny_run()
+        cls.model = gcq.load(cls.run_dir)
+        cls.ref = ref.load_model(cls.run_dir + "/export.npz").eval()
+
+    def walk(self, env, steps, seed):
+        """Observations (steps + 1, H, W, 3) uint8 of a random walk and its effective actions (steps,)."""
+        g = torch.Generator().manual_seed(seed)
+        stay, obs, actions = self.model.action_map.stay, [env.observation()], []
+        for _ in range(steps):
+            a = int(torch.randint(0, self.model.action_map.num_actions, (1,), generator=g))
+            before = env.agent
+            obs.append(env.step(a))
+            actions.append(a if env.agent != before else stay)
+        return torch.stack(obs), torch.tensor(actions)
+
+    def clips(self, B=2, T=6):
+        env = self.model.environment()
+        frames, actions = [], []
+        for b in range(B):
+            env.reset_world(b)
+            o, a = self.walk(env, T - 1, seed=b)
+            frames.append(o.permute(0, 3, 1, 2).float() / 255)
+            actions.append(a)
+        return torch.stack(frames), torch.stack(actions)
+
+    def test_prediction_and_reconstruction_are_the_references(self):
+        m = self.model
+        self.assertEqual((m.kind, m.label), ("gcq", "GCQ"))
+        self.assertEqual(m.config["train"]["steps"], 6)
+        frames, actions = self.clips()
+        L = 3
+        with torch.no_grad():
+            theirs = self.ref(frames, actions, context=L)
+            theirs_full = self.ref(frames, actions)
+        shifts = ref.cumulative_shifts(actions, self.ref.displacements, self.ref.side)
+        latents = m.encode(frames)
+        self.assertLess((latents - theirs["latents"]).abs().max().item(), 1e-4)
+        predicted = m.predict(frames[:, :L], actions[:, :L - 1], actions[:, L - 1:])
+        reconstructed = m.reconstruct(frames, actions)
+        self.assertEqual(tuple(predicted.shape), (2, 3, 3, 16, 16))
+        # The codes agree up to near-ties of Eq. 8; the frames of clips whose codes agree agree.
+        codes = m.codes((frames[:, 0] * 255).round().to(torch.uint8).permute(0, 2, 3, 1))
+        self.assertEqual(tuple(codes.shape), (2, 4))
+        with torch.no_grad():
+            single = self.ref(frames[:, :1], actions[:, :0])
+        self.assertTrue(torch.equal(codes, single["codes"][:, 0]) or near_tie(
+            single["latents"], shifts[:, :1], self.ref.codes, self.ref.norms, self.ref.side, 0,
+            codes, single["codes"][:, 0]))
+        for out, want, context in ((predicted, theirs, L), (reconstructed, theirs_full, 0)):
+            got_codes = self.model_codes(frames, actions, context)
+            same = (got_codes == want["indices"]).all(1)
+            self.assertTrue(bool(same.all()) or near_tie(want["latents"], shifts, self.ref.codes, self.ref.norms,
+                                                        self.ref.side, context, got_codes, want["indices"]))
+            ref_frames = want["frames"][:, L:] if context else want["frames"]
+            self.assertTrue(bool(same.any()), "every clip's codes differ (near-ties)")
+            self.assertLess((out[same] - ref_frames[same]).abs().max().item(), 1e-4)
+        out = m.forward(frames, actions, context=L)
+        # (to round-off: the straight-through values are s + (e - s), the batches differ in size)
+        self.assertLess((out["frames"][:, L:] - predicted).abs().max().item(), 1e-5)
+        self.assertLess((m.decode(out["codes"]) - out["frames"]).abs().max().item(), 1e-5)
+
+    def model_codes(self, frames, actions, context):
+        return self.model.forward(frames, actions, context=context)["indices"]
+
+    def test_inverse_modeling_recovers_the_actions_of_a_code_trajectory(self):
+        m = self.model
+        amap, cb = m.action_map, m.codebook
+        actions = torch.tensor([[1, 2, 0, 3, 4, 4, 1]])
+        shifts = amap.cumulative_shifts(actions, cb.side)[0]  # (T, M, 2)
+        base = torch.randint(0, cb.size, (amap.num_modules,))
+        codes = ref.shifted_index(base[None], shifts[..., 0], shifts[..., 1], cb.side)
+        self.assertTrue(torch.equal(m.inverse(codes), actions[0]))
+        self.assertTrue(torch.equal(gcq.recover_actions(cb, amap, codes), actions[0]))
+
+    def test_planning_from_python_follows_the_same_route_as_the_cpp_loop(self):
+        m = self.model
+        env = m.environment()
+        for index in range(3):
+            env.reset_pair(False, index)
+            start = env.agent
+            episode = m.plan(env, planner="map", max_steps=30)
+            self.assertEqual(episode["success"], env.agent == env.goal)
+            self.assertEqual(episode["route"][0], start)
+            # The same planner driven step by step from Python.
+            env.reset_pair(False, index)
+            planner = m.planner("map", max_steps=30)
+            planner.start(env.observation(), env.goal_observation())
+            route = [env.agent]
+            for _ in range(30):
+                a = planner.decide()
+                if a == planner.stay:
+                    break
+                obs = env.step(a)
+                route.append(env.agent)
+                if not planner.observe(a, obs):
+                    break
+            self.assertEqual(route, episode["route"])
+
+    def test_bad_runs_and_unsupported_requests_are_one_line_errors(self):
+        with self.assertRaises(gcq.Error) as e:
+            gcq.load(os.path.join(WORK, "no_such_run"))
+        self.assertIn("no_such_run", str(e.exception))
+        with self.assertRaises(gcq.Error) as e:
+            self.model.planner("model")  # the tiny run has no move-validity head
+        self.assertIn("gcq validity", str(e.exception))
+        with self.assertRaises(gcq.Error) as e:
+            self.model.predict(torch.zeros(1, 2, 3, 16, 16), torch.zeros(1, 1, dtype=torch.long),
+                               torch.full((1, 2), 77, dtype=torch.long))
+        self.assertNotIn("\n", str(e.exception).strip())
+        self.assertEqual(self.model.planner().stay, self.model.action_map.stay)  # default: "map" without a head
+
+
+if __name__ == "__main__":
+    result = unittest.main(exit=False, verbosity=2).result
+    sys.exit(0 if result.wasSuccessful() else 1)
