@@ -23,6 +23,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/distributed.h"
 #include "gcq/core/io.h"
+#include "gcq/models/model.h"
 #include "gcq/models/world_model.h"
 #include "gcq/train/train.h"
 #include "test_util.h"
@@ -85,6 +86,35 @@ torch::OrderedDict<std::string, torch::Tensor> parameters_of(const std::string& 
   return out;
 }
 
+// One process with config `single` into DIR/one and two ranks with `split` into DIR/two; their
+// metrics logs (rank 0 alone logs). A run that fails fails the test.
+std::pair<std::vector<Json>, std::vector<Json>> one_and_two_ranks(const std::string& dir, const Json& single,
+                                                                  const Json& split) {
+  save_json(dir + "/single.json", single);
+  save_json(dir + "/split.json", split);
+  {
+    test::Child one(train_argv(dir + "/one", dir + "/single.json", false), dir + "/one.log");
+    if (one.wait(300) != 0) ADD_FAILURE() << one.output();
+  }
+  train_two_ranks(dir + "/two", dir + "/split.json", false, dir + "/two");
+  return {MetricsLog(dir + "/one/metrics.jsonl").read(), MetricsLog(dir + "/two/metrics.jsonl").read()};
+}
+
+// Checks the two logs' `steps` losses (and stages) step by step, to 1e-4 of the loss; returns
+// the largest relative difference.
+double loss_gap(const std::vector<Json>& la, const std::vector<Json>& lb, size_t steps) {
+  EXPECT_EQ(la.size(), steps);
+  EXPECT_EQ(lb.size(), steps) << "rank 0 alone logs";
+  double gap = 0;
+  for (size_t i = 0; i < std::min(la.size(), lb.size()); ++i) {
+    const double a = la[i]["loss"], b = lb[i]["loss"];
+    EXPECT_EQ(la[i].value("stage", ""), lb[i].value("stage", "")) << "step " << i + 1;
+    EXPECT_NEAR(a, b, 1e-4 * std::abs(a)) << "step " << i + 1 << " " << la[i].value("stage", "");
+    gap = std::max(gap, std::abs(a - b) / std::abs(a));
+  }
+  return gap;
+}
+
 }  // namespace
 
 TEST(Distributed, TheLaunchVariablesAreChecked) {
@@ -121,26 +151,11 @@ TEST(Distributed, TwoRanksTrainTheModelOneProcessTrainsWithTheirWholeBatch) {
   // whole batch, gradients averaged. Equal up to the order of floating-point sums.
   const auto dir = test::temp_dir("equal");
   const auto single = distributed_config(6, 4), split = distributed_config(6, 2);
-  save_json(dir + "/single.json", single);
-  save_json(dir + "/split.json", split);
-  {
-    test::Child one(train_argv(dir + "/one", dir + "/single.json", false), dir + "/one.log");
-    ASSERT_EQ(one.wait(300), 0) << one.output();
-  }
-  const auto codes = train_two_ranks(dir + "/two", dir + "/split.json", false, dir + "/two");
-  ASSERT_EQ(codes.first, 0);
-  ASSERT_EQ(codes.second, 0);
-  const auto la = MetricsLog(dir + "/one/metrics.jsonl").read(), lb = MetricsLog(dir + "/two/metrics.jsonl").read();
-  ASSERT_EQ(la.size(), 6u);
-  ASSERT_EQ(lb.size(), 6u) << "rank 0 alone logs";
+  const auto [la, lb] = one_and_two_ranks(dir, single, split);
   // The losses are the sharp check: step 1's already differs when a batch statistic is a
   // share's instead of the whole batch's, the later ones when the gradients are not averaged.
-  double loss_gap = 0;
-  for (size_t i = 0; i < la.size(); ++i) {
-    const double a = la[i]["loss"], b = lb[i]["loss"];
-    EXPECT_NEAR(a, b, 1e-4 * std::abs(a)) << "step " << i + 1;
-    loss_gap = std::max(loss_gap, std::abs(a - b) / std::abs(a));
-  }
+  const double losses = loss_gap(la, lb, 6);
+  ASSERT_FALSE(HasFailure());
   const auto pa = parameters_of(dir + "/one", single), pb = parameters_of(dir + "/two", split);
   // Adam turns the rounding noise of gradients that are zero but for rounding (a bias just
   // before LatentNorm, which takes the batch mean away) into whole steps, so single
@@ -158,9 +173,51 @@ TEST(Distributed, TwoRanksTrainTheModelOneProcessTrainsWithTheirWholeBatch) {
   }
   const double relative = std::sqrt(diff / moved);
   EXPECT_LT(relative, 0.1) << "the runs' parameters differ by this fraction of how far training moved them";
-  std::cout << "[ distributed ] 2 ranks x batch 2 vs 1 process x batch 4: losses differ by at most " << loss_gap
+  std::cout << "[ distributed ] 2 ranks x batch 2 vs 1 process x batch 4: losses differ by at most " << losses
             << " (relative); parameters by " << relative
             << " of their movement; largest difference " << worst << " (" << where << ")\n";
+  fs::remove_all(dir);
+}
+
+TEST(Distributed, TheTwoStageBaselinesTrainOnTwoRanksAsOneProcessWithTheirWholeBatch) {
+  // vq-transformer: a VQ tokenizer for 4 steps (k-means start on the first batch, EMA updates,
+  // dead-code restarts every 2 steps: the codebook follows the whole batch's latents), then the
+  // dynamics on the frozen codes. Two ranks of batch 2 against one process of batch 4.
+  const auto dir = test::temp_dir("two_stage");
+  const Json stage = {{"model", {{"kind", "vq-transformer"}}},
+                      {"baseline", {{"tokenizer_steps", 4}, {"width", 16}, {"heads", 2}, {"depth", 1}}},
+                      {"vq", {{"codes", 16}, {"restart_every", 2}, {"restart_below", 2}}}};
+  Json single = distributed_config(7, 4), split = distributed_config(7, 2);
+  schema().merge(single, stage, "test");
+  schema().merge(split, stage, "test");
+  const auto [la, lb] = one_and_two_ranks(dir, single, split);
+  const double losses = loss_gap(la, lb, 7);
+  ASSERT_FALSE(HasFailure());
+  EXPECT_EQ(la.front()["stage"], "tokenizer");
+  EXPECT_EQ(la.back()["stage"], "dynamics");
+  // The codebooks: the same k-means start, updates and restarts.
+  auto load = [](const std::string& run, const Json& cfg) {
+    auto w = make_world_model(run_config(cfg));
+    load_checkpoint(run + "/checkpoint.pt", w->module(), nullptr);
+    std::map<std::string, torch::Tensor> out;
+    for (const auto& b : w->module().named_buffers()) out[b.key()] = b.value().clone();
+    for (const auto& p : w->module().named_parameters()) out[p.key()] = p.value().detach().clone();
+    return out;
+  };
+  const auto pa = load(dir + "/one", single), pb = load(dir + "/two", split);
+  int64_t compared = 0;
+  for (const auto& [name, a] : pa) {
+    if (name.find("embed") == std::string::npos && name.find("restarts") == std::string::npos) continue;
+    const auto& b = pb.at(name);
+    if (a.is_floating_point())
+      EXPECT_LT((a - b).abs().max().item<double>(), 1e-3 * std::max(1.0, a.abs().max().item<double>())) << name;
+    else
+      EXPECT_TRUE(torch::equal(a, b)) << name << ": " << a << " vs " << b;
+    ++compared;
+  }
+  EXPECT_GE(compared, 2) << "the VQ codebook's buffers (embed, restarts)";
+  std::cout << "[ distributed ] vq-transformer, 2 ranks x batch 2 vs 1 process x batch 4: losses differ by at most "
+            << losses << " (relative)\n";
   fs::remove_all(dir);
 }
 

@@ -166,7 +166,7 @@ TEST(FirstUse, TwoStageBaselinesTrainAndEvaluateThroughTheCommands) {
     auto r = gcq_cli("train --config " + cfg + " --run " + run + " --model.kind " + kind +
                      " --baseline.tokenizer_steps 2 --baseline.width 16 --baseline.heads 2 --baseline.channels 8");
     ASSERT_EQ(r.code, 0) << r.out;
-    r = gcq_cli("eval --run " + run + " --eval.fd false");
+    r = gcq_cli("eval --run " + run + " --eval.fd false --eval.episodes 4 --eval.horizon 8");
     ASSERT_EQ(r.code, 0) << r.out;
     EXPECT_EQ(r.out.find("map: moves exact"), std::string::npos) << r.out;
     EXPECT_TRUE(file_exists(run + "/eval/report.html"));
@@ -190,7 +190,7 @@ TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
                             " --data.heldout_worlds 1 --data.view 24 --data.world 64 --data.positions 4 --data.headings 4";
   r = gcq_cli("train --config " + cfg + " --run " + dir + "/run" + photo + " --data.episodes_per_world 4");
   ASSERT_EQ(r.code, 0) << r.out;
-  r = gcq_cli("eval --run " + dir + "/run --eval.fd false");
+  r = gcq_cli("eval --run " + dir + "/run --eval.fd false --eval.episodes 4 --eval.horizon 8");
   ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_NE(r.out.find("full turn (4 left turns)"), std::string::npos) << r.out;
   EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")[kUnseenSet].contains("full_turn"));

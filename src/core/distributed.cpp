@@ -161,6 +161,20 @@ torch::Tensor all_sum(const torch::Tensor& x) {
   return AllSum::apply(x);
 }
 
+torch::Tensor all_gather_rows(const torch::Tensor& x) {
+  if (!active()) return x;
+  GCQ_CHECK(x.dim() >= 1 && x.is_floating_point(), "gcq::dist::all_gather_rows",
+            "expected float rows (n, ...), got " << dtype_str(x.scalar_type()) << " " << shape_str(x.sizes()));
+  // Each rank writes its rows into its slot of a zero tensor; the sum over ranks is the stack.
+  auto sizes = x.sizes().vec();
+  const int64_t n = sizes[0];
+  sizes[0] = n * world();
+  auto all = torch::zeros(sizes, x.options());
+  all.narrow(0, n * rank(), n).copy_(x.detach());
+  all_reduce_sum({all});
+  return all;
+}
+
 void average_gradients(const std::vector<torch::Tensor>& params) {
   if (!active()) return;
   std::vector<torch::Tensor> grads;

@@ -3,6 +3,7 @@
 #include "gcq/quantizers/vq.h"
 
 #include "gcq/core/common.h"
+#include "gcq/core/distributed.h"
 
 namespace gcq {
 
@@ -82,6 +83,7 @@ void VectorQuantizer::ema_update(const torch::Tensor& v, const torch::Tensor& in
   const double d = options_.decay;
   const auto n = torch::bincount(index, {}, K).to(v.dtype());
   const auto sums = torch::zeros_like(embed_sum_).index_add_(0, index, v);
+  if (dist::reduce_statistics()) dist::all_reduce_sum({n, sums});  // the whole batch's clusters
   cluster_size_.mul_(d).add_(n, 1 - d);
   embed_sum_.mul_(d).add_(sums, 1 - d);
   // Laplace smoothing keeps every cluster size above zero.
@@ -107,9 +109,13 @@ Quantized VectorQuantizer::quantize(const torch::Tensor& latents, const torch::T
             "expected latents (B, T, M, " << dim_ << "), got " << shape_str(latents.sizes()));
   GCQ_CHECK(latents.numel() == 0 || torch::isfinite(latents).all().item<bool>(), op, "the latents hold NaN or Inf");
   auto flat = latents.reshape({-1, dim_});
+  // Data-parallel, the codebook's state follows the whole batch (every rank's latents), so N
+  // ranks of batch b update it as one process of batch N b does.
+  const bool whole = dist::reduce_statistics();
+  const auto whole_batch = [whole](const torch::Tensor& t) { return whole ? dist::all_gather_rows(t) : t; };
   if (is_training() && initialized_.item<int64_t>() == 0) {
     torch::NoGradGuard no_grad;
-    kmeans_start(flat.detach());
+    kmeans_start(whole_batch(flat.detach()));
   }
   const auto v = options_.cosine ? unit_rows(flat) : flat;
   const auto index = nearest(flat.detach());
@@ -121,11 +127,17 @@ Quantized VectorQuantizer::quantize(const torch::Tensor& latents, const torch::T
   out.indices = index.view({latents.size(0), latents.size(1), latents.size(2)});
   if (is_training()) {
     torch::NoGradGuard no_grad;
-    counts_.add_(torch::bincount(index, {}, options_.codes));
+    auto used = torch::bincount(index, {}, options_.codes);
+    if (whole) {
+      auto exact = used.to(torch::kFloat64);
+      dist::all_reduce_sum({exact});
+      used = exact.to(torch::kInt64);
+    }
+    counts_.add_(used);
     if (options_.ema) ema_update(v.detach(), index);
     steps_.add_(1);
     if (options_.restart_every > 0 && steps_.item<int64_t>() % options_.restart_every == 0) {
-      restart_dead(v.detach());
+      restart_dead(whole_batch(v.detach()));
       counts_.zero_();
     }
   }

@@ -322,6 +322,8 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
   const auto dataset = make_dataset(rc);
   const auto data = dataset->training();
   const int64_t steps = tr.steps, B = tr.batch, T = tr.clip, E = data.episodes(), L = data.steps();
+  const bool lead = dist::rank() == 0;
+  const int64_t G = dist::world() * B, share = dist::rank() * B;  // the whole batch; this rank's first row
   GCQ_CHECK(T >= 1 && T <= L, op, "train.clip = " << T << " must be in [1, data.steps = " << L << "]");
   GCQ_CHECK(tr.clip_span == 0 || tr.clip_span == T, op, "the two-stage models train on consecutive clips (train.clip_span 0)");
   const bool intended = rc.baseline.actions == "intended";
@@ -334,11 +336,16 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
             "train.clip = 1 trains a tokenizer alone: the dynamics stage needs clips of 2 or more frames (set "
             "baseline.tokenizer_steps = train.steps = "
                 << steps << " for single images, or train.clip >= 2)");
-  std::cerr << "gcq train: " << world->label() << ", " << parameter_count(*tokenizer) << " tokenizer"
+  if (lead)
+    std::cerr << "gcq train: " << world->label() << ", " << parameter_count(*tokenizer) << " tokenizer"
             << (reused ? " (from " + rc.baseline.tokenizer + ")" : std::string()) << " + "
             << parameter_count(two->dynamics()) << " dynamics parameters; " << first_stage << " tokenizer steps, then "
             << steps - first_stage << " dynamics steps of " << B << " clips x " << T << " frames"
-            << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string()) << "\n";
+            << (step > 0 ? ", resuming at step " + std::to_string(step) : std::string())
+              << (dist::active() ? ", data-parallel over " + std::to_string(dist::world()) + " ranks (" +
+                                       std::to_string(G) + " clips a step)"
+                                 : std::string())
+              << "\n";
   TrainSummary summary;
   summary.psnr = std::nan("");
   ProgressBar bar(steps, step);
@@ -354,8 +361,10 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
     const double lr = lr_at(stage, tokenizing ? step : step - first_stage);
     static_cast<torch::optim::AdamOptions&>(opt.param_groups()[0].options()).lr(tokenizing ? lr : 0.0);
     static_cast<torch::optim::AdamOptions&>(opt.param_groups()[1].options()).lr(tokenizing ? 0.0 : lr);
-    auto ep = torch::randint(E, {B}, torch::kInt64);
-    auto start = torch::randint(L - T + 1, {B}, torch::kInt64);
+    // Data-parallel, every rank draws the whole batch (the random stream of one process with
+    // batch G) and trains on its rows [rank B, rank B + B), as the GCQ trainer does.
+    auto ep = torch::randint(E, {G}, torch::kInt64).narrow(0, share, B);
+    auto start = torch::randint(L - T + 1, {G}, torch::kInt64).narrow(0, share, B);
     auto t_idx = start.unsqueeze(1) + torch::arange(T, torch::kInt64).unsqueeze(0);
     auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                   // (B, T, 3, H, W)
     auto a = actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)});           // (B, T-1)
@@ -373,19 +382,22 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
       two->dynamics().train();
       loss = two->dynamics_loss(tokenizer->encode_indices(x), a);
     }
-    finite_loss(loss, step + 1, state, tr);
+    const double mean_loss = finite_loss(loss, step + 1, state, tr);  // over the ranks' shares
     opt.zero_grad();
     loss.backward();
+    dist::average_gradients(world->module().parameters());
     check_gradient(torch::nn::utils::clip_grad_norm_(world->module().parameters(), tr.grad_clip), step + 1, state);
     opt.step();
     ++step;
     if (step % tr.log_every == 0 || step == steps || step == first_stage) {
       const double secs = before + std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-      summary.loss = loss.item<double>();
+      summary.loss = mean_loss;
       Json line = {{"step", step}, {"stage", tokenizing ? "tokenizer" : "dynamics"}, {"loss", summary.loss},
                    {"lr", lr}, {"seconds", secs}};
       if (tokenizing) {
-        summary.psnr = psnr(frames.flatten(0, 1), x.flatten(0, 1)).mean().item<double>();
+        auto p = psnr(frames.flatten(0, 1), x.flatten(0, 1)).mean().to(torch::kFloat64).reshape({1});
+        dist::all_reduce_sum({p});
+        summary.psnr = p.item<double>() / dist::world();  // code usage below is the lead's share
         const auto counts = torch::bincount(torch::cat(window_codes).flatten(), {}, tokenizer->quantizer().codebook_size());
         const auto usage = usage_stats(counts);
         window_codes.clear();
@@ -394,22 +406,26 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
         line["code_perplexity"] = usage.perplexity;
         line["dead_codes"] = usage.dead;
       }
-      log.append(line);
-      char stats[128];
-      std::snprintf(stats, sizeof stats, "%s loss %.4f", tokenizing ? "tokenizer" : "dynamics", summary.loss);
-      bar.update(step, stats, static_cast<double>(B));
+      if (lead) {
+        log.append(line);
+        char stats[128];
+        std::snprintf(stats, sizeof stats, "%s loss %.4f", tokenizing ? "tokenizer" : "dynamics", summary.loss);
+        bar.update(step, stats, static_cast<double>(G));
+      }
     }
-    const int signal = stop_signal();
+    const int signal = agreed_stop_signal();
     const bool stop = (stop_at > 0 && step >= stop_at) || signal;
     if (step % tr.checkpoint_every == 0 || step == steps || step == first_stage || stop) {
-      save_checkpoint(run_dir + "/checkpoint.pt", world->module(), &opt, {step, cfg, {}});
+      if (lead) {
+        save_checkpoint(run_dir + "/checkpoint.pt", world->module(), &opt, {step, cfg, {}});
+        if (tokenizing) write_samples(run_dir + "/samples.png", x, frames);
+      }
       state.saved = step;
-      if (tokenizing) write_samples(run_dir + "/samples.png", x, frames);
     }
     stop_if_signalled(state, signal);
     if (stop) break;
   }
-  bar.finish();
+  if (lead) bar.finish();
   summary.step = step;
   summary.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   return summary;
@@ -433,12 +449,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   GCQ_CHECK(resume || !file_exists(ckpt), op,
             run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
   torch::manual_seed(tr.seed);
-  if (rc.model.kind != "gcq") {
-    GCQ_CHECK(!dist::active(), op,
-              "data-parallel training covers model.kind gcq; the two-stage baselines (" << rc.model.kind
-                                                                                       << ") train in one process");
-    return train_two_stage(cfg, run_dir, resume, stop_at);
-  }
+  if (rc.model.kind != "gcq") return train_two_stage(cfg, run_dir, resume, stop_at);
   auto model = build_world_model(rc);
   // With its own move-validity head (validity.joint), the model trains it beside itself:
   // a second parameter group at validity.lr, outside the schedule and the gradient clip.

@@ -39,6 +39,10 @@ void all_reduce_sum(const std::vector<torch::Tensor>& tensors, int64_t bucket_by
 // The sum over ranks of x, differentiable: its gradient is the sum over ranks of the
 // gradients (what each rank's loss asks of every rank's input). For batch statistics.
 torch::Tensor all_sum(const torch::Tensor& x);
+// Every rank's rows of x (n, ...), the same n on each, stacked in rank order (world n, ...):
+// the whole batch's rows as one process with the whole batch holds them. Not differentiable;
+// float tensors. For statistics that need the vectors themselves (k-means, code restarts).
+torch::Tensor all_gather_rows(const torch::Tensor& x);
 // Replaces every defined gradient of `params` by its mean over the ranks (the gradient of
 // the mean of the ranks' losses).
 void average_gradients(const std::vector<torch::Tensor>& params);
