@@ -50,6 +50,30 @@ find_package(PkgConfig REQUIRED)
 pkg_check_modules(HDF5 REQUIRED IMPORTED_TARGET hdf5)        # the real 3dshapes.h5 (Debian's serial HDF5)
 pkg_check_modules(MINIZIP REQUIRED IMPORTED_TARGET minizip)  # MPI3D's .npz archives
 
+# Unity builds: each translation unit pays about 13 s for LibTorch's headers even with the
+# precompiled header, so a fresh build groups sources into a few units: 8 minutes on two cores
+# instead of about 26 (3,100 CPU seconds one file a unit). Configure with
+# -DGCQ_UNITY_BUILD=OFF for quicker one-file rebuilds.
+option(GCQ_UNITY_BUILD "Compile the library and the tests in a few combined translation units" ON)
+if(GCQ_UNITY_BUILD)
+  set(CMAKE_UNITY_BUILD ON)
+  set(CMAKE_UNITY_BUILD_BATCH_SIZE 8)
+endif()
+
+# The file loaders: the sources that the fuzz build compiles with coverage (fuzz/CMakeLists.txt).
+set(GCQ_LOADER_SOURCES
+  src/core/common.cpp
+  src/core/io.cpp
+  src/core/npz.cpp
+  src/core/config.cpp
+  src/options.cpp
+  src/core/checkpoint.cpp
+  src/data/images.cpp
+  src/data/episodes.cpp
+  src/data/shapes_file.cpp
+  src/data/factor_walk.cpp
+)
+
 # The fuzz build (clang): only the loaders and their fuzz targets (fuzz/CMakeLists.txt).
 option(GCQ_FUZZ "Build the libFuzzer targets of the file loaders (clang) instead of gcq" OFF)
 if(GCQ_FUZZ)
@@ -57,38 +81,19 @@ if(GCQ_FUZZ)
   return()
 endif()
 
-# Unity builds: each translation unit pays about 13 s for LibTorch's headers even with the
-# precompiled header, so a fresh build groups sources into a few units (about half the build
-# time on two cores). Configure with -DGCQ_UNITY_BUILD=OFF for quicker one-file rebuilds.
-option(GCQ_UNITY_BUILD "Compile the library and the tests in a few combined translation units" ON)
-if(GCQ_UNITY_BUILD)
-  set(CMAKE_UNITY_BUILD ON)
-  set(CMAKE_UNITY_BUILD_BATCH_SIZE 8)
-endif()
-
-add_library(gcq
-  src/core/common.cpp
-  src/core/io.cpp
-  src/core/npz.cpp
-  src/core/config.cpp
-  src/options.cpp
+add_library(gcq ${GCQ_LOADER_SOURCES}
   src/cann/cann.cpp
   src/cann/codebook.cpp
   src/quantizers/gcq.cpp
   src/quantizers/quantizer.cpp
   src/quantizers/vq.cpp
   src/quantizers/fsq.cpp
-  src/core/checkpoint.cpp
   src/core/distributed.cpp
   src/data/maze.cpp
   src/data/dataset.cpp
   src/data/maze_data.cpp
   src/data/photo.cpp
-  src/data/episodes.cpp
   src/data/shapes.cpp
-  src/data/images.cpp
-  src/data/shapes_file.cpp
-  src/data/factor_walk.cpp
   src/data/mpi3d.cpp
   src/nets/attention.cpp
   src/nets/backbones.cpp
@@ -117,6 +122,24 @@ add_library(gcq
   src/experiments/experiment.cpp
   src/experiments/compare.cpp
 )
+if(GCQ_UNITY_BUILD)
+  # Combined units by hand: the loaders (which the fuzz build compiles instrumented and links
+  # ahead of this library) in units of their own, so that linking never pulls in a second copy
+  # of one inside a unit of other sources; the rest eight sources a unit.
+  set_target_properties(gcq PROPERTIES UNITY_BUILD_MODE GROUP)
+  function(gcq_unity_groups prefix size)
+    set(n 0)
+    foreach(src IN LISTS ARGN)
+      math(EXPR g "${n} / ${size}")
+      set_source_files_properties(${src} PROPERTIES UNITY_GROUP ${prefix}${g})
+      math(EXPR n "${n} + 1")
+    endforeach()
+  endfunction()
+  gcq_unity_groups(loaders 5 ${GCQ_LOADER_SOURCES})
+  get_target_property(gcq_sources gcq SOURCES)
+  list(REMOVE_ITEM gcq_sources ${GCQ_LOADER_SOURCES})
+  gcq_unity_groups(library 8 ${gcq_sources})
+endif()
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG JPEG::JPEG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})
 target_link_libraries(gcq PRIVATE PkgConfig::HDF5 PkgConfig::MINIZIP)

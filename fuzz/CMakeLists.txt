@@ -15,18 +15,8 @@ endif()
 
 set(GCQ_SANITIZE -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer -g -O1)
 
-add_library(gcq_loaders OBJECT
-  ../src/core/common.cpp
-  ../src/core/io.cpp
-  ../src/core/npz.cpp
-  ../src/core/config.cpp
-  ../src/options.cpp
-  ../src/core/checkpoint.cpp
-  ../src/data/images.cpp
-  ../src/data/episodes.cpp
-  ../src/data/shapes_file.cpp
-  ../src/data/factor_walk.cpp
-)
+list(TRANSFORM GCQ_LOADER_SOURCES PREPEND ${PROJECT_SOURCE_DIR}/ OUTPUT_VARIABLE gcq_loader_paths)
+add_library(gcq_loaders OBJECT ${gcq_loader_paths})
 target_include_directories(gcq_loaders PUBLIC ${PROJECT_SOURCE_DIR}/include)
 target_compile_options(gcq_loaders PUBLIC ${TORCH_CXX_FLAGS} ${GCQ_SANITIZE} -Wall -Wextra -Wno-unused-parameter)
 # Public: the targets and the seed writer reuse the loaders' precompiled header, which must

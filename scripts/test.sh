@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# Installs what gcq needs, builds it, and runs the test suite (CTest). Idempotent.
+# Installs what gcq needs, builds it, runs the test suite (CTest), then fuzzes every file loader
+# briefly. Idempotent.
 #
-#   ./scripts/test.sh [--fuzz] [--sanitize]
+#   ./scripts/test.sh [--no-fuzz] [--sanitize]
 #
-# --fuzz also builds the fuzz targets (clang) and runs each for GCQ_FUZZ_SECONDS (default 5)
-# seconds (scripts/fuzz.sh); off by default: the fuzz build alone takes longer than the suite
-# may add (docs/reliability.md).
+# After the suite, scripts/fuzz.sh builds the libFuzzer targets (clang) and runs each for
+# GCQ_FUZZ_SECONDS (default 5) seconds from its corpus; a crash, hang or leak fails the run
+# (docs/reliability.md). --no-fuzz skips that.
 # --sanitize builds gcq, its program and its tests with AddressSanitizer and
 # UndefinedBehaviorSanitizer into build-asan/ (or $GCQ_BUILD_DIR) and runs the same suite; any
 # sanitizer report, from a test or from a gcq program a test starts, fails the run
@@ -13,12 +14,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-fuzz=0 sanitize=0
+fuzz=1 sanitize=0
 for arg in "$@"; do
   case "$arg" in
-    --fuzz) fuzz=1 ;;
+    --no-fuzz) fuzz=0 ;;
+    --fuzz) fuzz=1 ;;  # the default; kept for scripts that ask for it
     --sanitize) sanitize=1 ;;
-    *) echo "test.sh: unknown argument '$arg' (expected --fuzz, --sanitize or nothing)" >&2; exit 2 ;;
+    *) echo "test.sh: unknown argument '$arg' (expected --no-fuzz, --sanitize or nothing)" >&2; exit 2 ;;
   esac
 done
 

@@ -221,12 +221,12 @@ std::pair<double, double> arena_to_torus(double x, double y) {
   return {wrap_angle(x - y / s3), wrap_angle(2.0 * y / s3)};
 }
 
-struct Rgb {
+struct DotColour {
   uint8_t r, g, b;
 };
 
 // A dot of size x size pixels, wrapped at the edges as the torus is.
-void put_pixel(torch::Tensor& canvas, int64_t y, int64_t x, Rgb c, int64_t size = 2) {
+void put_pixel(torch::Tensor& canvas, int64_t y, int64_t x, DotColour c, int64_t size = 2) {
   auto a = canvas.accessor<uint8_t, 3>();
   const int64_t h = canvas.size(0), w = canvas.size(1);
   for (int64_t dy = 0; dy < size; ++dy)
@@ -239,7 +239,7 @@ void put_pixel(torch::Tensor& canvas, int64_t y, int64_t x, Rgb c, int64_t size 
 }
 
 // Draws a path of torus points as short wrapped segments, theta to the right and phi up.
-void draw_torus_path(torch::Tensor& canvas, const std::vector<std::pair<double, double>>& path, Rgb c, int64_t size) {
+void draw_torus_path(torch::Tensor& canvas, const std::vector<std::pair<double, double>>& path, DotColour c, int64_t size) {
   const double px = static_cast<double>(canvas.size(1)) / kTwoPi;
   for (size_t i = 0; i + 1 < path.size(); ++i) {
     const double t0 = path[i].first, p0 = path[i].second;

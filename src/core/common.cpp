@@ -40,6 +40,10 @@ std::string error_line(const std::string& command, const std::exception& e, bool
   return line;
 }
 
+bool ends_with(const std::string& s, const std::string& tail) {
+  return s.size() >= tail.size() && s.compare(s.size() - tail.size(), tail.size(), tail) == 0;
+}
+
 std::string shape_str(torch::IntArrayRef sizes) {
   std::ostringstream os;
   os << "(";

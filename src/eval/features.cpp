@@ -390,10 +390,6 @@ std::vector<char> read_bytes(const std::string& path, const char* op) {
   return std::vector<char>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
 }
 
-bool ends_with(const std::string& s, const std::string& tail) {
-  return s.size() >= tail.size() && s.compare(s.size() - tail.size(), tail.size(), tail) == 0;
-}
-
 // ---------------------------------------------------------------------------- gcqnet file
 
 torch::Tensor eval_accuracy_batch(GcqNet& net, const torch::Tensor& images) {  // (B, 28, 28) uint8 -> (B,) argmax

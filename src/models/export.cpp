@@ -26,10 +26,6 @@ const char* safetensors_dtype(torch::ScalarType t) {
   }
 }
 
-bool ends_with(const std::string& s, const std::string& tail) {
-  return s.size() >= tail.size() && s.compare(s.size() - tail.size(), tail.size(), tail) == 0;
-}
-
 torch::Tensor text_array(const std::string& text) {
   auto t = torch::empty({static_cast<int64_t>(text.size())}, torch::kUInt8);
   std::memcpy(t.data_ptr<uint8_t>(), text.data(), text.size());

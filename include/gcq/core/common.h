@@ -43,6 +43,7 @@ std::string error_line(const std::string& command, const std::exception& e, bool
 
 // "(2, 3, 4)"
 std::string shape_str(torch::IntArrayRef sizes);
+bool ends_with(const std::string& s, const std::string& tail);
 std::string dtype_str(torch::ScalarType t);
 
 // Writes `path` by writing `path.tmp.<pid>` first and renaming it over `path`, so a
