@@ -1,7 +1,8 @@
 // Quantizer forward + backward: time and peak working memory of every matcher, side by side
 // with the expanded-template formulation (all K shifted trajectories materialised, as in the
 // authors' snippet). Each case runs in a forked child so its peak memory is its own.
-// Usage: bench_quantizer [--quick | --small | --large] [--threads N]
+// Usage: bench_quantizer [--quick | --small | --large | --shape B,T,M,G,N] [--methods m1,m2,...] [--reps R]
+//                        [--threads N]
 #include <malloc.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -10,6 +11,7 @@
 #include <cstring>
 #include <fstream>
 #include <iostream>
+#include <sstream>
 
 #include "gcq/cann/codebook.h"
 #include "gcq/core/common.h"
@@ -178,23 +180,41 @@ Result run_forked(const std::string& method, const Shape& sh, int reps, int thre
 
 int main(int argc, char** argv) {
   bool quick = false, only_small = false, only_large = false;
-  int threads = 2;
+  int threads = 2, reps = 7;
+  Shape custom{0, 0, 0, 0, 0};
+  std::vector<std::string> methods = {"expanded", "expanded-glibc", "dense", "separable", "rolled-dense", "rolled-separable", "gather", "auto"};
+  const char* usage =
+      "usage: bench_quantizer [--quick | --small | --large | --shape B,T,M,G,N] [--methods m1,m2,...] [--reps R] "
+      "[--threads N]\n";
   for (int i = 1; i < argc; ++i) {
     if (!std::strcmp(argv[i], "--quick")) quick = true;
     else if (!std::strcmp(argv[i], "--small")) only_small = true;
     else if (!std::strcmp(argv[i], "--large")) only_large = true;
     else if (!std::strcmp(argv[i], "--threads") && i + 1 < argc) threads = std::atoi(argv[++i]);
-    else {
-      std::cerr << "usage: bench_quantizer [--quick | --small | --large] [--threads N]\n";
+    else if (!std::strcmp(argv[i], "--reps") && i + 1 < argc) reps = std::max(1, std::atoi(argv[++i]));
+    else if (!std::strcmp(argv[i], "--shape") && i + 1 < argc) {
+      long b, t, m, g, n;
+      if (std::sscanf(argv[++i], "%ld,%ld,%ld,%ld,%ld", &b, &t, &m, &g, &n) != 5 || b < 1 || t < 1 || g < 1 ||
+          m < g || m % g != 0 || n < 2) {
+        std::cerr << "bench_quantizer: --shape expects B,T,M,G,N (M a multiple of G), got '" << argv[i] << "'\n";
+        return 2;
+      }
+      custom = {b, t, m, g, n};
+    } else if (!std::strcmp(argv[i], "--methods") && i + 1 < argc) {
+      methods.clear();
+      std::stringstream list(argv[++i]);
+      for (std::string m; std::getline(list, m, ',');) methods.push_back(m);
+    } else {
+      std::cerr << usage;
       return 2;
     }
   }
-  const std::pair<Shape, int> small = {{32, 16, 256, 4, 16}, 7}, large = {{1, 16, 256, 4, 64}, 2};
+  const std::pair<Shape, int> small = {{32, 16, 256, 4, 16}, reps}, large = {{1, 16, 256, 4, 64}, 2};
   std::vector<std::pair<Shape, int>> shapes = {small, large};
   if (only_small) shapes = {small};
   if (only_large) shapes = {large};
   if (quick) shapes = {{{4, 8, 64, 4, 8}, 3}};
-  const std::vector<std::string> methods = {"expanded", "expanded-glibc", "dense", "separable", "rolled-dense", "rolled-separable", "gather", "auto"};
+  if (custom.B > 0) shapes = {{custom, reps}};
   std::printf("quantizer forward+backward, %d threads; time: median step after warm-up; peak: RSS growth in the first step; work: peak minus the outputs (quantized, grad)\n", threads);
   bool all_ok = true;
   for (const auto& [sh, reps] : shapes) {
