@@ -344,10 +344,7 @@ PYBIND11_MODULE(_gcq, m) {
       .def("decode", &PyQuantizer::decode, py::arg("codes"))
       .def_property_readonly("codebook", [](const PyQuantizer& q) { return q.quantizer().codebook(); })
       .def_property_readonly("action_map", [](const PyQuantizer& q) { return q.quantizer().action_map(); })
-      .def_property_readonly("matcher", [](const PyQuantizer& q) {
-        const auto& o = q.quantizer().options().matcher;
-        return o;
-      })
+      .def_property_readonly("matcher", [](const PyQuantizer& q) { return q.quantizer().options().matcher; })
       .def_property_readonly("config", &PyQuantizer::config);
 
   m.def("matchers", [] { return matcher_names(); }, "the matching implementations (quantizer.matcher)");
