@@ -531,7 +531,10 @@ TEST(InceptionTest, LoadErrors) {
 
   gcq::atomic_write(dir + "/garbage.pth", [](std::ostream& f) { f << "\x80\x02garbage"; });
   msg = error_of([&] { gcq::load_inception(dir + "/garbage.pth"); });
-  EXPECT_NE(msg.find("cannot read it as a torch.save zip archive of a plain dict"), std::string::npos) << msg;
+  // Not a zip archive: refused before LibTorch's reader, which reads past its buffer on such
+  // files (AddressSanitizer found it on a legacy-format file in PythonTorchSaveInterop).
+  EXPECT_NE(msg.find("garbage.pth: not a torch.save zip archive, or a damaged one"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("needs converting once"), std::string::npos) << msg;
 }
 
 TEST(InceptionTest, PythonTorchSaveInterop) {

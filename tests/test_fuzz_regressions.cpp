@@ -300,7 +300,7 @@ TEST(FuzzRegressions, ForeignErrorsBecomeGcqErrors) {
     bytes[bytes.find("abcdefgh") + 3] = 'X';
     write_bytes(dir + "/flipped.pt", bytes);
     const auto msg = error_of([&] { checkpoint_config(dir + "/flipped.pt"); });
-    EXPECT_TRUE(has(msg, "flipped.pt: a corrupt checkpoint: member") && has(msg, "its CRC does not match")) << msg;
+    EXPECT_TRUE(has(msg, "flipped.pt: a corrupt gcq checkpoint: member") && has(msg, "its CRC does not match")) << msg;
   }
   torch::nn::Linear model(2, 3);
   const auto step = error_of([&] { load_checkpoint(dir + "/bad_step.pt", *model, nullptr); });

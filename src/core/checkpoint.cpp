@@ -31,37 +31,10 @@ std::string tensor_string(const torch::Tensor& t) {
   return std::string(reinterpret_cast<const char*>(c.data_ptr<uint8_t>()), c.numel());
 }
 
-// LibTorch checks no CRC, and its unpickler trusts the lengths it reads: one damaged byte
-// can make it allocate gigabytes or throw what it likes. Every member's CRC is checked
-// first (minizip), so that a damaged file is refused before LibTorch reads it.
-void check_crcs(const std::string& path, const char* op) {
-  unzFile zip = unzOpen64(path.c_str());
-  GCQ_CHECK(zip, op,
-            path << ": not a gcq checkpoint, or truncated/corrupt (not a zip archive: no central directory at its end)");
-  std::vector<char> buf(1 << 16);
-  std::string bad;
-  int rc = unzGoToFirstFile(zip);
-  for (; rc == UNZ_OK && bad.empty(); rc = unzGoToNextFile(zip)) {
-    char name[256] = {0};
-    unzGetCurrentFileInfo64(zip, nullptr, name, sizeof name - 1, nullptr, 0, nullptr, 0);
-    int r = unzOpenCurrentFile(zip);
-    if (r == UNZ_OK) {
-      while ((r = unzReadCurrentFile(zip, buf.data(), static_cast<unsigned>(buf.size()))) > 0) {
-      }
-      const int closed = unzCloseCurrentFile(zip);
-      if (r == 0) r = closed;
-    }
-    if (r != UNZ_OK) bad = std::string(name) + (r == UNZ_CRCERROR ? ": its CRC does not match" : ": unreadable");
-  }
-  unzClose(zip);
-  GCQ_CHECK(bad.empty(), op, path << ": a corrupt checkpoint: member " << bad);
-  GCQ_CHECK(rc == UNZ_END_OF_LIST_OF_FILE, op, path << ": a corrupt checkpoint (its zip directory cannot be read)");
-}
-
 torch::serialize::InputArchive open_archive(const std::string& path) {
   const char* op = "gcq::load_checkpoint";
   GCQ_CHECK(std::ifstream(path).good(), op, path << ": cannot open the checkpoint");
-  check_crcs(path, op);
+  check_zip_archive(path, op, "gcq checkpoint");
   torch::serialize::InputArchive archive;
   // LibTorch's reader throws c10::Error, and for some damaged archives std::out_of_range
   // (std::unordered_map::at in the unpickler) and the like.
@@ -106,6 +79,30 @@ auto torch_guarded(const std::string& path, F&& f) -> decltype(f()) {
 }
 
 }  // namespace
+
+void check_zip_archive(const std::string& path, const char* op, const std::string& what) {
+  unzFile zip = unzOpen64(path.c_str());
+  GCQ_CHECK(zip, op,
+            path << ": not a " << what << ", or truncated/corrupt (not a zip archive: no central directory at its end)");
+  std::vector<char> buf(1 << 16);
+  std::string bad;
+  int rc = unzGoToFirstFile(zip);
+  for (; rc == UNZ_OK && bad.empty(); rc = unzGoToNextFile(zip)) {
+    char name[256] = {0};
+    unzGetCurrentFileInfo64(zip, nullptr, name, sizeof name - 1, nullptr, 0, nullptr, 0);
+    int r = unzOpenCurrentFile(zip);
+    if (r == UNZ_OK) {
+      while ((r = unzReadCurrentFile(zip, buf.data(), static_cast<unsigned>(buf.size()))) > 0) {
+      }
+      const int closed = unzCloseCurrentFile(zip);
+      if (r == 0) r = closed;
+    }
+    if (r != UNZ_OK) bad = std::string(name) + (r == UNZ_CRCERROR ? ": its CRC does not match" : ": unreadable");
+  }
+  unzClose(zip);
+  GCQ_CHECK(bad.empty(), op, path << ": a corrupt " << what << ": member " << bad);
+  GCQ_CHECK(rc == UNZ_END_OF_LIST_OF_FILE, op, path << ": a corrupt " << what << " (its zip directory cannot be read)");
+}
 
 void save_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer,
                      const CheckpointState& state) {

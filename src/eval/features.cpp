@@ -631,6 +631,7 @@ std::unique_ptr<FeatureExtractor> load_gcqnet(const std::string& path) {
   GCQ_CHECK(file_exists(path), op,
             path << ": no such file; make it with `gcq featnet --out " << path
                  << "` (trains gcqnet-v1 on Fashion-MNIST, a few minutes on CPU)");
+  check_zip_archive(path, op, "gcqnet file (remake it with `gcq featnet --out " + path + "`)");
   torch::serialize::InputArchive archive;
   try {
     archive.load_from(path);
@@ -681,6 +682,14 @@ std::unique_ptr<FeatureExtractor> load_inception(const std::string& path) {
             path << ": no such file; FID needs pytorch-fid's Inception weights (pt_inception-2015-12-05-6726825d.pth), "
                     "converted once with: "
                  << kInceptionConvert);
+  // A legacy-format (pre-1.6) file is no zip archive, and LibTorch's reader would read past the
+  // end of its buffer looking for one (found by AddressSanitizer): refused first.
+  try {
+    check_zip_archive(path, op, "torch.save zip archive");
+  } catch (const Error&) {
+    fail(op, path + ": not a torch.save zip archive, or a damaged one; a legacy-format (pre-1.6, non-zip) file "
+                    "needs converting once: " + kInceptionConvert);
+  }
   const std::vector<char> bytes = read_bytes(path, op);
   c10::IValue value;
   try {

@@ -21,6 +21,11 @@ struct CheckpointState {
 // global CPU RNG state and the config to `path` atomically.
 void save_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer,
                      const CheckpointState& state);
+// Checks that `path` is a zip archive whose every member reads back with its CRC (minizip),
+// before LibTorch's reader sees it: that reader checks no CRC, trusts the lengths it reads, and
+// reads past its buffer on some files that are not zip archives at all. `what` names the kind
+// of file in the errors ("gcq checkpoint").
+void check_zip_archive(const std::string& path, const char* op, const std::string& what);
 // Restores what save_checkpoint wrote, RNG state included. Parameter names or shapes that do
 // not match the model are an error naming the checkpoint, the tensor and both shapes.
 CheckpointState load_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer);
