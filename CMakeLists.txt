@@ -219,9 +219,10 @@ if(GCQ_BUILD_TESTS)
     GCQ_CLI_PATH="$<TARGET_FILE:gcq_cli>" GCQ_SOURCE_DIR="${CMAKE_CURRENT_SOURCE_DIR}")
   add_dependencies(gcq_tests gcq_cli)
   include(GoogleTest)
-  # Each test's time limit; the sanitized build runs gcq's own code several times slower.
+  # Each test's time limit; the sanitized build runs gcq's own code several times slower (the
+  # quick main job, 2 minutes here, ran past 15 minutes under the sanitizers).
   if(GCQ_SANITIZE)
-    set(GCQ_TEST_TIMEOUT 900)
+    set(GCQ_TEST_TIMEOUT 2400)
   else()
     set(GCQ_TEST_TIMEOUT 300)
   endif()

@@ -46,7 +46,7 @@ mkdir -p "$logs"
 export ASAN_OPTIONS="halt_on_error=1:abort_on_error=0:detect_leaks=1:check_initialization_order=1:strict_init_order=1:detect_stack_use_after_return=1:log_path=$logs/asan"
 export UBSAN_OPTIONS="halt_on_error=1:print_stacktrace=1:log_path=$logs/ubsan"
 rc=0
-ctest --test-dir "$build" --output-on-failure --timeout 900 -j1 || rc=$?
+ctest --test-dir "$build" --output-on-failure --timeout 2400 -j1 || rc=$?
 if [ -n "$(ls -A "$logs")" ]; then
   echo "test.sh: sanitizer reports ($logs):" >&2
   for f in "$logs"/*; do

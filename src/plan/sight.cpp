@@ -226,6 +226,7 @@ class SightMap {
   // moves (`hint`; a square grid, as in top-down grid worlds). A move along it corrects the
   // guess: it gives the plane fit, or, blocked where the guess saw a passage, flips the side.
   void fit_line() {
+    if (cells_.empty()) return;  // no move seen yet whose two places both showed
     const auto& c0 = cells_.front();
     int axis = -1;
     for (const auto& c : cells_)
