@@ -224,7 +224,9 @@ if(GCQ_BUILD_TESTS)
   if(GCQ_SANITIZE)
     set(GCQ_TEST_TIMEOUT 2400)
   else()
-    set(GCQ_TEST_TIMEOUT 300)
+    # (the quick main job takes about 2 minutes alone, and ran past 300 s on two cores that
+    # other builds shared)
+    set(GCQ_TEST_TIMEOUT 600)
   endif()
   gtest_discover_tests(gcq_tests DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT ${GCQ_TEST_TIMEOUT})
 
