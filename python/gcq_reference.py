@@ -382,6 +382,16 @@ def match(latents, shifts, codes, norms, side):
         return score.argmax(2)
 
 
+def base_score(latents, shifts, codes, norms, side, context, b, m, i):
+    """Eq. 8's score of base index i for clip b, module m, in float64: sum over the matched frames
+    of <s_t, e_{i + D_t}> - |e|^2 / 2. Two summation orders may split a near-tie of these either
+    way; tests use it to tell a near-tie from a wrong match."""
+    s = latents[b, :, m].double()
+    L = context if 0 < context < s.shape[0] else s.shape[0]
+    k = shifted_index(torch.tensor(i), shifts[b, :L, m, 0], shifts[b, :L, m, 1], side)  # (L,)
+    return float(((s[:L] * codes.double()[k]).sum(1) - 0.5 * norms.double()[k]).sum())
+
+
 def quantize(latents, shifts, codes, norms, side, context=0):
     """Eqs. 8-10 with the straight-through estimator: (quantized, indices (B, M), codes (B, T, M),
     commitment = mean((s - sg[s_hat])^2)). context > 0 matches the first `context` frames only."""

@@ -87,17 +87,11 @@ def check_match_literal():
 def tie_note(model, latents, actions, context, mine, theirs):
     """Eq. 8's scores of both choices in float64, for an error message: a relative gap near float32's
     epsilon is a near-tie that the two summation orders split differently."""
-    s = latents.double()
     shifts = ref.cumulative_shifts(actions, model.displacements, model.side)
-    L = context if 0 < context < s.shape[1] else s.shape[1]
-    codes, norms = model.codes.double(), model.norms.double()
-    c = s[:, :L] @ codes.t() - 0.5 * norms  # (B, L, M, K)
     notes = []
     for b, m in (mine != theirs).nonzero().tolist()[:3]:
-        def score(i):
-            return sum(c[b, t, m, ref.shifted_index(torch.tensor(i), shifts[b, t, m, 0], shifts[b, t, m, 1], model.side)].item()
-                       for t in range(L))
-        a, o = score(mine[b, m].item()), score(theirs[b, m].item())
+        a, o = (ref.base_score(latents, shifts, model.codes, model.norms, model.side, context, b, m, x[b, m].item())
+                for x in (mine, theirs))
         notes.append(f"clip {b} module {m}: scores (float64) Python {a:.9g}, C++ {o:.9g}, relative gap {abs(a - o) / abs(o):.1e}")
     return " (" + "; ".join(notes) + ")"
 

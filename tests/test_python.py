@@ -39,14 +39,9 @@ torch.set_num_threads(1)
 def near_tie(latents, shifts, codes, norms, side, context, mine, theirs):
     """Whether every base index where the two differ is a near-tie of Eq. 8 (relative score gap
     below 1e-6 in float64): the two summation orders may split those either way."""
-    s = latents.double()
-    L = context if 0 < context < s.shape[1] else s.shape[1]
-    c = s[:, :L] @ codes.double().t() - 0.5 * norms.double()
     for b, m in (mine != theirs).nonzero().tolist():
-        def score(i):
-            return sum(c[b, t, m, ref.shifted_index(torch.tensor(i), shifts[b, t, m, 0], shifts[b, t, m, 1], side)].item()
-                       for t in range(L))
-        a, o = score(mine[b, m].item()), score(theirs[b, m].item())
+        a, o = (ref.base_score(latents, shifts, codes, norms, side, context, b, m, x[b, m].item())
+                for x in (mine, theirs))
         if abs(a - o) > 1e-6 * max(abs(a), abs(o), 1e-12):
             return False
     return True
