@@ -31,8 +31,8 @@ torch::Tensor LatentNormImpl::forward(const torch::Tensor& all) {
     if (dist::reduce_statistics()) {
       // Data-parallel: the statistics of the whole batch, every rank's share in them, as one
       // process with the whole batch would have them (the gradient reaches every share).
-      auto n = torch::full({1}, static_cast<double>(s.size(0)), s.options());
-      dist::all_reduce_sum({n});
+      // Every rank trains on a share of the same size (train.batch_size clips).
+      const double n = static_cast<double>(s.size(0)) * dist::world();
       mean = dist::all_sum(s.sum(0)) / n;
       var = dist::all_sum((s - mean).pow(2).sum(0)) / n;
     } else {

@@ -53,37 +53,39 @@ struct RunState {
   }
 };
 
+// What every rank agrees on before a step's update, in one exchange: the mean loss over the
+// ranks' shares, and whether a stop signal (SIGINT, SIGTERM) had arrived at any rank (torchrun
+// passes a signal to every rank, not at once; all stop after the same step).
+struct StepAgreement {
+  double loss = 0;
+  int signal = 0;
+  // The signal to stop for after this step's update: one process reads its own then.
+  int stop_after_update() const { return dist::active() ? signal : stop_signal(); }
+};
+
 // A loss or gradient that is not finite ends the run before the optimizer takes it, so the
-// checkpoint on disk stays the last good state. The failpoint train.nan_loss makes one.
-double finite_loss(torch::Tensor& loss, int64_t step, const RunState& run, const TrainOptions& tr) {
+// checkpoint on disk stays the last good state; every rank stops, not the one whose share
+// went bad alone. The failpoint train.nan_loss makes one.
+StepAgreement agree_on_step(torch::Tensor& loss, int64_t step, const RunState& run, const TrainOptions& tr) {
   if (failpoint("train.nan_loss") == step) loss = loss * std::nan("");
-  double v = loss.item<double>();
-  if (dist::active()) {  // every rank stops, not the one whose share went bad alone
-    auto all = torch::tensor({v}, torch::kFloat64);
-    dist::all_reduce_sum({all});
-    v = all.item<double>() / dist::world();
+  StepAgreement agreed{loss.item<double>(), stop_signal()};
+  if (dist::active()) {
+    auto both = torch::tensor({agreed.loss, static_cast<double>(agreed.signal)}, torch::kFloat64);
+    dist::all_reduce_sum({both});
+    agreed.loss = both[0].item<double>() / dist::world();
+    if (both[1].item<double>() > 0 && !agreed.signal) agreed.signal = SIGTERM;
   }
-  if (!std::isfinite(v))
-    fail("gcq train", "step " + std::to_string(step) + ": the loss is " + std::to_string(v) + "; stopped before the update. " +
-                          run.kept() + " (resume with a lower train.lr, now " + std::to_string(tr.lr) +
-                          ", or a longer train.warmup)");
-  return v;
+  if (!std::isfinite(agreed.loss))
+    fail("gcq train", "step " + std::to_string(step) + ": the loss is " + std::to_string(agreed.loss) +
+                          "; stopped before the update. " + run.kept() + " (resume with a lower train.lr, now " +
+                          std::to_string(tr.lr) + ", or a longer train.warmup)");
+  return agreed;
 }
 
 void check_gradient(double norm, int64_t step, const RunState& run) {
   if (!std::isfinite(norm))
     fail("gcq train", "step " + std::to_string(step) + ": the gradient norm is " + std::to_string(norm) +
                           "; stopped before the update. " + run.kept() + " (resume with a lower train.lr)");
-}
-
-// Whether to stop for a signal after this step: data-parallel, all ranks stop at the same
-// step when any one was signalled (torchrun passes a signal to every rank, not at once).
-int agreed_stop_signal() {
-  const int sig = stop_signal();
-  if (!dist::active()) return sig;
-  auto flag = torch::tensor({static_cast<double>(sig)}, torch::kFloat64);
-  dist::all_reduce_sum({flag});
-  return flag.item<double>() > 0 ? (sig ? sig : SIGTERM) : 0;
 }
 
 // After a step whose state is saved: a stop signal (SIGINT, SIGTERM) ends the run.
@@ -382,7 +384,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
       two->dynamics().train();
       loss = two->dynamics_loss(tokenizer->encode_indices(x), a);
     }
-    const double mean_loss = finite_loss(loss, step + 1, state, tr);  // over the ranks' shares
+    const auto agreed = agree_on_step(loss, step + 1, state, tr);  // the loss over the ranks' shares
     opt.zero_grad();
     loss.backward();
     dist::average_gradients(world->module().parameters());
@@ -391,7 +393,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
     ++step;
     if (step % tr.log_every == 0 || step == steps || step == first_stage) {
       const double secs = before + std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-      summary.loss = mean_loss;
+      summary.loss = agreed.loss;
       Json line = {{"step", step}, {"stage", tokenizing ? "tokenizer" : "dynamics"}, {"loss", summary.loss},
                    {"lr", lr}, {"seconds", secs}};
       if (tokenizing) {
@@ -413,7 +415,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
         bar.update(step, stats, static_cast<double>(G));
       }
     }
-    const int signal = agreed_stop_signal();
+    const int signal = agreed.stop_after_update();
     const bool stop = (stop_at > 0 && step >= stop_at) || signal;
     if (step % tr.checkpoint_every == 0 || step == steps || step == first_stage || stop) {
       if (lead) {
@@ -558,7 +560,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       judged = validity_step(model, out.latents.detach(), data.intended.index({ep.unsqueeze(1), w_idx}), effective, stay);
       loss = loss + judged.loss;
     }
-    finite_loss(loss, step + 1, state, tr);
+    const auto agreed = agree_on_step(loss, step + 1, state, tr);
     opt.zero_grad();
     loss.backward();
     dist::average_gradients(model->parameters());
@@ -601,7 +603,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
         bar.update(step, stats, static_cast<double>(G));
       }
     }
-    const int signal = agreed_stop_signal();
+    const int signal = agreed.stop_after_update();
     const bool stop = (stop_at > 0 && step >= stop_at) || signal;
     if (step % ckpt_every == 0 || step == steps || stop) {
       model->calibrate(calib, std::max<int64_t>(G, 2));
