@@ -244,8 +244,14 @@ def tokens_of(f):  # (N, W, h, w) -> (N, h w, W)
     return f.flatten(2).transpose(1, 2)
 
 
-def map_of(t, side):  # (N, h w, W) -> (N, W, h, w)
-    return t.transpose(1, 2).reshape(t.shape[0], t.shape[2], side, side)
+def map_of(t, rows, cols):  # (N, h w, W) -> (N, W, h, w)
+    return t.transpose(1, 2).reshape(t.shape[0], t.shape[2], rows, cols)
+
+
+def grid(c, down):
+    """The token grid (rows, cols) of frames H x W downsampled by `down` (a patch, or 2^stages);
+    exports before non-square frames have no image_width: square."""
+    return c["image"] // down, (c.get("image_width") or c["image"]) // down
 
 
 # ------------------------------------------------------------------------------ backbones
@@ -256,21 +262,21 @@ class Encoder(nn.Module):
     def __init__(self, c):
         super().__init__()
         self.c = c
-        name, side = c["name"], c["image"] // c["patch"]
+        name, (h, w) = c["name"], grid(c, c["patch"])
         if name == "vit":
             self.embed = nn.Conv2d(c["channels"], c["width"], c["patch"], stride=c["patch"])
-            self.readout = CodeReadout(side * side, c)
+            self.readout = CodeReadout(h * w, c)
         elif name == "hybrid":
             ch = stage_channels(c, int(round(math.log2(c["patch"]))))
             self.down = conv_down(c, ch)
             self.embed = conv(ch[-1] if ch else c["base_channels"], c["width"], 1)
-            self.readout = CodeReadout(side * side, c)
+            self.readout = CodeReadout(h * w, c)
         elif name == "resnet":
             ch = stage_channels(c, c["stages"])
-            s = c["image"] >> c["stages"]
+            sh, sw = grid(c, 1 << c["stages"])
             self.down = conv_down(c, ch)
             self.narrow = conv(ch[-1], c["base_channels"], 1)
-            self.fc = nn.Linear(c["base_channels"] * s * s, c["codes"] * c["code_dim"])
+            self.fc = nn.Linear(c["base_channels"] * sh * sw, c["codes"] * c["code_dim"])
         else:
             raise ValueError(f"[gcq_reference.Encoder] unknown backbone '{name}'")
 
@@ -291,19 +297,19 @@ class Decoder(nn.Module):
     def __init__(self, c):
         super().__init__()
         self.c = c
-        name, side = c["name"], c["image"] // c["patch"]
+        name, (h, w) = c["name"], grid(c, c["patch"])
         if name == "vit":
-            self.write_in = CodeWriteIn(side * side, c)
+            self.write_in = CodeWriteIn(h * w, c)
             self.head = nn.Linear(c["width"], c["patch"] ** 2 * c["channels"])
         elif name == "hybrid":
             ch = stage_channels(c, int(round(math.log2(c["patch"]))))
-            self.write_in = CodeWriteIn(side * side, c)
+            self.write_in = CodeWriteIn(h * w, c)
             self.unembed = nn.Linear(c["width"], ch[-1] if ch else c["base_channels"])
             self.up = conv_up(c, ch)
         elif name == "resnet":
             ch = stage_channels(c, c["stages"])
-            s = c["image"] >> c["stages"]
-            self.fc = nn.Linear(c["codes"] * c["code_dim"], c["base_channels"] * s * s)
+            sh, sw = grid(c, 1 << c["stages"])
+            self.fc = nn.Linear(c["codes"] * c["code_dim"], c["base_channels"] * sh * sw)
             self.widen = conv(c["base_channels"], ch[-1], 1)
             self.up = conv_up(c, ch)
         else:
@@ -312,13 +318,11 @@ class Decoder(nn.Module):
     def logits(self, z):
         c = self.c
         if c["name"] == "vit":
-            side = c["image"] // c["patch"]
-            y = F.pixel_shuffle(map_of(self.head(self.write_in(z)), side), c["patch"])
+            y = F.pixel_shuffle(map_of(self.head(self.write_in(z)), *grid(c, c["patch"])), c["patch"])
         elif c["name"] == "hybrid":
-            y = self.up(map_of(self.unembed(self.write_in(z)), c["image"] // c["patch"]))
+            y = self.up(map_of(self.unembed(self.write_in(z)), *grid(c, c["patch"])))
         else:
-            s = c["image"] >> c["stages"]
-            y = self.up(self.widen(self.fc(z.flatten(1)).view(z.shape[0], c["base_channels"], s, s)))
+            y = self.up(self.widen(self.fc(z.flatten(1)).view(z.shape[0], c["base_channels"], *grid(c, 1 << c["stages"]))))
         return torch.roll(y, (-c["shift"], -c["shift"]), (2, 3)) if c["shift"] else y
 
     def forward(self, z):

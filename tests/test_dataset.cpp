@@ -21,12 +21,13 @@ using gcq::test::error_of;
 
 namespace {
 
-// The photo world on three generated photographs, one of them held out.
-Json small_photo_config(int64_t episodes_per_world, int64_t steps) {
+// The photo world on three generated photographs, one of them held out; views `width`
+// pixels wide (0: square).
+Json small_photo_config(int64_t episodes_per_world, int64_t steps, int64_t width = 0) {
   Json cfg = schema().defaults();
   schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", gcq::test::photo_folder(3)}, {"heldout_worlds", 1},
                                  {"episodes_per_world", episodes_per_world}, {"steps", steps}, {"positions", 4},
-                                 {"world", 96}}}},
+                                 {"world", 96}, {"image_width", width}, {"view", width > 0 ? 24 : 48}}}},
                  "test");
   return cfg;
 }
@@ -108,7 +109,7 @@ bool is_stay(const std::vector<std::string>& moves) {
 // move on the torus (side 16, the default's; or not at all, when blocked), and distances
 // that change by at most one per step.
 void check_environment(const Dataset& ds, Environment& env) {
-  const int64_t H = ds.image(), C = ds.channels();
+  const int64_t H = ds.image(), W = ds.image_width(), C = ds.channels();
   const auto moves = ds.action_moves();
   EXPECT_GE(env.training_worlds(), 1);
   auto other = ds.environment();
@@ -118,7 +119,7 @@ void check_environment(const Dataset& ds, Environment& env) {
       env.reset_pair(unseen, i);
       other->reset_pair(unseen, i);
       const auto obs = env.observation();
-      EXPECT_EQ(obs.sizes(), torch::IntArrayRef({H, H, C}));
+      EXPECT_EQ(obs.sizes(), torch::IntArrayRef({H, W, C}));
       EXPECT_EQ(obs.scalar_type(), torch::kUInt8);
       EXPECT_TRUE(torch::equal(obs, other->observation()));
       EXPECT_EQ(env.agent(), other->agent());
@@ -162,11 +163,40 @@ void check_environment(const Dataset& ds, Environment& env) {
     }
   }
   EXPECT_NE(error_of([&] { env.parse_state("not a state", "--start"); }).find("--start"), std::string::npos);
-  EXPECT_NE(error_of([&] { env.read_state(torch::zeros({H, H, C}, torch::kUInt8), "blank.png"); }).find("blank.png"),
+  EXPECT_NE(error_of([&] { env.read_state(torch::zeros({H, W, C}, torch::kUInt8), "blank.png"); }).find("blank.png"),
             std::string::npos);
 }
 
 }  // namespace
+
+// Non-square frames where a dataset has them (photo, episodes, image_folder); elsewhere a
+// one-line error naming the option.
+TEST(Dataset, NonSquareFramesOnlyWhereTheDatasetHasThem) {
+  for (const std::string name : {"maze", "shapes", "fashion_mnist"}) {
+    Json cfg = schema().defaults();
+    schema().merge(cfg, {{"data", {{"name", name}, {"mazes", 3}, {"limit", name == "fashion_mnist" ? 20 : 0},
+                                   {"image_width", 64}}}},
+                   "test");
+    const auto e = error_of([&] { make_dataset(run_config(cfg)); });
+    EXPECT_NE(e.find("data.image_width = 64: " + name + " gives frames 32 pixels wide"), std::string::npos) << e;
+  }
+  Json cfg = schema().defaults();
+  EXPECT_NE(error_of([&] { schema().merge(cfg, {{"data", {{"image_width", 7}}}}, "test"); })
+                .find("0 (square) or an integer in [8, 512]"),
+            std::string::npos);
+  // An episode folder of 64 x 32 frames read as square frames, and the other way round.
+  const auto dir = gcq::test::temp_dir("episode_folder_width");
+  make_dataset(run_config(small_photo_config(4, 5, 64)))->save(dir);
+  cfg = schema().defaults();
+  schema().merge(cfg, {{"data", {{"name", "episodes"}, {"dir", dir}, {"heldout_worlds", 1}}}}, "test");
+  auto e = error_of([&] { make_dataset(run_config(cfg)); });
+  EXPECT_NE(e.find("frames are 64x32 pixels (W x H); set data.image = 32 and data.image_width = 64"), std::string::npos)
+      << e;
+  std::filesystem::remove_all(dir);
+  // A view too wide for the photo's square names both sides of it.
+  e = error_of([&] { make_dataset(run_config(small_photo_config(4, 5, 128))); });
+  EXPECT_NE(e.find("data.view = 24 (96.0 wide)"), std::string::npos) << e;
+}
 
 TEST(Dataset, EveryRegisteredDatasetConforms) {
   ASSERT_FALSE(dataset_registry().empty());
@@ -178,6 +208,22 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
   std::vector<Case> cases;
   for (const auto& info : dataset_registry()) cases.push_back({info.name, info.name, small_config(info.name)});
   cases.push_back({"shapes", "shapes (3dshapes.h5)", small_shapes_file_config()});
+  // Non-square frames (twice as wide as high, as the paper's 80 x 40 views): the photo
+  // world, an episode folder it wrote, and an image folder.
+  cases.push_back({"photo", "photo (32 x 16 views)", {run_config(small_photo_config(3, 6, 64)), 6, 6}});
+  {
+    const auto dir = gcq::test::temp_dir("episode_folder_wide");
+    make_dataset(run_config(small_photo_config(16, 9, 64)))->save(dir);
+    Json cfg = schema().defaults();
+    schema().merge(cfg, {{"data", {{"name", "episodes"}, {"dir", dir}, {"heldout_worlds", 1}, {"image_width", 64}}}},
+                   "test");
+    cases.push_back({"episodes", "episodes (64 x 32 frames)", {run_config(cfg), 24, 9}});
+    cfg = schema().defaults();
+    schema().merge(cfg, {{"data", {{"name", "image_folder"}, {"images", gcq::test::class_folder(4, 40)},
+                                   {"heldout_worlds", 2}, {"image_width", 48}}}},
+                   "test");
+    cases.push_back({"image_folder", "image_folder (48 x 32 images)", {run_config(cfg), 2 * 36, 1}});
+  }
   for (const auto& c : cases) {
     SCOPED_TRACE(c.label);
     const auto& small = c.small;
@@ -191,10 +237,12 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     EXPECT_EQ(map.num_actions(), static_cast<int64_t>(moves.size()));
 
     const auto train = ds->training();
-    const int64_t E = train.episodes(), L = train.steps(), H = ds->image(), C = ds->channels();
+    const int64_t E = train.episodes(), L = train.steps(), H = ds->image(), W = ds->image_width(), C = ds->channels();
     EXPECT_EQ(E, small.episodes);
     EXPECT_EQ(L, small.steps);
-    EXPECT_EQ(train.frames.sizes(), torch::IntArrayRef({E, L, H, H, C}));
+    EXPECT_EQ(H, rc.data.frame_height());
+    EXPECT_EQ(W, rc.data.frame_width());
+    EXPECT_EQ(train.frames.sizes(), torch::IntArrayRef({E, L, H, W, C}));
     EXPECT_EQ(train.frames.scalar_type(), torch::kUInt8);
     EXPECT_EQ(train.actions.sizes(), torch::IntArrayRef({E, L - 1}));
     EXPECT_EQ(train.actions.scalar_type(), torch::kInt64);
@@ -258,12 +306,13 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
 
     // The preview: episodes (rows) of frames (columns), upscaled to at least 128 px with
     // 2 px of padding around and between them.
-    const auto dir = gcq::test::temp_dir("preview_" + c.name);
+    const auto dir = gcq::test::temp_dir("preview_" + c.name + std::to_string(W));
     const auto summary = write_preview(*ds, dir + "/sub/preview.png", 3, 5, true);
     const auto png = load_png(dir + "/sub/preview.png");
-    const int64_t side = H * std::max<int64_t>(1, 128 / H);
-    EXPECT_EQ(png.size(0), 3 * side + 4 * 2);
-    EXPECT_EQ(png.size(1), 5 * side + 6 * 2);
+    const int64_t scale = std::max<int64_t>(1, 128 / std::max(H, W));
+    EXPECT_EQ(png.size(0), 3 * H * scale + 4 * 2);
+    EXPECT_EQ(png.size(1), 5 * W * scale + 6 * 2);
+    EXPECT_NE(summary.find(std::to_string(W) + "x" + std::to_string(H) + " px"), std::string::npos) << summary;
     EXPECT_NE(summary.find(ds->is_static() ? "15 single images" : "3 episodes x 5 frames"), std::string::npos) << summary;
     EXPECT_NE(error_of([&] { write_preview(*ds, dir + "/p.png", 0, 5, false); }).find("--episodes must be in [1, 64]"),
               std::string::npos);

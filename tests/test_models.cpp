@@ -349,7 +349,7 @@ TEST(TwoStage, AnUntrainedUNetPredictsNoChange) {
   o.codes = 16;
   o.kmeans_init = false;
   auto vq = std::make_shared<VectorQuantizer>(6, o);
-  LatentUNetImpl unet(vq, 9, 5, 8, 4);
+  LatentUNetImpl unet(vq, 3, 3, 5, 8, 4);
   torch::NoGradGuard no_grad;
   const auto codes = torch::randint(16, {2, 3, 9}, torch::kInt64), actions = torch::randint(5, {2, 3}, torch::kInt64);
   const auto logits = unet.forward(codes, actions);
@@ -369,4 +369,13 @@ TEST(TwoStage, AnUntrainedUNetPredictsNoChange) {
   }
   const auto direct = (vq->decode(codes).unsqueeze(-2) - book).pow(2).sum(-1);  // (2, 3, 9, 16)
   EXPECT_TRUE(torch::allclose(logits, -4.0 * direct / unit, 1e-4, 1e-4));
+  // A non-square code grid (frames wider than high: 2 x 5 patches, odd columns through the
+  // stride-2 bottleneck) keeps its cells in row-major order.
+  LatentUNetImpl wide(vq, 2, 5, 5, 8, 4);
+  const auto grid_codes = torch::randint(16, {2, 3, 10}, torch::kInt64);
+  const auto wide_logits = wide.forward(grid_codes, actions);
+  ASSERT_EQ(wide_logits.sizes(), torch::IntArrayRef({2, 3, 10, 16}));
+  EXPECT_TRUE(torch::equal(wide_logits.argmax(-1), grid_codes));
+  const auto e = gcq::test::error_of([&] { wide.forward(codes, actions); });
+  EXPECT_NE(e.find("expected codes (B, t, 10)"), std::string::npos) << e;
 }

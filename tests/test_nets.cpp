@@ -51,25 +51,61 @@ TEST(Nets, Conformance) {
   for (const auto& name : backbone_names()) {
     SCOPED_TRACE(name);
 
-    // Shapes, including 64 x 64, one channel and a single code; and the defaults.
-    std::vector<BackboneConfig> shapes = {tiny(name), tiny(name, 64, 8, 16), tiny(name, 32, 1, 9)};
+    // Shapes, including 64 x 64, one channel, a single code, frames wider and taller than
+    // high; and the defaults, also at the paper's 80 x 40 (W x H) views.
+    std::vector<BackboneConfig> shapes = {tiny(name), tiny(name, 64, 8, 16), tiny(name, 32, 1, 9), tiny(name, 16),
+                                          tiny(name, 32)};
     shapes[2].channels = 1;
+    shapes[3].image_width = 32;
+    shapes[4].image_width = 16;
     BackboneConfig defaults;
     defaults.name = name;
     shapes.push_back(defaults);
     defaults.image = 64;
     shapes.push_back(defaults);
+    defaults.image = 40;
+    defaults.image_width = 80;
+    shapes.push_back(defaults);
     for (const auto& c : shapes) {
-      SCOPED_TRACE("image " + std::to_string(c.image) + " codes " + std::to_string(c.codes) + " code_dim " +
-                   std::to_string(c.code_dim));
+      const int64_t H = c.frame_height(), W = c.frame_width();
+      SCOPED_TRACE("frames " + std::to_string(H) + " x " + std::to_string(W) + " codes " + std::to_string(c.codes) +
+                   " code_dim " + std::to_string(c.code_dim));
       auto enc = make_encoder(c);
       auto dec = make_decoder(c);
       torch::NoGradGuard no_grad;
-      auto z = enc(torch::rand({2, c.channels, c.image, c.image}));
+      auto z = enc(torch::rand({2, c.channels, H, W}));
       EXPECT_EQ(z.sizes(), torch::IntArrayRef({2, c.codes, c.code_dim}));
       auto y = dec(z);
-      EXPECT_EQ(y.sizes(), torch::IntArrayRef({2, c.channels, c.image, c.image}));
+      EXPECT_EQ(y.sizes(), torch::IntArrayRef({2, c.channels, H, W}));
       EXPECT_EQ(enc->config().name, name);
+      // The frame's transpose is not a frame of this backbone.
+      if (H != W) {
+        const auto e = error_of([&] { enc(torch::rand({2, c.channels, W, H})); });
+        EXPECT_NE(e.find("expected frames (N, " + std::to_string(c.channels) + ", " + std::to_string(H) + ", " +
+                         std::to_string(W) + ")"),
+                  std::string::npos)
+            << e;
+      }
+    }
+
+    // A non-square frame's every part reaches every code (its last column of patches too),
+    // and a decoded frame's every pixel depends on the codes.
+    {
+      auto c = tiny(name, 16);
+      c.image_width = 32;
+      auto enc = make_encoder(c);
+      auto dec = make_decoder(c);
+      torch::NoGradGuard no_grad;
+      auto x = torch::rand({1, c.channels, 16, 32});
+      for (int64_t col : {int64_t(0), int64_t(32 - c.patch)}) {
+        auto x2 = x.clone();
+        x2.slice(2, 16 - c.patch, 16).slice(3, col, col + c.patch).fill_(0.5);
+        auto diff = (enc(x) - enc(x2)).abs().amax(-1)[0];  // (M,)
+        for (int64_t m = 0; m < c.codes; ++m) EXPECT_GT(diff[m].item<double>(), 1e-6) << "code " << m << " col " << col;
+      }
+      auto z = torch::randn({1, c.codes, c.code_dim});
+      auto changed = (dec(z) - dec(z + 0.5 * torch::randn_like(z))).abs().amax(1)[0];  // (H, W)
+      EXPECT_GT(changed.min().item<double>(), 0.0);
     }
 
     const auto c = tiny(name);
@@ -164,7 +200,10 @@ TEST(Nets, BadConfigs) {
   expect_error(c, {"[gcq::backbone]", "unknown backbone", "'vqgan'", "vit, resnet, hybrid"});
   c = BackboneConfig();
   c.patch = 5;
-  expect_error(c, {"patch = 5", "image = 32"});
+  expect_error(c, {"patch = 5", "height and width (32 x 32)"});
+  c.patch = 8;
+  c.image_width = 36;
+  expect_error(c, {"patch = 8", "height and width (32 x 36)"});
   c = BackboneConfig();
   c.width = 30;
   expect_error(c, {"width = 30", "heads = 4"});
@@ -179,7 +218,11 @@ TEST(Nets, BadConfigs) {
   expect_error(c, {"depth must be >= 1"});
   c = tiny("resnet", 20);
   c.stages = 3;
-  expect_error(c, {"resnet", "image = 20", "2^stages"});
+  expect_error(c, {"resnet", "(20 x 20)", "2^stages"});
+  c.image = 16;
+  c.image_width = 20;
+  expect_error(c, {"resnet", "(16 x 20)", "2^stages"});
+  c.image_width = 0;
   c.image = 16;
   c.base_channels = 0;
   expect_error(c, {"base_channels must be >= 1"});
@@ -294,7 +337,7 @@ TEST(Nets, PatchShiftRollsTheFramesInAndOut) {
   }
   auto bad = tiny("vit");
   bad.shift = 16;
-  EXPECT_NE(error_of([&] { make_encoder(bad); }).find("shift = 16 must be in [0, image = 16)"), std::string::npos);
+  EXPECT_NE(error_of([&] { make_encoder(bad); }).find("shift = 16 must be in [0, 16) (the frame's shorter side)"), std::string::npos);
 }
 
 TEST(Nets, FusedAttentionMatchesTheReference) {

@@ -45,10 +45,11 @@ torch::Tensor reference_view(const PhotoWorld& w, const Pose& p) {
   const auto& g = w.geometry();
   const double a = 2 * M_PI * p.heading / g.headings;
   const double cx = g.margin + p.col * g.spacing, cy = g.margin + p.row * g.spacing;
-  auto grid = torch::empty({1, g.image, g.image, 2}, torch::kFloat64);
-  for (int64_t i = 0; i < g.image; ++i)
-    for (int64_t j = 0; j < g.image; ++j) {
-      const double u = (j + 0.5 - g.image / 2.0) * g.view / g.image, v = (i + 0.5 - g.image / 2.0) * g.view / g.image;
+  const int64_t rows = g.image, cols = g.image_width;
+  auto grid = torch::empty({1, rows, cols, 2}, torch::kFloat64);
+  for (int64_t i = 0; i < rows; ++i)
+    for (int64_t j = 0; j < cols; ++j) {
+      const double u = (j + 0.5 - cols / 2.0) * g.view / rows, v = (i + 0.5 - rows / 2.0) * g.view / rows;
       const double x = cx + u * std::cos(a) + v * std::sin(a), y = cy - u * std::sin(a) + v * std::cos(a);
       grid[0][i][j][0] = 2 * x / g.world - 1;  // align_corners = false: -1 and 1 are the outer edges
       grid[0][i][j][1] = 2 * y / g.world - 1;
@@ -102,6 +103,37 @@ TEST(Photo, ViewsMatchTheGridSampleReference) {
   // ahead, the north view turned clockwise on the page.
   const auto north = w.render({1, 1, 0}), west = w.render({1, 1, 4});
   EXPECT_LE((torch::rot90(north, -1, {0, 1}).to(torch::kInt32) - west.to(torch::kInt32)).abs().max().item<int>(), 1);
+}
+
+// Views twice as wide as high (the paper's 80 x 40, here 32 x 16): the same reference, the
+// view turning about its centre (half a turn shows it upside down and mirrored), a full
+// turn returning it exactly, every pose read back from its view.
+TEST(Photo, NonSquareViewsMatchTheReferenceAndTurnAboutTheirCentre) {
+  DataOptions o = small_options();
+  o.image_width = 32;
+  const auto w = small_world(o);
+  EXPECT_EQ(w.render({0, 0, 0}).sizes(), torch::IntArrayRef({16, 32, 3}));
+  for (const Pose& p : {Pose{0, 0, 0}, Pose{3, 1, 5}, Pose{2, 3, 11}, Pose{1, 2, 15}}) {
+    const auto mine = w.render(p).to(torch::kInt32), ref = reference_view(w, p).to(torch::kInt32);
+    EXPECT_LE((mine - ref).abs().max().item<int>(), 1) << "pose " << p.row << "," << p.col << "," << p.heading;
+  }
+  for (int64_t h = 0; h < 8; ++h) {
+    const auto a = w.render({2, 1, h}).to(torch::kInt32), b = w.render({2, 1, h + 8}).to(torch::kInt32);
+    EXPECT_LE((a.flip({0, 1}) - b).abs().max().item<int>(), 1) << "heading " << h;
+  }
+  Pose p{2, 1, 3};
+  const auto start = w.render(p);
+  for (int k = 0; k < 16; ++k) p = w.move(p, 5);
+  EXPECT_TRUE(torch::equal(w.render(p), start));
+  for (int64_t i = 0; i < w.geometry().poses(); i += 29) {
+    const auto q = w.geometry().pose(i);
+    const auto [found, rms] = w.nearest(w.render(q));
+    EXPECT_EQ(found, q);
+    EXPECT_EQ(rms, 0.0);
+  }
+  // A square view of the same world is no frame of it.
+  const auto square = small_world().render({2, 1, 3});
+  EXPECT_NE(error_of([&] { w.nearest(square); }).find("expected a frame (16, 32, 3)"), std::string::npos);
 }
 
 TEST(Photo, AFullTurnReturnsTheViewAndMovesStopAtTheBorder) {

@@ -37,7 +37,7 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
   // Single images: as many images as the grid has cells, in its rows.
   const auto data = ds.is_static() ? ds.heldout(unseen, 1, episodes * frames) : ds.heldout(unseen, frames, episodes);
   const int64_t n = ds.is_static() ? episodes : std::min(episodes, data.episodes());
-  const int64_t factor = std::max<int64_t>(1, 128 / ds.image());
+  const int64_t factor = std::max<int64_t>(1, 128 / std::max(ds.image(), ds.image_width()));
   std::vector<torch::Tensor> images;
   for (int64_t e = 0; e < n; ++e)
     for (int64_t t = 0; t < frames; ++t)
@@ -55,12 +55,12 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
   std::ostringstream os;
   if (ds.is_static()) {
     os << "preview: " << n * frames << " single images of " << ds.name() << " ("
-       << (unseen ? "unseen worlds" : "test images of the training worlds") << ") at " << ds.image() << "x" << ds.image()
+       << (unseen ? "unseen worlds" : "test images of the training worlds") << ") at " << ds.image_width() << "x" << ds.image()
        << " px, shown x" << factor << " -> " << png_path;
     return os.str();
   }
   os << "preview: " << n << " episodes x " << frames << " frames of " << ds.name() << " ("
-     << (unseen ? "unseen worlds" : "training worlds, held-out episodes") << ") at " << ds.image() << "x" << ds.image()
+     << (unseen ? "unseen worlds" : "training worlds, held-out episodes") << ") at " << ds.image_width() << "x" << ds.image()
      << " px, shown x" << factor << "; a move on " << (100 * moving) / std::max<int64_t>(1, actions.numel())
      << "% of steps -> " << png_path;
   return os.str();
@@ -76,7 +76,7 @@ std::string describe_dataset(const Dataset& ds) {
   const auto names = ds.action_names();
   const auto moves = ds.action_moves();
   os << "dataset: " << ds.name() << (ds.is_static() ? " (single images)" : "") << "\n";
-  os << "frames: " << ds.image() << "x" << ds.image() << " px, " << ds.channels() << " channels\n";
+  os << "frames: " << ds.image_width() << "x" << ds.image() << " px, " << ds.channels() << " channels\n";
   os << "actions: " << names.size() << ", on " << (moves.empty() ? 0 : moves[0].size()) << " action group"
      << (moves.size() && moves[0].size() == 1 ? "" : "s") << ":";
   for (size_t a = 0; a < names.size(); ++a) {
@@ -152,7 +152,11 @@ std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
             "data.factors is read by data.name mpi3d, not by " << d.name);
   GCQ_CHECK(d.limit == 0 || images, "gcq::make_dataset",
             "data.limit is read by the single-image datasets (fashion_mnist, cifar10, image_folder), not by " << d.name);
-  return entry_or_fail(dataset_registry(), config.data.name, "gcq::make_dataset", "data.name").make(config);
+  auto data = entry_or_fail(dataset_registry(), config.data.name, "gcq::make_dataset", "data.name").make(config);
+  GCQ_CHECK(data->image_width() == d.frame_width(), "gcq::make_dataset",
+            "data.image_width = " << d.image_width << ": " << d.name << " gives frames " << data->image_width()
+                                  << " pixels wide (non-square frames: photo, episodes, image_folder)");
+  return data;
 }
 
 Json dataset_defaults(const std::string& name) {

@@ -78,9 +78,9 @@ void save_episode_folder(const std::string& dir, const EpisodeFolder& f, const s
             "frame files '" << frame_files << "', expected npy or png");
   check_actions(f, "the dataset's actions");
   const auto& ep = f.episodes;
-  GCQ_CHECK(ep.frames.defined() && ep.frames.dim() == 5 && ep.frames.size(2) == ep.frames.size(3) && ep.frames.size(4) == 3,
-            op, "frames must be uint8 (E, L, H, H, 3), got " << shape_str(ep.frames.sizes()));
-  const int64_t E = ep.episodes(), L = ep.steps(), H = ep.frames.size(2);
+  GCQ_CHECK(ep.frames.defined() && ep.frames.dim() == 5 && ep.frames.size(4) == 3, op,
+            "frames must be uint8 (E, L, H, W, 3), got " << shape_str(ep.frames.sizes()));
+  const int64_t E = ep.episodes(), L = ep.steps(), H = ep.frames.size(2), W = ep.frames.size(3);
   const auto S = static_cast<int64_t>(f.state_names.size());
   make_dirs(dir);
   const std::string meta_path = dir + "/meta.json";
@@ -105,6 +105,7 @@ void save_episode_folder(const std::string& dir, const EpisodeFolder& f, const s
   Json meta = {{"format", kFormat}, {"version", kVersion}, {"name", f.name},           {"episodes", E},
                {"frames", L},        {"image", H},           {"actions", f.actions},  {"moves", f.moves},
                {"state", f.state_names}};
+  if (W != H) meta["image_width"] = W;
   if (frame_files != "npy") meta["frame_files"] = frame_files;
   save_json(meta_path, meta);
 }
@@ -130,6 +131,7 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
     return v.get<int64_t>();
   };
   const int64_t E = count("episodes", 1), L = count("frames", 2), H = count("image", 8);
+  const int64_t W = meta.contains("image_width") ? count("image_width", 8) : H;  // square frames without it
   EpisodeFolder f;
   if (meta.contains("name")) {
     GCQ_CHECK(meta["name"].is_string(), op, meta_path << ": 'name' must be a string, got " << meta["name"].dump());
@@ -143,7 +145,7 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
   check_actions(f, meta_path);
   const auto A = static_cast<int64_t>(f.actions.size()), S = static_cast<int64_t>(f.state_names.size());
   const std::string why = "meta.json: " + std::to_string(E) + " episodes of " + std::to_string(L) + " frames of " +
-                          std::to_string(H) + "x" + std::to_string(H);
+                          std::to_string(W) + "x" + std::to_string(H);
   const std::string why_p = "(" + why + ")";
   auto array = [&](const std::string& file, bool required) {
     const auto path = dir + "/" + file;
@@ -159,7 +161,7 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
             meta_path << ": 'frame_files' must be \"npy\", \"png\" or \"jpg\", got " << files.dump());
   if (files == "npy") {
     ep.frames = array("frames.npy", true);
-    check_array(op, dir + "/frames.npy", ep.frames, torch::kUInt8, {E, L, H, H, 3}, why_p);
+    check_array(op, dir + "/frames.npy", ep.frames, torch::kUInt8, {E, L, H, W, 3}, why_p);
   } else {
     // Frames are read before the array that holds them is made: meta.json's counts alone
     // allocate nothing.
@@ -170,12 +172,12 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
         GCQ_CHECK(file_exists(path), op,
                   path << ": missing; meta.json's frame_files " << files.dump() << " needs a file per frame " << why_p);
         const auto img = load_image(path);
-        GCQ_CHECK(img.size(0) == H && img.size(1) == H, op,
-                  path << ": " << img.size(1) << "x" << img.size(0) << " pixels, expected " << H << "x" << H << " "
+        GCQ_CHECK(img.size(0) == H && img.size(1) == W, op,
+                  path << ": " << img.size(1) << "x" << img.size(0) << " pixels, expected " << W << "x" << H << " "
                        << why_p);
         frames.push_back(to_rgb8(img));
       }
-    ep.frames = torch::stack(frames).view({E, L, H, H, 3});
+    ep.frames = torch::stack(frames).view({E, L, H, W, 3});
   }
   ep.actions = array("actions.npy", true);
   check_array(op, dir + "/actions.npy", ep.actions, torch::kInt64, {E, L - 1}, why_p);
@@ -269,9 +271,11 @@ class EpisodesData : public Dataset {
  public:
   explicit EpisodesData(const DataOptions& o) : dir_(o.dir), shared_(cached_folder(o.dir)), folder_(*shared_) {
     const char* op = "gcq episodes";
-    GCQ_CHECK(folder_.episodes.frames.size(2) == o.image, op,
-              dir_ << ": frames are " << folder_.episodes.frames.size(2) << " pixels a side; set data.image = "
-                   << folder_.episodes.frames.size(2) << " (got " << o.image << ")");
+    const int64_t rows = folder_.episodes.frames.size(2), cols = folder_.episodes.frames.size(3);
+    GCQ_CHECK(rows == o.frame_height() && cols == o.frame_width(), op,
+              dir_ << ": frames are " << cols << "x" << rows << " pixels (W x H); set data.image = " << rows
+                   << (cols != rows ? " and data.image_width = " + std::to_string(cols) : std::string()) << " (got data.image = "
+                   << o.image << ", data.image_width = " << o.image_width << ")");
     const auto ids = std::get<0>(torch::_unique(folder_.worlds, true));  // sorted
     const int64_t W = ids.numel();
     GCQ_CHECK(W > o.heldout_worlds, op,
@@ -290,6 +294,7 @@ class EpisodesData : public Dataset {
 
   std::string name() const override { return "episodes"; }
   int64_t image() const override { return folder_.episodes.frames.size(2); }
+  int64_t image_width() const override { return folder_.episodes.frames.size(3); }
   int64_t channels() const override { return 3; }
   std::vector<std::string> action_names() const override { return folder_.actions; }
   std::vector<std::vector<std::string>> action_moves() const override { return folder_.moves; }

@@ -184,21 +184,26 @@ ImageSet load_cifar10(const std::string& dir, bool test, int64_t limit) {
 
 // ---------------------------------------------------------------------------- image folders
 
-torch::Tensor fit_images(const torch::Tensor& images, int64_t side) {
+torch::Tensor fit_images(const torch::Tensor& images, int64_t height, int64_t width) {
   GCQ_CHECK(images.dim() == 4 && images.scalar_type() == torch::kUInt8 &&
                 (images.size(3) == 1 || images.size(3) == 3 || images.size(3) == 4),
             "gcq::fit_images", "expected uint8 images (N, H, W, C), C in {1, 3, 4}, got " << shape_str(images.sizes()));
-  const int64_t N = images.size(0), h = images.size(1), w = images.size(2), s = std::min(h, w);
+  if (width <= 0) width = height;
+  const int64_t N = images.size(0), h = images.size(1), w = images.size(2);
+  // The largest central crop of the target's aspect: all of one side, the middle of the other.
+  const bool wider = w * height > h * width;
+  const int64_t ch = wider ? h : std::max<int64_t>(1, (w * height + width / 2) / width);
+  const int64_t cw = wider ? std::max<int64_t>(1, (h * width + height / 2) / height) : w;
   auto rgb = images.size(3) >= 3 ? images.narrow(3, 0, 3) : images.expand({N, h, w, 3});
-  auto sq = rgb.narrow(1, (h - s) / 2, s).narrow(2, (w - s) / 2, s);
-  if (s == side) return sq.contiguous();
-  auto x = sq.permute({0, 3, 1, 2}).to(torch::kFloat32);
+  auto crop = rgb.narrow(1, (h - ch) / 2, ch).narrow(2, (w - cw) / 2, cw);
+  if (ch == height && cw == width) return crop.contiguous();
+  auto x = crop.permute({0, 3, 1, 2}).to(torch::kFloat32);
   namespace F = torch::nn::functional;
-  x = s > side ? torch::adaptive_avg_pool2d(x, {side, side})
-               : F::interpolate(x, F::InterpolateFuncOptions()
-                                       .size(std::vector<int64_t>{side, side})
-                                       .mode(torch::kBilinear)
-                                       .align_corners(false));
+  x = ch >= height && cw >= width ? torch::adaptive_avg_pool2d(x, {height, width})
+                                  : F::interpolate(x, F::InterpolateFuncOptions()
+                                                          .size(std::vector<int64_t>{height, width})
+                                                          .mode(torch::kBilinear)
+                                                          .align_corners(false));
   return x.permute({0, 2, 3, 1}).round().clamp(0, 255).to(torch::kUInt8).contiguous();
 }
 
@@ -241,13 +246,13 @@ std::map<std::string, std::vector<std::string>> class_files(const fs::path& root
 // Files in round-robin order over the classes (the first of each class, then the second ...),
 // so that a limit keeps every class; labels are indices into `classes`.
 ImageSet read_images(const std::vector<std::pair<std::string, int64_t>>& files, const std::vector<std::string>& classes,
-                     int64_t side) {
+                     int64_t side, int64_t width) {
   ImageSet s;
   s.classes = classes;
-  s.images = torch::empty({static_cast<int64_t>(files.size()), side, side, 3}, torch::kUInt8);
+  s.images = torch::empty({static_cast<int64_t>(files.size()), side, width, 3}, torch::kUInt8);
   s.labels = torch::empty({static_cast<int64_t>(files.size())}, torch::kInt64);
   for (size_t i = 0; i < files.size(); ++i) {
-    s.images[static_cast<int64_t>(i)] = fit_images(load_image(files[i].first).unsqueeze(0), side)[0];
+    s.images[static_cast<int64_t>(i)] = fit_images(load_image(files[i].first).unsqueeze(0), side, width)[0];
     s.labels[static_cast<int64_t>(i)] = files[i].second;
   }
   return s;
@@ -267,8 +272,9 @@ std::vector<std::pair<std::string, int64_t>> interleave(const std::vector<std::v
 
 }  // namespace
 
-ImageFolder load_image_folder(const std::string& dir, int64_t side, int64_t limit) {
+ImageFolder load_image_folder(const std::string& dir, int64_t side, int64_t limit, int64_t width) {
   const char* op = "gcq image folder";
+  if (width <= 0) width = side;
   GCQ_CHECK(!dir.empty(), op, "data.images must name a folder of PNG/JPEG images (class folders, ImageNet style)");
   std::error_code ec;
   GCQ_CHECK(fs::is_directory(dir, ec), op, "data.images: " << dir << " is not a folder");
@@ -296,7 +302,7 @@ ImageFolder load_image_folder(const std::string& dir, int64_t side, int64_t limi
       for (size_t i = 0; i < files.size(); ++i) (i % 10 == 9 ? test : train)[c].push_back(files[i]);
     }
   }
-  return {read_images(interleave(train, limit), names, side), read_images(interleave(test, limit), names, side)};
+  return {read_images(interleave(train, limit), names, side, width), read_images(interleave(test, limit), names, side, width)};
 }
 
 // ---------------------------------------------------------------------------- the dataset
@@ -330,7 +336,8 @@ class StaticImages : public Dataset {
   }
 
   std::string name() const override { return name_; }
-  int64_t image() const override { return options_.image; }
+  int64_t image() const override { return train_.images.size(1); }
+  int64_t image_width() const override { return train_.images.size(2); }
   int64_t channels() const override { return 3; }
   bool is_static() const override { return true; }
   std::vector<std::string> action_names() const override { return {"stay"}; }
@@ -408,7 +415,7 @@ std::unique_ptr<Dataset> make_cifar10_data(const RunConfig& config) {
 
 std::unique_ptr<Dataset> make_image_folder_data(const RunConfig& config) {
   const auto& o = config.data;
-  auto folder = load_image_folder(o.images, o.image, o.limit);
+  auto folder = load_image_folder(o.images, o.frame_height(), o.limit, o.frame_width());
   return std::make_unique<StaticImages>("image_folder", std::move(folder.train), std::move(folder.test), o);
 }
 

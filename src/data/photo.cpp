@@ -94,17 +94,20 @@ bool PhotoGeometry::contains(const Pose& p) const {
 
 PhotoGeometry photo_geometry(const DataOptions& o) {
   PhotoGeometry g;
-  g.image = o.image;
+  g.image = o.frame_height();
+  g.image_width = o.frame_width();
   g.view = o.view;
   g.world = o.world;
   g.positions = o.positions;
   g.headings = o.headings;
-  // A view of any heading stays inside the square: its corners reach view / sqrt(2) from
-  // its centre.
-  const double reach = o.view / std::sqrt(2.0);
+  // A view of any heading stays inside the square: its corners reach half its diagonal
+  // from its centre (view / sqrt(2) for a square view).
+  const double view_width = static_cast<double>(o.view) * g.image_width / g.image;
+  const double reach = std::hypot(static_cast<double>(o.view), view_width) / 2;
   const int64_t needed = static_cast<int64_t>(std::ceil(2 * reach)) + (o.positions - 1);
   GCQ_CHECK(o.world >= needed, "gcq photo world",
-            "data.view = " << o.view << " turned to any heading, at data.positions = " << o.positions
+            "data.view = " << o.view << (g.image_width != g.image ? " (" + fmt(view_width, 1) + " wide)" : std::string())
+                           << " turned to any heading, at data.positions = " << o.positions
                            << " positions a pixel or more apart, needs data.world >= " << needed << ", got " << o.world);
   g.margin = reach + 0.5;
   g.spacing = (o.world - 2 * g.margin) / static_cast<double>(o.positions - 1);
@@ -175,15 +178,15 @@ PhotoWorld::PhotoWorld(torch::Tensor square, const PhotoGeometry& geometry, std:
   // Heading h faces a = 2 pi h / H counterclockwise from north. A view pixel (u right, v
   // down from the view's centre) sits at u R + v B in the world, R = (cos a, -sin a) the
   // view's right and B = (sin a, cos a) its back (the world's y runs down).
-  const int64_t n = g.image;
-  offsets_.resize(static_cast<size_t>(g.headings * n * n * 2));
-  const double scale = static_cast<double>(g.view) / n;
+  const int64_t rows = g.image, cols = g.image_width;
+  offsets_.resize(static_cast<size_t>(g.headings * g.view_pixels() * 2));
+  const double scale = static_cast<double>(g.view) / rows;  // world pixels per view pixel
   for (int64_t h = 0; h < g.headings; ++h) {
     const double a = 2 * M_PI * static_cast<double>(h) / g.headings, c = std::cos(a), s = std::sin(a);
-    for (int64_t i = 0; i < n; ++i)
-      for (int64_t j = 0; j < n; ++j) {
-        const double u = (j + 0.5 - n / 2.0) * scale, v = (i + 0.5 - n / 2.0) * scale;
-        float* o = &offsets_[static_cast<size_t>(((h * n + i) * n + j) * 2)];
+    for (int64_t i = 0; i < rows; ++i)
+      for (int64_t j = 0; j < cols; ++j) {
+        const double u = (j + 0.5 - cols / 2.0) * scale, v = (i + 0.5 - rows / 2.0) * scale;
+        float* o = &offsets_[static_cast<size_t>(((h * rows + i) * cols + j) * 2)];
         o[0] = static_cast<float>(u * c + v * s);
         o[1] = static_cast<float>(-u * s + v * c);
       }
@@ -197,9 +200,9 @@ void PhotoWorld::render_into(uint8_t* dst, const Pose& pose) const {
                      << g.positions << " lattice of " << g.headings << " headings");
   const double cx = g.margin + pose.col * g.spacing, cy = g.margin + pose.row * g.spacing;
   const uint8_t* src = square_.data_ptr<uint8_t>();
-  const int64_t W = g.world, n = g.image;
-  const float* o = &offsets_[static_cast<size_t>(pose.heading * n * n * 2)];
-  for (int64_t p = 0; p < n * n; ++p, o += 2) {
+  const int64_t W = g.world, n = g.view_pixels();
+  const float* o = &offsets_[static_cast<size_t>(pose.heading * n * 2)];
+  for (int64_t p = 0; p < n; ++p, o += 2) {
     // Pixel k covers [k, k + 1): sample at the centres' lattice.
     const double x = cx + o[0] - 0.5, y = cy + o[1] - 0.5;
     const int64_t x0 = std::clamp<int64_t>(static_cast<int64_t>(std::floor(x)), 0, W - 2);
@@ -215,7 +218,7 @@ void PhotoWorld::render_into(uint8_t* dst, const Pose& pose) const {
 }
 
 torch::Tensor PhotoWorld::render(const Pose& pose) const {
-  auto out = torch::empty({geometry_.image, geometry_.image, 3}, torch::kUInt8);
+  auto out = torch::empty({geometry_.image, geometry_.image_width, 3}, torch::kUInt8);
   render_into(out.data_ptr<uint8_t>(), pose);
   return out;
 }
@@ -241,7 +244,7 @@ int64_t PhotoWorld::distance(const Pose& a, const Pose& b) const {
 const torch::Tensor& PhotoWorld::views() const {
   if (!views_.defined()) {
     const auto& g = geometry_;
-    auto all = torch::empty({g.poses(), g.image * g.image * 3}, torch::kUInt8);
+    auto all = torch::empty({g.poses(), g.view_pixels() * 3}, torch::kUInt8);
     for (int64_t i = 0; i < g.poses(); ++i) render_into(all[i].data_ptr<uint8_t>(), g.pose(i));
     views_ = all.to(torch::kFloat32).div_(255.0);
   }
@@ -250,8 +253,8 @@ const torch::Tensor& PhotoWorld::views() const {
 
 std::pair<Pose, double> PhotoWorld::nearest(const torch::Tensor& frame) const {
   const auto& g = geometry_;
-  GCQ_CHECK(frame.dim() == 3 && frame.size(0) == g.image && frame.size(1) == g.image && frame.size(2) == 3,
-            "gcq::PhotoWorld::nearest", "expected a frame (" << g.image << ", " << g.image << ", 3), got "
+  GCQ_CHECK(frame.dim() == 3 && frame.size(0) == g.image && frame.size(1) == g.image_width && frame.size(2) == 3,
+            "gcq::PhotoWorld::nearest", "expected a frame (" << g.image << ", " << g.image_width << ", 3), got "
                                                              << shape_str(frame.sizes()));
   auto f = frame.scalar_type() == torch::kUInt8 ? frame.to(torch::kFloat32).div(255.0) : frame.to(torch::kFloat32).clamp(0, 1);
   const auto d = (views() - f.reshape({1, -1})).pow(2).mean(1);
@@ -280,7 +283,8 @@ class PhotoData : public Dataset {
   }
 
   std::string name() const override { return "photo"; }
-  int64_t image() const override { return options_.image; }
+  int64_t image() const override { return geometry_.image; }
+  int64_t image_width() const override { return geometry_.image_width; }
   int64_t channels() const override { return 3; }
   std::vector<std::string> action_names() const override {
     return std::vector<std::string>(kPhotoActionNames, kPhotoActionNames + kPhotoActions);
@@ -308,11 +312,11 @@ class PhotoData : public Dataset {
   std::map<std::string, torch::Tensor> score(const torch::Tensor& frames, const torch::Tensor& truth,
                                              const torch::Tensor& state) const override {
     const char* op = "gcq::photo score";
-    const int64_t n = geometry_.image;
-    GCQ_CHECK(frames.dim() == 5 && frames.sizes() == truth.sizes() && frames.size(2) == n && frames.size(3) == n &&
+    const int64_t n = geometry_.image, m = geometry_.image_width;
+    GCQ_CHECK(frames.dim() == 5 && frames.sizes() == truth.sizes() && frames.size(2) == n && frames.size(3) == m &&
                   frames.size(4) == 3 && state.dim() == 3 && state.size(2) == 4 && state.size(0) == frames.size(0) &&
                   state.size(1) == frames.size(1),
-              op, "expected frames and truth (n, T, " << n << ", " << n << ", 3) and state (n, T, 4), got "
+              op, "expected frames and truth (n, T, " << n << ", " << m << ", 3) and state (n, T, 4), got "
                                                       << shape_str(frames.sizes()) << ", " << shape_str(truth.sizes())
                                                       << ", " << shape_str(state.sizes()));
     const auto& w = worlds();
@@ -367,9 +371,9 @@ class PhotoData : public Dataset {
                   frame < from.steps(),
               "gcq::photo full_turn", "expected photo-world episodes (state (E, L, 4)) and a frame in [0, L), got state "
                                           << shape_str(from.state.sizes()) << " and frame " << frame);
-    const int64_t E = from.episodes(), T = geometry_.headings + 1, n = geometry_.image;
+    const int64_t E = from.episodes(), T = geometry_.headings + 1;
     Episodes out;
-    out.frames = torch::empty({E, T, n, n, 3}, torch::kUInt8);
+    out.frames = torch::empty({E, T, geometry_.image, geometry_.image_width, 3}, torch::kUInt8);
     out.actions = torch::full({E, T - 1}, 5, torch::kInt64);  // left
     out.intended = out.actions.clone();
     out.state = torch::empty({E, T, 4}, torch::kInt64);
@@ -406,9 +410,9 @@ class PhotoData : public Dataset {
  private:
   // One random walk per entry of `photos` (indices into worlds()), from `stream`'s seeds.
   Episodes walks(const std::vector<int64_t>& photos, int64_t L, uint64_t stream, const std::vector<PhotoWorld>& w) const {
-    const int64_t E = static_cast<int64_t>(photos.size()), n = geometry_.image;
+    const int64_t E = static_cast<int64_t>(photos.size()), n = geometry_.view_pixels();
     Episodes out;
-    out.frames = torch::empty({E, L, n, n, 3}, torch::kUInt8);
+    out.frames = torch::empty({E, L, geometry_.image, geometry_.image_width, 3}, torch::kUInt8);
     out.actions = torch::empty({E, L - 1}, torch::kInt64);
     out.intended = torch::empty({E, L - 1}, torch::kInt64);
     out.state = torch::empty({E, L, 4}, torch::kInt64);
@@ -424,7 +428,7 @@ class PhotoData : public Dataset {
       Pose pose = geometry_.pose(static_cast<int64_t>(draw_below(rng, static_cast<uint64_t>(geometry_.poses()))));
       int previous = 0;
       for (int64_t t = 0; t < L; ++t) {
-        world.render_into(frames + (e * L + t) * n * n * 3, pose);
+        world.render_into(frames + (e * L + t) * n * 3, pose);
         int64_t* s = st + (e * L + t) * 4;
         s[0] = p, s[1] = pose.row, s[2] = pose.col, s[3] = pose.heading;
         if (t + 1 == L) break;

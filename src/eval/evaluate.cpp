@@ -160,14 +160,21 @@ void bump_image(GcqWorldModel& model, const RunConfig& rc, const Episodes& data,
   auto actions = data.actions.narrow(0, 0, 1).narrow(1, 0, T - 1);
   auto q = model->forward(frames, actions, L).quant.quantized;  // (1, T, M, D)
   std::vector<torch::Tensor> tiles;
-  // Bumps and frames share one tile size: a multiple of both sides, at least 48 pixels.
-  const int64_t img = frames.size(-1), common = std::lcm(n, img), side = common * ((48 + common - 1) / common);
+  // Bumps and frames share one square tile: a multiple of the bump's side and the frame's
+  // longer side, at least 48 pixels; a non-square frame sits in the middle of its tile.
+  const int64_t img = std::max(frames.size(-1), frames.size(-2)), common = std::lcm(n, img),
+                side = common * ((48 + common - 1) / common);
   for (int64_t m = 0; m < std::min<int64_t>(Mv, 4); ++m)
     for (int64_t t = 0; t < T; ++t) {
       auto code = q[0][t][S + m].view({n, n});
       tiles.push_back(upscale(colormap(code, 0, std::max(1e-6, code.max().item<double>())), side / n));
     }
-  for (int64_t t = 0; t < T; ++t) tiles.push_back(upscale(to_rgb8(to_hwc(frames[0][t])), side / img));
+  for (int64_t t = 0; t < T; ++t) {
+    auto frame = upscale(to_rgb8(to_hwc(frames[0][t])), side / img);
+    auto square = torch::full({side, side, 3}, 255, torch::kUInt8);
+    square.narrow(0, (side - frame.size(0)) / 2, frame.size(0)).narrow(1, (side - frame.size(1)) / 2, frame.size(1)).copy_(frame);
+    tiles.push_back(square);
+  }
   save_png(path, tile(tiles, T, 2));
 }
 
@@ -599,7 +606,7 @@ Json evaluate_static(WorldModel& model, const RunConfig& rc, const Dataset& data
     const int64_t n = std::min<int64_t>(kShown, truth.size(0));
     const auto shown = truth.narrow(0, 0, n);
     const auto rec = model.reconstruct(shown, torch::zeros({n, 0}, torch::kInt64));
-    const int64_t factor = std::max<int64_t>(1, 64 / dataset.image());
+    const int64_t factor = std::max<int64_t>(1, 64 / std::max(dataset.image(), dataset.image_width()));
     for (const auto& row : {shown, rec})
       for (int64_t i = 0; i < kShown; ++i)
         grid.push_back(upscale(to_rgb8(i < n ? row[i][0] : torch::ones_like(row[0][0])), factor));

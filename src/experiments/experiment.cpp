@@ -497,7 +497,7 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
   Writeup w{{{"experiment", opt.name}, {"title", ex.title}, {"preset", opt.preset}, {"variants", Json::object()}},
             HtmlReport("gcq experiment " + opt.name + " (" + opt.preset + "): " + ex.title), {}, {}, {}, {}};
   w.md << "# " << ex.title << "\n\n`gcq experiment " << opt.name << " --preset " << opt.preset << "`, dataset " << rc.data.name << " ("
-       << rc.data.image << " px frames), "
+       << rc.data.frame_width() << "x" << rc.data.frame_height() << " px frames), "
        << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR.";
   if (ex.whole != static_quantizers)
     w.md << " FD-gcqnet: Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's "

@@ -52,7 +52,7 @@ Json export_metadata(WorldModel& model) {
   GcqWorldModel* g = model.gcq();
   if (!g) return meta;
   const auto& b = (*g)->encoder()->config();
-  meta["backbone"] = {{"name", b.name},          {"image", b.image},
+  meta["backbone"] = {{"name", b.name},          {"image", b.image}, {"image_width", b.frame_width()},
                       {"channels", b.channels},  {"codes", b.codes},
                       {"code_dim", b.code_dim},  {"width", b.width},
                       {"depth", b.depth},        {"heads", b.heads},

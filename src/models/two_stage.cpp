@@ -14,15 +14,15 @@ namespace {
 
 int64_t square_side(int64_t modules, const char* op) {
   const auto g = static_cast<int64_t>(std::lround(std::sqrt(static_cast<double>(modules))));
-  GCQ_CHECK(g * g == modules, op, "the code grid must be square (model.static_modules + model.moving_modules = "
+  GCQ_CHECK(g * g == modules, op, "baseline.codes = " << modules << " codes a frame, not one a patch, must make a square grid ("
                                       << modules << " is not a square number)");
   return g;
 }
 
-// Actions (B, t) tiled over a g x g grid: (B t, E, g, g).
-torch::Tensor tiled(torch::nn::Embedding& embed, const torch::Tensor& actions, int64_t g) {
+// Actions (B, t) tiled over an h x w grid: (B t, E, h, w).
+torch::Tensor tiled(torch::nn::Embedding& embed, const torch::Tensor& actions, int64_t h, int64_t w) {
   auto e = embed->forward(actions.reshape({-1}));  // (B t, E)
-  return e.view({e.size(0), e.size(1), 1, 1}).expand({e.size(0), e.size(1), g, g});
+  return e.view({e.size(0), e.size(1), 1, 1}).expand({e.size(0), e.size(1), h, w});
 }
 
 // One pre-norm Transformer block with an additive attention mask.
@@ -51,11 +51,10 @@ TORCH_MODULE(MaskedBlock);
 
 }  // namespace
 
-LatentUNetImpl::LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t modules, int64_t actions, int64_t C,
-                               int64_t E)
-    : quantizer_(std::move(quantizer)) {
-  const char* op = "gcq::LatentUNet";
-  grid_ = square_side(modules, op);
+LatentUNetImpl::LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t rows, int64_t cols, int64_t actions,
+                               int64_t C, int64_t E)
+    : quantizer_(std::move(quantizer)), rows_(rows), cols_(cols) {
+  GCQ_CHECK(rows >= 1 && cols >= 1, "gcq::LatentUNet", "the code grid must have a row and a column, got " << rows << " x " << cols);
   K_ = quantizer_->codebook_size();
   const int64_t D = quantizer_->dim(), groups = C % 8 == 0 ? 8 : C % 4 == 0 ? 4 : 1;
   using torch::nn::Conv2dOptions;
@@ -79,25 +78,25 @@ LatentUNetImpl::LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t mod
 }
 
 torch::Tensor LatentUNetImpl::forward(const torch::Tensor& codes, const torch::Tensor& actions) {
-  GCQ_CHECK(codes.dim() == 3 && codes.size(2) == grid_ * grid_ && actions.dim() == 2 &&
-                actions.sizes() == codes.sizes().slice(0, 2),
-            "gcq::LatentUNet", "expected codes (B, t, " << grid_ * grid_ << ") and actions (B, t), got "
+  const int64_t M = rows_ * cols_;
+  GCQ_CHECK(codes.dim() == 3 && codes.size(2) == M && actions.dim() == 2 && actions.sizes() == codes.sizes().slice(0, 2),
+            "gcq::LatentUNet", "expected codes (B, t, " << M << ") and actions (B, t), got "
                                                         << shape_str(codes.sizes()) << " and " << shape_str(actions.sizes()));
-  const int64_t B = codes.size(0), t = codes.size(1), g = grid_;
+  const int64_t B = codes.size(0), t = codes.size(1);
   torch::Tensor z;
   {
     torch::NoGradGuard no_grad;  // the tokenizer's codes are frozen in stage two
-    z = quantizer_->decode(codes).reshape({B * t, g, g, -1}).permute({0, 3, 1, 2});  // (B t, D, g, g)
+    z = quantizer_->decode(codes).reshape({B * t, rows_, cols_, -1}).permute({0, 3, 1, 2});  // (B t, D, h, w)
   }
-  const auto a = tiled(action_, actions, g);
+  const auto a = tiled(action_, actions, rows_, cols_);
   auto x = torch::silu(n1_->forward(in_->forward(torch::cat({z, a}, 1))));
   auto skip = torch::silu(n2_->forward(enc_->forward(x)));
-  auto h = down_->forward(skip);  // (B t, 2C, ceil(g/2), ceil(g/2))
-  h = torch::silu(n3_->forward(mid_->forward(torch::cat({h, tiled(action_, actions, h.size(2))}, 1))));
+  auto h = down_->forward(skip);  // (B t, 2C, ceil(h/2), ceil(w/2))
+  h = torch::silu(n3_->forward(mid_->forward(torch::cat({h, tiled(action_, actions, h.size(2), h.size(3))}, 1))));
   h = torch::nn::functional::interpolate(
-      h, torch::nn::functional::InterpolateFuncOptions().size(std::vector<int64_t>{g, g}).mode(torch::kNearest));
+      h, torch::nn::functional::InterpolateFuncOptions().size(std::vector<int64_t>{rows_, cols_}).mode(torch::kNearest));
   h = torch::silu(n4_->forward(up_->forward(torch::cat({h, skip}, 1))));
-  const auto next = (z + out_->forward(h)).permute({0, 2, 3, 1}).reshape({B, t, g * g, -1});  // (B, t, M, D)
+  const auto next = (z + out_->forward(h)).permute({0, 2, 3, 1}).reshape({B, t, M, -1});  // (B, t, M, D)
   // Logits: minus the squared distance to each code, in units of the codebook's mean
   // nearest-neighbour distance^2, times a learned scale.
   torch::Tensor book, unit;
@@ -159,17 +158,20 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
   const auto data = make_dataset(rc);
   auto backbone = backbone_config(rc);
   // The codes per frame: baseline.codes, or one per patch (the model.* split into static and
-  // moving modules is GCQ's).
-  const int64_t side = backbone.name == "resnet" ? backbone.image >> backbone.stages : backbone.image / backbone.patch;
-  backbone.codes = rc.baseline.codes > 0 ? rc.baseline.codes : std::max<int64_t>(1, side * side);
+  // moving modules is GCQ's), laid on the patch grid (rows x cols); baseline.codes of
+  // another count on a square grid.
+  const int64_t down = backbone.name == "resnet" ? int64_t(1) << backbone.stages : backbone.patch;
+  int64_t rows = backbone.frame_height() / down, cols = backbone.frame_width() / down;
+  backbone.codes = rc.baseline.codes > 0 ? rc.baseline.codes : std::max<int64_t>(1, rows * cols);
   const int64_t M = backbone.codes, A = static_cast<int64_t>(data->action_names().size());
+  if (M != rows * cols) rows = cols = square_side(M, op);
   modules_ = M;
   auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);  // vq or fsq: no actions
   net_ = std::make_shared<torch::nn::Module>();
   tokenizer_ = net_->register_module("tokenizer", Tokenizer(backbone, quantizer));
   const auto& b = rc.baseline;
   if (kind == "vq-unet") {
-    dynamics_ = std::make_shared<LatentUNetImpl>(quantizer, M, A, b.channels, b.action_dim);
+    dynamics_ = std::make_shared<LatentUNetImpl>(quantizer, rows, cols, A, b.channels, b.action_dim);
   } else {
     GCQ_CHECK(kind == "vq-transformer", op, "unknown two-stage model '" << kind << "'");
     dynamics_ = std::make_shared<CodeTransformerImpl>(quantizer->codebook_size(), M, A, b.width, b.depth, b.heads, b.context);

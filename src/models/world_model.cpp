@@ -90,7 +90,9 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   }
   encoder_ = register_module("encoder", make_encoder(backbone));
   decoder_ = register_module("decoder", make_decoder(backbone));
-  const int64_t P = encoder_->spatial_patches(), grid = static_cast<int64_t>(std::lround(std::sqrt(double(P))));
+  // The patch grid (rows x cols) of the transformer backbones' spatial codes.
+  const int64_t P = encoder_->spatial_patches();
+  const int64_t rows = P > 0 ? backbone.frame_height() / backbone.patch : 0, cols = P > 0 ? P / std::max<int64_t>(rows, 1) : 0;
   const bool placed = backbone.spatial == "placed" && P > 0;
   // Placed codes are translation-equivariant by construction; a per-neuron normalisation
   // would break that (each neuron its own scale), so LatentNorm covers the other codes only.
@@ -98,9 +100,9 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
     norm_ = register_module("latent_norm", LatentNorm(placed ? P : backbone.codes, quantizer_.codebook().codes().detach()));
   const auto& cb = quantizer_.codebook();
   const int64_t r = cb.side() / cb.n();
-  const bool fits = P > 0 && grid * grid == P && grid * r <= cb.side();
+  const bool fits = P > 0 && rows * cols == P && rows * r <= cb.side() && cols * r <= cb.side();
   GCQ_CHECK(!placed || fits, op,
-            "model.spatial = placed needs the patch grid (" << grid << " x " << grid << ") to fit on the torus ("
+            "model.spatial = placed needs the patch grid (" << rows << " x " << cols << ") to fit on the torus ("
                                                              << cb.side() << " x " << cb.side() << " codes)");
   if (model_options.validity_window > 0) {
     const auto& map = quantizer_.action_map();
@@ -111,8 +113,8 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   if ((model_options.spatial_init || placed) && fits) {
     auto codes = cb.codes().detach().to(torch::kFloat32);
     auto idx = torch::empty({P}, torch::kInt64);
-    for (int64_t i = 0; i < grid; ++i)
-      for (int64_t j = 0; j < grid; ++j) idx[i * grid + j] = (i * r) * cb.side() + j * r;
+    for (int64_t i = 0; i < rows; ++i)
+      for (int64_t j = 0; j < cols; ++j) idx[i * cols + j] = (i * r) * cb.side() + j * r;
     auto placement = codes.index_select(0, idx);  // (P, D)
     encoder_->place_spatial_codes(placement);
     decoder_->place_spatial_codes(placement);
@@ -286,6 +288,7 @@ BackboneConfig backbone_config_for(const RunConfig& rc, const Dataset& data) {
   BackboneConfig b;
   b.name = m.backbone;
   b.image = rc.data.image;
+  b.image_width = rc.data.image_width;
   b.codes = m.static_modules + m.moving_modules;
   b.code_dim = rc.cann.n * rc.cann.n;
   b.width = m.width;
@@ -316,9 +319,10 @@ GcqWorldModel build_world_model(const RunConfig& rc) {
 
 torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {
   const auto& c = model->encoder()->config();
-  GCQ_CHECK(frames.dim() == 4 && frames.size(1) == c.image && frames.size(2) == c.image && frames.size(3) == c.channels,
+  GCQ_CHECK(frames.dim() == 4 && frames.size(1) == c.frame_height() && frames.size(2) == c.frame_width() &&
+                frames.size(3) == c.channels,
             "gcq::frame_codes",
-            "expected observations (N, " << c.image << ", " << c.image << ", " << c.channels << "), got "
+            "expected observations (N, " << c.frame_height() << ", " << c.frame_width() << ", " << c.channels << "), got "
                                          << shape_str(frames.sizes()));
   torch::NoGradGuard no_grad;
   model->eval();

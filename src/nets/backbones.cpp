@@ -296,17 +296,20 @@ torch::nn::Sequential conv_up(const BackboneConfig& c, const std::vector<int64_t
 
 // (N, W, h, w) -> (N, h w, W) and back.
 torch::Tensor map_to_tokens(const torch::Tensor& f) { return f.flatten(2).transpose(1, 2); }
-torch::Tensor tokens_to_map(const torch::Tensor& t, int64_t side) {
-  return t.transpose(1, 2).reshape({t.size(0), t.size(2), side, side});
+torch::Tensor tokens_to_map(const torch::Tensor& t, int64_t h, int64_t w) {
+  return t.transpose(1, 2).reshape({t.size(0), t.size(2), h, w});
 }
+// The token grid of a patch (or stem downsampling) `patch`: rows and columns.
+int64_t grid_rows(const BackboneConfig& c, int64_t patch) { return c.frame_height() / patch; }
+int64_t grid_cols(const BackboneConfig& c, int64_t patch) { return c.frame_width() / patch; }
+int64_t grid_tokens(const BackboneConfig& c, int64_t patch) { return grid_rows(c, patch) * grid_cols(c, patch); }
 
 // ------------------------------------------------------------------------------ vit
 
 struct VitEncoderImpl : EncoderImpl {
   explicit VitEncoderImpl(const BackboneConfig& c) : EncoderImpl(c) {
-    const int64_t side = c.image / c.patch;
     embed = register_module("embed", torch::nn::Conv2d(torch::nn::Conv2dOptions(c.channels, c.width, c.patch).stride(c.patch)));
-    readout = register_module("readout", CodeReadout(side * side, c, kVitEmbedStd));
+    readout = register_module("readout", CodeReadout(grid_tokens(c, c.patch), c, kVitEmbedStd));
   }
   torch::Tensor encode(const torch::Tensor& x) override {  // (N, C, H, W)
     return readout(map_to_tokens(embed(x)));  // (N, P, W) -> (N, M, D)
@@ -319,15 +322,13 @@ struct VitEncoderImpl : EncoderImpl {
 
 struct VitDecoderImpl : DecoderImpl {
   explicit VitDecoderImpl(const BackboneConfig& c) : DecoderImpl(c) {
-    const int64_t side = c.image / c.patch;
-    write_in = register_module("write_in", CodeWriteIn(side * side, c, kVitEmbedStd));
+    write_in = register_module("write_in", CodeWriteIn(grid_tokens(c, c.patch), c, kVitEmbedStd));
     head = register_module("head", torch::nn::Linear(c.width, c.patch * c.patch * c.channels));
   }
   torch::Tensor decode_logits(const torch::Tensor& z) override {  // (N, M, D)
     const auto& c = config();
-    const int64_t side = c.image / c.patch;
     auto pix = head(write_in(z));  // (N, P, C p p), channel-major per patch
-    return torch::pixel_shuffle(tokens_to_map(pix, side), c.patch);  // (N, C, H, W)
+    return torch::pixel_shuffle(tokens_to_map(pix, grid_rows(c, c.patch), grid_cols(c, c.patch)), c.patch);  // (N, C, H, W)
   }
   void place_spatial_codes(const torch::Tensor& placement) override { write_in->start_as(placement); }
   CodeWriteIn write_in{nullptr};
@@ -336,15 +337,14 @@ struct VitDecoderImpl : DecoderImpl {
 
 // ------------------------------------------------------------------------------ resnet
 
-// The fully connected layer sees base_channels x (image / 2^stages)^2 features: a 1x1 conv
+// The fully connected layer sees base_channels x (H / 2^stages) x (W / 2^stages) features: a 1x1 conv
 // narrows the last stage to base_channels first, else the FC layer would dominate the size.
 struct ResnetEncoderImpl : EncoderImpl {
   explicit ResnetEncoderImpl(const BackboneConfig& c) : EncoderImpl(c) {
     const auto ch = stage_channels(c, c.stages);
-    const int64_t side = c.image >> c.stages;
     down = register_module("down", conv_down(c, ch));
     narrow = register_module("narrow", conv(ch.back(), c.base_channels, 1));
-    fc = register_module("fc", torch::nn::Linear(c.base_channels * side * side, c.codes * c.code_dim));
+    fc = register_module("fc", torch::nn::Linear(c.base_channels * grid_tokens(c, int64_t(1) << c.stages), c.codes * c.code_dim));
   }
   torch::Tensor encode(const torch::Tensor& x) override {  // (N, C, H, W)
     const auto& c = config();
@@ -359,15 +359,14 @@ struct ResnetEncoderImpl : EncoderImpl {
 struct ResnetDecoderImpl : DecoderImpl {
   explicit ResnetDecoderImpl(const BackboneConfig& c) : DecoderImpl(c) {
     const auto ch = stage_channels(c, c.stages);
-    const int64_t side = c.image >> c.stages;
-    fc = register_module("fc", torch::nn::Linear(c.codes * c.code_dim, c.base_channels * side * side));
+    fc = register_module("fc", torch::nn::Linear(c.codes * c.code_dim, c.base_channels * grid_tokens(c, int64_t(1) << c.stages)));
     widen = register_module("widen", conv(c.base_channels, ch.back(), 1));
     up = register_module("up", conv_up(c, ch));
   }
   torch::Tensor decode_logits(const torch::Tensor& z) override {  // (N, M, D)
     const auto& c = config();
-    const int64_t side = c.image >> c.stages;
-    auto f = fc(z.flatten(1)).view({z.size(0), c.base_channels, side, side});  // (N, base, h, w)
+    const int64_t down = int64_t(1) << c.stages;
+    auto f = fc(z.flatten(1)).view({z.size(0), c.base_channels, grid_rows(c, down), grid_cols(c, down)});  // (N, base, h, w)
     return up->forward(widen(f));  // (N, C, H, W)
   }
   torch::nn::Linear fc{nullptr};
@@ -381,10 +380,9 @@ struct ResnetDecoderImpl : DecoderImpl {
 struct HybridEncoderImpl : EncoderImpl {
   explicit HybridEncoderImpl(const BackboneConfig& c) : EncoderImpl(c) {
     const auto ch = stage_channels(c, log2_int(c.patch));
-    const int64_t side = c.image / c.patch;
     down = register_module("down", conv_down(c, ch));
     embed = register_module("embed", conv(ch.empty() ? c.base_channels : ch.back(), c.width, 1));
-    readout = register_module("readout", CodeReadout(side * side, c, kHybridEmbedStd));
+    readout = register_module("readout", CodeReadout(grid_tokens(c, c.patch), c, kHybridEmbedStd));
   }
   torch::Tensor encode(const torch::Tensor& x) override {  // (N, C, H, W)
     return readout(map_to_tokens(embed(down->forward(x))));  // (N, P, W) -> (N, M, D)
@@ -399,14 +397,13 @@ struct HybridEncoderImpl : EncoderImpl {
 struct HybridDecoderImpl : DecoderImpl {
   explicit HybridDecoderImpl(const BackboneConfig& c) : DecoderImpl(c) {
     const auto ch = stage_channels(c, log2_int(c.patch));
-    const int64_t side = c.image / c.patch;
-    write_in = register_module("write_in", CodeWriteIn(side * side, c, kHybridEmbedStd));
+    write_in = register_module("write_in", CodeWriteIn(grid_tokens(c, c.patch), c, kHybridEmbedStd));
     unembed = register_module("unembed", torch::nn::Linear(c.width, ch.empty() ? c.base_channels : ch.back()));
     up = register_module("up", conv_up(c, ch));
   }
   torch::Tensor decode_logits(const torch::Tensor& z) override {  // (N, M, D)
     const auto& c = config();
-    auto f = tokens_to_map(unembed(write_in(z)), c.image / c.patch);  // (N, c_top, h, w)
+    auto f = tokens_to_map(unembed(write_in(z)), grid_rows(c, c.patch), grid_cols(c, c.patch));  // (N, c_top, h, w)
     return up->forward(f);  // (N, C, H, W)
   }
   void place_spatial_codes(const torch::Tensor& placement) override { write_in->start_as(placement); }
@@ -425,7 +422,10 @@ void check_positive(const char* key, int64_t v) {
 
 void check_common(const BackboneConfig& c) {
   check_positive("image", c.image);
-  GCQ_CHECK(c.shift >= 0 && c.shift < c.image, kBackboneOp, "shift = " << c.shift << " must be in [0, image = " << c.image << ")");
+  GCQ_CHECK(c.image_width >= 0, kBackboneOp, "image_width must be >= 0 (0: square), got " << c.image_width);
+  const int64_t shortest = std::min(c.frame_height(), c.frame_width());
+  GCQ_CHECK(c.shift >= 0 && c.shift < shortest, kBackboneOp,
+            "shift = " << c.shift << " must be in [0, " << shortest << ") (the frame's shorter side)");
   check_positive("channels", c.channels);
   check_positive("codes", c.codes);
   check_positive("code_dim", c.code_dim);
@@ -441,8 +441,9 @@ void check_transformer(const BackboneConfig& c) {
   check_positive("mlp_ratio", c.mlp_ratio);
   GCQ_CHECK(c.width % c.heads == 0, kBackboneOp,
             c.name << ": width = " << c.width << " must be divisible by heads = " << c.heads);
-  GCQ_CHECK(c.image % c.patch == 0, kBackboneOp,
-            c.name << ": patch = " << c.patch << " must divide image = " << c.image);
+  GCQ_CHECK(c.frame_height() % c.patch == 0 && c.frame_width() % c.patch == 0, kBackboneOp,
+            c.name << ": patch = " << c.patch << " must divide the frame's height and width (" << c.frame_height() << " x "
+                   << c.frame_width() << ")");
 }
 
 void check_conv(const BackboneConfig& c) {
@@ -467,8 +468,11 @@ void check_vit(const BackboneConfig& c) { check_transformer(c); }
 void check_resnet(const BackboneConfig& c) {
   check_conv(c);
   check_positive("stages", c.stages);
-  GCQ_CHECK(c.stages < 31 && c.image % (int64_t(1) << c.stages) == 0, kBackboneOp,
-            "resnet: image = " << c.image << " must be divisible by 2^stages (stages = " << c.stages << ")");
+  GCQ_CHECK(c.stages < 31 && c.frame_height() % (int64_t(1) << c.stages) == 0 &&
+                c.frame_width() % (int64_t(1) << c.stages) == 0,
+            kBackboneOp,
+            "resnet: the frame's height and width (" << c.frame_height() << " x " << c.frame_width()
+                                                     << ") must be divisible by 2^stages (stages = " << c.stages << ")");
 }
 
 void check_hybrid(const BackboneConfig& c) {
@@ -511,8 +515,10 @@ void check_backbone_config(const BackboneConfig& config) {
 torch::Tensor EncoderImpl::forward(const torch::Tensor& x) {
   const auto& c = config_;
   const std::string op = "gcq::" + c.name + " encoder";
-  GCQ_CHECK(x.defined() && x.dim() == 4 && x.size(1) == c.channels && x.size(2) == c.image && x.size(3) == c.image,
-            op, "expected frames (N, " << c.channels << ", " << c.image << ", " << c.image << "), got " << sizes_or_undefined(x));
+  GCQ_CHECK(x.defined() && x.dim() == 4 && x.size(1) == c.channels && x.size(2) == c.frame_height() &&
+                x.size(3) == c.frame_width(),
+            op, "expected frames (N, " << c.channels << ", " << c.frame_height() << ", " << c.frame_width() << "), got "
+                                       << sizes_or_undefined(x));
   GCQ_CHECK(x.is_floating_point(), op, "expected floating-point frames in [0, 1], got " << dtype_str(x.scalar_type()));
   return encode(c.shift ? x.roll({c.shift, c.shift}, {2, 3}) : x);
 }

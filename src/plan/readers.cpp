@@ -65,9 +65,9 @@ torch::Tensor sequence_codes(GcqWorldModel& model, const torch::Tensor& frames, 
                              const torch::Tensor& goal, bool joint) {
   const auto& c = model->encoder()->config();
   const char* op = "gcq::sequence_codes";
-  GCQ_CHECK(frames.dim() == 4 && frames.size(0) >= 1 && frames.size(1) == c.image && frames.size(2) == c.image &&
-                frames.size(3) == c.channels,
-            op, "expected observations (L, " << c.image << ", " << c.image << ", " << c.channels << "), got "
+  GCQ_CHECK(frames.dim() == 4 && frames.size(0) >= 1 && frames.size(1) == c.frame_height() &&
+                frames.size(2) == c.frame_width() && frames.size(3) == c.channels,
+            op, "expected observations (L, " << c.frame_height() << ", " << c.frame_width() << ", " << c.channels << "), got "
                                              << shape_str(frames.sizes()));
   GCQ_CHECK(goal.sizes() == frames[0].sizes(), op,
             "expected a goal observation " << shape_str(frames[0].sizes()) << ", got " << shape_str(goal.sizes()));

@@ -32,7 +32,10 @@ class Dataset {
  public:
   virtual ~Dataset() = default;
   virtual std::string name() const = 0;
-  virtual int64_t image() const = 0;  // H = W
+  virtual int64_t image() const = 0;  // frame height H, pixels
+  // Frame width W: H for the square-frame datasets; photo, episodes and image folders may
+  // have others (data.image_width).
+  virtual int64_t image_width() const { return image(); }
   virtual int64_t channels() const = 0;
   // Single images (fashion_mnist, cifar10, image_folder): episodes of one frame whatever
   // heldout() is asked, one action (the stay); evaluation scores reconstruction alone.

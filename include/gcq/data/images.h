@@ -50,15 +50,17 @@ ImageSet load_cifar10(const std::string& dir, bool test, int64_t limit = 0);
 // An image folder: class folders of PNG/JPEG images (ImageNet style), optionally under
 // train/ and val/ (or test/) split folders; images directly in the folder are one class
 // named after it. Without split folders every tenth image of a class (in name order) is a
-// test image. Each image's central square is resized to side x side.
+// test image. Each image is fit to side x side (width pixels wide when width > 0), as
+// fit_images does.
 struct ImageFolder {
   ImageSet train, test;
 };
-ImageFolder load_image_folder(const std::string& dir, int64_t side, int64_t limit = 0);
+ImageFolder load_image_folder(const std::string& dir, int64_t side, int64_t limit = 0, int64_t width = 0);
 
-// Images (N, H, W, C) uint8, C in {1, 3, 4}: their central squares resized to side x side
-// (area average when shrinking, bilinear when growing), as RGB: (N, side, side, 3).
-torch::Tensor fit_images(const torch::Tensor& images, int64_t side);
+// Images (N, H, W, C) uint8, C in {1, 3, 4}: the largest central crop of the target's shape
+// (a square for side x side) resized to height x width (area average when shrinking,
+// bilinear when growing), as RGB: (N, height, width, 3). width 0: height (square).
+torch::Tensor fit_images(const torch::Tensor& images, int64_t height, int64_t width = 0);
 
 std::unique_ptr<Dataset> make_fashion_mnist_data(const RunConfig& config);
 std::unique_ptr<Dataset> make_cifar10_data(const RunConfig& config);

@@ -14,7 +14,8 @@ struct DataOptions {
   std::string name = "maze";  // the dataset (data/dataset.h's registry)
   std::string dir;
   int64_t cells = 7;
-  int64_t image = 32;
+  int64_t image = 32;        // frame height H in pixels (and width, for square frames)
+  int64_t image_width = 0;   // frame width W in pixels; 0: W = H
   double loops = 0.0;
   int64_t mazes = 200;
   int64_t episodes_per_maze = 8;
@@ -35,6 +36,9 @@ struct DataOptions {
   std::string file;     // shapes: 3dshapes.h5 (empty: the renderer); mpi3d: the .npz
   std::string factors;  // mpi3d: "a,b,c,d,e,f,g", a layout other than the published ones
 
+  int64_t frame_height() const { return image; }
+  int64_t frame_width() const { return image_width > 0 ? image_width : image; }
+
   // datasets: the registered names (data/dataset.h), passed in by the schema.
   template <class V>
   void visit(V& v, const std::vector<std::string>& datasets = {"maze"}) {
@@ -44,7 +48,16 @@ struct DataOptions {
       "fashion_mnist: the folder of its four .gz files (empty: Debian's dataset-fashion-mnist)",
       text("a folder path"));
     v(cells, "cells", "maze: size in cells", int_in(3, 64));
-    v(image, "image", "frame side in pixels", int_in(8, 512));
+    v(image, "image", "frame height in pixels (and width, unless data.image_width is set)", int_in(8, 512));
+    v(image_width, "image_width",
+      "frame width in pixels, for non-square frames (photo, episodes, image_folder; the paper's GSV views are "
+      "80 wide, 40 high); 0: data.image (square)",
+      [](const Json& j) -> std::string {
+        const std::string want = "0 (square) or an integer in [8, 512]";
+        if (!j.is_number_integer()) return want;
+        const auto w = j.get<int64_t>();
+        return w == 0 || (w >= 8 && w <= 512) ? "" : want;
+      });
     v(loops, "loops", "maze: fraction of extra inner walls removed (0 = perfect maze)", number_in(0, 1));
     v(mazes, "mazes", "maze: training mazes (seeds 0 ..)", int_in(1, 1000));
     v(episodes_per_maze, "episodes_per_maze", "maze: random-walk episodes per training maze", int_in(1, 100000));

@@ -1,7 +1,7 @@
 // The photo world: street-view-like navigation on real photographs (the paper's GSV
 // setting). A photograph's central square is a world; the agent stands on a lattice of
-// positions x positions over it, faces one of H headings, and sees a square crop around
-// its position rotated to its heading (a partial view). Actions move it north, south, east
+// positions x positions over it, faces one of H headings, and sees a crop around its
+// position rotated to its heading (a partial view). Actions move it north, south, east
 // or west on the lattice (allocentric; the border blocks a move, which then is a stay) or
 // turn it left or right by 360/H degrees. A full turn returns exactly the same view.
 //
@@ -37,14 +37,18 @@ inline bool operator!=(const Pose& a, const Pose& b) { return !(a == b); }
 
 // Where views are taken. Position (r, c) is centred at pixel (margin + c spacing,
 // margin + r spacing) of the world square; the margin keeps a view of any heading inside it.
+// A view is image x image_width pixels (H x W; the paper's GSV views are 40 x 80) and sees
+// view x view * W / H world pixels, on one scale along both axes.
 struct PhotoGeometry {
-  int64_t image = 32;      // data.image: the view's side in pixels (what the agent sees)
-  int64_t view = 48;       // data.view: the side of the square it sees, in world pixels
+  int64_t image = 32;        // data.image: the view's height H in pixels (what the agent sees)
+  int64_t image_width = 32;  // data.image_width (or data.image): the view's width W
+  int64_t view = 48;         // data.view: the height of what it sees, in world pixels
   int64_t world = 128;     // data.world: the photo's square, in pixels
   int64_t positions = 8;   // data.positions: lattice side
   int64_t headings = 16;   // data.headings: H
   double margin = 0.0, spacing = 0.0;
   int64_t poses() const { return positions * positions * headings; }
+  int64_t view_pixels() const { return image * image_width; }
   int64_t pose_index(const Pose& p) const { return (p.row * positions + p.col) * headings + p.heading; }
   Pose pose(int64_t index) const;
   bool contains(const Pose& p) const;
@@ -74,16 +78,16 @@ class PhotoWorld {
   const std::string& name() const { return name_; }
   const torch::Tensor& square() const { return square_; }
 
-  torch::Tensor render(const Pose& pose) const;  // uint8 (image, image, 3)
+  torch::Tensor render(const Pose& pose) const;  // uint8 (image, image_width, 3)
   void render_into(uint8_t* dst, const Pose& pose) const;
   // Whether `action` leaves the pose (turns and stay always can; a move off the lattice not).
   bool open(const Pose& pose, int action) const;
   Pose move(const Pose& pose, int action) const;  // `pose` itself when blocked
   int64_t distance(const Pose& a, const Pose& b) const;  // the fewest actions
-  // Every pose's view, float32 (poses, image * image * 3) in [0, 1], by pose_index; made on
+  // Every pose's view, float32 (poses, image * image_width * 3) in [0, 1], by pose_index; made on
   // first use.
   const torch::Tensor& views() const;
-  // The pose whose view is nearest `frame` (image, image, 3), uint8 or float in [0, 1], and
+  // The pose whose view is nearest `frame` (image, image_width, 3), uint8 or float in [0, 1], and
   // the root mean squared difference to it.
   std::pair<Pose, double> nearest(const torch::Tensor& frame) const;
 

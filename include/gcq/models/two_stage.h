@@ -2,7 +2,7 @@
 // tokenizer (models/tokenizer.h, VQ-VAE by default), then a dynamics model trained on its
 // frozen codes that predicts the next frame's codes, fed back in rollouts (autoregressive).
 // - vq-unet: a UNet maps the current frame's code grid (the tokenizer's quantized latents,
-//   M = g x g vectors laid on a g x g grid) and the action to the next frame's latent grid:
+//   M = h x w vectors laid on the frame's h x w patch grid) and the action to the next frame's latent grid:
 //   the current grid plus a predicted change (zero at initialisation). Each cell's logits over
 //   the K codes are minus its squared distances to them (scaled by a learned factor), so the
 //   nearest code is the prediction. The action is embedded and injected as in LAPO: tiled over
@@ -36,14 +36,16 @@ class DynamicsImpl : public torch::nn::Module {
 
 class LatentUNetImpl : public DynamicsImpl {
  public:
-  // The tokenizer's quantizer decodes codes to the grid's D channels; K codes, A actions.
-  LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t modules, int64_t actions, int64_t channels, int64_t action_dim);
+  // The tokenizer's quantizer decodes codes to the grid's D channels; K codes, A actions; the
+  // frame's M = rows x cols codes in row-major order.
+  LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t rows, int64_t cols, int64_t actions, int64_t channels,
+                 int64_t action_dim);
   torch::Tensor forward(const torch::Tensor& codes, const torch::Tensor& actions) override;
   int64_t context() const override { return 1; }
 
  private:
   std::shared_ptr<Quantizer> quantizer_;  // not registered here: the tokenizer owns it
-  int64_t grid_, K_;
+  int64_t rows_, cols_, K_;
   torch::nn::Embedding action_{nullptr};
   torch::nn::Conv2d in_{nullptr}, enc_{nullptr}, down_{nullptr}, mid_{nullptr}, up_{nullptr}, out_{nullptr};
   torch::nn::GroupNorm n1_{nullptr}, n2_{nullptr}, n3_{nullptr}, n4_{nullptr};

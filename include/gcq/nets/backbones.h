@@ -6,7 +6,8 @@
 // Transformer backbones with M >= P codes (P patches) are patch-aligned: the first P codes
 // are the patch tokens' own, the others are spatial codes read out of (and written back to)
 // per-patch maps; with M < P all codes are learned queries.
-// Left out: per-code-group factorisation, non-square images, dropout.
+// Frames may be non-square (H x W, each divisible by the patch or 2^stages).
+// Left out: per-code-group factorisation, dropout.
 #pragma once
 #include <torch/torch.h>
 
@@ -18,7 +19,10 @@ namespace gcq {
 // Sizes of a backbone. One struct for all three; each backbone reads what it needs.
 struct BackboneConfig {
   std::string name = "vit";  // one of backbone_names()
-  int64_t image = 32;        // H = W, pixels
+  int64_t image = 32;        // frame height H, pixels
+  int64_t image_width = 0;   // frame width W, pixels; 0: W = H
+  int64_t frame_height() const { return image; }
+  int64_t frame_width() const { return image_width > 0 ? image_width : image; }
   int64_t channels = 3;      // C
   int64_t codes = 16;        // M codes per frame
   int64_t code_dim = 64;     // D neurons per code
@@ -45,13 +49,13 @@ struct BackboneConfig {
   int64_t shift = 0;
   // Convolutions ("resnet", "hybrid").
   int64_t base_channels = 32;  // channels of the first stage; stage s has base * 2^s
-  int64_t stages = 3;          // resnet: stride-2 stages (feature map image / 2^stages)
+  int64_t stages = 3;          // resnet: stride-2 stages (feature map H / 2^stages x W / 2^stages)
   int64_t res_blocks = 1;      // residual blocks per stage (the first one resamples)
 };
 
 // Registered backbones, the default first: {"vit", "resnet", "hybrid"}.
 const std::vector<std::string>& backbone_names();
-// Throws gcq::Error naming the offending option ("[gcq::backbone] patch = 5 must divide image = 32").
+// Throws gcq::Error naming the offending option ("[gcq::backbone] patch = 5 must divide the frame's height 32").
 void check_backbone_config(const BackboneConfig& config);
 
 // Base of every encoder. forward validates the input and calls the backbone's encode.
