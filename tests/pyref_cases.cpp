@@ -5,6 +5,7 @@
 #include <iostream>
 
 #include "pyref_case.h"
+#include "test_util.h"
 
 namespace {
 
@@ -29,7 +30,24 @@ const Case kCases[] = {
     {"vit-plain", R"({"data": {"mazes": 4}, "cann": {"n": 8}, "train": {"frame_tie": 0},
        "model": {"width": 32, "depth": 1, "heads": 2, "patch": 8, "static_modules": 16, "moving_modules": 4,
                  "latent_norm": false, "patch_shift": 0}})", 4, 4, 0},
+    // Non-square frames: photo-world views twice as wide as high (@photos: generated photographs).
+    {"vit-wide", R"({"data": {"name": "photo", "images": "@photos", "heldout_worlds": 1, "episodes_per_world": 4,
+                     "steps": 8, "positions": 4, "view": 12, "world": 64, "image": 16, "image_width": 32},
+       "cann": {"n": 8}, "model": {"width": 32, "depth": 1, "heads": 2, "patch": 8, "static_modules": 12,
+                                    "moving_modules": 4}})", 4, 4, 2},
+    {"resnet-wide", R"({"data": {"name": "photo", "images": "@photos", "heldout_worlds": 1, "episodes_per_world": 4,
+                        "steps": 8, "positions": 4, "view": 12, "world": 64, "image": 16, "image_width": 32},
+       "cann": {"n": 8}, "model": {"backbone": "resnet", "base_channels": 8, "stages": 2, "static_modules": 12,
+                                    "moving_modules": 4}})", 4, 4, 0},
 };
+
+// The case's overrides, "@photos" replaced by a folder of generated photographs.
+nlohmann::json overrides_of(const Case& c) {
+  std::string text = c.overrides;
+  const std::string mark = "@photos";
+  if (const auto at = text.find(mark); at != std::string::npos) text.replace(at, mark.size(), gcq::test::photo_folder(3));
+  return nlohmann::json::parse(text);
+}
 
 }  // namespace
 
@@ -45,7 +63,7 @@ int main(int argc, char** argv) {
       bool wanted = argc == 2;
       for (int i = 2; i < argc; ++i) wanted = wanted || std::string(argv[i]) == c.name;
       if (!wanted) continue;
-      gcq::test::write_pyref_case(nlohmann::json::parse(c.overrides), dir + "/" + c.name, 2, c.batch, c.clip, c.context);
+      gcq::test::write_pyref_case(overrides_of(c), dir + "/" + c.name, 2, c.batch, c.clip, c.context);
       std::cout << dir << "/" << c.name << "\n";
     }
   } catch (const std::exception& e) {

@@ -184,7 +184,7 @@ TEST(Dataset, NonSquareFramesOnlyWhereTheDatasetHasThem) {
   EXPECT_NE(error_of([&] { schema().merge(cfg, {{"data", {{"image_width", 7}}}}, "test"); })
                 .find("0 (square) or an integer in [8, 512]"),
             std::string::npos);
-  // An episode folder of 64 x 32 frames read as square frames, and the other way round.
+  // An episode folder of 64 x 32 frames read as square frames.
   const auto dir = gcq::test::temp_dir("episode_folder_width");
   make_dataset(run_config(small_photo_config(4, 5, 64)))->save(dir);
   cfg = schema().defaults();
@@ -210,7 +210,7 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
   cases.push_back({"shapes", "shapes (3dshapes.h5)", small_shapes_file_config()});
   // Non-square frames (twice as wide as high, as the paper's 80 x 40 views): the photo
   // world, an episode folder it wrote, and an image folder.
-  cases.push_back({"photo", "photo (32 x 16 views)", {run_config(small_photo_config(3, 6, 64)), 6, 6}});
+  cases.push_back({"photo", "photo (64 x 32 views)", {run_config(small_photo_config(3, 6, 64)), 6, 6}});
   {
     const auto dir = gcq::test::temp_dir("episode_folder_wide");
     make_dataset(run_config(small_photo_config(16, 9, 64)))->save(dir);

@@ -178,8 +178,9 @@ TEST(FirstUse, TwoStageBaselinesTrainAndEvaluateThroughTheCommands) {
 }
 
 // The photo world through the commands: a preview of the default photographs (Debian's
-// wallpapers, installed by setup), then on generated photographs: train, eval (with the full
-// turn), plan; and its episodes written as a folder that trains as data.name episodes.
+// wallpapers, installed by setup), then on generated photographs with views twice as wide as
+// high (as the paper's 80 x 40): train, eval (with the full turn), plan; and its episodes
+// written as a folder that trains as data.name episodes.
 TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
   const auto dir = temp_dir("photo_cli");
   auto r = gcq_cli("preview --data.name photo --out " + dir + "/default.png --episodes 2 --frames 4");
@@ -187,7 +188,11 @@ TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
   EXPECT_EQ(load_png(dir + "/default.png").size(0), 2 * 128 + 3 * 2);
   const auto cfg = write_tiny_config(dir);
   const std::string photo = " --data.name photo --data.images " + test::photo_folder(3) +
-                            " --data.heldout_worlds 1 --data.view 24 --data.world 64 --data.positions 4 --data.headings 4";
+                            " --data.heldout_worlds 1 --data.view 24 --data.world 64 --data.positions 4 --data.headings 4"
+                            " --data.image_width 32";
+  r = gcq_cli("data inspect" + photo + " --data.image 16 --data.episodes_per_world 1");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("frames: 32x16 px"), std::string::npos) << r.out;
   r = gcq_cli("train --config " + cfg + " --run " + dir + "/run" + photo + " --data.episodes_per_world 4");
   ASSERT_EQ(r.code, 0) << r.out;
   r = gcq_cli("eval --run " + dir + "/run --eval.fd false --eval.episodes 4 --eval.horizon 8");
@@ -200,7 +205,7 @@ TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
   ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_NE(r.out.find("(3 worlds, 7 actions, 2 action groups)"), std::string::npos) << r.out;
   r = gcq_cli("train --config " + cfg + " --run " + dir + "/own --data.name episodes --data.dir " + dir +
-              "/folder --data.heldout_worlds 1");
+              "/folder --data.heldout_worlds 1 --data.image_width 32");
   ASSERT_EQ(r.code, 0) << r.out;
   // The folder's episodes are 10 frames long: the evaluation must fit in them.
   r = gcq_cli("eval --run " + dir + "/own --eval.fd false --eval.context 3 --eval.horizon 4");

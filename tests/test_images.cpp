@@ -160,6 +160,26 @@ TEST(Images, FitImagesMatchesSlowReferences) {
       for (int64_t c = 0; c < 3; ++c) EXPECT_NEAR(grown[0][y][x][c].item<int>(), v, 0.5 + 1e-4) << y << "," << x;
     }
   EXPECT_TRUE(torch::equal(fit_images(img.narrow(2, 2, 12), 12), img.narrow(2, 2, 12)));  // square, same side
+  // Non-square targets: the largest central crop of their shape. 6 x 4 from 12 x 16: the
+  // central 12 x 8 (columns 4..11), 2 x 2 blocks; 3 x 8 from 12 x 16: the central 6 x 16
+  // (rows 3..8, all the width), 2 x 2 blocks.
+  struct Fit {
+    int64_t height, width, row0, col0;
+  };
+  for (const Fit f : {Fit{6, 4, 0, 4}, Fit{3, 8, 3, 0}}) {
+    const auto fit = fit_images(img, f.height, f.width);
+    ASSERT_EQ(fit.sizes(), torch::IntArrayRef({2, f.height, f.width, 3}));
+    for (int64_t n = 0; n < 2; ++n)
+      for (int64_t y = 0; y < f.height; ++y)
+        for (int64_t x = 0; x < f.width; ++x)
+          for (int64_t c = 0; c < 3; ++c) {
+            double sum = 0;
+            for (int dy = 0; dy < 2; ++dy)
+              for (int dx = 0; dx < 2; ++dx) sum += a[n][f.row0 + 2 * y + dy][f.col0 + 2 * x + dx][c];
+            EXPECT_NEAR(fit[n][y][x][c].item<int>(), sum / 4, 0.5 + 1e-9) << f.height << "x" << f.width;
+          }
+  }
+  EXPECT_TRUE(torch::equal(fit_images(img, 12, 16), img));  // the image's own shape
   EXPECT_NE(error_of([&] { fit_images(torch::zeros({2, 4, 4, 2}, torch::kUInt8), 4); }).find("C in {1, 3, 4}"),
             std::string::npos);
 }
