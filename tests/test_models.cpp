@@ -325,6 +325,48 @@ TEST(TwoStage, ReusesATokenizerLearnsFromIntendedActionsAndRefusesMismatchedStag
 // of its own window alone (the last `context` frames up to f), one call per frame. Within the
 // window this checks the block-causal mask (later frames change nothing); beyond it, the
 // windows of their own.
+// The dynamics loss with baseline.change_weight w: per code, -log softmax of its next code,
+// weighted w where the next code differs from the current one and 1 where it stays; the
+// weighted mean, against a loop over the codes. w = 1 is plain cross-entropy.
+TEST(TwoStage, TheDynamicsLossWeighsChangedCodes) {
+  for (const std::string kind : {"vq-unet", "vq-transformer"}) {
+    SCOPED_TRACE(kind);
+    Json cfg = two_stage_config(kind, 8, 4, 3);
+    schema().merge(cfg, {{"baseline", {{"change_weight", 5.0}}}}, "test");
+    torch::manual_seed(2);
+    TwoStageWorld world(kind, run_config(cfg));
+    Json plain_cfg = cfg;
+    plain_cfg["baseline"]["change_weight"] = 1.0;
+    torch::manual_seed(2);
+    TwoStageWorld plain(kind, run_config(plain_cfg));
+    for (const auto& p : world.module().named_parameters())  // the same weights, the weight apart
+      ASSERT_TRUE(torch::equal(p.value(), plain.module().named_parameters()[p.key()])) << p.key();
+    const int64_t B = 2, T = 4, M = 16;  // 16 x 16 frames, model.patch 4: a code a patch
+    // Codes of a clip whose frames repeat some codes (stays) and change others.
+    auto codes = torch::randint(32, {B, 1, M}, torch::kInt64).repeat({1, T, 1});
+    codes.select(2, 1).copy_(torch::randint(32, {B, T}, torch::kInt64));
+    const auto actions = torch::randint(5, {B, T - 1}, torch::kInt64);
+    torch::NoGradGuard no_grad;
+    const double weighted = world.dynamics_loss(codes, actions).item<double>();
+    const auto logits = world.dynamics().forward(codes.narrow(1, 0, T - 1), actions).log_softmax(-1);  // (B, T-1, M, K)
+    double sum = 0, weights = 0, ce = 0;
+    int64_t changed = 0;
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t t = 0; t + 1 < T; ++t)
+        for (int64_t m = 0; m < M; ++m) {
+          const int64_t next = codes[b][t + 1][m].item<int64_t>();
+          const double w = next != codes[b][t][m].item<int64_t>() ? 5.0 : 1.0;
+          const double nll = -logits[b][t][m][next].item<double>();
+          sum += w * nll, weights += w, ce += nll;
+          changed += w > 1;
+        }
+    EXPECT_GT(changed, 0);
+    EXPECT_LT(changed, B * (T - 1) * M);
+    EXPECT_NEAR(weighted, sum / weights, 1e-5 * std::abs(sum / weights));
+    EXPECT_NEAR(plain.dynamics_loss(codes, actions).item<double>(), ce / (B * (T - 1) * M), 1e-5 * ce);
+  }
+}
+
 TEST(TwoStage, TransformerLogitsEqualOneWindowPerFrame) {
   torch::manual_seed(3);
   const int64_t K = 11, M = 4, A = 5, C = 3, B = 2, T = 7;

@@ -153,7 +153,7 @@ torch::Tensor CodeTransformerImpl::forward(const torch::Tensor& codes, const tor
 }
 
 TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
-    : kind_(kind), intended_(rc.baseline.actions == "intended") {
+    : kind_(kind), intended_(rc.baseline.actions == "intended"), change_weight_(rc.baseline.change_weight) {
   const char* op = "gcq::TwoStageWorld";
   const auto data = make_dataset(rc);
   auto backbone = backbone_config(rc);
@@ -226,7 +226,13 @@ double TwoStageWorld::bits_per_clip(int64_t frames) {
 torch::Tensor TwoStageWorld::dynamics_loss(const torch::Tensor& codes, const torch::Tensor& actions) {
   const int64_t T = codes.size(1);
   auto logits = dynamics_->forward(codes.narrow(1, 0, T - 1), actions);  // (B, T-1, M, K)
-  return torch::nn::functional::cross_entropy(logits.reshape({-1, logits.size(-1)}), codes.narrow(1, 1, T - 1).reshape({-1}));
+  const auto next = codes.narrow(1, 1, T - 1).reshape({-1});
+  if (change_weight_ == 1.0) return torch::nn::functional::cross_entropy(logits.reshape({-1, logits.size(-1)}), next);
+  namespace F = torch::nn::functional;
+  const auto each = F::cross_entropy(logits.reshape({-1, logits.size(-1)}), next, F::CrossEntropyFuncOptions().reduction(torch::kNone));
+  const auto changed = next.ne(codes.narrow(1, 0, T - 1).reshape({-1})).to(each.dtype());
+  const auto w = 1 + (change_weight_ - 1) * changed;
+  return (each * w).sum() / w.sum();
 }
 
 }  // namespace gcq

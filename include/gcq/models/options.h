@@ -99,13 +99,14 @@ struct BaselineOptions {
   int64_t depth = 2;
   int64_t heads = 4;
   int64_t context = 8;
+  double change_weight = 1.0;
 
   template <class V>
   void visit(V& v) {
     v(quantizer, "quantizer", "the tokenizer's quantizer: vq or fsq (their options: vq.*, fsq.*)", one_of({"vq", "fsq"}));
     v(codes, "codes",
-      "codes per frame M (a square number: vq-unet lays them on a grid); 0: one per patch of the backbone "
-      "((data.image / model.patch)^2; resnet: its final feature map)",
+      "codes per frame M; 0: one per patch of the backbone (H / model.patch x W / model.patch; resnet: its final "
+      "feature map), which vq-unet lays on the patch grid; another count must be a square number for vq-unet",
       int_in(0, 4096));
     v(tokenizer_steps, "tokenizer_steps",
       "the first this many of train.steps train the tokenizer (stage one); the rest train the dynamics model on its "
@@ -125,6 +126,10 @@ struct BaselineOptions {
     v(depth, "depth", "vq-transformer: blocks", int_in(1, 64));
     v(heads, "heads", "vq-transformer: attention heads", int_in(1, 64));
     v(context, "context", "vq-transformer: frames of history it attends to (older ones are dropped)", int_in(1, 4096));
+    v(change_weight, "change_weight",
+      "stage two: the weight of a code that changes from one frame to the next in the dynamics loss, against 1 for a "
+      "code that stays (as train.change_weight weighs GCQ's changed pixels); 1: plain cross-entropy",
+      number_in(1, 1e6));
   }
 };
 

@@ -89,12 +89,14 @@ class TwoStageWorld : public WorldModel {
   Tokenizer tokenizer() const { return tokenizer_; }
   DynamicsImpl& dynamics() { return *dynamics_; }
   // Stage two's loss on codes (B, T, M) and actions (B, T-1): cross-entropy of each next
-  // frame's codes, teacher-forced.
+  // frame's codes, teacher-forced; a code that differs from the frame before weighs
+  // baseline.change_weight, one that stays 1 (the weighted mean).
   torch::Tensor dynamics_loss(const torch::Tensor& codes, const torch::Tensor& actions);
 
  private:
   std::string kind_;
   bool intended_;
+  double change_weight_ = 1.0;
   int64_t modules_ = 0;
   std::shared_ptr<torch::nn::Module> net_;
   Tokenizer tokenizer_{nullptr};
