@@ -367,6 +367,24 @@ TEST(TwoStage, TheDynamicsLossWeighsChangedCodes) {
   }
 }
 
+// baseline.codes other than one a patch: any count for the Transformer, a square one for the
+// UNet's grid (else an error naming the option).
+TEST(TwoStage, CodeCountsOtherThanOneAPatch) {
+  for (const std::string kind : {"vq-unet", "vq-transformer"}) {
+    Json cfg = two_stage_config(kind, 8, 4, 3);
+    schema().merge(cfg, {{"baseline", {{"codes", 10}}}}, "test");
+    if (kind == "vq-transformer") {
+      EXPECT_NO_THROW(TwoStageWorld(kind, run_config(cfg)));
+      continue;
+    }
+    EXPECT_NE(error_of([&] { TwoStageWorld(kind, run_config(cfg)); })
+                  .find("baseline.codes = 10 codes a frame, not one a patch, must make a square grid"),
+              std::string::npos);
+    cfg["baseline"]["codes"] = 9;
+    EXPECT_NO_THROW(TwoStageWorld(kind, run_config(cfg)));
+  }
+}
+
 TEST(TwoStage, TransformerLogitsEqualOneWindowPerFrame) {
   torch::manual_seed(3);
   const int64_t K = 11, M = 4, A = 5, C = 3, B = 2, T = 7;

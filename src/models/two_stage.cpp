@@ -164,7 +164,7 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
   int64_t rows = backbone.frame_height() / down, cols = backbone.frame_width() / down;
   backbone.codes = rc.baseline.codes > 0 ? rc.baseline.codes : std::max<int64_t>(1, rows * cols);
   const int64_t M = backbone.codes, A = static_cast<int64_t>(data->action_names().size());
-  if (M != rows * cols) rows = cols = square_side(M, op);
+  if (kind == "vq-unet" && M != rows * cols) rows = cols = square_side(M, op);
   modules_ = M;
   auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);  // vq or fsq: no actions
   net_ = std::make_shared<torch::nn::Module>();
