@@ -92,7 +92,7 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   decoder_ = register_module("decoder", make_decoder(backbone));
   // The patch grid (rows x cols) of the transformer backbones' spatial codes.
   const int64_t P = encoder_->spatial_patches();
-  const int64_t rows = P > 0 ? backbone.frame_height() / backbone.patch : 0, cols = P > 0 ? P / std::max<int64_t>(rows, 1) : 0;
+  const int64_t rows = backbone.frame_height() / backbone.patch, cols = backbone.frame_width() / backbone.patch;
   const bool placed = backbone.spatial == "placed" && P > 0;
   // Placed codes are translation-equivariant by construction; a per-neuron normalisation
   // would break that (each neuron its own scale), so LatentNorm covers the other codes only.

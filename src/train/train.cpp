@@ -58,7 +58,7 @@ struct RunState {
 // passes a signal to every rank, not at once; all stop after the same step).
 struct StepAgreement {
   double loss = 0;
-  int signal = 0;
+  int signal = 0;  // data-parallel only: any rank's, as of the exchange
   // The signal to stop for after this step's update: one process reads its own then.
   int stop_after_update() const { return dist::active() ? signal : stop_signal(); }
 };
@@ -68,7 +68,7 @@ struct StepAgreement {
 // went bad alone. The failpoint train.nan_loss makes one.
 StepAgreement agree_on_step(torch::Tensor& loss, int64_t step, const RunState& run, const TrainOptions& tr) {
   if (failpoint("train.nan_loss") == step) loss = loss * std::nan("");
-  StepAgreement agreed{loss.item<double>(), stop_signal()};
+  StepAgreement agreed{loss.item<double>(), dist::active() ? stop_signal() : 0};
   if (dist::active()) {
     auto both = torch::tensor({agreed.loss, static_cast<double>(agreed.signal)}, torch::kFloat64);
     dist::all_reduce_sum({both});
