@@ -182,7 +182,7 @@ int main(int argc, char** argv) {
   bool quick = false, only_small = false, only_large = false;
   int threads = 2, reps = 7;
   Shape custom{0, 0, 0, 0, 0};
-  std::vector<std::string> methods = {"expanded", "expanded-glibc", "dense", "separable", "rolled-dense", "rolled-separable", "gather", "auto"};
+  std::vector<std::string> methods = {"expanded", "expanded-glibc", "dense", "separable", "fft", "rolled-dense", "rolled-separable", "rolled-fft", "gather", "auto"};
   const char* usage =
       "usage: bench_quantizer [--quick | --small | --large | --shape B,T,M,G,N] [--methods m1,m2,...] [--reps R] "
       "[--threads N]\n";

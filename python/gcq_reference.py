@@ -111,7 +111,8 @@ class Transformer(nn.Module):
 class CodeReadout(nn.Module):
     """Tokens (N, P, W) -> codes (N, M, D). M >= P: code p is patch p's token; the M - P others are
     spatial read-outs ('placed': a softmax heat map over patches times a fixed placement (P, D);
-    'learned': per-patch scores through (M - P, P, D)). M < P: M learned queries attend with the patches."""
+    'learned': per-patch scores through (M - P, P, D); 'global': M - P learned queries attend with the
+    patches). M < P: M learned queries attend with the patches."""
 
     def __init__(self, tokens, c):
         super().__init__()
@@ -119,10 +120,11 @@ class CodeReadout(nn.Module):
         self.aligned = M >= tokens
         self.placed = c["spatial"] == "placed"
         self.extra = M - tokens if self.aligned else M
+        self.queried = not self.aligned or (c["spatial"] == "global" and self.extra > 0)
         self.pos = nn.Parameter(torch.zeros(1, tokens, W))
-        if not self.aligned:
-            self.queries = nn.Parameter(torch.zeros(1, M, W))
-        if self.aligned and self.extra > 0:
+        if self.queried:
+            self.queries = nn.Parameter(torch.zeros(1, self.extra, W))
+        if self.aligned and self.extra > 0 and not self.queried:
             self.spot = nn.Linear(W, self.extra)
             if self.placed:
                 self.register_buffer("placement", torch.zeros(tokens, D))
@@ -136,6 +138,8 @@ class CodeReadout(nn.Module):
         if not self.aligned:
             x = self.transformer(torch.cat([tokens + self.pos, self.queries.expand(N, -1, -1)], 1))
             return self.head(x[:, P:])
+        if self.queried:  # patch codes and global codes from one pass
+            return self.head(self.transformer(torch.cat([tokens + self.pos, self.queries.expand(N, -1, -1)], 1)))
         x = self.transformer(tokens + self.pos)  # (N, P, W)
         codes = self.head(x)  # (N, P, D)
         if self.extra == 0:
@@ -150,7 +154,8 @@ class CodeReadout(nn.Module):
 
 class CodeWriteIn(nn.Module):
     """Codes (N, M, D) -> patch tokens (N, P, W), the mirror of CodeReadout ('placed': each patch reads
-    the spatial codes at its site's 3 x 3 window, given by the int64 buffer window (P * 9,))."""
+    the spatial codes at its site's 3 x 3 window, given by the int64 buffer window (P * 9,); 'global':
+    each spatial code is one more token)."""
 
     def __init__(self, tokens, c):
         super().__init__()
@@ -159,14 +164,15 @@ class CodeWriteIn(nn.Module):
         self.placed = c["spatial"] == "placed"
         self.patches = tokens
         self.extra = M - tokens if self.aligned else 0
+        self.tokened = self.extra > 0 and c["spatial"] == "global"
         self.add_module("in", nn.Linear(D, W))
-        self.code_pos = nn.Parameter(torch.zeros(1, tokens if self.aligned else M, W))
+        self.code_pos = nn.Parameter(torch.zeros(1, tokens if self.aligned and not self.tokened else M, W))
         if not self.aligned:
             self.queries = nn.Parameter(torch.zeros(1, tokens, W))
         if self.extra > 0 and self.placed:
             self.register_buffer("window", torch.zeros(tokens * 9, dtype=torch.int64))
             self.place = nn.Linear(self.extra * 9, W)
-        elif self.extra > 0:
+        elif self.extra > 0 and not self.tokened:
             self.to_map = nn.Parameter(torch.zeros(self.extra, D, tokens))
             self.place = nn.Linear(self.extra, W)
         self.transformer = Transformer(c)
@@ -178,6 +184,8 @@ class CodeWriteIn(nn.Module):
             x = torch.cat([lin(z) + self.code_pos, self.queries.expand(N, -1, -1)], 1)
             return self.transformer(x)[:, M:]
         P, E = self.patches, self.extra
+        if self.tokened:
+            return self.transformer(lin(z) + self.code_pos)[:, :P]
         x = lin(z[:, :P]) + self.code_pos
         if E > 0 and self.placed:
             local = z[:, P:].index_select(2, self.window)  # (N, E, P * 9)

@@ -1,6 +1,6 @@
 // Writes the agreement cases that tests/test_pyref.py checks the Python reference against:
 // the default model (ViT, placed moving codes, 16 clips x 8 frames) and tiny models that
-// cover the other code paths (learned spatial codes, query codes, ResNet, hybrid, no
+// cover the other code paths (learned and global spatial codes, query codes, ResNet, hybrid, no
 // LatentNorm). Usage: gcq_pyref_cases DIR [CASE ...]; prints each case's folder.
 #include <iostream>
 
@@ -35,6 +35,11 @@ const Case kCases[] = {
                      "steps": 8, "positions": 4, "view": 12, "world": 64, "image": 16, "image_width": 32},
        "cann": {"n": 8}, "model": {"width": 32, "depth": 1, "heads": 2, "patch": 8, "static_modules": 12,
                                     "moving_modules": 4}})", 4, 4, 2},
+    // Global moving codes (query tokens): photo-world views, whose pose no place in the image shows.
+    {"vit-global", R"({"data": {"name": "photo", "images": "@photos", "heldout_worlds": 1, "episodes_per_world": 4,
+                       "steps": 8, "positions": 4, "view": 12, "world": 64, "image": 16, "image_width": 32},
+       "cann": {"n": 8}, "model": {"width": 32, "depth": 1, "heads": 2, "patch": 4, "static_modules": 32,
+                                    "moving_modules": 4, "spatial": "global"}})", 4, 4, 2},
     {"resnet-wide", R"({"data": {"name": "photo", "images": "@photos", "heldout_worlds": 1, "episodes_per_world": 4,
                         "steps": 8, "positions": 4, "view": 12, "world": 64, "image": 16, "image_width": 32},
        "cann": {"n": 8}, "model": {"backbone": "resnet", "base_channels": 8, "stages": 2, "static_modules": 12,

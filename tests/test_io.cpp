@@ -113,7 +113,7 @@ TEST(Config, PrecedenceAndErrors) {
   EXPECT_NE(error_of([&] { s.merge(cfg, {{"canon", 1}}, "run.json"); }).find("unknown option 'canon'"), std::string::npos);
   auto msg = error_of([&] { s.apply(cfg, {{"cann.n", "1.5"}}, "command line"); });
   EXPECT_NE(msg.find("--cann.n must be an integer in [2, 256], got '1.5'"), std::string::npos) << msg;
-  EXPECT_NE(error_of([&] { s.apply(cfg, {{"quantizer.matcher", "fft"}}, "command line"); }).find("one of"),
+  EXPECT_NE(error_of([&] { s.apply(cfg, {{"quantizer.matcher", "fastest"}}, "command line"); }).find("one of"),
             std::string::npos);
   auto map = action_map(s.defaults(), 8);
   EXPECT_EQ(map.num_actions(), 625);

@@ -316,7 +316,43 @@ TEST(Nets, PlacedSpatialCodesAreHeatMapsOnAFixedPlacement) {
   }
   auto bad = tiny("vit", 16, 18, 64);
   bad.spatial = "fixed";
-  EXPECT_NE(error_of([&] { make_encoder(bad); }).find("spatial must be 'learned' or 'placed', got 'fixed'"), std::string::npos);
+  EXPECT_NE(error_of([&] { make_encoder(bad); }).find("spatial must be 'learned', 'placed' or 'global', got 'fixed'"), std::string::npos);
+}
+
+TEST(Nets, GlobalSpatialCodesAreQueryTokens) {
+  // vit and hybrid, 16 x 16 frames, patch 4: P = 16 patches, M = P + 2 codes; "global" reads
+  // the last two from query tokens and writes them back as two more tokens.
+  for (const std::string name : {"vit", "hybrid"}) {
+    SCOPED_TRACE(name);
+    auto c = tiny(name, 16, 18, 64);
+    c.spatial = "global";
+    torch::manual_seed(2);
+    auto enc = make_encoder(c);
+    auto dec = make_decoder(c);
+    EXPECT_EQ(enc->spatial_patches(), 0);  // nothing to place on the torus
+    EXPECT_TRUE(enc->named_parameters().contains("readout.queries"));
+    EXPECT_EQ(enc->named_parameters()["readout.queries"].sizes(), torch::IntArrayRef({1, 2, c.width}));
+    for (const auto& p : enc->named_parameters()) EXPECT_EQ(p.key().find("to_code"), std::string::npos) << p.key();
+    for (const auto& p : dec->named_parameters()) EXPECT_EQ(p.key().find("to_map"), std::string::npos) << p.key();
+    EXPECT_EQ(dec->named_parameters()["write_in.code_pos"].sizes(), torch::IntArrayRef({1, 18, c.width}));
+    // Each global code sees every patch: changing one corner patch changes both.
+    auto x = torch::rand({1, 3, 16, 16});
+    auto y = x.clone();
+    y.index_put_({0, torch::indexing::Slice(), torch::indexing::Slice(12, 16), torch::indexing::Slice(12, 16)}, 0.0);
+    torch::NoGradGuard no_grad;
+    auto zx = enc(x), zy = enc(y);
+    for (int64_t m : {16, 17}) EXPECT_GT((zx[0][m] - zy[0][m]).abs().max().item<double>(), 1e-6) << m;
+    // Each global code reaches every decoded patch.
+    auto z = torch::rand({1, 18, 64});
+    auto base = dec(z);
+    for (int64_t m : {16, 17}) {
+      auto moved = z.clone();
+      moved[0][m] = moved[0][m].roll(3);
+      auto diff = (dec(moved) - base).abs().sum(1).squeeze(0);  // (16, 16)
+      auto per_patch = diff.view({4, 4, 4, 4}).amax({1, 3});     // (4, 4)
+      EXPECT_GT(per_patch.min().item<double>(), 0.0) << m;
+    }
+  }
 }
 
 TEST(Nets, PatchShiftRollsTheFramesInAndOut) {

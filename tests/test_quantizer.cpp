@@ -193,7 +193,9 @@ TEST(Match, EveryMatcherEqualsReference) {
     }
     EXPECT_TRUE(torch::equal(match(cb, latents, shifts, "auto"), ref));
   }
-  EXPECT_EQ(checked, 5 * static_cast<int>(matcher_names().size()) + 3);
+  // Six cases, every matcher on each but the rolled ones on the half-neuron moves.
+  const auto rolled = std::count_if(matcher_registry().begin(), matcher_registry().end(), [](const MatcherInfo& m) { return m.rolled; });
+  EXPECT_EQ(checked, 6 * static_cast<int>(matcher_names().size()) - static_cast<int>(rolled));
   // The registry: unique names with help; the option's choices are "auto" and its names.
   std::set<std::string> names;
   for (const auto& m : matcher_registry()) {
@@ -461,7 +463,7 @@ TEST(Quantizer, BadInputNamesTheProblem) {
                                  "rolled-dense"); })
                 .find("cannot match"),
             std::string::npos);
-  EXPECT_THROW(GcqQuantizer(cb, map, QuantizerOptions{"fft"}), Error);
+  EXPECT_THROW(GcqQuantizer(cb, map, QuantizerOptions{"fastest"}), Error);
 }
 
 TEST(CodeUsage, CountsAndPerplexity) {

@@ -108,14 +108,17 @@ constexpr double kAlignedPosStd = 0.02;
 // its neighbourhood, which is how a layout is learned fast. Each of the other M - P codes
 // (the moving modules) is a spatial read-out: a per-patch map (one linear score per patch
 // token) taken through a learned P x D matrix, so where something is in the image becomes
-// where the bump is, along a direct linear path. With M < P, all M codes come from learned
+// where the bump is, along a direct linear path ("learned", "placed"); "global" reads each
+// from a learned query token that attends with the patch tokens, for what no place in the
+// image shows (a pose, a colour, a size). With M < P, all M codes come from learned
 // queries that attend jointly with the patch tokens. Every code sees the whole image.
 struct CodeReadoutImpl : torch::nn::Module {
   CodeReadoutImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
-      : aligned(c.codes >= tokens), placed(c.spatial == "placed"), extra(c.codes >= tokens ? c.codes - tokens : c.codes) {
+      : aligned(c.codes >= tokens), placed(c.spatial == "placed"), global(c.spatial == "global"),
+        extra(c.codes >= tokens ? c.codes - tokens : c.codes) {
     pos = register_parameter("pos", normal({1, tokens, c.width}, aligned ? kAlignedPosStd : embed_std));
-    if (!aligned) queries = register_parameter("queries", normal({1, extra, c.width}, embed_std));
-    if (aligned && extra > 0) {
+    if (!aligned || (global && extra > 0)) queries = register_parameter("queries", normal({1, extra, c.width}, embed_std));
+    if (aligned && extra > 0 && !global) {
       spot = register_module("spot", torch::nn::Linear(c.width, extra));
       if (placed)
         placement = register_buffer("placement", torch::zeros({tokens, c.code_dim}));
@@ -131,6 +134,7 @@ struct CodeReadoutImpl : torch::nn::Module {
       auto x = transformer(torch::cat({tokens + pos, queries.expand({N, -1, -1})}, 1));  // (N, P + M, W)
       return head(x.slice(1, P));                                                        // (N, M, D)
     }
+    if (queries.defined()) return head(transformer(torch::cat({tokens + pos, queries.expand({N, -1, -1})}, 1)));  // (N, M, D)
     auto x = transformer(tokens + pos);  // (N, P, W)
     auto codes = head(x);                // (N, P, D)
     if (extra == 0) return codes;
@@ -150,8 +154,8 @@ struct CodeReadoutImpl : torch::nn::Module {
     if (to_code.defined()) to_code.copy_(p.unsqueeze(0).expand_as(to_code));
     if (placement.defined()) placement.copy_(p);
   }
-  int64_t spatial() const { return aligned && extra > 0 ? pos.size(1) : 0; }
-  bool aligned, placed;
+  int64_t spatial() const { return aligned && extra > 0 && !global ? pos.size(1) : 0; }
+  bool aligned, placed, global;
   int64_t extra;
   torch::Tensor pos, queries, to_code, placement;
   torch::nn::Linear spot{nullptr};
@@ -166,20 +170,22 @@ TORCH_MODULE(CodeReadout);
 // each other code is written in spatially: a learned D x P matrix turns its bump into a
 // per-patch map, and each patch token gets that map's value times a learned vector. With
 // M < P, P learned patch queries attend jointly with the M code tokens (a learned query per
-// position is already a positional embedding). Returns the P patch tokens.
+// position is already a positional embedding). "global": each other code is one more token
+// (its projection plus its own embedding) that the patch tokens attend to. Returns the P
+// patch tokens.
 struct CodeWriteInImpl : torch::nn::Module {
   static constexpr int64_t kWindow = 9;  // "placed": the site and its 8 neighbours
   CodeWriteInImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
-      : aligned(c.codes >= tokens), placed(c.spatial == "placed"), patches(tokens),
+      : aligned(c.codes >= tokens), placed(c.spatial == "placed"), global(c.spatial == "global"), patches(tokens),
         extra(c.codes >= tokens ? c.codes - tokens : 0) {
     in = register_module("in", torch::nn::Linear(c.code_dim, c.width));
-    const int64_t embedded = aligned ? tokens : c.codes;
+    const int64_t embedded = aligned && !global ? tokens : c.codes;
     code_pos = register_parameter("code_pos", normal({1, embedded, c.width}, aligned ? kAlignedPosStd : embed_std));
     if (!aligned) queries = register_parameter("queries", normal({1, tokens, c.width}, embed_std));
     if (extra > 0 && placed) {
       window = register_buffer("window", torch::zeros({tokens * kWindow}, torch::kInt64));
       place = register_module("place", torch::nn::Linear(extra * kWindow, c.width));
-    } else if (extra > 0) {
+    } else if (extra > 0 && !global) {
       to_map = register_parameter("to_map", normal({extra, c.code_dim, tokens}, 1.0 / std::sqrt(double(c.code_dim))));
       place = register_module("place", torch::nn::Linear(extra, c.width));
     }
@@ -191,6 +197,7 @@ struct CodeWriteInImpl : torch::nn::Module {
       auto x = torch::cat({in(z) + code_pos, queries.expand({N, -1, -1})}, 1);  // (N, M + P, W)
       return transformer(x).slice(1, M);                                         // (N, P, W)
     }
+    if (extra > 0 && global) return transformer(in(z) + code_pos).slice(1, 0, patches);  // (N, M, W) -> (N, P, W)
     auto x = in(z.slice(1, 0, patches)) + code_pos;  // (N, P, W)
     if (extra > 0 && placed) {
       auto local = z.slice(1, patches).index_select(2, window);  // (N, M - P, P * 9)
@@ -222,7 +229,7 @@ struct CodeWriteInImpl : torch::nn::Module {
       }
     }
   }
-  bool aligned, placed;
+  bool aligned, placed, global;
   int64_t patches, extra;
   torch::nn::Linear in{nullptr};
   torch::Tensor code_pos, queries, to_map, window;
@@ -432,8 +439,8 @@ void check_common(const BackboneConfig& c) {
 }
 
 void check_transformer(const BackboneConfig& c) {
-  GCQ_CHECK(c.spatial == "learned" || c.spatial == "placed", kBackboneOp,
-            c.name << ": spatial must be 'learned' or 'placed', got '" << c.spatial << "'");
+  GCQ_CHECK(c.spatial == "learned" || c.spatial == "placed" || c.spatial == "global", kBackboneOp,
+            c.name << ": spatial must be 'learned', 'placed' or 'global', got '" << c.spatial << "'");
   check_positive("width", c.width);
   check_positive("depth", c.depth);
   check_positive("heads", c.heads);

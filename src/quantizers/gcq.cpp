@@ -69,8 +69,21 @@ void shift_sum_cpu(const scalar_t* x, const int64_t* sh, scalar_t* out, int64_t 
   });
 }
 
+// <x_p, e_k> for all k by FFT (method §4): the codes of one sub-neuron class (a, b) are
+// neuron rolls of code (a, b), so x's correlation with all of them is the circular
+// cross-correlation irfft2(rfft2(x) conj(rfft2(e_ab))): O(D log D) a row and class, against
+// O(D K) for the product. x (P, D) -> (P, K), code (i r + a, j r + b) at (i r + a) S + j r + b.
+torch::Tensor correlate_fft(const Codebook& cb, const torch::Tensor& x) {
+  const int64_t P = x.size(0), N = cb.n(), S = cb.side(), r = S / N;
+  auto classes = cb.codes().view({N, r, N, r, N, N}).select(0, 0).select(1, 0);  // (r, r, N, N): code (a, b)
+  auto kernel = torch::fft::rfft2(classes.to(x.options())).conj();               // (r, r, N, N/2 + 1)
+  auto c = torch::fft::irfft2(torch::fft::rfft2(x.reshape({P, 1, 1, N, N})) * kernel, std::vector<int64_t>{N, N});
+  return c.permute({0, 3, 1, 4, 2}).reshape({P, S * S});  // (P, a, b, i, j) -> (P, i, a, j, b)
+}
+
 // <x_p, e_k> for all k: x (P, D) -> (P, K).
-torch::Tensor correlate(const Codebook& cb, const torch::Tensor& x, bool separable) {
+torch::Tensor correlate(const Codebook& cb, const torch::Tensor& x, bool separable, bool fft) {
+  if (fft) return correlate_fft(cb, x);
   if (!separable) return torch::mm(x, cb.codes().to(x.options()).t());
   const int64_t P = x.size(0), N = cb.n(), S = cb.side();
   auto th = cb.axis_theta().to(x.options()), ph = cb.axis_phi().to(x.options());
@@ -123,11 +136,13 @@ torch::Tensor shift_sum_gather(const torch::Tensor& x, const torch::Tensor& shif
 
 const std::vector<MatcherInfo>& matcher_registry() {
   static const std::vector<MatcherInfo> registry = {
-      {"dense", "every frame's latents against every shifted code, dense products", false, false, false},
-      {"separable", "dense, correlating along each torus axis in turn", false, true, false},
-      {"rolled-dense", "the shifted latents summed once (shift-and-add), then one correlation", true, false, false},
-      {"rolled-separable", "rolled-dense, correlating along each axis in turn (large codes)", true, true, false},
-      {"gather", "tensor ops only (any device)", false, false, true},
+      {"dense", "every frame's latents against every shifted code, dense products", false, false, false, false},
+      {"separable", "dense, correlating along each torus axis in turn", false, true, false, false},
+      {"fft", "dense, correlating by FFT on the torus (fixed codes)", false, false, false, true},
+      {"rolled-dense", "the shifted latents summed once (shift-and-add), then one correlation", true, false, false, false},
+      {"rolled-separable", "rolled-dense, correlating along each axis in turn (large codes)", true, true, false, false},
+      {"rolled-fft", "rolled-dense, correlating by FFT on the torus (large tori)", true, false, false, true},
+      {"gather", "tensor ops only (any device)", false, false, true, false},
   };
   return registry;
 }
@@ -147,6 +162,7 @@ bool matcher_supports(const std::string& name, const Codebook& cb, const torch::
   const MatcherInfo* info = find_matcher(name);
   if (!info) return false;
   if (info->separable && !cb.separable()) return false;
+  if (info->fft && !cb.translation_invariant()) return false;
   if (info->rolled) {
     if (!cb.translation_invariant()) return false;
     const int64_t r = cb.side() / cb.n();
@@ -182,7 +198,7 @@ torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, const torc
   }
   torch::NoGradGuard no_grad;
   const MatcherInfo& info = *find_matcher(name);
-  const bool rolled = info.rolled, separable = info.separable, gather = info.gather;
+  const bool rolled = info.rolled, separable = info.separable, gather = info.gather, fft = info.fft;
   const int64_t B = latents.size(0), T = latents.size(1), M = latents.size(2), D = cb.dim(), K = cb.size();
   const int64_t N = cb.n(), S = cb.side();
   auto s = latents.detach();
@@ -191,7 +207,8 @@ torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, const torc
   if (rolled) sh = sh.div(S / N, "floor");  // whole neurons
   // Bound the working set (the correlation maps) to about 64 MiB by chunking the batch.
   // The separable correlation holds about four maps of that size at once (two transposes).
-  const int64_t per_sample = (rolled ? M * (D + K) : T * M * K) * (separable ? 4 : 1);
+  // So does the FFT (the spectra and the inverse's output).
+  const int64_t per_sample = (rolled ? M * (D + K) : T * M * K) * (separable || fft ? 4 : 1);
   const int64_t chunk = std::max<int64_t>(1, (int64_t{16} << 20) / std::max<int64_t>(1, per_sample));
   auto out = torch::empty({B, M}, torch::TensorOptions().dtype(torch::kInt64).device(s.device()));
   for (int64_t b0 = 0; b0 < B; b0 += chunk) {
@@ -201,9 +218,9 @@ torch::Tensor match(const Codebook& cb, const torch::Tensor& latents, const torc
     torch::Tensor scores;  // (bc * M, K)
     if (rolled) {
       auto summed = shift_sum_any(sc.view({bc, T, M, N, N}), shc);  // (bc, M, N, N)
-      scores = correlate(cb, summed.view({bc * M, D}), separable).sub_(norms, 0.5 * static_cast<double>(T));
+      scores = correlate(cb, summed.view({bc * M, D}), separable, fft).sub_(norms, 0.5 * static_cast<double>(T));
     } else {
-      auto c = correlate(cb, sc.reshape({bc * T * M, D}), separable).sub_(norms, 0.5);
+      auto c = correlate(cb, sc.reshape({bc * T * M, D}), separable, fft).sub_(norms, 0.5);
       auto c5 = c.view({bc, T, M, S, S});
       scores = (gather ? shift_sum_gather(c5, shc) : shift_sum_any(c5, shc)).view({bc * M, K});
     }

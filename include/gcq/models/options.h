@@ -40,8 +40,10 @@ struct ModelOptions {
     v(latent_norm, "latent_norm", "normalise latents over the batch to the codebook's statistics before matching", true_or_false());
     v(spatial, "spatial",
       "moving codes' read-out and write-in (vit, hybrid): 'learned' matrices, or 'placed': a heat map over "
-      "patches placed on the torus, written back locally (translation-equivariant by construction)",
-      one_of({"learned", "placed"}));
+      "patches placed on the torus, written back locally (translation-equivariant by construction; for what moves "
+      "in the image), or 'global': a token each that attends to every patch (for what no place in the image shows: "
+      "a pose, a colour)",
+      one_of({"learned", "placed", "global"}));
     v(patch_shift, "patch_shift",
       "roll frames by this many pixels (down, right) before the encoder and back after the decoder: the phase of "
       "the patch grid; -1: align it with the dataset's cells when one cell spans one patch (the maze), else 0",

@@ -42,6 +42,9 @@ struct BackboneConfig {
   // a bump when the heat is one patch), and the write-in gives each patch token the code's
   // values at its site and the 8 sites around it (the drawing is local: a bump at a site never
   // seen in context still draws there). The placement comes from place_spatial_codes.
+  // "global": each spatial code is read from a learned query token that attends with the
+  // patch tokens, and written back as one more token that the patch tokens attend to, for
+  // what no place in the image shows (a view's pose, an object's colour or size).
   std::string spatial = "learned";
   // The patch grid's phase: frames are rolled by `shift` pixels (down and right, wrapping)
   // before the encoder and decoded frames rolled back, so a dataset drawn on a grid of its

@@ -20,7 +20,7 @@
 
 namespace gcq {
 
-// Matching implementations: one computation (Eq. 8), five ways to run it, all tested against
+// Matching implementations: one computation (Eq. 8), seven ways to run it, all tested against
 // the plain loop. "gather" uses only tensor ops (any device); the others run the
 // shift-and-add as a CPU kernel. "auto" picks the fastest one valid for the input. Adding
 // one: a line in this table (gcq.cpp) and its branch in match(); the conformance test
@@ -31,11 +31,12 @@ struct MatcherInfo {
   bool rolled;     // sums the shifted latents once, then correlates: fixed translation-invariant codes, whole-neuron shifts
   bool separable;  // correlates along each axis in turn: factorising (bump) codes
   bool gather;     // tensor ops only
+  bool fft;        // correlates by FFT (circular cross-correlation on the torus): fixed translation-invariant codes
 };
 const std::vector<MatcherInfo>& matcher_registry();
 const std::vector<std::string>& matcher_names();
 // Whether `name` can match with this codebook and these shifts (rolled-* need fixed codes and
-// whole-neuron shifts; *separable need factorising codes).
+// whole-neuron shifts; *separable need factorising codes; *fft need fixed codes).
 bool matcher_supports(const std::string& name, const Codebook& codebook, const torch::Tensor& shifts);
 std::string auto_matcher(const Codebook& codebook, const torch::Tensor& shifts);
 
