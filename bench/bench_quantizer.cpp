@@ -3,6 +3,8 @@
 // authors' snippet). Each case runs in a forked child so its peak memory is its own.
 // Usage: bench_quantizer [--quick | --small | --large | --shape B,T,M,G,N] [--methods m1,m2,...] [--reps R]
 //                        [--threads N]
+//        bench_quantizer --crossover [--threads N]: the matching alone (Eq. 8, no straight-through) of
+//                        every matcher against the torus side N, the table behind auto_matcher's choice
 #include <malloc.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -176,6 +178,53 @@ Result run_forked(const std::string& method, const Shape& sh, int reps, int thre
   return r;
 }
 
+// The matching alone, median of `reps`, for every matcher against the torus side: where the
+// FFT correlation overtakes the product and the per-axis one. B = 4 clips of T = 16 frames,
+// M = 64 modules in 4 groups; products of O(D K) per row are skipped once they take seconds.
+int crossover(int threads) {
+  setup_threads(threads);
+  const std::vector<std::string> names = {"dense", "separable", "fft", "rolled-dense", "rolled-separable", "rolled-fft"};
+  std::printf("matching alone (Eq. 8), %d threads, B=4 T=16 M=64 (4 groups), ms (median of 5); auto's choice last\n", threads);
+  std::printf("%5s %7s", "N", "D=K");
+  for (const auto& n : names) std::printf(" %17s", n.c_str());
+  std::printf("  auto\n");
+  bool ok = true;
+  for (int64_t n : {8, 12, 16, 24, 32, 48, 64, 96, 128}) {
+    torch::manual_seed(0);
+    Codebook cb(CodebookConfig{CannConfig{n}, 1, "peak", 1.0});
+    auto map = action_map_from_json({{"groups", 4}, {"layout", "blocks"}}, 64);
+    auto shifts = map.cumulative_shifts(torch::randint(map.num_actions(), {4, 15}, torch::kInt64), cb.side());
+    auto base = torch::randint(cb.size(), {4, 64}, torch::kInt64);
+    auto idx = trajectory_indices(cb, base, shifts);
+    auto s = cb.codes().index_select(0, idx.view({-1})).view({4, 16, 64, cb.dim()}) + 0.3 * torch::randn({4, 16, 64, cb.dim()});
+    std::printf("%5ld %7ld", static_cast<long>(n), static_cast<long>(n * n));
+    torch::Tensor first;
+    for (const auto& name : names) {
+      const bool per_row_product = name == "dense" || (name == "rolled-dense");
+      if ((per_row_product && n > 64) || (name == "dense" && n > 48)) {
+        std::printf(" %17s", "-");
+        continue;
+      }
+      std::vector<double> times;
+      torch::Tensor got;
+      for (int r = 0; r < 6; ++r) {
+        auto t0 = std::chrono::steady_clock::now();
+        got = match(cb, s, shifts, name);
+        if (r > 0) times.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+      }
+      std::sort(times.begin(), times.end());
+      if (!first.defined()) first = got;
+      const bool same = torch::equal(got, first);
+      ok &= same;
+      std::printf(" %15.2f%s", times[times.size() / 2], same ? "  " : " !");
+    }
+    std::printf("  %s\n", auto_matcher(cb, shifts).c_str());
+    std::fflush(stdout);
+  }
+  std::printf("(! : indices differ from the first matcher's)\n");
+  return ok ? 0 : 1;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -185,9 +234,11 @@ int main(int argc, char** argv) {
   std::vector<std::string> methods = {"expanded", "expanded-glibc", "dense", "separable", "fft", "rolled-dense", "rolled-separable", "rolled-fft", "gather", "auto"};
   const char* usage =
       "usage: bench_quantizer [--quick | --small | --large | --shape B,T,M,G,N] [--methods m1,m2,...] [--reps R] "
-      "[--threads N]\n";
+      "[--threads N]\n       bench_quantizer --crossover [--threads N]\n";
+  bool cross = false;
   for (int i = 1; i < argc; ++i) {
-    if (!std::strcmp(argv[i], "--quick")) quick = true;
+    if (!std::strcmp(argv[i], "--crossover")) cross = true;
+    else if (!std::strcmp(argv[i], "--quick")) quick = true;
     else if (!std::strcmp(argv[i], "--small")) only_small = true;
     else if (!std::strcmp(argv[i], "--large")) only_large = true;
     else if (!std::strcmp(argv[i], "--threads") && i + 1 < argc) threads = std::atoi(argv[++i]);
@@ -209,6 +260,7 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
+  if (cross) return crossover(threads);
   const std::pair<Shape, int> small = {{32, 16, 256, 4, 16}, reps}, large = {{1, 16, 256, 4, 64}, 2};
   std::vector<std::pair<Shape, int>> shapes = {small, large};
   if (only_small) shapes = {small};

@@ -178,8 +178,15 @@ TEST(Dataset, NonSquareFramesOnlyWhereTheDatasetHasThem) {
                                    {"image_width", 64}}}},
                    "test");
     const auto e = error_of([&] { make_dataset(run_config(cfg)); });
-    EXPECT_NE(e.find("data.image_width = 64: " + name + " gives frames 32 pixels wide"), std::string::npos) << e;
+    EXPECT_NE(e.find("data.image_width = 64: " + name + " gives square frames, 32 pixels wide (non-square frames: "
+                     "photo, episodes, image_folder)"),
+              std::string::npos)
+        << e;
   }
+  // Refused before anything loads: a file that does not exist is not reached.
+  Json file = schema().defaults();
+  schema().merge(file, {{"data", {{"name", "shapes"}, {"file", "no-such.h5"}, {"image_width", 64}}}}, "test");
+  EXPECT_NE(error_of([&] { make_dataset(run_config(file)); }).find("gives square frames"), std::string::npos);
   Json cfg = schema().defaults();
   EXPECT_NE(error_of([&] { schema().merge(cfg, {{"data", {{"image_width", 7}}}}, "test"); })
                 .find("0 (square) or an integer in [8, 512]"),

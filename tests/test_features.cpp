@@ -533,7 +533,7 @@ TEST(InceptionTest, LoadErrors) {
   msg = error_of([&] { gcq::load_inception(dir + "/garbage.pth"); });
   // Not a zip archive: refused before LibTorch's reader, which reads past its buffer on such
   // files (AddressSanitizer found it on a legacy-format file in PythonTorchSaveInterop).
-  EXPECT_NE(msg.find("garbage.pth: not a torch.save zip archive, or a damaged one"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("garbage.pth: not a torch.save zip archive, or truncated/corrupt"), std::string::npos) << msg;
   EXPECT_NE(msg.find("needs converting once"), std::string::npos) << msg;
 }
 

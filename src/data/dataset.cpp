@@ -118,7 +118,7 @@ const std::vector<DatasetInfo>& dataset_registry() {
       {"photo",
        "street-view-like navigation on photographs: partial views around lattice positions, rotated to one of "
        "data.headings headings; moves north/south/east/west and left/right turns",
-       make_photo_data},
+       make_photo_data, Json::object(), true},
       {"shapes",
        "3DShapes scenes (built-in renderer, or the real 3dshapes.h5 with data.file): a shape on a floor before a "
        "wall; actions step the object's hue or scale, or the floor's or the wall's hue",
@@ -128,7 +128,7 @@ const std::vector<DatasetInfo>& dataset_registry() {
        "height and the background colour",
        make_mpi3d_data},
       {"episodes", "your own episodes: an episode folder (data.dir; docs/datasets.md) with its actions and their moves",
-       make_episodes_data},
+       make_episodes_data, Json::object(), true},
       {"fashion_mnist",
        "single images (T = 1): Fashion-MNIST from Debian's dataset-fashion-mnist (or data.dir), padded to 32 x 32",
        make_fashion_mnist_data, kStaticDefaults},
@@ -136,7 +136,7 @@ const std::vector<DatasetInfo>& dataset_registry() {
       {"image_folder",
        "single images (T = 1): a folder of PNG/JPEG images in class folders (data.images; ImageNet style, "
        "optionally under train/ and val/)",
-       make_image_folder_data, kStaticDefaults},
+       make_image_folder_data, kStaticDefaults, true},
   };
   return registry;
 }
@@ -152,10 +152,19 @@ std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
             "data.factors is read by data.name mpi3d, not by " << d.name);
   GCQ_CHECK(d.limit == 0 || images, "gcq::make_dataset",
             "data.limit is read by the single-image datasets (fashion_mnist, cifar10, image_folder), not by " << d.name);
-  auto data = entry_or_fail(dataset_registry(), config.data.name, "gcq::make_dataset", "data.name").make(config);
+  const auto& info = entry_or_fail(dataset_registry(), config.data.name, "gcq::make_dataset", "data.name");
+  std::string wide;
+  for (const auto& e : dataset_registry())
+    if (e.any_width) wide += (wide.empty() ? "" : ", ") + e.name;
+  // Refused before the dataset loads (a file may take minutes), and checked again after: an
+  // episode folder's frames have the width its metadata gives.
+  GCQ_CHECK(info.any_width || d.frame_width() == d.frame_height(), "gcq::make_dataset",
+            "data.image_width = " << d.image_width << ": " << d.name << " gives square frames, " << d.frame_height()
+                                  << " pixels wide (non-square frames: " << wide << ")");
+  auto data = info.make(config);
   GCQ_CHECK(data->image_width() == d.frame_width(), "gcq::make_dataset",
             "data.image_width = " << d.image_width << ": " << d.name << " gives frames " << data->image_width()
-                                  << " pixels wide (non-square frames: photo, episodes, image_folder)");
+                                  << " pixels wide (non-square frames: " << wide << ")");
   return data;
 }
 

@@ -684,11 +684,12 @@ std::unique_ptr<FeatureExtractor> load_inception(const std::string& path) {
                  << kInceptionConvert);
   // A legacy-format (pre-1.6) file is no zip archive, and LibTorch's reader would read past the
   // end of its buffer looking for one (found by AddressSanitizer): refused first.
+  // The archive check's own message (what is wrong, which member) stays; the hint follows it.
   try {
     check_zip_archive(path, op, "torch.save zip archive");
-  } catch (const Error&) {
-    fail(op, path + ": not a torch.save zip archive, or a damaged one; a legacy-format (pre-1.6, non-zip) file "
-                    "needs converting once: " + kInceptionConvert);
+  } catch (const Error& e) {
+    throw Error(std::string(e.what()) + "; a legacy-format (pre-1.6, non-zip) file needs converting once: " +
+                kInceptionConvert);
   }
   const std::vector<char> bytes = read_bytes(path, op);
   c10::IValue value;

@@ -96,6 +96,8 @@ struct DatasetInfo {
   // The dataset's own defaults, over the schema's and under a config file's and the command
   // line's (for single images: one-frame clips).
   Json defaults = Json::object();
+  // Whether it draws frames of any width (data.image_width); the others draw square frames.
+  bool any_width = false;
 };
 
 // Every dataset. Adding one: a file with its class and factory, one line in this table
