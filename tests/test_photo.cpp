@@ -351,6 +351,31 @@ TEST(Photo, BadOptionsAndPhotosAreClearErrors) {
   std::filesystem::remove_all(dir);
 }
 
+// data.train_worlds trains on the first photographs only; the unseen worlds stay the last ones.
+TEST(Photo, TrainWorldsTakesTheFirstPhotographs) {
+  const auto folder = gcq::test::photo_folder(5);
+  auto config = [&](int64_t train) {
+    Json cfg = schema().defaults();
+    schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", folder}, {"heldout_worlds", 2}, {"train_worlds", train},
+                                   {"episodes_per_world", 3}, {"steps", 4}, {"positions", 4}, {"view", 12},
+                                   {"world", 64}, {"image", 16}}}},
+                   "test");
+    return run_config(cfg);
+  };
+  const auto all = make_dataset(config(0)), two = make_dataset(config(2));
+  const auto worlds_of = [](const Episodes& e) { return std::get<0>(torch::_unique(e.state.select(2, 0).flatten())); };
+  EXPECT_TRUE(torch::equal(worlds_of(all->training()), torch::arange(3, torch::kInt64)));
+  EXPECT_TRUE(torch::equal(worlds_of(two->training()), torch::arange(2, torch::kInt64)));
+  // The same first two photographs, the same walks; the unseen worlds follow the trained ones.
+  EXPECT_TRUE(torch::equal(two->training().frames, all->training().frames.narrow(0, 0, 6)));
+  EXPECT_TRUE(torch::equal(worlds_of(two->heldout(true, 4, 4, 0)), torch::arange(2, 4, torch::kInt64)));
+  EXPECT_TRUE(torch::equal(worlds_of(all->heldout(true, 4, 4, 0)), torch::arange(3, 5, torch::kInt64)));
+  const auto e = error_of([&] { make_dataset(config(4))->training(); });
+  EXPECT_NE(e.find("data.train_worlds = 4: data.images gives 5 photographs, 2 held out, which leaves at most 3 to train on"),
+            std::string::npos)
+      << e;
+}
+
 namespace {
 
 // A small valid episode folder: 6 episodes of 5 frames in 3 worlds, two action groups.

@@ -148,6 +148,8 @@ std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
   const bool files = d.name == "shapes" || d.name == "mpi3d", images = dataset_defaults(d.name) == kStaticDefaults;
   GCQ_CHECK(d.file.empty() || files, "gcq::make_dataset",
             "data.file is read by data.name shapes and mpi3d, not by " << d.name << " (got '" << d.file << "')");
+  GCQ_CHECK(d.train_worlds == 0 || d.name == "photo", "gcq::make_dataset",
+            "data.train_worlds is read by data.name photo, not by " << d.name);
   GCQ_CHECK(d.factors.empty() || d.name == "mpi3d", "gcq::make_dataset",
             "data.factors is read by data.name mpi3d, not by " << d.name);
   GCQ_CHECK(d.limit == 0 || images, "gcq::make_dataset",

@@ -394,11 +394,17 @@ class PhotoData : public Dataset {
 
   const std::vector<PhotoWorld>& worlds() const {
     std::call_once(loaded_, [this] {
-      const auto files = photo_files(options_.images);
-      GCQ_CHECK(static_cast<int64_t>(files.size()) > options_.heldout_worlds, "gcq photo world",
-                "data.images gives " << files.size() << " photograph(s); data.heldout_worlds = " << options_.heldout_worlds
+      auto files = photo_files(options_.images);
+      const int64_t F = static_cast<int64_t>(files.size()), held = options_.heldout_worlds;
+      GCQ_CHECK(F > held, "gcq photo world",
+                "data.images gives " << F << " photograph(s); data.heldout_worlds = " << held
                                      << " held out as unseen worlds leaves none to train on (give more photographs or "
                                         "lower data.heldout_worlds)");
+      GCQ_CHECK(options_.train_worlds <= F - held, "gcq photo world",
+                "data.train_worlds = " << options_.train_worlds << ": data.images gives " << F << " photographs, "
+                                       << held << " held out, which leaves at most " << F - held << " to train on");
+      // The first train_worlds photographs and the last heldout_worlds; those between are not used.
+      if (options_.train_worlds > 0) files.erase(files.begin() + options_.train_worlds, files.end() - held);
       for (const auto& f : files) worlds_.emplace_back(cached_square(f, geometry_.world), geometry_, f);
     });
     return worlds_;

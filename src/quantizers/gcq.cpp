@@ -173,6 +173,8 @@ bool matcher_supports(const std::string& name, const Codebook& cb, const torch::
 
 std::string auto_matcher(const Codebook& cb, const torch::Tensor& shifts) {
   // The separable correlation wins once codes are large (measured in bench/bench_quantizer).
+  // The FFT correlation never does on CPU: slower than the separable one at every N from 8
+  // to 128 (bench_quantizer --crossover, docs/benchmarks.md), so auto leaves it out.
   const bool sep = cb.separable() && cb.n() >= 24;
   if (matcher_supports("rolled-dense", cb, shifts)) return sep ? "rolled-separable" : "rolled-dense";
   return sep ? "separable" : "dense";

@@ -30,6 +30,7 @@ struct DataOptions {
   int64_t view = 48;
   int64_t world = 128;
   int64_t heldout_worlds = 4;
+  int64_t train_worlds = 0;
   int64_t episodes_per_world = 96;
   int64_t limit = 0;  // single images: the most images read of each split (0: all)
   // The factor-walk datasets' files (data/shapes.h, data/mpi3d.h).
@@ -78,6 +79,9 @@ struct DataOptions {
       "photo, episodes, single images: the last worlds (photographs in name order; world ids; classes) held out as "
       "unseen worlds",
       int_in(1, 1000));
+    v(train_worlds, "train_worlds",
+      "photo: the photographs trained on, the first this many in name order (0: every one not held out)",
+      int_in(0, 100000));
     v(episodes_per_world, "episodes_per_world",
       "photo, shapes, mpi3d: random-walk episodes per training world (photograph; shape and orientation; object)",
       int_in(1, 100000));
