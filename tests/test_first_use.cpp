@@ -203,11 +203,13 @@ TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
   ASSERT_EQ(r.code, 0) << r.out;
   r = gcq_cli("dataset" + photo + " --data.image 16 --data.steps 10 --data.episodes_per_world 8 --out " + dir + "/folder");
   ASSERT_EQ(r.code, 0) << r.out;
-  EXPECT_NE(r.out.find("(3 worlds, 7 actions, 2 action groups)"), std::string::npos) << r.out;
+  // One training photograph (the photo world's default data.train_worlds) and one held out.
+  EXPECT_NE(r.out.find("(2 worlds, 7 actions, 2 action groups)"), std::string::npos) << r.out;
   r = gcq_cli("train --config " + cfg + " --run " + dir + "/own --data.name episodes --data.dir " + dir +
               "/folder --data.heldout_worlds 1 --data.image_width 32");
   ASSERT_EQ(r.code, 0) << r.out;
-  // The folder's episodes are 10 frames long: the evaluation must fit in them.
+  // The folder's episodes are 10 frames long: the evaluation must fit in them; its held-out
+  // episodes are fewer than the report's strips ask for.
   r = gcq_cli("eval --run " + dir + "/own --eval.fd false --eval.context 3 --eval.horizon 4");
   ASSERT_EQ(r.code, 0) << r.out;
   fs::remove_all(dir);

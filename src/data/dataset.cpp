@@ -71,6 +71,21 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
 const Json kStaticDefaults = {{"train", {{"clip", 1}, {"batch", 128}, {"change_weight", 0.0}}},
                                {"data", {{"heldout_worlds", 2}}}};
 
+// The photo world's defaults, measured (docs/experiments.md §8): one training photograph (the
+// first in name order; the last data.heldout_worlds stay unseen), 16 px views of 24 world
+// pixels on a 4 x 4 lattice of a 64 px square, moving codes read out globally (a pose is no
+// place in the view) and tied to the clip's codes at 0.2. On 26 photographs, or with placed
+// codes, the moving codes did not follow the moves.
+const Json kPhotoDefaults = {
+    {"data", {{"train_worlds", 1}, {"episodes_per_world", 400}, {"image", 16}, {"view", 24}, {"positions", 4}, {"world", 64}}},
+    {"model", {{"spatial", "global"}}},
+    {"train", {{"frame_tie", 0.2}, {"steps", 600}}}};
+
+// The 3DShapes-like scenes' defaults, measured (docs/experiments.md §10): a 10-step torus, so
+// ten hue steps bring the codes back as they bring the picture back, and global moving codes
+// tied at 0.2 (placed or learned read-outs left the codes still).
+const Json kShapesDefaults = {{"cann", {{"n", 10}}}, {"model", {{"spatial", "global"}}}, {"train", {{"frame_tie", 0.2}}}};
+
 std::string describe_dataset(const Dataset& ds) {
   std::ostringstream os;
   const auto names = ds.action_names();
@@ -118,11 +133,11 @@ const std::vector<DatasetInfo>& dataset_registry() {
       {"photo",
        "street-view-like navigation on photographs: partial views around lattice positions, rotated to one of "
        "data.headings headings; moves north/south/east/west and left/right turns",
-       make_photo_data, Json::object(), true},
+       make_photo_data, kPhotoDefaults, true},
       {"shapes",
        "3DShapes scenes (built-in renderer, or the real 3dshapes.h5 with data.file): a shape on a floor before a "
        "wall; actions step the object's hue or scale, or the floor's or the wall's hue",
-       make_shapes_data},
+       make_shapes_data, kShapesDefaults},
       {"mpi3d",
        "MPI3D (data.file: its .npz): an object on a robot arm; actions move the arm's two axes, or the camera's "
        "height and the background colour",

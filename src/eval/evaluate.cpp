@@ -718,6 +718,9 @@ std::string predict_strips(WorldModel& model, const RunConfig& rc, const std::st
             "--actions intended needs a model that judges moves: fit its move-validity head (gcq validity --run RUN) or "
             "train it with validity.joint");
   const bool intended = which == "intended" || (which == "auto" && data.intended.defined() && model.judges_moves());
+  // A saved episode folder may hold fewer episodes than asked for: draw what it has.
+  GCQ_CHECK(data.frames.size(0) >= 1, op, "the dataset gives no " << eval_set_name(unseen) << " to draw");
+  episodes = std::min<int64_t>(episodes, data.frames.size(0));
   make_dirs(out_dir);
   auto frames = to_chw(data.frames.narrow(0, 0, episodes));
   auto actions = (intended ? data.intended : data.actions).narrow(0, 0, episodes);
