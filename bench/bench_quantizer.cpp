@@ -72,6 +72,18 @@ std::vector<torch::Tensor> expanded_forward(const Codebook& cb, const torch::Ten
   return {q, commit, idx.view({B, M})};
 }
 
+// Random walks (B, T) on `map` and latents (B, T, M, D) on their trajectories plus noise, so
+// the nearest trajectory is clear and every formulation agrees: (shifts (B, T, M, 2), latents).
+std::pair<torch::Tensor, torch::Tensor> noisy_trajectories(const Codebook& cb, const ActionMap& map, int64_t B, int64_t T) {
+  const int64_t M = map.num_modules();
+  auto actions = torch::randint(map.num_actions(), {B, T - 1}, torch::kInt64);
+  auto shifts = map.cumulative_shifts(actions, cb.side());
+  auto base = torch::randint(cb.size(), {B, M}, torch::kInt64);
+  auto idx = trajectory_indices(cb, base, shifts);
+  auto s = cb.codes().index_select(0, idx.view({-1})).view({B, T, M, cb.dim()}) + 0.3 * torch::randn({B, T, M, cb.dim()});
+  return {shifts, s};
+}
+
 struct Result {
   double ms = 0;
   double peak_mb = 0, work_mb = 0;
@@ -88,15 +100,9 @@ Result run_case(const std::string& method, const Shape& sh, int reps, int thread
   torch::manual_seed(0);
   Codebook cb(CodebookConfig{CannConfig{sh.n}, 1, "peak", 1.0});
   auto map = action_map_from_json({{"groups", sh.G}, {"layout", "blocks"}}, sh.M);
-  auto actions = torch::randint(map.num_actions(), {sh.B, sh.T - 1}, torch::kInt64);
-  auto shifts = map.cumulative_shifts(actions, cb.side());                  // (B, T, M, 2)
+  auto [shifts, latents] = noisy_trajectories(cb, map, sh.B, sh.T);
   auto group_shifts = shifts.index_select(2, torch::arange(sh.G) * (sh.M / sh.G));  // (B, T, G, 2)
-  // Noisy trajectories, so the nearest trajectory is clear and both formulations agree.
-  auto base = torch::randint(cb.size(), {sh.B, sh.M}, torch::kInt64);
-  auto idx = trajectory_indices(cb, base, shifts);
-  auto s = (cb.codes().index_select(0, idx.view({-1})).view({sh.B, sh.T, sh.M, cb.dim()}) +
-            0.3 * torch::randn({sh.B, sh.T, sh.M, cb.dim()}))
-               .requires_grad_(true);
+  auto s = latents.requires_grad_(true);
   auto g = torch::randn_like(s);
   GcqQuantizer quantizer(cb, map, QuantizerOptions{expanded_method ? "auto" : method});
   const int64_t io_bytes = 2 * s.numel() * 4;  // outputs: quantized and the latents' gradient
@@ -192,16 +198,12 @@ int crossover(int threads) {
   for (int64_t n : {8, 12, 16, 24, 32, 48, 64, 96, 128}) {
     torch::manual_seed(0);
     Codebook cb(CodebookConfig{CannConfig{n}, 1, "peak", 1.0});
-    auto map = action_map_from_json({{"groups", 4}, {"layout", "blocks"}}, 64);
-    auto shifts = map.cumulative_shifts(torch::randint(map.num_actions(), {4, 15}, torch::kInt64), cb.side());
-    auto base = torch::randint(cb.size(), {4, 64}, torch::kInt64);
-    auto idx = trajectory_indices(cb, base, shifts);
-    auto s = cb.codes().index_select(0, idx.view({-1})).view({4, 16, 64, cb.dim()}) + 0.3 * torch::randn({4, 16, 64, cb.dim()});
+    const auto [shifts, s] = noisy_trajectories(cb, action_map_from_json({{"groups", 4}, {"layout", "blocks"}}, 64), 4, 16);
     std::printf("%5ld %7ld", static_cast<long>(n), static_cast<long>(n * n));
     torch::Tensor first;
     for (const auto& name : names) {
-      const bool per_row_product = name == "dense" || (name == "rolled-dense");
-      if ((per_row_product && n > 64) || (name == "dense" && n > 48)) {
+      // The O(D K) products take seconds beyond these sides.
+      if ((name == "dense" && n > 48) || (name == "rolled-dense" && n > 64)) {
         std::printf(" %17s", "-");
         continue;
       }
