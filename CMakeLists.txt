@@ -47,6 +47,10 @@ find_package(Threads REQUIRED)
 find_package(ZLIB REQUIRED)
 find_package(BLAS REQUIRED)  # cblas_sgemm for the fused attention (libblas.so.3: OpenBLAS via Debian's alternatives)
 find_package(PkgConfig REQUIRED)
+# LibTorch's at::parallel_for is a header template: without -fopenmp in gcq's own units it
+# compiles to a plain serial loop there (the attention and the quantizer's matchers ran on
+# one thread whatever the thread setting). LibTorch itself is built on OpenMP.
+find_package(OpenMP REQUIRED)
 pkg_check_modules(HDF5 REQUIRED IMPORTED_TARGET hdf5)        # the real 3dshapes.h5 (Debian's serial HDF5)
 pkg_check_modules(MINIZIP REQUIRED IMPORTED_TARGET minizip)  # MPI3D's .npz archives
 
@@ -96,6 +100,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/data/shapes.cpp
   src/data/mpi3d.cpp
   src/nets/attention.cpp
+  src/nets/linear.cpp
   src/nets/backbones.cpp
   src/eval/metrics.cpp
   src/eval/features.cpp
@@ -141,8 +146,21 @@ if(GCQ_UNITY_BUILD)
   gcq_unity_groups(library 8 ${gcq_sources})
 endif()
 target_include_directories(gcq PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG JPEG::JPEG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})
+target_link_libraries(gcq PUBLIC ${TORCH_LIBRARIES} OpenMP::OpenMP_CXX nlohmann_json::nlohmann_json PNG::PNG JPEG::JPEG ZLIB::ZLIB Threads::Threads ${BLAS_LIBRARIES})
 target_link_libraries(gcq PRIVATE PkgConfig::HDF5 PkgConfig::MINIZIP)
+# oneDNN's sgemm for the linear layers (nets/linear.h): LibTorch already loads Debian's
+# libdnnl; its headers come with libdnnl-dev. Without them the layers use BLAS alone.
+find_path(GCQ_DNNL_INCLUDE oneapi/dnnl/dnnl.h)
+find_library(GCQ_DNNL_LIBRARY dnnl)
+if(GCQ_DNNL_INCLUDE AND GCQ_DNNL_LIBRARY)
+  target_include_directories(gcq PRIVATE ${GCQ_DNNL_INCLUDE})
+  target_link_libraries(gcq PRIVATE ${GCQ_DNNL_LIBRARY})
+  # Its own unit, so that the definition reaches it alone.
+  set_source_files_properties(src/nets/linear.cpp PROPERTIES COMPILE_DEFINITIONS GCQ_HAVE_DNNL SKIP_UNITY_BUILD_INCLUSION ON)
+  message(STATUS "gcq: oneDNN ${GCQ_DNNL_LIBRARY} for the linear layers")
+else()
+  message(STATUS "gcq: no oneDNN headers (libdnnl-dev): the linear layers use BLAS alone")
+endif()
 target_compile_options(gcq PUBLIC ${TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(gcq PUBLIC include/gcq/core/pch.h)
 

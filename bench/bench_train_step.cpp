@@ -11,6 +11,8 @@
 #include <fstream>
 #include <iostream>
 
+#include <torch/csrc/autograd/profiler_legacy.h>
+
 #include "gcq/core/npz.h"
 #include "gcq/models/model.h"
 #include "pyref_case.h"
@@ -51,6 +53,8 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup) {
   std::vector<double> ms;
   double first_loss = 0;
   for (int s = 0; s < warmup + steps; ++s) {
+    std::unique_ptr<torch::autograd::profiler::RecordProfile> prof;
+    if (s == warmup && std::getenv("GCQ_PROFILE")) prof = std::make_unique<torch::autograd::profiler::RecordProfile>(std::string(std::getenv("GCQ_PROFILE")));
     const auto t0 = std::chrono::steady_clock::now();
     const auto out = model->forward(x, a, context);
     const auto terms = gcq::gcq_loss(model, x, out, rc.train, moving);

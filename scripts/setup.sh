@@ -9,6 +9,7 @@ packages=(
   build-essential cmake ninja-build ccache pkg-config
   libtorch-dev libopenblas0-pthread          # LibTorch; OpenBLAS (reference BLAS is ~35x slower)
   libblas-dev                                # cblas_sgemm for the fused attention
+  libdnnl-dev                                # oneDNN's sgemm for the linear layers
   libgtest-dev libgmock-dev libbenchmark-dev # tests and benchmarks
   libcli11-dev nlohmann-json3-dev            # command line, configs
   libpng-dev libjpeg-dev zlib1g-dev          # images

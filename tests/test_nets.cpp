@@ -5,6 +5,7 @@
 
 #include "gcq/core/common.h"
 #include "gcq/nets/attention.h"
+#include "gcq/nets/linear.h"
 #include "gcq/nets/backbones.h"
 #include "test_util.h"
 
@@ -378,21 +379,62 @@ TEST(Nets, PatchShiftRollsTheFramesInAndOut) {
 
 TEST(Nets, FusedAttentionMatchesTheReference) {
   torch::manual_seed(5);
-  for (auto shape : {std::vector<int64_t>{6, 7, 5}, std::vector<int64_t>{32, 64, 32}, std::vector<int64_t>{1, 1, 3}}) {
-    auto q = torch::randn(shape).requires_grad_(), k = torch::randn(shape).requires_grad_(),
-         v = torch::randn(shape).requires_grad_();
-    auto g = torch::randn(shape);
-    const double scale = 1 / std::sqrt(double(shape[2]));
-    auto fast = fused_attention(q, k, v, scale);
-    auto grads = torch::autograd::grad({fast}, {q, k, v}, {g});
-    auto slow = reference_attention(q, k, v, scale);
-    auto ref = torch::autograd::grad({slow}, {q, k, v}, {g});
-    EXPECT_TRUE(torch::allclose(fast, slow, 1e-4, 1e-5)) << shape_str(shape);
-    for (int i = 0; i < 3; ++i) EXPECT_TRUE(torch::allclose(grads[i], ref[i], 1e-3, 1e-4)) << "gradient " << i;
+  // (N, T, 3 W, heads): odd sizes, the default ViT's problem, one token, one head.
+  for (auto c : {std::vector<int64_t>{3, 7, 30, 2}, std::vector<int64_t>{8, 68, 384, 4}, std::vector<int64_t>{2, 1, 9, 1}}) {
+    const auto shape = std::vector<int64_t>{c[0], c[1], c[2]};
+    const int64_t heads = c[3];
+    for (auto backend : {GemmBackend::kBlas, GemmBackend::kDnnl}) {
+      if (backend == GemmBackend::kDnnl && !have_dnnl()) continue;
+      set_gemm_backend(backend);
+      auto qkv = torch::randn(shape).requires_grad_();
+      auto g = torch::randn({c[0], c[1], c[2] / 3});
+      const double scale = 1 / std::sqrt(double(c[2] / 3 / heads));
+      auto fast = fused_attention(qkv, heads, scale);
+      auto grad = torch::autograd::grad({fast}, {qkv}, {g})[0];
+      auto slow = reference_attention(qkv, heads, scale);
+      auto ref = torch::autograd::grad({slow}, {qkv}, {g})[0];
+      EXPECT_TRUE(torch::allclose(fast, slow, 1e-4, 1e-5)) << shape_str(shape);
+      EXPECT_TRUE(torch::allclose(grad, ref, 1e-3, 1e-4)) << shape_str(shape);
+    }
   }
-  // Non-contiguous inputs (the transformer passes views) and bad shapes.
-  auto base = torch::randn({4, 8, 6});
-  auto q = base.transpose(1, 2).contiguous().transpose(1, 2);
-  EXPECT_TRUE(torch::allclose(fused_attention(q, base, base, 0.5), reference_attention(q, base, base, 0.5), 1e-4, 1e-5));
-  EXPECT_NE(error_of([&] { fused_attention(base, base.narrow(1, 0, 3), base, 1.0); }).find("of one shape"), std::string::npos);
+  set_gemm_backend(GemmBackend::kAuto);
+  // A non-contiguous input (a transposed view) and bad shapes.
+  auto base = torch::randn({4, 12, 12});
+  auto t = base.transpose(1, 2).contiguous().transpose(1, 2);
+  EXPECT_TRUE(torch::allclose(fused_attention(t, 2, 0.5), reference_attention(base, 2, 0.5), 1e-4, 1e-5));
+  EXPECT_NE(error_of([&] { fused_attention(base.narrow(2, 0, 10), 2, 1.0); }).find("(N, T, 3 W) with W a multiple of heads = 2"),
+            std::string::npos);
+}
+
+// gcq::Linear against torch::nn::Linear: the same initial weights from one seed, and the same
+// outputs and gradients on either backend (BLAS, oneDNN), for batched and strided inputs.
+TEST(Nets, LinearMatchesTorchLinear) {
+  for (auto backend : {GemmBackend::kBlas, GemmBackend::kDnnl}) {
+    if (backend == GemmBackend::kDnnl && !have_dnnl()) continue;
+    set_gemm_backend(backend);
+    for (bool bias : {true, false}) {
+      torch::manual_seed(11);
+      Linear mine(24, 40, bias);
+      torch::manual_seed(11);
+      torch::nn::Linear theirs(torch::nn::LinearOptions(24, 40).bias(bias));
+      EXPECT_TRUE(torch::equal(mine->weight, theirs->weight));
+      if (bias) {
+        EXPECT_TRUE(torch::equal(mine->bias, theirs->bias));
+      }
+      for (auto x0 : {torch::randn({3, 5, 24}), torch::randn({24, 7}).t(), torch::randn({0, 24})}) {
+        auto x1 = x0.detach().requires_grad_(), x2 = x0.detach().requires_grad_();  // strides kept
+        auto y1 = mine(x1), y2 = theirs(x2);
+        ASSERT_EQ(y1.sizes(), y2.sizes());
+        EXPECT_TRUE(torch::allclose(y1, y2, 1e-5, 1e-5));
+        auto g = torch::randn(y1.sizes());
+        std::vector<torch::Tensor> p1{x1, mine->weight}, p2{x2, theirs->weight};
+        if (bias) p1.push_back(mine->bias), p2.push_back(theirs->bias);
+        auto g1 = torch::autograd::grad({y1}, p1, {g}), g2 = torch::autograd::grad({y2}, p2, {g});
+        for (size_t i = 0; i < g1.size(); ++i) EXPECT_TRUE(torch::allclose(g1[i], g2[i], 1e-4, 1e-5)) << "gradient " << i;
+      }
+    }
+  }
+  set_gemm_backend(GemmBackend::kAuto);
+  EXPECT_NE(error_of([] { linear(torch::randn({2, 3}), torch::randn({4, 5}), torch::Tensor()); }).find("expected x (..., 5)"),
+            std::string::npos);
 }

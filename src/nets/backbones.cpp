@@ -11,6 +11,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/config.h"
 #include "gcq/nets/attention.h"
+#include "gcq/nets/linear.h"
 
 namespace gcq {
 
@@ -37,23 +38,15 @@ torch::Tensor normal(torch::IntArrayRef sizes, double std) { return torch::randn
 
 struct AttentionImpl : torch::nn::Module {
   AttentionImpl(int64_t width, int64_t heads) : heads(heads) {
-    qkv = register_module("qkv", torch::nn::Linear(width, 3 * width));
-    proj = register_module("proj", torch::nn::Linear(width, width));
+    qkv = register_module("qkv", Linear(width, 3 * width));
+    proj = register_module("proj", Linear(width, width));
   }
   torch::Tensor forward(const torch::Tensor& x) {  // (N, T, W)
-    const int64_t N = x.size(0), T = x.size(1), W = x.size(2), dh = W / heads;
-    // chunk, not select: select's backward writes each gradient into a zeroed full-size copy.
-    auto parts = qkv(x).chunk(3, -1);  // 3 x (N, T, W)
-    auto q = parts[0].view({N, T, heads, dh}).transpose(1, 2);  // (N, h, T, dh)
-    auto k = parts[1].view({N, T, heads, dh}).transpose(1, 2);
-    auto v = parts[2].view({N, T, heads, dh}).transpose(1, 2);
-    auto flat = [&](const torch::Tensor& t) { return t.reshape({N * heads, T, dh}); };
-    auto att = fused_attention(flat(q), flat(k), flat(v), 1.0 / std::sqrt(double(dh)));  // (N h, T, dh)
-    auto out = att.view({N, heads, T, dh}).transpose(1, 2).reshape({N, T, W});              // (N, T, W)
-    return proj(out);
+    const int64_t dh = x.size(2) / heads;
+    return proj(fused_attention(qkv(x), heads, 1.0 / std::sqrt(double(dh))));
   }
   int64_t heads;
-  torch::nn::Linear qkv{nullptr}, proj{nullptr};
+  Linear qkv{nullptr}, proj{nullptr};
 };
 TORCH_MODULE(Attention);
 
@@ -64,8 +57,8 @@ struct BlockImpl : torch::nn::Module {
     ln1 = register_module("ln1", torch::nn::LayerNorm(torch::nn::LayerNormOptions({W})));
     attn = register_module("attn", Attention(W, c.heads));
     ln2 = register_module("ln2", torch::nn::LayerNorm(torch::nn::LayerNormOptions({W})));
-    fc1 = register_module("fc1", torch::nn::Linear(W, c.mlp_ratio * W));
-    fc2 = register_module("fc2", torch::nn::Linear(c.mlp_ratio * W, W));
+    fc1 = register_module("fc1", Linear(W, c.mlp_ratio * W));
+    fc2 = register_module("fc2", Linear(c.mlp_ratio * W, W));
   }
   torch::Tensor forward(torch::Tensor x) {  // (N, T, W)
     x = x + attn(ln1(x));
@@ -73,7 +66,7 @@ struct BlockImpl : torch::nn::Module {
   }
   torch::nn::LayerNorm ln1{nullptr}, ln2{nullptr};
   Attention attn{nullptr};
-  torch::nn::Linear fc1{nullptr}, fc2{nullptr};
+  Linear fc1{nullptr}, fc2{nullptr};
 };
 TORCH_MODULE(Block);
 
@@ -119,14 +112,14 @@ struct CodeReadoutImpl : torch::nn::Module {
     pos = register_parameter("pos", normal({1, tokens, c.width}, aligned ? kAlignedPosStd : embed_std));
     if (!aligned || (global && extra > 0)) queries = register_parameter("queries", normal({1, extra, c.width}, embed_std));
     if (aligned && extra > 0 && !global) {
-      spot = register_module("spot", torch::nn::Linear(c.width, extra));
+      spot = register_module("spot", Linear(c.width, extra));
       if (placed)
         placement = register_buffer("placement", torch::zeros({tokens, c.code_dim}));
       else
         to_code = register_parameter("to_code", normal({extra, tokens, c.code_dim}, 1.0 / std::sqrt(double(tokens))));
     }
     transformer = register_module("transformer", Transformer(c));
-    head = register_module("head", torch::nn::Linear(c.width, c.code_dim));
+    head = register_module("head", Linear(c.width, c.code_dim));
   }
   torch::Tensor forward(const torch::Tensor& tokens) {  // (N, P, W)
     const int64_t N = tokens.size(0), P = tokens.size(1);
@@ -158,9 +151,9 @@ struct CodeReadoutImpl : torch::nn::Module {
   bool aligned, placed, global;
   int64_t extra;
   torch::Tensor pos, queries, to_code, placement;
-  torch::nn::Linear spot{nullptr};
+  Linear spot{nullptr};
   Transformer transformer{nullptr};
-  torch::nn::Linear head{nullptr};
+  Linear head{nullptr};
 };
 TORCH_MODULE(CodeReadout);
 
@@ -178,16 +171,16 @@ struct CodeWriteInImpl : torch::nn::Module {
   CodeWriteInImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
       : aligned(c.codes >= tokens), placed(c.spatial == "placed"), global(c.spatial == "global"), patches(tokens),
         extra(c.codes >= tokens ? c.codes - tokens : 0) {
-    in = register_module("in", torch::nn::Linear(c.code_dim, c.width));
+    in = register_module("in", Linear(c.code_dim, c.width));
     const int64_t embedded = aligned && !global ? tokens : c.codes;
     code_pos = register_parameter("code_pos", normal({1, embedded, c.width}, aligned ? kAlignedPosStd : embed_std));
     if (!aligned) queries = register_parameter("queries", normal({1, tokens, c.width}, embed_std));
     if (extra > 0 && placed) {
       window = register_buffer("window", torch::zeros({tokens * kWindow}, torch::kInt64));
-      place = register_module("place", torch::nn::Linear(extra * kWindow, c.width));
+      place = register_module("place", Linear(extra * kWindow, c.width));
     } else if (extra > 0 && !global) {
       to_map = register_parameter("to_map", normal({extra, c.code_dim, tokens}, 1.0 / std::sqrt(double(c.code_dim))));
-      place = register_module("place", torch::nn::Linear(extra, c.width));
+      place = register_module("place", Linear(extra, c.width));
     }
     transformer = register_module("transformer", Transformer(c));
   }
@@ -231,9 +224,9 @@ struct CodeWriteInImpl : torch::nn::Module {
   }
   bool aligned, placed, global;
   int64_t patches, extra;
-  torch::nn::Linear in{nullptr};
+  Linear in{nullptr};
   torch::Tensor code_pos, queries, to_map, window;
-  torch::nn::Linear place{nullptr};
+  Linear place{nullptr};
   Transformer transformer{nullptr};
 };
 TORCH_MODULE(CodeWriteIn);
@@ -330,7 +323,7 @@ struct VitEncoderImpl : EncoderImpl {
 struct VitDecoderImpl : DecoderImpl {
   explicit VitDecoderImpl(const BackboneConfig& c) : DecoderImpl(c) {
     write_in = register_module("write_in", CodeWriteIn(grid_tokens(c, c.patch), c, kVitEmbedStd));
-    head = register_module("head", torch::nn::Linear(c.width, c.patch * c.patch * c.channels));
+    head = register_module("head", Linear(c.width, c.patch * c.patch * c.channels));
   }
   torch::Tensor decode_logits(const torch::Tensor& z) override {  // (N, M, D)
     const auto& c = config();
@@ -339,7 +332,7 @@ struct VitDecoderImpl : DecoderImpl {
   }
   void place_spatial_codes(const torch::Tensor& placement) override { write_in->start_as(placement); }
   CodeWriteIn write_in{nullptr};
-  torch::nn::Linear head{nullptr};
+  Linear head{nullptr};
 };
 
 // ------------------------------------------------------------------------------ resnet
@@ -351,7 +344,7 @@ struct ResnetEncoderImpl : EncoderImpl {
     const auto ch = stage_channels(c, c.stages);
     down = register_module("down", conv_down(c, ch));
     narrow = register_module("narrow", conv(ch.back(), c.base_channels, 1));
-    fc = register_module("fc", torch::nn::Linear(c.base_channels * grid_tokens(c, int64_t(1) << c.stages), c.codes * c.code_dim));
+    fc = register_module("fc", Linear(c.base_channels * grid_tokens(c, int64_t(1) << c.stages), c.codes * c.code_dim));
   }
   torch::Tensor encode(const torch::Tensor& x) override {  // (N, C, H, W)
     const auto& c = config();
@@ -360,13 +353,13 @@ struct ResnetEncoderImpl : EncoderImpl {
   }
   torch::nn::Sequential down{nullptr};
   torch::nn::Conv2d narrow{nullptr};
-  torch::nn::Linear fc{nullptr};
+  Linear fc{nullptr};
 };
 
 struct ResnetDecoderImpl : DecoderImpl {
   explicit ResnetDecoderImpl(const BackboneConfig& c) : DecoderImpl(c) {
     const auto ch = stage_channels(c, c.stages);
-    fc = register_module("fc", torch::nn::Linear(c.codes * c.code_dim, c.base_channels * grid_tokens(c, int64_t(1) << c.stages)));
+    fc = register_module("fc", Linear(c.codes * c.code_dim, c.base_channels * grid_tokens(c, int64_t(1) << c.stages)));
     widen = register_module("widen", conv(c.base_channels, ch.back(), 1));
     up = register_module("up", conv_up(c, ch));
   }
@@ -376,7 +369,7 @@ struct ResnetDecoderImpl : DecoderImpl {
     auto f = fc(z.flatten(1)).view({z.size(0), c.base_channels, grid_rows(c, down), grid_cols(c, down)});  // (N, base, h, w)
     return up->forward(widen(f));  // (N, C, H, W)
   }
-  torch::nn::Linear fc{nullptr};
+  Linear fc{nullptr};
   torch::nn::Conv2d widen{nullptr};
   torch::nn::Sequential up{nullptr};
 };
@@ -405,7 +398,7 @@ struct HybridDecoderImpl : DecoderImpl {
   explicit HybridDecoderImpl(const BackboneConfig& c) : DecoderImpl(c) {
     const auto ch = stage_channels(c, log2_int(c.patch));
     write_in = register_module("write_in", CodeWriteIn(grid_tokens(c, c.patch), c, kHybridEmbedStd));
-    unembed = register_module("unembed", torch::nn::Linear(c.width, ch.empty() ? c.base_channels : ch.back()));
+    unembed = register_module("unembed", Linear(c.width, ch.empty() ? c.base_channels : ch.back()));
     up = register_module("up", conv_up(c, ch));
   }
   torch::Tensor decode_logits(const torch::Tensor& z) override {  // (N, M, D)
@@ -415,7 +408,7 @@ struct HybridDecoderImpl : DecoderImpl {
   }
   void place_spatial_codes(const torch::Tensor& placement) override { write_in->start_as(placement); }
   CodeWriteIn write_in{nullptr};
-  torch::nn::Linear unembed{nullptr};
+  Linear unembed{nullptr};
   torch::nn::Sequential up{nullptr};
 };
 

@@ -1,18 +1,21 @@
-// Scaled dot-product attention on CPU as one autograd op: softmax(q k^T * scale) v for many
-// small independent (T x dh) problems. Why: LibTorch 1.13 has no fused attention, and its CPU
-// bmm with OpenBLAS runs one dispatched addmm per batch element (a select, a view and a
-// call each); for the default ViT (128 frames x 4 heads, T = 64, dh = 32) that loop cost
-// more than every linear layer together. Here each problem is three BLAS calls forward and
-// four backward on contiguous memory, spread over LibTorch's intra-op threads.
-// Left out: masks, dropout, other devices (callers fall back to plain tensor ops there).
+// Multi-head scaled dot-product attention on CPU as one autograd op, on the packed projection
+// a transformer makes: qkv (N, T, 3W) = [q | k | v], each W = heads x dh wide, gives
+// (N, T, W) with head h in columns h dh .. (h + 1) dh. Why: LibTorch 1.13 has no fused
+// attention, and its CPU bmm runs one dispatched addmm per batch element (a select, a view
+// and a call each); for the default ViT (128 frames x 4 heads, T = 68, dh = 32) that loop
+// cost more than every linear layer together. Here each (frame, head) problem is three
+// products forward and four backward, read and written in place in the packed layout (no
+// transposed copies of q, k, v, the output or their gradients), spread over LibTorch's
+// intra-op threads; the products run on gcq::sgemm (nets/linear.h).
+// Left out: masks, dropout, other devices and dtypes (those take the reference form).
 #pragma once
 #include <torch/torch.h>
 
 namespace gcq {
 
-// q, k, v (B, T, dh) float32 CPU -> (B, T, dh). Differentiable in q, k and v.
-torch::Tensor fused_attention(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v, double scale);
-// The obvious form (matmul, softmax, matmul), for tests and other devices.
-torch::Tensor reference_attention(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v, double scale);
+// qkv (N, T, 3 W) float32 CPU, W % heads == 0 -> (N, T, W). Differentiable in qkv.
+torch::Tensor fused_attention(const torch::Tensor& qkv, int64_t heads, double scale);
+// The obvious form (chunk, per-head views, matmul, softmax, matmul), for tests and other devices.
+torch::Tensor reference_attention(const torch::Tensor& qkv, int64_t heads, double scale);
 
 }  // namespace gcq

@@ -1,0 +1,41 @@
+// A linear layer y = x W^T + b whose products run on oneDNN's sgemm where that is faster.
+// Why: at the default ViT's shapes (8704 tokens x 128 -> 128..384) oneDNN's JIT kernels on two
+// OpenMP threads reach 130-165 GFLOP/s where OpenBLAS reaches 75-120 (forward, input and
+// weight gradients; bench_train_step), and they share LibTorch's OpenMP pool instead of
+// keeping a spinning pool of their own. With one intra-op thread OpenBLAS (which then keeps
+// its own two threads) is faster, so the layer uses it there.
+// Same parameters ("weight" (out, in), "bias" (out)), the same initialisation and the same
+// random draws as torch::nn::Linear, so checkpoints and seeds carry over.
+// Left out: other dtypes and devices (they take at::linear).
+#pragma once
+#include <torch/torch.h>
+
+namespace gcq {
+
+// Which library runs a float32 CPU product of `linear`.
+enum class GemmBackend { kAuto, kBlas, kDnnl };
+// kAuto: oneDNN when LibTorch runs more than one intra-op thread (or inside a parallel region),
+// else BLAS. Process-wide; for tests and benchmarks.
+void set_gemm_backend(GemmBackend backend);
+GemmBackend gemm_backend();
+bool have_dnnl();  // whether this build has oneDNN's sgemm
+
+// Row-major C (m x n) = alpha op(A) op(B) + beta C with leading dimensions lda, ldb, ldc,
+// on the backend above.
+void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
+           const float* b, int64_t ldb, float beta, float* c, int64_t ldc);
+
+// x (..., in), weight (out, in), bias (out) or undefined -> (..., out); differentiable in all.
+torch::Tensor linear(const torch::Tensor& x, const torch::Tensor& weight, const torch::Tensor& bias);
+
+struct LinearImpl : torch::nn::Module {
+  LinearImpl(int64_t in, int64_t out, bool with_bias = true);
+  void reset_parameters();
+  torch::Tensor forward(const torch::Tensor& x) { return linear(x, weight, bias); }
+  void pretty_print(std::ostream& stream) const override;
+  int64_t in_features, out_features;
+  torch::Tensor weight, bias;
+};
+TORCH_MODULE(Linear);
+
+}  // namespace gcq

@@ -1,0 +1,156 @@
+// gcq::linear: the products on oneDNN (dnnl_sgemm) or BLAS (cblas_sgemm), in one autograd op:
+// forward y = x W^T + b; backward dx = dy W, dW = dy^T x, db = sum_rows dy.
+#include "gcq/nets/linear.h"
+
+#include <ATen/Parallel.h>
+
+#include <atomic>
+#include <cmath>
+
+#include "gcq/core/common.h"
+
+#ifdef GCQ_HAVE_DNNL
+#include <oneapi/dnnl/dnnl.h>
+#endif
+
+extern "C" {
+// CBLAS, as libblas.so.3 exports it (row-major 101, no-trans 111, trans 112).
+void cblas_sgemm(int order, int transa, int transb, int m, int n, int k, float alpha, const float* a, int lda,
+                 const float* b, int ldb, float beta, float* c, int ldc);
+}
+
+namespace gcq {
+
+namespace {
+
+std::atomic<GemmBackend> g_backend{GemmBackend::kAuto};
+
+bool use_dnnl() {
+  if (!have_dnnl()) return false;
+  switch (g_backend.load()) {
+    case GemmBackend::kBlas: return false;
+    case GemmBackend::kDnnl: return true;
+    // Inside a parallel region oneDNN runs on the calling thread alone, and its small-matrix
+    // kernels beat OpenBLAS's there (attention's 68 x 68 x 32 products: 40 against 28 GFLOP/s).
+    default: return at::get_num_threads() > 1 || at::in_parallel_region();
+  }
+}
+
+torch::Tensor rows_of(const torch::Tensor& t) { return t.reshape({-1, t.size(-1)}).contiguous(); }
+
+class LinearFunction : public torch::autograd::Function<LinearFunction> {
+ public:
+  // Without a bias, b is an empty placeholder (1.13's custom functions take no undefined inputs).
+  static torch::Tensor forward(torch::autograd::AutogradContext* ctx, const torch::Tensor& x, const torch::Tensor& w,
+                               const torch::Tensor& b, bool has_bias) {
+    const auto x2 = rows_of(x);
+    const auto wc = w.contiguous();
+    const int64_t rows = x2.size(0), in = wc.size(1), out = wc.size(0);
+    auto y = has_bias ? b.expand({rows, out}).contiguous() : torch::empty({rows, out}, x.options());
+    if (rows > 0)
+      sgemm(false, true, rows, out, in, 1.0f, x2.data_ptr<float>(), in, wc.data_ptr<float>(), in, has_bias ? 1.0f : 0.0f,
+            y.data_ptr<float>(), out);
+    ctx->save_for_backward({x2, wc});
+    ctx->saved_data["has_bias"] = has_bias;
+    auto sizes = x.sizes().vec();
+    sizes.back() = out;
+    return y.view(sizes);
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    const auto saved = ctx->get_saved_variables();
+    const auto &x2 = saved[0], &w = saved[1];
+    const auto g = rows_of(grads[0]);
+    const int64_t rows = x2.size(0), in = w.size(1), out = w.size(0);
+    torch::Tensor dx, dw, db;
+    if (ctx->needs_input_grad(0)) {
+      dx = torch::empty({rows, in}, g.options());
+      if (rows > 0)
+        sgemm(false, false, rows, in, out, 1.0f, g.data_ptr<float>(), out, w.data_ptr<float>(), in, 0.0f,
+              dx.data_ptr<float>(), in);
+      auto sizes = grads[0].sizes().vec();
+      sizes.back() = in;
+      dx = dx.view(sizes);
+    }
+    if (ctx->needs_input_grad(1)) {
+      dw = rows > 0 ? torch::empty({out, in}, g.options()) : torch::zeros({out, in}, g.options());
+      if (rows > 0)
+        sgemm(true, false, out, in, rows, 1.0f, g.data_ptr<float>(), out, x2.data_ptr<float>(), in, 0.0f,
+              dw.data_ptr<float>(), in);
+    }
+    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = g.sum(0);
+    return {dx, dw, db, torch::Tensor()};
+  }
+};
+
+}  // namespace
+
+void set_gemm_backend(GemmBackend backend) {
+  GCQ_CHECK(backend != GemmBackend::kDnnl || have_dnnl(), "gcq::set_gemm_backend",
+            "this build has no oneDNN (built without libdnnl-dev)");
+  g_backend = backend;
+}
+GemmBackend gemm_backend() { return g_backend.load(); }
+
+bool have_dnnl() {
+#ifdef GCQ_HAVE_DNNL
+  return true;
+#else
+  return false;
+#endif
+}
+
+void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
+           const float* b, int64_t ldb, float beta, float* c, int64_t ldc) {
+#ifdef GCQ_HAVE_DNNL
+  if (use_dnnl()) {
+    const auto status =
+        dnnl_sgemm(trans_a ? 'T' : 'N', trans_b ? 'T' : 'N', m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
+    GCQ_CHECK(status == dnnl_success, "gcq::sgemm", "oneDNN's sgemm failed (status " << int(status) << ") on " << m
+                                                        << " x " << n << " x " << k);
+    return;
+  }
+#endif
+  GCQ_CHECK(m <= INT32_MAX && n <= INT32_MAX && k <= INT32_MAX && lda <= INT32_MAX && ldb <= INT32_MAX &&
+                ldc <= INT32_MAX,
+            "gcq::sgemm", "a product of " << m << " x " << n << " x " << k << " exceeds BLAS's 32-bit sizes");
+  cblas_sgemm(101, trans_a ? 112 : 111, trans_b ? 112 : 111, int(m), int(n), int(k), alpha, a, int(lda), b, int(ldb),
+              beta, c, int(ldc));
+}
+
+torch::Tensor linear(const torch::Tensor& x, const torch::Tensor& weight, const torch::Tensor& bias) {
+  GCQ_CHECK(x.dim() >= 1 && weight.dim() == 2 && x.size(-1) == weight.size(1) &&
+                (!bias.defined() || (bias.dim() == 1 && bias.size(0) == weight.size(0))),
+            "gcq::linear", "expected x (..., " << weight.size(1) << ") and bias (" << weight.size(0) << "), got x "
+                                               << shape_str(x.sizes()) << ", weight " << shape_str(weight.sizes())
+                                               << (bias.defined() ? ", bias " + shape_str(bias.sizes()) : std::string()));
+  const bool fp32_cpu = x.device().is_cpu() && weight.device().is_cpu() && x.scalar_type() == torch::kFloat32 &&
+                        weight.scalar_type() == torch::kFloat32 &&
+                        (!bias.defined() || (bias.device().is_cpu() && bias.scalar_type() == torch::kFloat32));
+  if (!fp32_cpu || x.dim() == 1) return torch::nn::functional::linear(x, weight, bias);
+  return LinearFunction::apply(x, weight, bias.defined() ? bias : torch::empty({0}), bias.defined());
+}
+
+LinearImpl::LinearImpl(int64_t in, int64_t out, bool with_bias) : in_features(in), out_features(out) {
+  weight = register_parameter("weight", torch::empty({out, in}));
+  if (with_bias) bias = register_parameter("bias", torch::empty({out}));
+  reset_parameters();
+}
+
+void LinearImpl::reset_parameters() {
+  // As torch::nn::Linear: weight kaiming-uniform with a = sqrt(5), bias uniform in +-1/sqrt(in).
+  torch::NoGradGuard no_grad;
+  torch::nn::init::kaiming_uniform_(weight, std::sqrt(5.0));
+  if (bias.defined()) {
+    const double bound = in_features > 0 ? 1.0 / std::sqrt(double(in_features)) : 0.0;
+    torch::nn::init::uniform_(bias, -bound, bound);
+  }
+}
+
+void LinearImpl::pretty_print(std::ostream& stream) const {
+  stream << "gcq::Linear(in_features=" << in_features << ", out_features=" << out_features
+         << ", bias=" << (bias.defined() ? "true" : "false") << ")";
+}
+
+}  // namespace gcq
