@@ -47,10 +47,6 @@ find_package(Threads REQUIRED)
 find_package(ZLIB REQUIRED)
 find_package(BLAS REQUIRED)  # cblas_sgemm for the fused attention (libblas.so.3: OpenBLAS via Debian's alternatives)
 find_package(PkgConfig REQUIRED)
-# LibTorch's at::parallel_for is a header template: without -fopenmp in gcq's own units it
-# compiles to a plain serial loop there (the attention and the quantizer's matchers ran on
-# one thread whatever the thread setting). LibTorch itself is built on OpenMP.
-find_package(OpenMP REQUIRED)
 pkg_check_modules(HDF5 REQUIRED IMPORTED_TARGET hdf5)        # the real 3dshapes.h5 (Debian's serial HDF5)
 pkg_check_modules(MINIZIP REQUIRED IMPORTED_TARGET minizip)  # MPI3D's .npz archives
 
@@ -84,6 +80,11 @@ if(GCQ_FUZZ)
   add_subdirectory(fuzz)
   return()
 endif()
+
+# LibTorch's at::parallel_for is a header template: without -fopenmp in gcq's own units it
+# compiles to a plain serial loop there (the attention and the quantizer's matchers ran on
+# one thread whatever the thread setting). LibTorch itself is built on OpenMP.
+find_package(OpenMP REQUIRED)
 
 add_library(gcq ${GCQ_LOADER_SOURCES}
   src/cann/cann.cpp

@@ -3,7 +3,11 @@
 //       2 steps, exports it and writes DIR/case.npz (tests/pyref_case.h): 16 clips x 8 frames;
 //   bench_train_step time DIR [--threads N] [--steps 10] [--warmup 2]  times the training step
 //       (forward, train.cpp's loss, backward, gradient clip, Adam) on that run and batch and
-//       prints one JSON line: median and mean ms per step, peak RSS (VmHWM). Left out: data loading.
+//       prints one JSON line: median and mean ms per step, peak RSS (VmHWM), the GFLOP of the
+//       products a step runs through gcq::sgemm (the linear layers and the attention; not the
+//       convolutions, which LibTorch runs) and that rate against the machine's product rate
+//       (a 1024^3 product on BLAS and on oneDNN at the same threads); --profile FILE writes
+//       LibTorch's op trace of the first timed step (chrome://tracing JSON). Left out: data loading.
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -15,6 +19,7 @@
 
 #include "gcq/core/npz.h"
 #include "gcq/models/model.h"
+#include "gcq/nets/linear.h"
 #include "pyref_case.h"
 
 namespace {
@@ -37,7 +42,28 @@ double peak_rss_mb() {
   return std::nan("");
 }
 
-int time_steps(const std::string& dir, int threads, int steps, int warmup) {
+// The machine's matrix-product rate at this thread setting: GFLOP/s of a 1024^3 float32
+// product through gcq::sgemm on BLAS and on oneDNN (0 without it), median of 7.
+std::pair<double, double> machine_rates() {
+  const int64_t n = 1024;
+  auto a = torch::randn({n, n}), b = torch::randn({n, n}), c = torch::empty({n, n});
+  auto rate = [&](gcq::GemmBackend backend) {
+    gcq::set_gemm_backend(backend);
+    std::vector<double> t;
+    for (int r = 0; r < 9; ++r) {
+      const auto t0 = std::chrono::steady_clock::now();
+      gcq::sgemm(false, false, n, n, n, 1.0f, a.data_ptr<float>(), n, b.data_ptr<float>(), n, 0.0f, c.data_ptr<float>(), n);
+      if (r >= 2) t.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    }
+    std::sort(t.begin(), t.end());
+    return 2.0 * n * n * n / t[t.size() / 2] / 1e9;
+  };
+  const double blas = rate(gcq::GemmBackend::kBlas), dnnl = gcq::have_dnnl() ? rate(gcq::GemmBackend::kDnnl) : 0.0;
+  gcq::set_gemm_backend(gcq::GemmBackend::kAuto);
+  return {blas, dnnl};
+}
+
+int time_steps(const std::string& dir, int threads, int steps, int warmup, const std::string& profile) {
   gcq::setup_threads(threads);
   gcq::Json cfg;
   auto world = gcq::load_model(dir + "/run", &cfg, /*fitted_head=*/false);
@@ -53,8 +79,9 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup) {
   std::vector<double> ms;
   double first_loss = 0;
   for (int s = 0; s < warmup + steps; ++s) {
-    std::unique_ptr<torch::autograd::profiler::RecordProfile> prof;
-    if (s == warmup && std::getenv("GCQ_PROFILE")) prof = std::make_unique<torch::autograd::profiler::RecordProfile>(std::string(std::getenv("GCQ_PROFILE")));
+    std::unique_ptr<torch::autograd::profiler::RecordProfile> prof;  // the first timed step's op trace
+    if (s == warmup && !profile.empty()) prof = std::make_unique<torch::autograd::profiler::RecordProfile>(profile);
+    if (s == warmup) gcq::reset_sgemm_flops();
     const auto t0 = std::chrono::steady_clock::now();
     const auto out = model->forward(x, a, context);
     const auto terms = gcq::gcq_loss(model, x, out, rc.train, moving);
@@ -67,15 +94,21 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup) {
     if (s == 0) first_loss = loss;
     if (s >= warmup) ms.push_back(t);
   }
+  const double step_gflop = double(gcq::sgemm_flops()) / steps / 1e9;
   auto sorted = ms;
   std::sort(sorted.begin(), sorted.end());
   double mean = 0;
   for (double v : ms) mean += v / static_cast<double>(ms.size());
+  const double rss_steps = peak_rss_mb();
+  const auto [blas_rate, dnnl_rate] = machine_rates();
+  const double best_rate = std::max(blas_rate, dnnl_rate), step_rate = step_gflop / (sorted[sorted.size() / 2] / 1e3);
   std::printf(
       "{\"impl\": \"c++\", \"threads\": %d, \"steps\": %d, \"ms_median\": %.2f, \"ms_mean\": %.2f, \"first_loss\": %.9g, "
-      "\"rss_before_mb\": %.1f, \"peak_rss_mb\": %.1f, \"parameters\": %lld}\n",
-      threads, steps, sorted[sorted.size() / 2], mean, first_loss, rss_before, peak_rss_mb(),
-      static_cast<long long>(gcq::parameter_count(*model)));
+      "\"rss_before_mb\": %.1f, \"peak_rss_mb\": %.1f, \"parameters\": %lld, \"step_gflop\": %.2f, \"step_gflops\": %.1f, "
+      "\"blas_gflops\": %.1f, \"dnnl_gflops\": %.1f, \"fraction_of_machine\": %.3f}\n",
+      threads, steps, sorted[sorted.size() / 2], mean, first_loss, rss_before, rss_steps,
+      static_cast<long long>(gcq::parameter_count(*model)), step_gflop, step_rate, blas_rate, dnnl_rate,
+      best_rate > 0 ? step_rate / best_rate : 0.0);
   return 0;
 }
 
@@ -83,13 +116,13 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup) {
 
 int main(int argc, char** argv) {
   const char* usage =
-      "usage: bench_train_step write DIR [--backbone NAME] | time DIR [--threads N] [--steps S] [--warmup W]\n";
+      "usage: bench_train_step write DIR [--backbone NAME] | time DIR [--threads N] [--steps S] [--warmup W] [--profile FILE]\n";
   if (argc < 3) {
     std::cerr << usage;
     return 2;
   }
   const std::string mode = argv[1], dir = argv[2];
-  std::string backbone = "vit";
+  std::string backbone = "vit", profile;
   int threads = 1, steps = 10, warmup = 2;
   for (int i = 3; i + 1 < argc; i += 2) {
     const std::string k = argv[i], v = argv[i + 1];
@@ -97,6 +130,7 @@ int main(int argc, char** argv) {
     else if (k == "--threads") threads = std::stoi(v);
     else if (k == "--steps") steps = std::stoi(v);
     else if (k == "--warmup") warmup = std::stoi(v);
+    else if (k == "--profile") profile = v;
     else {
       std::cerr << "bench_train_step: error: unknown option " << k << "\n" << usage;
       return 2;
@@ -110,7 +144,7 @@ int main(int argc, char** argv) {
       std::cout << dir << "\n";
       return 0;
     }
-    if (mode == "time") return time_steps(dir, threads, steps, warmup);
+    if (mode == "time") return time_steps(dir, threads, steps, warmup, profile);
     std::cerr << usage;
     return 2;
   } catch (const std::exception& e) {

@@ -2,7 +2,8 @@
 # writes a default-config case (a run, its export, 16 clips x 8 frames of 32 x 32); the Python
 # reference (python/gcq_reference.py) is checked against it (loss, indices, gradients), then
 # the C++ step and the reference's step are timed at 1 and 2 threads, each in its own process
-# (so each peak RSS is its own). Prints one line per case and the ratio C++ / Python.
+# (so each peak RSS is its own). Prints one line per case and the ratio C++ / Python, the C++
+# step's product rate against the machine's, and each backbone's best-against-best speed-up.
 # Usage: train_step.py [--bench build/bench_train_step] [--work DIR] [--backbones vit,resnet,hybrid]
 # Left out: GPU runs; absolute times on shared cores are not claims of speed.
 import argparse
@@ -104,15 +105,29 @@ def main():
                      f"{c['ms_median'] / p1['ms_median']:.2f}" if p1 else "")
             print(f"{backbone} threads {threads}: C++ {c['ms_median']:.1f} ms/step, Python {p['ms_median']:.1f} ms/step, "
                   f"C++/Python time {c['ms_median'] / p['ms_median']:.2f}{extra}; peak RSS C++ {c['peak_rss_mb']:.0f} MB, "
-                  f"Python {p['peak_rss_mb']:.0f} MB (first-step loss {c['first_loss']:.6g} / {p['first_loss']:.6g})",
+                  f"Python {p['peak_rss_mb']:.0f} MB (first-step loss {c['first_loss']:.6g} / {p['first_loss']:.6g}); "
+                  f"C++ products {c['step_gflop']:.1f} GFLOP/step at {c['step_gflops']:.1f} GFLOP/s over the whole step, "
+                  f"{100 * c['fraction_of_machine']:.0f}% of the machine's product rate (1024^3: BLAS {c['blas_gflops']:.0f}, "
+                  f"oneDNN {c['dnnl_gflops']:.0f} GFLOP/s)",
                   flush=True)
     print("| backbone | threads | C++ ms/step | Python ms/step | C++/Python time | Python, OpenBLAS 1 thread: ms/step (C++/it) "
-          "| C++ peak RSS MB | Python peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| C++ peak RSS MB | Python peak RSS MB | C++ GFLOP/s (% of machine) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for b, t, c, p, p1 in rows:
         alt = f"{p1['ms_median']:.1f} ({c['ms_median'] / p1['ms_median']:.2f})" if p1 else "-"
         print(f"| {b} | {t} | {c['ms_median']:.1f} | {p['ms_median']:.1f} | {c['ms_median'] / p['ms_median']:.2f} | {alt} | "
-              f"{c['peak_rss_mb']:.0f} | {p['peak_rss_mb']:.0f} |")
+              f"{c['peak_rss_mb']:.0f} | {p['peak_rss_mb']:.0f} | {c['step_gflops']:.0f} ({100 * c['fraction_of_machine']:.0f}%) |")
+    # Each side at its best thread setting (for Python, OpenBLAS on one thread is a setting too).
+    best = {}
+    for b, t, c, p, p1 in rows:
+        cb, pb = best.get(b, (None, None))
+        cands = [(p, f"{t} threads")] + ([(p1, f"{t} threads, OpenBLAS 1")] if p1 else [])
+        if pb is not None:
+            cands.append(pb)
+        best[b] = (c if cb is None or c['ms_median'] < cb['ms_median'] else cb, min(cands, key=lambda x: x[0]['ms_median']))
+    for b, (c, (p, how)) in best.items():
+        print(f"{b}: each at its best thread setting, C++ {c['ms_median']:.1f} ms ({c['threads']} threads) against Python "
+              f"{p['ms_median']:.1f} ms ({how}): C++ is {p['ms_median'] / c['ms_median']:.2f}x faster")
 
 
 if __name__ == "__main__":

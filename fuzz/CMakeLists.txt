@@ -25,7 +25,13 @@ target_compile_options(gcq_loaders PUBLIC -fsanitize=fuzzer-no-link)
 target_link_options(gcq_loaders PUBLIC -fsanitize=address,undefined)
 target_link_libraries(gcq_loaders PUBLIC
   ${GCQ_FUZZ_BASE} ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json PNG::PNG JPEG::JPEG ZLIB::ZLIB
-  Threads::Threads ${BLAS_LIBRARIES} PkgConfig::HDF5 PkgConfig::MINIZIP)
+  Threads::Threads ${BLAS_LIBRARIES} PkgConfig::HDF5 PkgConfig::MINIZIP
+  gomp)  # libgcq.a's units are GCC's, built with -fopenmp
+# libgcq.a's linear layers call oneDNN when the normal build found it.
+find_library(GCQ_DNNL_LIBRARY dnnl)
+if(GCQ_DNNL_LIBRARY)
+  target_link_libraries(gcq_loaders PUBLIC ${GCQ_DNNL_LIBRARY})
+endif()
 target_precompile_headers(gcq_loaders PUBLIC ${PROJECT_SOURCE_DIR}/include/gcq/core/pch.h)
 
 # One fuzzing program for every target (fuzz/targets.h), run as fuzz_<target>: links to it;

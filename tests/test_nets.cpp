@@ -421,7 +421,8 @@ TEST(Nets, LinearMatchesTorchLinear) {
       if (bias) {
         EXPECT_TRUE(torch::equal(mine->bias, theirs->bias));
       }
-      for (auto x0 : {torch::randn({3, 5, 24}), torch::randn({24, 7}).t(), torch::randn({0, 24})}) {
+      // One row too: the bias must stay as it was (an output buffer that aliased it did not).
+      for (auto x0 : {torch::randn({3, 5, 24}), torch::randn({24, 7}).t(), torch::randn({1, 24}), torch::randn({0, 24})}) {
         auto x1 = x0.detach().requires_grad_(), x2 = x0.detach().requires_grad_();  // strides kept
         auto y1 = mine(x1), y2 = theirs(x2);
         ASSERT_EQ(y1.sizes(), y2.sizes());
@@ -431,6 +432,9 @@ TEST(Nets, LinearMatchesTorchLinear) {
         if (bias) p1.push_back(mine->bias), p2.push_back(theirs->bias);
         auto g1 = torch::autograd::grad({y1}, p1, {g}), g2 = torch::autograd::grad({y2}, p2, {g});
         for (size_t i = 0; i < g1.size(); ++i) EXPECT_TRUE(torch::allclose(g1[i], g2[i], 1e-4, 1e-5)) << "gradient " << i;
+        if (bias) {
+          EXPECT_TRUE(torch::equal(mine->bias, theirs->bias));
+        }
       }
     }
   }

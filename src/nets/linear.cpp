@@ -23,17 +23,59 @@ namespace gcq {
 
 namespace {
 
-std::atomic<GemmBackend> g_backend{GemmBackend::kAuto};
+// GCQ_GEMM=auto|blas|dnnl in the environment sets the starting backend.
+GemmBackend backend_from_env() {
+  const char* env = std::getenv("GCQ_GEMM");
+  const std::string v = env ? env : "";
+  if (v.empty() || v == "auto") return GemmBackend::kAuto;
+  if (v == "blas") return GemmBackend::kBlas;
+  GCQ_CHECK(v == "dnnl", "GCQ_GEMM", "expected auto, blas or dnnl, got '" << v << "'");
+  GCQ_CHECK(have_dnnl(), "GCQ_GEMM", "dnnl: this build has no oneDNN (built without libdnnl-dev)");
+  return GemmBackend::kDnnl;
+}
+
+// The setting, read from the environment on first use (a bad value throws at every use).
+std::atomic<GemmBackend>& backend_setting() {
+  static std::atomic<GemmBackend> backend{backend_from_env()};
+  return backend;
+}
+std::atomic<int64_t> g_flops{0};
 
 bool use_dnnl() {
+  const GemmBackend backend = backend_setting().load();
   if (!have_dnnl()) return false;
-  switch (g_backend.load()) {
+  switch (backend) {
     case GemmBackend::kBlas: return false;
     case GemmBackend::kDnnl: return true;
     // Inside a parallel region oneDNN runs on the calling thread alone, and its small-matrix
     // kernels beat OpenBLAS's there (attention's 68 x 68 x 32 products: 40 against 28 GFLOP/s).
     default: return at::get_num_threads() > 1 || at::in_parallel_region();
   }
+}
+
+void blas_sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
+                const float* b, int64_t ldb, float beta, float* c, int64_t ldc) {
+  GCQ_CHECK(m <= INT32_MAX && n <= INT32_MAX && k <= INT32_MAX && lda <= INT32_MAX && ldb <= INT32_MAX &&
+                ldc <= INT32_MAX,
+            "gcq::sgemm", "a product of " << m << " x " << n << " x " << k << " exceeds BLAS's 32-bit sizes");
+  cblas_sgemm(101, trans_a ? 112 : 111, trans_b ? 112 : 111, int(m), int(n), int(k), alpha, a, int(lda), b, int(ldb),
+              beta, c, int(ldc));
+}
+
+// dW (out, in) = dy^T x, a sum over all rows, on BLAS whatever the backend: oneDNN's sums over
+// thousands of rows came out 2-3x further from float64 in an ill-conditioned step (the
+// learned-query ViT of tests/test_pyref.py) than OpenBLAS's and PyTorch's. Blocks of output
+// rows go to LibTorch's threads, each one BLAS call on its own thread.
+void weight_gradient(const float* g, const float* x, float* dw, int64_t rows, int64_t in, int64_t out) {
+  g_flops.fetch_add(2 * rows * in * out, std::memory_order_relaxed);
+  const int64_t threads = at::in_parallel_region() ? 1 : at::get_num_threads();
+  const int64_t block = std::max<int64_t>(16, (out + threads - 1) / threads);
+  at::parallel_for(0, (out + block - 1) / block, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) {
+      const int64_t o0 = b * block, n = std::min(block, out - o0);
+      blas_sgemm(true, false, n, in, rows, 1.0f, g + o0, out, x, in, 0.0f, dw + o0 * in, in);
+    }
+  });
 }
 
 torch::Tensor rows_of(const torch::Tensor& t) { return t.reshape({-1, t.size(-1)}).contiguous(); }
@@ -46,7 +88,10 @@ class LinearFunction : public torch::autograd::Function<LinearFunction> {
     const auto x2 = rows_of(x);
     const auto wc = w.contiguous();
     const int64_t rows = x2.size(0), in = wc.size(1), out = wc.size(0);
-    auto y = has_bias ? b.expand({rows, out}).contiguous() : torch::empty({rows, out}, x.options());
+    // A fresh buffer: with one row, expand(...).contiguous() would be the bias itself, and the
+    // product accumulates into y.
+    auto y = torch::empty({rows, out}, x.options());
+    if (has_bias) y.copy_(b.expand({rows, out}));
     if (rows > 0)
       sgemm(false, true, rows, out, in, 1.0f, x2.data_ptr<float>(), in, wc.data_ptr<float>(), in, has_bias ? 1.0f : 0.0f,
             y.data_ptr<float>(), out);
@@ -75,9 +120,7 @@ class LinearFunction : public torch::autograd::Function<LinearFunction> {
     }
     if (ctx->needs_input_grad(1)) {
       dw = rows > 0 ? torch::empty({out, in}, g.options()) : torch::zeros({out, in}, g.options());
-      if (rows > 0)
-        sgemm(true, false, out, in, rows, 1.0f, g.data_ptr<float>(), out, x2.data_ptr<float>(), in, 0.0f,
-              dw.data_ptr<float>(), in);
+      if (rows > 0) weight_gradient(g.data_ptr<float>(), x2.data_ptr<float>(), dw.data_ptr<float>(), rows, in, out);
     }
     if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = g.sum(0);
     return {dx, dw, db, torch::Tensor()};
@@ -89,9 +132,12 @@ class LinearFunction : public torch::autograd::Function<LinearFunction> {
 void set_gemm_backend(GemmBackend backend) {
   GCQ_CHECK(backend != GemmBackend::kDnnl || have_dnnl(), "gcq::set_gemm_backend",
             "this build has no oneDNN (built without libdnnl-dev)");
-  g_backend = backend;
+  backend_setting() = backend;
 }
-GemmBackend gemm_backend() { return g_backend.load(); }
+GemmBackend gemm_backend() { return backend_setting().load(); }
+
+int64_t sgemm_flops() { return g_flops.load(); }
+void reset_sgemm_flops() { g_flops = 0; }
 
 bool have_dnnl() {
 #ifdef GCQ_HAVE_DNNL
@@ -103,6 +149,7 @@ bool have_dnnl() {
 
 void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
            const float* b, int64_t ldb, float beta, float* c, int64_t ldc) {
+  g_flops.fetch_add(2 * m * n * k, std::memory_order_relaxed);
 #ifdef GCQ_HAVE_DNNL
   if (use_dnnl()) {
     const auto status =
@@ -112,11 +159,7 @@ void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float al
     return;
   }
 #endif
-  GCQ_CHECK(m <= INT32_MAX && n <= INT32_MAX && k <= INT32_MAX && lda <= INT32_MAX && ldb <= INT32_MAX &&
-                ldc <= INT32_MAX,
-            "gcq::sgemm", "a product of " << m << " x " << n << " x " << k << " exceeds BLAS's 32-bit sizes");
-  cblas_sgemm(101, trans_a ? 112 : 111, trans_b ? 112 : 111, int(m), int(n), int(k), alpha, a, int(lda), b, int(ldb),
-              beta, c, int(ldc));
+  blas_sgemm(trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
 }
 
 torch::Tensor linear(const torch::Tensor& x, const torch::Tensor& weight, const torch::Tensor& bias) {

@@ -3,7 +3,9 @@
 // OpenMP threads reach 130-165 GFLOP/s where OpenBLAS reaches 75-120 (forward, input and
 // weight gradients; bench_train_step), and they share LibTorch's OpenMP pool instead of
 // keeping a spinning pool of their own. With one intra-op thread OpenBLAS (which then keeps
-// its own two threads) is faster, so the layer uses it there.
+// its own two threads) is faster, so the layer uses it there. The weight gradient, a sum over
+// every row, always runs on BLAS (split over LibTorch's threads by output rows): oneDNN's was
+// 2-3x further from float64 in an ill-conditioned step, and the split was faster too.
 // Same parameters ("weight" (out, in), "bias" (out)), the same initialisation and the same
 // random draws as torch::nn::Linear, so checkpoints and seeds carry over.
 // Left out: other dtypes and devices (they take at::linear).
@@ -15,7 +17,7 @@ namespace gcq {
 // Which library runs a float32 CPU product of `linear`.
 enum class GemmBackend { kAuto, kBlas, kDnnl };
 // kAuto: oneDNN when LibTorch runs more than one intra-op thread (or inside a parallel region),
-// else BLAS. Process-wide; for tests and benchmarks.
+// else BLAS. Process-wide; starts from the environment's GCQ_GEMM=auto|blas|dnnl (default auto).
 void set_gemm_backend(GemmBackend backend);
 GemmBackend gemm_backend();
 bool have_dnnl();  // whether this build has oneDNN's sgemm
@@ -24,6 +26,11 @@ bool have_dnnl();  // whether this build has oneDNN's sgemm
 // on the backend above.
 void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
            const float* b, int64_t ldb, float beta, float* c, int64_t ldc);
+
+// 2 m n k summed over every product sgemm has run in this process (for the benchmarks'
+// arithmetic rate), and its reset.
+int64_t sgemm_flops();
+void reset_sgemm_flops();
 
 // x (..., in), weight (out, in), bias (out) or undefined -> (..., out); differentiable in all.
 torch::Tensor linear(const torch::Tensor& x, const torch::Tensor& weight, const torch::Tensor& bias);
