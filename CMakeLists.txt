@@ -124,6 +124,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/plan/evaluate.cpp
   src/plan/inverse.cpp
   src/eval/evaluate.cpp
+  src/train/adam.cpp
   src/train/train.cpp
   src/experiments/experiment.cpp
   src/experiments/compare.cpp

@@ -17,6 +17,7 @@
 
 #include <torch/csrc/autograd/profiler_legacy.h>
 
+#include "gcq/train/adam.h"
 #include "gcq/core/npz.h"
 #include "gcq/models/model.h"
 #include "gcq/nets/linear.h"
@@ -74,7 +75,7 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
   const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
   model->train();
   std::vector<torch::Tensor> params = model->parameters();
-  torch::optim::Adam opt(params, torch::optim::AdamOptions(rc.train.lr));
+  gcq::FusedAdam opt(params, torch::optim::AdamOptions(rc.train.lr));
   const double rss_before = peak_rss_mb();
   std::vector<double> ms;
   double first_loss = 0;

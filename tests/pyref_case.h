@@ -11,6 +11,7 @@
 #include <utility>
 #include <vector>
 
+#include "gcq/train/adam.h"
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/core/npz.h"
@@ -97,7 +98,7 @@ inline void write_pyref_case(const Json& overrides, const std::string& dir, int6
   }
   const double norm = torch::nn::utils::clip_grad_norm_(params, rc.train.grad_clip);
   out.emplace_back("grad_norm", torch::tensor(norm, torch::kFloat64));
-  torch::optim::Adam opt(params, torch::optim::AdamOptions(rc.train.lr));
+  gcq::FusedAdam opt(params, torch::optim::AdamOptions(rc.train.lr));
   opt.step();
   for (const auto& p : model->named_parameters()) out.emplace_back("after." + p.key(), p.value().detach().clone());
   save_npz(dir + "/case.npz", out);

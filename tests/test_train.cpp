@@ -17,6 +17,7 @@
 #include "gcq/plan/evaluate.h"
 #include "gcq/plan/inverse.h"
 #include "gcq/plan/readers.h"
+#include "gcq/train/adam.h"
 #include "gcq/train/train.h"
 #include "test_util.h"
 
@@ -417,4 +418,66 @@ TEST(Experiment, EveryRegisteredExperimentConforms) {
     }
   }
   EXPECT_EQ(names, experiment_names());
+}
+
+// FusedAdam against torch::optim::Adam: the same parameters after 30 steps on the same
+// gradients (two groups, one at lr 0 as the two-stage training uses), tensors longer than a
+// thread's block and shorter than a vector; its checkpoints load into torch's Adam and back
+// with the steps going on alike; weight decay takes the general step.
+TEST(Train, FusedAdamMatchesTorchAdam) {
+  auto make = [] {
+    torch::manual_seed(3);
+    return std::vector<torch::Tensor>{torch::randn({70000}).requires_grad_(), torch::randn({3, 5}).requires_grad_(),
+                                      torch::randn({2}).requires_grad_()};
+  };
+  auto mine = make(), theirs = make();
+  auto groups = [](std::vector<torch::Tensor>& p) {
+    return std::vector<torch::optim::OptimizerParamGroup>{
+        torch::optim::OptimizerParamGroup({p[0], p[1]}),
+        torch::optim::OptimizerParamGroup({p[2]}, std::make_unique<torch::optim::AdamOptions>(0.0))};
+  };
+  FusedAdam fused(groups(mine), torch::optim::AdamOptions(3e-3));
+  torch::optim::Adam plain(groups(theirs), torch::optim::AdamOptions(3e-3));
+  auto run = [&](torch::optim::Optimizer& opt, std::vector<torch::Tensor>& p, int steps, int seed) {
+    torch::manual_seed(seed);
+    for (int s = 0; s < steps; ++s) {
+      opt.zero_grad();
+      for (auto& t : p) t.mutable_grad() = torch::randn(t.sizes()) * (s % 3 + 0.1);
+      opt.step();
+    }
+  };
+  run(fused, mine, 30, 1);
+  run(plain, theirs, 30, 1);
+  for (size_t i = 0; i < mine.size(); ++i) {
+    EXPECT_TRUE(torch::allclose(mine[i], theirs[i], 1e-5, 1e-6)) << "tensor " << i;
+    EXPECT_GT((mine[i] - make()[i]).abs().max().item<double>(), i == 2 ? -1.0 : 1e-3) << "tensor " << i << " moved";
+  }
+  EXPECT_TRUE(torch::equal(mine[2], make()[2]));  // lr 0
+
+  // A fused run's state in torch's Adam, and torch's in a fused one.
+  const auto dir = temp_dir("fused_adam");
+  torch::save(fused, dir + "/fused.pt");
+  torch::save(plain, dir + "/plain.pt");
+  auto mine2 = mine, theirs2 = theirs;
+  for (auto& t : mine2) t = t.detach().clone().requires_grad_();
+  for (auto& t : theirs2) t = t.detach().clone().requires_grad_();
+  torch::optim::Adam plain_from_fused(groups(mine2), torch::optim::AdamOptions(3e-3));
+  FusedAdam fused_from_plain(groups(theirs2), torch::optim::AdamOptions(3e-3));
+  torch::load(plain_from_fused, dir + "/fused.pt");
+  torch::load(fused_from_plain, dir + "/plain.pt");
+  run(plain_from_fused, mine2, 5, 2);
+  run(fused_from_plain, theirs2, 5, 2);
+  run(fused, mine, 5, 2);
+  for (size_t i = 0; i < mine.size(); ++i) {
+    EXPECT_TRUE(torch::allclose(mine2[i], mine[i], 1e-5, 1e-6)) << "tensor " << i;
+    EXPECT_TRUE(torch::allclose(theirs2[i], mine[i], 1e-5, 1e-6)) << "tensor " << i;
+  }
+
+  // Weight decay: the general step, still equal.
+  auto a = make(), b = make();
+  FusedAdam fused_wd(a, torch::optim::AdamOptions(1e-2).weight_decay(0.1));
+  torch::optim::Adam plain_wd(b, torch::optim::AdamOptions(1e-2).weight_decay(0.1));
+  run(fused_wd, a, 4, 5);
+  run(plain_wd, b, 4, 5);
+  for (size_t i = 0; i < a.size(); ++i) EXPECT_TRUE(torch::equal(a[i], b[i])) << "tensor " << i;
 }

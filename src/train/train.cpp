@@ -17,6 +17,7 @@
 #include "gcq/models/two_stage.h"
 #include "gcq/quantizers/quantizer.h"
 #include "gcq/eval/metrics.h"
+#include "gcq/train/adam.h"
 
 namespace gcq {
 
@@ -313,7 +314,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
   auto tokenizer = two->tokenizer();
   // One optimizer, a group per stage: the group not training has learning rate 0, so the
   // tokenizer stays exactly as stage one left it (Adam's momentum would move it otherwise).
-  torch::optim::Adam opt(tokenizer->parameters(), torch::optim::AdamOptions(tr.lr));
+  FusedAdam opt(tokenizer->parameters(), torch::optim::AdamOptions(tr.lr));
   opt.add_param_group(torch::optim::OptimizerParamGroup(two->dynamics().parameters(),
                                                         std::make_unique<torch::optim::AdamOptions>(tr.lr)));
   MetricsLog log(run_dir + "/metrics.jsonl");
@@ -459,7 +460,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   std::vector<torch::Tensor> main_params;
   for (const auto& p : model->named_parameters())
     if (!head || p.key().rfind("validity.", 0) != 0) main_params.push_back(p.value());
-  torch::optim::Adam opt(main_params, torch::optim::AdamOptions(tr.lr));
+  FusedAdam opt(main_params, torch::optim::AdamOptions(tr.lr));
   if (head)
     opt.add_param_group(torch::optim::OptimizerParamGroup(
         head->parameters(), std::make_unique<torch::optim::AdamOptions>(rc.validity.lr)));
