@@ -215,8 +215,10 @@ int setup_threads(int n) {
   // OpenBLAS (Debian's pthread build) keeps a pool of its own, one thread a core, whose idle
   // workers spin. Under LibTorch's n intra-op threads that is 2n threads on n cores: the
   // default ViT step took 0.96 s with both pools at 2 threads, 0.65 s with OpenBLAS at 1
-  // and LibTorch at 2, 0.67 s with LibTorch at 1 (2 cores, bench: gcq train, 20 steps). So
-  // when LibTorch runs several threads, OpenBLAS runs one, unless OPENBLAS_NUM_THREADS says.
+  // and LibTorch at 2 (2 cores, bench: gcq train, 20 steps). So when LibTorch runs several
+  // threads, OpenBLAS runs one, unless OPENBLAS_NUM_THREADS says; gcq's own products then run
+  // on oneDNN, or on OpenBLAS split over LibTorch's threads (nets/linear.h). With all cores
+  // every backbone's step is fastest (docs/benchmarks.md: vit 461 ms at 2 threads, 667 at 1).
   if (n > 1 && !std::getenv("OPENBLAS_NUM_THREADS"))
     if (auto* set = reinterpret_cast<void (*)(int)>(dlsym(RTLD_DEFAULT, "openblas_set_num_threads"))) set(1);
   return n;
