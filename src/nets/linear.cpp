@@ -150,15 +150,15 @@ bool have_dnnl() {
 void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
            const float* b, int64_t ldb, float beta, float* c, int64_t ldc) {
   g_flops.fetch_add(2 * m * n * k, std::memory_order_relaxed);
+  if (use_dnnl()) {  // never without oneDNN
 #ifdef GCQ_HAVE_DNNL
-  if (use_dnnl()) {
     const auto status =
         dnnl_sgemm(trans_a ? 'T' : 'N', trans_b ? 'T' : 'N', m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
     GCQ_CHECK(status == dnnl_success, "gcq::sgemm", "oneDNN's sgemm failed (status " << int(status) << ") on " << m
                                                         << " x " << n << " x " << k);
     return;
-  }
 #endif
+  }
   blas_sgemm(trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
 }
 
