@@ -175,5 +175,10 @@ TEST(Cli, BadInputGivesClearErrors) {
   r = gcq_cli("codebook --config " + dir + "/broken.json");
   EXPECT_NE(r.out.find("broken.json: not valid JSON"), std::string::npos) << r.out;
   EXPECT_FALSE(fs::exists(dir + "/q"));
+  // The product backend's environment setting, read at the first product.
+  r = gcq_cli("train --run " + dir + "/run --train.steps 1 --data.mazes 2 --data.episodes_per_maze 1 --train.batch 2",
+              "GCQ_GEMM=fast");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("[GCQ_GEMM] expected auto, blas or dnnl, got 'fast'"), std::string::npos) << r.out;
   fs::remove_all(dir);
 }
