@@ -7,7 +7,8 @@
 //       products a step runs through gcq::sgemm (the linear layers and the attention; not the
 //       convolutions, which LibTorch runs) and that rate against the machine's product rate
 //       (a 1024^3 product on BLAS and on oneDNN at the same threads); --profile FILE writes
-//       LibTorch's op trace of the first timed step (chrome://tracing JSON). Left out: data loading.
+//       LibTorch's op trace of the first timed step (chrome://tracing JSON; the profiler slows
+//       that step, so time without it). Left out: data loading.
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -17,10 +18,10 @@
 
 #include <torch/csrc/autograd/profiler_legacy.h>
 
-#include "gcq/train/adam.h"
 #include "gcq/core/npz.h"
 #include "gcq/models/model.h"
 #include "gcq/nets/linear.h"
+#include "gcq/train/adam.h"
 #include "pyref_case.h"
 
 namespace {

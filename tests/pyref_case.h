@@ -11,13 +11,13 @@
 #include <utility>
 #include <vector>
 
-#include "gcq/train/adam.h"
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/core/npz.h"
 #include "gcq/data/dataset.h"
 #include "gcq/models/export.h"
 #include "gcq/options.h"
+#include "gcq/train/adam.h"
 #include "gcq/train/train.h"
 
 namespace gcq::test {

@@ -83,8 +83,10 @@ const Json kPhotoDefaults = {
 
 // The 3DShapes-like scenes' defaults, measured (docs/experiments.md §10): a 10-step torus, so
 // ten hue steps bring the codes back as they bring the picture back, and global moving codes
-// tied at 0.2 (placed or learned read-outs left the codes still).
-const Json kShapesDefaults = {{"cann", {{"n", 10}}}, {"model", {{"spatial", "global"}}}, {"train", {{"frame_tie", 0.2}}}};
+// tied at 0.2 (placed or learned read-outs left the codes still); 2400 steps (about 19 minutes
+// on two cores: the object's group learns between 1200 and 2400).
+const Json kShapesDefaults = {
+    {"cann", {{"n", 10}}}, {"model", {{"spatial", "global"}}}, {"train", {{"frame_tie", 0.2}, {"steps", 2400}}}};
 
 std::string describe_dataset(const Dataset& ds) {
   std::ostringstream os;
