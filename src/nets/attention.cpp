@@ -31,7 +31,7 @@ void softmax_rows(float* p, int64_t rows, int64_t cols) {
 // Where problem b = n heads + h lives: its q block in the packed input (k and v follow at
 // +W and +2W, rows 3W apart), and its block of the (N, T, W) output (rows W apart).
 struct Packed {
-  int64_t N, T, heads, dh, W;
+  int64_t T, heads, dh, W;
   int64_t in(int64_t b) const { return (b / heads) * T * 3 * W + (b % heads) * dh; }
   int64_t out(int64_t b) const { return (b / heads) * T * W + (b % heads) * dh; }
 };
@@ -42,7 +42,7 @@ class FusedAttention : public torch::autograd::Function<FusedAttention> {
                                double scale) {
     const auto qkv = qkv_in.contiguous();
     const int64_t N = qkv.size(0), T = qkv.size(1), W = qkv.size(2) / 3;
-    const Packed L{N, T, heads, W / heads, W};
+    const Packed L{T, heads, W / heads, W};
     auto p = torch::empty({N * heads, T, T}, qkv.options());
     auto o = torch::empty({N, T, W}, qkv.options());
     const float* x = qkv.data_ptr<float>();
@@ -71,7 +71,7 @@ class FusedAttention : public torch::autograd::Function<FusedAttention> {
     const auto s = static_cast<float>(ctx->saved_data["scale"].toDouble());
     const auto go = grads[0].contiguous();
     const int64_t N = qkv.size(0), T = qkv.size(1), W = qkv.size(2) / 3;
-    const Packed L{N, T, heads, W / heads, W};
+    const Packed L{T, heads, W / heads, W};
     auto dqkv = torch::empty_like(qkv);
     const float *x = qkv.data_ptr<float>(), *pp = p.data_ptr<float>(), *gp = go.data_ptr<float>();
     float* dx = dqkv.data_ptr<float>();

@@ -134,7 +134,6 @@ void set_gemm_backend(GemmBackend backend) {
             "this build has no oneDNN (built without libdnnl-dev)");
   backend_setting() = backend;
 }
-GemmBackend gemm_backend() { return backend_setting().load(); }
 
 int64_t sgemm_flops() { return g_flops.load(); }
 void reset_sgemm_flops() { g_flops = 0; }

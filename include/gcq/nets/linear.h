@@ -19,7 +19,6 @@ enum class GemmBackend { kAuto, kBlas, kDnnl };
 // kAuto: oneDNN when LibTorch runs more than one intra-op thread (or inside a parallel region),
 // else BLAS. Process-wide; starts from the environment's GCQ_GEMM=auto|blas|dnnl (default auto).
 void set_gemm_backend(GemmBackend backend);
-GemmBackend gemm_backend();
 bool have_dnnl();  // whether this build has oneDNN's sgemm
 
 // Row-major C (m x n) = alpha op(A) op(B) + beta C with leading dimensions lda, ldb, ldc,
