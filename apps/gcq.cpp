@@ -195,6 +195,12 @@ struct Command {
   CLI::App* app = nullptr;
   int threads = 0;  // --threads of the commands without config flags
   void add_threads() { app->add_option("--threads", threads, "CPU threads (default: GCQ_THREADS or all cores)"); }
+  std::string device;  // --device of the commands that run a model
+  void add_device(CLI::App& sub) {
+    sub.add_option("--device", device,
+                   "where the model runs: cpu, cuda or cuda:N (default: GCQ_DEVICE or cpu); cuda needs a CUDA build "
+                   "(docs/gpu.md)");
+  }
 };
 
 // actions.* is not a world-model option: the world model builds its action map from the
@@ -347,6 +353,7 @@ struct TrainCommand : Command {
     flags.add_to(&sub);
     sub.add_option("--run", run_dir, "run folder (config, checkpoint, metrics)")->capture_default_str();
     sub.add_flag("--resume", resume, "continue the run folder's checkpoint");
+    add_device(sub);
     sub.add_option("--dist-timeout", dist_timeout,
                    "data-parallel (torchrun): seconds a rank waits on the others before it ends with an error")
         ->capture_default_str()
@@ -354,6 +361,7 @@ struct TrainCommand : Command {
   }
   int run() override {
     const auto cfg = flags.resolve();
+    gcq::setup_device(device);
     // Launched by torchrun (or with its variables set by hand or from Slurm's): data-parallel.
     gcq::dist::init_from_environment(dist_timeout);
     const auto r = gcq::train_world_model(cfg, run_dir, resume);
@@ -377,10 +385,12 @@ struct EvalCommand : Command {
     flags.add_to(&sub);
     sub.add_option("--run", run_dir, "run folder")->capture_default_str();
     sub.add_option("--out", out, "output folder (default: RUN/eval)");
+    add_device(sub);
   }
   int run() override {
     // Only eval.* options may change what is evaluated; the model comes from the run.
     const auto given = flags.resolve();
+    gcq::setup_device(device);
     const auto dir = out.empty() ? run_dir + "/eval" : out;
     const auto m = gcq::evaluate_world_model(run_dir, dir, {{"eval", given["eval"]}});
     save_options(app, dir, {{"eval", given["eval"]}});
@@ -454,10 +464,12 @@ struct PredictCommand : Command {
                    "the actions given: intended (the model judges which moves succeed), effective (a blocked move given "
                    "as a stay), or auto (intended when the model judges moves and the data knows them)")
         ->capture_default_str();
+    add_device(sub);
     add_threads();
   }
   int run() override {
     gcq::setup_threads(threads);
+    gcq::setup_device(device);
     const auto dir = out.empty() ? run_dir + "/predict" : out;
     std::cout << gcq::predict_strips(run_dir, dir, episodes, context, horizon, unseen, actions) << "\n";
     save_options(app, dir);
@@ -620,9 +632,12 @@ struct ExperimentCommand : Command {
     sub.add_option("--preset", ex.preset, "quick (<= 30 min on 2 cores) or full")->capture_default_str();
     sub.add_option("--out", ex.out_dir, "output folder (default: runs/experiments/NAME-PRESET)");
     sub.add_option("--run", ex.run_dir, "init-length, pred-length: evaluate this trained run instead of training one");
+    add_device(sub);
   }
   int run() override {
-    gcq::run_experiment(ex, flags.resolve(gcq::experiment_base_config(ex.name, ex.preset)));
+    const auto cfg = flags.resolve(gcq::experiment_base_config(ex.name, ex.preset));
+    gcq::setup_device(device);
+    gcq::run_experiment(ex, cfg);
     return 0;
   }
 };

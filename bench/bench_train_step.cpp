@@ -8,7 +8,8 @@
 //       convolutions, which LibTorch runs) and that rate against the machine's product rate
 //       (a 1024^3 product on BLAS and on oneDNN at the same threads); --profile FILE writes
 //       LibTorch's op trace of the first timed step (chrome://tracing JSON; the profiler slows
-//       that step, so time without it). Left out: data loading.
+//       that step, so time without it); --device cuda times it on a GPU (the CPU product
+//       rates are then not measured: 0). Left out: data loading.
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -65,13 +66,15 @@ std::pair<double, double> machine_rates() {
   return {blas, dnnl};
 }
 
-int time_steps(const std::string& dir, int threads, int steps, int warmup, const std::string& profile) {
+int time_steps(const std::string& dir, int threads, int steps, int warmup, const std::string& profile,
+               const std::string& device_name) {
   gcq::setup_threads(threads);
+  const auto device = gcq::setup_device(device_name);
   gcq::Json cfg;
-  auto world = gcq::load_model(dir + "/run", &cfg, /*fitted_head=*/false);
+  auto world = gcq::load_model(dir + "/run", &cfg, /*fitted_head=*/false, device);
   gcq::GcqWorldModel model = *world->gcq();
   const auto rc = gcq::run_config(cfg);
-  const auto x = read_member(dir + "/case.npz", "x"), a = read_member(dir + "/case.npz", "actions");
+  const auto x = read_member(dir + "/case.npz", "x").to(device), a = read_member(dir + "/case.npz", "actions");
   const int64_t context = read_member(dir + "/case.npz", "context").item<int64_t>();
   const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
   model->train();
@@ -102,13 +105,13 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
   double mean = 0;
   for (double v : ms) mean += v / static_cast<double>(ms.size());
   const double rss_steps = peak_rss_mb();
-  const auto [blas_rate, dnnl_rate] = machine_rates();
+  const auto [blas_rate, dnnl_rate] = device.is_cpu() ? machine_rates() : std::pair<double, double>{0.0, 0.0};
   const double best_rate = std::max(blas_rate, dnnl_rate), step_rate = step_gflop / (sorted[sorted.size() / 2] / 1e3);
   std::printf(
-      "{\"impl\": \"c++\", \"threads\": %d, \"steps\": %d, \"ms_median\": %.2f, \"ms_mean\": %.2f, \"first_loss\": %.9g, "
+      "{\"impl\": \"c++\", \"device\": \"%s\", \"threads\": %d, \"steps\": %d, \"ms_median\": %.2f, \"ms_mean\": %.2f, \"first_loss\": %.9g, "
       "\"rss_before_mb\": %.1f, \"peak_rss_mb\": %.1f, \"parameters\": %lld, \"step_gflop\": %.2f, \"step_gflops\": %.1f, "
       "\"blas_gflops\": %.1f, \"dnnl_gflops\": %.1f, \"fraction_of_machine\": %.3f}\n",
-      threads, steps, sorted[sorted.size() / 2], mean, first_loss, rss_before, rss_steps,
+      device.str().c_str(), threads, steps, sorted[sorted.size() / 2], mean, first_loss, rss_before, rss_steps,
       static_cast<long long>(gcq::parameter_count(*model)), step_gflop, step_rate, blas_rate, dnnl_rate,
       best_rate > 0 ? step_rate / best_rate : 0.0);
   return 0;
@@ -118,13 +121,13 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
 
 int main(int argc, char** argv) {
   const char* usage =
-      "usage: bench_train_step write DIR [--backbone NAME] | time DIR [--threads N] [--steps S] [--warmup W] [--profile FILE]\n";
+      "usage: bench_train_step write DIR [--backbone NAME] | time DIR [--threads N] [--steps S] [--warmup W] [--profile FILE] [--device D]\n";
   if (argc < 3) {
     std::cerr << usage;
     return 2;
   }
   const std::string mode = argv[1], dir = argv[2];
-  std::string backbone = "vit", profile;
+  std::string backbone = "vit", profile, device;
   int threads = 1, steps = 10, warmup = 2;
   for (int i = 3; i + 1 < argc; i += 2) {
     const std::string k = argv[i], v = argv[i + 1];
@@ -133,6 +136,7 @@ int main(int argc, char** argv) {
     else if (k == "--steps") steps = std::stoi(v);
     else if (k == "--warmup") warmup = std::stoi(v);
     else if (k == "--profile") profile = v;
+    else if (k == "--device") device = v;
     else {
       std::cerr << "bench_train_step: error: unknown option " << k << "\n" << usage;
       return 2;
@@ -146,7 +150,7 @@ int main(int argc, char** argv) {
       std::cout << dir << "\n";
       return 0;
     }
-    if (mode == "time") return time_steps(dir, threads, steps, warmup, profile);
+    if (mode == "time") return time_steps(dir, threads, steps, warmup, profile, device);
     std::cerr << usage;
     return 2;
   } catch (const std::exception& e) {

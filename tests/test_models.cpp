@@ -439,3 +439,121 @@ TEST(TwoStage, AnUntrainedUNetPredictsNoChange) {
   const auto e = gcq::test::error_of([&] { wide.forward(codes, actions); });
   EXPECT_NE(e.find("expected codes (B, t, 10)"), std::string::npos) << e;
 }
+
+namespace {
+
+// Leaves the process on the CPU whatever the test did.
+struct OnDevice {
+  explicit OnDevice(const std::string& name) { setup_device(name); }
+  ~OnDevice() { setup_device("cpu"); }
+};
+
+}  // namespace
+
+// --device: the choice is checked when it is made, CUDA included, in one line naming the flag
+// or variable; a run asked for a GPU that is not there writes nothing.
+TEST(Device, TheChoiceIsCheckedAtRunTime) {
+  EXPECT_TRUE(parse_device("cpu", "--device").is_cpu());
+  EXPECT_EQ(error_of([] { parse_device("tpu", "--device"); }), "[--device] expected cpu, cuda or cuda:N, got 'tpu'");
+  EXPECT_EQ(error_of([] { parse_device("cuda:x", "GCQ_DEVICE"); }),
+            "[GCQ_DEVICE] expected cuda:N with N a device number, got 'cuda:x'");
+  EXPECT_TRUE(setup_device("").is_cpu()) << "the default";
+  if (!cuda_usable()) {
+    const auto e = error_of([] { parse_device("cuda", "--device"); });
+    EXPECT_EQ(e.rfind("[--device] cuda asked for, but this gcq runs on a LibTorch without CUDA", 0), 0u) << e;
+    const auto run = gcq::test::temp_dir("device_cli") + "/run";
+    const auto r = gcq::test::gcq_cli("train --run " + run + " --device cuda 2>&1");
+    EXPECT_NE(r.code, 0);
+    EXPECT_NE(r.out.find("[--device] cuda asked for"), std::string::npos) << r.out;
+    EXPECT_FALSE(fs::exists(run)) << "nothing is written";
+    const auto r2 = gcq::test::gcq_cli("eval --run " + run + " 2>&1", "GCQ_DEVICE=gpu");
+    EXPECT_NE(r2.out.find("[GCQ_DEVICE] expected cpu, cuda or cuda:N, got 'gpu'"), std::string::npos) << r2.out;
+  } else {
+    EXPECT_TRUE(parse_device("cuda", "--device").is_cuda());
+    EXPECT_NE(error_of([] { parse_device("cuda:999", "--device"); }).find("CUDA device(s) are visible"), std::string::npos);
+  }
+}
+
+// The GPU half (scripts/gpu.sh runs it on a GPU machine; skipped without one): every world
+// model gives on the GPU what it gives on the CPU, to callers on either side, and a GCQ
+// training step's loss and gradients agree.
+TEST(Device, EveryWorldModelGivesOnTheGpuWhatItGivesOnTheCpu) {
+  if (!cuda_usable()) GTEST_SKIP() << "no CUDA device (a CPU LibTorch, or no GPU visible)";
+  const torch::Device gpu(torch::kCUDA, 0);
+  for (const auto& info : world_model_registry()) {
+    SCOPED_TRACE(info.name);
+    const auto rc = small_config(info.name);
+    torch::manual_seed(0);
+    auto cpu_model = make_world_model(rc);
+    torch::manual_seed(0);
+    auto gpu_model = make_world_model(rc);
+    gpu_model->module().to(gpu);
+    EXPECT_EQ(gpu_model->device(), gpu);
+    cpu_model->module().eval();
+    gpu_model->module().eval();
+    torch::NoGradGuard no_grad;
+    const auto data = make_dataset(rc)->heldout(false, 9, 3);
+    auto frames = to_chw(data.frames);
+    const int64_t L = 3, H = 6;
+    auto ctx = frames.narrow(1, 0, L), ctx_a = data.actions.narrow(1, 0, L - 1), fut = data.actions.narrow(1, L - 1, H);
+    const auto want_rec = cpu_model->reconstruct(ctx, ctx_a), want_pred = cpu_model->predict(ctx, ctx_a, fut);
+    const auto rec = gpu_model->reconstruct(ctx, ctx_a), pred = gpu_model->predict(ctx, ctx_a, fut);
+    EXPECT_TRUE(rec.device().is_cpu() && pred.device().is_cpu()) << "a CPU caller gets CPU tensors";
+    EXPECT_TRUE(torch::allclose(rec, want_rec, 1e-3, 1e-3)) << (rec - want_rec).abs().max().item<double>();
+    EXPECT_TRUE(torch::allclose(pred, want_pred, 1e-3, 1e-3)) << (pred - want_pred).abs().max().item<double>();
+    const auto on_gpu = gpu_model->predict(ctx.to(gpu), ctx_a.to(gpu), fut.to(gpu));
+    EXPECT_TRUE(on_gpu.is_cuda()) << "a GPU caller gets GPU tensors";
+    EXPECT_TRUE(torch::allclose(on_gpu.cpu(), want_pred, 1e-3, 1e-3));
+  }
+  // A GCQ training step, with the loss the trainer uses.
+  const auto cfg = gcq::test::tiny_maze_config();
+  const auto rc = run_config(cfg);
+  torch::manual_seed(0);
+  auto a = build_world_model(rc);
+  torch::manual_seed(0);
+  auto b = build_world_model(rc);
+  b->to(gpu);
+  const auto data = make_dataset(rc)->training();
+  const auto x = to_chw(data.frames.narrow(0, 0, 2).narrow(1, 0, 4)), act = data.actions.narrow(0, 0, 2).narrow(1, 0, 3);
+  const auto moving = torch::tensor(a->quantizer().action_map().moving_modules(), torch::kInt64);
+  a->train();
+  b->train();
+  const auto la = gcq_loss(a, x, a->forward(x, act), rc.train, moving).loss;
+  const auto lb = gcq_loss(b, x.to(gpu), b->forward(x.to(gpu), act), rc.train, moving).loss;
+  la.backward();
+  lb.backward();
+  EXPECT_NEAR(lb.item<double>(), la.item<double>(), 1e-4 * std::abs(la.item<double>()) + 1e-6);
+  const auto pa = a->named_parameters(), pb = b->named_parameters();
+  for (const auto& p : pa) {
+    const auto* q = pb.find(p.key());
+    ASSERT_NE(q, nullptr);
+    if (!p.value().grad().defined()) continue;
+    EXPECT_TRUE(torch::allclose(q->grad().cpu(), p.value().grad(), 1e-3, 1e-4)) << p.key();
+  }
+}
+
+// Trained on the GPU (gcq train --device cuda), resumed and evaluated on the CPU: checkpoints
+// hold CPU tensors, the optimizer's state follows the parameters (skipped without a GPU).
+TEST(Device, ARunTrainedOnTheGpuResumesAndEvaluatesOnTheCpu) {
+  if (!cuda_usable()) GTEST_SKIP() << "no CUDA device (a CPU LibTorch, or no GPU visible)";
+  for (const std::string kind : {"gcq", "vq-transformer"}) {
+    SCOPED_TRACE(kind);
+    Json cfg = kind == "gcq" ? gcq::test::tiny_maze_config() : two_stage_config(kind, 6, 3, 2);
+    const auto run = gcq::test::temp_dir("device_run_" + kind) + "/run";
+    {
+      OnDevice on("cuda");
+      EXPECT_EQ(train_world_model(cfg, run, false, 3).step, 3);
+    }
+    EXPECT_EQ(train_world_model(cfg, run, true).step, 6) << "resumed on the CPU";
+    {
+      OnDevice on("cuda");
+      const Json no_fd = {{"eval", {{"fd", false}}}};
+      const auto m = evaluate_world_model(run, run + "/eval_gpu", no_fd);
+      const auto c = [&] {
+        OnDevice cpu("cpu");
+        return evaluate_world_model(run, run + "/eval_cpu", no_fd);
+      }();
+      EXPECT_NEAR(m[kHeldoutSet]["psnr_r"].get<double>(), c[kHeldoutSet]["psnr_r"].get<double>(), 1e-2);
+    }
+  }
+}

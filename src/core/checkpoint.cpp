@@ -39,7 +39,7 @@ torch::serialize::InputArchive open_archive(const std::string& path) {
   // LibTorch's reader throws c10::Error, and for some damaged archives std::out_of_range
   // (std::unordered_map::at in the unpickler) and the like.
   try {
-    archive.load_from(path);
+    archive.load_from(path, torch::Device(torch::kCPU));
   } catch (const c10::Error& e) {
     fail(op, path + ": not a gcq checkpoint, or truncated/corrupt (" + std::string(e.what_without_backtrace()).substr(0, 200) + ")");
   } catch (const std::exception& e) {
@@ -108,8 +108,10 @@ void save_checkpoint(const std::string& path, torch::nn::Module& model, torch::o
                      const CheckpointState& state) {
   torch::serialize::OutputArchive archive;
   torch::serialize::OutputArchive params;
-  for (const auto& p : model.named_parameters()) params.write(p.key(), p.value().detach());
-  for (const auto& b : model.named_buffers()) params.write(b.key(), b.value().detach(), /*is_buffer=*/true);
+  // CPU copies (the optimizer's state is mapped to the CPU when loaded): a checkpoint
+  // written on a GPU loads on any machine.
+  for (const auto& p : model.named_parameters()) params.write(p.key(), p.value().detach().cpu());
+  for (const auto& b : model.named_buffers()) params.write(b.key(), b.value().detach().cpu(), /*is_buffer=*/true);
   archive.write("model", params);
   if (optimizer) {
     torch::serialize::OutputArchive opt;
@@ -148,6 +150,22 @@ void save_checkpoint(const std::string& path, torch::nn::Module& model, torch::o
 
 namespace {
 
+torch::Device parameter_device(torch::nn::Module& model) {
+  const auto params = model.parameters();
+  return params.empty() ? torch::Device(torch::kCPU) : params.front().device();
+}
+
+// The optimizer's state (Adam's moments), loaded on the CPU, onto the model's device.
+void on_device(torch::optim::Optimizer& optimizer, const torch::Device& device) {
+  if (device.is_cpu()) return;
+  for (auto& entry : optimizer.state())
+    if (auto* adam = dynamic_cast<torch::optim::AdamParamState*>(entry.second.get())) {
+      adam->exp_avg(adam->exp_avg().to(device));
+      adam->exp_avg_sq(adam->exp_avg_sq().to(device));
+      if (adam->max_exp_avg_sq().defined()) adam->max_exp_avg_sq(adam->max_exp_avg_sq().to(device));
+    }
+}
+
 CheckpointState load_checkpoint_unguarded(const std::string& path, torch::nn::Module& model,
                                           torch::optim::Optimizer* optimizer) {
   const char* op = "gcq::load_checkpoint";
@@ -176,6 +194,7 @@ CheckpointState load_checkpoint_unguarded(const std::string& path, torch::nn::Mo
     torch::serialize::InputArchive opt;
     GCQ_CHECK(archive.try_read("optimizer", opt), op, path << ": no optimizer state to resume from");
     optimizer->load(opt);
+    on_device(*optimizer, parameter_device(model));
   }
   auto gen = at::detail::getDefaultCPUGenerator();
   gen.set_state(rng);

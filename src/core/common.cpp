@@ -224,4 +224,44 @@ int setup_threads(int n) {
   return n;
 }
 
+namespace {
+torch::Device& chosen_device() {
+  static torch::Device d(torch::kCPU);
+  return d;
+}
+}  // namespace
+
+bool cuda_usable() { return torch::cuda::is_available() && torch::cuda::device_count() > 0; }
+
+torch::Device parse_device(const std::string& text, const std::string& where) {
+  const bool cuda = text == "cuda" || text.rfind("cuda:", 0) == 0;
+  GCQ_CHECK(text == "cpu" || cuda, where, "expected cpu, cuda or cuda:N, got '" << text << "'");
+  if (!cuda) return torch::Device(torch::kCPU);
+  int64_t index = 0;
+  if (text.size() > 5) {
+    const auto digits = text.substr(5);
+    GCQ_CHECK(!digits.empty() && digits.size() < 4 && digits.find_first_not_of("0123456789") == std::string::npos, where,
+              "expected cuda:N with N a device number, got '" << text << "'");
+    index = std::stoll(digits);
+  }
+  GCQ_CHECK(torch::cuda::is_available(), where,
+            text << " asked for, but this gcq runs on a LibTorch without CUDA or sees no GPU (build against a CUDA "
+                   "LibTorch: docs/gpu.md)");
+  const int64_t n = static_cast<int64_t>(torch::cuda::device_count());
+  GCQ_CHECK(index < n, where, text << " asked for, but " << n << " CUDA device(s) are visible");
+  return torch::Device(torch::kCUDA, static_cast<c10::DeviceIndex>(index));
+}
+
+torch::Device setup_device(const std::string& text) {
+  std::string t = text, where = "--device";
+  if (t.empty()) {
+    const char* env = std::getenv("GCQ_DEVICE");
+    if (env && *env) t = env, where = "GCQ_DEVICE";
+  }
+  chosen_device() = t.empty() ? torch::Device(torch::kCPU) : parse_device(t, where);
+  return chosen_device();
+}
+
+torch::Device compute_device() { return chosen_device(); }
+
 }  // namespace gcq

@@ -124,11 +124,20 @@ int world() { return group().world; }
 void all_reduce_sum(const std::vector<torch::Tensor>& tensors, int64_t bucket_bytes) {
   auto& g = group();
   if (!g.pg || tensors.empty()) return;
+  // Gloo reduces CPU memory: tensors on a GPU go through CPU copies and back.
+  if (std::any_of(tensors.begin(), tensors.end(), [](const torch::Tensor& t) { return !t.device().is_cpu(); })) {
+    std::vector<torch::Tensor> host;
+    for (const auto& t : tensors) host.push_back(t.cpu());
+    all_reduce_sum(host, bucket_bytes);
+    torch::NoGradGuard no_grad;
+    for (size_t i = 0; i < tensors.size(); ++i)
+      if (!tensors[i].device().is_cpu()) tensors[i].copy_(host[i]);
+    return;
+  }
   // Buckets of same-dtype tensors, flattened into one buffer each, all in flight at once.
   std::vector<std::vector<torch::Tensor>> buckets;
   int64_t bytes = bucket_bytes;
   for (const auto& t : tensors) {
-    GCQ_CHECK(t.device().is_cpu(), "gcq::dist::all_reduce_sum", "expected CPU tensors, got " << t.device());
     const int64_t b = t.numel() * t.element_size();
     if (buckets.empty() || bytes + b > bucket_bytes || buckets.back().front().scalar_type() != t.scalar_type()) {
       buckets.emplace_back();

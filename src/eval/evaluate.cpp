@@ -560,7 +560,7 @@ Json static_scores(WorldModel& model, const Dataset& dataset, bool unseen, int64
       codes.push_back(frame_codes(*g, frames.narrow(0, i, b)));
       K = (*g)->quantizer().codebook().size();
     } else {
-      codes.push_back(two->tokenizer()->encode_indices(x));
+      codes.push_back(two->tokenizer()->encode_indices(x.to(model.device())).cpu());
       K = two->tokenizer()->quantizer().codebook_size();
     }
   }

@@ -169,7 +169,7 @@ void add_markdown(HtmlReport& report, const std::string& text) {
 }
 
 int64_t run_parameters(const std::string& run) {
-  auto model = load_model(run, nullptr, /*fitted_head=*/false);
+  auto model = load_model(run, nullptr, /*fitted_head=*/false, torch::kCPU);
   return parameter_count(model->module());
 }
 

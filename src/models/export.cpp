@@ -147,7 +147,7 @@ ExportSummary export_run(const std::string& run_dir, const std::string& out, con
   if (format == "auto") format = ends_with(out, ".safetensors") ? "safetensors" : "npz";
   const std::string path = out.empty() ? run_dir + "/export." + format : out;
   Json cfg;
-  auto model = load_model(run_dir, &cfg, /*fitted_head=*/false);
+  auto model = load_model(run_dir, &cfg, /*fitted_head=*/false, torch::kCPU);
   return export_model(*model, cfg, path, format);
 }
 

@@ -47,7 +47,13 @@ torch::Tensor WorldModel::predict_intended(const torch::Tensor&, const torch::Te
   return {};
 }
 
-std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out, bool fitted_head) {
+torch::Device WorldModel::device() {
+  const auto params = module().parameters();
+  return params.empty() ? torch::Device(torch::kCPU) : params.front().device();
+}
+
+std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out, bool fitted_head,
+                                       const torch::Device& device) {
   const std::string ckpt = run_dir + "/checkpoint.pt";
   GCQ_CHECK(file_exists(ckpt), "gcq::load_world_model", ckpt << ": no checkpoint (train with: gcq train --run " << run_dir << ")");
   Json cfg = schema().defaults();
@@ -57,6 +63,7 @@ std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out
   model->module().eval();
   if (auto* g = model->gcq(); g && fitted_head && !(*g)->owns_validity() && file_exists(run_dir + "/validity.pt"))
     (*g)->attach_validity(load_validity(run_dir, *g));
+  model->module().to(device);
   if (cfg_out) *cfg_out = cfg;
   return model;
 }

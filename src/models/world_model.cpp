@@ -53,9 +53,31 @@ torch::Tensor LatentNormImpl::forward(const torch::Tensor& all) {
 void LatentNormImpl::begin_calibration() { calibrating_ = 0; }
 void LatentNormImpl::end_calibration() { calibrating_ = -1; }
 
+namespace {
+torch::Tensor moved(const torch::Tensor& t, const torch::Device& device) { return t.defined() ? t.to(device) : t; }
+}  // namespace
+
+WorldModelOutput WorldModelOutput::to(const torch::Device& device) const {
+  WorldModelOutput out;
+  out.frames = moved(frames, device);
+  out.latents = moved(latents, device);
+  out.quant.quantized = moved(quant.quantized, device);
+  out.quant.indices = moved(quant.indices, device);
+  out.quant.codes = moved(quant.codes, device);
+  out.quant.commitment = moved(quant.commitment, device);
+  out.quant.codebook_loss = moved(quant.codebook_loss, device);
+  return out;
+}
+
+torch::Device GcqWorldModelImpl::device() const {
+  const auto params = parameters();
+  return params.empty() ? torch::Device(torch::kCPU) : params.front().device();
+}
+
 void GcqWorldModelImpl::calibrate(const torch::Tensor& frames, int64_t batch) {
   GCQ_CHECK(frames.dim() == 5 && batch >= 2, "gcq::GcqWorldModel::calibrate",
             "frames must be (B, T, C, H, W) and batch >= 2, got " << shape_str(frames.sizes()) << " and " << batch);
+  if (frames.device() != device()) return calibrate(frames.to(device()), batch);
   if (norm_) {
     torch::NoGradGuard no_grad;
     const dist::LocalStatistics local;  // every rank calibrates on the same frames
@@ -130,6 +152,7 @@ void GcqWorldModelImpl::refresh_codebook() {
 torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
   GCQ_CHECK(frames.dim() == 5, "gcq::GcqWorldModel::encode",
             "frames must be (B, T, C, H, W), got " << shape_str(frames.sizes()));
+  if (frames.device() != device()) return encode(frames.to(device())).to(frames.device());
   const int64_t B = frames.size(0), T = frames.size(1);
   auto z = encoder_->forward(frames.flatten(0, 1));  // (B*T, M, D)
   if (norm_) z = norm_->forward(z);
@@ -143,6 +166,7 @@ WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const t
             "gcq::GcqWorldModel::forward",
             "frames must be (B, T, C, H, W) and actions (B, T-1); got " << shape_str(frames.sizes()) << " and "
                                                                        << shape_str(actions.sizes()));
+  if (frames.device() != device()) return forward(frames.to(device()), actions, context).to(frames.device());
   if (!scale_.defined()) return forward_shifts(frames, quantizer_.shifts(actions), context);
   refresh_codebook();
   out.latents = encode(frames);
@@ -160,6 +184,7 @@ WorldModelOutput GcqWorldModelImpl::forward_shifts(const torch::Tensor& frames, 
   GCQ_CHECK(frames.dim() == 5 && shifts.dim() == 4 && shifts.size(0) == frames.size(0) && shifts.size(1) == frames.size(1),
             op, "frames must be (B, T, C, H, W) and shifts (B, T, M, 2); got " << shape_str(frames.sizes()) << " and "
                                                                               << shape_str(shifts.sizes()));
+  if (frames.device() != device()) return forward_shifts(frames.to(device()), shifts, context).to(frames.device());
   WorldModelOutput out;
   refresh_codebook();
   out.latents = encode(frames);
@@ -172,6 +197,7 @@ WorldModelOutput GcqWorldModelImpl::forward_shifts(const torch::Tensor& frames, 
 
 torch::Tensor GcqWorldModelImpl::decode_codes(const torch::Tensor& codes) {
   GCQ_CHECK(codes.dim() == 3, "gcq::GcqWorldModel::decode_codes", "codes must be (B, T, M), got " << shape_str(codes.sizes()));
+  if (codes.device() != device()) return decode_codes(codes.to(device())).to(codes.device());
   const auto& cb = quantizer_.codebook().codes();
   const int64_t B = codes.size(0), T = codes.size(1), M = codes.size(2);
   auto z = cb.to(codes.device()).index_select(0, codes.reshape({-1})).view({B * T, M, cb.size(1)});
@@ -193,6 +219,8 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
             "prediction from intended actions needs a move-validity head: train with validity.joint, or fit one "
             "with gcq validity --run RUN");
   GCQ_CHECK(!intended || !scale_.defined(), op, "prediction from intended actions is not available with a learnable action scale");
+  if (context_frames.device() != device())
+    return predict(context_frames.to(device()), context_actions, future_actions, intended).to(context_frames.device());
   const int64_t H = future_actions.size(1);
   refresh_codebook();
   if (scale_.defined()) {
@@ -241,6 +269,7 @@ torch::Tensor GcqWorldModelImpl::judge_open_loop(const torch::Tensor& codes, con
   GCQ_CHECK(codes.dim() == 2 && codes.size(1) > S && actions.dim() == 2 && actions.size(0) == codes.size(0), op,
             "expected codes (B, M > " << S << ") and actions (B, H), got " << shape_str(codes.sizes()) << " and "
                                       << shape_str(actions.sizes()));
+  if (codes.device() != device()) return judge_open_loop(codes.to(device()), actions.to(device())).to(codes.device());
   torch::NoGradGuard no_grad;
   const auto& cb = quantizer_.codebook();
   const auto disp = quantizer_.action_map().displacements().to(codes.device());  // (A, M, 2)
@@ -336,7 +365,7 @@ BackboneConfig backbone_config(const Json& cfg) { return backbone_config(run_con
 GcqWorldModel build_world_model(const Json& cfg) { return build_world_model(run_config(cfg)); }
 
 GcqWorldModel load_world_model(const std::string& run_dir, Json* cfg_out, bool fitted_head) {
-  auto model = load_model(run_dir, cfg_out, fitted_head);
+  auto model = load_model(run_dir, cfg_out, fitted_head, torch::kCPU);  // the code readers run on the CPU
   GCQ_CHECK(model->gcq(), "gcq::load_world_model",
             run_dir << ": a '" << model->name() << "' model has no GCQ codes, which this command reads");
   return *model->gcq();

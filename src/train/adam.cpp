@@ -16,6 +16,20 @@ namespace gcq {
 
 namespace {
 
+// The optimizer state's key for a parameter: LibTorch 1.x keys it by the printed address of
+// the tensor's implementation, 2.x by the address itself.
+template <class Map>
+typename Map::key_type state_key(const Map&, const torch::Tensor& p) {
+  using Key = typename Map::key_type;
+  if constexpr (std::is_same_v<Key, std::string>) {
+    std::ostringstream os;
+    os << p.unsafeGetTensorImpl();
+    return os.str();
+  } else {
+    return static_cast<Key>(p.unsafeGetTensorImpl());
+  }
+}
+
 // The constants as torch::optim::Adam rounds them: each from double to float once.
 struct AdamConstants {
   float beta1, one_minus_beta1, beta2, one_minus_beta2, step_size, sqrt_bc2, eps;
@@ -74,7 +88,7 @@ torch::Tensor FusedAdam::step(LossClosure closure) {
     const double beta1 = std::get<0>(options.betas()), beta2 = std::get<1>(options.betas());
     for (auto& p : group.params()) {
       if (!p.grad().defined()) continue;
-      const auto key = c10::guts::to_string(p.unsafeGetTensorImpl());
+      const auto key = state_key(state_, p);
       auto it = state_.find(key);
       if (it == state_.end()) {
         auto state = std::make_unique<torch::optim::AdamParamState>();

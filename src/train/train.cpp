@@ -26,7 +26,8 @@ namespace {
 
 
 // Up to 4 clips of the last training batch: ground truth row, then reconstruction row.
-void write_samples(const std::string& path, const torch::Tensor& x, const torch::Tensor& y) {
+void write_samples(const std::string& path, const torch::Tensor& x_any, const torch::Tensor& y_any) {
+  const auto x = x_any.cpu(), y = y_any.cpu();
   const int64_t clips = std::min<int64_t>(4, x.size(0)), T = x.size(1);
   const int64_t scale = std::max<int64_t>(1, 64 / x.size(-1));
   std::vector<torch::Tensor> tiles;
@@ -140,8 +141,9 @@ torch::Tensor frame_tie_loss(const GcqWorldModel& model, const torch::Tensor& la
   const auto& cb = model->quantizer().codebook();
   const auto e = cb.codes().to(latents.device());                              // (K, D)
   const double nn = (e[0] - e[cb.shifted(0, 0, 1)]).pow(2).sum().item<double>();  // neighbour distance^2
-  auto s = latents.index_select(2, moving);                                    // (B, T, Mv, D)
-  auto target = codes.index_select(2, moving).flatten();                       // (B T Mv)
+  const auto mv = moving.to(latents.device());
+  auto s = latents.index_select(2, mv);                                        // (B, T, Mv, D)
+  auto target = codes.index_select(2, mv).flatten();                           // (B T Mv)
   auto logits = (2 * torch::matmul(s, e.t()) - cb.norms().to(latents.device())) * (4.0 / nn);  // (B, T, Mv, K)
   return torch::nn::functional::cross_entropy(logits.flatten(0, 2), target);
 }
@@ -188,8 +190,9 @@ static ValidityStep validity_step(GcqWorldModel& model, const torch::Tensor& lat
     r.loss = torch::zeros({}, head->parameters()[0].options());
     return r;
   }
-  auto moved = (effective.reshape({-1}) != stay).index({keep}).to(torch::kFloat32);
-  auto logits = head->forward(stat.index({keep}), site.index({keep}), chosen.index({keep}));
+  const auto dev = head->parameters()[0].device();  // the codes and labels are on the CPU
+  auto moved = (effective.reshape({-1}) != stay).index({keep}).to(dev, torch::kFloat32);
+  auto logits = head->forward(stat.index({keep}).to(dev), site.index({keep}).to(dev), chosen.index({keep}).to(dev));
   r.loss = torch::binary_cross_entropy_with_logits(logits, moved);
   r.accuracy = ((logits > 0).to(torch::kFloat32) == moved).to(torch::kFloat64).mean().item<double>();
   return r;
@@ -312,6 +315,8 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
   auto* two = dynamic_cast<TwoStageWorld*>(world.get());
   GCQ_CHECK(two, op, "model.kind '" << rc.model.kind << "' has no trainer");
   auto tokenizer = two->tokenizer();
+  const auto device = compute_device();
+  world->module().to(device);  // before the optimizer takes the parameters
   // One optimizer, a group per stage: the group not training has learning rate 0, so the
   // tokenizer stays exactly as stage one left it (Adam's momentum would move it otherwise).
   FusedAdam opt(tokenizer->parameters(), torch::optim::AdamOptions(tr.lr));
@@ -369,8 +374,8 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
     auto ep = torch::randint(E, {G}, torch::kInt64).narrow(0, share, B);
     auto start = torch::randint(L - T + 1, {G}, torch::kInt64).narrow(0, share, B);
     auto t_idx = start.unsqueeze(1) + torch::arange(T, torch::kInt64).unsqueeze(0);
-    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                   // (B, T, 3, H, W)
-    auto a = actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)});           // (B, T-1)
+    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}).to(device));                 // (B, T, 3, H, W)
+    auto a = actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)}).to(device);           // (B, T-1)
     torch::Tensor loss, frames;
     if (tokenizing) {
       tokenizer->train();
@@ -454,6 +459,8 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   torch::manual_seed(tr.seed);
   if (rc.model.kind != "gcq") return train_two_stage(cfg, run_dir, resume, stop_at);
   auto model = build_world_model(rc);
+  const auto device = compute_device();
+  model->to(device);  // before the optimizer takes the parameters
   // With its own move-validity head (validity.joint), the model trains it beside itself:
   // a second parameter group at validity.lr, outside the schedule and the gradient clip.
   ValidityHead head = model->owns_validity() ? model->validity() : nullptr;
@@ -542,7 +549,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     w_idx = w_idx.narrow(0, share, B);
     a = a.narrow(0, share, B);
     auto t_idx = start.narrow(0, share, B).unsqueeze(1) + offsets;                       // (B, T)
-    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}));                         // (B, T, 3, H, W)
+    auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}).to(device));             // (B, T, 3, H, W)
     const auto effective = data.actions.index({ep.unsqueeze(1), w_idx});  // before label noise: what the head learns from
     WorldModelOutput out;
     if (span > T) {

@@ -95,6 +95,15 @@ void make_dirs(const std::string& path);
 // Sets LibTorch's intra-op threads (n > 0 as given, else GCQ_THREADS or all cores) and tunes
 // the allocator (tune_allocator). Call once at program start.
 int setup_threads(int n = 0);
+// The device the models run on: --device or GCQ_DEVICE, "cpu" (the default), "cuda" or
+// "cuda:N". CUDA is checked at run time: a LibTorch built without it, or no visible GPU, is
+// a one-line error naming `where` (the flag or variable the text came from).
+torch::Device parse_device(const std::string& text, const std::string& where);
+// Sets the process's device from `text` (empty: GCQ_DEVICE, else "cpu") and returns it.
+torch::Device setup_device(const std::string& text = "");
+torch::Device compute_device();  // what setup_device chose; CPU until it is called
+bool cuda_usable();              // a CUDA LibTorch and at least one visible GPU
+
 // Keeps freed memory in the process instead of returning it to the system after every
 // large tensor (see common.cpp for why).
 void tune_allocator();

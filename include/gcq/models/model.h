@@ -11,6 +11,7 @@
 #include <string>
 #include <vector>
 
+#include "gcq/core/common.h"
 #include "gcq/models/world_model.h"
 #include "gcq/options.h"
 
@@ -42,6 +43,9 @@ class WorldModel {
   // The GCQ model behind it (code-level figures, planning); nullptr for a model without
   // GCQ codes.
   virtual GcqWorldModel* gcq() { return nullptr; }
+  // The device its parameters are on (module().to(device) moves them). The methods above
+  // compute there and give their results on the device of the frames they were given.
+  torch::Device device();
 };
 
 struct WorldModelInfo {
@@ -60,8 +64,10 @@ std::unique_ptr<WorldModel> make_world_model(const RunConfig& config);
 // A run folder's model: its checkpoint's config (over the defaults, into cfg_out when
 // given), the model built from it and its weights, in eval mode. A GCQ model without its own
 // move-validity head gets the one fitted after training (run_dir/validity.pt) when there is
-// one and fitted_head is set. Errors name the file.
-std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out = nullptr, bool fitted_head = true);
+// one and fitted_head is set. On `device`, by default the process's (--device). Errors name
+// the file.
+std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out = nullptr, bool fitted_head = true,
+                                       const torch::Device& device = compute_device());
 
 // The GCQ world model behind the interface.
 class GcqWorld : public WorldModel {

@@ -71,8 +71,13 @@ struct WorldModelOutput {
   torch::Tensor frames;     // (B, T, C, H, W) decoded, in [0, 1]
   torch::Tensor latents;    // (B, T, M, D) the latents s the quantizer matched (after LatentNorm)
   QuantizerOutput quant;    // quantized (B, T, M, D), indices (B, M), codes (B, T, M), commitment
+  WorldModelOutput to(const torch::Device& device) const;  // every tensor on `device`
 };
 
+// The model computes on the device of its parameters (module().to(device); CPU unless
+// --device says otherwise). Each method below takes tensors on any device and gives its
+// results on the device its input frames (or codes) came from: a CPU caller of a model on a
+// GPU gets CPU tensors, and training, whose batches are on the model's device, moves nothing.
 class GcqWorldModelImpl : public torch::nn::Module {
  public:
   // backbone.codes must equal the action map's modules and backbone.code_dim the codebook's D.
@@ -113,6 +118,7 @@ class GcqWorldModelImpl : public torch::nn::Module {
   void calibrate(const torch::Tensor& frames, int64_t batch);
 
   const GcqQuantizer& quantizer() const { return quantizer_; }
+  torch::Device device() const;  // its parameters' device
   // The learned action scale (M,), or an undefined tensor when the scale is fixed.
   const torch::Tensor& action_scale() const { return scale_; }
   Encoder encoder() const { return encoder_; }
@@ -149,6 +155,8 @@ GcqWorldModel build_world_model(const RunConfig& config);
 ActionMap model_action_map(const nlohmann::json& cfg);
 BackboneConfig backbone_config(const nlohmann::json& cfg);
 GcqWorldModel build_world_model(const nlohmann::json& cfg);
+// A run folder's GCQ model (load_model's), on the CPU: planning, inverse modelling and the
+// head's fitting read its codes there.
 GcqWorldModel load_world_model(const std::string& run_dir, nlohmann::json* cfg_out = nullptr, bool fitted_head = true);
 
 }  // namespace gcq
