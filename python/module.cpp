@@ -139,13 +139,14 @@ struct PyEnvironment {
 // A trained run: any world model; the GCQ ones also plan and invert actions.
 class PyWorld {
  public:
-  PyWorld(const std::string& run_dir, bool fitted_head) : run_dir_(run_dir) {
-    model_ = load_model(run_dir, &cfg_, fitted_head);
+  PyWorld(const std::string& run_dir, bool fitted_head, const std::string& device) : run_dir_(run_dir) {
+    model_ = load_model(run_dir, &cfg_, fitted_head, parse_device(device, "gcq.load device"));
     rc_ = run_config(cfg_);
     if (model_->gcq()) map_ = std::make_unique<ActionMap>(model_action_map(rc_));
   }
 
   std::string kind() const { return model_->name(); }
+  std::string device() const { return model_->device().str(); }
   std::string label() const { return model_->label(); }
   bool judges_moves() const { return model_->judges_moves(); }
   py::object config() const { return to_python(cfg_); }
@@ -378,7 +379,9 @@ PYBIND11_MODULE(_gcq, m) {
       .def_property_readonly("stay", &PyPlanner::stay);
 
   py::class_<PyWorld, std::shared_ptr<PyWorld>>(m, "WorldModel")
-      .def(py::init<const std::string&, bool>(), py::arg("run_dir"), py::arg("fitted_head") = true)
+      .def(py::init<const std::string&, bool, const std::string&>(), py::arg("run_dir"), py::arg("fitted_head") = true,
+           py::arg("device") = "cpu")
+      .def_property_readonly("device", &PyWorld::device)
       .def_property_readonly("kind", &PyWorld::kind)
       .def_property_readonly("label", &PyWorld::label)
       .def_property_readonly("judges_moves", &PyWorld::judges_moves)

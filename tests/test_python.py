@@ -267,6 +267,14 @@ class WorldModel(unittest.TestCase):
         with self.assertRaises(gcq.Error) as e:
             gcq.load(os.path.join(WORK, "no_such_run"))
         self.assertIn("no_such_run", str(e.exception))
+        self.assertEqual(self.model.device, "cpu")
+        with self.assertRaises(gcq.Error) as e:
+            gcq.load(self.run_dir, device="tpu")
+        self.assertEqual(str(e.exception), "[gcq.load device] expected cpu, cuda or cuda:N, got 'tpu'")
+        if not torch.cuda.is_available():
+            with self.assertRaises(gcq.Error) as e:
+                gcq.load(self.run_dir, device="cuda")
+            self.assertIn("without CUDA", str(e.exception))
         with self.assertRaises(gcq.Error) as e:
             self.model.planner("model")  # the tiny run has no move-validity head
         self.assertIn("gcq validity", str(e.exception))

@@ -144,8 +144,10 @@ class GCQ(torch.nn.Module):
                 f"actions={self.action_map.num_actions}, matcher={self._impl.matcher!r}, beta={self.beta}")
 
 
-def load(run_dir, fitted_head=True):
-    """The world model of a run folder (`gcq train --run DIR`), in eval mode.
+def load(run_dir, fitted_head=True, device="cpu"):
+    """The world model of a run folder (`gcq train --run DIR`), in eval mode, on `device`
+    ("cpu", "cuda" or "cuda:N"; a GPU needs gcq built against a CUDA LibTorch, docs/gpu.md).
+    Results come back on the device of the tensors given.
 
     reconstruct(frames, actions), predict(context_frames, context_actions, future_actions,
     intended=False): frames (B, T, C, H, W) float in [0, 1], actions (B, T-1) integer ids.
@@ -155,7 +157,7 @@ def load(run_dir, fitted_head=True):
     planner=None is "model" (the model's move-validity head judges each move) when the run
     has a head, else "map" (routes on the code torus).
     """
-    return _Loaded(_gcq.WorldModel(str(run_dir), bool(fitted_head)))
+    return _Loaded(_gcq.WorldModel(str(run_dir), bool(fitted_head), str(device)))
 
 
 class _Loaded:

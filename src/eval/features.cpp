@@ -18,6 +18,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/config.h"
 #include "gcq/core/io.h"
+#include "gcq/nets/linear.h"
 
 namespace gcq {
 
@@ -150,7 +151,7 @@ struct GcqNetImpl : torch::nn::Module {
     block2 = register_module("block2", ConvBnRelu(16, 32, 2));
     block3 = register_module("block3", ConvBnRelu(32, 64, 2));
     block4 = register_module("block4", ConvBnRelu(64, kGcqNetDim, 2));
-    head = register_module("head", torch::nn::Linear(kGcqNetDim, 10));
+    head = register_module("head", Linear(kGcqNetDim, 10));
   }
   // x (N, 3, 32, 32) in [-1, 1] -> (N, 128)
   torch::Tensor features(const torch::Tensor& x) {
@@ -158,7 +159,7 @@ struct GcqNetImpl : torch::nn::Module {
   }
   torch::Tensor forward(const torch::Tensor& x) { return head(features(x)); }  // (N, 10) logits
   ConvBnRelu block1{nullptr}, block2{nullptr}, block3{nullptr}, block4{nullptr};
-  torch::nn::Linear head{nullptr};
+  Linear head{nullptr};
 };
 TORCH_MODULE(GcqNet);
 
@@ -359,7 +360,7 @@ struct InceptionFidImpl : torch::nn::Module {
     m7a = register_module("Mixed_7a", InceptionD(768));
     m7b = register_module("Mixed_7b", InceptionE(1280, false));
     m7c = register_module("Mixed_7c", InceptionE(2048, true));
-    fc = register_module("fc", torch::nn::Linear(2048, 1008));  // in the checkpoint; unused for features
+    fc = register_module("fc", Linear(2048, 1008));  // in the checkpoint; unused for features
   }
   // x (N, 3, 299, 299) in [-1, 1] -> (N, 2048)
   torch::Tensor features(const torch::Tensor& x) {
@@ -376,7 +377,7 @@ struct InceptionFidImpl : torch::nn::Module {
   InceptionC m6b{nullptr}, m6c{nullptr}, m6d{nullptr}, m6e{nullptr};
   InceptionD m7a{nullptr};
   InceptionE m7b{nullptr}, m7c{nullptr};
-  torch::nn::Linear fc{nullptr};
+  Linear fc{nullptr};
 };
 TORCH_MODULE(InceptionFid);
 

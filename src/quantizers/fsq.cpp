@@ -49,8 +49,8 @@ FiniteScalarQuantizer::FiniteScalarQuantizer(int64_t dim, const FsqOptions& o) :
   shift_ = register_buffer("shift", torch::tensor(shift, torch::kFloat32));
   basis_ = register_buffer("basis", torch::tensor(basis, torch::kInt64));
   if (dim != d) {
-    in_ = register_module("project_in", torch::nn::Linear(dim, d));
-    out_ = register_module("project_out", torch::nn::Linear(d, dim));
+    in_ = register_module("project_in", Linear(dim, d));
+    out_ = register_module("project_out", Linear(d, dim));
   }
 }
 

@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "gcq/quantizers/options.h"
+#include "gcq/nets/linear.h"
 #include "gcq/quantizers/quantizer.h"
 
 namespace gcq {
@@ -32,7 +33,7 @@ class FiniteScalarQuantizer : public Quantizer {
   int64_t dim_, size_ = 1;
   std::vector<int64_t> levels_;
   torch::Tensor half_, offset_, shift_, basis_;  // (d,) each
-  torch::nn::Linear in_{nullptr}, out_{nullptr};  // when D != d
+  Linear in_{nullptr}, out_{nullptr};  // when D != d
 };
 
 // "8,5,5,5" -> {8, 5, 5, 5}; an error naming `option` otherwise.
