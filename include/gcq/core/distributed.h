@@ -33,8 +33,8 @@ bool active();
 int rank();
 int world();
 
-// Sums `tensors` over the ranks, in place (CPU float tensors), in buckets of at most
-// `bucket_bytes`, every bucket sent before the first is waited on.
+// Sums `tensors` over the ranks, in place (through Gloo; tensors on a GPU go through CPU
+// copies), in buckets of at most `bucket_bytes`, every bucket sent before the first is waited on.
 void all_reduce_sum(const std::vector<torch::Tensor>& tensors, int64_t bucket_bytes = 25 << 20);
 // The sum over ranks of x, differentiable: its gradient is the sum over ranks of the
 // gradients (what each rank's loss asks of every rank's input). For batch statistics.
