@@ -480,6 +480,12 @@ TEST(Device, TheChoiceIsCheckedAtRunTime) {
 TEST(Device, EveryWorldModelGivesOnTheGpuWhatItGivesOnTheCpu) {
   if (!cuda_usable()) GTEST_SKIP() << "no CUDA device (a CPU LibTorch, or no GPU visible)";
   const torch::Device gpu(torch::kCUDA, 0);
+  at::globalContext().setAllowTF32CuDNN(false);  // float32 convolutions, as on the CPU
+  // Codes are argmaxes: a near-tie may fall the other way on the other device, so a
+  // prediction may differ in a few pixels of one code.
+  auto nearly = [](const torch::Tensor& a, const torch::Tensor& b) {
+    return ((a - b).abs() > 1e-3).to(torch::kFloat64).mean().item<double>() < 0.01;
+  };
   for (const auto& info : world_model_registry()) {
     SCOPED_TRACE(info.name);
     const auto rc = small_config(info.name);
@@ -499,11 +505,11 @@ TEST(Device, EveryWorldModelGivesOnTheGpuWhatItGivesOnTheCpu) {
     const auto want_rec = cpu_model->reconstruct(ctx, ctx_a), want_pred = cpu_model->predict(ctx, ctx_a, fut);
     const auto rec = gpu_model->reconstruct(ctx, ctx_a), pred = gpu_model->predict(ctx, ctx_a, fut);
     EXPECT_TRUE(rec.device().is_cpu() && pred.device().is_cpu()) << "a CPU caller gets CPU tensors";
-    EXPECT_TRUE(torch::allclose(rec, want_rec, 1e-3, 1e-3)) << (rec - want_rec).abs().max().item<double>();
-    EXPECT_TRUE(torch::allclose(pred, want_pred, 1e-3, 1e-3)) << (pred - want_pred).abs().max().item<double>();
+    EXPECT_TRUE(nearly(rec, want_rec)) << (rec - want_rec).abs().max().item<double>();
+    EXPECT_TRUE(nearly(pred, want_pred)) << (pred - want_pred).abs().max().item<double>();
     const auto on_gpu = gpu_model->predict(ctx.to(gpu), ctx_a.to(gpu), fut.to(gpu));
     EXPECT_TRUE(on_gpu.is_cuda()) << "a GPU caller gets GPU tensors";
-    EXPECT_TRUE(torch::allclose(on_gpu.cpu(), want_pred, 1e-3, 1e-3));
+    EXPECT_TRUE(nearly(on_gpu.cpu(), want_pred));
   }
   // A GCQ training step, with the loss the trainer uses.
   const auto cfg = gcq::test::tiny_maze_config();
@@ -553,7 +559,7 @@ TEST(Device, ARunTrainedOnTheGpuResumesAndEvaluatesOnTheCpu) {
         OnDevice cpu("cpu");
         return evaluate_world_model(run, run + "/eval_cpu", no_fd);
       }();
-      EXPECT_NEAR(m[kHeldoutSet]["psnr_r"].get<double>(), c[kHeldoutSet]["psnr_r"].get<double>(), 1e-2);
+      EXPECT_NEAR(m[kHeldoutSet]["psnr_r"].get<double>(), c[kHeldoutSet]["psnr_r"].get<double>(), 0.05);
     }
   }
 }

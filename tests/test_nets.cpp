@@ -215,8 +215,14 @@ TEST(Nets, BadConfigs) {
   c.code_dim = -1;
   expect_error(c, {"code_dim must be >= 1, got -1"});
   c = BackboneConfig();
+  c.depth = -1;
+  expect_error(c, {"depth must be >= 0, got -1"});
   c.depth = 0;
-  expect_error(c, {"depth must be >= 1"});
+  c.codes = 8;  // fewer codes than the 16 patches: learned queries, which need attention
+  expect_error(c, {"vit: depth = 0", "codes >= 16 patches", "got codes = 8"});
+  c.codes = 18;
+  c.spatial = "global";
+  expect_error(c, {"vit: depth = 0", "got codes = 18, spatial = global"});
   c = tiny("resnet", 20);
   c.stages = 3;
   expect_error(c, {"resnet", "(20 x 20)", "2^stages"});
@@ -353,6 +359,34 @@ TEST(Nets, GlobalSpatialCodesAreQueryTokens) {
       auto per_patch = diff.view({4, 4, 4, 4}).amax({1, 3});     // (4, 4)
       EXPECT_GT(per_patch.min().item<double>(), 0.0) << m;
     }
+  }
+}
+
+TEST(Nets, DepthZeroCodesAndDrawsEachPatchAlone) {
+  // vit at depth 0, 16 x 16 frames, patch 4: a code a patch, read from that patch alone and
+  // drawn back into it alone (the per-patch tokenizer of docs/baselines.md).
+  auto c = tiny("vit", 16, 16, 64);
+  c.depth = 0;
+  torch::manual_seed(3);
+  auto enc = make_encoder(c);
+  auto dec = make_decoder(c);
+  auto x = torch::rand({1, 3, 16, 16});
+  auto y = x.clone();
+  y.index_put_({0, torch::indexing::Slice(), torch::indexing::Slice(12, 16), torch::indexing::Slice(12, 16)}, 0.0);
+  torch::NoGradGuard no_grad;
+  const auto changed = (enc(x) - enc(y)).abs().amax(-1).squeeze(0);  // (16,)
+  for (int64_t m = 0; m < 16; ++m) {
+    if (m == 15) EXPECT_GT(changed[m].item<double>(), 1e-6);
+    else EXPECT_EQ(changed[m].item<double>(), 0.0) << "code " << m << " saw another patch";
+  }
+  auto z = torch::rand({1, 16, 64});
+  auto moved = z.clone();
+  moved[0][5] = moved[0][5].roll(3);
+  auto diff = (dec(moved) - dec(z)).abs().sum(1).squeeze(0);   // (16, 16)
+  auto per_patch = diff.view({4, 4, 4, 4}).amax({1, 3}).flatten();  // (16,) patch rows x cols
+  for (int64_t p = 0; p < 16; ++p) {
+    if (p == 5) EXPECT_GT(per_patch[p].item<double>(), 0.0);
+    else EXPECT_EQ(per_patch[p].item<double>(), 0.0) << "code 5 drew into patch " << p;
   }
 }
 

@@ -29,11 +29,11 @@ torch::Tensor tiled(torch::nn::Embedding& embed, const torch::Tensor& actions, i
 struct MaskedBlockImpl : torch::nn::Module {
   MaskedBlockImpl(int64_t width, int64_t heads) : heads(heads) {
     n1 = register_module("norm1", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
-    qkv = register_module("qkv", torch::nn::Linear(width, 3 * width));
-    proj = register_module("proj", torch::nn::Linear(width, width));
+    qkv = register_module("qkv", Linear(width, 3 * width));
+    proj = register_module("proj", Linear(width, width));
     n2 = register_module("norm2", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
-    fc1 = register_module("fc1", torch::nn::Linear(width, 2 * width));
-    fc2 = register_module("fc2", torch::nn::Linear(2 * width, width));
+    fc1 = register_module("fc1", Linear(width, 2 * width));
+    fc2 = register_module("fc2", Linear(2 * width, width));
   }
   torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& mask) {  // x (B, N, W), mask (N, N) additive
     const int64_t B = x.size(0), N = x.size(1), W = x.size(2), dh = W / heads;
@@ -45,7 +45,7 @@ struct MaskedBlockImpl : torch::nn::Module {
   }
   int64_t heads;
   torch::nn::LayerNorm n1{nullptr}, n2{nullptr};
-  torch::nn::Linear qkv{nullptr}, proj{nullptr}, fc1{nullptr}, fc2{nullptr};
+  Linear qkv{nullptr}, proj{nullptr}, fc1{nullptr}, fc2{nullptr};
 };
 TORCH_MODULE(MaskedBlock);
 
@@ -123,7 +123,7 @@ CodeTransformerImpl::CodeTransformerImpl(int64_t K, int64_t M, int64_t A, int64_
   blocks_ = register_module("blocks", torch::nn::ModuleList());
   for (int64_t i = 0; i < depth; ++i) blocks_->push_back(MaskedBlock(width, heads));
   norm_ = register_module("norm", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
-  head_ = register_module("head", torch::nn::Linear(width, K));
+  head_ = register_module("head", Linear(width, K));
 }
 
 torch::Tensor CodeTransformerImpl::forward(const torch::Tensor& codes, const torch::Tensor& actions) {
@@ -182,7 +182,7 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
 std::string TwoStageWorld::label() const { return kind_ == "vq-unet" ? "VQ+UNet" : "VQ+Transformer"; }
 
 torch::Tensor TwoStageWorld::reconstruct(const torch::Tensor& frames, const torch::Tensor&) {
-  return tokenizer_->forward(frames).frames;
+  return tokenizer_->forward(frames.to(device())).frames.to(frames.device());
 }
 
 torch::Tensor TwoStageWorld::predict(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
@@ -197,8 +197,9 @@ torch::Tensor TwoStageWorld::predict(const torch::Tensor& context_frames, const 
                     << shape_str(context_actions.sizes()) << " and " << shape_str(future_actions.sizes()));
   torch::NoGradGuard no_grad;
   const int64_t H = future_actions.size(1), C = dynamics_->context();
-  auto codes = tokenizer_->encode_indices(context_frames);                                          // (B, L, M)
-  auto actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1);  // (B, L+H-1)
+  const auto dev = device();  // computed there, given back on the device of the frames
+  auto codes = tokenizer_->encode_indices(context_frames.to(dev));  // (B, L, M)
+  auto actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1).to(dev);  // (B, L+H-1)
   std::vector<torch::Tensor> predicted;
   for (int64_t h = 0; h < H; ++h) {
     const int64_t now = L + h;  // frames known so far; the next is predicted from the last C of them
@@ -208,7 +209,7 @@ torch::Tensor TwoStageWorld::predict(const torch::Tensor& context_frames, const 
     predicted.push_back(next);
     codes = torch::cat({codes, next}, 1);
   }
-  return tokenizer_->decode_indices(torch::cat(predicted, 1));
+  return tokenizer_->decode_indices(torch::cat(predicted, 1)).to(context_frames.device());
 }
 
 torch::Tensor TwoStageWorld::predict_intended(const torch::Tensor& context_frames, const torch::Tensor& context_actions,

@@ -105,10 +105,21 @@ constexpr double kAlignedPosStd = 0.02;
 // from a learned query token that attends with the patch tokens, for what no place in the
 // image shows (a pose, a colour, a size). With M < P, all M codes come from learned
 // queries that attend jointly with the patch tokens. Every code sees the whole image.
+// Depth 0 codes each patch on its own: there is no attention for a learned query (M < P codes,
+// or "global" codes beyond the patches) to read or write with.
+void check_depth(const BackboneConfig& c, int64_t patches) {
+  const bool queries = c.codes < patches || (c.spatial == "global" && c.codes > patches);
+  GCQ_CHECK(c.depth > 0 || !queries, "gcq::backbone",
+            c.name << ": depth = 0 (each patch's code from that patch alone) needs a code for every patch and no "
+                      "learned query (codes >= " << patches << " patches, spatial learned or placed), got codes = "
+                   << c.codes << ", spatial = " << c.spatial);
+}
+
 struct CodeReadoutImpl : torch::nn::Module {
   CodeReadoutImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
       : aligned(c.codes >= tokens), placed(c.spatial == "placed"), global(c.spatial == "global"),
         extra(c.codes >= tokens ? c.codes - tokens : c.codes) {
+    check_depth(c, tokens);
     pos = register_parameter("pos", normal({1, tokens, c.width}, aligned ? kAlignedPosStd : embed_std));
     if (!aligned || (global && extra > 0)) queries = register_parameter("queries", normal({1, extra, c.width}, embed_std));
     if (aligned && extra > 0 && !global) {
@@ -171,6 +182,7 @@ struct CodeWriteInImpl : torch::nn::Module {
   CodeWriteInImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
       : aligned(c.codes >= tokens), placed(c.spatial == "placed"), global(c.spatial == "global"), patches(tokens),
         extra(c.codes >= tokens ? c.codes - tokens : 0) {
+    check_depth(c, tokens);
     in = register_module("in", Linear(c.code_dim, c.width));
     const int64_t embedded = aligned && !global ? tokens : c.codes;
     code_pos = register_parameter("code_pos", normal({1, embedded, c.width}, aligned ? kAlignedPosStd : embed_std));
@@ -435,7 +447,7 @@ void check_transformer(const BackboneConfig& c) {
   GCQ_CHECK(c.spatial == "learned" || c.spatial == "placed" || c.spatial == "global", kBackboneOp,
             c.name << ": spatial must be 'learned', 'placed' or 'global', got '" << c.spatial << "'");
   check_positive("width", c.width);
-  check_positive("depth", c.depth);
+  GCQ_CHECK(c.depth >= 0, kBackboneOp, "depth must be >= 0, got " << c.depth);
   check_positive("heads", c.heads);
   check_positive("patch", c.patch);
   check_positive("mlp_ratio", c.mlp_ratio);

@@ -54,7 +54,10 @@ struct ModelOptions {
     v(action_scale, "action_scale", "ablation: 'fixed' (one move per action) or 'learnable' scale per module",
       one_of({"fixed", "learnable"}));
     v(width, "width", "transformer width", int_in(8, 4096));
-    v(depth, "depth", "transformer blocks in the encoder and in the decoder", int_in(1, 64));
+    v(depth, "depth",
+      "transformer blocks in the encoder and in the decoder; 0: each patch coded and drawn on its own (one code a "
+      "patch, no learned queries)",
+      int_in(0, 64));
     v(heads, "heads", "attention heads", int_in(1, 64));
     v(patch, "patch", "ViT patch side (hybrid: conv stem downsampling)", int_in(1, 64));
     v(mlp_ratio, "mlp_ratio", "transformer MLP width / width", int_in(1, 16));

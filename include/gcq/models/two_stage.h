@@ -21,6 +21,7 @@
 
 #include "gcq/models/model.h"
 #include "gcq/models/tokenizer.h"
+#include "gcq/nets/linear.h"
 
 namespace gcq {
 
@@ -65,7 +66,7 @@ class CodeTransformerImpl : public DynamicsImpl {
   torch::Tensor slot_, frame_;  // (M + 1, width) position within a frame, (context, width) frame in the window
   torch::nn::ModuleList blocks_;
   torch::nn::LayerNorm norm_{nullptr};
-  torch::nn::Linear head_{nullptr};
+  Linear head_{nullptr};
 };
 
 // A two-stage world model behind the interface.
