@@ -11,7 +11,9 @@
 # Needs python3 with a CUDA PyTorch, CMake, Ninja and a C++17 compiler; and the libraries of
 # scripts/setup.sh (libpng, libjpeg, zlib, BLAS, HDF5, minizip, nlohmann-json, CLI11, Gloo,
 # GoogleTest), from the system or from GCQ_DEPS=DIR (a `pack` folder, searched first).
-# GCQ_GPU_STEPS (default 20) timed steps on the GPU; the CPU times 3.
+# GCQ_GPU_STEPS (default 20) timed steps on the GPU; the CPU times 3. GCQ_REHEARSE=1 goes on
+# without a GPU (the GPU tests skip, the benchmark times the CPU alone): the script checked on
+# any machine with a PyTorch.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -50,7 +52,12 @@ py=${GCQ_PYTHON:-python3}
 read -r torch_version cuda_ok torch_prefix < <("$py" -c 'import torch; print(torch.__version__, torch.cuda.is_available(), torch.utils.cmake_prefix_path)') \
   || { echo "gpu.sh: $py cannot import torch (install PyTorch with CUDA, or set GCQ_PYTHON)" >&2; exit 1; }
 echo "gpu.sh: PyTorch $torch_version, CUDA available: $cuda_ok, LibTorch at $torch_prefix"
-[ "$cuda_ok" = True ] || { echo "gpu.sh: PyTorch sees no GPU; nothing to do here (the CPU build is scripts/setup.sh)" >&2; exit 1; }
+rehearse=0
+if [ "$cuda_ok" != True ]; then
+  [ "${GCQ_REHEARSE:-0}" = 1 ] || { echo "gpu.sh: PyTorch sees no GPU; nothing to do here (the CPU build is scripts/setup.sh; GCQ_REHEARSE=1 rehearses)" >&2; exit 1; }
+  rehearse=1
+  echo "gpu.sh: no GPU: rehearsing (GPU tests skipped, the CPU timed alone)"
+fi
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 
 prefix="$torch_prefix"
@@ -84,8 +91,13 @@ grep -E "^\[  (PASSED|FAILED|SKIPPED) +\]|^\[==========\]" "$build.tests.log" ||
 # The default training step (ViT, 16 clips x 8 frames of 32 x 32) on the GPU and on the CPU.
 case_dir="$build/bench_case"
 "$build/bench_train_step" write "$case_dir" >/dev/null
-gpu=$("$build/bench_train_step" time "$case_dir" --device cuda --steps "${GCQ_GPU_STEPS:-20}" --warmup 3)
 cpu=$("$build/bench_train_step" time "$case_dir" --threads "$(nproc)" --steps 3 --warmup 1)
+if [ "$rehearse" = 1 ]; then
+  echo "cpu: $cpu"
+  echo "gpu.sh: rehearsal done in $(( $(date +%s) - start )) s"
+  exit "$rc"
+fi
+gpu=$("$build/bench_train_step" time "$case_dir" --device cuda --steps "${GCQ_GPU_STEPS:-20}" --warmup 3)
 echo "gpu: $gpu"
 echo "cpu: $cpu"
 "$py" - "$gpu" "$cpu" <<'EOF'
