@@ -150,11 +150,6 @@ void save_checkpoint(const std::string& path, torch::nn::Module& model, torch::o
 
 namespace {
 
-torch::Device parameter_device(torch::nn::Module& model) {
-  const auto params = model.parameters();
-  return params.empty() ? torch::Device(torch::kCPU) : params.front().device();
-}
-
 // The optimizer's state (Adam's moments), loaded on the CPU, onto the model's device.
 void on_device(torch::optim::Optimizer& optimizer, const torch::Device& device) {
   if (device.is_cpu()) return;
@@ -194,7 +189,7 @@ CheckpointState load_checkpoint_unguarded(const std::string& path, torch::nn::Mo
     torch::serialize::InputArchive opt;
     GCQ_CHECK(archive.try_read("optimizer", opt), op, path << ": no optimizer state to resume from");
     optimizer->load(opt);
-    on_device(*optimizer, parameter_device(model));
+    on_device(*optimizer, module_device(model));
   }
   auto gen = at::detail::getDefaultCPUGenerator();
   gen.set_state(rng);

@@ -264,4 +264,9 @@ torch::Device setup_device(const std::string& text) {
 
 torch::Device compute_device() { return chosen_device(); }
 
+torch::Device module_device(const torch::nn::Module& module) {
+  const auto params = module.parameters();
+  return params.empty() ? torch::Device(torch::kCPU) : params.front().device();
+}
+
 }  // namespace gcq

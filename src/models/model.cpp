@@ -47,10 +47,7 @@ torch::Tensor WorldModel::predict_intended(const torch::Tensor&, const torch::Te
   return {};
 }
 
-torch::Device WorldModel::device() {
-  const auto params = module().parameters();
-  return params.empty() ? torch::Device(torch::kCPU) : params.front().device();
-}
+torch::Device WorldModel::device() { return module_device(module()); }
 
 std::unique_ptr<WorldModel> load_model(const std::string& run_dir, Json* cfg_out, bool fitted_head,
                                        const torch::Device& device) {

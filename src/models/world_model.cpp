@@ -69,10 +69,7 @@ WorldModelOutput WorldModelOutput::to(const torch::Device& device) const {
   return out;
 }
 
-torch::Device GcqWorldModelImpl::device() const {
-  const auto params = parameters();
-  return params.empty() ? torch::Device(torch::kCPU) : params.front().device();
-}
+torch::Device GcqWorldModelImpl::device() const { return module_device(*this); }
 
 void GcqWorldModelImpl::calibrate(const torch::Tensor& frames, int64_t batch) {
   GCQ_CHECK(frames.dim() == 5 && batch >= 2, "gcq::GcqWorldModel::calibrate",

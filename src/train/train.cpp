@@ -190,7 +190,7 @@ static ValidityStep validity_step(GcqWorldModel& model, const torch::Tensor& lat
     r.loss = torch::zeros({}, head->parameters()[0].options());
     return r;
   }
-  const auto dev = head->parameters()[0].device();  // the codes and labels are on the CPU
+  const auto dev = module_device(*head);  // the codes and labels are on the CPU
   auto moved = (effective.reshape({-1}) != stay).index({keep}).to(dev, torch::kFloat32);
   auto logits = head->forward(stat.index({keep}).to(dev), site.index({keep}).to(dev), chosen.index({keep}).to(dev));
   r.loss = torch::binary_cross_entropy_with_logits(logits, moved);

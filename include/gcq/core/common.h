@@ -102,6 +102,8 @@ torch::Device parse_device(const std::string& text, const std::string& where);
 // Sets the process's device from `text` (empty: GCQ_DEVICE, else "cpu") and returns it.
 torch::Device setup_device(const std::string& text = "");
 torch::Device compute_device();  // what setup_device chose; CPU until it is called
+// Where a module computes: its first parameter's device (CPU for a module without one).
+torch::Device module_device(const torch::nn::Module& module);
 bool cuda_usable();              // a CUDA LibTorch and at least one visible GPU
 
 // Keeps freed memory in the process instead of returning it to the system after every
