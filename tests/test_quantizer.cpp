@@ -348,6 +348,53 @@ TEST(Quantizer, GradientsOnlyThroughStraightThroughAndCommitment) {
   EXPECT_NEAR(out3.commitment.item<double>(), out.commitment.item<double>(), 1e-6);
 }
 
+// The fused path (one pass: rolled-dense matching, then the straight-through gather while the
+// latents are in cache) against the separate ops it replaces: match, trajectory_indices and
+// straight_through, over sub-neuron codebooks, prefixes, one frame and more rows than a task.
+TEST(Quantizer, FusedForwardEqualsMatchThenStraightThrough) {
+  struct Case { int64_t n, r, B, T, M, context; };
+  for (const Case c : {Case{6, 1, 3, 5, 4, 0}, Case{4, 2, 2, 4, 4, 2}, Case{6, 1, 4, 1, 4, 0}, Case{5, 1, 9, 3, 16, 0}}) {
+    SCOPED_TRACE("n " + std::to_string(c.n) + " r " + std::to_string(c.r) + " B " + std::to_string(c.B));
+    torch::manual_seed(c.n * 100 + c.B);
+    Codebook cb(cb_config(c.n, c.r));
+    auto map = blocks_map(c.M, 2, 0, c.r);
+    auto shifts = map.cumulative_shifts(random_actions(map, c.B, c.T), cb.side());
+    auto base = torch::randint(cb.size(), {c.B, c.M}, torch::kInt64);
+    auto s = (trajectories(cb, base, shifts) + 0.4 * torch::randn({c.B, c.T, c.M, cb.dim()})).requires_grad_(true);
+    auto g = torch::randn_like(s);
+    ASSERT_TRUE(match_straight_through_supported(cb, s, shifts, "auto"));
+    auto fused = match_straight_through(cb, s, shifts, c.context);
+    torch::autograd::backward({fused.quantized, fused.commitment}, {g, torch::full({}, 0.3)});
+    auto fused_grad = s.grad().clone();
+    s.mutable_grad() = torch::Tensor();
+
+    const int64_t tc = c.context > 0 ? c.context : c.T;
+    auto idx = match(cb, s.narrow(1, 0, tc), shifts.narrow(1, 0, tc), "rolled-dense");
+    auto codes = trajectory_indices(cb, idx, shifts);
+    auto st = straight_through(s, cb.codes(), codes);
+    torch::autograd::backward({st[0], st[1]}, {g, torch::full({}, 0.3)});
+    EXPECT_TRUE(torch::equal(fused.indices, idx));
+    EXPECT_TRUE(torch::equal(fused.codes, codes));
+    EXPECT_TRUE(torch::equal(fused.quantized, st[0]));
+    EXPECT_NEAR(fused.commitment.item<double>(), st[1].item<double>(), 1e-6 * st[1].item<double>());
+    EXPECT_TRUE(torch::allclose(fused_grad, s.grad(), 1e-6, 1e-7));
+    // The loop reference agrees with both.
+    EXPECT_TRUE(torch::equal(idx, reference::match(cb, s.detach().narrow(1, 0, tc), shifts.narrow(1, 0, tc))));
+  }
+  // What it does not take, and says so.
+  Codebook explicit_codes(torch::eye(36), 6, 6);
+  auto zero = torch::zeros({2, 3, 4, 2}, torch::kInt64);
+  EXPECT_FALSE(match_straight_through_supported(explicit_codes, torch::randn({2, 3, 4, 36}), zero, "auto"));
+  Codebook cb(cb_config(6));
+  EXPECT_FALSE(match_straight_through_supported(cb, torch::randn({2, 3, 4, 36}, torch::kFloat64), zero, "auto"));
+  EXPECT_FALSE(match_straight_through_supported(cb, torch::randn({2, 3, 4, 36}), zero, "dense"));
+  EXPECT_NE(error_of([&] { match_straight_through(explicit_codes, torch::randn({2, 3, 4, 36}), zero); })
+                .find("fixed translation-invariant codes"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { match_straight_through(cb, torch::randn({2, 3, 4, 36}), zero, 4); }).find("context must be"),
+            std::string::npos);
+}
+
 TEST(Quantizer, LearnableCodesTakeTheAutogradRoute) {
   torch::manual_seed(9);
   Codebook fixed(cb_config(6));

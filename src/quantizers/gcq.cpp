@@ -5,9 +5,11 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 
 #include "gcq/core/common.h"
+#include "gcq/nets/linear.h"
 
 namespace gcq {
 
@@ -56,10 +58,10 @@ void shift_sum_cpu(const scalar_t* x, const int64_t* sh, scalar_t* out, int64_t 
       for (int64_t t = 0; t < T; ++t) {
         const int64_t off = (b * T + t) * M + m;
         const scalar_t* src = x + off * SS;
-        const int64_t di = sh[2 * off], dj = sh[2 * off + 1];
+        const int64_t di = sh[2 * off] % S, dj = sh[2 * off + 1];
         const int64_t n1 = S - dj;
-        for (int64_t i = 0; i < S; ++i) {
-          const scalar_t* row = src + ((i + di) % S) * S;
+        for (int64_t i = 0, ii = di; i < S; ++i, ii = ii + 1 == S ? 0 : ii + 1) {  // ii = (i + di) % S, no division
+          const scalar_t* row = src + ii * S;
           scalar_t* a = acc + i * S;
           for (int64_t j = 0; j < n1; ++j) a[j] += row[j + dj];
           for (int64_t j = n1; j < S; ++j) a[j] += row[j + dj - S];
@@ -292,6 +294,23 @@ void straight_through_backward_cpu(const float* s, const float* codes, const int
 
 bool fused_ok(const torch::Tensor& t) { return t.device().is_cpu() && t.scalar_type() == torch::kFloat32 && t.is_contiguous(); }
 
+// The straight-through backward: gq + 2 gc (s - codes[flat]) / numel, for either op below.
+torch::Tensor straight_through_grad(const torch::Tensor& s, const torch::Tensor& codes, const torch::Tensor& flat,
+                                   const torch::Tensor& gq, const torch::Tensor& gc) {
+  const double coef = gc.defined() ? 2.0 * gc.item<double>() / static_cast<double>(std::max<int64_t>(1, s.numel())) : 0.0;
+  torch::Tensor gs;
+  if (fused_ok(s) && fused_ok(codes) && (!gq.defined() || fused_ok(gq))) {
+    gs = torch::empty_like(s);
+    straight_through_backward_cpu(s.data_ptr<float>(), codes.data_ptr<float>(), flat.data_ptr<int64_t>(),
+                                  gq.defined() ? gq.data_ptr<float>() : nullptr, static_cast<float>(coef),
+                                  gs.data_ptr<float>(), flat.numel(), codes.size(1));
+  } else {
+    gs = (s - codes.index_select(0, flat).view(s.sizes())) * coef;
+    if (gq.defined()) gs = gs + gq;
+  }
+  return gs;
+}
+
 struct StraightThrough : public torch::autograd::Function<StraightThrough> {
   static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, torch::Tensor s,
                                                 torch::Tensor codes, torch::Tensor index) {
@@ -314,20 +333,7 @@ struct StraightThrough : public torch::autograd::Function<StraightThrough> {
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
     auto saved = ctx->get_saved_variables();
-    auto s = saved[0], codes = saved[1], flat = saved[2];
-    auto gq = grads[0], gc = grads[1];
-    const double coef = gc.defined() ? 2.0 * gc.item<double>() / static_cast<double>(std::max<int64_t>(1, s.numel())) : 0.0;
-    torch::Tensor gs;
-    if (fused_ok(s) && fused_ok(codes) && (!gq.defined() || fused_ok(gq))) {
-      gs = torch::empty_like(s);
-      straight_through_backward_cpu(s.data_ptr<float>(), codes.data_ptr<float>(), flat.data_ptr<int64_t>(),
-                                    gq.defined() ? gq.data_ptr<float>() : nullptr, static_cast<float>(coef),
-                                    gs.data_ptr<float>(), flat.numel(), codes.size(1));
-    } else {
-      gs = (s - codes.index_select(0, flat).view(s.sizes())) * coef;
-      if (gq.defined()) gs = gs + gq;
-    }
-    return {gs, torch::Tensor(), torch::Tensor()};
+    return {straight_through_grad(saved[0], saved[1], saved[2], grads[0], grads[1]), torch::Tensor(), torch::Tensor()};
   }
 };
 
@@ -338,6 +344,185 @@ std::vector<torch::Tensor> straight_through(const torch::Tensor& latents, const 
   GCQ_CHECK(!codes.requires_grad(), "gcq::straight_through", "codes must be fixed (no grad); learnable codes use autograd");
   auto out = StraightThrough::apply(latents, codes.to(latents.options()), code_index);
   return {out[0], out[1]};
+}
+
+// ---------------------------------------------------------------------------- fused match + straight-through
+
+namespace {
+
+// The rolled-dense matching and the straight-through forward in one pass over the latents.
+// Rows are the B*M (sample, module) pairs; a task takes a block of rows, sums their shifted
+// frames (the latents come into cache), correlates the sums with the K codes in one small
+// product, picks each row's best base code, and writes its T quantized frames with their
+// squared errors while the latents are still in cache. Apart from the product, that is
+// one read of the latents and one write of the output: the separate path reads the latents
+// twice (matching, then the straight-through forward).
+struct FusedRows {
+  const float* s;        // (B, T, M, D)
+  const int64_t* sh;     // (B, T, M, 2) lattice shifts in [0, S)
+  const float* codes;    // (K, D)
+  const float* norms;    // (K,)
+  float* q;              // (B, T, M, D)
+  int64_t* base;         // (B, M)
+  int64_t* traj;         // (B, T, M)
+  int64_t T, Tc, M, N, S, K, D;
+};
+
+// Sums Tc frames of rows [r0, r1) rolled back by their whole-neuron shifts into sums, scores
+// them against every code (c_k - Tc |e_k|^2 / 2), and returns whether all were finite.
+bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float* scores) {
+  const int64_t N = a.N, r = a.S / a.N, D = a.D, rows = r1 - r0;
+  // A frame's rows go whole into an accumulator of rows 2N wide: source column j of a frame
+  // shifted by dj lands at j - dj + N, one contiguous run whatever dj, and column j' of the sum
+  // is wide[j'] + wide[j' + N]. (Rolling each row in two runs left short loops with scalar
+  // tails.) Frames outermost: the block's rows of one frame are adjacent in memory, one
+  // sequential read.
+  std::vector<float> wide(rows * 2 * D, 0.0f);
+  for (int64_t t = 0; t < a.Tc; ++t) {
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t b = row / a.M, m = row % a.M;
+      const int64_t off = (b * a.T + t) * a.M + m;
+      const float* src = a.s + off * D;
+      const int64_t di = a.sh[2 * off] / r, dj = a.sh[2 * off + 1] / r;
+      float* w = wide.data() + (row - r0) * 2 * D + N - dj;
+      for (int64_t i = 0, ii = di; i < N; ++i, ii = ii + 1 == N ? 0 : ii + 1) {  // ii = (i + di) % N, no division
+        const float* in = src + ii * N;
+        float* out = w + i * 2 * N;
+        for (int64_t j = 0; j < N; ++j) out[j] += in[j];
+      }
+    }
+  }
+  for (int64_t p = 0; p < rows; ++p) {
+    const float* w = wide.data() + p * 2 * D;
+    float* acc = sums + p * D;
+    for (int64_t i = 0; i < N; ++i)
+      for (int64_t j = 0; j < N; ++j) acc[i * N + j] = w[i * 2 * N + j] + w[i * 2 * N + j + N];
+  }
+  sgemm_local(false, true, r1 - r0, a.K, D, 1.0f, sums, D, a.codes, D, 0.0f, scores, a.K);
+  const float half = static_cast<float>(0.5 * static_cast<double>(a.Tc));
+  bool finite = true;
+  for (int64_t row = r0; row < r1; ++row) {
+    float* sc = scores + (row - r0) * a.K;
+    int64_t best = 0;
+    float top = -INFINITY;
+    float sum = 0.0f;  // NaN and Inf propagate into it
+    for (int64_t k = 0; k < a.K; ++k) {
+      const float v = sc[k] - half * a.norms[k];
+      sum += v;
+      if (v > top) top = v, best = k;  // the first maximum, as argmax
+    }
+    finite = finite && std::isfinite(sum);
+    a.base[row] = best;
+  }
+  return finite;
+}
+
+// Writes rows [r0, r1)'s trajectory codes and quantized frames; returns the sum of squared
+// errors.
+double fused_gather(const FusedRows& a, int64_t r0, int64_t r1) {
+  const int64_t S = a.S, D = a.D;
+  double total = 0;
+  for (int64_t t = 0; t < a.T; ++t) {  // frames outermost, as in fused_scores
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t b = row / a.M, m = row % a.M;
+      const int64_t i0 = a.base[row] / S, j0 = a.base[row] % S;
+      const int64_t off = (b * a.T + t) * a.M + m;
+      const int64_t code = ((i0 + a.sh[2 * off]) % S) * S + (j0 + a.sh[2 * off + 1]) % S;
+      a.traj[off] = code;
+      const float* c = a.codes + code * D;
+      const float* x = a.s + off * D;
+      float* o = a.q + off * D;
+      float part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+      int64_t d = 0;
+      for (; d + 8 <= D; d += 8)
+        for (int l = 0; l < 8; ++l) {
+          o[d + l] = c[d + l];
+          const float diff = x[d + l] - c[d + l];
+          part[l] += diff * diff;
+        }
+      for (; d < D; ++d) {
+        o[d] = c[d];
+        part[0] += (x[d] - c[d]) * (x[d] - c[d]);
+      }
+      for (float p : part) total += p;
+    }
+  }
+  return total;
+}
+
+struct MatchStraightThrough : public torch::autograd::Function<MatchStraightThrough> {
+  // s (B, T, M, D) float32 contiguous CPU; codes (K, D), norms (K,); shifts (B, T, M, 2).
+  // Returns {quantized, commitment, base (B, M), trajectory codes (B, T, M)}.
+  static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, torch::Tensor s,
+                                                torch::Tensor codes, torch::Tensor norms, torch::Tensor shifts,
+                                                int64_t n, int64_t side, int64_t context) {
+    const char* op = "gcq::match_straight_through";
+    const int64_t B = s.size(0), T = s.size(1), M = s.size(2), D = s.size(3), K = codes.size(0);
+    auto q = torch::empty(s.sizes(), s.options());
+    auto base = torch::empty({B, M}, torch::kInt64);
+    auto traj = torch::empty({B, T, M}, torch::kInt64);
+    FusedRows a{s.data_ptr<float>(), shifts.data_ptr<int64_t>(), codes.data_ptr<float>(), norms.data_ptr<float>(),
+                q.data_ptr<float>(), base.data_ptr<int64_t>(), traj.data_ptr<int64_t>(),
+                T, context, M, n, side, K, D};
+    // Rows a task: their matched frames about 1 MiB (in cache for the gather), at most 64.
+    const int64_t rows = B * M;
+    const int64_t block = std::clamp<int64_t>((int64_t{1} << 20) / std::max<int64_t>(1, context * D * 4), 1, 64);
+    const int64_t tasks = (rows + block - 1) / block;
+    std::atomic<bool> finite{true};
+    const double sum = at::parallel_reduce(
+        0, tasks, 1, 0.0,
+        [&](int64_t t0, int64_t t1, double acc) {
+          std::vector<float> sums(block * D), scores(block * K);
+          for (int64_t task = t0; task < t1; ++task) {
+            const int64_t r0 = task * block, r1 = std::min(rows, r0 + block);
+            if (!fused_scores(a, r0, r1, sums.data(), scores.data())) finite = false;
+            acc += fused_gather(a, r0, r1);
+          }
+          return acc;
+        },
+        std::plus<double>());
+    if (!finite) fail_non_finite(op, s, 0);
+    auto commit = torch::tensor(rows * T > 0 ? sum / static_cast<double>(rows * T * D) : 0.0, s.options());
+    ctx->save_for_backward({s, codes, traj.view({-1})});
+    ctx->mark_non_differentiable({base, traj});
+    return {q, commit, base, traj};
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    auto saved = ctx->get_saved_variables();
+    return {straight_through_grad(saved[0], saved[1], saved[2], grads[0], grads[1]), torch::Tensor(), torch::Tensor(),
+            torch::Tensor(), torch::Tensor(), torch::Tensor(), torch::Tensor()};
+  }
+};
+
+}  // namespace
+
+bool match_straight_through_supported(const Codebook& cb, const torch::Tensor& latents, const torch::Tensor& shifts,
+                                      const std::string& matcher) {
+  if (cb.codes().requires_grad() || !latents.defined() || !latents.device().is_cpu() ||
+      latents.scalar_type() != torch::kFloat32 || !shifts.defined() || !shifts.device().is_cpu())
+    return false;
+  return (matcher == "auto" ? auto_matcher(cb, shifts) : matcher) == "rolled-dense" &&
+         matcher_supports("rolled-dense", cb, shifts);
+}
+
+QuantizerOutput match_straight_through(const Codebook& cb, const torch::Tensor& latents, const torch::Tensor& shifts,
+                                       int64_t context) {
+  const char* op = "gcq::match_straight_through";
+  check_inputs(op, cb, latents, shifts);
+  const int64_t T = latents.size(1);
+  GCQ_CHECK(context >= 0 && context <= T, op, "context must be in [0, T] = [0, " << T << "] frames (0 = all), got " << context);
+  GCQ_CHECK(match_straight_through_supported(cb, latents, shifts, "rolled-dense"), op,
+            "needs float32 CPU latents, fixed translation-invariant codes and whole-neuron shifts");
+  auto out = MatchStraightThrough::apply(latents.contiguous(), cb.codes().contiguous(), cb.norms().contiguous(),
+                                         shifts.contiguous(), cb.n(), cb.side(), context > 0 ? context : T);
+  QuantizerOutput result;
+  result.quantized = out[0];
+  result.commitment = out[1];
+  result.indices = out[2];
+  result.codes = out[3];
+  return result;
 }
 
 // ---------------------------------------------------------------------------- usage, quantizer
@@ -381,6 +566,8 @@ QuantizerOutput GcqQuantizer::forward_shifts(const torch::Tensor& latents, const
   const int64_t T = latents.dim() == 4 ? latents.size(1) : 0;
   GCQ_CHECK(context >= 0 && context <= T, "gcq::GcqQuantizer::forward_shifts",
             "context must be in [0, T] = [0, " << T << "] frames (0 = all), got " << context);
+  if (match_straight_through_supported(codebook_, latents, shifts, options_.matcher))
+    return match_straight_through(codebook_, latents, shifts, context);
   if (context > 0 && context < T) {
     out.indices = match(codebook_, latents.narrow(1, 0, context), shifts.narrow(1, 0, context), options_.matcher);
   } else {

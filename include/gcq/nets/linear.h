@@ -26,6 +26,13 @@ bool have_dnnl();  // whether this build has oneDNN's sgemm
 void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
            const float* b, int64_t ldb, float beta, float* c, int64_t ldc);
 
+// The same product for a small matrix inside a task of a parallel loop: on oneDNN, which runs
+// it on the threads OpenMP gives the caller (one inside a parallel region), where OpenBLAS
+// would wake its own pool for each call (the fused quantizer's 64 x 256 x 256 products spent
+// a quarter of their time in its workers' sched_yield). BLAS in builds without oneDNN.
+void sgemm_local(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
+                 const float* b, int64_t ldb, float beta, float* c, int64_t ldc);
+
 // 2 m n k summed over every product sgemm has run in this process (for the benchmarks'
 // arithmetic rate), and its reset.
 int64_t sgemm_flops();

@@ -126,4 +126,14 @@ torch::Tensor fractional_shift(const torch::Tensor& x, const torch::Tensor& delt
 std::vector<torch::Tensor> straight_through(const torch::Tensor& latents, const torch::Tensor& codes,
                                             const torch::Tensor& code_index);
 
+// match() with the rolled-dense matcher and straight_through() on its trajectory codes in one
+// pass over the latents (equal results; the gather reads the latents while the matching has
+// them in cache): what GcqQuantizer::forward_shifts runs whenever `matcher` resolves to
+// rolled-dense for float32 CPU latents and fixed codes (match_straight_through_supported).
+// context as in forward_shifts. The output's codebook_loss is undefined.
+bool match_straight_through_supported(const Codebook& codebook, const torch::Tensor& latents,
+                                      const torch::Tensor& shifts, const std::string& matcher);
+QuantizerOutput match_straight_through(const Codebook& codebook, const torch::Tensor& latents,
+                                       const torch::Tensor& shifts, int64_t context = 0);
+
 }  // namespace gcq
