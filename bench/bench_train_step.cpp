@@ -16,6 +16,7 @@
 #include <cstdio>
 #include <fstream>
 #include <iostream>
+#include <optional>
 
 #include <torch/csrc/autograd/profiler_legacy.h>
 
@@ -67,7 +68,7 @@ std::pair<double, double> machine_rates() {
 }
 
 int time_steps(const std::string& dir, int threads, int steps, int warmup, const std::string& profile,
-               const std::string& device_name) {
+               const std::string& device_name, const std::string& precision) {
   gcq::setup_threads(threads);
   const auto device = gcq::setup_device(device_name);
   gcq::Json cfg;
@@ -88,8 +89,10 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
     if (s == warmup && !profile.empty()) prof = std::make_unique<torch::autograd::profiler::RecordProfile>(profile);
     if (s == warmup) gcq::reset_sgemm_flops();
     const auto t0 = std::chrono::steady_clock::now();
+    std::optional<gcq::Bf16Autocast> cast(std::in_place, precision == "bf16");  // as gcq train's train.precision
     const auto out = model->forward(x, a, context);
     const auto terms = gcq::gcq_loss(model, x, out, rc.train, moving);
+    cast.reset();
     opt.zero_grad();
     terms.loss.backward();
     torch::nn::utils::clip_grad_norm_(params, rc.train.grad_clip);
@@ -121,13 +124,13 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
 
 int main(int argc, char** argv) {
   const char* usage =
-      "usage: bench_train_step write DIR [--backbone NAME] | time DIR [--threads N] [--steps S] [--warmup W] [--profile FILE] [--device D]\n";
+      "usage: bench_train_step write DIR [--backbone NAME] | time DIR [--threads N] [--steps S] [--warmup W] [--profile FILE] [--device D] [--precision fp32|bf16]\n";
   if (argc < 3) {
     std::cerr << usage;
     return 2;
   }
   const std::string mode = argv[1], dir = argv[2];
-  std::string backbone = "vit", profile, device;
+  std::string backbone = "vit", profile, device, precision = "fp32";
   int threads = 1, steps = 10, warmup = 2;
   for (int i = 3; i + 1 < argc; i += 2) {
     const std::string k = argv[i], v = argv[i + 1];
@@ -137,6 +140,7 @@ int main(int argc, char** argv) {
     else if (k == "--warmup") warmup = std::stoi(v);
     else if (k == "--profile") profile = v;
     else if (k == "--device") device = v;
+    else if (k == "--precision" && (v == "fp32" || v == "bf16")) precision = v;
     else {
       std::cerr << "bench_train_step: error: unknown option " << k << "\n" << usage;
       return 2;
@@ -150,7 +154,7 @@ int main(int argc, char** argv) {
       std::cout << dir << "\n";
       return 0;
     }
-    if (mode == "time") return time_steps(dir, threads, steps, warmup, profile, device);
+    if (mode == "time") return time_steps(dir, threads, steps, warmup, profile, device, precision);
     std::cerr << usage;
     return 2;
   } catch (const std::exception& e) {

@@ -5,6 +5,7 @@
 # (so each peak RSS is its own). Prints one line per case and the ratio C++ / Python, the C++
 # step's product rate against the machine's, and each backbone's best-against-best speed-up.
 # Usage: train_step.py [--bench build/bench_train_step] [--work DIR] [--backbones vit,resnet,hybrid]
+#                      [--precision fp32|bf16]
 # Left out: GPU runs; absolute times on shared cores are not claims of speed.
 import argparse
 import json
@@ -27,7 +28,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "python"))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 
 
-def python_worker(case_dir, threads, steps, warmup):
+def python_worker(case_dir, threads, steps, warmup, precision):
     import numpy as np
     import torch
     import gcq_reference as ref
@@ -43,7 +44,7 @@ def python_worker(case_dir, threads, steps, warmup):
     ms, first_loss = [], None
     for s in range(warmup + steps):
         t0 = time.perf_counter()
-        loss, _, _ = ref.train_step(model, opt, x, actions, context, grad_clip)
+        loss, _, _ = ref.train_step(model, opt, x, actions, context, grad_clip, precision)
         value = loss.item()
         t = (time.perf_counter() - t0) * 1000
         if s == 0:
@@ -72,10 +73,12 @@ def main():
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
+                    help="bf16: both steps' forward passes under CPU autocast to bfloat16 (train.precision bf16)")
     ap.add_argument("--worker", nargs=2, metavar=("CASE_DIR", "THREADS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        return python_worker(args.worker[0], int(args.worker[1]), args.steps, args.warmup)
+        return python_worker(args.worker[0], int(args.worker[1]), args.steps, args.warmup, args.precision)
 
     import test_pyref  # the agreement check, at its tolerances
 
@@ -93,7 +96,7 @@ def main():
               f"indices "
               f"{'equal' if not any('indices' in f for f in failures) else 'DIFFER'} -> {agree}", flush=True)
         for threads in [int(t) for t in args.threads.split(",")]:
-            common = ["--steps", str(args.steps), "--warmup", str(args.warmup)]
+            common = ["--steps", str(args.steps), "--warmup", str(args.warmup), "--precision", args.precision]
             c = run_json([args.bench, "time", case_dir, "--threads", str(threads)] + common)
             worker = [sys.executable, os.path.abspath(__file__), "--worker", case_dir, str(threads)] + common
             p = run_json(worker)

@@ -197,8 +197,16 @@ class CodeWriteIn(nn.Module):
 
 # ------------------------------------------------------------------------------ convolutions
 
+class GroupNorm32(nn.GroupNorm):
+    """GroupNorm on float32 input, as gcq's: under bf16 autocast convolutions return bfloat16,
+    which PyTorch 1.13's group norm refuses beside float32 parameters."""
+
+    def forward(self, x):
+        return super().forward(x.float())
+
+
 def group_norm(ch):
-    return nn.GroupNorm(math.gcd(ch, 8), ch)
+    return GroupNorm32(math.gcd(ch, 8), ch)
 
 
 def conv(cin, cout, k, stride=1):
@@ -515,9 +523,11 @@ def training_loss(model, x, actions, context):
     return loss, parts, out
 
 
-def train_step(model, optimizer, x, actions, context, grad_clip):
-    """One optimizer step as train.cpp takes it: zero, backward, clip the gradient norm, Adam."""
-    loss, parts, out = training_loss(model, x, actions, context)
+def train_step(model, optimizer, x, actions, context, grad_clip, precision="fp32"):
+    """One optimizer step as train.cpp takes it: zero, backward, clip the gradient norm, Adam.
+    precision "bf16": the forward pass and the loss under CPU autocast to bfloat16 (train.precision)."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        loss, parts, out = training_loss(model, x, actions, context)
     optimizer.zero_grad()
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)

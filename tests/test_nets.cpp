@@ -440,6 +440,53 @@ TEST(Nets, FusedAttentionMatchesTheReference) {
             std::string::npos);
 }
 
+// gcq::Linear under bf16 autocast (train.precision bf16): its products are exactly those of the
+// bfloat16-rounded inputs and weights summed in float32, so against the same product in float64
+// on the rounded operands they agree to float32 round-off, forward and backward; against the
+// float32 layer to bfloat16's precision. The guard restores the previous state.
+TEST(Nets, LinearBf16ProductsAreTheRoundedOperandsInFloat32) {
+  EXPECT_FALSE(bf16_products());
+  {
+    Bf16Autocast off(false);
+    EXPECT_FALSE(bf16_products());
+  }
+  if (!have_bf16_gemm()) GTEST_SKIP() << "this CPU or build has no native bfloat16 products";
+  torch::manual_seed(12);
+  for (bool bias : {true, false}) {
+    Linear layer(48, 40, bias);
+    for (auto x0 : {torch::randn({3, 7, 48}), torch::randn({48, 9}).t(), torch::randn({1, 48})}) {
+      auto x = x0.detach().requires_grad_();
+      auto g = torch::randn({x0.numel() / 48 * 40}).view([&] { auto s = x0.sizes().vec(); s.back() = 40; return s; }());
+      torch::Tensor y;
+      {
+        Bf16Autocast cast(true);
+        EXPECT_TRUE(bf16_products());
+        y = layer(x);
+      }
+      EXPECT_FALSE(bf16_products());
+      EXPECT_EQ(y.scalar_type(), torch::kFloat32);
+      std::vector<torch::Tensor> params{x, layer->weight};
+      if (bias) params.push_back(layer->bias);
+      auto grads = torch::autograd::grad({y}, params, {g});
+      // The reference: float64 products of the bfloat16-rounded operands.
+      auto r = [](const torch::Tensor& t) { return t.detach().to(torch::kBFloat16).to(torch::kFloat64); };
+      auto w64 = r(layer->weight), x64 = r(x), g64 = r(g);
+      auto y64 = torch::matmul(x64, w64.t());
+      if (bias) y64 = y64 + layer->bias.detach().to(torch::kFloat64);
+      EXPECT_TRUE(torch::allclose(y.to(torch::kFloat64), y64, 1e-5, 1e-5));
+      EXPECT_TRUE(torch::allclose(grads[0].to(torch::kFloat64), torch::matmul(g64, w64), 1e-5, 1e-5));
+      auto dw64 = torch::matmul(g64.reshape({-1, 40}).t(), x64.reshape({-1, 48}));
+      EXPECT_TRUE(torch::allclose(grads[1].to(torch::kFloat64), dw64, 1e-5, 1e-5));
+      if (bias) {
+        EXPECT_TRUE(torch::allclose(grads[2].to(torch::kFloat64), g.to(torch::kFloat64).reshape({-1, 40}).sum(0), 1e-5, 1e-5));
+      }
+      // And within bfloat16's precision of the float32 layer.
+      auto y32 = layer(x0);
+      EXPECT_LT((y.detach() - y32.detach()).abs().max().item<double>(), 0.05 * y32.abs().max().item<double>());
+    }
+  }
+}
+
 // gcq::Linear against torch::nn::Linear: the same initial weights from one seed, and the same
 // outputs and gradients on either backend (BLAS, oneDNN), for batched and strided inputs.
 TEST(Nets, LinearMatchesTorchLinear) {

@@ -19,6 +19,7 @@
 #include "gcq/plan/readers.h"
 #include "gcq/train/adam.h"
 #include "gcq/train/train.h"
+#include "gcq/nets/linear.h"
 #include "test_util.h"
 
 using namespace gcq;
@@ -182,6 +183,35 @@ TEST(Train, SpreadClipsPlacedCodesAndTheNewLossesTrain) {
                 .find("train.clip_span = 11 must be at most data.steps = 10"),
             std::string::npos);
   fs::remove_all(run);
+}
+
+// train.precision bf16 (CPU autocast) trains every backbone and a two-stage model (whose UNet
+// dynamics run their convolutions and group norms under autocast). From the same seed the first
+// step sees the same weights and batch, so its loss differs from the float32 run's by
+// bfloat16's rounding alone; the runs log the same steps and end finite. (Later steps part
+// ways: the VQ tokenizer's k-means start and code assignments follow the rounding.)
+TEST(Train, Bf16PrecisionTrainsNearTheFloat32Run) {
+  if (!have_bf16_gemm()) GTEST_SKIP() << "this CPU or build has no native bfloat16 products";
+  const auto dir = temp_dir("bf16");
+  for (const std::string backbone : {"vit", "resnet", "hybrid", "vq-unet"}) {
+    SCOPED_TRACE(backbone);
+    // vq-unet: three tokenizer steps, then three of the UNet dynamics (its GroupNorm under autocast).
+    Json extra = backbone == "vq-unet" ? Json{{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer_steps", 3}}}}
+                                        : Json{{"model", {{"backbone", backbone}}}};
+    auto cfg32 = test::tiny_maze_config(extra), cfg16 = test::tiny_maze_config(extra);
+    schema().merge(cfg16, {{"train", {{"precision", "bf16"}}}}, "test");
+    const auto a = train_world_model(cfg32, dir + "/" + backbone + "32", false);
+    const auto b = train_world_model(cfg16, dir + "/" + backbone + "16", false);
+    EXPECT_EQ(a.step, b.step);
+    EXPECT_TRUE(std::isfinite(b.loss));
+    const auto la = MetricsLog(dir + "/" + backbone + "32/metrics.jsonl").read();
+    const auto lb = MetricsLog(dir + "/" + backbone + "16/metrics.jsonl").read();
+    ASSERT_EQ(la.size(), lb.size());
+    for (size_t i = 0; i < la.size(); ++i) EXPECT_EQ(la[i]["step"], lb[i]["step"]);
+    ASSERT_FALSE(la.empty());
+    const double x = la[0]["loss"].get<double>(), y = lb[0]["loss"].get<double>();
+    EXPECT_NEAR(y, x, 0.02 * x);
+  }
 }
 
 TEST(Train, BadRunFoldersAreClearErrors) {

@@ -71,10 +71,10 @@ LatentUNetImpl::LatentUNetImpl(std::shared_ptr<Quantizer> quantizer, int64_t row
   out_->weight.zero_();
   out_->bias.zero_();
   log_scale_ = register_parameter("log_scale", torch::full({}, std::log(4.0)));
-  n1_ = register_module("norm1", torch::nn::GroupNorm(groups, C));
-  n2_ = register_module("norm2", torch::nn::GroupNorm(groups, C));
-  n3_ = register_module("norm3", torch::nn::GroupNorm(groups, 2 * C));
-  n4_ = register_module("norm4", torch::nn::GroupNorm(groups, C));
+  n1_ = register_module("norm1", GroupNorm32(groups, C));
+  n2_ = register_module("norm2", GroupNorm32(groups, C));
+  n3_ = register_module("norm3", GroupNorm32(groups, 2 * C));
+  n4_ = register_module("norm4", GroupNorm32(groups, C));
 }
 
 torch::Tensor LatentUNetImpl::forward(const torch::Tensor& codes, const torch::Tensor& actions) {

@@ -245,7 +245,7 @@ TORCH_MODULE(CodeWriteIn);
 
 // ------------------------------------------------------------------------------ convolutions
 
-torch::nn::GroupNorm group_norm(int64_t ch) { return torch::nn::GroupNorm(std::gcd(ch, int64_t(8)), ch); }
+GroupNorm32 group_norm(int64_t ch) { return GroupNorm32(std::gcd(ch, int64_t(8)), ch); }
 
 torch::nn::Conv2d conv(int64_t cin, int64_t cout, int64_t k, int64_t stride = 1) {
   return torch::nn::Conv2d(torch::nn::Conv2dOptions(cin, cout, k).stride(stride).padding(k / 2));
@@ -266,7 +266,7 @@ struct ResBlockImpl : torch::nn::Module {
     h = conv2(torch::silu(gn2(h)));
     return (skip ? skip(x) : x) + h;
   }
-  torch::nn::GroupNorm gn1{nullptr}, gn2{nullptr};
+  GroupNorm32 gn1{nullptr}, gn2{nullptr};
   torch::nn::Conv2d conv1{nullptr}, conv2{nullptr}, skip{nullptr};
 };
 TORCH_MODULE(ResBlock);

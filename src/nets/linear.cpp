@@ -9,8 +9,10 @@
 
 #include "gcq/core/common.h"
 
+#include <ATen/autocast_mode.h>
+
 #ifdef GCQ_HAVE_DNNL
-#include <oneapi/dnnl/dnnl.h>
+#include <oneapi/dnnl/dnnl.hpp>
 #endif
 
 extern "C" {
@@ -61,6 +63,37 @@ void blas_sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, flo
   cblas_sgemm(101, trans_a ? 112 : 111, trans_b ? 112 : 111, int(m), int(n), int(k), alpha, a, int(lda), b, int(ldb),
               beta, c, int(ldc));
 }
+
+#ifdef GCQ_HAVE_DNNL
+// C (m x n, float32, row stride ldc) = op(A) op(B) (+ C when accumulate), A and B bfloat16,
+// products summed in float32: oneDNN's matmul primitive (its primitive cache keeps the
+// kernels of shapes seen before).
+void bf16_gemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, const at::BFloat16* a, int64_t lda,
+               const at::BFloat16* b, int64_t ldb, bool accumulate, float* c, int64_t ldc) {
+  using dnnl::memory;
+  static dnnl::engine engine(dnnl::engine::kind::cpu, 0);
+  const memory::desc a_md({m, k}, memory::data_type::bf16, trans_a ? memory::dims{1, lda} : memory::dims{lda, 1});
+  const memory::desc b_md({k, n}, memory::data_type::bf16, trans_b ? memory::dims{1, ldb} : memory::dims{ldb, 1});
+  const memory::desc c_md({m, n}, memory::data_type::f32, memory::dims{ldc, 1});
+  dnnl::primitive_attr attr;
+  if (accumulate) {
+    dnnl::post_ops ops;
+    ops.append_sum(1.0f);
+    attr.set_post_ops(ops);
+  }
+  try {
+    const dnnl::matmul::primitive_desc pd(dnnl::matmul::desc(a_md, b_md, c_md), attr, engine);
+    memory am(a_md, engine, const_cast<at::BFloat16*>(a)), bm(b_md, engine, const_cast<at::BFloat16*>(b)),
+        cm(c_md, engine, c);
+    dnnl::stream stream(engine);
+    dnnl::matmul(pd).execute(stream, {{DNNL_ARG_SRC, am}, {DNNL_ARG_WEIGHTS, bm}, {DNNL_ARG_DST, cm}});
+    stream.wait();
+  } catch (const dnnl::error& e) {
+    fail("gcq::linear", std::string("oneDNN's bfloat16 product failed on ") + std::to_string(m) + " x " +
+                            std::to_string(n) + " x " + std::to_string(k) + ": " + e.what());
+  }
+}
+#endif
 
 // dW (out, in) = dy^T x, a sum over all rows, on BLAS whatever the backend: oneDNN's sums over
 // thousands of rows came out 2-3x further from float64 in an ill-conditioned step (the
@@ -127,6 +160,63 @@ class LinearFunction : public torch::autograd::Function<LinearFunction> {
   }
 };
 
+#ifdef GCQ_HAVE_DNNL
+// The same layer with bfloat16 products (bf16 autocast): x and W rounded to bfloat16, sums and
+// outputs in float32; the saved inputs are the bfloat16 copies (half the memory).
+class LinearBf16Function : public torch::autograd::Function<LinearBf16Function> {
+ public:
+  static torch::Tensor forward(torch::autograd::AutogradContext* ctx, const torch::Tensor& x, const torch::Tensor& w,
+                               const torch::Tensor& b, bool has_bias) {
+    const auto xb = rows_of(x).to(torch::kBFloat16);
+    const auto wb = w.to(torch::kBFloat16).contiguous();
+    const int64_t rows = xb.size(0), in = wb.size(1), out = wb.size(0);
+    auto y = torch::empty({rows, out}, x.options());
+    if (has_bias) y.copy_(b.expand({rows, out}));
+    if (rows > 0) {
+      g_flops.fetch_add(2 * rows * in * out, std::memory_order_relaxed);
+      bf16_gemm(false, true, rows, out, in, xb.data_ptr<at::BFloat16>(), in, wb.data_ptr<at::BFloat16>(), in, has_bias,
+                y.data_ptr<float>(), out);
+    }
+    ctx->save_for_backward({xb, wb});
+    ctx->saved_data["has_bias"] = has_bias;
+    auto sizes = x.sizes().vec();
+    sizes.back() = out;
+    return y.view(sizes);
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    const auto saved = ctx->get_saved_variables();
+    const auto &xb = saved[0], &wb = saved[1];
+    const auto g = rows_of(grads[0]);
+    const auto gb = g.to(torch::kBFloat16);
+    const int64_t rows = xb.size(0), in = wb.size(1), out = wb.size(0);
+    torch::Tensor dx, dw, db;
+    if (ctx->needs_input_grad(0)) {
+      dx = torch::empty({rows, in}, g.options());
+      if (rows > 0) {
+        g_flops.fetch_add(2 * rows * in * out, std::memory_order_relaxed);
+        bf16_gemm(false, false, rows, in, out, gb.data_ptr<at::BFloat16>(), out, wb.data_ptr<at::BFloat16>(), in, false,
+                  dx.data_ptr<float>(), in);
+      }
+      auto sizes = grads[0].sizes().vec();
+      sizes.back() = in;
+      dx = dx.view(sizes);
+    }
+    if (ctx->needs_input_grad(1)) {
+      dw = rows > 0 ? torch::empty({out, in}, g.options()) : torch::zeros({out, in}, g.options());
+      if (rows > 0) {
+        g_flops.fetch_add(2 * rows * in * out, std::memory_order_relaxed);
+        bf16_gemm(true, false, out, in, rows, gb.data_ptr<at::BFloat16>(), out, xb.data_ptr<at::BFloat16>(), in, false,
+                  dw.data_ptr<float>(), in);
+      }
+    }
+    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = g.sum(0);
+    return {dx, dw, db, torch::Tensor()};
+  }
+};
+#endif
+
 }  // namespace
 
 void set_gemm_backend(GemmBackend backend) {
@@ -137,6 +227,19 @@ void set_gemm_backend(GemmBackend backend) {
 
 int64_t sgemm_flops() { return g_flops.load(); }
 void reset_sgemm_flops() { g_flops = 0; }
+
+bool have_bf16_gemm() {
+#ifdef GCQ_HAVE_DNNL
+  static const bool native = (dnnl_get_effective_cpu_isa() & dnnl_cpu_isa_avx512_core_bf16) == dnnl_cpu_isa_avx512_core_bf16;
+  return native;
+#else
+  return false;
+#endif
+}
+
+bool bf16_products() {
+  return at::autocast::is_cpu_enabled() && at::autocast::get_autocast_cpu_dtype() == at::kBFloat16 && have_bf16_gemm();
+}
 
 bool have_dnnl() {
 #ifdef GCQ_HAVE_DNNL
@@ -183,7 +286,26 @@ torch::Tensor linear(const torch::Tensor& x, const torch::Tensor& weight, const 
                         weight.scalar_type() == torch::kFloat32 &&
                         (!bias.defined() || (bias.device().is_cpu() && bias.scalar_type() == torch::kFloat32));
   if (!fp32_cpu || x.dim() == 1) return torch::nn::functional::linear(x, weight, bias);
+#ifdef GCQ_HAVE_DNNL
+  if (bf16_products())
+    return LinearBf16Function::apply(x, weight, bias.defined() ? bias : torch::empty({0}), bias.defined());
+#endif
   return LinearFunction::apply(x, weight, bias.defined() ? bias : torch::empty({0}), bias.defined());
+}
+
+Bf16Autocast::Bf16Autocast(bool on) : on_(on) {
+  if (!on_) return;
+  was_enabled_ = at::autocast::is_cpu_enabled();
+  was_dtype_ = at::autocast::get_autocast_cpu_dtype();
+  at::autocast::set_autocast_cpu_dtype(at::kBFloat16);
+  at::autocast::set_cpu_enabled(true);
+}
+
+Bf16Autocast::~Bf16Autocast() {
+  if (!on_) return;
+  at::autocast::set_cpu_enabled(was_enabled_);
+  at::autocast::set_autocast_cpu_dtype(was_dtype_);
+  if (!was_enabled_) at::autocast::clear_cache();
 }
 
 LinearImpl::LinearImpl(int64_t in, int64_t out, bool with_bias) : in_features(in), out_features(out) {

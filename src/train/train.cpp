@@ -6,6 +6,7 @@
 #include <csignal>
 #include <cmath>
 #include <numeric>
+#include <optional>
 #include <iostream>
 
 #include "gcq/core/checkpoint.h"
@@ -17,6 +18,7 @@
 #include "gcq/models/two_stage.h"
 #include "gcq/quantizers/quantizer.h"
 #include "gcq/eval/metrics.h"
+#include "gcq/nets/linear.h"
 #include "gcq/train/adam.h"
 
 namespace gcq {
@@ -35,6 +37,17 @@ void write_samples(const std::string& path, const torch::Tensor& x_any, const to
     for (const auto* src : {&x, &y})
       for (int64_t t = 0; t < T; ++t) tiles.push_back(upscale(to_hwc((*src)[b][t]), scale));
   save_png(path, tile(tiles, T, 2));
+}
+
+// train.precision bf16: checked once, before the first step.
+bool bf16_training(const TrainOptions& tr, const char* op) {
+  if (tr.precision != "bf16") return false;
+  GCQ_CHECK(compute_device().is_cpu(), op,
+            "train.precision bf16 is CPU autocast; on " << compute_device() << " use train.precision fp32");
+  GCQ_CHECK(have_bf16_gemm(), op,
+            "train.precision bf16 needs a CPU with native bfloat16 products (AVX-512 BF16) and a build with oneDNN; "
+            "this one has none: use train.precision fp32");
+  return true;
 }
 
 double lr_at(const TrainOptions& t, int64_t step) {
@@ -316,6 +329,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
   GCQ_CHECK(two, op, "model.kind '" << rc.model.kind << "' has no trainer");
   auto tokenizer = two->tokenizer();
   const auto device = compute_device();
+  const bool bf16 = bf16_training(tr, op);
   world->module().to(device);  // before the optimizer takes the parameters
   // One optimizer, a group per stage: the group not training has learning rate 0, so the
   // tokenizer stays exactly as stage one left it (Adam's momentum would move it otherwise).
@@ -377,6 +391,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
     auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}).to(device));                 // (B, T, 3, H, W)
     auto a = actions.index({ep.unsqueeze(1), t_idx.narrow(1, 0, T - 1)}).to(device);           // (B, T-1)
     torch::Tensor loss, frames;
+    std::optional<Bf16Autocast> cast(std::in_place, bf16);  // the forward pass and the loss, not the backward
     if (tokenizing) {
       tokenizer->train();
       const auto out = tokenizer->forward(x);
@@ -390,6 +405,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
       two->dynamics().train();
       loss = two->dynamics_loss(tokenizer->encode_indices(x), a);
     }
+    cast.reset();
     const auto agreed = agree_on_step(loss, step + 1, state, tr);  // the loss over the ranks' shares
     opt.zero_grad();
     loss.backward();
@@ -460,6 +476,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   if (rc.model.kind != "gcq") return train_two_stage(cfg, run_dir, resume, stop_at);
   auto model = build_world_model(rc);
   const auto device = compute_device();
+  const bool bf16 = bf16_training(tr, op);
   model->to(device);  // before the optimizer takes the parameters
   // With its own move-validity head (validity.joint), the model trains it beside itself:
   // a second parameter group at validity.lr, outside the schedule and the gradient clip.
@@ -552,6 +569,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
     auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}).to(device));             // (B, T, 3, H, W)
     const auto effective = data.actions.index({ep.unsqueeze(1), w_idx});  // before label noise: what the head learns from
     WorldModelOutput out;
+    std::optional<Bf16Autocast> cast(std::in_place, bf16);  // the forward pass and the loss, not the backward
     if (span > T) {
       auto shifts = model->quantizer().shifts(a);  // (B, span, M, 2)
       shifts = shifts.gather(1, offsets.view({B, T, 1, 1}).expand({B, T, shifts.size(2), 2}));
@@ -568,6 +586,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       judged = validity_step(model, out.latents.detach(), data.intended.index({ep.unsqueeze(1), w_idx}), effective, stay);
       loss = loss + judged.loss;
     }
+    cast.reset();
     const auto agreed = agree_on_step(loss, step + 1, state, tr);
     opt.zero_grad();
     loss.backward();

@@ -21,6 +21,7 @@
 
 #include "gcq/models/model.h"
 #include "gcq/models/tokenizer.h"
+#include "gcq/nets/backbones.h"
 #include "gcq/nets/linear.h"
 
 namespace gcq {
@@ -49,7 +50,7 @@ class LatentUNetImpl : public DynamicsImpl {
   int64_t rows_, cols_, K_;
   torch::nn::Embedding action_{nullptr};
   torch::nn::Conv2d in_{nullptr}, enc_{nullptr}, down_{nullptr}, mid_{nullptr}, up_{nullptr}, out_{nullptr};
-  torch::nn::GroupNorm n1_{nullptr}, n2_{nullptr}, n3_{nullptr}, n4_{nullptr};
+  GroupNorm32 n1_{nullptr}, n2_{nullptr}, n3_{nullptr}, n4_{nullptr};
   torch::Tensor log_scale_;  // the logits' scale
 };
 

@@ -113,4 +113,13 @@ Decoder make_decoder(const BackboneConfig& config);
 // Number of scalars in the module's parameters, its submodules' included.
 int64_t parameter_count(const torch::nn::Module& module);
 
+// torch::nn::GroupNorm on float32: under bf16 autocast (train.precision bf16) convolutions
+// return bfloat16, which LibTorch 1.13's group norm refuses beside float32 parameters; the
+// statistics are better in float32 anyway. Same parameters and names as torch::nn::GroupNorm.
+struct GroupNorm32Impl : torch::nn::GroupNormImpl {
+  using torch::nn::GroupNormImpl::GroupNormImpl;
+  torch::Tensor forward(const torch::Tensor& x) { return torch::nn::GroupNormImpl::forward(x.to(torch::kFloat32)); }
+};
+TORCH_MODULE(GroupNorm32);
+
 }  // namespace gcq

@@ -20,6 +20,12 @@ enum class GemmBackend { kAuto, kBlas, kDnnl };
 // else BLAS. Process-wide; starts from the environment's GCQ_GEMM=auto|blas|dnnl (default auto).
 void set_gemm_backend(GemmBackend backend);
 bool have_dnnl();  // whether this build has oneDNN's sgemm
+// Whether this build and CPU run bfloat16 products natively (oneDNN, AVX-512 BF16 or AMX).
+bool have_bf16_gemm();
+// Whether `linear` runs its float32 CPU products in bfloat16 now: LibTorch's CPU autocast on
+// with dtype bfloat16 (gcq::Bf16Autocast) on a CPU with have_bf16_gemm(). Sums and outputs
+// stay float32; the inputs and weights are rounded to bfloat16 (8 significant bits).
+bool bf16_products();
 
 // Row-major C (m x n) = alpha op(A) op(B) + beta C with leading dimensions lda, ldb, ldc,
 // on the backend above.
@@ -40,6 +46,21 @@ void reset_sgemm_flops();
 
 // x (..., in), weight (out, in), bias (out) or undefined -> (..., out); differentiable in all.
 torch::Tensor linear(const torch::Tensor& x, const torch::Tensor& weight, const torch::Tensor& bias);
+
+// LibTorch's CPU autocast to bfloat16 for the guard's lifetime when `on` (else nothing): the
+// convolutions and matrix products of LibTorch ops and gcq::linear's products run in
+// bfloat16; the previous state is restored, and autocast's cast cache cleared, on exit.
+class Bf16Autocast {
+ public:
+  explicit Bf16Autocast(bool on);
+  ~Bf16Autocast();
+  Bf16Autocast(const Bf16Autocast&) = delete;
+  Bf16Autocast& operator=(const Bf16Autocast&) = delete;
+
+ private:
+  bool on_ = false, was_enabled_ = false;
+  at::ScalarType was_dtype_ = at::kBFloat16;
+};
 
 struct LinearImpl : torch::nn::Module {
   LinearImpl(int64_t in, int64_t out, bool with_bias = true);

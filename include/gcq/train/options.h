@@ -25,6 +25,7 @@ struct TrainOptions {
   int64_t seed = 0;
   int64_t log_every = 10;
   int64_t checkpoint_every = 100;
+  std::string precision = "fp32";
 
   template <class V>
   void visit(V& v) {
@@ -55,6 +56,10 @@ struct TrainOptions {
     v(seed, "seed", "seed of initialisation and clip sampling", int_in(0, 1 << 30));
     v(log_every, "log_every", "steps between metrics lines", int_in(1, 1000000));
     v(checkpoint_every, "checkpoint_every", "steps between checkpoints", int_in(1, 100000000));
+    v(precision, "precision",
+      "products of the forward pass: fp32, or bf16 (CPU autocast: linear layers, convolutions and matrix products "
+      "in bfloat16, sums and everything else in float32; needs a CPU with AVX-512 BF16)",
+      one_of({"fp32", "bf16"}));
   }
 };
 
