@@ -461,6 +461,11 @@ TEST(Nets, LinearBf16ProductsAreTheRoundedOperandsInFloat32) {
       {
         Bf16Autocast cast(true);
         EXPECT_TRUE(bf16_products());
+        {
+          NoAutocast float32;
+          EXPECT_FALSE(bf16_products());
+        }
+        EXPECT_TRUE(bf16_products());
         y = layer(x);
       }
       EXPECT_FALSE(bf16_products());

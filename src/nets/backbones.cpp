@@ -143,6 +143,7 @@ struct CodeReadoutImpl : torch::nn::Module {
     auto codes = head(x);                // (N, P, D)
     if (extra == 0) return codes;
     torch::Tensor spatial;
+    NoAutocast float32;  // the moving modules' codes: float32 under train.precision bf16
     if (placed) {
       auto heat = torch::softmax(spot(x), 1);                        // (N, P, M - P), sums to 1 over patches
       spatial = torch::matmul(heat.transpose(1, 2), placement);     // (N, M - P, D)
@@ -209,6 +210,7 @@ struct CodeWriteInImpl : torch::nn::Module {
       local = local.view({N, extra, patches, kWindow}).permute({0, 2, 1, 3}).reshape({N, patches, extra * kWindow});
       x = x + place(local);
     } else if (extra > 0) {
+      NoAutocast float32;  // as the read-out's
       x = x + place(torch::einsum("ned,edp->npe", {z.slice(1, patches), to_map}));
     }
     return transformer(x);  // (N, P, W)

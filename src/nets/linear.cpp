@@ -238,7 +238,8 @@ bool have_bf16_gemm() {
 }
 
 bool bf16_products() {
-  return at::autocast::is_cpu_enabled() && at::autocast::get_autocast_cpu_dtype() == at::kBFloat16 && have_bf16_gemm();
+  return at::autocast::is_cpu_enabled() && at::autocast::get_autocast_cpu_dtype() == at::kBFloat16 &&
+         !c10::impl::tls_is_dispatch_key_excluded(c10::DispatchKey::AutocastCPU) && have_bf16_gemm();
 }
 
 bool have_dnnl() {

@@ -23,7 +23,8 @@ bool have_dnnl();  // whether this build has oneDNN's sgemm
 // Whether this build and CPU run bfloat16 products natively (oneDNN, AVX-512 BF16 or AMX).
 bool have_bf16_gemm();
 // Whether `linear` runs its float32 CPU products in bfloat16 now: LibTorch's CPU autocast on
-// with dtype bfloat16 (gcq::Bf16Autocast) on a CPU with have_bf16_gemm(). Sums and outputs
+// with dtype bfloat16 (gcq::Bf16Autocast), not inside a NoAutocast, on a CPU with
+// have_bf16_gemm(). Sums and outputs
 // stay float32; the inputs and weights are rounded to bfloat16 (8 significant bits).
 bool bf16_products();
 
@@ -60,6 +61,17 @@ class Bf16Autocast {
  private:
   bool on_ = false, was_enabled_ = false;
   at::ScalarType was_dtype_ = at::kBFloat16;
+};
+
+// Float32 inside a Bf16Autocast region for the guard's lifetime: LibTorch's products there run
+// on their float32 inputs (the backbones' code read-out and write-in, whose few products carry
+// the moving modules' codes and cost little).
+class NoAutocast {
+ public:
+  NoAutocast() : guard_(c10::DispatchKey::AutocastCPU) {}
+
+ private:
+  c10::impl::ExcludeDispatchKeyGuard guard_;
 };
 
 struct LinearImpl : torch::nn::Module {
