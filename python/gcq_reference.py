@@ -202,7 +202,7 @@ class GroupNorm32(nn.GroupNorm):
     which PyTorch 1.13's group norm refuses beside float32 parameters."""
 
     def forward(self, x):
-        return super().forward(x.float())
+        return super().forward(x.float() if x.dtype in (torch.bfloat16, torch.float16) else x)
 
 
 def group_norm(ch):

@@ -113,12 +113,16 @@ Decoder make_decoder(const BackboneConfig& config);
 // Number of scalars in the module's parameters, its submodules' included.
 int64_t parameter_count(const torch::nn::Module& module);
 
-// torch::nn::GroupNorm on float32: under bf16 autocast (train.precision bf16) convolutions
-// return bfloat16, which LibTorch 1.13's group norm refuses beside float32 parameters; the
-// statistics are better in float32 anyway. Same parameters and names as torch::nn::GroupNorm.
+// torch::nn::GroupNorm that raises bfloat16 or half input to float32 (float32 and float64 pass
+// as they are): under bf16 autocast (train.precision bf16) convolutions return bfloat16, which
+// LibTorch 1.13's group norm refuses beside float32 parameters, and the statistics are better
+// in float32 anyway. Same parameters and names as torch::nn::GroupNorm.
 struct GroupNorm32Impl : torch::nn::GroupNormImpl {
   using torch::nn::GroupNormImpl::GroupNormImpl;
-  torch::Tensor forward(const torch::Tensor& x) { return torch::nn::GroupNormImpl::forward(x.to(torch::kFloat32)); }
+  torch::Tensor forward(const torch::Tensor& x) {
+    const bool reduced = x.scalar_type() == torch::kBFloat16 || x.scalar_type() == torch::kHalf;
+    return torch::nn::GroupNormImpl::forward(reduced ? x.to(torch::kFloat32) : x);
+  }
 };
 TORCH_MODULE(GroupNorm32);
 
