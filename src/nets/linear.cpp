@@ -113,21 +113,38 @@ void weight_gradient(const float* g, const float* x, float* dw, int64_t rows, in
 
 torch::Tensor rows_of(const torch::Tensor& t) { return t.reshape({-1, t.size(-1)}).contiguous(); }
 
+// C (m x n, float32) = op(A) op(B) (+ C when accumulate): A and B float32 (sgemm) or bfloat16
+// (bf16_gemm, float32 sums).
+void product(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, const torch::Tensor& a, int64_t lda,
+             const torch::Tensor& b, int64_t ldb, bool accumulate, float* c, int64_t ldc) {
+#ifdef GCQ_HAVE_DNNL
+  if (a.scalar_type() == torch::kBFloat16) {
+    g_flops.fetch_add(2 * m * n * k, std::memory_order_relaxed);
+    bf16_gemm(trans_a, trans_b, m, n, k, a.data_ptr<at::BFloat16>(), lda, b.data_ptr<at::BFloat16>(), ldb, accumulate,
+              c, ldc);
+    return;
+  }
+#endif
+  sgemm(trans_a, trans_b, m, n, k, 1.0f, a.data_ptr<float>(), lda, b.data_ptr<float>(), ldb, accumulate ? 1.0f : 0.0f,
+        c, ldc);
+}
+
+// With bf16 (bf16 autocast), x and W are rounded to bfloat16 and the products sum in float32;
+// the saved inputs are then the bfloat16 copies (half the memory), and the backward rounds the
+// output gradient too.
 class LinearFunction : public torch::autograd::Function<LinearFunction> {
  public:
   // Without a bias, b is an empty placeholder (1.13's custom functions take no undefined inputs).
   static torch::Tensor forward(torch::autograd::AutogradContext* ctx, const torch::Tensor& x, const torch::Tensor& w,
-                               const torch::Tensor& b, bool has_bias) {
-    const auto x2 = rows_of(x);
-    const auto wc = w.contiguous();
+                               const torch::Tensor& b, bool has_bias, bool bf16) {
+    const auto x2 = bf16 ? rows_of(x).to(torch::kBFloat16) : rows_of(x);
+    const auto wc = bf16 ? w.to(torch::kBFloat16).contiguous() : w.contiguous();
     const int64_t rows = x2.size(0), in = wc.size(1), out = wc.size(0);
     // A fresh buffer: with one row, expand(...).contiguous() would be the bias itself, and the
     // product accumulates into y.
     auto y = torch::empty({rows, out}, x.options());
     if (has_bias) y.copy_(b.expand({rows, out}));
-    if (rows > 0)
-      sgemm(false, true, rows, out, in, 1.0f, x2.data_ptr<float>(), in, wc.data_ptr<float>(), in, has_bias ? 1.0f : 0.0f,
-            y.data_ptr<float>(), out);
+    if (rows > 0) product(false, true, rows, out, in, x2, in, wc, in, has_bias, y.data_ptr<float>(), out);
     ctx->save_for_backward({x2, wc});
     ctx->saved_data["has_bias"] = has_bias;
     auto sizes = x.sizes().vec();
@@ -139,83 +156,27 @@ class LinearFunction : public torch::autograd::Function<LinearFunction> {
                                                  torch::autograd::variable_list grads) {
     const auto saved = ctx->get_saved_variables();
     const auto &x2 = saved[0], &w = saved[1];
+    const bool bf16 = x2.scalar_type() == torch::kBFloat16;
     const auto g = rows_of(grads[0]);
+    const auto gp = bf16 ? g.to(torch::kBFloat16) : g;  // the products' operand
     const int64_t rows = x2.size(0), in = w.size(1), out = w.size(0);
     torch::Tensor dx, dw, db;
     if (ctx->needs_input_grad(0)) {
       dx = torch::empty({rows, in}, g.options());
-      if (rows > 0)
-        sgemm(false, false, rows, in, out, 1.0f, g.data_ptr<float>(), out, w.data_ptr<float>(), in, 0.0f,
-              dx.data_ptr<float>(), in);
+      if (rows > 0) product(false, false, rows, in, out, gp, out, w, in, false, dx.data_ptr<float>(), in);
       auto sizes = grads[0].sizes().vec();
       sizes.back() = in;
       dx = dx.view(sizes);
     }
     if (ctx->needs_input_grad(1)) {
       dw = rows > 0 ? torch::empty({out, in}, g.options()) : torch::zeros({out, in}, g.options());
-      if (rows > 0) weight_gradient(g.data_ptr<float>(), x2.data_ptr<float>(), dw.data_ptr<float>(), rows, in, out);
+      if (rows > 0 && bf16) product(true, false, out, in, rows, gp, out, x2, in, false, dw.data_ptr<float>(), in);
+      else if (rows > 0) weight_gradient(g.data_ptr<float>(), x2.data_ptr<float>(), dw.data_ptr<float>(), rows, in, out);
     }
     if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = g.sum(0);
-    return {dx, dw, db, torch::Tensor()};
+    return {dx, dw, db, torch::Tensor(), torch::Tensor()};
   }
 };
-
-#ifdef GCQ_HAVE_DNNL
-// The same layer with bfloat16 products (bf16 autocast): x and W rounded to bfloat16, sums and
-// outputs in float32; the saved inputs are the bfloat16 copies (half the memory).
-class LinearBf16Function : public torch::autograd::Function<LinearBf16Function> {
- public:
-  static torch::Tensor forward(torch::autograd::AutogradContext* ctx, const torch::Tensor& x, const torch::Tensor& w,
-                               const torch::Tensor& b, bool has_bias) {
-    const auto xb = rows_of(x).to(torch::kBFloat16);
-    const auto wb = w.to(torch::kBFloat16).contiguous();
-    const int64_t rows = xb.size(0), in = wb.size(1), out = wb.size(0);
-    auto y = torch::empty({rows, out}, x.options());
-    if (has_bias) y.copy_(b.expand({rows, out}));
-    if (rows > 0) {
-      g_flops.fetch_add(2 * rows * in * out, std::memory_order_relaxed);
-      bf16_gemm(false, true, rows, out, in, xb.data_ptr<at::BFloat16>(), in, wb.data_ptr<at::BFloat16>(), in, has_bias,
-                y.data_ptr<float>(), out);
-    }
-    ctx->save_for_backward({xb, wb});
-    ctx->saved_data["has_bias"] = has_bias;
-    auto sizes = x.sizes().vec();
-    sizes.back() = out;
-    return y.view(sizes);
-  }
-
-  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
-                                                 torch::autograd::variable_list grads) {
-    const auto saved = ctx->get_saved_variables();
-    const auto &xb = saved[0], &wb = saved[1];
-    const auto g = rows_of(grads[0]);
-    const auto gb = g.to(torch::kBFloat16);
-    const int64_t rows = xb.size(0), in = wb.size(1), out = wb.size(0);
-    torch::Tensor dx, dw, db;
-    if (ctx->needs_input_grad(0)) {
-      dx = torch::empty({rows, in}, g.options());
-      if (rows > 0) {
-        g_flops.fetch_add(2 * rows * in * out, std::memory_order_relaxed);
-        bf16_gemm(false, false, rows, in, out, gb.data_ptr<at::BFloat16>(), out, wb.data_ptr<at::BFloat16>(), in, false,
-                  dx.data_ptr<float>(), in);
-      }
-      auto sizes = grads[0].sizes().vec();
-      sizes.back() = in;
-      dx = dx.view(sizes);
-    }
-    if (ctx->needs_input_grad(1)) {
-      dw = rows > 0 ? torch::empty({out, in}, g.options()) : torch::zeros({out, in}, g.options());
-      if (rows > 0) {
-        g_flops.fetch_add(2 * rows * in * out, std::memory_order_relaxed);
-        bf16_gemm(true, false, out, in, rows, gb.data_ptr<at::BFloat16>(), out, xb.data_ptr<at::BFloat16>(), in, false,
-                  dw.data_ptr<float>(), in);
-      }
-    }
-    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = g.sum(0);
-    return {dx, dw, db, torch::Tensor()};
-  }
-};
-#endif
 
 }  // namespace
 
@@ -287,11 +248,7 @@ torch::Tensor linear(const torch::Tensor& x, const torch::Tensor& weight, const 
                         weight.scalar_type() == torch::kFloat32 &&
                         (!bias.defined() || (bias.device().is_cpu() && bias.scalar_type() == torch::kFloat32));
   if (!fp32_cpu || x.dim() == 1) return torch::nn::functional::linear(x, weight, bias);
-#ifdef GCQ_HAVE_DNNL
-  if (bf16_products())
-    return LinearBf16Function::apply(x, weight, bias.defined() ? bias : torch::empty({0}), bias.defined());
-#endif
-  return LinearFunction::apply(x, weight, bias.defined() ? bias : torch::empty({0}), bias.defined());
+  return LinearFunction::apply(x, weight, bias.defined() ? bias : torch::empty({0}), bias.defined(), bf16_products());
 }
 
 Bf16Autocast::Bf16Autocast(bool on) : on_(on) {

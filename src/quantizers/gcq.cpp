@@ -246,30 +246,30 @@ namespace {
 // Fused CPU kernels for the straight-through op: q = codes[index] with sum (s - q)^2 in the
 // same pass, and the backward g + c (s - codes[index]) without reading q back. Rows are the
 // B*T*M codes; the codebook (K x D) stays in cache.
+// o = c (one quantized row of D), returning sum (x - c)^2 (eight partial sums, vectorised).
+inline double copy_code(const float* c, const float* x, float* o, int64_t D) {
+  float part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  int64_t d = 0;
+  for (; d + 8 <= D; d += 8)
+    for (int l = 0; l < 8; ++l) {
+      o[d + l] = c[d + l];
+      const float diff = x[d + l] - c[d + l];
+      part[l] += diff * diff;
+    }
+  for (; d < D; ++d) {
+    o[d] = c[d];
+    part[0] += (x[d] - c[d]) * (x[d] - c[d]);
+  }
+  double row = 0;
+  for (float p : part) row += p;
+  return row;
+}
+
 double gather_commit_cpu(const float* s, const float* codes, const int64_t* index, float* q, int64_t rows, int64_t D) {
   return at::parallel_reduce(
       0, rows, 64, 0.0,
       [&](int64_t b, int64_t e, double acc) {
-        for (int64_t r = b; r < e; ++r) {
-          const float* c = codes + index[r] * D;
-          const float* x = s + r * D;
-          float* o = q + r * D;
-          float part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
-          int64_t d = 0;
-          for (; d + 8 <= D; d += 8)
-            for (int l = 0; l < 8; ++l) {
-              o[d + l] = c[d + l];
-              const float diff = x[d + l] - c[d + l];
-              part[l] += diff * diff;
-            }
-          for (; d < D; ++d) {
-            o[d] = c[d];
-            part[0] += (x[d] - c[d]) * (x[d] - c[d]);
-          }
-          double row = 0;
-          for (float p : part) row += p;
-          acc += row;
-        }
+        for (int64_t r = b; r < e; ++r) acc += copy_code(codes + index[r] * D, s + r * D, q + r * D, D);
         return acc;
       },
       std::plus<double>());
@@ -429,22 +429,7 @@ double fused_gather(const FusedRows& a, int64_t r0, int64_t r1) {
       const int64_t off = (b * a.T + t) * a.M + m;
       const int64_t code = ((i0 + a.sh[2 * off]) % S) * S + (j0 + a.sh[2 * off + 1]) % S;
       a.traj[off] = code;
-      const float* c = a.codes + code * D;
-      const float* x = a.s + off * D;
-      float* o = a.q + off * D;
-      float part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
-      int64_t d = 0;
-      for (; d + 8 <= D; d += 8)
-        for (int l = 0; l < 8; ++l) {
-          o[d + l] = c[d + l];
-          const float diff = x[d + l] - c[d + l];
-          part[l] += diff * diff;
-        }
-      for (; d < D; ++d) {
-        o[d] = c[d];
-        part[0] += (x[d] - c[d]) * (x[d] - c[d]);
-      }
-      for (float p : part) total += p;
+      total += copy_code(a.codes + code * D, a.s + off * D, a.q + off * D, D);
     }
   }
   return total;
