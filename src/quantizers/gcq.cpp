@@ -374,9 +374,9 @@ bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float
   const int64_t N = a.N, r = a.S / a.N, D = a.D, rows = r1 - r0;
   // A frame's rows go whole into an accumulator of rows 2N wide: source column j of a frame
   // shifted by dj lands at j - dj + N, one contiguous run whatever dj, and column j' of the sum
-  // is wide[j'] + wide[j' + N]. (Rolling each row in two runs left short loops with scalar
-  // tails.) Frames outermost: the block's rows of one frame are adjacent in memory, one
-  // sequential read.
+  // is wide[j'] + wide[j' + N] (as fast as rolling each row in two runs, and one loop).
+  // Frames outermost: the block's rows of one frame are adjacent in memory, one sequential
+  // read (48 -> 45 ms at the benchmark's first shape, against rows outermost).
   std::vector<float> wide(rows * 2 * D, 0.0f);
   for (int64_t t = 0; t < a.Tc; ++t) {
     for (int64_t row = r0; row < r1; ++row) {
