@@ -24,8 +24,8 @@ bool have_dnnl();  // whether this build has oneDNN's sgemm
 bool have_bf16_gemm();
 // Whether `linear` runs its float32 CPU products in bfloat16 now: LibTorch's CPU autocast on
 // with dtype bfloat16 (gcq::Bf16Autocast), not inside a NoAutocast, on a CPU with
-// have_bf16_gemm(). Sums and outputs
-// stay float32; the inputs and weights are rounded to bfloat16 (8 significant bits).
+// have_bf16_gemm(). Sums and outputs stay float32; the inputs and weights are rounded to
+// bfloat16 (8 significant bits).
 bool bf16_products();
 
 // Row-major C (m x n) = alpha op(A) op(B) + beta C with leading dimensions lda, ldb, ldc,
@@ -40,7 +40,7 @@ void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float al
 void sgemm_local(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
                  const float* b, int64_t ldb, float beta, float* c, int64_t ldc);
 
-// 2 m n k summed over every product sgemm has run in this process (for the benchmarks'
+// 2 m n k summed over every product sgemm, sgemm_local and linear have run in this process (for the benchmarks'
 // arithmetic rate), and its reset.
 int64_t sgemm_flops();
 void reset_sgemm_flops();
