@@ -492,6 +492,27 @@ TEST(Nets, LinearBf16ProductsAreTheRoundedOperandsInFloat32) {
   }
 }
 
+// Under bf16 autocast the attention takes the plain form, whose products run in bfloat16: its
+// output and gradient stay within bfloat16's precision of the fused float32 op's.
+TEST(Nets, AttentionUnderBf16AutocastIsNearTheFloat32Op) {
+  if (!have_bf16_gemm()) GTEST_SKIP() << "this CPU or build has no native bfloat16 products";
+  torch::manual_seed(13);
+  auto qkv = torch::randn({6, 17, 3 * 16});
+  auto g = torch::randn({6, 17, 16});
+  auto a = qkv.clone().requires_grad_(), b = qkv.clone().requires_grad_();
+  auto ya = fused_attention(a, 2, 0.25);
+  torch::Tensor yb;
+  {
+    Bf16Autocast cast(true);
+    yb = fused_attention(b, 2, 0.25);
+  }
+  (ya * g).sum().backward();
+  (yb.to(torch::kFloat32) * g).sum().backward();
+  EXPECT_LT((ya - yb.to(torch::kFloat32)).abs().max().item<double>(), 0.03 * ya.abs().max().item<double>());
+  EXPECT_LT((a.grad() - b.grad()).abs().max().item<double>(), 0.05 * a.grad().abs().max().item<double>());
+  EXPECT_TRUE(torch::isfinite(b.grad()).all().item<bool>());
+}
+
 // gcq::Linear against torch::nn::Linear: the same initial weights from one seed, and the same
 // outputs and gradients on either backend (BLAS, oneDNN), for batched and strided inputs.
 TEST(Nets, LinearMatchesTorchLinear) {

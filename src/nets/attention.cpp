@@ -117,7 +117,8 @@ torch::Tensor reference_attention(const torch::Tensor& qkv, int64_t heads, doubl
 
 torch::Tensor fused_attention(const torch::Tensor& qkv, int64_t heads, double scale) {
   check_packed(qkv, heads);
-  if (!qkv.device().is_cpu() || qkv.scalar_type() != torch::kFloat32) return reference_attention(qkv, heads, scale);
+  if (!qkv.device().is_cpu() || qkv.scalar_type() != torch::kFloat32 || bf16_products())
+    return reference_attention(qkv, heads, scale);
   return FusedAttention::apply(qkv, heads, scale);
 }
 

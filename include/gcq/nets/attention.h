@@ -13,7 +13,10 @@
 
 namespace gcq {
 
-// qkv (N, T, 3 W) float32 CPU, W % heads == 0 -> (N, T, W). Differentiable in qkv.
+// qkv (N, T, 3 W) float32 CPU, W % heads == 0 -> (N, T, W). Differentiable in qkv. Under
+// bf16 autocast (bf16_products(), train.precision bf16) it takes the obvious form below, whose
+// batched products autocast runs in bfloat16: the fused op's many small float32 products were
+// slower there (the default ViT step at 2 threads: 228 -> 213 ms, at 1: 376 -> 329).
 torch::Tensor fused_attention(const torch::Tensor& qkv, int64_t heads, double scale);
 // The obvious form (chunk, per-head views, matmul, softmax, matmul), for tests and other devices.
 torch::Tensor reference_attention(const torch::Tensor& qkv, int64_t heads, double scale);
