@@ -65,6 +65,14 @@ void blas_sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, flo
 }
 
 #ifdef GCQ_HAVE_DNNL
+// sgemm on oneDNN, on the threads OpenMP gives the caller; a failure is an error.
+void dnnl_product(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float alpha, const float* a, int64_t lda,
+                  const float* b, int64_t ldb, float beta, float* c, int64_t ldc) {
+  const auto status = dnnl_sgemm(trans_a ? 'T' : 'N', trans_b ? 'T' : 'N', m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
+  GCQ_CHECK(status == dnnl_success, "gcq::sgemm",
+            "oneDNN's sgemm failed (status " << int(status) << ") on " << m << " x " << n << " x " << k);
+}
+
 // C (m x n, float32, row stride ldc) = op(A) op(B) (+ C when accumulate), A and B bfloat16,
 // products summed in float32: oneDNN's matmul primitive (its primitive cache keeps the
 // kernels of shapes seen before).
@@ -216,10 +224,7 @@ void sgemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, float al
   g_flops.fetch_add(2 * m * n * k, std::memory_order_relaxed);
   if (use_dnnl()) {  // never without oneDNN
 #ifdef GCQ_HAVE_DNNL
-    const auto status =
-        dnnl_sgemm(trans_a ? 'T' : 'N', trans_b ? 'T' : 'N', m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
-    GCQ_CHECK(status == dnnl_success, "gcq::sgemm", "oneDNN's sgemm failed (status " << int(status) << ") on " << m
-                                                        << " x " << n << " x " << k);
+    dnnl_product(trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
     return;
 #endif
   }
@@ -230,9 +235,7 @@ void sgemm_local(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, fl
                  const float* b, int64_t ldb, float beta, float* c, int64_t ldc) {
   g_flops.fetch_add(2 * m * n * k, std::memory_order_relaxed);
 #ifdef GCQ_HAVE_DNNL
-  const auto status = dnnl_sgemm(trans_a ? 'T' : 'N', trans_b ? 'T' : 'N', m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
-  GCQ_CHECK(status == dnnl_success, "gcq::sgemm_local",
-            "oneDNN's sgemm failed (status " << int(status) << ") on " << m << " x " << n << " x " << k);
+  dnnl_product(trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
 #else
   blas_sgemm(trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
 #endif

@@ -58,10 +58,10 @@ void shift_sum_cpu(const scalar_t* x, const int64_t* sh, scalar_t* out, int64_t 
       for (int64_t t = 0; t < T; ++t) {
         const int64_t off = (b * T + t) * M + m;
         const scalar_t* src = x + off * SS;
-        const int64_t di = sh[2 * off] % S, dj = sh[2 * off + 1];
+        const int64_t di = sh[2 * off], dj = sh[2 * off + 1];
         const int64_t n1 = S - dj;
-        for (int64_t i = 0, ii = di; i < S; ++i, ii = ii + 1 == S ? 0 : ii + 1) {  // ii = (i + di) % S, no division
-          const scalar_t* row = src + ii * S;
+        for (int64_t i = 0; i < S; ++i) {
+          const scalar_t* row = src + ((i + di) % S) * S;
           scalar_t* a = acc + i * S;
           for (int64_t j = 0; j < n1; ++j) a[j] += row[j + dj];
           for (int64_t j = n1; j < S; ++j) a[j] += row[j + dj - S];
@@ -370,30 +370,31 @@ struct FusedRows {
 
 // Sums Tc frames of rows [r0, r1) rolled back by their whole-neuron shifts into sums, scores
 // them against every code (c_k - Tc |e_k|^2 / 2), and returns whether all were finite.
-bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float* scores) {
+// wide: scratch of (r1 - r0) * 2 D floats.
+bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float* scores, float* wide) {
   const int64_t N = a.N, r = a.S / a.N, D = a.D, rows = r1 - r0;
   // A frame's rows go whole into an accumulator of rows 2N wide: source column j of a frame
   // shifted by dj lands at j - dj + N, one contiguous run whatever dj, and column j' of the sum
   // is wide[j'] + wide[j' + N] (as fast as rolling each row in two runs, and one loop).
   // Frames outermost: the block's rows of one frame are adjacent in memory, one sequential
   // read (48 -> 45 ms at the benchmark's first shape, against rows outermost).
-  std::vector<float> wide(rows * 2 * D, 0.0f);
+  std::fill(wide, wide + rows * 2 * D, 0.0f);
   for (int64_t t = 0; t < a.Tc; ++t) {
     for (int64_t row = r0; row < r1; ++row) {
       const int64_t b = row / a.M, m = row % a.M;
       const int64_t off = (b * a.T + t) * a.M + m;
       const float* src = a.s + off * D;
       const int64_t di = a.sh[2 * off] / r, dj = a.sh[2 * off + 1] / r;
-      float* w = wide.data() + (row - r0) * 2 * D + N - dj;
-      for (int64_t i = 0, ii = di; i < N; ++i, ii = ii + 1 == N ? 0 : ii + 1) {  // ii = (i + di) % N, no division
-        const float* in = src + ii * N;
+      float* w = wide + (row - r0) * 2 * D + N - dj;
+      for (int64_t i = 0; i < N; ++i) {
+        const float* in = src + ((i + di) % N) * N;
         float* out = w + i * 2 * N;
         for (int64_t j = 0; j < N; ++j) out[j] += in[j];
       }
     }
   }
   for (int64_t p = 0; p < rows; ++p) {
-    const float* w = wide.data() + p * 2 * D;
+    const float* w = wide + p * 2 * D;
     float* acc = sums + p * D;
     for (int64_t i = 0; i < N; ++i)
       for (int64_t j = 0; j < N; ++j) acc[i * N + j] = w[i * 2 * N + j] + w[i * 2 * N + j + N];
@@ -457,10 +458,10 @@ struct MatchStraightThrough : public torch::autograd::Function<MatchStraightThro
     const double sum = at::parallel_reduce(
         0, tasks, 1, 0.0,
         [&](int64_t t0, int64_t t1, double acc) {
-          std::vector<float> sums(block * D), scores(block * K);
+          std::vector<float> sums(block * D), scores(block * K), wide(block * 2 * D);
           for (int64_t task = t0; task < t1; ++task) {
             const int64_t r0 = task * block, r1 = std::min(rows, r0 + block);
-            if (!fused_scores(a, r0, r1, sums.data(), scores.data())) finite = false;
+            if (!fused_scores(a, r0, r1, sums.data(), scores.data(), wide.data())) finite = false;
             acc += fused_gather(a, r0, r1);
           }
           return acc;
@@ -488,8 +489,8 @@ bool match_straight_through_supported(const Codebook& cb, const torch::Tensor& l
   if (cb.codes().requires_grad() || !latents.defined() || !latents.device().is_cpu() ||
       latents.scalar_type() != torch::kFloat32 || !shifts.defined() || !shifts.device().is_cpu())
     return false;
-  return (matcher == "auto" ? auto_matcher(cb, shifts) : matcher) == "rolled-dense" &&
-         matcher_supports("rolled-dense", cb, shifts);
+  if (matcher == "auto") return auto_matcher(cb, shifts) == "rolled-dense";  // which it picks only where it can match
+  return matcher == "rolled-dense" && matcher_supports("rolled-dense", cb, shifts);
 }
 
 QuantizerOutput match_straight_through(const Codebook& cb, const torch::Tensor& latents, const torch::Tensor& shifts,
