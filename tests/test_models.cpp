@@ -8,7 +8,9 @@
 #include <filesystem>
 #include <fstream>
 #include <limits>
+#include <map>
 #include <set>
+#include <tuple>
 
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/io.h"
@@ -386,19 +388,51 @@ TEST(TwoStage, CodeCountsOtherThanOneAPatch) {
 }
 
 TEST(TwoStage, TransformerLogitsEqualOneWindowPerFrame) {
-  torch::manual_seed(3);
-  const int64_t K = 11, M = 4, A = 5, C = 3, B = 2, T = 7;
-  CodeTransformerImpl net(K, M, A, 16, 2, 2, C);
-  net.eval();
-  torch::NoGradGuard no_grad;
-  const auto codes = torch::randint(K, {B, T, M}, torch::kInt64), actions = torch::randint(A, {B, T}, torch::kInt64);
-  const auto all = net.forward(codes, actions);  // (B, T, M, K)
-  ASSERT_EQ(all.sizes(), torch::IntArrayRef({B, T, M, K}));
-  for (int64_t f = 0; f < T; ++f) {
-    const int64_t first = std::max<int64_t>(0, f - C + 1), n = f - first + 1;
-    const auto own = net.forward(codes.narrow(1, first, n), actions.narrow(1, first, n)).select(1, n - 1);
-    EXPECT_TRUE(torch::allclose(all.select(1, f), own, 1e-5, 1e-5)) << "frame " << f;
+  for (const bool relative : {false, true}) {
+    torch::manual_seed(3);
+    const int64_t K = 11, M = 4, A = 5, C = 3, B = 2, T = 7;
+    CodeTransformerImpl net(K, M, A, 16, 2, 2, C, 2, relative);
+    net.eval();
+    torch::NoGradGuard no_grad;
+    const auto codes = torch::randint(K, {B, T, M}, torch::kInt64), actions = torch::randint(A, {B, T}, torch::kInt64);
+    const auto all = net.forward(codes, actions);  // (B, T, M, K)
+    ASSERT_EQ(all.sizes(), torch::IntArrayRef({B, T, M, K}));
+    for (int64_t f = 0; f < T; ++f) {
+      const int64_t first = std::max<int64_t>(0, f - C + 1), n = f - first + 1;
+      const auto own = net.forward(codes.narrow(1, first, n), actions.narrow(1, first, n)).select(1, n - 1);
+      EXPECT_TRUE(torch::allclose(all.select(1, f), own, 1e-5, 1e-5)) << "frame " << f << ", relative " << relative;
+    }
   }
+}
+
+// The relative positions' index against the obvious one: for every query and key token, the
+// grid offset of two code tokens (or which of them is the action token), and whether the key
+// lies in an earlier frame. Equal offsets share an index; different ones do not.
+TEST(TwoStage, RelativePositionIndexNamesEachOffsetOnce) {
+  const int64_t rows = 2, cols = 3, M = rows * cols, S = M + 1, frames = 3, N = frames * S;
+  const auto index = relative_position_index(rows, cols, frames);
+  ASSERT_EQ(index.sizes(), torch::IntArrayRef({N, N}));
+  const int64_t classes = 2 * ((2 * rows - 1) * (2 * cols - 1) + 3);
+  std::map<std::tuple<int64_t, int64_t, int64_t, int64_t>, int64_t> seen;  // (kind, dy, dx, earlier) -> index
+  for (int64_t i = 0; i < N; ++i)
+    for (int64_t j = 0; j < N; ++j) {
+      const int64_t si = i % S, sj = j % S, earlier = i / S > j / S ? 1 : 0;
+      const int64_t kind = (si == M ? 1 : 0) + (sj == M ? 2 : 0);
+      const int64_t dy = kind ? 0 : si / cols - sj / cols, dx = kind ? 0 : si % cols - sj % cols;
+      const int64_t got = index[i][j].item<int64_t>();
+      ASSERT_GE(got, 0);
+      ASSERT_LT(got, classes);
+      EXPECT_EQ(got % 2, earlier) << i << ", " << j;
+      const auto key = std::make_tuple(kind, dy, dx, earlier);
+      const auto it = seen.find(key);
+      if (it == seen.end()) {
+        for (const auto& [other, value] : seen) EXPECT_NE(value, got) << "two relative positions share index " << got;
+        seen[key] = got;
+      } else {
+        EXPECT_EQ(it->second, got) << i << ", " << j;
+      }
+    }
+  EXPECT_EQ(static_cast<int64_t>(seen.size()), classes);  // every class is used with 3 frames
 }
 
 // An untrained UNet predicts that nothing changes: each cell's most likely next code is its

@@ -25,20 +25,27 @@ torch::Tensor tiled(torch::nn::Embedding& embed, const torch::Tensor& actions, i
   return e.view({e.size(0), e.size(1), 1, 1}).expand({e.size(0), e.size(1), h, w});
 }
 
-// One pre-norm Transformer block with an additive attention mask.
+// One pre-norm Transformer block with an additive attention mask and, given relative
+// positions (`relatives` > 0), a learned key for each relative position (Shaw et al. 2018):
+// the score of query i on key j is q_i . (k_j + r[index(i, j)]), the r shared by the heads.
 struct MaskedBlockImpl : torch::nn::Module {
-  MaskedBlockImpl(int64_t width, int64_t heads) : heads(heads) {
+  MaskedBlockImpl(int64_t width, int64_t heads, int64_t relatives) : heads(heads) {
     n1 = register_module("norm1", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
     qkv = register_module("qkv", Linear(width, 3 * width));
     proj = register_module("proj", Linear(width, width));
     n2 = register_module("norm2", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
     fc1 = register_module("fc1", Linear(width, 2 * width));
     fc2 = register_module("fc2", Linear(2 * width, width));
+    if (relatives > 0) rel = register_parameter("relative", 0.02 * torch::randn({relatives, width / heads}));
   }
-  torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& mask) {  // x (B, N, W), mask (N, N) additive
+  // x (B, N, W); mask (N, N) additive; index (N, N) into the relative keys, or undefined.
+  torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& mask, const torch::Tensor& index) {
     const int64_t B = x.size(0), N = x.size(1), W = x.size(2), dh = W / heads;
     auto h = qkv->forward(n1->forward(x)).view({B, N, 3, heads, dh}).permute({2, 0, 3, 1, 4});  // (3, B, h, N, dh)
-    auto att = torch::softmax(torch::matmul(h[0], h[1].transpose(-1, -2)) / std::sqrt(double(dh)) + mask, -1);
+    auto scores = torch::matmul(h[0], h[1].transpose(-1, -2));                                  // (B, h, N, N)
+    if (index.defined())
+      scores = scores + torch::matmul(h[0], rel.t()).gather(-1, index.view({1, 1, N, N}).expand({B, heads, N, N}));
+    auto att = torch::softmax(scores / std::sqrt(double(dh)) + mask, -1);
     auto y = torch::matmul(att, h[2]).permute({0, 2, 1, 3}).reshape({B, N, W});
     auto z = x + proj->forward(y);
     return z + fc2->forward(torch::gelu(fc1->forward(n2->forward(z))));
@@ -46,6 +53,7 @@ struct MaskedBlockImpl : torch::nn::Module {
   int64_t heads;
   torch::nn::LayerNorm n1{nullptr}, n2{nullptr};
   Linear qkv{nullptr}, proj{nullptr}, fc1{nullptr}, fc2{nullptr};
+  torch::Tensor rel;  // (relatives, W / heads)
 };
 TORCH_MODULE(MaskedBlock);
 
@@ -112,16 +120,33 @@ torch::Tensor LatentUNetImpl::forward(const torch::Tensor& codes, const torch::T
   return -dist / unit * log_scale_.exp();  // (B, t, M, K)
 }
 
+torch::Tensor relative_position_index(int64_t rows, int64_t cols, int64_t frames) {
+  const int64_t M = rows * cols, S = M + 1, N = frames * S, R = (2 * rows - 1) * (2 * cols - 1);
+  const auto slot = torch::arange(N, torch::kInt64).remainder(S), frame = torch::arange(N, torch::kInt64).div(S, "floor");
+  const auto row = slot.div(cols, "floor"), col = slot.remainder(cols);
+  const auto dy = row.unsqueeze(1) - row.unsqueeze(0) + (rows - 1), dx = col.unsqueeze(1) - col.unsqueeze(0) + (cols - 1);
+  const auto qa = slot.eq(M).unsqueeze(1), ka = slot.eq(M).unsqueeze(0);  // query / key is an action token
+  // Query action to key code R, code to action R + 1, action to action R + 2.
+  const auto spatial = torch::where(qa.logical_or(ka), R - 1 + qa.to(torch::kInt64) + 2 * ka.to(torch::kInt64),
+                                    dy * (2 * cols - 1) + dx);
+  const auto earlier = frame.unsqueeze(1).gt(frame.unsqueeze(0)).to(torch::kInt64);
+  return 2 * spatial + earlier;
+}
+
 CodeTransformerImpl::CodeTransformerImpl(int64_t K, int64_t M, int64_t A, int64_t width, int64_t depth, int64_t heads,
-                                         int64_t context)
-    : K_(K), M_(M), width_(width), heads_(heads), context_(context) {
+                                         int64_t context, int64_t rows, bool relative)
+    : K_(K), M_(M), width_(width), heads_(heads), context_(context), relative_(relative) {
   GCQ_CHECK(width % heads == 0, "gcq::CodeTransformer", "baseline.width = " << width << " must be a multiple of baseline.heads = " << heads);
+  if (rows <= 0) rows = 1;
+  GCQ_CHECK(M % rows == 0, "gcq::CodeTransformer", "a grid of " << rows << " rows cannot hold " << M << " codes");
   code_ = register_module("code", torch::nn::Embedding(K, width));
   action_ = register_module("action", torch::nn::Embedding(A, width));
   slot_ = register_parameter("slot", 0.02 * torch::randn({M + 1, width}));
   frame_ = register_parameter("frame", 0.02 * torch::randn({context, width}));
+  const int64_t cols = M / rows, relatives = relative ? 2 * ((2 * rows - 1) * (2 * cols - 1) + 3) : 0;
+  if (relative) index_ = relative_position_index(rows, cols, context);
   blocks_ = register_module("blocks", torch::nn::ModuleList());
-  for (int64_t i = 0; i < depth; ++i) blocks_->push_back(MaskedBlock(width, heads));
+  for (int64_t i = 0; i < depth; ++i) blocks_->push_back(MaskedBlock(width, heads, relatives));
   norm_ = register_module("norm", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
   head_ = register_module("head", Linear(width, K));
 }
@@ -140,14 +165,18 @@ torch::Tensor CodeTransformerImpl::forward(const torch::Tensor& codes, const tor
                           .narrow(1, context_ - 1, 1));
     return torch::cat(parts, 1);
   }
-  auto tokens = torch::cat({code_->forward(codes), action_->forward(actions).unsqueeze(2)}, 2);  // (B, t, M + 1, W)
+  const auto act = action_->forward(actions).unsqueeze(2);  // (B, t, 1, W)
+  // With relative positions the action is also added to each code token, so that a query
+  // can ask for the neighbour in the action's direction.
+  auto tokens = torch::cat({relative_ ? code_->forward(codes) + act : code_->forward(codes), act}, 2);  // (B, t, M + 1, W)
   tokens = tokens + slot_.view({1, 1, S, width_}) + frame_.narrow(0, 0, t).view({1, t, 1, width_});
   auto x = tokens.view({B, t * S, width_});
   // Block-causal: a token sees every token of its own frame and of the frames before.
   const auto frame_of = torch::arange(t * S, torch::kInt64).div(S, "floor");
   const auto mask = torch::where(frame_of.unsqueeze(0) <= frame_of.unsqueeze(1), torch::zeros({}), torch::full({}, -1e9))
                         .to(x.device());
-  for (const auto& block : *blocks_) x = block->as<MaskedBlockImpl>()->forward(x, mask);
+  const auto index = relative_ ? index_.narrow(0, 0, t * S).narrow(1, 0, t * S).to(x.device()) : torch::Tensor();
+  for (const auto& block : *blocks_) x = block->as<MaskedBlockImpl>()->forward(x, mask, index);
   x = norm_->forward(x).view({B, t, S, width_}).narrow(2, 0, M_);  // the code positions
   return head_->forward(x);                                          // (B, t, M, K)
 }
@@ -164,7 +193,15 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
   int64_t rows = backbone.frame_height() / down, cols = backbone.frame_width() / down;
   backbone.codes = rc.baseline.codes > 0 ? rc.baseline.codes : std::max<int64_t>(1, rows * cols);
   const int64_t M = backbone.codes, A = static_cast<int64_t>(data->action_names().size());
-  if (kind == "vq-unet" && M != rows * cols) rows = cols = square_side(M, op);
+  if (M != rows * cols) {  // the UNet's codes on a square grid; the Transformer's on one or on a row
+    if (kind == "vq-unet") {
+      rows = cols = square_side(M, op);
+    } else {
+      const auto g = static_cast<int64_t>(std::lround(std::sqrt(static_cast<double>(M))));
+      rows = g * g == M ? g : 1;
+      cols = M / rows;
+    }
+  }
   modules_ = M;
   auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);  // vq or fsq: no actions
   net_ = std::make_shared<torch::nn::Module>();
@@ -174,7 +211,8 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
     dynamics_ = std::make_shared<LatentUNetImpl>(quantizer, rows, cols, A, b.channels, b.action_dim);
   } else {
     GCQ_CHECK(kind == "vq-transformer", op, "unknown two-stage model '" << kind << "'");
-    dynamics_ = std::make_shared<CodeTransformerImpl>(quantizer->codebook_size(), M, A, b.width, b.depth, b.heads, b.context);
+    dynamics_ = std::make_shared<CodeTransformerImpl>(quantizer->codebook_size(), M, A, b.width, b.depth, b.heads, b.context,
+                                                      rows, b.positions == "relative");
   }
   net_->register_module("dynamics", dynamics_);
 }

@@ -104,6 +104,7 @@ struct BaselineOptions {
   int64_t depth = 2;
   int64_t heads = 4;
   int64_t context = 8;
+  std::string positions = "absolute";
   double change_weight = 1.0;
 
   template <class V>
@@ -131,6 +132,10 @@ struct BaselineOptions {
     v(depth, "depth", "vq-transformer: blocks", int_in(1, 64));
     v(heads, "heads", "vq-transformer: attention heads", int_in(1, 64));
     v(context, "context", "vq-transformer: frames of history it attends to (older ones are dropped)", int_in(1, 4096));
+    v(positions, "positions",
+      "vq-transformer: absolute (a learned embedding for each code slot and frame) or relative (also a learned key for "
+      "each offset on the code grid, and the action added to every code token)",
+      one_of({"absolute", "relative"}));
     v(change_weight, "change_weight",
       "stage two: the weight of a code that changes from one frame to the next in the dynamics loss, against 1 for a "
       "code that stays (as train.change_weight weighs GCQ's changed pixels); 1: plain cross-entropy",

@@ -54,17 +54,28 @@ class LatentUNetImpl : public DynamicsImpl {
   torch::Tensor log_scale_;  // the logits' scale
 };
 
+// The relative position of key j to query i among `frames` frames of rows x cols code tokens
+// and an action token each, as an index (frames (M + 1), frames (M + 1)) into
+// 2 ((2 rows - 1)(2 cols - 1) + 3) relative keys: the code grid offset (dy, dx), or code to
+// action, action to code, action to action; times two for the key in the query's own frame
+// or an earlier one.
+torch::Tensor relative_position_index(int64_t rows, int64_t cols, int64_t frames);
+
 class CodeTransformerImpl : public DynamicsImpl {
  public:
+  // The M codes of a frame lie on a grid of `rows` rows (0: one row); `relative` adds the
+  // relative positions on it (baseline.positions relative).
   CodeTransformerImpl(int64_t codes, int64_t modules, int64_t actions, int64_t width, int64_t depth, int64_t heads,
-                      int64_t context);
+                      int64_t context, int64_t rows = 0, bool relative = false);
   torch::Tensor forward(const torch::Tensor& codes, const torch::Tensor& actions) override;
   int64_t context() const override { return context_; }
 
  private:
   int64_t K_, M_, width_, heads_, context_;
+  bool relative_;
   torch::nn::Embedding code_{nullptr}, action_{nullptr};
   torch::Tensor slot_, frame_;  // (M + 1, width) position within a frame, (context, width) frame in the window
+  torch::Tensor index_;         // relative positions: (context (M + 1), context (M + 1))
   torch::nn::ModuleList blocks_;
   torch::nn::LayerNorm norm_{nullptr};
   Linear head_{nullptr};
