@@ -1,6 +1,7 @@
 // The C++ half of the side-by-side training-step benchmark (bench/train_step.py runs both):
-//   bench_train_step write DIR [--backbone vit|resnet|hybrid]  trains a default-config run for
-//       2 steps, exports it and writes DIR/case.npz (tests/pyref_case.h): 16 clips x 8 frames;
+//   bench_train_step write DIR [--backbone vit|resnet|hybrid] [--model gcq|vq-unet|vq-transformer]
+//       trains a default-config run for 2 steps (a two-stage one: 2 of each stage), exports it
+//       and writes DIR/case.npz (tests/pyref_case.h): 16 clips x 8 frames;
 //   bench_train_step time DIR [--threads N] [--steps 10] [--warmup 2]  times the training step
 //       (forward, train.cpp's loss, backward, gradient clip, Adam) on that run and batch and
 //       prints one JSON line: median and mean ms per step, peak RSS (VmHWM), the GFLOP of the
@@ -9,12 +10,15 @@
 //       (a 1024^3 product on BLAS and on oneDNN at the same threads); --profile FILE writes
 //       LibTorch's op trace of the first timed step (chrome://tracing JSON; the profiler slows
 //       that step, so time without it); --device cuda times it on a GPU (the CPU product
-//       rates are then not measured: 0). Left out: data loading.
+//       rates are then not measured: 0); on a two-stage case, --stage tokenizer|dynamics (default
+//       dynamics) picks the step: stage one's (the tokenizer's loss) or stage two's (the frozen
+//       tokenizer's codes, then the dynamics loss). Left out: data loading.
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <fstream>
+#include <functional>
 #include <iostream>
 #include <optional>
 
@@ -22,6 +26,7 @@
 
 #include "gcq/core/npz.h"
 #include "gcq/models/model.h"
+#include "gcq/models/two_stage.h"
 #include "gcq/nets/linear.h"
 #include "gcq/train/adam.h"
 #include "pyref_case.h"
@@ -68,18 +73,42 @@ std::pair<double, double> machine_rates() {
 }
 
 int time_steps(const std::string& dir, int threads, int steps, int warmup, const std::string& profile,
-               const std::string& device_name, const std::string& precision) {
+               const std::string& device_name, const std::string& precision, const std::string& stage) {
   gcq::setup_threads(threads);
   const auto device = gcq::setup_device(device_name);
   gcq::Json cfg;
   auto world = gcq::load_model(dir + "/run", &cfg, /*fitted_head=*/false, device);
-  gcq::GcqWorldModel model = *world->gcq();
   const auto rc = gcq::run_config(cfg);
   const auto x = read_member(dir + "/case.npz", "x").to(device), a = read_member(dir + "/case.npz", "actions");
-  const int64_t context = read_member(dir + "/case.npz", "context").item<int64_t>();
-  const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
-  model->train();
-  std::vector<torch::Tensor> params = model->parameters();
+  // One training step as train.cpp takes it, on the GCQ model or on a two-stage model's stage.
+  std::function<torch::Tensor()> loss_of;
+  std::vector<torch::Tensor> params = world->module().parameters();
+  auto* two = dynamic_cast<gcq::TwoStageWorld*>(world.get());
+  if (two) {
+    GCQ_CHECK(stage == "tokenizer" || stage == "dynamics", "bench_train_step", "--stage must be tokenizer or dynamics, got '" << stage << "'");
+    auto tokenizer = two->tokenizer();
+    if (stage == "tokenizer") {
+      tokenizer->train();
+      params = tokenizer->parameters();
+      loss_of = [=]() mutable {
+        const auto weights = gcq::reconstruction_weights(x, rc.train.change_weight, rc.train.rare_weight);
+        return tokenizer->loss(tokenizer->forward(x), x, rc.train.beta, weights);
+      };
+    } else {
+      tokenizer->eval();
+      two->dynamics().train();
+      params = two->dynamics().parameters();
+      const auto ad = a.to(device);
+      loss_of = [=]() mutable { return two->dynamics_loss(tokenizer->encode_indices(x), ad); };
+    }
+  } else {
+    GCQ_CHECK(stage.empty(), "bench_train_step", "--stage is for two-stage cases; " << dir << " holds a GCQ model");
+    gcq::GcqWorldModel model = *world->gcq();
+    const int64_t context = read_member(dir + "/case.npz", "context").item<int64_t>();
+    const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
+    model->train();
+    loss_of = [=]() mutable { return gcq::gcq_loss(model, x, model->forward(x, a, context), rc.train, moving).loss; };
+  }
   gcq::FusedAdam opt(params, torch::optim::AdamOptions(rc.train.lr));
   const double rss_before = peak_rss_mb();
   std::vector<double> ms;
@@ -90,14 +119,13 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
     if (s == warmup) gcq::reset_sgemm_flops();
     const auto t0 = std::chrono::steady_clock::now();
     std::optional<gcq::Bf16Autocast> cast(std::in_place, precision == "bf16");  // as gcq train's train.precision
-    const auto out = model->forward(x, a, context);
-    const auto terms = gcq::gcq_loss(model, x, out, rc.train, moving);
+    const auto loss_t = loss_of();
     cast.reset();
     opt.zero_grad();
-    terms.loss.backward();
+    loss_t.backward();
     torch::nn::utils::clip_grad_norm_(params, rc.train.grad_clip);
     opt.step();
-    const double loss = terms.loss.item<double>();
+    const double loss = loss_t.item<double>();
     const double t = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     if (s == 0) first_loss = loss;
     if (s >= warmup) ms.push_back(t);
@@ -115,7 +143,7 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
       "\"rss_before_mb\": %.1f, \"peak_rss_mb\": %.1f, \"parameters\": %lld, \"step_gflop\": %.2f, \"step_gflops\": %.1f, "
       "\"blas_gflops\": %.1f, \"dnnl_gflops\": %.1f, \"fraction_of_machine\": %.3f}\n",
       device.str().c_str(), threads, steps, sorted[sorted.size() / 2], mean, first_loss, rss_before, rss_steps,
-      static_cast<long long>(gcq::parameter_count(*model)), step_gflop, step_rate, blas_rate, dnnl_rate,
+      static_cast<long long>(gcq::parameter_count(world->module())), step_gflop, step_rate, blas_rate, dnnl_rate,
       best_rate > 0 ? step_rate / best_rate : 0.0);
   return 0;
 }
@@ -124,17 +152,19 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
 
 int main(int argc, char** argv) {
   const char* usage =
-      "usage: bench_train_step write DIR [--backbone NAME] | time DIR [--threads N] [--steps S] [--warmup W] [--profile FILE] [--device D] [--precision fp32|bf16]\n";
+      "usage: bench_train_step write DIR [--backbone NAME] [--model gcq|vq-unet|vq-transformer] | time DIR [--stage tokenizer|dynamics] [--threads N] [--steps S] [--warmup W] [--profile FILE] [--device D] [--precision fp32|bf16]\n";
   if (argc < 3) {
     std::cerr << usage;
     return 2;
   }
   const std::string mode = argv[1], dir = argv[2];
-  std::string backbone = "vit", profile, device, precision = "fp32";
+  std::string backbone = "vit", model = "gcq", stage, profile, device, precision = "fp32";
   int threads = 1, steps = 10, warmup = 2;
   for (int i = 3; i + 1 < argc; i += 2) {
     const std::string k = argv[i], v = argv[i + 1];
     if (k == "--backbone") backbone = v;
+    else if (k == "--model") model = v;
+    else if (k == "--stage") stage = v;
     else if (k == "--threads") threads = std::stoi(v);
     else if (k == "--steps") steps = std::stoi(v);
     else if (k == "--warmup") warmup = std::stoi(v);
@@ -150,11 +180,20 @@ int main(int argc, char** argv) {
     if (mode == "write") {
       gcq::setup_threads(0);
       // The default config but for the number of mazes (the batch shape is the default's).
-      gcq::test::write_pyref_case({{"data", {{"mazes", 16}}}, {"model", {{"backbone", backbone}}}}, dir, 2, 16, 8, 0);
+      if (model == "gcq") {
+        gcq::test::write_pyref_case({{"data", {{"mazes", 16}}}, {"model", {{"backbone", backbone}}}}, dir, 2, 16, 8, 0);
+      } else {
+        GCQ_CHECK(model == "vq-unet" || model == "vq-transformer", "bench_train_step",
+                  "--model must be gcq, vq-unet or vq-transformer, got '" << model << "'");
+        gcq::test::write_two_stage_case({{"data", {{"mazes", 16}}},
+                                         {"model", {{"backbone", backbone}, {"kind", model}}},
+                                         {"baseline", {{"tokenizer_steps", 2}}}},
+                                        dir, 4, 16, 8);
+      }
       std::cout << dir << "\n";
       return 0;
     }
-    if (mode == "time") return time_steps(dir, threads, steps, warmup, profile, device, precision);
+    if (mode == "time") return time_steps(dir, threads, steps, warmup, profile, device, precision, stage);
     std::cerr << usage;
     return 2;
   } catch (const std::exception& e) {

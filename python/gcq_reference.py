@@ -3,7 +3,8 @@
 # (Eqs. 8-10, straight-through) and train.cpp's loss (weighted reconstruction, beta * commitment,
 # the frame tie), re-typed from the method and the C++ semantics. It loads a `gcq export` .npz.
 # Left out: prediction, planning, the ablations (learnable codes or action scale), the move-
-# validity head, the two-stage baselines, and speed (matching is the plain gather form).
+# validity head, and speed (matching is the plain gather form). The two-stage baselines
+# (VQ+UNet, VQ+Transformer): their tokenizer step and their dynamics step, vq tokenizers only.
 import json
 import math
 
@@ -533,3 +534,252 @@ def train_step(model, optimizer, x, actions, context, grad_clip, precision="fp32
     torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     optimizer.step()
     return loss, parts, out
+
+
+# ------------------------------------------------------------------------------ the two-stage baselines
+
+class VectorQuantizer(nn.Module):
+    """VQ-VAE's quantizer within one training step: each latent's nearest code (the first of
+    equals), the straight-through output, the commitment, and the codebook loss when the
+    codebook is learned by gradient (vq.ema false). Between steps its state moves (EMA
+    updates, the k-means start, dead-code restarts): left out, the step reads the exported
+    codebook."""
+
+    def __init__(self, K, D, ema, cosine):
+        super().__init__()
+        self.ema, self.cosine = ema, cosine
+        if ema:
+            self.register_buffer("embed", torch.zeros(K, D))
+        else:
+            self.embed = nn.Parameter(torch.zeros(K, D))
+        self.register_buffer("cluster_size", torch.zeros(K))
+        self.register_buffer("embed_sum", torch.zeros(K, D))
+        for name, shape in (("initialized", ()), ("window_counts", (K,)), ("window_steps", ()), ("restarts", ())):
+            self.register_buffer(name, torch.zeros(shape, dtype=torch.int64))
+
+    def codebook(self):
+        return F.normalize(self.embed, dim=-1) if self.cosine else self.embed
+
+    def forward(self, latents):  # (N, M, D) -> quantized (N, M, D), indices (N, M), commitment, codebook loss or None
+        N, M, D = latents.shape
+        flat = latents.reshape(-1, D)
+        v = F.normalize(flat, dim=-1) if self.cosine else flat
+        book = self.codebook()
+        w, b = v.detach(), book.detach()
+        index = (w.pow(2).sum(1, keepdim=True) - 2 * w @ b.t() + b.pow(2).sum(1).unsqueeze(0)).argmin(1)
+        q = book.index_select(0, index)
+        commitment = (v - q.detach()).pow(2).mean()
+        codebook_loss = None if self.ema else (v.detach() - q).pow(2).mean()
+        return (v + (q - v).detach()).view(N, M, D), index.view(N, M), commitment, codebook_loss
+
+
+class Tokenizer(nn.Module):
+    """A VQ-VAE per frame: the backbone's encoder, the quantizer, its decoder."""
+
+    def __init__(self, backbone, K, vq):
+        super().__init__()
+        self.encoder = Encoder(backbone)
+        self.decoder = Decoder(backbone)
+        self.quantizer = VectorQuantizer(K, backbone["code_dim"], vq["ema"], vq["cosine"])
+
+    def forward(self, frames):  # (B, T, C, H, W) -> decoded frames, indices (B, T, M), commitment, codebook loss
+        B, T = frames.shape[:2]
+        q, index, commitment, codebook_loss = self.quantizer(self.encoder(frames.flatten(0, 1)))
+        x = self.decoder(q)
+        return x.view(B, T, *x.shape[1:]), index.view(B, T, -1), commitment, codebook_loss
+
+    def encode_indices(self, frames):
+        with torch.no_grad():
+            return self.forward(frames)[1]
+
+
+def tiled(embed, actions, h, w):  # actions (B, t) -> (B t, E, h, w)
+    e = embed(actions.reshape(-1))
+    return e.view(e.shape[0], e.shape[1], 1, 1).expand(-1, -1, h, w)
+
+
+class LatentUNet(nn.Module):
+    """VQ+UNet's dynamics model: the next latent grid as the current one plus a change, from the
+    decoded codes and the action (tiled, concatenated at the input and at the bottleneck); each
+    cell's logits are minus its squared distances to the K codes, in units of the codebook's mean
+    nearest-neighbour distance^2, times a learned scale."""
+
+    def __init__(self, quantizer, rows, cols, A, C, E):
+        super().__init__()
+        self.quantizer = [quantizer]  # the tokenizer's (frozen in stage two), not a submodule
+        self.rows, self.cols = rows, cols
+        D, groups = quantizer.embed.shape[1], 8 if C % 8 == 0 else 4 if C % 4 == 0 else 1
+        self.action = nn.Embedding(A, E)
+        self.add_module("in", nn.Conv2d(D + E, C, 1))
+        self.enc = nn.Conv2d(C, C, 3, padding=1)
+        self.down = nn.Conv2d(C, 2 * C, 3, stride=2, padding=1)
+        self.mid = nn.Conv2d(2 * C + E, 2 * C, 3, padding=1)
+        self.up = nn.Conv2d(3 * C, C, 3, padding=1)
+        self.out = nn.Conv2d(C, D, 1)
+        self.log_scale = nn.Parameter(torch.tensor(math.log(4.0)))
+        self.norm1, self.norm2 = GroupNorm32(groups, C), GroupNorm32(groups, C)
+        self.norm3, self.norm4 = GroupNorm32(groups, 2 * C), GroupNorm32(groups, C)
+
+    def forward(self, codes, actions):  # codes (B, t, M), actions (B, t) -> logits (B, t, M, K)
+        B, t, M = codes.shape
+        rows, cols = self.rows, self.cols
+        with torch.no_grad():
+            book = self.quantizer[0].codebook()  # (K, D)
+            z = book[codes.flatten()].view(B * t, rows, cols, -1).permute(0, 3, 1, 2)
+            norms = book.pow(2).sum(-1)
+            d2 = (norms.unsqueeze(1) - 2 * book @ book.t() + norms.unsqueeze(0)).clamp_min(0)
+            d2.fill_diagonal_(float("inf"))
+            unit = d2.min(1).values.clamp_min(1e-12).mean()
+        x = F.silu(self.norm1(getattr(self, "in")(torch.cat([z, tiled(self.action, actions, rows, cols)], 1))))
+        skip = F.silu(self.norm2(self.enc(x)))
+        h = self.down(skip)
+        h = F.silu(self.norm3(self.mid(torch.cat([h, tiled(self.action, actions, h.shape[2], h.shape[3])], 1))))
+        h = F.interpolate(h, size=(rows, cols), mode="nearest")
+        h = F.silu(self.norm4(self.up(torch.cat([h, skip], 1))))
+        nxt = (z + self.out(h)).permute(0, 2, 3, 1).reshape(B, t, M, -1)
+        dist = (nxt.pow(2).sum(-1, keepdim=True) - 2 * nxt @ book.t() + book.pow(2).sum(-1)).clamp_min(0)
+        return -dist / unit * self.log_scale.exp()
+
+
+def relative_position_index(rows, cols, frames):
+    """(N, N), N = frames (M + 1): for query i and key j, the offset (dy, dx) of two code tokens on
+    the grid, or query action to key code, code to action, action to action; times two, plus one
+    when the key lies in an earlier frame."""
+    M, S = rows * cols, rows * cols + 1
+    R, out = (2 * rows - 1) * (2 * cols - 1), torch.empty(frames * S, frames * S, dtype=torch.int64)
+    for i in range(frames * S):
+        for j in range(frames * S):
+            si, sj = i % S, j % S
+            if si == M or sj == M:
+                spatial = R + (0 if sj != M else 1 if si != M else 2)
+            else:
+                spatial = (si // cols - sj // cols + rows - 1) * (2 * cols - 1) + si % cols - sj % cols + cols - 1
+            out[i, j] = 2 * spatial + (1 if i // S > j // S else 0)
+    return out
+
+
+class MaskedBlock(nn.Module):  # pre-LN; relative keys (Shaw et al.) when given
+    def __init__(self, W, heads, relatives):
+        super().__init__()
+        self.heads = heads
+        self.norm1, self.norm2 = nn.LayerNorm(W), nn.LayerNorm(W)
+        self.qkv, self.proj = nn.Linear(W, 3 * W), nn.Linear(W, W)
+        self.fc1, self.fc2 = nn.Linear(W, 2 * W), nn.Linear(2 * W, W)
+        if relatives:
+            self.relative = nn.Parameter(torch.zeros(relatives, W // heads))
+
+    def forward(self, x, mask, index):
+        B, N, W = x.shape
+        h, dh = self.heads, W // self.heads
+        q, k, v = self.qkv(self.norm1(x)).view(B, N, 3, h, dh).permute(2, 0, 3, 1, 4)
+        scores = q @ k.transpose(-1, -2)
+        if index is not None:  # q_i . r[index(i, j)], gathered
+            scores = scores + (q @ self.relative.t()).gather(-1, index.expand(B, h, N, N))
+        att = torch.softmax(scores / math.sqrt(dh) + mask, -1)
+        z = x + self.proj((att @ v).transpose(1, 2).reshape(B, N, W))
+        return z + self.fc2(F.gelu(self.fc1(self.norm2(z))))
+
+
+class CodeTransformer(nn.Module):
+    """VQ+Transformer's dynamics model: a block-causal Transformer over each frame's code tokens,
+    then its action's token; frame t's code positions give frame t + 1's logits."""
+
+    def __init__(self, K, rows, cols, A, W, depth, heads, context, relative):
+        super().__init__()
+        self.M, self.context, self.relative_positions = rows * cols, context, relative
+        self.code, self.action = nn.Embedding(K, W), nn.Embedding(A, W)
+        self.slot = nn.Parameter(torch.zeros(self.M + 1, W))
+        self.frame = nn.Parameter(torch.zeros(context, W))
+        relatives = 2 * ((2 * rows - 1) * (2 * cols - 1) + 3) if relative else 0
+        self.index = relative_position_index(rows, cols, context) if relative else None
+        self.blocks = nn.ModuleList([MaskedBlock(W, heads, relatives) for _ in range(depth)])
+        self.norm = nn.LayerNorm(W)
+        self.head = nn.Linear(W, K)
+
+    def forward(self, codes, actions):  # (B, t, M), (B, t) -> (B, t, M, K)
+        B, t, M = codes.shape
+        C = self.context
+        if t > C:  # every output sees at most `context` frames, as in a rollout
+            parts = [self.forward(codes[:, :C], actions[:, :C])]
+            parts += [self.forward(codes[:, f - C + 1:f + 1], actions[:, f - C + 1:f + 1])[:, -1:] for f in range(C, t)]
+            return torch.cat(parts, 1)
+        S, W = M + 1, self.slot.shape[1]
+        act = self.action(actions).unsqueeze(2)
+        code = self.code(codes) + act if self.relative_positions else self.code(codes)
+        x = (torch.cat([code, act], 2) + self.slot.view(1, 1, S, W) + self.frame[:t].view(1, t, 1, W)).view(B, t * S, W)
+        frame_of = torch.arange(t * S) // S
+        mask = torch.where(frame_of.unsqueeze(0) <= frame_of.unsqueeze(1), 0.0, -1e9).to(x.dtype)
+        index = self.index[:t * S, :t * S] if self.relative_positions else None
+        for block in self.blocks:
+            x = block(x, mask, index)
+        return self.head(self.norm(x).view(B, t, S, W)[:, :, :M])
+
+
+class TwoStageModel(nn.Module):
+    """VQ+UNet or VQ+Transformer: the tokenizer (stage one) and the dynamics model (stage two)."""
+
+    def __init__(self, config, meta, actions):
+        super().__init__()
+        self.config, self.meta, self.kind = config, meta, meta["kind"]
+        b, (rows, cols) = config["baseline"], meta["grid"]
+        K = meta["codebook"]["size"]
+        self.tokenizer = Tokenizer(meta["backbone"], K, config["vq"])
+        if self.kind == "vq-unet":
+            self.dynamics = LatentUNet(self.tokenizer.quantizer, rows, cols, actions, b["channels"], b["action_dim"])
+        else:
+            self.dynamics = CodeTransformer(K, rows, cols, actions, b["width"], b["depth"], b["heads"], b["context"],
+                                            b["positions"] == "relative")
+
+    def dynamics_loss(self, codes, actions):
+        """Cross-entropy of each next frame's codes, teacher-forced; a code that changes weighs
+        baseline.change_weight, one that stays 1."""
+        T = codes.shape[1]
+        logits = self.dynamics(codes[:, :T - 1], actions)
+        nxt = codes[:, 1:].reshape(-1)
+        w = self.config["baseline"]["change_weight"]
+        each = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), nxt, reduction="none")
+        if w == 1:
+            return each.mean()
+        weight = 1 + (w - 1) * (nxt != codes[:, :T - 1].reshape(-1)).to(each.dtype)
+        return (each * weight).sum() / weight.sum()
+
+    def tokenizer_loss(self, x):
+        """Stage one: the squared error weighted as GCQ's, beta * commitment, the codebook loss."""
+        tr = self.config["train"]
+        frames, index, commitment, codebook_loss = self.tokenizer(x)
+        loss = (reconstruction_weights(x, tr["change_weight"], tr["rare_weight"]) * (frames - x).pow(2)).mean()
+        loss = loss + tr["beta"] * commitment
+        if codebook_loss is not None:
+            loss = loss + codebook_loss
+        return loss, frames, index
+
+
+def load_two_stage(path):
+    """The two-stage model of a `gcq export` .npz (strict: every name must match)."""
+    tensors, config, meta = load_export(path)
+    if meta.get("kind") not in ("vq-unet", "vq-transformer"):
+        raise ValueError(f"[gcq_reference.load_two_stage] {path}: a '{meta.get('kind')}' model, not a two-stage one")
+    if config["baseline"]["quantizer"] != "vq":
+        raise ValueError(f"[gcq_reference.load_two_stage] {path}: tokenizer quantizer "
+                         f"'{config['baseline']['quantizer']}'; the reference covers vq only")
+    model = TwoStageModel(config, meta, tensors["dynamics.action.weight"].shape[0])
+    model.load_state_dict(tensors, strict=True)
+    return model
+
+
+def two_stage_step(model, optimizer, x, actions, stage, grad_clip, precision="fp32"):
+    """One step of stage 'tokenizer' or 'dynamics' as train.cpp takes it (the other stage's
+    parameters stay: their learning rate is 0 there; here the optimizer holds only this stage's)."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        if stage == "tokenizer":
+            model.tokenizer.train()
+            loss = model.tokenizer_loss(x)[0]
+        else:
+            model.tokenizer.eval()
+            model.dynamics.train()
+            loss = model.dynamics_loss(model.tokenizer.encode_indices(x), actions)
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    optimizer.step()
+    return loss

@@ -1,8 +1,9 @@
 // One agreement case for the Python reference (python/gcq_reference.py): a GCQ run trained
 // for a few steps by gcq's own trainer, its `gcq export`, a fixed batch of training clips, and
 // what the C++ model gives on it (eval-mode forward, then the training step's outputs, loss,
-// gradients and one Adam step), in DIR/case.npz. Shared by tests/pyref_cases.cpp (the CTest
-// check) and bench/bench_train_step.cpp. Left out: the ablations and the validity head.
+// gradients and one Adam step), in DIR/case.npz; the same for the two-stage baselines' two
+// training steps (write_two_stage_case). Shared by tests/pyref_cases.cpp (the CTest check) and
+// bench/bench_train_step.cpp. Left out: the ablations and the validity head.
 #pragma once
 #include <torch/torch.h>
 
@@ -16,6 +17,7 @@
 #include "gcq/core/npz.h"
 #include "gcq/data/dataset.h"
 #include "gcq/models/export.h"
+#include "gcq/models/two_stage.h"
 #include "gcq/options.h"
 #include "gcq/train/adam.h"
 #include "gcq/train/train.h"
@@ -101,6 +103,55 @@ inline void write_pyref_case(const Json& overrides, const std::string& dir, int6
   gcq::FusedAdam opt(params, torch::optim::AdamOptions(rc.train.lr));
   opt.step();
   for (const auto& p : model->named_parameters()) out.emplace_back("after." + p.key(), p.value().detach().clone());
+  save_npz(dir + "/case.npz", out);
+}
+
+// A two-stage run (model.kind vq-unet or vq-transformer in `overrides`) trained `steps` steps
+// (its baseline.tokenizer_steps first), exported, and DIR/case.npz: the batch; stage two's step
+// (the frozen tokenizer's codes dyn.codes, the dynamics loss dyn.loss, the dynamics model's
+// gradients dyn.grad.NAME and their clipped norm); then stage one's (the tokenizer in training
+// mode: tok.frames, tok.indices, tok.loss, tok.grad.NAME, tok.grad_norm). Stage two comes first
+// because stage one's training forward moves the codebook's EMA state.
+inline void write_two_stage_case(const Json& overrides, const std::string& dir, int64_t steps, int64_t B, int64_t T) {
+  make_dirs(dir);
+  std::filesystem::remove_all(dir + "/run");
+  const Json cfg = pyref_config(overrides, steps);
+  train_world_model(cfg, dir + "/run", /*resume=*/false);
+  export_run(dir + "/run", dir + "/export.npz", "npz");
+  Json used;
+  auto world = load_model(dir + "/run", &used, /*fitted_head=*/false);
+  auto* two = dynamic_cast<TwoStageWorld*>(world.get());
+  GCQ_CHECK(two, "gcq::write_two_stage_case", "the case's model.kind is not a two-stage model");
+  const RunConfig rc = run_config(used);
+  const auto batch = pyref_batch(rc, B, T);
+  std::vector<std::pair<std::string, torch::Tensor>> out = {{"x", batch.x}, {"actions", batch.actions}};
+  auto grads = [&](const std::string& prefix, const std::string& module) {  // module: "tokenizer" or "dynamics"
+    std::vector<torch::Tensor> params;
+    for (const auto& p : world->module().named_parameters()) {
+      if (p.key().rfind(module + ".", 0) != 0) continue;
+      params.push_back(p.value());
+      if (p.value().grad().defined()) out.emplace_back(prefix + "grad." + p.key(), p.value().grad().clone());
+    }
+    const double norm = torch::nn::utils::clip_grad_norm_(params, rc.train.grad_clip);
+    out.emplace_back(prefix + "grad_norm", torch::tensor(norm, torch::kFloat64));
+  };
+  auto tokenizer = two->tokenizer();
+  tokenizer->eval();
+  two->dynamics().train();
+  const auto codes = tokenizer->encode_indices(batch.x);
+  const auto dyn = two->dynamics_loss(codes, batch.actions);
+  world->module().zero_grad();
+  dyn.backward();
+  out.insert(out.end(), {{"dyn.codes", codes}, {"dyn.loss", dyn.detach()}});
+  grads("dyn.", "dynamics");
+  world->module().zero_grad();
+  tokenizer->train();
+  const auto o = tokenizer->forward(batch.x);
+  const auto tok = tokenizer->loss(o, batch.x, rc.train.beta,
+                                   reconstruction_weights(batch.x, rc.train.change_weight, rc.train.rare_weight));
+  tok.backward();
+  out.insert(out.end(), {{"tok.frames", o.frames.detach()}, {"tok.indices", o.quant.indices}, {"tok.loss", tok.detach()}});
+  grads("tok.", "tokenizer");
   save_npz(dir + "/case.npz", out);
 }
 

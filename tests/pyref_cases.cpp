@@ -1,7 +1,7 @@
 // Writes the agreement cases that tests/test_pyref.py checks the Python reference against:
 // the default model (ViT, placed moving codes, 16 clips x 8 frames) and tiny models that
 // cover the other code paths (learned and global spatial codes, query codes, ResNet, hybrid, no
-// LatentNorm). Usage: gcq_pyref_cases DIR [CASE ...]; prints each case's folder.
+// LatentNorm); and the two-stage baselines' two steps. Usage: gcq_pyref_cases DIR [CASE ...]; prints each case's folder.
 #include <iostream>
 
 #include "pyref_case.h"
@@ -44,6 +44,16 @@ const Case kCases[] = {
                         "steps": 8, "positions": 4, "view": 12, "world": 64, "image": 16, "image_width": 32},
        "cann": {"n": 8}, "model": {"backbone": "resnet", "base_channels": 8, "stages": 2, "static_modules": 12,
                                     "moving_modules": 4}})", 4, 4, 0},
+    // The two-stage baselines (2 tokenizer steps, then 2 dynamics steps): the default VQ+UNet and
+    // small VQ+Transformers, with absolute and relative positions, and a ResNet tokenizer.
+    {"vq-unet", R"({"data": {"mazes": 16}, "model": {"kind": "vq-unet"}, "baseline": {"tokenizer_steps": 2}})", 16, 8, 0},
+    {"vq-transformer", R"({"data": {"mazes": 4}, "model": {"kind": "vq-transformer", "width": 32, "depth": 1, "heads": 2,
+       "patch": 8}, "baseline": {"tokenizer_steps": 2, "width": 32, "context": 3}})", 4, 5, 0},
+    {"vq-transformer-relative", R"({"data": {"mazes": 4}, "model": {"kind": "vq-transformer", "width": 32, "depth": 1,
+       "heads": 2, "patch": 8}, "baseline": {"tokenizer_steps": 2, "width": 32, "context": 3, "positions": "relative"}})",
+     4, 5, 0},
+    {"vq-unet-resnet", R"({"data": {"mazes": 4}, "model": {"kind": "vq-unet", "backbone": "resnet", "base_channels": 8,
+       "stages": 3}, "baseline": {"tokenizer_steps": 2, "channels": 8}})", 4, 4, 0},
 };
 
 // The case's overrides, "@photos" replaced by a folder of generated photographs.
@@ -68,7 +78,11 @@ int main(int argc, char** argv) {
       bool wanted = argc == 2;
       for (int i = 2; i < argc; ++i) wanted = wanted || std::string(argv[i]) == c.name;
       if (!wanted) continue;
-      gcq::test::write_pyref_case(overrides_of(c), dir + "/" + c.name, 2, c.batch, c.clip, c.context);
+      const auto overrides = overrides_of(c);
+      if (overrides.contains("baseline"))
+        gcq::test::write_two_stage_case(overrides, dir + "/" + c.name, 4, c.batch, c.clip);
+      else
+        gcq::test::write_pyref_case(overrides, dir + "/" + c.name, 2, c.batch, c.clip, c.context);
       std::cout << dir << "/" << c.name << "\n";
     }
   } catch (const std::exception& e) {

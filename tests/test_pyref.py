@@ -96,6 +96,78 @@ def tie_note(model, latents, actions, context, mine, theirs):
     return " (" + "; ".join(notes) + ")"
 
 
+def judge_gradients(worst, failures, prefix, c, model, exact, only=None):
+    """Each gradient of `model` (float32, Python) and of the C++ case (c[prefix + "grad." + name])
+    against `exact`'s (float64), as described above TOL; `only`: the parameter names' prefix."""
+    g64 = {n: p.grad for n, p in exact.named_parameters() if only is None or n.startswith(only)}
+    top = max(g.abs().max().item() for g in g64.values() if g is not None)
+    for n, p in model.named_parameters():
+        if n not in g64:
+            continue
+        key = prefix + "grad." + n
+        if g64[n] is None or key not in c:
+            if p.grad is not None and p.grad.abs().max() > 0 or key in c:
+                failures.append(f"{n}: a gradient on one side only")
+            continue
+        scale = max(g64[n].abs().max().item(), 1e-4 * top)
+        err_c = (c[key].double() - g64[n]).abs().max().item() / scale
+        err_py = (p.grad.double() - g64[n]).abs().max().item() / scale
+        worst["grad C++ vs float64"] = max(worst.get("grad C++ vs float64", 0.0), err_c)
+        worst["grad Python float32 vs float64"] = max(worst.get("grad Python float32 vs float64", 0.0), err_py)
+        worst["grad C++ vs Python"] = max(worst.get("grad C++ vs Python", 0.0),
+                                          (c[key].double() - p.grad.double()).abs().max().item() / scale)
+        if not (err_c <= TOL["grad_rel"] or err_c <= 4 * err_py):
+            failures.append(f"{n}: gradient error {err_c:.3g} against float64 (the float32 reference's: {err_py:.3g})")
+    return g64
+
+
+def check_norm(worst, failures, what, model, exact, theirs):
+    """The clipped gradient norm, C++'s against the float64 reference's: within grad_norm_rel, or
+    4 times the float32 reference's own error (as the gradients are judged)."""
+    norm64 = torch.nn.utils.clip_grad_norm_(exact.parameters(), float("inf")).item()
+    err_c = abs(theirs.item() - norm64) / norm64
+    err_py = abs(torch.nn.utils.clip_grad_norm_(model.parameters(), float("inf")).item() - norm64) / norm64
+    worst[what] = max(worst.get(what, 0.0), err_c)
+    if not (err_c <= TOL["grad_norm_rel"] or err_c <= 4 * err_py):
+        failures.append(f"{what}: error {err_c:.3g} against float64 (the float32 reference's: {err_py:.3g})")
+
+
+def check_two_stage_case(case_dir, c, worst, failures, check):
+    """A two-stage case: stage two's codes, loss and the dynamics model's gradients, then stage one's
+    frames, codes, loss and the tokenizer's gradients (tests/pyref_case.h's write_two_stage_case)."""
+    path = os.path.join(case_dir, "export.npz")
+    model, exact = ref.load_two_stage(path), ref.load_two_stage(path).double()
+    grad_clip = model.config["train"]["grad_clip"]
+    x, actions = c["x"], c["actions"]
+    for m in (model, exact):
+        m.tokenizer.eval()
+        m.dynamics.train()
+    codes = model.tokenizer.encode_indices(x)
+    if not torch.equal(codes, c["dyn.codes"]):
+        failures.append(f"stage two: the tokenizer's codes differ at {(codes != c['dyn.codes']).sum().item()} of {codes.numel()}")
+    loss = model.dynamics_loss(c["dyn.codes"], actions)
+    check("dynamics loss", max_rel(loss.detach(), c["dyn.loss"]), "loss_rel")
+    loss.backward()
+    exact.dynamics_loss(c["dyn.codes"], actions).backward()
+    judge_gradients(worst, failures, "dyn.", c, model, exact, only="dynamics.")
+    check_norm(worst, failures, "dynamics grad_norm", model.dynamics, exact.dynamics, c["dyn.grad_norm"])
+
+    model.zero_grad()
+    exact.zero_grad()
+    model.tokenizer.train()
+    exact.tokenizer.train()
+    loss, frames, index = model.tokenizer_loss(x)
+    if not torch.equal(index, c["tok.indices"]):
+        failures.append(f"stage one: indices differ at {(index != c['tok.indices']).sum().item()} of {index.numel()}")
+    check("tokenizer frames", max_abs(frames, c["tok.frames"]), "frames_abs")
+    check("tokenizer loss", max_rel(loss.detach(), c["tok.loss"]), "loss_rel")
+    loss.backward()
+    exact.tokenizer_loss(x.double())[0].backward()
+    judge_gradients(worst, failures, "tok.", c, model, exact, only="tokenizer.")
+    check_norm(worst, failures, "tokenizer grad_norm", model.tokenizer, exact.tokenizer, c["tok.grad_norm"])
+    return worst, failures, len(list(model.named_parameters())), sum(p.numel() for p in model.parameters())
+
+
 def check_case(case_dir):
     worst, failures = {}, []
 
@@ -107,6 +179,8 @@ def check_case(case_dir):
     with np.load(os.path.join(case_dir, "case.npz")) as z:
         c = {k: torch.from_numpy(z[k]) for k in z.files}
     tensors, config, meta = ref.load_export(os.path.join(case_dir, "export.npz"))
+    if meta["kind"] != "gcq":
+        return check_two_stage_case(case_dir, c, worst, failures, check)
     model = ref.load_model(os.path.join(case_dir, "export.npz"))
 
     # The two export formats hold the same tensors and config.
@@ -154,22 +228,7 @@ def check_case(case_dir):
     loss64, _, out64 = ref.training_loss(exact, x.double(), actions, context)
     exact.zero_grad()
     loss64.backward()
-    g64 = {n: p.grad for n, p in exact.named_parameters()}
-    top = max(g.abs().max().item() for g in g64.values() if g is not None)
-    for n, p in model.named_parameters():
-        if g64[n] is None or "grad." + n not in c:
-            if p.grad is not None and p.grad.abs().max() > 0 or "grad." + n in c:
-                failures.append(f"{n}: a gradient on one side only")
-            continue
-        scale = max(g64[n].abs().max().item(), 1e-4 * top)
-        err_c = (c["grad." + n].double() - g64[n]).abs().max().item() / scale
-        err_py = (p.grad.double() - g64[n]).abs().max().item() / scale
-        worst["grad C++ vs float64"] = max(worst.get("grad C++ vs float64", 0.0), err_c)
-        worst["grad Python float32 vs float64"] = max(worst.get("grad Python float32 vs float64", 0.0), err_py)
-        worst["grad C++ vs Python"] = max(worst.get("grad C++ vs Python", 0.0),
-                                          (c["grad." + n].double() - p.grad.double()).abs().max().item() / scale)
-        if not (err_c <= TOL["grad_rel"] or err_c <= 4 * err_py):
-            failures.append(f"{n}: gradient error {err_c:.3g} against float64 (the float32 reference's: {err_py:.3g})")
+    g64 = judge_gradients(worst, failures, "", c, model, exact)
     norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config["train"]["grad_clip"])
     check("grad_norm", max_rel(norm.detach().double(), c["grad_norm"]), "grad_norm_rel")
     torch.optim.Adam(model.parameters(), lr=config["train"]["lr"]).step()

@@ -7,6 +7,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/core/npz.h"
+#include "gcq/models/two_stage.h"
 
 namespace gcq {
 
@@ -47,19 +48,32 @@ std::vector<std::pair<std::string, torch::Tensor>> export_tensors(torch::nn::Mod
   return out;
 }
 
+namespace {
+
+Json backbone_json(const BackboneConfig& b) {
+  return {{"name", b.name},          {"image", b.image}, {"image_width", b.frame_width()},
+          {"channels", b.channels},  {"codes", b.codes},
+          {"code_dim", b.code_dim},  {"width", b.width},
+          {"depth", b.depth},        {"heads", b.heads},
+          {"patch", b.patch},        {"mlp_ratio", b.mlp_ratio},
+          {"spatial", b.spatial},    {"shift", b.shift},
+          {"base_channels", b.base_channels}, {"stages", b.stages},
+          {"res_blocks", b.res_blocks}};
+}
+
+}  // namespace
+
 Json export_metadata(WorldModel& model) {
   Json meta = {{"format", kExportFormat}, {"kind", model.name()}};
+  if (auto* two = dynamic_cast<TwoStageWorld*>(&model)) {  // the tokenizer's backbone and the code grid
+    meta["backbone"] = backbone_json(two->tokenizer()->encoder()->config());
+    meta["grid"] = {two->grid_rows(), two->grid_cols()};
+    meta["codebook"] = {{"size", two->tokenizer()->quantizer().codebook_size()}, {"dim", two->tokenizer()->quantizer().dim()}};
+    return meta;
+  }
   GcqWorldModel* g = model.gcq();
   if (!g) return meta;
-  const auto& b = (*g)->encoder()->config();
-  meta["backbone"] = {{"name", b.name},          {"image", b.image}, {"image_width", b.frame_width()},
-                      {"channels", b.channels},  {"codes", b.codes},
-                      {"code_dim", b.code_dim},  {"width", b.width},
-                      {"depth", b.depth},        {"heads", b.heads},
-                      {"patch", b.patch},        {"mlp_ratio", b.mlp_ratio},
-                      {"spatial", b.spatial},    {"shift", b.shift},
-                      {"base_channels", b.base_channels}, {"stages", b.stages},
-                      {"res_blocks", b.res_blocks}};
+  meta["backbone"] = backbone_json((*g)->encoder()->config());
   const auto& map = (*g)->quantizer().action_map();
   Json moves = Json::array();
   for (const auto& row : map.moves) {

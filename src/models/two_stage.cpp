@@ -203,6 +203,7 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
     }
   }
   modules_ = M;
+  rows_ = rows;
   auto quantizer = make_quantizer(rc.baseline.quantizer, rc, backbone.code_dim, M);  // vq or fsq: no actions
   net_ = std::make_shared<torch::nn::Module>();
   tokenizer_ = net_->register_module("tokenizer", Tokenizer(backbone, quantizer));

@@ -101,6 +101,9 @@ class TwoStageWorld : public WorldModel {
 
   Tokenizer tokenizer() const { return tokenizer_; }
   DynamicsImpl& dynamics() { return *dynamics_; }
+  // The grid the M codes of a frame lie on (rows x cols = M).
+  int64_t grid_rows() const { return rows_; }
+  int64_t grid_cols() const { return modules_ / rows_; }
   // Stage two's loss on codes (B, T, M) and actions (B, T-1): cross-entropy of each next
   // frame's codes, teacher-forced; a code that differs from the frame before weighs
   // baseline.change_weight, one that stays 1 (the weighted mean).
@@ -110,7 +113,7 @@ class TwoStageWorld : public WorldModel {
   std::string kind_;
   bool intended_;
   double change_weight_ = 1.0;
-  int64_t modules_ = 0;
+  int64_t modules_ = 0, rows_ = 1;
   std::shared_ptr<torch::nn::Module> net_;
   Tokenizer tokenizer_{nullptr};
   std::shared_ptr<DynamicsImpl> dynamics_;
