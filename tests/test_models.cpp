@@ -405,6 +405,32 @@ TEST(TwoStage, TransformerLogitsEqualOneWindowPerFrame) {
   }
 }
 
+// A run saved before baseline.positions existed was trained with absolute positions: its
+// saved config reads as absolute, so its checkpoint rebuilds the model it holds; a config
+// that names the option, or has no baseline section, is left as it is.
+TEST(TwoStage, RunsSavedBeforeBaselinePositionsLoadAsAbsolute) {
+  Json old = {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"width", 80}}}};
+  earlier_defaults(old);
+  EXPECT_EQ(old["baseline"]["positions"], "absolute");
+  EXPECT_EQ(old["baseline"]["width"], 80);
+  Json now = {{"baseline", {{"positions", "relative"}}}};
+  earlier_defaults(now);
+  EXPECT_EQ(now["baseline"]["positions"], "relative");
+  Json gcq = {{"model", {{"kind", "gcq"}}}};
+  earlier_defaults(gcq);
+  EXPECT_FALSE(gcq.contains("baseline"));
+  // The two read as different models: the relative one has one more tensor a block.
+  for (const auto& [positions, extra] : {std::pair<std::string, int64_t>{"absolute", 0}, {"relative", 2}}) {
+    Json cfg = two_stage_config("vq-transformer", 8, 4, 3);
+    schema().merge(cfg, {{"baseline", {{"positions", positions}, {"depth", 2}}}}, "test");
+    Json plain = two_stage_config("vq-transformer", 8, 4, 3);
+    schema().merge(plain, {{"baseline", {{"positions", "absolute"}, {"depth", 2}}}}, "test");
+    EXPECT_EQ(TwoStageWorld("vq-transformer", run_config(cfg)).module().named_parameters().size(),
+              TwoStageWorld("vq-transformer", run_config(plain)).module().named_parameters().size() + extra)
+        << positions;
+  }
+}
+
 // The relative positions' index against the obvious one: for every query and key token, the
 // grid offset of two code tokens (or which of them is the action token), and whether the key
 // lies in an earlier frame. Equal offsets share an index; different ones do not.

@@ -198,9 +198,17 @@ CheckpointState load_checkpoint_unguarded(const std::string& path, torch::nn::Mo
 
 }  // namespace
 
+void earlier_defaults(nlohmann::json& saved) {
+  if (saved.is_object() && saved.contains("baseline") && saved["baseline"].is_object() &&
+      !saved["baseline"].contains("positions"))
+    saved["baseline"]["positions"] = "absolute";
+}
+
 nlohmann::json checkpoint_config(const std::string& path) {
   auto archive = open_archive(path);
-  return torch_guarded(path, [&] { return read_json(archive, "gcq.config", path); });
+  auto cfg = torch_guarded(path, [&] { return read_json(archive, "gcq.config", path); });
+  earlier_defaults(cfg);
+  return cfg;
 }
 
 CheckpointState load_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer) {

@@ -29,8 +29,12 @@ void check_zip_archive(const std::string& path, const char* op, const std::strin
 // Restores what save_checkpoint wrote, RNG state included. Parameter names or shapes that do
 // not match the model are an error naming the checkpoint, the tensor and both shapes.
 CheckpointState load_checkpoint(const std::string& path, torch::nn::Module& model, torch::optim::Optimizer* optimizer);
-// Only the config (to rebuild a model before loading it).
+// Only the config (to rebuild a model before loading it), with earlier_defaults applied.
 nlohmann::json checkpoint_config(const std::string& path);
+// A saved config written before an option whose default has changed since: that option set to
+// its default of then, so that the model it describes is rebuilt as it was trained
+// (baseline.positions, absolute before it existed).
+void earlier_defaults(nlohmann::json& saved);
 
 // Dotted keys under `prefixes` whose values differ between two configs ("model.depth: 4 vs 6").
 std::vector<std::string> config_differences(const nlohmann::json& a, const nlohmann::json& b,

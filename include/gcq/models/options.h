@@ -104,7 +104,7 @@ struct BaselineOptions {
   int64_t depth = 2;
   int64_t heads = 4;
   int64_t context = 8;
-  std::string positions = "absolute";
+  std::string positions = "relative";
   double change_weight = 1.0;
 
   template <class V>
@@ -133,8 +133,9 @@ struct BaselineOptions {
     v(heads, "heads", "vq-transformer: attention heads", int_in(1, 64));
     v(context, "context", "vq-transformer: frames of history it attends to (older ones are dropped)", int_in(1, 4096));
     v(positions, "positions",
-      "vq-transformer: absolute (a learned embedding for each code slot and frame) or relative (also a learned key for "
-      "each offset on the code grid, and the action added to every code token)",
+      "vq-transformer: relative (also a learned key for each offset on the code grid, and the action added to every "
+      "code token) or absolute (only a learned embedding for each code slot and frame; runs saved before this option "
+      "load as absolute)",
       one_of({"absolute", "relative"}));
     v(change_weight, "change_weight",
       "stage two: the weight of a code that changes from one frame to the next in the dynamics loss, against 1 for a "
