@@ -1,6 +1,7 @@
 # The Python reference (python/gcq_reference.py) against the C++ model: runs gcq_pyref_cases,
 # loads each case's `gcq export` into the reference and checks its outputs, loss, gradients and
-# one Adam step against the C++ ones, at the tolerances in TOL. Exits 77 (CTest's skip) when
+# one Adam step against the C++ ones, at the tolerances in TOL; for the two-stage cases, each
+# stage's codes, loss, gradients and gradient norm. Exits 77 (CTest's skip) when
 # torch or numpy cannot be imported. Usage: test_pyref.py GCQ_PYREF_CASES WORKDIR [CASE ...].
 # Left out: timing (bench/train_step.py).
 import json

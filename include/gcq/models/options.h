@@ -97,7 +97,7 @@ struct BaselineOptions {
   std::string tokenizer;  // a run folder whose trained tokenizer stage two starts from
   std::string actions = "effective";
   // The defaults keep each model within 20% of GCQ's parameters at the default model.*
-  // (GCQ 0.90 M; VQ+UNet 1.04 M, VQ+Transformer 1.04 M: the same backbone, plus dynamics).
+  // (GCQ 0.90 M; VQ+UNet 1.04 M, VQ+Transformer 1.06 M: the same backbone, plus dynamics).
   int64_t channels = 36;
   int64_t action_dim = 16;
   int64_t width = 80;
