@@ -111,7 +111,8 @@ def main():
               f"gradients (worst tensor, tests/test_pyref.py's measure) C++ vs float64 "
               f"{worst['grad C++ vs float64']:.1e}, float32 Python vs float64 {worst['grad Python float32 vs float64']:.1e}, "
               f"indices "
-              f"{'equal' if not any('indices' in f or 'codes' in f for f in failures) else 'DIFFER'} -> {agree}", flush=True)
+              f"{'DIFFER' if any('indices' in f or 'codes' in f for f in failures) else 'equal'}"
+              f"{' but for near-ties' if worst.get('VQ near-ties split') else ''} -> {agree}", flush=True)
         for stage in stages:
             backbone = f"{name} {stage}" if stage else name
             for threads in [int(t) for t in args.threads.split(",")]:

@@ -4,6 +4,7 @@
 # stage's codes, loss, gradients and gradient norm. Exits 77 (CTest's skip) when
 # torch or numpy cannot be imported. Usage: test_pyref.py GCQ_PYREF_CASES WORKDIR [CASE ...].
 # Left out: timing (bench/train_step.py).
+import copy
 import json
 import os
 import struct
@@ -133,6 +134,24 @@ def check_norm(worst, failures, what, model, exact, theirs):
         failures.append(f"{what}: error {err_c:.3g} against float64 (the float32 reference's: {err_py:.3g})")
 
 
+def vq_ties(model, frames, mine, theirs):
+    """Where the two sides' VQ codes differ: (near-ties, a note). A place is a near-tie when the
+    float64 reference's squared distances to the two codes differ by under 1e-4 of them (the
+    float32 latents of the two sides differ by ~1e-5)."""
+    with torch.no_grad():
+        z = copy.deepcopy(model.tokenizer.encoder).double()(frames.flatten(0, 1).double())
+        book = model.tokenizer.quantizer.codebook().double()
+    z = z.view(*mine.shape, -1)
+    ties, notes = 0, []
+    for where in (mine != theirs).nonzero().tolist():
+        v = z[tuple(where)]
+        a, b = ((v - book[x[tuple(where)]]).pow(2).sum().item() for x in (mine, theirs))
+        gap = abs(a - b) / max(a, b, 1e-30)
+        ties += gap < 1e-4
+        notes.append(f"at {tuple(where)}: squared distances (float64) Python {a:.9g}, C++ {b:.9g}, relative gap {gap:.1e}")
+    return ties, "; ".join(notes[:3])
+
+
 def check_two_stage_case(case_dir, c, worst, failures, check):
     """A two-stage case: stage two's codes, loss and the dynamics model's gradients, then stage one's
     frames, codes, loss and the tokenizer's gradients (tests/pyref_case.h's write_two_stage_case)."""
@@ -144,8 +163,12 @@ def check_two_stage_case(case_dir, c, worst, failures, check):
         m.tokenizer.eval()
         m.dynamics.train()
     codes = model.tokenizer.encode_indices(x)
-    if not torch.equal(codes, c["dyn.codes"]):
-        failures.append(f"stage two: the tokenizer's codes differ at {(codes != c['dyn.codes']).sum().item()} of {codes.numel()}")
+    differ = (codes != c["dyn.codes"]).sum().item()
+    if differ:  # near-ties that the two summation orders split differently are reported, not failed
+        ties, note = vq_ties(model, x, codes, c["dyn.codes"])
+        worst["VQ near-ties split"] = max(worst.get("VQ near-ties split", 0), ties)
+        if ties < differ:
+            failures.append(f"stage two: the tokenizer's codes differ at {differ} of {codes.numel()} ({note})")
     loss = model.dynamics_loss(c["dyn.codes"], actions)
     check("dynamics loss", max_rel(loss.detach(), c["dyn.loss"]), "loss_rel")
     loss.backward()
@@ -158,9 +181,15 @@ def check_two_stage_case(case_dir, c, worst, failures, check):
     model.tokenizer.train()
     exact.tokenizer.train()
     loss, frames, index = model.tokenizer_loss(x)
-    if not torch.equal(index, c["tok.indices"]):
-        failures.append(f"stage one: indices differ at {(index != c['tok.indices']).sum().item()} of {index.numel()}")
-    check("tokenizer frames", max_abs(frames, c["tok.frames"]), "frames_abs")
+    same = (index == c["tok.indices"]).all(-1)  # (B, T): frames whose codes agree
+    if not same.all():
+        ties, note = vq_ties(model, x, index, c["tok.indices"])
+        if ties < (index != c["tok.indices"]).sum().item():
+            failures.append(f"stage one: indices differ at {(index != c['tok.indices']).sum().item()} of {index.numel()} ({note})")
+    check("tokenizer frames", max_abs(frames[same], c["tok.frames"][same]), "frames_abs")
+    if not same.all():  # a split near-tie moves the loss and the gradients by more than rounding
+        worst["stage one not judged: a near-tie split"] = 1
+        return worst, failures, len(list(model.named_parameters())), sum(p.numel() for p in model.parameters())
     check("tokenizer loss", max_rel(loss.detach(), c["tok.loss"]), "loss_rel")
     loss.backward()
     exact.tokenizer_loss(x.double())[0].backward()
