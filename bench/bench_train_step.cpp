@@ -85,9 +85,10 @@ int time_steps(const std::string& dir, int threads, int steps, int warmup, const
   std::vector<torch::Tensor> params = world->module().parameters();
   auto* two = dynamic_cast<gcq::TwoStageWorld*>(world.get());
   if (two) {
-    GCQ_CHECK(stage == "tokenizer" || stage == "dynamics", "bench_train_step", "--stage must be tokenizer or dynamics, got '" << stage << "'");
+    const std::string which = stage.empty() ? "dynamics" : stage;
+    GCQ_CHECK(which == "tokenizer" || which == "dynamics", "bench_train_step", "--stage must be tokenizer or dynamics, got '" << stage << "'");
     auto tokenizer = two->tokenizer();
-    if (stage == "tokenizer") {
+    if (which == "tokenizer") {
       tokenizer->train();
       params = tokenizer->parameters();
       loss_of = [=]() mutable {
