@@ -632,6 +632,9 @@ struct ExperimentCommand : Command {
     sub.add_option("--preset", ex.preset, "quick (<= 30 min on 2 cores) or full")->capture_default_str();
     sub.add_option("--out", ex.out_dir, "output folder (default: runs/experiments/NAME-PRESET)");
     sub.add_option("--run", ex.run_dir, "init-length, pred-length: evaluate this trained run instead of training one");
+    sub.add_option("--dynamics-steps", ex.dynamics_steps,
+                   "compare: each two-stage model's dynamics steps on its frozen codes (default: train.steps)")
+        ->check(CLI::Range(int64_t(1), int64_t(100000000)));
     add_device(sub);
   }
   int run() override {

@@ -359,7 +359,9 @@ TEST(Experiment, CompareTrainsEveryWorldModelAndTabulatesThemAgainstTheHorizon) 
   cfg["eval"]["fd_episodes"] = 8;
   cfg["eval"]["featnet"] = out + "/gcqnet.pt";
   ExperimentOptions ex{"compare", "quick", out + "/cmp", ""};
+  ex.dynamics_steps = 4;  // the dynamics models train 4 steps on the 3-step tokenizer's codes
   const auto r = run_experiment(ex, cfg);
+  EXPECT_EQ(r["dynamics_steps"], 4);
   for (const char* id : {"gcq", "vq-unet", "vq-transformer", "vq-unet-intended", "vq-transformer-intended"}) {
     ASSERT_TRUE(r["models"].contains(id)) << id;
     EXPECT_GT(r["models"][id]["parameters"].get<int64_t>(), 0) << id;
@@ -374,6 +376,7 @@ TEST(Experiment, CompareTrainsEveryWorldModelAndTabulatesThemAgainstTheHorizon) 
   for (const char* id : {"vq-unet", "vq-transformer", "vq-unet-intended", "vq-transformer-intended"}) {
     const auto own = MetricsLog(out + "/cmp/" + id + "/metrics.jsonl").read();
     EXPECT_EQ(own.front()["stage"], "dynamics") << id;
+    EXPECT_EQ(own.back()["step"], 4) << id;
     EXPECT_NEAR(r["models"][id]["seconds"].get<double>(),
                 own.back()["seconds"].get<double>() + tokenizer.back()["seconds"].get<double>(), 1e-9)
         << id;

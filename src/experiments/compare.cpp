@@ -3,7 +3,7 @@
 // - GCQ trains train.steps steps; its move-validity head is fitted after it (the intended rows).
 // - The baselines' tokenizer trains for as many steps as GCQ (DIR/tokenizer: stage one alone);
 //   VQ+UNet and VQ+Transformer reuse it (baseline.tokenizer) and train their dynamics models
-//   for as many steps again. With intended actions in the data, both dynamics models are
+//   for as many steps again (or --dynamics-steps). With intended actions in the data, both dynamics models are
 //   trained once more on the intended actions (baseline.actions intended): they learn from
 //   data which moves walls block, as GCQ's head does.
 // - Every model is evaluated with gcq eval's metrics to eval.horizon (128), and the write-up
@@ -88,7 +88,7 @@ const Json* first_fd(const Json& set) {
 void compare_world_models(const ExperimentOptions& opt, const Experiment&, const Json& cfg, const std::string& out, int64_t H,
                           Writeup& w) {
   const RunConfig rc = run_config(cfg);
-  const int64_t S = rc.train.steps;
+  const int64_t S = rc.train.steps, D = opt.dynamics_steps > 0 ? opt.dynamics_steps : S;
   const bool has_intended = make_dataset(rc)->training().intended.defined();
   // The baselines' tokenizer: stage one alone, reused by every dynamics model.
   const std::string tok = out + "/tokenizer";
@@ -100,17 +100,17 @@ void compare_world_models(const ExperimentOptions& opt, const Experiment&, const
   std::vector<Entrant> entrants = {
       {"gcq", "GCQ", {{"model", {{"kind", "gcq"}}}}, "", false},
       {"vq-unet", "VQ+UNet",
-       {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "effective"}}}, {"train", {{"steps", S}}}},
+       {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "effective"}}}, {"train", {{"steps", D}}}},
        tok, false},
       {"vq-transformer", "VQ+Transformer",
-       {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "effective"}}}, {"train", {{"steps", S}}}},
+       {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "effective"}}}, {"train", {{"steps", D}}}},
        tok, false}};
   if (has_intended) {
     entrants.push_back({"vq-unet-intended", "VQ+UNet (trained on intended actions)",
-                        {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "intended"}}}, {"train", {{"steps", S}}}},
+                        {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "intended"}}}, {"train", {{"steps", D}}}},
                         tok, true});
     entrants.push_back({"vq-transformer-intended", "VQ+Transformer (trained on intended actions)",
-                        {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "intended"}}}, {"train", {{"steps", S}}}},
+                        {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "intended"}}}, {"train", {{"steps", D}}}},
                         tok, true});
   }
   std::vector<int64_t> hs;
@@ -154,7 +154,7 @@ void compare_world_models(const ExperimentOptions& opt, const Experiment&, const
   const bool agent = std::find(fmetrics.begin(), fmetrics.end(), "agent_accuracy") != fmetrics.end();
   const int64_t L = rc.eval.context;
   w.md << "Each model: " << S << " steps for GCQ; the baselines' tokenizer " << S << " steps, then each dynamics model "
-       << S << " steps on its frozen codes (one tokenizer for all of them; its time is in each one's training time). "
+       << D << " steps on its frozen codes (one tokenizer for all of them; its time is in each one's training time). "
        << "Context " << L << " frames, then " << H
        << " predicted open loop from the actions alone; rollouts feed predicted codes back. Strict agent accuracy: "
        << "exactly one agent, in the right cell. Parameters "
@@ -264,6 +264,7 @@ void compare_world_models(const ExperimentOptions& opt, const Experiment&, const
     if (file_exists(png)) w.report.image(png, e.label + ": context, then predictions against the truth (held-out episodes)");
   }
   w.results["training_steps"] = S;
+  w.results["dynamics_steps"] = D;
 }
 
 namespace {

@@ -32,6 +32,8 @@ struct ExperimentOptions {
   // init-length and pred-length evaluate one trained model: this run folder when given, else
   // one trained into out_dir/base.
   std::string run_dir;
+  // compare: each dynamics model's steps on its frozen codes (0: train.steps, as the others).
+  int64_t dynamics_steps = 0;
 };
 
 struct Variant {
