@@ -588,9 +588,9 @@ class Tokenizer(nn.Module):
         x = self.decoder(q)
         return x.view(B, T, *x.shape[1:]), index.view(B, T, -1), commitment, codebook_loss
 
-    def encode_indices(self, frames):
+    def encode_indices(self, frames):  # (B, T, M): the encoder and the quantizer, not the decoder
         with torch.no_grad():
-            return self.forward(frames)[1]
+            return self.quantizer(self.encoder(frames.flatten(0, 1)))[1].view(frames.shape[0], frames.shape[1], -1)
 
 
 def tiled(embed, actions, h, w):  # actions (B, t) -> (B t, E, h, w)
