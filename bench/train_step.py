@@ -94,13 +94,13 @@ def main():
 
     import test_pyref  # the agreement check, at its tolerances
 
-    # (label, case folder, `write` options, the stages timed: "" for GCQ's one step)
-    cases = [(b, b, ["--backbone", b], [""]) for b in args.backbones.split(",") if b]
+    # (name: also the case's folder, `write` options, the stages timed: "" for GCQ's one step)
+    cases = [(b, ["--backbone", b], [""]) for b in args.backbones.split(",") if b]
     for i, m in enumerate(m for m in args.baselines.split(",") if m):
-        cases.append((m, m, ["--model", m], ["dynamics"] + (["tokenizer"] if i == 0 else [])))
+        cases.append((m, ["--model", m], ["dynamics"] + (["tokenizer"] if i == 0 else [])))
     rows = []
-    for name, folder, write_options, stages in cases:
-        case_dir = os.path.join(args.work, folder)
+    for name, write_options, stages in cases:
+        case_dir = os.path.join(args.work, name)
         made = subprocess.run([args.bench, "write", case_dir] + write_options, stdout=subprocess.PIPE, text=True)
         if made.returncode != 0:
             sys.exit(f"train_step: error: {args.bench} write failed (exit {made.returncode})")

@@ -52,17 +52,21 @@ inline Json pyref_config(const Json& overrides, int64_t steps) {
   return cfg;
 }
 
+// DIR/run trained afresh for `steps` steps with `overrides`, and its export DIR/export.npz.
+inline void train_and_export(const Json& overrides, const std::string& dir, int64_t steps) {
+  make_dirs(dir);
+  std::filesystem::remove_all(dir + "/run");
+  train_world_model(pyref_config(overrides, steps), dir + "/run", /*resume=*/false);
+  export_run(dir + "/run", dir + "/export.npz", "npz");
+}
+
 // Trains DIR/run for `steps` steps, exports it (DIR/export.npz and DIR/export.safetensors),
 // and writes DIR/case.npz: the batch, the eval-mode outputs (eval.*), the training-mode outputs
 // and loss terms, every parameter's gradient (grad.NAME), the clipped norm, and the parameters
 // after one Adam step at train.lr from a fresh optimizer (after.NAME).
 inline void write_pyref_case(const Json& overrides, const std::string& dir, int64_t steps, int64_t B, int64_t T,
                              int64_t context) {
-  make_dirs(dir);
-  std::filesystem::remove_all(dir + "/run");
-  const Json cfg = pyref_config(overrides, steps);
-  train_world_model(cfg, dir + "/run", /*resume=*/false);
-  export_run(dir + "/run", dir + "/export.npz", "npz");
+  train_and_export(overrides, dir, steps);
   export_run(dir + "/run", dir + "/export.safetensors", "auto");
   Json used;
   auto world = load_model(dir + "/run", &used, /*fitted_head=*/false);
@@ -113,11 +117,7 @@ inline void write_pyref_case(const Json& overrides, const std::string& dir, int6
 // mode: tok.frames, tok.indices, tok.loss, tok.grad.NAME, tok.grad_norm). Stage two comes first
 // because stage one's training forward moves the codebook's EMA state.
 inline void write_two_stage_case(const Json& overrides, const std::string& dir, int64_t steps, int64_t B, int64_t T) {
-  make_dirs(dir);
-  std::filesystem::remove_all(dir + "/run");
-  const Json cfg = pyref_config(overrides, steps);
-  train_world_model(cfg, dir + "/run", /*resume=*/false);
-  export_run(dir + "/run", dir + "/export.npz", "npz");
+  train_and_export(overrides, dir, steps);
   Json used;
   auto world = load_model(dir + "/run", &used, /*fitted_head=*/false);
   auto* two = dynamic_cast<TwoStageWorld*>(world.get());

@@ -12,9 +12,15 @@ namespace gcq {
 
 namespace {
 
+// The side of a square grid of n codes, or 0 when n is not a square number.
+int64_t square_root(int64_t n) {
+  const auto g = static_cast<int64_t>(std::lround(std::sqrt(static_cast<double>(n))));
+  return g * g == n ? g : 0;
+}
+
 int64_t square_side(int64_t modules, const char* op) {
-  const auto g = static_cast<int64_t>(std::lround(std::sqrt(static_cast<double>(modules))));
-  GCQ_CHECK(g * g == modules, op, "baseline.codes = " << modules << " codes a frame, not one a patch, must make a square grid ("
+  const int64_t g = square_root(modules);
+  GCQ_CHECK(g > 0, op, "baseline.codes = " << modules << " codes a frame, not one a patch, must make a square grid ("
                                       << modules << " is not a square number)");
   return g;
 }
@@ -197,8 +203,7 @@ TwoStageWorld::TwoStageWorld(const std::string& kind, const RunConfig& rc)
     if (kind == "vq-unet") {
       rows = cols = square_side(M, op);
     } else {
-      const auto g = static_cast<int64_t>(std::lround(std::sqrt(static_cast<double>(M))));
-      rows = g * g == M ? g : 1;
+      rows = std::max<int64_t>(1, square_root(M));
       cols = M / rows;
     }
   }
