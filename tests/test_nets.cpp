@@ -440,6 +440,57 @@ TEST(Nets, FusedAttentionMatchesTheReference) {
             std::string::npos);
 }
 
+TEST(Nets, FrameAttentionMatchesTheReference) {
+  torch::manual_seed(6);
+  // (B, N, 3 W, heads, frame, relative keys R or 0): a partial last frame, one frame, one
+  // token a frame, the VQ+Transformer's problem (3 of its 7 frames of 65 tokens), no keys.
+  const std::vector<std::vector<int64_t>> cases = {
+      {2, 13, 24, 2, 5, 7}, {3, 6, 12, 1, 6, 4}, {2, 4, 18, 3, 1, 3}, {4, 195, 192, 4, 65, 456}, {2, 12, 24, 2, 4, 0}};
+  for (const auto& c : cases) {
+    const int64_t B = c[0], N = c[1], W = c[2] / 3, heads = c[3], frame = c[4], R = c[5];
+    for (auto backend : {GemmBackend::kBlas, GemmBackend::kDnnl}) {
+      if (backend == GemmBackend::kDnnl && !have_dnnl()) continue;
+      set_gemm_backend(backend);
+      auto qkv = torch::randn({B, N, 3 * W}).requires_grad_();
+      auto rel = R > 0 ? (0.5 * torch::randn({R, W / heads})).requires_grad_() : torch::Tensor();
+      auto index = R > 0 ? torch::randint(R, {N, N}, torch::kInt64) : torch::Tensor();
+      auto g = torch::randn({B, N, W});
+      const double scale = 1 / std::sqrt(double(W / heads));
+      std::vector<torch::Tensor> inputs = {qkv};
+      if (R > 0) inputs.push_back(rel);
+      auto fast = frame_attention(qkv, heads, scale, frame, rel, index);
+      auto gf = torch::autograd::grad({fast}, inputs, {g});
+      auto slow = reference_frame_attention(qkv, heads, scale, frame, rel, index);
+      auto gs = torch::autograd::grad({slow}, inputs, {g});
+      const auto what = shape_str(c);
+      EXPECT_TRUE(torch::allclose(fast, slow, 1e-4, 1e-5)) << what;
+      for (size_t k = 0; k < gf.size(); ++k) EXPECT_TRUE(torch::allclose(gf[k], gs[k], 1e-3, 1e-4)) << what << " input " << k;
+      // Block-causal: the first frame's outputs do not depend on the later frames.
+      if (N > frame) {
+        auto later = qkv.detach().clone();
+        later.narrow(1, frame, N - frame).normal_();
+        EXPECT_TRUE(torch::allclose(frame_attention(later, heads, scale, frame, rel, index).narrow(1, 0, frame),
+                                    fast.narrow(1, 0, frame), 1e-5, 1e-6))
+            << what;
+      }
+    }
+  }
+  set_gemm_backend(GemmBackend::kAuto);
+  auto qkv = torch::randn({2, 6, 12});
+  auto rel = torch::randn({5, 2});
+  EXPECT_NE(error_of([&] { frame_attention(qkv, 2, 1.0, 3, rel, torch::full({6, 6}, 5, torch::kInt64)); })
+                .find("the relative index must lie in [0, 5)"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { frame_attention(qkv, 2, 1.0, 3, torch::randn({5, 3}), torch::zeros({6, 6}, torch::kInt64)); })
+                .find("relative keys must be (R, 2), got (5, 3)"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { frame_attention(qkv, 2, 1.0, 3, rel, torch::zeros({6, 5}, torch::kInt64)); })
+                .find("the relative index must be int64 (6, 6), got (6, 5)"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { frame_attention(qkv, 2, 1.0, 0); }).find("the frame size must be at least 1 token, got 0"),
+            std::string::npos);
+}
+
 // gcq::Linear under bf16 autocast (train.precision bf16): its products are exactly those of the
 // bfloat16-rounded inputs and weights summed in float32, so against the same product in float64
 // on the rounded operands they agree to float32 round-off, forward and backward; against the

@@ -7,6 +7,7 @@
 #include "gcq/core/common.h"
 #include "gcq/data/dataset.h"
 #include "gcq/models/world_model.h"
+#include "gcq/nets/attention.h"
 
 namespace gcq {
 
@@ -31,9 +32,10 @@ torch::Tensor tiled(torch::nn::Embedding& embed, const torch::Tensor& actions, i
   return e.view({e.size(0), e.size(1), 1, 1}).expand({e.size(0), e.size(1), h, w});
 }
 
-// One pre-norm Transformer block with an additive attention mask and, given relative
-// positions (`relatives` > 0), a learned key for each relative position (Shaw et al. 2018):
-// the score of query i on key j is q_i . (k_j + r[index(i, j)]), the r shared by the heads.
+// One pre-norm Transformer block, block-causal over frames and, given relative positions
+// (`relatives` > 0), with a learned key for each relative position (Shaw et al. 2018): the
+// score of query i on key j is q_i . (k_j + r[index(i, j)]), the r shared by the heads
+// (gcq::frame_attention).
 struct MaskedBlockImpl : torch::nn::Module {
   MaskedBlockImpl(int64_t width, int64_t heads, int64_t relatives) : heads(heads) {
     n1 = register_module("norm1", torch::nn::LayerNorm(torch::nn::LayerNormOptions({width})));
@@ -44,15 +46,9 @@ struct MaskedBlockImpl : torch::nn::Module {
     fc2 = register_module("fc2", Linear(2 * width, width));
     if (relatives > 0) rel = register_parameter("relative", 0.02 * torch::randn({relatives, width / heads}));
   }
-  // x (B, N, W); mask (N, N) additive; index (N, N) into the relative keys, or undefined.
-  torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& mask, const torch::Tensor& index) {
-    const int64_t B = x.size(0), N = x.size(1), W = x.size(2), dh = W / heads;
-    auto h = qkv->forward(n1->forward(x)).view({B, N, 3, heads, dh}).permute({2, 0, 3, 1, 4});  // (3, B, h, N, dh)
-    auto scores = torch::matmul(h[0], h[1].transpose(-1, -2));                                  // (B, h, N, N)
-    if (index.defined())
-      scores = scores + torch::matmul(h[0], rel.t()).gather(-1, index.view({1, 1, N, N}).expand({B, heads, N, N}));
-    auto att = torch::softmax(scores / std::sqrt(double(dh)) + mask, -1);
-    auto y = torch::matmul(att, h[2]).permute({0, 2, 1, 3}).reshape({B, N, W});
+  // x (B, N, W) of frames of `frame` tokens, block-causal; index (N, N) into the relative keys, or undefined.
+  torch::Tensor forward(const torch::Tensor& x, int64_t frame, const torch::Tensor& index) {
+    const auto y = frame_attention(qkv->forward(n1->forward(x)), heads, 1 / std::sqrt(double(x.size(2) / heads)), frame, rel, index);
     auto z = x + proj->forward(y);
     return z + fc2->forward(torch::gelu(fc1->forward(n2->forward(z))));
   }
@@ -178,11 +174,8 @@ torch::Tensor CodeTransformerImpl::forward(const torch::Tensor& codes, const tor
   tokens = tokens + slot_.view({1, 1, S, width_}) + frame_.narrow(0, 0, t).view({1, t, 1, width_});
   auto x = tokens.view({B, t * S, width_});
   // Block-causal: a token sees every token of its own frame and of the frames before.
-  const auto frame_of = torch::arange(t * S, torch::kInt64).div(S, "floor");
-  const auto mask = torch::where(frame_of.unsqueeze(0) <= frame_of.unsqueeze(1), torch::zeros({}), torch::full({}, -1e9))
-                        .to(x.device());
-  const auto index = relative_ ? index_.narrow(0, 0, t * S).narrow(1, 0, t * S).to(x.device()) : torch::Tensor();
-  for (const auto& block : *blocks_) x = block->as<MaskedBlockImpl>()->forward(x, mask, index);
+  const auto index = relative_ ? index_.narrow(0, 0, t * S).narrow(1, 0, t * S).contiguous().to(x.device()) : torch::Tensor();
+  for (const auto& block : *blocks_) x = block->as<MaskedBlockImpl>()->forward(x, S, index);
   x = norm_->forward(x).view({B, t, S, width_}).narrow(2, 0, M_);  // the code positions
   return head_->forward(x);                                          // (B, t, M, K)
 }

@@ -98,9 +98,132 @@ class FusedAttention : public torch::autograd::Function<FusedAttention> {
   }
 };
 
+// Block-causal attention over frames of F tokens with relative keys (frame_attention below).
+// Problem b = n heads + h; query frame f's rows see the keys of frames 0..f, so each product
+// runs on that block alone (rows f F .. (f + 1) F, columns 0 .. (f + 1) F): about
+// (t + 1) / 2t of the full square. With relative keys qr = scale q r^T (N x R) is added to
+// the scores through the index, and the gradient goes back the same way: dqr[i, index(i, j)]
+// += dS[i, j], dq += scale dqr r, dr += scale dqr^T q (one (R, dh) slab a problem, summed
+// after the loop in a fixed order, so that the result does not depend on the threads).
+class FusedFrameAttention : public torch::autograd::Function<FusedFrameAttention> {
+ public:
+  static torch::Tensor forward(torch::autograd::AutogradContext* ctx, const torch::Tensor& qkv_in, const torch::Tensor& rel_in,
+                               const torch::Tensor& index_in, int64_t heads, double scale, int64_t frame) {
+    const auto qkv = qkv_in.contiguous();
+    const bool relative = rel_in.numel() > 0;  // without relative keys, an empty (0, dh) tensor
+    const auto rel = relative ? rel_in.contiguous() : torch::Tensor();
+    const auto index = relative ? index_in.contiguous() : torch::Tensor();
+    const int64_t B = qkv.size(0), N = qkv.size(1), W = qkv.size(2) / 3, R = relative ? rel.size(0) : 0;
+    const Packed L{N, heads, W / heads, W};
+    auto p = torch::empty({B * heads, N, N}, qkv.options());
+    auto o = torch::empty({B, N, W}, qkv.options());
+    const float* x = qkv.data_ptr<float>();
+    const float* r = relative ? rel.data_ptr<float>() : nullptr;
+    const int64_t* ix = relative ? index.data_ptr<int64_t>() : nullptr;
+    float *pp = p.data_ptr<float>(), *op = o.data_ptr<float>();
+    const auto s = static_cast<float>(scale);
+    at::parallel_for(0, B * heads, 1, [&](int64_t b0, int64_t b1) {
+      std::vector<float> qr(static_cast<size_t>(N * R));
+      for (int64_t b = b0; b < b1; ++b) {
+        const float* q = x + L.in(b);
+        float* pb = pp + b * N * N;
+        if (relative) sgemm(false, true, N, R, L.dh, s, q, 3 * W, r, L.dh, 0.0f, qr.data(), R);
+        for (int64_t r0 = 0; r0 < N; r0 += frame) {
+          const int64_t rows = std::min(frame, N - r0), cols = r0 + rows;
+          sgemm(false, true, rows, cols, L.dh, s, q + r0 * 3 * W, 3 * W, q + W, 3 * W, 0.0f, pb + r0 * N, N);
+          for (int64_t i = r0; i < r0 + rows; ++i) {
+            float* row = pb + i * N;
+            if (relative) {
+              const float* qi = qr.data() + i * R;
+              const int64_t* ii = ix + i * N;
+              for (int64_t j = 0; j < cols; ++j) row[j] += qi[ii[j]];
+            }
+            softmax_rows(row, 1, cols);
+          }
+          sgemm(false, false, rows, L.dh, cols, 1.0f, pb + r0 * N, N, q + 2 * W, 3 * W, 0.0f, op + L.out(b) + r0 * W, W);
+        }
+      }
+    });
+    ctx->save_for_backward({qkv, p, relative ? rel : torch::Tensor(), relative ? index : torch::Tensor()});
+    ctx->saved_data["heads"] = heads;
+    ctx->saved_data["scale"] = scale;
+    ctx->saved_data["frame"] = frame;
+    return o;
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    const auto saved = ctx->get_saved_variables();
+    const auto &qkv = saved[0], &p = saved[1], &rel = saved[2], &index = saved[3];
+    const bool relative = rel.defined();
+    const int64_t heads = ctx->saved_data["heads"].toInt(), frame = ctx->saved_data["frame"].toInt();
+    const auto s = static_cast<float>(ctx->saved_data["scale"].toDouble());
+    const auto go = grads[0].contiguous();
+    const int64_t B = qkv.size(0), N = qkv.size(1), W = qkv.size(2) / 3, R = relative ? rel.size(0) : 0;
+    const Packed L{N, heads, W / heads, W};
+    auto dqkv = torch::zeros_like(qkv);  // dk and dv gather over the query frames
+    auto drel = relative ? torch::empty({B * heads, R, L.dh}, qkv.options()) : torch::Tensor();
+    const float *x = qkv.data_ptr<float>(), *pp = p.data_ptr<float>(), *gp = go.data_ptr<float>();
+    const float* r = relative ? rel.data_ptr<float>() : nullptr;
+    const int64_t* ix = relative ? index.data_ptr<int64_t>() : nullptr;
+    float* dx = dqkv.data_ptr<float>();
+    float* dr = relative ? drel.data_ptr<float>() : nullptr;
+    at::parallel_for(0, B * heads, 1, [&](int64_t b0, int64_t b1) {
+      std::vector<float> scratch(static_cast<size_t>(N * N)), dqr(static_cast<size_t>(N * R));  // dP then dS; dqr
+      float* sb = scratch.data();
+      for (int64_t b = b0; b < b1; ++b) {
+        const float *q = x + L.in(b), *pb = pp + b * N * N, *gb = gp + L.out(b);
+        float* dq = dx + L.in(b);
+        std::fill(dqr.begin(), dqr.end(), 0.0f);
+        for (int64_t r0 = 0; r0 < N; r0 += frame) {
+          const int64_t rows = std::min(frame, N - r0), cols = r0 + rows;
+          const float* pr0 = pb + r0 * N;
+          float* sr0 = sb + r0 * N;
+          sgemm(true, false, cols, L.dh, rows, 1.0f, pr0, N, gb + r0 * W, W, 1.0f, dq + 2 * W, 3 * W);  // dV += P^T dO
+          sgemm(false, true, rows, cols, L.dh, 1.0f, gb + r0 * W, W, q + 2 * W, 3 * W, 0.0f, sr0, N);    // dP = dO V^T
+          for (int64_t i = r0; i < r0 + rows; ++i) {  // dS = P (dP - rowsum(dP P))
+            const float* pr = pb + i * N;
+            float* sr = sb + i * N;
+            float dot = 0;
+            for (int64_t j = 0; j < cols; ++j) dot += sr[j] * pr[j];
+            for (int64_t j = 0; j < cols; ++j) sr[j] = pr[j] * (sr[j] - dot);
+            if (relative) {
+              float* di = dqr.data() + i * R;
+              const int64_t* ii = ix + i * N;
+              for (int64_t j = 0; j < cols; ++j) di[ii[j]] += sr[j];
+            }
+          }
+          sgemm(false, false, rows, L.dh, cols, s, sr0, N, q + W, 3 * W, 0.0f, dq + r0 * 3 * W, 3 * W);  // dq = scale dS k
+          sgemm(true, false, cols, L.dh, rows, s, sr0, N, q + r0 * 3 * W, 3 * W, 1.0f, dq + W, 3 * W);  // dk += scale dS^T q
+        }
+        if (relative) {
+          sgemm(false, false, N, L.dh, R, s, dqr.data(), R, r, L.dh, 1.0f, dq, 3 * W);               // dq += scale dqr r
+          sgemm(true, false, R, L.dh, N, s, dqr.data(), R, q, 3 * W, 0.0f, dr + b * R * L.dh, L.dh);  // dr_b = scale dqr^T q
+        }
+      }
+    });
+    return {dqkv, relative ? drel.sum(0) : torch::Tensor(), torch::Tensor(), torch::Tensor(), torch::Tensor(), torch::Tensor()};
+  }
+};
+
 void check_packed(const torch::Tensor& qkv, int64_t heads) {
   GCQ_CHECK(qkv.dim() == 3 && heads > 0 && qkv.size(2) % (3 * heads) == 0, "gcq::fused_attention",
             "qkv must be (N, T, 3 W) with W a multiple of heads = " << heads << ", got " << shape_str(qkv.sizes()));
+}
+
+void check_frames(const torch::Tensor& qkv, int64_t heads, int64_t frame, const torch::Tensor& rel, const torch::Tensor& index) {
+  const char* op = "gcq::frame_attention";
+  check_packed(qkv, heads);
+  GCQ_CHECK(frame >= 1, op, "the frame size must be at least 1 token, got " << frame);
+  if (!rel.defined()) return;
+  const int64_t N = qkv.size(1), dh = qkv.size(2) / 3 / heads;
+  GCQ_CHECK(rel.dim() == 2 && rel.size(1) == dh, op, "relative keys must be (R, " << dh << "), got " << shape_str(rel.sizes()));
+  GCQ_CHECK(index.defined() && index.scalar_type() == torch::kInt64 && index.dim() == 2 && index.size(0) == N &&
+                index.size(1) == N,
+            op, "the relative index must be int64 (" << N << ", " << N << "), got "
+                                                    << (index.defined() ? shape_str(index.sizes()) : std::string("none")));
+  GCQ_CHECK(index.numel() == 0 || (index.min().item<int64_t>() >= 0 && index.max().item<int64_t>() < rel.size(0)), op,
+            "the relative index must lie in [0, " << rel.size(0) << ")");
 }
 
 }  // namespace
@@ -120,6 +243,30 @@ torch::Tensor fused_attention(const torch::Tensor& qkv, int64_t heads, double sc
   if (!qkv.device().is_cpu() || qkv.scalar_type() != torch::kFloat32 || bf16_products())
     return reference_attention(qkv, heads, scale);
   return FusedAttention::apply(qkv, heads, scale);
+}
+
+torch::Tensor reference_frame_attention(const torch::Tensor& qkv, int64_t heads, double scale, int64_t frame,
+                                        const torch::Tensor& rel, const torch::Tensor& index) {
+  check_frames(qkv, heads, frame, rel, index);
+  const int64_t B = qkv.size(0), N = qkv.size(1), W = qkv.size(2) / 3, dh = W / heads;
+  const auto h = qkv.view({B, N, 3, heads, dh}).permute({2, 0, 3, 1, 4});  // (3, B, heads, N, dh)
+  auto scores = torch::matmul(h[0], h[1].transpose(-1, -2));               // (B, heads, N, N)
+  if (rel.defined()) scores = scores + torch::matmul(h[0], rel.t()).gather(-1, index.view({1, 1, N, N}).expand({B, heads, N, N}));
+  const auto frame_of = torch::arange(N, torch::kInt64).div(frame, "floor");
+  const auto mask = torch::where(frame_of.unsqueeze(0) <= frame_of.unsqueeze(1), torch::zeros({}), torch::full({}, -1e9));
+  const auto att = torch::softmax(scores * scale + mask.to(qkv.device()), -1);
+  return torch::matmul(att, h[2]).permute({0, 2, 1, 3}).reshape({B, N, W});
+}
+
+torch::Tensor frame_attention(const torch::Tensor& qkv, int64_t heads, double scale, int64_t frame, const torch::Tensor& rel,
+                              const torch::Tensor& index) {
+  check_frames(qkv, heads, frame, rel, index);
+  if (!qkv.device().is_cpu() || qkv.scalar_type() != torch::kFloat32 || bf16_products())
+    return reference_frame_attention(qkv, heads, scale, frame, rel, index);
+  // The autograd function takes no undefined tensors: no keys are an empty (0, dh) tensor.
+  const bool relative = rel.defined();
+  return FusedFrameAttention::apply(qkv, relative ? rel : torch::empty({0, qkv.size(2) / 3 / heads}, qkv.options()),
+                                    relative ? index : torch::empty({0}, torch::kInt64), heads, scale, frame);
 }
 
 }  // namespace gcq

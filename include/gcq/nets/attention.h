@@ -21,4 +21,17 @@ torch::Tensor fused_attention(const torch::Tensor& qkv, int64_t heads, double sc
 // The obvious form (chunk, per-head views, matmul, softmax, matmul), for tests and other devices.
 torch::Tensor reference_attention(const torch::Tensor& qkv, int64_t heads, double scale);
 
+// Block-causal attention over frames of `frame` tokens (a token sees its own frame and every
+// earlier one), for the VQ+Transformer baseline: qkv (B, N, 3 W) as above -> (B, N, W), with
+// optional relative keys (Shaw et al. 2018): score(i, j) = scale q_i . (k_j + rel[index(i, j)]),
+// rel (R, dh) shared by the heads, index (N, N) int64 in [0, R). Differentiable in qkv and rel.
+// On CPU float32 one autograd op (the products on the visible blocks only, about (t + 1) / 2t
+// of the square for t frames, and no (B, heads, N, N) temporaries beyond the probabilities);
+// elsewhere, and under bf16 autocast, the reference form.
+torch::Tensor frame_attention(const torch::Tensor& qkv, int64_t heads, double scale, int64_t frame,
+                              const torch::Tensor& rel = {}, const torch::Tensor& index = {});
+// The obvious form: full scores, the relative keys gathered, an additive -1e9 mask, softmax.
+torch::Tensor reference_frame_attention(const torch::Tensor& qkv, int64_t heads, double scale, int64_t frame,
+                                        const torch::Tensor& rel = {}, const torch::Tensor& index = {});
+
 }  // namespace gcq
