@@ -79,5 +79,23 @@ TEST(MapMetrics, ShuffledReadingsAreNearChanceAndABrokenModuleShows) {
             std::string::npos);
 }
 
+TEST(MapMetrics, AOneDimensionalFactorIsExactOnItsAxisWhateverTheFreeOne) {
+  // A heading turns theta only; readings that also wander on phi are not exact moves but are
+  // exact on the moved axis; readings off on theta are neither.
+  Codebook cb{CodebookConfig{}};
+  const auto map = action_map_from_json({{"groups", 1}, {"table", {{"stay"}, {"+theta"}, {"-theta"}}}}, 1);
+  const auto actions = torch::tensor({{1, 1, 2, 1, 0, 1, 1}}, torch::kInt64);
+  const auto shifts = map.cumulative_shifts(actions, cb.side());  // (1, 8, 1, 2)
+  const auto theta = shifts.select(3, 0).remainder(cb.side());
+  const auto phi = torch::arange(8, torch::kInt64).view({1, 8, 1});  // a new phi every frame
+  const auto wander = theta * cb.side() + phi;
+  const auto r = map_equivariance(cb, wander, torch::Tensor(), shifts, {0});
+  EXPECT_EQ(r.moves_exact(), 0.0);
+  EXPECT_EQ(r.to_json()["moved_axes_exact"], 1.0);
+  EXPECT_EQ(r.to_json()["per_module"][0]["moved_axes_exact"], 1.0);
+  const auto off = (theta + phi) * cb.side() + 3;  // theta off by one more every frame
+  EXPECT_EQ(map_equivariance(cb, off, torch::Tensor(), shifts, {0}).to_json()["moved_axes_exact"], 0.0);
+}
+
 }  // namespace
 }  // namespace gcq

@@ -264,6 +264,9 @@ struct CodeFigures {
     eq["clip_agreement_prediction"] = eb["clip_agreement"];  // frames L .. L+H-1 (and the last context frame)
     eq["moves_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.move_exact) + MapEquivariance::total(beyond.move_exact),
                                                MapEquivariance::total(in_context.moves) + MapEquivariance::total(beyond.moves));
+    eq["moved_axes_exact"] =
+        MapEquivariance::ratio(MapEquivariance::total(in_context.axis_exact) + MapEquivariance::total(beyond.axis_exact),
+                               MapEquivariance::total(in_context.moves) + MapEquivariance::total(beyond.moves));
     eq["stays_exact"] = MapEquivariance::ratio(MapEquivariance::total(in_context.stay_exact) + MapEquivariance::total(beyond.stay_exact),
                                                MapEquivariance::total(in_context.stays) + MapEquivariance::total(beyond.stays));
     eq["modules"] = model->quantizer().action_map().moving_modules();
@@ -436,14 +439,16 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
     }
   }
   const bool map = metrics[kHeldoutSet].contains("map");  // the GCQ codes' figures
-  Table map_table = {{"set", "moves exact", "stays exact", "single frame = clip code (context)",
-                      "single frame = predicted code (beyond context)", "per module: moves exact"}};
+  Table map_table = {{"set", "moves exact", "moved axes exact", "stays exact", "single frame = clip code (context)",
+                      "single frame = predicted code (beyond context)", "per module: moves exact (moved axes)"}};
   for (const char* name : {kHeldoutSet, kUnseenSet}) {
     if (!map) break;
     const auto& q = metrics[name]["map"];
     std::string per;
-    for (const auto& pm : q["per_module"]) per += (per.empty() ? "" : ", ") + fmt(100 * pm["moves_exact"].get<double>(), 0) + "%";
-    map_table.push_back({name, pct(q["moves_exact"]), pct(q["stays_exact"]), pct(q["clip_agreement_context"]),
+    for (const auto& pm : q["per_module"])
+      per += (per.empty() ? "" : ", ") + fmt(100 * pm["moves_exact"].get<double>(), 0) + "% (" +
+             fmt(100 * pm.value("moved_axes_exact", 0.0), 0) + "%)";
+    map_table.push_back({name, pct(q["moves_exact"]), pct(q.value("moved_axes_exact", 0.0)), pct(q["stays_exact"]), pct(q["clip_agreement_context"]),
                          pct(q["clip_agreement_prediction"]), per});
   }
   report.heading("Reconstruction and prediction");

@@ -18,7 +18,7 @@ void MapEquivariance::add(const MapEquivariance& o) {
     GCQ_CHECK(a.size() == b.size(), "gcq::MapEquivariance::add", "module counts differ: " << a.size() << " and " << b.size());
     for (size_t i = 0; i < b.size(); ++i) a[i] += b[i];
   };
-  sum(move_exact, o.move_exact), sum(moves, o.moves), sum(stay_exact, o.stay_exact), sum(stays, o.stays);
+  sum(move_exact, o.move_exact), sum(axis_exact, o.axis_exact), sum(moves, o.moves), sum(stay_exact, o.stay_exact), sum(stays, o.stays);
   sum(clip_agree, o.clip_agree), sum(frames, o.frames);
 }
 
@@ -26,9 +26,11 @@ Json MapEquivariance::to_json() const {
   Json per = Json::array();
   for (size_t m = 0; m < moves.size(); ++m)
     per.push_back({{"moves_exact", ratio(move_exact[m], moves[m])},
+                   {"moved_axes_exact", ratio(axis_exact[m], moves[m])},
                    {"stays_exact", ratio(stay_exact[m], stays[m])},
                    {"clip_agreement", ratio(clip_agree[m], frames[m])}});
   return {{"moves_exact", moves_exact()},
+          {"moved_axes_exact", ratio(total(axis_exact), total(moves))},
           {"stays_exact", stays_exact()},
           {"steps_exact", ratio(total(move_exact) + total(stay_exact), total(moves) + total(stays))},
           {"clip_agreement", agree()},
@@ -54,7 +56,7 @@ MapEquivariance map_equivariance(const Codebook& cb, const torch::Tensor& frame_
   const auto sa = sh.accessor<int64_t, 4>();
   MapEquivariance r;
   const size_t n = modules.size();
-  r.move_exact.assign(n, 0), r.moves.assign(n, 0), r.stay_exact.assign(n, 0), r.stays.assign(n, 0);
+  r.move_exact.assign(n, 0), r.axis_exact.assign(n, 0), r.moves.assign(n, 0), r.stay_exact.assign(n, 0), r.stays.assign(n, 0);
   r.clip_agree.assign(n, 0), r.frames.assign(n, 0);
   for (size_t i = 0; i < n; ++i) {
     const int64_t m = modules[i];
@@ -70,6 +72,10 @@ MapEquivariance map_equivariance(const Codebook& cb, const torch::Tensor& frame_
         } else {
           ++r.moves[i];
           r.move_exact[i] += exact;
+          // Along the moved axes only: the other coordinate of k1 taken from the expected code.
+          const int64_t want = cb.shifted(k0, dt, dp), S = cb.side();
+          const bool moves_theta = cb.shifted(0, dt, 0) != 0, moves_phi = cb.shifted(0, 0, dp) != 0;
+          r.axis_exact[i] += (!moves_theta || want / S == k1 / S) && (!moves_phi || want % S == k1 % S);
         }
       }
       if (c.defined()) {

@@ -16,6 +16,9 @@ namespace gcq {
 // Counts per module (the modules passed in, in order).
 struct MapEquivariance {
   std::vector<int64_t> move_exact, moves;  // steps where the module moves: reading change == codebook shift
+  // ... and whose reading moved exactly along the axes the move changes, whatever it did on
+  // the other: a factor of one dimension (a heading) leaves one axis of its torus free.
+  std::vector<int64_t> axis_exact;
   std::vector<int64_t> stay_exact, stays;  // steps where it stays: reading unchanged
   std::vector<int64_t> clip_agree, frames;  // frames whose reading equals the clip's trajectory code
   static double ratio(int64_t a, int64_t b) { return b > 0 ? static_cast<double>(a) / static_cast<double>(b) : 0.0; }
