@@ -376,6 +376,51 @@ TEST(Photo, TrainWorldsTakesTheFirstPhotographs) {
       << e;
 }
 
+// data.first_photo puts one photograph first (by stem, file name or wallpaper folder name): with
+// data.train_worlds 1 it is the one trained on, and the unseen ones stay the last of the rest.
+TEST(Photo, FirstPhotoIsTheOneTrainedOn) {
+  namespace fs = std::filesystem;
+  const auto folder = gcq::test::photo_folder(5);
+  auto training = [&](const std::string& images, const std::string& first, int64_t held) {
+    Json cfg = schema().defaults();
+    schema().merge(cfg, {{"data", {{"name", "photo"}, {"images", images}, {"heldout_worlds", held}, {"train_worlds", 1},
+                                   {"first_photo", first}, {"episodes_per_world", 3}, {"steps", 4}, {"positions", 4},
+                                   {"view", 12}, {"world", 64}, {"image", 16}}}},
+                   "test");
+    const auto data = make_dataset(run_config(cfg));
+    return std::make_pair(data->training().frames, data->heldout(true, 4, 2, 0).frames);
+  };
+  // photo2 first: as a folder of photo2, photo3 and photo4 alone (photo3 and photo4 held out).
+  const auto dir = gcq::test::temp_dir("first_photo");
+  for (int i : {2, 3, 4}) fs::copy_file(folder + "/photo" + std::to_string(i) + ".png", dir + "/photo" + std::to_string(i) + ".png");
+  const auto [train, unseen] = training(folder, "photo2", 2);
+  const auto [want_train, want_unseen] = training(dir, "", 2);
+  EXPECT_TRUE(torch::equal(train, want_train));
+  EXPECT_TRUE(torch::equal(unseen, want_unseen));
+  EXPECT_TRUE(torch::equal(training(folder, "photo2.png", 2).first, want_train));
+  // auto with data.images given, and empty: name order (photo0 first).
+  EXPECT_TRUE(torch::equal(training(folder, "auto", 2).first, training(folder, "", 2).first));
+  EXPECT_FALSE(torch::equal(training(folder, "", 2).first, want_train));
+  // A wallpaper by its folder name.
+  const auto walls = gcq::test::temp_dir("first_photo_walls"), two = gcq::test::temp_dir("first_photo_two");
+  for (int i = 0; i < 4; ++i) {
+    const std::string name = std::string("Wall") + char('A' + i);
+    for (const auto& root : {walls, two}) {
+      if (root == two && i < 2) continue;
+      fs::create_directories(root + "/" + name + "/contents/images");
+      fs::copy_file(folder + "/photo" + std::to_string(i) + ".png", root + "/" + name + "/contents/images/64x64.png");
+    }
+  }
+  EXPECT_TRUE(torch::equal(training(walls, "WallC", 1).first, training(two, "", 1).first));
+  const auto e = error_of([&] { training(folder, "nowhere", 2); });
+  EXPECT_NE(e.find("data.first_photo: no photograph called 'nowhere' in " + folder), std::string::npos) << e;
+  Json maze = schema().defaults();
+  schema().merge(maze, {{"data", {{"first_photo", "photo2"}}}}, "test");
+  EXPECT_NE(error_of([&] { make_dataset(run_config(maze)); }).find("data.first_photo is read by data.name photo, not by maze"),
+            std::string::npos);
+  for (const auto& d : {dir, walls, two}) fs::remove_all(d);
+}
+
 namespace {
 
 // A small valid episode folder: 6 episodes of 5 frames in 3 worlds, two action groups.

@@ -202,6 +202,9 @@ void earlier_defaults(nlohmann::json& saved) {
   if (saved.is_object() && saved.contains("baseline") && saved["baseline"].is_object() &&
       !saved["baseline"].contains("positions"))
     saved["baseline"]["positions"] = "absolute";
+  // Photo runs saved before data.first_photo trained on the first photograph in name order.
+  if (saved.is_object() && saved.contains("data") && saved["data"].is_object() && !saved["data"].contains("first_photo"))
+    saved["data"]["first_photo"] = "";
 }
 
 nlohmann::json checkpoint_config(const std::string& path) {

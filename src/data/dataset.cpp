@@ -71,8 +71,8 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
 const Json kStaticDefaults = {{"train", {{"clip", 1}, {"batch", 128}, {"change_weight", 0.0}}},
                                {"data", {{"heldout_worlds", 2}}}};
 
-// The photo world's defaults, measured (docs/experiments.md §8): one training photograph (the
-// first in name order; the last data.heldout_worlds stay unseen), 16 px views of 24 world
+// The photo world's defaults, measured (docs/experiments.md §8): one training photograph
+// (data.first_photo auto: ColorfulCups among the wallpapers; the last data.heldout_worlds stay unseen), 16 px views of 24 world
 // pixels on a 4 x 4 lattice of a 64 px square, moving codes read out globally (a pose is no
 // place in the view) and tied to the clip's codes at 0.2; 1200 steps (about 10 minutes on two
 // cores). On 26 photographs, or with placed codes, the moving codes did not follow the moves.
@@ -167,6 +167,8 @@ std::unique_ptr<Dataset> make_dataset(const RunConfig& config) {
             "data.file is read by data.name shapes and mpi3d, not by " << d.name << " (got '" << d.file << "')");
   GCQ_CHECK(d.train_worlds == 0 || d.name == "photo", "gcq::make_dataset",
             "data.train_worlds is read by data.name photo, not by " << d.name);
+  GCQ_CHECK(d.first_photo.empty() || d.first_photo == "auto" || d.name == "photo", "gcq::make_dataset",
+            "data.first_photo is read by data.name photo, not by " << d.name << " (got '" << d.first_photo << "')");
   GCQ_CHECK(d.factors.empty() || d.name == "mpi3d", "gcq::make_dataset",
             "data.factors is read by data.name mpi3d, not by " << d.name);
   GCQ_CHECK(d.limit == 0 || images, "gcq::make_dataset",

@@ -165,6 +165,31 @@ std::vector<std::string> photo_files(const std::string& images) {
   return files;
 }
 
+// A photograph's name: its wallpaper's folder name (NAME/contents/images/WxH.ext), else its file name.
+std::string photo_name(const std::string& file) {
+  const std::filesystem::path p(file), images = p.parent_path(), contents = images.parent_path();
+  return images.filename() == "images" && contents.filename() == "contents" ? contents.parent_path().filename().string()
+                                                                            : p.filename().string();
+}
+
+// Moves the photograph called `name` (its file name, its stem or its wallpaper's folder name)
+// to the front of `files`; empty: leaves them in name order.
+void put_first(std::vector<std::string>& files, const std::string& name, const std::string& where) {
+  if (name.empty()) return;
+  const auto it = std::find_if(files.begin(), files.end(), [&](const std::string& f) {
+    const std::filesystem::path p(f);
+    return photo_name(f) == name || p.filename() == name || p.stem() == name;
+  });
+  if (it == files.end()) {
+    std::string some;
+    for (size_t i = 0; i < files.size() && i < 4; ++i) some += (i ? ", " : "") + photo_name(files[i]);
+    fail("gcq photo world", "data.first_photo: no photograph called '" + name + "' in " + where +
+                                " (a file name, its stem or a wallpaper's folder name; the first there: " + some +
+                                (files.size() > 4 ? ", ..." : "") + ")");
+  }
+  std::rotate(files.begin(), it, it + 1);
+}
+
 // ---------------------------------------------------------------------------- PhotoWorld
 
 PhotoWorld::PhotoWorld(torch::Tensor square, const PhotoGeometry& geometry, std::string name)
@@ -395,6 +420,10 @@ class PhotoData : public Dataset {
   const std::vector<PhotoWorld>& worlds() const {
     std::call_once(loaded_, [this] {
       auto files = photo_files(options_.images);
+      put_first(files, options_.first_photo.empty() || (options_.first_photo == "auto" && !options_.images.empty())
+                           ? std::string()
+                           : options_.first_photo == "auto" ? std::string(kDefaultFirstPhoto) : options_.first_photo,
+                options_.images.empty() ? kDefaultPhotos : options_.images);
       const int64_t F = static_cast<int64_t>(files.size()), held = options_.heldout_worlds;
       GCQ_CHECK(F > held, "gcq photo world",
                 "data.images gives " << F << " photograph(s); data.heldout_worlds = " << held

@@ -31,6 +31,7 @@ struct DataOptions {
   int64_t world = 128;
   int64_t heldout_worlds = 4;
   int64_t train_worlds = 0;
+  std::string first_photo = "auto";  // photo: the photograph put first (data/photo.h)
   int64_t episodes_per_world = 96;
   int64_t limit = 0;  // single images: the most images read of each split (0: all)
   // The factor-walk datasets' files (data/shapes.h, data/mpi3d.h).
@@ -82,6 +83,11 @@ struct DataOptions {
     v(train_worlds, "train_worlds",
       "photo: the photographs trained on, the first this many in name order (0: every one not held out)",
       int_in(0, 100000));
+    v(first_photo, "first_photo",
+      "photo: the photograph put first, so that data.train_worlds 1 trains on it: a file name, its stem or a "
+      "wallpaper's folder name; 'auto': ColorfulCups among the default photographs (measured, docs/experiments.md "
+      "§8), name order for data.images; empty: name order",
+      text("a photograph's name, 'auto' or empty"));
     v(episodes_per_world, "episodes_per_world",
       "photo, shapes, mpi3d: random-walk episodes per training world (photograph; shape and orientation; object)",
       int_in(1, 100000));

@@ -67,6 +67,10 @@ torch::Tensor photo_square(const torch::Tensor& image, int64_t side, const std::
 std::vector<std::string> photo_files(const std::string& images);
 // Where Debian's plasma-workspace-wallpapers puts them.
 inline constexpr const char* kDefaultPhotos = "/usr/share/wallpapers";
+// The default photographs' first (data.first_photo auto): the one the photo world's defaults
+// train on. A photograph of coloured cups on a dark ground, whose views show which way they
+// face; the first in name order (an abstract of soft gradients) left the heading unread.
+inline constexpr const char* kDefaultFirstPhoto = "ColorfulCups";
 
 // One photograph as a world: its views by pose, its moves, and every pose's view (for
 // scoring and reading states).
