@@ -12,6 +12,7 @@
 
 #include "gcq/core/io.h"
 #include "gcq/data/episodes.h"
+#include "gcq/core/checkpoint.h"
 #include "gcq/data/photo.h"
 #include "gcq/data/shapes.h"
 #include "gcq/models/world_model.h"
@@ -419,6 +420,11 @@ TEST(Photo, FirstPhotoIsTheOneTrainedOn) {
   EXPECT_NE(error_of([&] { make_dataset(run_config(maze)); }).find("data.first_photo is read by data.name photo, not by maze"),
             std::string::npos);
   for (const auto& d : {dir, walls, two}) fs::remove_all(d);
+  // Runs saved before the option trained on the first photograph in name order, and load so.
+  Json old = {{"data", {{"name", "photo"}}}}, now = {{"data", {{"name", "photo"}, {"first_photo", "auto"}}}};
+  earlier_defaults(old), earlier_defaults(now);
+  EXPECT_EQ(old["data"]["first_photo"], "");
+  EXPECT_EQ(now["data"]["first_photo"], "auto");
 }
 
 namespace {
