@@ -425,6 +425,9 @@ TEST(Photo, FirstPhotoIsTheOneTrainedOn) {
   earlier_defaults(old), earlier_defaults(now);
   EXPECT_EQ(old["data"]["first_photo"], "");
   EXPECT_EQ(now["data"]["first_photo"], "auto");
+  Json maze_run = {{"data", {{"name", "maze"}}}};
+  earlier_defaults(maze_run);
+  EXPECT_FALSE(maze_run["data"].contains("first_photo"));
 }
 
 namespace {

@@ -203,7 +203,9 @@ void earlier_defaults(nlohmann::json& saved) {
       !saved["baseline"].contains("positions"))
     saved["baseline"]["positions"] = "absolute";
   // Photo runs saved before data.first_photo trained on the first photograph in name order.
-  if (saved.is_object() && saved.contains("data") && saved["data"].is_object() && !saved["data"].contains("first_photo"))
+  // (Only photo runs: any other run reads the option as its default, which it ignores.)
+  if (saved.is_object() && saved.contains("data") && saved["data"].is_object() && saved["data"].value("name", "") == "photo" &&
+      !saved["data"].contains("first_photo"))
     saved["data"]["first_photo"] = "";
 }
 
