@@ -190,6 +190,13 @@ void put_first(std::vector<std::string>& files, const std::string& name, const s
   std::rotate(files.begin(), it, it + 1);
 }
 
+// The photograph data.first_photo names ("auto": ColorfulCups among the default photographs,
+// name order for data.images), or empty for name order.
+std::string first_photo(const DataOptions& o) {
+  if (o.first_photo != "auto") return o.first_photo;
+  return o.images.empty() ? kDefaultFirstPhoto : "";
+}
+
 // ---------------------------------------------------------------------------- PhotoWorld
 
 PhotoWorld::PhotoWorld(torch::Tensor square, const PhotoGeometry& geometry, std::string name)
@@ -420,10 +427,7 @@ class PhotoData : public Dataset {
   const std::vector<PhotoWorld>& worlds() const {
     std::call_once(loaded_, [this] {
       auto files = photo_files(options_.images);
-      put_first(files, options_.first_photo.empty() || (options_.first_photo == "auto" && !options_.images.empty())
-                           ? std::string()
-                           : options_.first_photo == "auto" ? std::string(kDefaultFirstPhoto) : options_.first_photo,
-                options_.images.empty() ? kDefaultPhotos : options_.images);
+      put_first(files, first_photo(options_), options_.images.empty() ? kDefaultPhotos : options_.images);
       const int64_t F = static_cast<int64_t>(files.size()), held = options_.heldout_worlds;
       GCQ_CHECK(F > held, "gcq photo world",
                 "data.images gives " << F << " photograph(s); data.heldout_worlds = " << held

@@ -97,21 +97,17 @@ void compare_world_models(const ExperimentOptions& opt, const Experiment&, const
     schema().merge(tcfg, {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer_steps", S}, {"tokenizer", ""}}}}, "tokenizer");
     train_variant(tcfg, tok);
   }
-  std::vector<Entrant> entrants = {
-      {"gcq", "GCQ", {{"model", {{"kind", "gcq"}}}}, "", false},
-      {"vq-unet", "VQ+UNet",
-       {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "effective"}}}, {"train", {{"steps", D}}}},
-       tok, false},
-      {"vq-transformer", "VQ+Transformer",
-       {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "effective"}}}, {"train", {{"steps", D}}}},
-       tok, false}};
+  // A dynamics model on the shared tokenizer, trained on the effective or intended actions.
+  auto dynamics = [&](const std::string& kind, const std::string& actions) {
+    return Json{{"model", {{"kind", kind}}}, {"baseline", {{"tokenizer", tok}, {"actions", actions}}}, {"train", {{"steps", D}}}};
+  };
+  std::vector<Entrant> entrants = {{"gcq", "GCQ", {{"model", {{"kind", "gcq"}}}}, "", false},
+                                   {"vq-unet", "VQ+UNet", dynamics("vq-unet", "effective"), tok, false},
+                                   {"vq-transformer", "VQ+Transformer", dynamics("vq-transformer", "effective"), tok, false}};
   if (has_intended) {
-    entrants.push_back({"vq-unet-intended", "VQ+UNet (trained on intended actions)",
-                        {{"model", {{"kind", "vq-unet"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "intended"}}}, {"train", {{"steps", D}}}},
-                        tok, true});
+    entrants.push_back({"vq-unet-intended", "VQ+UNet (trained on intended actions)", dynamics("vq-unet", "intended"), tok, true});
     entrants.push_back({"vq-transformer-intended", "VQ+Transformer (trained on intended actions)",
-                        {{"model", {{"kind", "vq-transformer"}}}, {"baseline", {{"tokenizer", tok}, {"actions", "intended"}}}, {"train", {{"steps", D}}}},
-                        tok, true});
+                        dynamics("vq-transformer", "intended"), tok, true});
   }
   std::vector<int64_t> hs;
   for (int64_t h = 1; h <= H; h *= 2) hs.push_back(h);

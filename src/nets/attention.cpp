@@ -28,6 +28,13 @@ void softmax_rows(float* p, int64_t rows, int64_t cols) {
   }
 }
 
+// One row of the softmax's backward, in place: dP becomes dS = P (dP - rowsum(dP P)).
+void softmax_grad_row(const float* p, float* d, int64_t cols) {
+  float dot = 0;
+  for (int64_t j = 0; j < cols; ++j) dot += d[j] * p[j];
+  for (int64_t j = 0; j < cols; ++j) d[j] = p[j] * (d[j] - dot);
+}
+
 // Where problem b = n heads + h lives: its q block in the packed input (k and v follow at
 // +W and +2W, rows 3W apart), and its block of the (N, T, W) output (rows W apart).
 struct Packed {
@@ -83,13 +90,7 @@ class FusedAttention : public torch::autograd::Function<FusedAttention> {
         float* dq = dx + L.in(b);
         sgemm(true, false, T, L.dh, T, 1.0f, pb, T, gb, W, 0.0f, dq + 2 * W, 3 * W);  // dV = P^T dO
         sgemm(false, true, T, T, L.dh, 1.0f, gb, W, q + 2 * W, 3 * W, 0.0f, sb, T);    // dP = dO V^T
-        for (int64_t r = 0; r < T; ++r) {                                                // dS = P (dP - rowsum(dP P))
-          const float* pr = pb + r * T;
-          float* sr = sb + r * T;
-          float dot = 0;
-          for (int64_t j = 0; j < T; ++j) dot += sr[j] * pr[j];
-          for (int64_t j = 0; j < T; ++j) sr[j] = pr[j] * (sr[j] - dot);
-        }
+        for (int64_t r = 0; r < T; ++r) softmax_grad_row(pb + r * T, sb + r * T, T);  // dS = P (dP - rowsum(dP P))
         sgemm(false, false, T, L.dh, T, s, sb, T, q + W, 3 * W, 0.0f, dq, 3 * W);     // dq = scale dS k
         sgemm(true, false, T, L.dh, T, s, sb, T, q, 3 * W, 0.0f, dq + W, 3 * W);      // dk = scale dS^T q
       }
@@ -181,12 +182,9 @@ class FusedFrameAttention : public torch::autograd::Function<FusedFrameAttention
           float* sr0 = sb + r0 * N;
           sgemm(true, false, cols, L.dh, rows, 1.0f, pr0, N, gb + r0 * W, W, 1.0f, dq + 2 * W, 3 * W);  // dV += P^T dO
           sgemm(false, true, rows, cols, L.dh, 1.0f, gb + r0 * W, W, q + 2 * W, 3 * W, 0.0f, sr0, N);    // dP = dO V^T
-          for (int64_t i = r0; i < r0 + rows; ++i) {  // dS = P (dP - rowsum(dP P))
-            const float* pr = pb + i * N;
+          for (int64_t i = r0; i < r0 + rows; ++i) {
             float* sr = sb + i * N;
-            float dot = 0;
-            for (int64_t j = 0; j < cols; ++j) dot += sr[j] * pr[j];
-            for (int64_t j = 0; j < cols; ++j) sr[j] = pr[j] * (sr[j] - dot);
+            softmax_grad_row(pb + i * N, sr, cols);  // dS = P (dP - rowsum(dP P))
             if (relative) {
               float* di = dqr.data() + i * R;
               const int64_t* ii = ix + i * N;
