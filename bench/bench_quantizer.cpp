@@ -100,6 +100,8 @@ Result run_case(const std::string& method, const Shape& sh, int reps, int thread
   // "rolled-dense-separate": the matching and the straight-through op one after the other, as
   // forward_shifts ran them before the fused path (match_straight_through).
   const bool separate = method == "rolled-dense-separate";
+  // "rolled-dense-portable": the fused path on its portable loops (no AVX-512).
+  set_fused_simd(method != "rolled-dense-portable");
   torch::manual_seed(0);
   Codebook cb(CodebookConfig{CannConfig{sh.n}, 1, "peak", 1.0});
   auto map = action_map_from_json({{"groups", sh.G}, {"layout", "blocks"}}, sh.M);
@@ -107,7 +109,7 @@ Result run_case(const std::string& method, const Shape& sh, int reps, int thread
   auto group_shifts = shifts.index_select(2, torch::arange(sh.G) * (sh.M / sh.G));  // (B, T, G, 2)
   auto s = latents.requires_grad_(true);
   auto g = torch::randn_like(s);
-  GcqQuantizer quantizer(cb, map, QuantizerOptions{expanded_method || separate ? "auto" : method});
+  GcqQuantizer quantizer(cb, map, QuantizerOptions{expanded_method || separate || method == "rolled-dense-portable" ? "auto" : method});
   const int64_t io_bytes = 2 * s.numel() * 4;  // outputs: quantized and the latents' gradient
 
   torch::Tensor indices;
@@ -240,7 +242,7 @@ int main(int argc, char** argv) {
   bool quick = false, only_small = false, only_large = false;
   int threads = 2, reps = 7;
   Shape custom{0, 0, 0, 0, 0};
-  std::vector<std::string> methods = {"expanded", "expanded-glibc", "dense", "separable", "fft", "rolled-dense", "rolled-dense-separate", "rolled-separable", "rolled-fft", "gather", "auto"};
+  std::vector<std::string> methods = {"expanded", "expanded-glibc", "dense", "separable", "fft", "rolled-dense", "rolled-dense-separate", "rolled-dense-portable", "rolled-separable", "rolled-fft", "gather", "auto"};
   const char* usage =
       "usage: bench_quantizer [--quick | --small | --large | --shape B,T,M,G,N] [--methods m1,m2,...] [--reps R] "
       "[--threads N]\n       bench_quantizer --crossover [--threads N]\n";

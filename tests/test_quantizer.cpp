@@ -353,7 +353,8 @@ TEST(Quantizer, GradientsOnlyThroughStraightThroughAndCommitment) {
 // straight_through, over sub-neuron codebooks, prefixes, one frame and more rows than a task.
 TEST(Quantizer, FusedForwardEqualsMatchThenStraightThrough) {
   struct Case { int64_t n, r, B, T, M, context; };
-  for (const Case c : {Case{6, 1, 3, 5, 4, 0}, Case{4, 2, 2, 4, 4, 2}, Case{6, 1, 4, 1, 4, 0}, Case{5, 1, 9, 3, 16, 0}}) {
+  for (const Case c : {Case{6, 1, 3, 5, 4, 0}, Case{4, 2, 2, 4, 4, 2}, Case{6, 1, 4, 1, 4, 0}, Case{5, 1, 9, 3, 16, 0},
+                       Case{16, 1, 3, 6, 8, 0}, Case{16, 2, 2, 5, 4, 3}, Case{17, 1, 2, 3, 4, 0}}) {
     SCOPED_TRACE("n " + std::to_string(c.n) + " r " + std::to_string(c.r) + " B " + std::to_string(c.B));
     torch::manual_seed(c.n * 100 + c.B);
     Codebook cb(cb_config(c.n, c.r));
@@ -380,6 +381,14 @@ TEST(Quantizer, FusedForwardEqualsMatchThenStraightThrough) {
     EXPECT_TRUE(torch::allclose(fused_grad, s.grad(), 1e-6, 1e-7));
     // The loop reference agrees with both.
     EXPECT_TRUE(torch::equal(idx, reference::match(cb, s.detach().narrow(1, 0, tc), shifts.narrow(1, 0, tc))));
+    // The portable loops give the same results bit for bit as the AVX-512 ones (where this
+    // CPU runs them).
+    set_fused_simd(false);
+    auto portable = match_straight_through(cb, s.detach(), shifts, c.context);
+    set_fused_simd(true);
+    EXPECT_TRUE(torch::equal(portable.indices, fused.indices));
+    EXPECT_TRUE(torch::equal(portable.quantized, fused.quantized));
+    EXPECT_EQ(portable.commitment.item<double>(), fused.commitment.item<double>());
   }
   // What it does not take, and says so.
   Codebook explicit_codes(torch::eye(36), 6, 6);
@@ -497,8 +506,15 @@ TEST(Quantizer, BadInputNamesTheProblem) {
             std::string::npos);
   auto nan = torch::randn({2, 4, 4, 36});
   nan[1][2][3][5] = std::numeric_limits<float>::quiet_NaN();
-  auto msg = error_of([&] { q.forward(nan, actions); });
-  EXPECT_NE(msg.find("NaN or Inf (first at sample 1, frame 2, module 3)"), std::string::npos) << msg;
+  for (const bool simd : {true, false}) {  // the fused path's AVX-512 and portable loops alike
+    set_fused_simd(simd);
+    for (const float bad : {std::numeric_limits<float>::quiet_NaN(), std::numeric_limits<float>::infinity()}) {
+      nan[1][2][3][5] = bad;
+      auto msg = error_of([&] { q.forward(nan, actions); });
+      EXPECT_NE(msg.find("NaN or Inf (first at sample 1, frame 2, module 3)"), std::string::npos) << msg;
+    }
+  }
+  set_fused_simd(true);
   EXPECT_NE(error_of([&] { q.forward(torch::randn({2, 4, 4, 36}), torch::full({2, 3}, 25, torch::kInt64)); })
                 .find("action id 25"),
             std::string::npos);

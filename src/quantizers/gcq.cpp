@@ -8,6 +8,10 @@
 #include <atomic>
 #include <cmath>
 
+#if defined(__x86_64__)
+#include <immintrin.h>
+#endif
+
 #include "gcq/core/common.h"
 #include "gcq/nets/linear.h"
 
@@ -361,61 +365,181 @@ struct FusedRows {
   const float* s;        // (B, T, M, D)
   const int64_t* sh;     // (B, T, M, 2) lattice shifts in [0, S)
   const float* codes;    // (K, D)
-  const float* norms;    // (K,)
+  const float* offsets;  // (K,) Tc |e_k|^2 / 2, what a code's score loses for its norm
   float* q;              // (B, T, M, D)
   int64_t* base;         // (B, M)
   int64_t* traj;         // (B, T, M)
   int64_t T, Tc, M, N, S, K, D;
 };
 
-// Sums Tc frames of rows [r0, r1) rolled back by their whole-neuron shifts into sums, scores
-// them against every code (c_k - Tc |e_k|^2 / 2), and returns whether all were finite.
-// wide: scratch of (r1 - r0) * 2 D floats.
-bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float* scores, float* wide) {
-  const int64_t N = a.N, r = a.S / a.N, D = a.D, rows = r1 - r0;
-  // A frame's rows go whole into an accumulator of rows 2N wide: source column j of a frame
-  // shifted by dj lands at j - dj + N, one contiguous run whatever dj, and column j' of the sum
-  // is wide[j'] + wide[j' + N] (as fast as rolling each row in two runs, and one loop).
+// Sums the Tc matched frames of rows [r0, r1), each rolled back by its whole-neuron shift,
+// into sums ((r1 - r0) x D), adding the frames in order. Row i of a sum takes row (i + di) mod N
+// of a frame and column j its column (j + dj) mod N. The row shift is free (whole rows); the
+// column shift is what costs.
+void frame_sums_portable(const FusedRows& a, int64_t r0, int64_t r1, float* sums) {
+  const int64_t N = a.N, r = a.S / a.N, D = a.D;
+  std::fill(sums, sums + (r1 - r0) * D, 0.0f);
   // Frames outermost: the block's rows of one frame are adjacent in memory, one sequential
   // read (48 -> 45 ms at the benchmark's first shape, against rows outermost).
-  std::fill(wide, wide + rows * 2 * D, 0.0f);
   for (int64_t t = 0; t < a.Tc; ++t) {
     for (int64_t row = r0; row < r1; ++row) {
       const int64_t b = row / a.M, m = row % a.M;
       const int64_t off = (b * a.T + t) * a.M + m;
       const float* src = a.s + off * D;
       const int64_t di = a.sh[2 * off] / r, dj = a.sh[2 * off + 1] / r;
-      float* w = wide + (row - r0) * 2 * D + N - dj;
+      float* acc = sums + (row - r0) * D;
       for (int64_t i = 0; i < N; ++i) {
         const float* in = src + ((i + di) % N) * N;
-        float* out = w + i * 2 * N;
-        for (int64_t j = 0; j < N; ++j) out[j] += in[j];
+        float* out = acc + i * N;
+        for (int64_t j = 0; j < N - dj; ++j) out[j] += in[j + dj];
+        for (int64_t j = N - dj; j < N; ++j) out[j] += in[j + dj - N];
       }
     }
   }
-  for (int64_t p = 0; p < rows; ++p) {
-    const float* w = wide + p * 2 * D;
-    float* acc = sums + p * D;
-    for (int64_t i = 0; i < N; ++i)
-      for (int64_t j = 0; j < N; ++j) acc[i * N + j] = w[i * 2 * N + j] + w[i * 2 * N + j + N];
-  }
-  sgemm_local(false, true, r1 - r0, a.K, D, 1.0f, sums, D, a.codes, D, 0.0f, scores, a.K);
-  const float half = static_cast<float>(0.5 * static_cast<double>(a.Tc));
-  bool finite = true;
+}
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define GCQ_HAVE_AVX512_KERNELS 1
+// GCC 12 warns of uninitialised values inside its own AVX-512 intrinsics (permutexvar, the
+// reductions) once they are inlined here; the values it names are the intrinsics' arguments.
+#if !defined(__clang__)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
+// The same sums for N <= 16 with AVX-512: a row of a frame is one (masked) register, its column
+// shift one permute, and a sum's N rows stay in registers while its frames stream past (rows
+// outermost: each frame is one 1 KiB run at N = 16). The same additions in the same order as
+// frame_sums_portable, so the same sums bit for bit. At bench_quantizer's first shape, 1
+// thread, inside the fused op: 14.4 ms portable, 6.0 ms here.
+__attribute__((target("avx512f"))) void frame_sums_avx512(const FusedRows& a, int64_t r0, int64_t r1,
+                                                           float* sums) {
+  const int N = static_cast<int>(a.N);
+  const int64_t r = a.S / a.N, D = a.D;
+  const __mmask16 mask = static_cast<__mmask16>((1u << N) - 1u);
+  const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+  const __m512i n = _mm512_set1_epi32(N);
   for (int64_t row = r0; row < r1; ++row) {
-    float* sc = scores + (row - r0) * a.K;
-    int64_t best = 0;
-    float top = -INFINITY;
-    float sum = 0.0f;  // NaN and Inf propagate into it
-    for (int64_t k = 0; k < a.K; ++k) {
-      const float v = sc[k] - half * a.norms[k];
-      sum += v;
-      if (v > top) top = v, best = k;  // the first maximum, as argmax
+    const int64_t b = row / a.M, m = row % a.M;
+    __m512 acc[16];
+    for (auto& v : acc) v = _mm512_setzero_ps();
+    for (int64_t t = 0; t < a.Tc; ++t) {
+      const int64_t off = (b * a.T + t) * a.M + m;
+      const float* src = a.s + off * D;
+      const int di = static_cast<int>(a.sh[2 * off] / r), dj = static_cast<int>(a.sh[2 * off + 1] / r);
+      // The next row's frame t, one row ahead: the hardware's prefetchers do not follow the
+      // Tc interleaved streams (the sums took 12-14 ms of the fused op's 44 without this, 6 with).
+      const int64_t next = std::min(row + 1, r1 - 1);
+      const float* ahead = a.s + ((next / a.M * a.T + t) * a.M + next % a.M) * D;
+      for (int64_t l = 0; l < D; l += 16) _mm_prefetch(reinterpret_cast<const char*>(ahead + l), _MM_HINT_T0);
+      __m512i idx = _mm512_add_epi32(lane, _mm512_set1_epi32(dj));  // lane j takes column (j + dj) mod N
+      idx = _mm512_mask_sub_epi32(idx, _mm512_cmpge_epi32_mask(idx, n), idx, n);
+#pragma GCC unroll 16
+      for (int i = 0; i < 16; ++i) {
+        if (i >= N) break;
+        const int src_row = i + di < N ? i + di : i + di - N;
+        acc[i] = _mm512_add_ps(acc[i], _mm512_permutexvar_ps(idx, _mm512_maskz_loadu_ps(mask, src + src_row * N)));
+      }
     }
-    finite = finite && std::isfinite(sum);
-    a.base[row] = best;
+    float* out = sums + (row - r0) * D;
+    for (int i = 0; i < N; ++i) _mm512_mask_storeu_ps(out + i * N, mask, acc[i]);
   }
-  return finite;
+}
+
+#if !defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
+
+bool cpu_has_avx512() {
+  static const bool have = __builtin_cpu_supports("avx512f");
+  return have;
+}
+#else
+bool cpu_has_avx512() { return false; }
+#endif
+
+std::atomic<bool> g_fused_simd{true};
+bool use_simd() { return g_fused_simd.load(std::memory_order_relaxed) && cpu_has_avx512(); }
+
+void frame_sums(const FusedRows& a, int64_t r0, int64_t r1, float* sums) {
+#ifdef GCQ_HAVE_AVX512_KERNELS
+  if (a.N <= 16 && use_simd()) return frame_sums_avx512(a, r0, r1, sums);
+#endif
+  frame_sums_portable(a, r0, r1, sums);
+}
+
+// Each of `rows` rows' best code: the first maximum over k of scores[k] - offsets[k], as
+// argmax. Returns whether every value was finite (v - v is 0 for a finite v, NaN otherwise).
+bool best_codes_portable(const float* scores, const float* offsets, int64_t rows, int64_t K, int64_t* best) {
+  float bad = 0.0f;
+  for (int64_t row = 0; row < rows; ++row) {
+    const float* sc = scores + row * K;
+    int64_t b = 0;
+    float top = -INFINITY;
+    for (int64_t k = 0; k < K; ++k) {
+      const float v = sc[k] - offsets[k];
+      bad += v - v;
+      if (v > top) top = v, b = k;
+    }
+    best[row] = b;
+  }
+  return bad == 0.0f;
+}
+
+#ifdef GCQ_HAVE_AVX512_KERNELS
+#if !defined(__clang__)
+#pragma GCC diagnostic push  // as for frame_sums_avx512
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
+// The same with AVX-512: the maximum over 16 lanes, then the first lane equal to it (2 ms of
+// the fused op's 44 at bench_quantizer's first shape, 1 thread, before). The same values (a
+// subtraction, nothing to contract), so the same codes.
+__attribute__((target("avx512f"))) bool best_codes_avx512(const float* scores, const float* offsets, int64_t rows,
+                                                           int64_t K, int64_t* best) {
+  __m512 bad = _mm512_setzero_ps();
+  for (int64_t row = 0; row < rows; ++row) {
+    const float* sc = scores + row * K;
+    __m512 top = _mm512_set1_ps(-INFINITY);
+    for (int64_t k = 0; k < K; k += 16) {
+      const __mmask16 m = K - k >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (K - k)) - 1u);
+      const __m512 v = _mm512_sub_ps(_mm512_maskz_loadu_ps(m, sc + k), _mm512_maskz_loadu_ps(m, offsets + k));
+      bad = _mm512_add_ps(bad, _mm512_sub_ps(v, v));
+      top = _mm512_mask_max_ps(top, m, top, v);
+    }
+    const __m512 mx = _mm512_set1_ps(_mm512_reduce_max_ps(top));
+    int64_t b = 0;
+    for (int64_t k = 0; k < K; k += 16) {
+      const __mmask16 m = K - k >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (K - k)) - 1u);
+      const __m512 v = _mm512_sub_ps(_mm512_maskz_loadu_ps(m, sc + k), _mm512_maskz_loadu_ps(m, offsets + k));
+      const unsigned hit = _mm512_mask_cmp_ps_mask(m, v, mx, _CMP_EQ_OQ);
+      if (hit) {
+        b = k + __builtin_ctz(hit);
+        break;
+      }
+    }
+    best[row] = b;
+  }
+  return _mm512_reduce_add_ps(bad) == 0.0f;
+}
+#if !defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
+#endif
+
+bool best_codes(const float* scores, const float* offsets, int64_t rows, int64_t K, int64_t* best) {
+#ifdef GCQ_HAVE_AVX512_KERNELS
+  if (use_simd()) return best_codes_avx512(scores, offsets, rows, K, best);
+#endif
+  return best_codes_portable(scores, offsets, rows, K, best);
+}
+
+// Sums Tc frames of rows [r0, r1) (frame_sums), scores them against every code, and picks
+// each row's best; returns whether all scores were finite.
+bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float* scores) {
+  frame_sums(a, r0, r1, sums);
+  sgemm_local(false, true, r1 - r0, a.K, a.D, 1.0f, sums, a.D, a.codes, a.D, 0.0f, scores, a.K);
+  return best_codes(scores, a.offsets, r1 - r0, a.K, a.base + r0);
 }
 
 // Writes rows [r0, r1)'s trajectory codes and quantized frames; returns the sum of squared
@@ -423,7 +547,7 @@ bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float
 double fused_gather(const FusedRows& a, int64_t r0, int64_t r1) {
   const int64_t S = a.S, D = a.D;
   double total = 0;
-  for (int64_t t = 0; t < a.T; ++t) {  // frames outermost, as in fused_scores
+  for (int64_t t = 0; t < a.T; ++t) {  // frames outermost: one sequential read a frame
     for (int64_t row = r0; row < r1; ++row) {
       const int64_t b = row / a.M, m = row % a.M;
       const int64_t i0 = a.base[row] / S, j0 = a.base[row] % S;
@@ -447,7 +571,10 @@ struct MatchStraightThrough : public torch::autograd::Function<MatchStraightThro
     auto q = torch::empty(s.sizes(), s.options());
     auto base = torch::empty({B, M}, torch::kInt64);
     auto traj = torch::empty({B, T, M}, torch::kInt64);
-    FusedRows a{s.data_ptr<float>(), shifts.data_ptr<int64_t>(), codes.data_ptr<float>(), norms.data_ptr<float>(),
+    std::vector<float> offsets(K);
+    const float half = static_cast<float>(0.5 * static_cast<double>(context));
+    for (int64_t k = 0; k < K; ++k) offsets[k] = half * norms.data_ptr<float>()[k];
+    FusedRows a{s.data_ptr<float>(), shifts.data_ptr<int64_t>(), codes.data_ptr<float>(), offsets.data(),
                 q.data_ptr<float>(), base.data_ptr<int64_t>(), traj.data_ptr<int64_t>(),
                 T, context, M, n, side, K, D};
     // Rows a task: their matched frames about 1 MiB (in cache for the gather), at most 64.
@@ -458,10 +585,10 @@ struct MatchStraightThrough : public torch::autograd::Function<MatchStraightThro
     const double sum = at::parallel_reduce(
         0, tasks, 1, 0.0,
         [&](int64_t t0, int64_t t1, double acc) {
-          std::vector<float> sums(block * D), scores(block * K), wide(block * 2 * D);
+          std::vector<float> sums(block * D), scores(block * K);
           for (int64_t task = t0; task < t1; ++task) {
             const int64_t r0 = task * block, r1 = std::min(rows, r0 + block);
-            if (!fused_scores(a, r0, r1, sums.data(), scores.data(), wide.data())) finite = false;
+            if (!fused_scores(a, r0, r1, sums.data(), scores.data())) finite = false;
             acc += fused_gather(a, r0, r1);
           }
           return acc;
@@ -510,6 +637,9 @@ QuantizerOutput match_straight_through(const Codebook& cb, const torch::Tensor& 
   result.codes = out[3];
   return result;
 }
+
+void set_fused_simd(bool on) { g_fused_simd = on; }
+bool fused_simd() { return use_simd(); }
 
 // ---------------------------------------------------------------------------- usage, quantizer
 
