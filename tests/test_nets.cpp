@@ -564,6 +564,46 @@ TEST(Nets, AttentionUnderBf16AutocastIsNearTheFloat32Op) {
   EXPECT_TRUE(torch::isfinite(b.grad()).all().item<bool>());
 }
 
+// The weight gradient sums over every row; on oneDNN as products of 64 rows summed pairwise.
+// Against float64, at the ViT's shapes (8704 tokens) and others, on dense gradients, inputs
+// with a mean far from zero and sparse heavy rows: each entry's error (relative, floored at
+// 1e-3 of the largest) within 1.5 times BLAS's. The same products summed one after another
+// fail it (1.9 times BLAS's on the sparse rows); row counts that are not a multiple of 64 all
+// count.
+TEST(Nets, LinearWeightGradientIsAsCloseToFloat64AsBlas) {
+  if (!have_dnnl()) GTEST_SKIP() << "this build has no oneDNN";
+  torch::manual_seed(5);
+  const int before = at::get_num_threads();
+  for (const auto& shape : std::vector<std::array<int64_t, 3>>{{8704, 128, 512}, {8704, 512, 128}, {1091, 128, 68}, {130, 300, 64}}) {
+    for (int data = 0; data < 3; ++data) {
+      const int64_t rows = shape[0], in = shape[1], out = shape[2];
+      auto x = torch::randn({rows, in}) + (data == 1 ? 3.0 : 0.0);
+      auto g = torch::randn({rows, out});
+      if (data == 2) g = g * (torch::rand({rows, 1}) < 0.05).to(torch::kFloat32) * 100;
+      auto exact = g.to(torch::kFloat64).t().mm(x.to(torch::kFloat64));
+      auto weight = torch::randn({out, in}).requires_grad_(true);
+      for (int threads : {1, 2}) {
+        at::set_num_threads(threads);
+        double error[2];
+        for (auto backend : {GemmBackend::kBlas, GemmBackend::kDnnl}) {
+          set_gemm_backend(backend);
+          weight.mutable_grad() = torch::Tensor();
+          (linear(x, weight, torch::Tensor()) * g).sum().backward();
+          error[backend == GemmBackend::kDnnl] =
+              ((weight.grad().to(torch::kFloat64) - exact).abs() / (exact.abs() + 1e-3 * exact.abs().max()))
+                  .max()
+                  .item<double>();
+        }
+        EXPECT_LT(error[1], 1e-3);
+        EXPECT_LE(error[1], 1.5 * error[0]) << rows << " x " << in << " -> " << out << ", data " << data << ", "
+                                            << threads << " threads: oneDNN " << error[1] << ", BLAS " << error[0];
+      }
+    }
+  }
+  set_gemm_backend(GemmBackend::kAuto);
+  at::set_num_threads(before);
+}
+
 // gcq::Linear against torch::nn::Linear: the same initial weights from one seed, and the same
 // outputs and gradients on either backend (BLAS, oneDNN), for batched and strided inputs.
 TEST(Nets, LinearMatchesTorchLinear) {

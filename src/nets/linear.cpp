@@ -103,18 +103,72 @@ void bf16_gemm(bool trans_a, bool trans_b, int64_t m, int64_t n, int64_t k, cons
 }
 #endif
 
-// dW (out, in) = dy^T x, a sum over all rows, on BLAS whatever the backend: oneDNN's sums over
-// thousands of rows came out 2-3x further from float64 in an ill-conditioned step (the
-// learned-query ViT of tests/test_pyref.py) than OpenBLAS's and PyTorch's. Blocks of output
-// rows go to LibTorch's threads, each one BLAS call on its own thread.
+// dW (out, in) = dy^T x, a sum over all rows. Blocks of output rows go to LibTorch's threads.
+// On oneDNN (unless the backend is BLAS) each block runs as products of 64 rows summed
+// pairwise (pairwise_weight_gradient): oneDNN's own sums over thousands of rows are long
+// chains, and in an ill-conditioned step (the learned-query and global-readout ViTs of
+// tests/test_pyref.py) one product over all rows, or products of 256 rows summed one after
+// another, came out 2-5x further from float64 than OpenBLAS and PyTorch; summed pairwise, 64-row
+// products are as close as OpenBLAS or closer (Nets.LinearWeightGradientIsAsCloseToFloat64AsBlas),
+// and the default ViT step runs 1.13-1.18x faster at 2 threads than with OpenBLAS (here
+// OpenBLAS runs older kernels: OPENBLAS_CORETYPE). On BLAS one call a block.
+constexpr int64_t kWeightGradientChunk = 64;
+
+#ifdef GCQ_HAVE_DNNL
+// dw (n x in, rows contiguous) = g^T x over `rows` rows (g's row stride ldg, x's ldx) on oneDNN:
+// products of kWeightGradientChunk rows summed pairwise, as a binary counter (partial l, when
+// held, sums 2^l products), so that an entry passes through about log2(rows / 64) roundings
+// after its products, not rows / 64.
+void pairwise_weight_gradient(const float* g, int64_t ldg, const float* x, int64_t ldx, float* dw, int64_t rows,
+                              int64_t in, int64_t n) {
+  const int64_t size = n * in, chunks = (rows + kWeightGradientChunk - 1) / kWeightGradientChunk;
+  if (chunks <= 1) {
+    dnnl_product(true, false, n, in, rows, 1.0f, g, ldg, x, ldx, 0.0f, dw, in);
+    return;
+  }
+  int levels = 1;
+  while ((int64_t{1} << levels) < chunks) ++levels;
+  std::vector<float> storage(static_cast<size_t>(levels + 1) * size);
+  std::vector<float*> held(levels + 1, nullptr), free_buffers;
+  for (int l = 0; l <= levels; ++l) free_buffers.push_back(storage.data() + l * size);
+  for (int64_t c = 0; c < chunks; ++c) {
+    const int64_t r0 = c * kWeightGradientChunk;
+    float* sum = free_buffers.back();
+    free_buffers.pop_back();
+    dnnl_product(true, false, n, in, std::min(kWeightGradientChunk, rows - r0), 1.0f, g + r0 * ldg, ldg, x + r0 * ldx,
+                 ldx, 0.0f, sum, in);
+    int l = 0;
+    for (; held[l]; ++l) {  // carry: two partials of 2^l products make one of 2^(l+1)
+      const float* p = held[l];
+      for (int64_t i = 0; i < size; ++i) sum[i] = p[i] + sum[i];
+      free_buffers.push_back(held[l]);
+      held[l] = nullptr;
+    }
+    held[l] = sum;
+  }
+  // What is held, the smallest partials first.
+  std::fill(dw, dw + size, 0.0f);
+  for (int l = 0; l <= levels; ++l)
+    if (held[l])
+      for (int64_t i = 0; i < size; ++i) dw[i] += held[l][i];
+}
+#endif
+
 void weight_gradient(const float* g, const float* x, float* dw, int64_t rows, int64_t in, int64_t out) {
   g_flops.fetch_add(2 * rows * in * out, std::memory_order_relaxed);
   const int64_t threads = at::in_parallel_region() ? 1 : at::get_num_threads();
   const int64_t block = std::max<int64_t>(16, (out + threads - 1) / threads);
+  const bool dnnl = have_dnnl() && backend_setting().load() != GemmBackend::kBlas;
   at::parallel_for(0, (out + block - 1) / block, 1, [&](int64_t b0, int64_t b1) {
     for (int64_t b = b0; b < b1; ++b) {
       const int64_t o0 = b * block, n = std::min(block, out - o0);
-      blas_sgemm(true, false, n, in, rows, 1.0f, g + o0, out, x, in, 0.0f, dw + o0 * in, in);
+      if (!dnnl) {
+        blas_sgemm(true, false, n, in, rows, 1.0f, g + o0, out, x, in, 0.0f, dw + o0 * in, in);
+        continue;
+      }
+#ifdef GCQ_HAVE_DNNL
+      pairwise_weight_gradient(g + o0, out, x, in, dw + o0 * in, rows, in, n);
+#endif
     }
   });
 }

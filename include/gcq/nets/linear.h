@@ -4,8 +4,10 @@
 // weight gradients; bench_train_step), and they share LibTorch's OpenMP pool instead of
 // keeping a spinning pool of their own. With one intra-op thread OpenBLAS (which then keeps
 // its own two threads) is faster, so the layer uses it there. The weight gradient, a sum over
-// every row, always runs on BLAS (split over LibTorch's threads by output rows): oneDNN's was
-// 2-3x further from float64 in an ill-conditioned step, and the split was faster too.
+// every row, is split over LibTorch's threads by output rows and runs on oneDNN in products of
+// 64 rows summed into the gradient at any thread count (one product over all rows was 2-5x
+// further from float64 in an ill-conditioned step; 64 rows are as close as OpenBLAS), on BLAS
+// when the backend is BLAS.
 // Same parameters ("weight" (out, in), "bias" (out)), the same initialisation and the same
 // random draws as torch::nn::Linear, so checkpoints and seeds carry over.
 // Left out: other dtypes and devices (they take at::linear).
