@@ -128,6 +128,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/train/train.cpp
   src/experiments/experiment.cpp
   src/experiments/compare.cpp
+  src/core/simd.cpp
 )
 if(GCQ_UNITY_BUILD)
   # Combined units by hand: the loaders (which the fuzz build compiles instrumented and links

@@ -17,6 +17,7 @@
 
 #include "gcq/cann/codebook.h"
 #include "gcq/core/common.h"
+#include "gcq/core/simd.h"
 #include "gcq/quantizers/gcq.h"
 #include "reference.h"
 
@@ -101,7 +102,7 @@ Result run_case(const std::string& method, const Shape& sh, int reps, int thread
   // forward_shifts ran them before the fused path (match_straight_through).
   const bool separate = method == "rolled-dense-separate";
   // "rolled-dense-portable": the fused path on its portable loops (no AVX-512).
-  set_fused_simd(method != "rolled-dense-portable");
+  set_simd(method != "rolled-dense-portable");
   torch::manual_seed(0);
   Codebook cb(CodebookConfig{CannConfig{sh.n}, 1, "peak", 1.0});
   auto map = action_map_from_json({{"groups", sh.G}, {"layout", "blocks"}}, sh.M);

@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 
 #include "gcq/core/common.h"
+#include "gcq/core/simd.h"
 #include "gcq/nets/attention.h"
 #include "gcq/nets/linear.h"
 #include "gcq/nets/backbones.h"
@@ -409,6 +410,33 @@ TEST(Nets, PatchShiftRollsTheFramesInAndOut) {
   auto bad = tiny("vit");
   bad.shift = 16;
   EXPECT_NE(error_of([&] { make_encoder(bad); }).find("shift = 16 must be in [0, 16) (the frame's shorter side)"), std::string::npos);
+}
+
+// The attention's softmax on AVX-512 against its portable loop (std::exp): rows shorter than,
+// equal to and longer than a register, spreads from 0.01 to 300 (so that exp underflows to 0
+// in the far tail), a row of equal scores; every value within 4 ulp (relative 5e-7) where it
+// is above 1e-30, and rows summing to 1.
+TEST(Nets, SoftmaxOnAvx512MatchesThePortableLoop) {
+  if (!simd_available()) GTEST_SKIP() << "this CPU has no AVX-512F";
+  torch::manual_seed(3);
+  for (int64_t cols : {1, 5, 16, 17, 68, 100}) {
+    for (double spread : {0.01, 1.0, 30.0, 300.0}) {
+      auto x = torch::randn({7, cols}) * spread;
+      x[6].fill_(2.5);
+      auto fast = x.clone(), slow = x.clone();
+      set_simd(true);
+      softmax_rows(fast.data_ptr<float>(), 7, cols);
+      set_simd(false);
+      softmax_rows(slow.data_ptr<float>(), 7, cols);
+      set_simd(true);
+      const auto big = slow.abs() > 1e-30;
+      const double rel = ((fast - slow).abs() / slow.abs().clamp_min(1e-30)).masked_select(big).max().item<double>();
+      EXPECT_LE(rel, 5e-7) << cols << " columns, spread " << spread;
+      EXPECT_LE((fast - slow).abs().masked_select(big.logical_not()).sum().item<double>(), 1e-29);
+      EXPECT_TRUE(torch::allclose(fast.sum(1), torch::ones({7}), 1e-6, 1e-6));
+      EXPECT_TRUE(torch::isfinite(fast).all().item<bool>());
+    }
+  }
 }
 
 TEST(Nets, FusedAttentionMatchesTheReference) {

@@ -6,6 +6,7 @@
 #include "gcq/cann/codebook.h"
 #include "gcq/core/common.h"
 #include "gcq/options.h"
+#include "gcq/core/simd.h"
 #include "gcq/quantizers/gcq.h"
 #include "reference.h"
 #include "test_util.h"
@@ -383,9 +384,9 @@ TEST(Quantizer, FusedForwardEqualsMatchThenStraightThrough) {
     EXPECT_TRUE(torch::equal(idx, reference::match(cb, s.detach().narrow(1, 0, tc), shifts.narrow(1, 0, tc))));
     // The portable loops give the same results bit for bit as the AVX-512 ones (where this
     // CPU runs them).
-    set_fused_simd(false);
+    set_simd(false);
     auto portable = match_straight_through(cb, s.detach(), shifts, c.context);
-    set_fused_simd(true);
+    set_simd(true);
     EXPECT_TRUE(torch::equal(portable.indices, fused.indices));
     EXPECT_TRUE(torch::equal(portable.quantized, fused.quantized));
     EXPECT_EQ(portable.commitment.item<double>(), fused.commitment.item<double>());
@@ -507,14 +508,14 @@ TEST(Quantizer, BadInputNamesTheProblem) {
   auto nan = torch::randn({2, 4, 4, 36});
   nan[1][2][3][5] = std::numeric_limits<float>::quiet_NaN();
   for (const bool simd : {true, false}) {  // the fused path's AVX-512 and portable loops alike
-    set_fused_simd(simd);
+    set_simd(simd);
     for (const float bad : {std::numeric_limits<float>::quiet_NaN(), std::numeric_limits<float>::infinity()}) {
       nan[1][2][3][5] = bad;
       auto msg = error_of([&] { q.forward(nan, actions); });
       EXPECT_NE(msg.find("NaN or Inf (first at sample 1, frame 2, module 3)"), std::string::npos) << msg;
     }
   }
-  set_fused_simd(true);
+  set_simd(true);
   EXPECT_NE(error_of([&] { q.forward(torch::randn({2, 4, 4, 36}), torch::full({2, 3}, 25, torch::kInt64)); })
                 .find("action id 25"),
             std::string::npos);

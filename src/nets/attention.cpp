@@ -7,16 +7,21 @@
 #include <ATen/Parallel.h>
 
 #include <cmath>
+
+#if defined(__x86_64__)
+#include <immintrin.h>
+#endif
 #include <vector>
 
 #include "gcq/core/common.h"
+#include "gcq/core/simd.h"
 #include "gcq/nets/linear.h"
 
 namespace gcq {
 
 namespace {
 
-void softmax_rows(float* p, int64_t rows, int64_t cols) {
+void softmax_rows_portable(float* p, int64_t rows, int64_t cols) {
   for (int64_t r = 0; r < rows; ++r) {
     float* x = p + r * cols;
     float mx = x[0];
@@ -27,6 +32,77 @@ void softmax_rows(float* p, int64_t rows, int64_t cols) {
     for (int64_t j = 0; j < cols; ++j) x[j] *= inv;
   }
 }
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define GCQ_HAVE_AVX512_KERNELS 1
+// GCC 12 warns of uninitialised values inside its own AVX-512 intrinsics once inlined here.
+#if !defined(__clang__)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
+// exp on 16 lanes: x = n ln2 + r with |r| <= ln2 / 2, e^r by Cephes' expf polynomial, times 2^n
+// (vscalefps, which also gives the denormals and 0 below e^-87). Within 2 ulp of std::exp over
+// the softmax's range (Nets.SoftmaxOnAvx512MatchesThePortableLoop).
+__attribute__((target("avx512f"))) inline __m512 exp16(__m512 x) {
+  x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-104.0f)), _mm512_set1_ps(88.7f));
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
+  __m512 y = _mm512_set1_ps(1.9875691500e-4f);
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.3981999507e-3f));
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.3334519073e-3f));
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.1665795894e-2f));
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.6666665459e-1f));
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(5.0000001201e-1f));
+  y = _mm512_fmadd_ps(y, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
+  return _mm512_scalef_ps(y, n);
+}
+
+// The row softmax on 16 lanes (the maximum, then exp and the sum, then the scale). At the default
+// ViT's attention (512 problems of 68 x 68) the portable loop's std::exp took 8.8 ms a forward
+// on one thread, of the op's 9 ms forward and backward at two.
+__attribute__((target("avx512f"))) void softmax_rows_avx512(float* p, int64_t rows, int64_t cols) {
+  for (int64_t r = 0; r < rows; ++r) {
+    float* x = p + r * cols;
+    __m512 mx = _mm512_set1_ps(-INFINITY);
+    for (int64_t j = 0; j < cols; j += 16) {
+      const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+      mx = _mm512_mask_max_ps(mx, m, mx, _mm512_maskz_loadu_ps(m, x + j));
+    }
+    const __m512 top = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+    __m512 sum = _mm512_setzero_ps();
+    for (int64_t j = 0; j < cols; j += 16) {
+      const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+      const __m512 e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, x + j), top));
+      _mm512_mask_storeu_ps(x + j, m, e);
+      sum = _mm512_mask_add_ps(sum, m, sum, e);
+    }
+    const __m512 inv = _mm512_set1_ps(1.0f / _mm512_reduce_add_ps(sum));
+    for (int64_t j = 0; j < cols; j += 16) {
+      const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+      _mm512_mask_storeu_ps(x + j, m, _mm512_mul_ps(_mm512_maskz_loadu_ps(m, x + j), inv));
+    }
+  }
+}
+#if !defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
+#endif
+
+}  // namespace
+
+// Row-wise softmax of a (rows, cols) block in place: on AVX-512 where gcq/core/simd.h says so,
+// else the portable loop.
+void softmax_rows(float* p, int64_t rows, int64_t cols) {
+#ifdef GCQ_HAVE_AVX512_KERNELS
+  if (simd_enabled()) return softmax_rows_avx512(p, rows, cols);
+#endif
+  softmax_rows_portable(p, rows, cols);
+}
+
+namespace {
 
 // One row of the softmax's backward, in place: dP becomes dS = P (dP - rowsum(dP P)).
 void softmax_grad_row(const float* p, float* d, int64_t cols) {

@@ -13,6 +13,7 @@
 #endif
 
 #include "gcq/core/common.h"
+#include "gcq/core/simd.h"
 #include "gcq/nets/linear.h"
 
 namespace gcq {
@@ -450,20 +451,11 @@ __attribute__((target("avx512f"))) void frame_sums_avx512(const FusedRows& a, in
 #pragma GCC diagnostic pop
 #endif
 
-bool cpu_has_avx512() {
-  static const bool have = __builtin_cpu_supports("avx512f");
-  return have;
-}
-#else
-bool cpu_has_avx512() { return false; }
 #endif
-
-std::atomic<bool> g_fused_simd{true};
-bool use_simd() { return g_fused_simd.load(std::memory_order_relaxed) && cpu_has_avx512(); }
 
 void frame_sums(const FusedRows& a, int64_t r0, int64_t r1, float* sums) {
 #ifdef GCQ_HAVE_AVX512_KERNELS
-  if (a.N <= 16 && use_simd()) return frame_sums_avx512(a, r0, r1, sums);
+  if (a.N <= 16 && simd_enabled()) return frame_sums_avx512(a, r0, r1, sums);
 #endif
   frame_sums_portable(a, r0, r1, sums);
 }
@@ -529,7 +521,7 @@ __attribute__((target("avx512f"))) bool best_codes_avx512(const float* scores, c
 
 bool best_codes(const float* scores, const float* offsets, int64_t rows, int64_t K, int64_t* best) {
 #ifdef GCQ_HAVE_AVX512_KERNELS
-  if (use_simd()) return best_codes_avx512(scores, offsets, rows, K, best);
+  if (simd_enabled()) return best_codes_avx512(scores, offsets, rows, K, best);
 #endif
   return best_codes_portable(scores, offsets, rows, K, best);
 }
@@ -637,9 +629,6 @@ QuantizerOutput match_straight_through(const Codebook& cb, const torch::Tensor& 
   result.codes = out[3];
   return result;
 }
-
-void set_fused_simd(bool on) { g_fused_simd = on; }
-bool fused_simd() { return use_simd(); }
 
 // ---------------------------------------------------------------------------- usage, quantizer
 

@@ -34,4 +34,9 @@ torch::Tensor frame_attention(const torch::Tensor& qkv, int64_t heads, double sc
 torch::Tensor reference_frame_attention(const torch::Tensor& qkv, int64_t heads, double scale, int64_t frame,
                                         const torch::Tensor& rel = {}, const torch::Tensor& index = {});
 
+// The row-wise softmax of a contiguous (rows, cols) float block, in place, that both fused ops
+// run: on AVX-512 where gcq/core/simd.h says so (within a few ulp of the portable loop, which
+// is its reference), else the portable loop with std::exp.
+void softmax_rows(float* p, int64_t rows, int64_t cols);
+
 }  // namespace gcq

@@ -133,15 +133,11 @@ std::vector<torch::Tensor> straight_through(const torch::Tensor& latents, const 
 // context as in forward_shifts. The output's codebook_loss is undefined.
 bool match_straight_through_supported(const Codebook& codebook, const torch::Tensor& latents,
                                       const torch::Tensor& shifts, const std::string& matcher);
+// Its frame sums (torus sides up to 16) and best-code search run on AVX-512 where
+// gcq/core/simd.h says so: the same results bit for bit, 44 -> 34 ms at bench_quantizer's
+// first shape on 1 thread.
 QuantizerOutput match_straight_through(const Codebook& codebook, const torch::Tensor& latents,
                                        const torch::Tensor& shifts, int64_t context = 0);
 
-// Whether match_straight_through runs its frame sums (torus sides up to 16) and its best-code
-// search with AVX-512 (on a CPU that has it; portable loops otherwise): the same results bit for
-// bit, 44 -> 36 ms at bench_quantizer's first shape on 1 thread. set_fused_simd(false) forces the
-// portable loops (process-wide; the tests and bench_quantizer's rolled-dense-portable row compare
-// the two).
-bool fused_simd();
-void set_fused_simd(bool on);
 
 }  // namespace gcq
