@@ -415,7 +415,8 @@ TEST(Nets, PatchShiftRollsTheFramesInAndOut) {
 // The attention's softmax on AVX-512 against its portable loop (std::exp): rows shorter than,
 // equal to and longer than a register, spreads from 0.01 to 300 (so that exp underflows to 0
 // in the far tail), a row of equal scores; every value within 4 ulp (relative 5e-7) where it
-// is above 1e-30, and rows summing to 1.
+// is above 1e-30, and rows summing to 1. Its backward row, and the portable one, within 1e-6 of
+// float64 on the scale that rounding the row's sum can cost.
 TEST(Nets, SoftmaxOnAvx512MatchesThePortableLoop) {
   if (!simd_available()) GTEST_SKIP() << "this CPU has no AVX-512F";
   torch::manual_seed(3);
@@ -435,6 +436,23 @@ TEST(Nets, SoftmaxOnAvx512MatchesThePortableLoop) {
       EXPECT_LE((fast - slow).abs().masked_select(big.logical_not()).sum().item<double>(), 1e-29);
       EXPECT_TRUE(torch::allclose(fast.sum(1), torch::ones({7}), 1e-6, 1e-6));
       EXPECT_TRUE(torch::isfinite(fast).all().item<bool>());
+      // The backward row: P (dP - rowsum(dP P)), against float64.
+      auto dp = torch::randn({7, cols}), dfast = dp.clone(), dslow = dp.clone();
+      for (int64_t r = 0; r < 7; ++r) {
+        set_simd(true);
+        softmax_grad_row(slow[r].data_ptr<float>(), dfast[r].data_ptr<float>(), cols);
+        set_simd(false);
+        softmax_grad_row(slow[r].data_ptr<float>(), dslow[r].data_ptr<float>(), cols);
+      }
+      set_simd(true);
+      auto p64 = slow.to(torch::kFloat64), d64 = dp.to(torch::kFloat64);
+      auto exact = p64 * (d64 - (d64 * p64).sum(1, true));
+      // The error's natural scale: p (|dP| + sum |dP p|), what rounding the sum can cost.
+      const auto scale = p64 * (d64.abs() + (d64 * p64).abs().sum(1, true)) + 1e-30;
+      const double err_fast = ((dfast.to(torch::kFloat64) - exact).abs() / scale).max().item<double>();
+      const double err_slow = ((dslow.to(torch::kFloat64) - exact).abs() / scale).max().item<double>();
+      EXPECT_LE(err_fast, 1e-6) << cols << " columns, spread " << spread << " (portable: " << err_slow << ")";
+      EXPECT_LE(err_slow, 1e-6) << cols << " columns, spread " << spread;
     }
   }
 }

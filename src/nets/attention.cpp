@@ -33,6 +33,13 @@ void softmax_rows_portable(float* p, int64_t rows, int64_t cols) {
   }
 }
 
+// One row of the softmax's backward, in place: dP becomes dS = P (dP - rowsum(dP P)).
+void softmax_grad_row_portable(const float* p, float* d, int64_t cols) {
+  float dot = 0;
+  for (int64_t j = 0; j < cols; ++j) dot += d[j] * p[j];
+  for (int64_t j = 0; j < cols; ++j) d[j] = p[j] * (d[j] - dot);
+}
+
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #define GCQ_HAVE_AVX512_KERNELS 1
 // GCC 12 warns of uninitialised values inside its own AVX-512 intrinsics once inlined here.
@@ -86,6 +93,21 @@ __attribute__((target("avx512f"))) void softmax_rows_avx512(float* p, int64_t ro
     }
   }
 }
+// The row's dot product on 16 lanes (the portable loop sums it in order: the two differ in
+// rounding, within the test's tolerance).
+__attribute__((target("avx512f"))) void softmax_grad_row_avx512(const float* p, float* d, int64_t cols) {
+  __m512 acc = _mm512_setzero_ps();
+  for (int64_t j = 0; j < cols; j += 16) {
+    const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+    acc = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, d + j), _mm512_maskz_loadu_ps(m, p + j), acc);
+  }
+  const __m512 dot = _mm512_set1_ps(_mm512_reduce_add_ps(acc));
+  for (int64_t j = 0; j < cols; j += 16) {
+    const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+    const __m512 dj = _mm512_maskz_loadu_ps(m, d + j);
+    _mm512_mask_storeu_ps(d + j, m, _mm512_mul_ps(_mm512_maskz_loadu_ps(m, p + j), _mm512_sub_ps(dj, dot)));
+  }
+}
 #if !defined(__clang__)
 #pragma GCC diagnostic pop
 #endif
@@ -93,8 +115,6 @@ __attribute__((target("avx512f"))) void softmax_rows_avx512(float* p, int64_t ro
 
 }  // namespace
 
-// Row-wise softmax of a (rows, cols) block in place: on AVX-512 where gcq/core/simd.h says so,
-// else the portable loop.
 void softmax_rows(float* p, int64_t rows, int64_t cols) {
 #ifdef GCQ_HAVE_AVX512_KERNELS
   if (simd_enabled()) return softmax_rows_avx512(p, rows, cols);
@@ -102,14 +122,14 @@ void softmax_rows(float* p, int64_t rows, int64_t cols) {
   softmax_rows_portable(p, rows, cols);
 }
 
-namespace {
-
-// One row of the softmax's backward, in place: dP becomes dS = P (dP - rowsum(dP P)).
 void softmax_grad_row(const float* p, float* d, int64_t cols) {
-  float dot = 0;
-  for (int64_t j = 0; j < cols; ++j) dot += d[j] * p[j];
-  for (int64_t j = 0; j < cols; ++j) d[j] = p[j] * (d[j] - dot);
+#ifdef GCQ_HAVE_AVX512_KERNELS
+  if (simd_enabled()) return softmax_grad_row_avx512(p, d, cols);
+#endif
+  softmax_grad_row_portable(p, d, cols);
 }
+
+namespace {
 
 // Where problem b = n heads + h lives: its q block in the packed input (k and v follow at
 // +W and +2W, rows 3W apart), and its block of the (N, T, W) output (rows W apart).

@@ -38,5 +38,7 @@ torch::Tensor reference_frame_attention(const torch::Tensor& qkv, int64_t heads,
 // run: on AVX-512 where gcq/core/simd.h says so (within a few ulp of the portable loop, which
 // is its reference), else the portable loop with std::exp.
 void softmax_rows(float* p, int64_t rows, int64_t cols);
+// One row of its backward, in place: d (dP) becomes P (dP - rowsum(dP P)); AVX-512 likewise.
+void softmax_grad_row(const float* p, float* d, int64_t cols);
 
 }  // namespace gcq
