@@ -28,12 +28,12 @@ double time_op(Op op, const std::vector<int64_t>& shape, int reps) {
   auto qkv = torch::randn({N, T, 3 * W}).requires_grad_();
   auto g = torch::randn({N, T, W});
   std::vector<double> times;
-  for (int r = 0; r < reps + 1; ++r) {
+  for (int r = 0; r < reps + 3; ++r) {
     const auto t0 = std::chrono::steady_clock::now();
     auto out = op(qkv, kHeads, 0.17);
     auto grads = torch::autograd::grad({out}, {qkv}, {g});
     const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    if (r > 0) times.push_back(s);  // the first run warms caches and allocators
+    if (r > 2) times.push_back(s);  // the first runs warm caches and allocators
   }
   std::sort(times.begin(), times.end());
   return times[times.size() / 2];
