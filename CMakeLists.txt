@@ -60,7 +60,8 @@ if(GCQ_UNITY_BUILD)
   set(CMAKE_UNITY_BUILD_BATCH_SIZE 8)
 endif()
 
-# The file loaders: the sources that the fuzz build compiles with coverage (fuzz/CMakeLists.txt).
+# The file loaders and the core files they use: the sources that the fuzz build compiles with
+# coverage (fuzz/CMakeLists.txt).
 set(GCQ_LOADER_SOURCES
   src/core/common.cpp
   src/core/io.cpp
@@ -72,6 +73,7 @@ set(GCQ_LOADER_SOURCES
   src/data/episodes.cpp
   src/data/shapes_file.cpp
   src/data/factor_walk.cpp
+  src/core/simd.cpp
 )
 
 # The fuzz build (clang): only the loaders and their fuzz targets (fuzz/CMakeLists.txt).
@@ -128,7 +130,6 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/train/train.cpp
   src/experiments/experiment.cpp
   src/experiments/compare.cpp
-  src/core/simd.cpp
 )
 if(GCQ_UNITY_BUILD)
   # Combined units by hand: the loaders (which the fuzz build compiles instrumented and links

@@ -180,5 +180,10 @@ TEST(Cli, BadInputGivesClearErrors) {
               "GCQ_GEMM=fast");
   EXPECT_EQ(r.code, 1);
   EXPECT_NE(r.out.find("[GCQ_GEMM] expected auto, blas or dnnl, got 'fast'"), std::string::npos) << r.out;
+  // The AVX-512 kernels' switch, read at start.
+  r = gcq_cli("train --run " + dir + "/run --train.steps 1 --data.mazes 2 --data.episodes_per_maze 1 --train.batch 2",
+              "GCQ_SIMD=maybe");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("[GCQ_SIMD] expected on or off, got 'maybe'"), std::string::npos) << r.out;
   fs::remove_all(dir);
 }

@@ -1,5 +1,6 @@
 // Errors, shape strings, atomic writes and thread setup.
 #include "gcq/core/common.h"
+#include "gcq/core/simd.h"
 
 #include <dlfcn.h>
 #include <fcntl.h>
@@ -221,6 +222,7 @@ int setup_threads(int n) {
   // every backbone's step is fastest (docs/benchmarks.md: vit 461 ms at 2 threads, 667 at 1).
   if (n > 1 && !std::getenv("OPENBLAS_NUM_THREADS"))
     if (auto* set = reinterpret_cast<void (*)(int)>(dlsym(RTLD_DEFAULT, "openblas_set_num_threads"))) set(1);
+  simd_enabled();  // reads GCQ_SIMD now: a bad value is an error at start, not inside a kernel's threads
   return n;
 }
 
