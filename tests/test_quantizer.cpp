@@ -382,8 +382,9 @@ TEST(Quantizer, FusedForwardEqualsMatchThenStraightThrough) {
     EXPECT_TRUE(torch::allclose(fused_grad, s.grad(), 1e-6, 1e-7));
     // The loop reference agrees with both.
     EXPECT_TRUE(torch::equal(idx, reference::match(cb, s.detach().narrow(1, 0, tc), shifts.narrow(1, 0, tc))));
-    // The portable loops give the same results bit for bit as the AVX-512 ones (where this
-    // CPU runs them).
+    // The portable loops (the dense score product) give the same codes, and so the same
+    // outputs, as the AVX-512 ones (where this CPU runs them: the scores from the codes'
+    // factors, equal within rounding).
     set_simd(false);
     auto portable = match_straight_through(cb, s.detach(), shifts, c.context);
     set_simd(true);

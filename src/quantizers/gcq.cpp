@@ -371,6 +371,10 @@ struct FusedRows {
   int64_t* base;         // (B, M)
   int64_t* traj;         // (B, T, M)
   int64_t T, Tc, M, N, S, K, D;
+  // The codes' factors when they factorise (code (a, b) = theta_a (x) phi_b, amp in theta),
+  // each (S, N); null otherwise.
+  const float* theta = nullptr;
+  const float* phi = nullptr;
 };
 
 // Sums the Tc matched frames of rows [r0, r1), each rolled back by its whole-neuron shift,
@@ -442,8 +446,24 @@ __attribute__((target("avx512f"))) void frame_sums_avx512(const FusedRows& a, in
         acc[i] = _mm512_add_ps(acc[i], _mm512_permutexvar_ps(idx, _mm512_maskz_loadu_ps(mask, src + src_row * N)));
       }
     }
-    float* out = sums + (row - r0) * D;
-    for (int i = 0; i < N; ++i) _mm512_mask_storeu_ps(out + i * N, mask, acc[i]);
+    if (!a.theta) {
+      float* out = sums + (row - r0) * D;
+      for (int i = 0; i < N; ++i) _mm512_mask_storeu_ps(out + i * N, mask, acc[i]);
+      continue;
+    }
+    // Factorised codes: the sum contracted with theta over its rows while it is in registers,
+    // V[c] = sum_i theta[c][i] sum[i] (S rows of N), for the scores V phi^T.
+    float* out = sums + (row - r0) * a.S * N;
+    for (int64_t c = 0; c < a.S; ++c) {
+      const float* th = a.theta + c * N;
+      __m512 v = _mm512_setzero_ps();
+#pragma GCC unroll 16
+      for (int i = 0; i < 16; ++i) {
+        if (i >= N) break;
+        v = _mm512_fmadd_ps(_mm512_set1_ps(th[i]), acc[i], v);
+      }
+      _mm512_mask_storeu_ps(out + c * N, mask, v);
+    }
   }
 }
 
@@ -528,10 +548,32 @@ bool best_codes(const float* scores, const float* offsets, int64_t rows, int64_t
 
 // Sums Tc frames of rows [r0, r1) (frame_sums), scores them against every code, and picks
 // each row's best; returns whether all scores were finite.
+// With factorised codes on AVX-512 (fused_factorised), the frame sums come out contracted with
+// theta, V (rows x S x N), and the scores are one product V phi^T ((rows S) x S, row r's K
+// scores in the order of the codes): 2 rows S N (N + S) operations against 2 rows K D for the
+// dense product, 8x fewer at N = 16.
+bool fused_factorised(const FusedRows& a) {
+#ifdef GCQ_HAVE_AVX512_KERNELS
+  return a.theta && a.N <= 16 && simd_enabled();
+#else
+  return false;
+#endif
+}
+
 bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float* scores) {
-  frame_sums(a, r0, r1, sums);
-  sgemm_local(false, true, r1 - r0, a.K, a.D, 1.0f, sums, a.D, a.codes, a.D, 0.0f, scores, a.K);
-  return best_codes(scores, a.offsets, r1 - r0, a.K, a.base + r0);
+  const int64_t rows = r1 - r0;
+  if (fused_factorised(a)) {
+#ifdef GCQ_HAVE_AVX512_KERNELS
+    frame_sums_avx512(a, r0, r1, sums);
+#endif
+    sgemm_local(false, true, rows * a.S, a.S, a.N, 1.0f, sums, a.N, a.phi, a.N, 0.0f, scores, a.S);
+  } else {
+    FusedRows dense = a;
+    dense.theta = nullptr;
+    frame_sums(dense, r0, r1, sums);
+    sgemm_local(false, true, rows, a.K, a.D, 1.0f, sums, a.D, a.codes, a.D, 0.0f, scores, a.K);
+  }
+  return best_codes(scores, a.offsets, rows, a.K, a.base + r0);
 }
 
 // Writes rows [r0, r1)'s trajectory codes and quantized frames; returns the sum of squared
@@ -557,7 +599,8 @@ struct MatchStraightThrough : public torch::autograd::Function<MatchStraightThro
   // Returns {quantized, commitment, base (B, M), trajectory codes (B, T, M)}.
   static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, torch::Tensor s,
                                                 torch::Tensor codes, torch::Tensor norms, torch::Tensor shifts,
-                                                int64_t n, int64_t side, int64_t context) {
+                                                torch::Tensor theta, torch::Tensor phi, int64_t n, int64_t side,
+                                                int64_t context) {
     const char* op = "gcq::match_straight_through";
     const int64_t B = s.size(0), T = s.size(1), M = s.size(2), D = s.size(3), K = codes.size(0);
     auto q = torch::empty(s.sizes(), s.options());
@@ -569,6 +612,7 @@ struct MatchStraightThrough : public torch::autograd::Function<MatchStraightThro
     FusedRows a{s.data_ptr<float>(), shifts.data_ptr<int64_t>(), codes.data_ptr<float>(), offsets.data(),
                 q.data_ptr<float>(), base.data_ptr<int64_t>(), traj.data_ptr<int64_t>(),
                 T, context, M, n, side, K, D};
+    if (theta.numel() > 0) a.theta = theta.data_ptr<float>(), a.phi = phi.data_ptr<float>();
     // Rows a task: their matched frames about 1 MiB (in cache for the gather), at most 64.
     const int64_t rows = B * M;
     const int64_t block = std::clamp<int64_t>((int64_t{1} << 20) / std::max<int64_t>(1, context * D * 4), 1, 64);
@@ -577,7 +621,7 @@ struct MatchStraightThrough : public torch::autograd::Function<MatchStraightThro
     const double sum = at::parallel_reduce(
         0, tasks, 1, 0.0,
         [&](int64_t t0, int64_t t1, double acc) {
-          std::vector<float> sums(block * D), scores(block * K);
+          std::vector<float> sums(block * std::max(D, side * n)), scores(block * K);
           for (int64_t task = t0; task < t1; ++task) {
             const int64_t r0 = task * block, r1 = std::min(rows, r0 + block);
             if (!fused_scores(a, r0, r1, sums.data(), scores.data())) finite = false;
@@ -597,7 +641,7 @@ struct MatchStraightThrough : public torch::autograd::Function<MatchStraightThro
                                                  torch::autograd::variable_list grads) {
     auto saved = ctx->get_saved_variables();
     return {straight_through_grad(saved[0], saved[1], saved[2], grads[0], grads[1]), torch::Tensor(), torch::Tensor(),
-            torch::Tensor(), torch::Tensor(), torch::Tensor(), torch::Tensor()};
+            torch::Tensor(), torch::Tensor(), torch::Tensor(), torch::Tensor(), torch::Tensor(), torch::Tensor()};
   }
 };
 
@@ -620,8 +664,11 @@ QuantizerOutput match_straight_through(const Codebook& cb, const torch::Tensor& 
   GCQ_CHECK(context >= 0 && context <= T, op, "context must be in [0, T] = [0, " << T << "] frames (0 = all), got " << context);
   GCQ_CHECK(match_straight_through_supported(cb, latents, shifts, "rolled-dense"), op,
             "needs float32 CPU latents, fixed translation-invariant codes and whole-neuron shifts");
+  const auto none = torch::empty({0}, torch::kFloat32);
   auto out = MatchStraightThrough::apply(latents.contiguous(), cb.codes().contiguous(), cb.norms().contiguous(),
-                                         shifts.contiguous(), cb.n(), cb.side(), context > 0 ? context : T);
+                                         shifts.contiguous(), cb.separable() ? cb.axis_theta().contiguous() : none,
+                                         cb.separable() ? cb.axis_phi().contiguous() : none, cb.n(), cb.side(),
+                                         context > 0 ? context : T);
   QuantizerOutput result;
   result.quantized = out[0];
   result.commitment = out[1];

@@ -134,8 +134,9 @@ std::vector<torch::Tensor> straight_through(const torch::Tensor& latents, const 
 bool match_straight_through_supported(const Codebook& codebook, const torch::Tensor& latents,
                                       const torch::Tensor& shifts, const std::string& matcher);
 // Its frame sums (torus sides up to 16) and best-code search run on AVX-512 where
-// gcq/core/simd.h says so: the same results bit for bit, 44 -> 34 ms at bench_quantizer's
-// first shape on 1 thread.
+// gcq/core/simd.h says so, and there, with codes that factorise (the fixed ones), the scores
+// come from the factors (two small products, 8x fewer operations at N = 16): the same codes
+// as the portable path but for scores equal within rounding.
 QuantizerOutput match_straight_through(const Codebook& codebook, const torch::Tensor& latents,
                                        const torch::Tensor& shifts, int64_t context = 0);
 
