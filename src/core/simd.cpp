@@ -26,7 +26,7 @@ std::atomic<bool>& setting() {
 }  // namespace
 
 bool simd_available() {
-#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#ifdef GCQ_HAVE_AVX512_KERNELS
   static const bool have = __builtin_cpu_supports("avx512f");
   return have;
 #else

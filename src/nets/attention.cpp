@@ -8,9 +8,6 @@
 
 #include <cmath>
 
-#if defined(__x86_64__)
-#include <immintrin.h>
-#endif
 #include <vector>
 
 #include "gcq/core/common.h"
@@ -40,14 +37,8 @@ void softmax_grad_row_portable(const float* p, float* d, int64_t cols) {
   for (int64_t j = 0; j < cols; ++j) d[j] = p[j] * (d[j] - dot);
 }
 
-#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
-#define GCQ_HAVE_AVX512_KERNELS 1
-// GCC 12 warns of uninitialised values inside its own AVX-512 intrinsics once inlined here.
-#if !defined(__clang__)
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wuninitialized"
-#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-#endif
+#ifdef GCQ_HAVE_AVX512_KERNELS
+GCQ_AVX512_BEGIN
 // exp on 16 lanes: x = n ln2 + r with |r| <= ln2 / 2, e^r by Cephes' expf polynomial, times 2^n
 // (vscalefps, which also gives the denormals and 0 below e^-87). Within 2 ulp of std::exp over
 // the softmax's range (Nets.SoftmaxOnAvx512MatchesThePortableLoop).
@@ -75,20 +66,20 @@ __attribute__((target("avx512f"))) void softmax_rows_avx512(float* p, int64_t ro
     float* x = p + r * cols;
     __m512 mx = _mm512_set1_ps(-INFINITY);
     for (int64_t j = 0; j < cols; j += 16) {
-      const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+      const __mmask16 m = tail_mask(cols - j);
       mx = _mm512_mask_max_ps(mx, m, mx, _mm512_maskz_loadu_ps(m, x + j));
     }
     const __m512 top = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
     __m512 sum = _mm512_setzero_ps();
     for (int64_t j = 0; j < cols; j += 16) {
-      const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+      const __mmask16 m = tail_mask(cols - j);
       const __m512 e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, x + j), top));
       _mm512_mask_storeu_ps(x + j, m, e);
       sum = _mm512_mask_add_ps(sum, m, sum, e);
     }
     const __m512 inv = _mm512_set1_ps(1.0f / _mm512_reduce_add_ps(sum));
     for (int64_t j = 0; j < cols; j += 16) {
-      const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+      const __mmask16 m = tail_mask(cols - j);
       _mm512_mask_storeu_ps(x + j, m, _mm512_mul_ps(_mm512_maskz_loadu_ps(m, x + j), inv));
     }
   }
@@ -98,19 +89,17 @@ __attribute__((target("avx512f"))) void softmax_rows_avx512(float* p, int64_t ro
 __attribute__((target("avx512f"))) void softmax_grad_row_avx512(const float* p, float* d, int64_t cols) {
   __m512 acc = _mm512_setzero_ps();
   for (int64_t j = 0; j < cols; j += 16) {
-    const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+    const __mmask16 m = tail_mask(cols - j);
     acc = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, d + j), _mm512_maskz_loadu_ps(m, p + j), acc);
   }
   const __m512 dot = _mm512_set1_ps(_mm512_reduce_add_ps(acc));
   for (int64_t j = 0; j < cols; j += 16) {
-    const __mmask16 m = cols - j >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (cols - j)) - 1u);
+    const __mmask16 m = tail_mask(cols - j);
     const __m512 dj = _mm512_maskz_loadu_ps(m, d + j);
     _mm512_mask_storeu_ps(d + j, m, _mm512_mul_ps(_mm512_maskz_loadu_ps(m, p + j), _mm512_sub_ps(dj, dot)));
   }
 }
-#if !defined(__clang__)
-#pragma GCC diagnostic pop
-#endif
+GCQ_AVX512_END
 #endif
 
 }  // namespace

@@ -8,9 +8,6 @@
 #include <atomic>
 #include <cmath>
 
-#if defined(__x86_64__)
-#include <immintrin.h>
-#endif
 
 #include "gcq/core/common.h"
 #include "gcq/core/simd.h"
@@ -403,15 +400,8 @@ void frame_sums_portable(const FusedRows& a, int64_t r0, int64_t r1, float* sums
   }
 }
 
-#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
-#define GCQ_HAVE_AVX512_KERNELS 1
-// GCC 12 warns of uninitialised values inside its own AVX-512 intrinsics (permutexvar, the
-// reductions) once they are inlined here; the values it names are the intrinsics' arguments.
-#if !defined(__clang__)
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wuninitialized"
-#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-#endif
+#ifdef GCQ_HAVE_AVX512_KERNELS
+GCQ_AVX512_BEGIN
 // The same sums for N <= 16 with AVX-512: a row of a frame is one (masked) register, its column
 // shift one permute, and a sum's N rows stay in registers while its frames stream past (rows
 // outermost: each frame is one 1 KiB run at N = 16). The same additions in the same order as
@@ -467,9 +457,7 @@ __attribute__((target("avx512f"))) void frame_sums_avx512(const FusedRows& a, in
   }
 }
 
-#if !defined(__clang__)
-#pragma GCC diagnostic pop
-#endif
+GCQ_AVX512_END
 
 #endif
 
@@ -499,11 +487,7 @@ bool best_codes_portable(const float* scores, const float* offsets, int64_t rows
 }
 
 #ifdef GCQ_HAVE_AVX512_KERNELS
-#if !defined(__clang__)
-#pragma GCC diagnostic push  // as for frame_sums_avx512
-#pragma GCC diagnostic ignored "-Wuninitialized"
-#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-#endif
+GCQ_AVX512_BEGIN
 // The same with AVX-512: the maximum over 16 lanes, then the first lane equal to it (2 ms of
 // the fused op's 44 at bench_quantizer's first shape, 1 thread, before). The same values (a
 // subtraction, nothing to contract), so the same codes.
@@ -514,7 +498,7 @@ __attribute__((target("avx512f"))) bool best_codes_avx512(const float* scores, c
     const float* sc = scores + row * K;
     __m512 top = _mm512_set1_ps(-INFINITY);
     for (int64_t k = 0; k < K; k += 16) {
-      const __mmask16 m = K - k >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (K - k)) - 1u);
+      const __mmask16 m = tail_mask(K - k);
       const __m512 v = _mm512_sub_ps(_mm512_maskz_loadu_ps(m, sc + k), _mm512_maskz_loadu_ps(m, offsets + k));
       bad = _mm512_add_ps(bad, _mm512_sub_ps(v, v));
       top = _mm512_mask_max_ps(top, m, top, v);
@@ -522,7 +506,7 @@ __attribute__((target("avx512f"))) bool best_codes_avx512(const float* scores, c
     const __m512 mx = _mm512_set1_ps(_mm512_reduce_max_ps(top));
     int64_t b = 0;
     for (int64_t k = 0; k < K; k += 16) {
-      const __mmask16 m = K - k >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (K - k)) - 1u);
+      const __mmask16 m = tail_mask(K - k);
       const __m512 v = _mm512_sub_ps(_mm512_maskz_loadu_ps(m, sc + k), _mm512_maskz_loadu_ps(m, offsets + k));
       const unsigned hit = _mm512_mask_cmp_ps_mask(m, v, mx, _CMP_EQ_OQ);
       if (hit) {
@@ -534,9 +518,7 @@ __attribute__((target("avx512f"))) bool best_codes_avx512(const float* scores, c
   }
   return _mm512_reduce_add_ps(bad) == 0.0f;
 }
-#if !defined(__clang__)
-#pragma GCC diagnostic pop
-#endif
+GCQ_AVX512_END
 #endif
 
 bool best_codes(const float* scores, const float* offsets, int64_t rows, int64_t K, int64_t* best) {
