@@ -7,7 +7,6 @@
 #include <ATen/Parallel.h>
 
 #include <cmath>
-
 #include <vector>
 
 #include "gcq/core/common.h"

@@ -6,6 +6,7 @@
 
 #include <atomic>
 #include <cmath>
+#include <memory>
 
 #include "gcq/core/common.h"
 
@@ -128,9 +129,10 @@ void pairwise_weight_gradient(const float* g, int64_t ldg, const float* x, int64
   }
   int levels = 1;
   while ((int64_t{1} << levels) < chunks) ++levels;
-  std::vector<float> storage(static_cast<size_t>(levels + 1) * size);
+  // Uninitialised: every partial is written by its product before it is read.
+  const std::unique_ptr<float[]> storage(new float[static_cast<size_t>(levels + 1) * size]);
   std::vector<float*> held(levels + 1, nullptr), free_buffers;
-  for (int l = 0; l <= levels; ++l) free_buffers.push_back(storage.data() + l * size);
+  for (int l = 0; l <= levels; ++l) free_buffers.push_back(storage.get() + l * size);
   for (int64_t c = 0; c < chunks; ++c) {
     const int64_t r0 = c * kWeightGradientChunk;
     float* sum = free_buffers.back();

@@ -407,8 +407,10 @@ GCQ_AVX512_BEGIN
 // outermost: each frame is one 1 KiB run at N = 16). The same additions in the same order as
 // frame_sums_portable, so the same sums bit for bit. At bench_quantizer's first shape, 1
 // thread, inside the fused op: 14.4 ms portable, 6.0 ms here.
+// With theta (the codes' row factors, (S, N)), each sum comes out contracted with it instead:
+// V (S rows of N) a row, for the scores V phi^T.
 __attribute__((target("avx512f"))) void frame_sums_avx512(const FusedRows& a, int64_t r0, int64_t r1,
-                                                           float* sums) {
+                                                           const float* theta, float* sums) {
   const int N = static_cast<int>(a.N);
   const int64_t r = a.S / a.N, D = a.D;
   const __mmask16 mask = static_cast<__mmask16>((1u << N) - 1u);
@@ -436,16 +438,16 @@ __attribute__((target("avx512f"))) void frame_sums_avx512(const FusedRows& a, in
         acc[i] = _mm512_add_ps(acc[i], _mm512_permutexvar_ps(idx, _mm512_maskz_loadu_ps(mask, src + src_row * N)));
       }
     }
-    if (!a.theta) {
+    if (!theta) {
       float* out = sums + (row - r0) * D;
       for (int i = 0; i < N; ++i) _mm512_mask_storeu_ps(out + i * N, mask, acc[i]);
       continue;
     }
-    // Factorised codes: the sum contracted with theta over its rows while it is in registers,
-    // V[c] = sum_i theta[c][i] sum[i] (S rows of N), for the scores V phi^T.
+    // The sum contracted with theta over its rows while it is in registers:
+    // V[c] = sum_i theta[c][i] sum[i].
     float* out = sums + (row - r0) * a.S * N;
     for (int64_t c = 0; c < a.S; ++c) {
-      const float* th = a.theta + c * N;
+      const float* th = theta + c * N;
       __m512 v = _mm512_setzero_ps();
 #pragma GCC unroll 16
       for (int i = 0; i < 16; ++i) {
@@ -463,7 +465,7 @@ GCQ_AVX512_END
 
 void frame_sums(const FusedRows& a, int64_t r0, int64_t r1, float* sums) {
 #ifdef GCQ_HAVE_AVX512_KERNELS
-  if (a.N <= 16 && simd_enabled()) return frame_sums_avx512(a, r0, r1, sums);
+  if (a.N <= 16 && simd_enabled()) return frame_sums_avx512(a, r0, r1, nullptr, sums);
 #endif
   frame_sums_portable(a, r0, r1, sums);
 }
@@ -529,32 +531,21 @@ bool best_codes(const float* scores, const float* offsets, int64_t rows, int64_t
 }
 
 // Sums Tc frames of rows [r0, r1) (frame_sums), scores them against every code, and picks
-// each row's best; returns whether all scores were finite.
-// With factorised codes on AVX-512 (fused_factorised), the frame sums come out contracted with
-// theta, V (rows x S x N), and the scores are one product V phi^T ((rows S) x S, row r's K
-// scores in the order of the codes): 2 rows S N (N + S) operations against 2 rows K D for the
-// dense product, 8x fewer at N = 16.
-bool fused_factorised(const FusedRows& a) {
-#ifdef GCQ_HAVE_AVX512_KERNELS
-  return a.theta && a.N <= 16 && simd_enabled();
-#else
-  return false;
-#endif
-}
-
+// each row's best; returns whether all scores were finite. With factorised codes on AVX-512
+// the frame sums come out contracted with theta, V (rows x S x N), and the scores are one
+// product V phi^T ((rows S) x S: row r's K scores in the order of the codes), 2 rows S N (N + S)
+// operations against 2 rows K D for the dense product, 8x fewer at N = 16.
 bool fused_scores(const FusedRows& a, int64_t r0, int64_t r1, float* sums, float* scores) {
   const int64_t rows = r1 - r0;
-  if (fused_factorised(a)) {
 #ifdef GCQ_HAVE_AVX512_KERNELS
-    frame_sums_avx512(a, r0, r1, sums);
-#endif
+  if (a.theta && a.N <= 16 && simd_enabled()) {
+    frame_sums_avx512(a, r0, r1, a.theta, sums);
     sgemm_local(false, true, rows * a.S, a.S, a.N, 1.0f, sums, a.N, a.phi, a.N, 0.0f, scores, a.S);
-  } else {
-    FusedRows dense = a;
-    dense.theta = nullptr;
-    frame_sums(dense, r0, r1, sums);
-    sgemm_local(false, true, rows, a.K, a.D, 1.0f, sums, a.D, a.codes, a.D, 0.0f, scores, a.K);
+    return best_codes(scores, a.offsets, rows, a.K, a.base + r0);
   }
+#endif
+  frame_sums(a, r0, r1, sums);
+  sgemm_local(false, true, rows, a.K, a.D, 1.0f, sums, a.D, a.codes, a.D, 0.0f, scores, a.K);
   return best_codes(scores, a.offsets, rows, a.K, a.base + r0);
 }
 

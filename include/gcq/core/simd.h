@@ -40,7 +40,7 @@ bool simd_available();
 // Available and not switched off.
 bool simd_enabled();
 // Process-wide. Starts on, or off when the environment has GCQ_SIMD=off (GCQ_SIMD=on|off; any
-// other value is an error at first use).
+// other value is an error, raised at start by setup_threads).
 void set_simd(bool on);
 
 }  // namespace gcq
