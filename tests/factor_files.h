@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "gcq/core/io.h"
+#include "scratch.h"
 
 namespace gcq::test {
 
@@ -187,7 +188,7 @@ inline const std::vector<int64_t> kShapesTestSizes = {3, 2, 3, 3, 2, 5};
 inline const std::vector<int64_t> kMpi3dTestSizes = {2, 2, 2, 2, 3, 4, 5};
 inline const char* const kMpi3dTestFactors = "2,2,2,2,3,4,5";
 inline std::string shared_test_file(const std::string& name) {
-  const auto dir = std::filesystem::temp_directory_path() / ("gcq_test_factor_files_" + std::to_string(::getpid()));
+  const auto dir = scratch_root() / "factor_files";
   std::filesystem::create_directories(dir);
   const auto path = (dir / name).string();
   if (!std::filesystem::exists(path)) {

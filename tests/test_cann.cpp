@@ -15,6 +15,7 @@
 #include "gcq/cann/cann.h"
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "scratch.h"
 
 namespace {
 
@@ -349,7 +350,7 @@ TEST(Cann, SettledAmplitudeIsEq4ForSeveralInhibitions) {
 TEST(CannDemo, WritesImagesAndSummary) {
   if (std::system("command -v gnuplot >/dev/null 2>&1") != 0) GTEST_SKIP() << "gnuplot is not installed";
   gcq::CannDemoOptions o;
-  o.out_dir = (std::filesystem::temp_directory_path() / ("gcq_test_cann_" + std::to_string(::getpid()))).string();
+  o.out_dir = (gcq::test::scratch_root() / "cann").string();
   o.walk_steps = 200;
   const std::string summary = gcq::cann_demo(o);
   EXPECT_NE(summary.find("Eq. 5"), std::string::npos) << summary;

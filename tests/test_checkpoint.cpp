@@ -40,7 +40,7 @@ void train(Net& net, torch::optim::Adam& opt, int steps) {
 }
 
 std::string scratch_path(const std::string& name) {
-  return (fs::temp_directory_path() / ("gcq_ckpt_" + name + "_" + std::to_string(::getpid()))).string();
+  return (gcq::test::scratch_root() / ("ckpt_" + name)).string();
 }
 
 }  // namespace

@@ -43,7 +43,7 @@ std::string load_text(const std::string& path) {
 }
 
 std::string fresh_path(const std::string& name) {
-  auto p = fs::temp_directory_path() / ("gcq_train_" + name + "_" + std::to_string(::getpid()));
+  auto p = gcq::test::scratch_root() / ("train_" + name);
   fs::remove_all(p);
   return p.string();
 }

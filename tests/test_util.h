@@ -23,6 +23,7 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 #include "gcq/options.h"
+#include "scratch.h"
 
 namespace gcq::test {
 
@@ -37,9 +38,9 @@ std::string error_of(F&& f) {
   return "";
 }
 
-// A fresh, empty folder under the system's temporary directory, unique to this process.
+// A fresh, empty folder in this process's scratch folder.
 inline std::string temp_dir(const std::string& name) {
-  auto p = std::filesystem::temp_directory_path() / ("gcq_test_" + name + "_" + std::to_string(::getpid()));
+  auto p = scratch_root() / name;
   std::filesystem::remove_all(p);
   std::filesystem::create_directories(p);
   return p.string();
@@ -83,8 +84,7 @@ inline torch::Tensor generated_photo(uint64_t seed, int64_t width = 160, int64_t
 
 // A folder of `n` generated photographs (PNG, 160 x 120), made once per process.
 inline std::string photo_folder(int n) {
-  const auto dir = std::filesystem::temp_directory_path() /
-                   ("gcq_test_photos" + std::to_string(n) + "_" + std::to_string(::getpid()));
+  const auto dir = scratch_root() / ("photos" + std::to_string(n));
   if (!std::filesystem::exists(dir / "done")) {
     std::filesystem::create_directories(dir);
     for (int i = 0; i < n; ++i) save_png((dir / ("photo" + std::to_string(i) + ".png")).string(), generated_photo(1000 + i));
@@ -103,8 +103,7 @@ inline torch::Tensor class_image(uint64_t seed, int64_t label, int64_t side = 32
 // A CIFAR-10 folder of generated batches (data_batch_1..5.bin, test_batch.bin) of `records`
 // records each, labels cycling 0..9; made once per process.
 inline std::string cifar_folder(int64_t records) {
-  const auto dir = std::filesystem::temp_directory_path() /
-                   ("gcq_test_cifar" + std::to_string(records) + "_" + std::to_string(::getpid()));
+  const auto dir = scratch_root() / ("cifar" + std::to_string(records));
   if (!std::filesystem::exists(dir / "done")) {
     std::filesystem::create_directories(dir);
     for (int b = 0; b <= 5; ++b) {
@@ -126,8 +125,7 @@ inline std::string cifar_folder(int64_t records) {
 // A folder of `classes` class folders of `per_class` generated PNGs (40 x 48: not square),
 // made once per process.
 inline std::string class_folder(int classes, int per_class) {
-  const auto dir = std::filesystem::temp_directory_path() / ("gcq_test_classes" + std::to_string(classes) + "x" +
-                                                             std::to_string(per_class) + "_" + std::to_string(::getpid()));
+  const auto dir = scratch_root() / ("classes" + std::to_string(classes) + "x" + std::to_string(per_class));
   if (!std::filesystem::exists(dir / "done")) {
     for (int c = 0; c < classes; ++c) {
       const auto sub = dir / ("class" + std::to_string(c));
