@@ -392,6 +392,18 @@ TEST(Quantizer, FusedForwardEqualsMatchThenStraightThrough) {
     EXPECT_TRUE(torch::equal(portable.quantized, fused.quantized));
     EXPECT_EQ(portable.commitment.item<double>(), fused.commitment.item<double>());
   }
+  // Ties: zero latents score every code alike, and both paths take the first best code.
+  for (const int64_t n : {5, 16, 17}) {
+    Codebook cb(cb_config(n));
+    auto map = blocks_map(4, 2);
+    auto shifts = map.cumulative_shifts(random_actions(map, 2, 3), cb.side());
+    auto s = torch::zeros({2, 3, 4, cb.dim()});
+    auto fused = match_straight_through(cb, s, shifts, 0);
+    set_simd(false);
+    auto portable = match_straight_through(cb, s, shifts, 0);
+    set_simd(true);
+    EXPECT_TRUE(torch::equal(portable.indices, fused.indices)) << "n " << n;
+  }
   // What it does not take, and says so.
   Codebook explicit_codes(torch::eye(36), 6, 6);
   auto zero = torch::zeros({2, 3, 4, 2}, torch::kInt64);

@@ -490,33 +490,28 @@ bool best_codes_portable(const float* scores, const float* offsets, int64_t rows
 
 #ifdef GCQ_HAVE_AVX512_KERNELS
 GCQ_AVX512_BEGIN
-// The same with AVX-512: the maximum over 16 lanes, then the first lane equal to it (2 ms of
-// the fused op's 44 at bench_quantizer's first shape, 1 thread, before). The same values (a
-// subtraction, nothing to contract), so the same codes.
+// The same with AVX-512, in one pass: each of 16 lanes keeps its maximum and the first k that
+// reached it (a strict >, as the loop's); the row's code is the least k among the lanes that
+// hold the row's maximum, the loop's first maximum. The same values (a subtraction, nothing
+// to contract), so the same codes.
 __attribute__((target("avx512f"))) bool best_codes_avx512(const float* scores, const float* offsets, int64_t rows,
                                                            int64_t K, int64_t* best) {
+  const __m512i lanes = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
   __m512 bad = _mm512_setzero_ps();
   for (int64_t row = 0; row < rows; ++row) {
     const float* sc = scores + row * K;
     __m512 top = _mm512_set1_ps(-INFINITY);
+    __m512i at = _mm512_setzero_si512();
     for (int64_t k = 0; k < K; k += 16) {
       const __mmask16 m = tail_mask(K - k);
       const __m512 v = _mm512_sub_ps(_mm512_maskz_loadu_ps(m, sc + k), _mm512_maskz_loadu_ps(m, offsets + k));
       bad = _mm512_add_ps(bad, _mm512_sub_ps(v, v));
-      top = _mm512_mask_max_ps(top, m, top, v);
+      const __mmask16 up = _mm512_mask_cmp_ps_mask(m, v, top, _CMP_GT_OQ);
+      top = _mm512_mask_mov_ps(top, up, v);
+      at = _mm512_mask_mov_epi32(at, up, _mm512_add_epi32(lanes, _mm512_set1_epi32(static_cast<int>(k))));
     }
-    const __m512 mx = _mm512_set1_ps(_mm512_reduce_max_ps(top));
-    int64_t b = 0;
-    for (int64_t k = 0; k < K; k += 16) {
-      const __mmask16 m = tail_mask(K - k);
-      const __m512 v = _mm512_sub_ps(_mm512_maskz_loadu_ps(m, sc + k), _mm512_maskz_loadu_ps(m, offsets + k));
-      const unsigned hit = _mm512_mask_cmp_ps_mask(m, v, mx, _CMP_EQ_OQ);
-      if (hit) {
-        b = k + __builtin_ctz(hit);
-        break;
-      }
-    }
-    best[row] = b;
+    const __mmask16 holds = _mm512_cmp_ps_mask(top, _mm512_set1_ps(_mm512_reduce_max_ps(top)), _CMP_EQ_OQ);
+    best[row] = _mm512_mask_reduce_min_epi32(holds, at);
   }
   return _mm512_reduce_add_ps(bad) == 0.0f;
 }
