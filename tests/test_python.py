@@ -285,6 +285,64 @@ class WorldModel(unittest.TestCase):
         self.assertEqual(self.model.planner().stay, self.model.action_map.stay)  # default: "map" without a head
 
 
+def write_png(path, rgb):
+    """An 8-bit RGB PNG of rgb, a (H, W, 3) uint8 tensor (no imaging library needed)."""
+    import struct
+    import zlib
+    h, w, _ = rgb.shape
+    rows = b"".join(b"\0" + bytes(rgb[y].flatten().tolist()) for y in range(h))
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
+
+
+class PhotoCharts(unittest.TestCase):
+    """scripts/photo_charts.py on a tiny photo-world run: one line a moving module, offsets that
+    cover every pose; a run of another world is refused in one line."""
+
+    def test_it_reads_every_pose_of_a_tiny_run(self):
+        maze_run = tiny_run()  # (it empties WORK first)
+        work = os.path.join(WORK, "charts")
+        photos = os.path.join(work, "photos")
+        os.makedirs(photos)
+        g = torch.Generator().manual_seed(3)
+        for i in range(2):
+            coarse = torch.rand(1, 3, 4, 5, generator=g) * 255
+            img = torch.nn.functional.interpolate(coarse, size=(72, 96), mode="bilinear", align_corners=True)
+            write_png(os.path.join(photos, f"p{i}.png"), img[0].permute(1, 2, 0).round().to(torch.uint8))
+        config = {"data": {"name": "photo", "images": photos, "heldout_worlds": 1, "episodes_per_world": 2,
+                           "positions": 3, "world": 64, "view": 12, "image": 16, "steps": 6},
+                  "model": {"static_modules": 2, "moving_modules": 4, "width": 16, "depth": 1, "heads": 2},
+                  "train": {"steps": 2, "batch": 2, "clip": 4, "log_every": 1, "warmup": 1}}
+        path = os.path.join(work, "config.json")
+        with open(path, "w") as f:
+            json.dump(config, f)
+        run = os.path.join(work, "run")
+        done = subprocess.run([PROGRAM, "train", "--run", run, "--config", path, "--threads", "1"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.assertEqual(done.returncode, 0, done.stdout)
+        script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "scripts", "photo_charts.py")
+        env = dict(os.environ, PYTHONPATH=BUILD_PYTHON)
+        out = subprocess.run([sys.executable, script, run], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True, env=env)
+        self.assertEqual(out.returncode, 0, out.stdout)
+        lines = [l for l in out.stdout.splitlines() if l.startswith("module ")]
+        self.assertEqual([l.split(" (")[1].split(")")[0] for l in lines], ["position"] * 2 + ["heading"] * 2, out.stdout)
+        for line in lines:  # each module's offsets, when all are listed, cover every pose
+            shares = [float(x.split("%")[0]) for x in line.split(" at ")[1:]]
+            if "more)" not in line:
+                self.assertAlmostEqual(sum(shares), 100, delta=len(shares), msg=line)
+        maze = subprocess.run([sys.executable, script, maze_run], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True, env=env)
+        self.assertNotEqual(maze.returncode, 0)
+        self.assertIn("expected photo", maze.stdout)
+        self.assertEqual(len(maze.stdout.strip().splitlines()), 1, maze.stdout)
+
+
 if __name__ == "__main__":
     result = unittest.main(exit=False, verbosity=2).result
     sys.exit(0 if result.wasSuccessful() else 1)
