@@ -74,14 +74,14 @@ const Json kStaticDefaults = {{"train", {{"clip", 1}, {"batch", 128}, {"change_w
 // The photo world's defaults, measured (docs/experiments.md §8): one training photograph
 // (data.first_photo auto: ColorfulCups among the wallpapers; the last data.heldout_worlds stay unseen), 16 px views of 24 world
 // pixels on a 4 x 4 lattice of a 64 px square, moving codes read out globally (a pose is no
-// place in the view) and tied to the clip's codes at 0.2; 2400 steps at a learning rate of
-// 0.002 (about 9 minutes on two cores: 1200 steps at 0.001 left the pictures coarse and the
-// pose right in 59-66% of predicted frames, 2400 at 0.002 in all). On 26 photographs, or with
-// placed codes, the moving codes did not follow the moves.
+// place in the view) and tied to the clip's codes at 0.2; 3600 steps (about 15 minutes on two
+// cores): 1200 left the pictures coarse (pose right in 59-66% of predicted frames); 3600 learned
+// the views at both seeds tried, 2400 at twice the learning rate at one of two. On 26
+// photographs, or with placed codes, the moving codes did not follow the moves.
 const Json kPhotoDefaults = {
     {"data", {{"train_worlds", 1}, {"episodes_per_world", 400}, {"image", 16}, {"view", 24}, {"positions", 4}, {"world", 64}}},
     {"model", {{"spatial", "global"}}},
-    {"train", {{"frame_tie", 0.2}, {"lr", 0.002}, {"steps", 2400}}}};
+    {"train", {{"frame_tie", 0.2}, {"steps", 3600}}}};
 
 // The 3DShapes-like scenes' defaults, measured (docs/experiments.md §10): a 10-step torus, so
 // ten hue steps bring the codes back as they bring the picture back, and global moving codes
