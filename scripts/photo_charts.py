@@ -7,9 +7,9 @@ A cognitive map reads one chart: a pose's code is the chart's origin moved by th
 (row r south: +theta, column c east: +phi, heading h left: +theta, as the photo world's action
 map moves them), so code minus pose is one offset for every pose. This script shows each
 module's offsets over all poses of one training photograph (every lattice site at every
-heading, each frame read alone, as planners read observations) and, for the position modules,
-which headings read each offset. More than one offset means single frames disagree with the
-clip's path-integrated codes at the seams between charts.
+heading, each frame read alone, as planners read observations) and, for the position
+modules, which headings and which sites read each offset. More than one offset means single
+frames disagree with the clip's path-integrated codes at the seams between charts.
 """
 import argparse
 import collections
@@ -50,12 +50,14 @@ def main():
         group = "position" if m - first < moving // 2 else "heading"
         offsets = collections.Counter()
         by_heading = collections.defaultdict(collections.Counter)
+        by_site = collections.defaultdict(collections.Counter)
         for (r, c, h), code in zip(poses, codes[:, m].tolist()):
             theta, phi = divmod(code, n)
             moved = (r, c) if group == "position" else (h, 0)
             off = ((theta - moved[0]) % n, (phi - moved[1]) % n)
             offsets[off] += 1
             by_heading[off][h] += 1
+            by_site[off][(r, c)] += 1
         total = len(poses)
         parts = ", ".join(f"{o} at {100 * k / total:.0f}%" for o, k in offsets.most_common(4))
         more = f" (+{len(offsets) - 4} more)" if len(offsets) > 4 else ""
@@ -63,7 +65,8 @@ def main():
         if group == "position" and len(offsets) > 1:
             for o, _ in offsets.most_common(4):
                 hs = sorted(h for h, k in by_heading[o].items() if k * 2 > positions * positions)
-                print(f"  {o}: read at most sites for headings {hs}")
+                sites = sorted(rc for rc, k in by_site[o].items() if k * 2 > headings)
+                print(f"  {o}: read at most sites for headings {hs}, at most headings for sites (row, col) {sites}")
 
 
 if __name__ == "__main__":
