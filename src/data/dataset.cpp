@@ -76,7 +76,7 @@ const Json kStaticDefaults = {{"train", {{"clip", 1}, {"batch", 128}, {"change_w
 // pixels on a 4 x 4 lattice of a 64 px square, moving codes read out globally (a pose is no
 // place in the view) and tied to the clip's codes at 0.2; 3600 steps (about 15 minutes on two
 // cores): 1200 left the pictures coarse (pose right in 59-66% of predicted frames); 3600 learned
-// the views at both seeds tried, 2400 at twice the learning rate at one of two. On 26
+// the views at the three seeds tried, 2400 at twice the learning rate at one of two. On 26
 // photographs, or with placed codes, the moving codes did not follow the moves.
 const Json kPhotoDefaults = {
     {"data", {{"train_worlds", 1}, {"episodes_per_world", 400}, {"image", 16}, {"view", 24}, {"positions", 4}, {"world", 64}}},
