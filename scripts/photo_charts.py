@@ -3,9 +3,9 @@
 
     PYTHONPATH=build/python /usr/bin/python3 scripts/photo_charts.py RUN [--world W]
 
-A cognitive map reads one chart: a pose's code is the chart's origin moved by the pose
-(row r south: +theta, column c east: +phi, heading h left: +theta, as the photo world's action
-map moves them), so code minus pose is one offset for every pose. This script shows each
+A cognitive map reads one chart: a pose's code is the chart's origin moved by the pose (r
+moves south, c moves east and h left turns, each by the shift the run's action map gives it),
+so code minus pose is one offset for every pose. This script shows each
 module's offsets over all poses of one training photograph (every lattice site at every
 heading, each frame read alone, as planners read observations) and, for the position
 modules, which headings and which sites read each offset. More than one offset means single
@@ -44,17 +44,22 @@ def main():
                 frames.append(env.observation())
     codes = model.codes(torch.stack(frames))  # (poses, M)
 
-    moving = model.config["model"]["moving_modules"]
-    first = codes.shape[1] - moving
-    for m in range(first, codes.shape[1]):
-        group = "position" if m - first < moving // 2 else "heading"
+    # The photo world's actions: stay, north, south, east, west, left, right (docs/datasets.md).
+    south, east, left = (model.action_map.displacements()[a] for a in (2, 3, 5))  # (M, 2) each
+    for m in range(codes.shape[1]):
+        if south[m].any() or east[m].any():
+            group = "position"
+        elif left[m].any():
+            group = "heading"
+        else:
+            continue  # a static module
         offsets = collections.Counter()
         by_heading = collections.defaultdict(collections.Counter)
         by_site = collections.defaultdict(collections.Counter)
         for (r, c, h), code in zip(poses, codes[:, m].tolist()):
             theta, phi = divmod(code, n)
-            moved = (r, c) if group == "position" else (h, 0)
-            off = ((theta - moved[0]) % n, (phi - moved[1]) % n)
+            moved = r * south[m] + c * east[m] + h * left[m]
+            off = ((theta - int(moved[0])) % n, (phi - int(moved[1])) % n)
             offsets[off] += 1
             by_heading[off][h] += 1
             by_site[off][(r, c)] += 1

@@ -8,7 +8,6 @@
 #include <atomic>
 #include <cmath>
 
-
 #include "gcq/core/common.h"
 #include "gcq/core/simd.h"
 #include "gcq/nets/linear.h"
