@@ -32,6 +32,7 @@
 #include "gcq/plan/readers.h"
 #include "gcq/quantizers/gcq.h"
 #include "gcq/train/train.h"
+#include "usage.h"
 
 namespace {
 
@@ -97,7 +98,11 @@ struct ConfigFlags {
     std::vector<std::pair<std::string, std::string>> given;
     for (const auto& [key, opt] : flags)
       if (opt->count() > 0) given.emplace_back(key, values.at(key));
-    s.apply(cfg, given, "command line");
+    try {
+      s.apply(cfg, given, "command line");
+    } catch (const std::exception& e) {
+      throw gcq_usage::UsageError(e.what());  // a bad value on the command line: a usage error
+    }
     gcq::setup_threads(threads);
     return cfg;
   }
@@ -638,7 +643,13 @@ struct ExperimentCommand : Command {
     add_device(sub);
   }
   int run() override {
-    const auto cfg = flags.resolve(gcq::experiment_base_config(ex.name, ex.preset));
+    Json base;
+    try {
+      base = gcq::experiment_base_config(ex.name, ex.preset);
+    } catch (const std::exception& e) {
+      throw gcq_usage::UsageError(e.what());  // an unknown experiment or preset
+    }
+    const auto cfg = flags.resolve(base);
     gcq::setup_device(device);
     gcq::run_experiment(ex, cfg);
     return 0;
@@ -732,7 +743,9 @@ int main(int argc, char** argv) {
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
-    return app.exit(e);
+    if (e.get_exit_code() == static_cast<int>(CLI::ExitCodes::Success)) return app.exit(e);  // --help
+    std::cerr << gcq_usage::usage_line(app, std::vector<std::string>(argv + 1, argv + argc), e) << "\n";
+    return gcq_usage::kUsageError;
   }
   gcq::install_stop_handlers();  // SIGINT/SIGTERM: training saves a checkpoint and stops
   for (auto& c : commands) {
@@ -742,6 +755,9 @@ int main(int argc, char** argv) {
     } catch (const gcq::Interrupted& e) {
       std::cerr << "gcq " << c->app->get_name() << ": " << e.what() << "\n";
       return 128 + e.signal();
+    } catch (const gcq_usage::UsageError& e) {
+      std::cerr << gcq::error_line("gcq " + c->app->get_name(), e, false) << "\n";
+      return gcq_usage::kUsageError;
     } catch (const std::exception& e) {
       if (const char* env = std::getenv("GCQ_DEBUG"); env && *env && std::string(env) != "0") debug = true;
       std::cerr << gcq::error_line("gcq " + c->app->get_name(), e, debug) << "\n";

@@ -2,6 +2,7 @@
 // sees for bad files, bad options and bad inputs.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -150,6 +151,34 @@ TEST(Cli, CodebookAndQuantizeRoundTrip) {
   EXPECT_EQ(load_npy(dir + "/q/quantized.npy").sizes(), latents.sizes());
   EXPECT_EQ(load_json(dir + "/q/config.json")["actions"]["groups"], 2);
   fs::remove_all(dir);
+}
+
+TEST(Cli, UsageErrorsAreOneLineInGcqsVoiceWithExitStatus2) {
+  // Each wrong command line: exit status 2 and exactly one line, naming the command, what is
+  // wrong, and the fix where there is one (docs/commands.md, "Usage errors").
+  const std::vector<std::pair<std::string, std::string>> cases = {
+      {"train --trian.steps 5", "gcq train: error: unknown option --trian.steps (did you mean --train.steps?)"},
+      {"train --trian.steps=5", "gcq train: error: unknown option --trian.steps (did you mean --train.steps?)"},
+      {"train --zzzzzzzzzz 3", "gcq train: error: unknown option --zzzzzzzzzz; see gcq train --help"},
+      {"codebook --actions.groups 1", "gcq codebook: error: --actions.groups is not an option of gcq codebook (taken by gcq quantize)"},
+      {"train --train.steps", "gcq train: error: option --train.steps needs a value"},
+      {"trian", "gcq: error: unknown command 'trian' (did you mean 'train'?); commands: cann, codebook"},
+      {"data inspct", "gcq data: error: unknown command 'inspct' (did you mean 'inspect'?); commands: inspect, validate"},
+      {"data", "gcq data: error: a subcommand is required"},
+      {"train extra", "gcq train: error: unexpected argument 'extra'; see gcq train --help"},
+      {"codebook --cann.n banana", "gcq codebook: error: [gcq::config] command line: --cann.n must be an integer"},
+      {"experiment nope", "gcq experiment: error: unknown experiment 'nope'"},
+      {"experiment codes --preset huge", "gcq experiment: error:"},
+  };
+  for (const auto& [args, want] : cases) {
+    const auto r = gcq_cli(args);
+    EXPECT_EQ(r.code, 2) << args << "\n" << r.out;
+    EXPECT_EQ(r.out.rfind(want, 0), 0u) << args << "\n" << r.out;
+    EXPECT_EQ(std::count(r.out.begin(), r.out.end(), '\n'), 1) << args << "\n" << r.out;
+  }
+  const auto help = gcq_cli("train --help");
+  EXPECT_EQ(help.code, 0) << help.out;
+  EXPECT_NE(help.out.find("--train.steps"), std::string::npos);
 }
 
 TEST(Cli, BadInputGivesClearErrors) {
