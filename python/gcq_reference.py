@@ -112,14 +112,16 @@ class Transformer(nn.Module):
 class CodeReadout(nn.Module):
     """Tokens (N, P, W) -> codes (N, M, D). M >= P: code p is patch p's token; the M - P others are
     spatial read-outs ('placed': a softmax heat map over patches times a fixed placement (P, D);
-    'learned': per-patch scores through (M - P, P, D); 'global': M - P learned queries attend with the
-    patches). M < P: M learned queries attend with the patches."""
+    'learned': per-patch scores through (M - P, P, D); 'heat': the scores' softmax over patches through
+    (M - P, P, D); 'global': M - P learned queries attend with the patches). M < P: M learned queries
+    attend with the patches."""
 
     def __init__(self, tokens, c):
         super().__init__()
         M, W, D = c["codes"], c["width"], c["code_dim"]
         self.aligned = M >= tokens
         self.placed = c["spatial"] == "placed"
+        self.heat = c["spatial"] == "heat"
         self.extra = M - tokens if self.aligned else M
         self.queried = not self.aligned or (c["spatial"] == "global" and self.extra > 0)
         self.pos = nn.Parameter(torch.zeros(1, tokens, W))
@@ -148,6 +150,8 @@ class CodeReadout(nn.Module):
         if self.placed:
             heat = torch.softmax(self.spot(x), dim=1)  # (N, P, E), each column sums to 1 over patches
             spatial = heat.transpose(1, 2) @ self.placement  # (N, E, D)
+        elif self.heat:
+            spatial = torch.einsum("npe,epd->ned", torch.softmax(self.spot(x), dim=1), self.to_code)
         else:
             spatial = torch.einsum("npe,epd->ned", self.spot(x), self.to_code)
         return torch.cat([codes, spatial], 1)

@@ -1,6 +1,6 @@
 // Writes the agreement cases that tests/test_pyref.py checks the Python reference against:
 // the default model (ViT, placed moving codes, 16 clips x 8 frames) and tiny models that
-// cover the other code paths (learned and global spatial codes, query codes, ResNet, hybrid, no
+// cover the other code paths (learned, heat and global spatial codes, query codes, ResNet, hybrid, no
 // LatentNorm); and the two-stage baselines' two steps. Usage: gcq_pyref_cases DIR [CASE ...]; prints each case's folder.
 #include <iostream>
 
@@ -21,6 +21,9 @@ const Case kCases[] = {
     {"vit-learned", R"({"data": {"mazes": 4}, "cann": {"n": 8},
        "model": {"width": 32, "depth": 1, "heads": 2, "patch": 8, "static_modules": 16, "moving_modules": 4,
                  "spatial": "learned"}})", 4, 4, 0},
+    {"vit-heat", R"({"data": {"mazes": 4}, "cann": {"n": 8},
+       "model": {"width": 32, "depth": 1, "heads": 2, "patch": 8, "static_modules": 16, "moving_modules": 4,
+                 "spatial": "heat"}})", 4, 4, 2},
     {"vit-queries", R"({"data": {"mazes": 4}, "cann": {"n": 8}, "train": {"change_weight": 5, "rare_weight": 0},
        "model": {"width": 32, "depth": 2, "heads": 4, "patch": 8, "static_modules": 4, "moving_modules": 4}})", 4, 4, 2},
     {"resnet", R"({"data": {"mazes": 4}, "cann": {"n": 8},

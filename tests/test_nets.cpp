@@ -324,7 +324,40 @@ TEST(Nets, PlacedSpatialCodesAreHeatMapsOnAFixedPlacement) {
   }
   auto bad = tiny("vit", 16, 18, 64);
   bad.spatial = "fixed";
-  EXPECT_NE(error_of([&] { make_encoder(bad); }).find("spatial must be 'learned', 'placed' or 'global', got 'fixed'"), std::string::npos);
+  EXPECT_NE(error_of([&] { make_encoder(bad); }).find("spatial must be 'learned', 'heat', 'placed' or 'global', got 'fixed'"), std::string::npos);
+}
+
+TEST(Nets, HeatSpatialCodesAreHeatMapsThroughALearnedPlacement) {
+  // vit and hybrid, 16 x 16 frames, patch 4: P = 16 patches, M = P + 2 codes. "heat": a softmax
+  // over the patches taken through a learned placement (2, P, D), so each code is a mixture of
+  // the placement's rows for its module, weights >= 0 summing to 1.
+  for (const std::string name : {"vit", "hybrid"}) {
+    SCOPED_TRACE(name);
+    auto c = tiny(name, 16, 18, 64);
+    c.spatial = "heat";
+    torch::manual_seed(3);
+    auto enc = make_encoder(c);
+    ASSERT_EQ(enc->spatial_patches(), 16);
+    ASSERT_TRUE(enc->named_parameters().contains("readout.to_code"));
+    auto to_code = enc->named_parameters()["readout.to_code"];
+    EXPECT_EQ(to_code.sizes(), torch::IntArrayRef({2, 16, 64}));
+    {
+      // Each module's placement: patch p -> the one-hot at neuron p (module 0) or 63 - p (module 1).
+      torch::NoGradGuard no_grad;
+      to_code.zero_();
+      for (int64_t p = 0; p < 16; ++p) to_code[0][p][p] = 1.0, to_code[1][p][63 - p] = 1.0;
+    }
+    auto x = torch::rand({3, 3, 16, 16});
+    auto z = enc(x);              // (3, 18, 64)
+    auto spatial = z.slice(1, 16);  // (3, 2, 64)
+    EXPECT_GE(spatial.min().item<double>(), 0.0);
+    EXPECT_NEAR(spatial.sum(-1).sub(1).abs().max().item<double>(), 0.0, 1e-5);  // a distribution over patches
+    EXPECT_EQ(spatial[0][0].slice(0, 16).abs().max().item<double>(), 0.0);       // module 0 only on neurons 0..15
+    EXPECT_EQ(spatial[0][1].slice(0, 0, 48).abs().max().item<double>(), 0.0);    // module 1 only on 48..63
+    // The placement is learned: the codes' gradient reaches it.
+    spatial.pow(2).sum().backward();
+    EXPECT_GT(to_code.grad().abs().max().item<double>(), 0.0);
+  }
 }
 
 TEST(Nets, GlobalSpatialCodesAreQueryTokens) {

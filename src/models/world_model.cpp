@@ -113,10 +113,16 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   const int64_t P = encoder_->spatial_patches();
   const int64_t rows = backbone.frame_height() / backbone.patch, cols = backbone.frame_width() / backbone.patch;
   const bool placed = backbone.spatial == "placed" && P > 0;
-  // Placed codes are translation-equivariant by construction; a per-neuron normalisation
-  // would break that (each neuron its own scale), so LatentNorm covers the other codes only.
+  // Placed codes are mixtures of bumps by construction, and heat codes mixtures of one
+  // learned vector per patch; a per-neuron normalisation would break that (each neuron its
+  // own scale: a one-patch move no longer one shift), so LatentNorm covers the other codes only.
+  // For heat codes this is what made the maze's moves exact (docs/cognitive_map.md).
+  const bool heat = backbone.spatial == "heat" && P > 0;
+  const int64_t still = quantizer_.action_map().num_modules() -
+                        static_cast<int64_t>(quantizer_.action_map().moving_modules().size());
   if (model_options.latent_norm)
-    norm_ = register_module("latent_norm", LatentNorm(placed ? P : backbone.codes, quantizer_.codebook().codes().detach()));
+    norm_ = register_module("latent_norm", LatentNorm(placed ? P : heat ? still : backbone.codes,
+                                                      quantizer_.codebook().codes().detach()));
   const auto& cb = quantizer_.codebook();
   const int64_t r = cb.side() / cb.n();
   const bool fits = P > 0 && rows * cols == P && rows * r <= cb.side() && cols * r <= cb.side();

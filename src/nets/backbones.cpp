@@ -101,7 +101,10 @@ constexpr double kAlignedPosStd = 0.02;
 // its neighbourhood, which is how a layout is learned fast. Each of the other M - P codes
 // (the moving modules) is a spatial read-out: a per-patch map (one linear score per patch
 // token) taken through a learned P x D matrix, so where something is in the image becomes
-// where the bump is, along a direct linear path ("learned", "placed"); "global" reads each
+// where the bump is, along a direct linear path ("learned", "placed"). "heat" makes the map
+// a softmax over the patches first (a distribution over where the thing is) and takes it
+// through a learned P x D placement per code: the code is a mixture of P learned vectors,
+// and one of them when the heat is one patch; "placed" fixes that placement. "global" reads each
 // from a learned query token that attends with the patch tokens, for what no place in the
 // image shows (a pose, a colour, a size). With M < P, all M codes come from learned
 // queries that attend jointly with the patch tokens. Every code sees the whole image.
@@ -117,8 +120,8 @@ void check_depth(const BackboneConfig& c, int64_t patches) {
 
 struct CodeReadoutImpl : torch::nn::Module {
   CodeReadoutImpl(int64_t tokens, const BackboneConfig& c, double embed_std)
-      : aligned(c.codes >= tokens), placed(c.spatial == "placed"), global(c.spatial == "global"),
-        extra(c.codes >= tokens ? c.codes - tokens : c.codes) {
+      : aligned(c.codes >= tokens), placed(c.spatial == "placed"), heat(c.spatial == "heat"),
+        global(c.spatial == "global"), extra(c.codes >= tokens ? c.codes - tokens : c.codes) {
     check_depth(c, tokens);
     pos = register_parameter("pos", normal({1, tokens, c.width}, aligned ? kAlignedPosStd : embed_std));
     if (!aligned || (global && extra > 0)) queries = register_parameter("queries", normal({1, extra, c.width}, embed_std));
@@ -145,8 +148,10 @@ struct CodeReadoutImpl : torch::nn::Module {
     torch::Tensor spatial;
     NoAutocast float32;  // the moving modules' codes: float32 under train.precision bf16
     if (placed) {
-      auto heat = torch::softmax(spot(x), 1);                        // (N, P, M - P), sums to 1 over patches
-      spatial = torch::matmul(heat.transpose(1, 2), placement);     // (N, M - P, D)
+      auto h = torch::softmax(spot(x), 1);                     // (N, P, M - P), sums to 1 over patches
+      spatial = torch::matmul(h.transpose(1, 2), placement);  // (N, M - P, D)
+    } else if (heat) {
+      spatial = torch::einsum("npe,epd->ned", {torch::softmax(spot(x), 1), to_code});  // (N, M - P, D)
     } else {
       spatial = torch::einsum("npe,epd->ned", {spot(x), to_code});  // (N, M - P, D)
     }
@@ -160,7 +165,7 @@ struct CodeReadoutImpl : torch::nn::Module {
     if (placement.defined()) placement.copy_(p);
   }
   int64_t spatial() const { return aligned && extra > 0 && !global ? pos.size(1) : 0; }
-  bool aligned, placed, global;
+  bool aligned, placed, heat, global;
   int64_t extra;
   torch::Tensor pos, queries, to_code, placement;
   Linear spot{nullptr};
@@ -446,8 +451,8 @@ void check_common(const BackboneConfig& c) {
 }
 
 void check_transformer(const BackboneConfig& c) {
-  GCQ_CHECK(c.spatial == "learned" || c.spatial == "placed" || c.spatial == "global", kBackboneOp,
-            c.name << ": spatial must be 'learned', 'placed' or 'global', got '" << c.spatial << "'");
+  GCQ_CHECK(c.spatial == "learned" || c.spatial == "heat" || c.spatial == "placed" || c.spatial == "global", kBackboneOp,
+            c.name << ": spatial must be 'learned', 'heat', 'placed' or 'global', got '" << c.spatial << "'");
   check_positive("width", c.width);
   GCQ_CHECK(c.depth >= 0, kBackboneOp, "depth must be >= 0, got " << c.depth);
   check_positive("heads", c.heads);

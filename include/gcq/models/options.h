@@ -39,11 +39,13 @@ struct ModelOptions {
     v(moving_modules, "moving_modules", "modules that move with the agent", int_in(1, 4096));
     v(latent_norm, "latent_norm", "normalise latents over the batch to the codebook's statistics before matching", true_or_false());
     v(spatial, "spatial",
-      "moving codes' read-out and write-in (vit, hybrid): 'learned' matrices, or 'placed': a heat map over "
+      "moving codes' read-out and write-in (vit, hybrid): 'learned' matrices, 'heat': a softmax heat map over "
+      "patches taken through a learned placement (a learned vector per patch; LatentNorm leaves these codes), or "
+      "'placed': a heat map over "
       "patches placed on the torus, written back locally (translation-equivariant by construction; for what moves "
       "in the image), or 'global': a token each that attends to every patch (for what no place in the image shows: "
       "a pose, a colour)",
-      one_of({"learned", "placed", "global"}));
+      one_of({"learned", "heat", "placed", "global"}));
     v(patch_shift, "patch_shift",
       "roll frames by this many pixels (down, right) before the encoder and back after the decoder: the phase of "
       "the patch grid; -1: align it with the dataset's cells when one cell spans one patch (the maze), else 0",

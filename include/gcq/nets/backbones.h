@@ -36,7 +36,10 @@ struct BackboneConfig {
   int64_t mlp_ratio = 2;     // MLP hidden width = mlp_ratio * width
   // How the spatial codes (transformer backbones with M > P) are read out and written in.
   // "learned": a per-patch score taken through a learned P x D matrix, and back through a
-  // learned D x P one. "placed": translation-equivariant by construction, for top-down views
+  // learned D x P one. "heat": the per-patch score made a softmax over the patches first (a
+  // heat map), then taken through the learned P x D matrix, so each code is a mixture of one
+  // learned vector per patch; written back as "learned". "placed": translation-equivariant
+  // by construction, for top-down views
   // where a move translates what moves by one patch: the read-out is a softmax heat map over
   // the patches placed on the torus through a fixed placement (the code is sum_p h_p e_site(p),
   // a bump when the heat is one patch), and the write-in gives each patch token the code's
