@@ -128,26 +128,30 @@ TEST(WorldModel, LatentNormMatchesReferenceAndUsesRunningStatsInEval) {
 TEST(WorldModel, LatentNormLeavesPlacedAndHeatCodesAlone) {
   // 16 x 16 frames, patch 4: 16 patch codes (static) and 2 moving codes. LatentNorm normalises
   // the 16 only for placed and heat read-outs (each neuron its own scale would break a
-  // mixture of one vector per patch), all 18 for learned and global ones.
-  for (const std::string spatial : {"placed", "heat", "learned", "global"}) {
-    SCOPED_TRACE(spatial);
-    BackboneConfig b;
-    b.image = 16, b.codes = 18, b.code_dim = 16, b.width = 32, b.depth = 1, b.heads = 2, b.patch = 4;
-    b.spatial = spatial;
-    CodebookConfig c;
-    c.cann.n = 4;
-    nlohmann::json j = {{"groups", 1}, {"static", 16}, {"table", {{"stay"}, {"-theta"}, {"+theta"}, {"-phi"}, {"+phi"}}}};
-    torch::manual_seed(1);
-    GcqWorldModel model(b, Codebook(c), action_map_from_json(j, 18), QuantizerOptions{}, WorldModelOptions{});
-    const bool alone = spatial == "placed" || spatial == "heat";
-    const auto& stats = model->named_buffers()["latent_norm.running_mean"];
-    EXPECT_EQ(stats.size(0), alone ? 16 : 18);
-    model->train();
-    auto frames = torch::rand({2, 3, 3, 16, 16});
-    auto raw = model->encoder()->forward(frames.flatten(0, 1)).view({2, 3, 18, 16});
-    auto z = model->encode(frames);
-    EXPECT_EQ(torch::equal(z.slice(2, 16), raw.slice(2, 16)), alone);
-  }
+  // mixture of one vector per patch), and for any read-out with norm_moving = false; all 18
+  // for learned and global ones by default.
+  for (const std::string spatial : {"placed", "heat", "learned", "global"})
+    for (const bool norm_moving : {true, false}) {
+      SCOPED_TRACE(spatial + (norm_moving ? "" : ", norm_moving false"));
+      BackboneConfig b;
+      b.image = 16, b.codes = 18, b.code_dim = 16, b.width = 32, b.depth = 1, b.heads = 2, b.patch = 4;
+      b.spatial = spatial;
+      CodebookConfig c;
+      c.cann.n = 4;
+      nlohmann::json j = {{"groups", 1}, {"static", 16}, {"table", {{"stay"}, {"-theta"}, {"+theta"}, {"-phi"}, {"+phi"}}}};
+      WorldModelOptions o;
+      o.norm_moving = norm_moving;
+      torch::manual_seed(1);
+      GcqWorldModel model(b, Codebook(c), action_map_from_json(j, 18), QuantizerOptions{}, o);
+      const bool alone = spatial == "placed" || spatial == "heat" || !norm_moving;
+      const auto& stats = model->named_buffers()["latent_norm.running_mean"];
+      EXPECT_EQ(stats.size(0), alone ? 16 : 18);
+      model->train();
+      auto frames = torch::rand({2, 3, 3, 16, 16});
+      auto raw = model->encoder()->forward(frames.flatten(0, 1)).view({2, 3, 18, 16});
+      auto z = model->encode(frames);
+      EXPECT_EQ(torch::equal(z.slice(2, 16), raw.slice(2, 16)), alone);
+    }
 }
 
 TEST(WorldModel, AblationsTrainTheirParametersAndPredict) {

@@ -121,7 +121,7 @@ GcqWorldModelImpl::GcqWorldModelImpl(const BackboneConfig& backbone, Codebook co
   const int64_t still = quantizer_.action_map().num_modules() -
                         static_cast<int64_t>(quantizer_.action_map().moving_modules().size());
   if (model_options.latent_norm)
-    norm_ = register_module("latent_norm", LatentNorm(placed ? P : heat ? still : backbone.codes,
+    norm_ = register_module("latent_norm", LatentNorm(placed ? P : (heat || !model_options.norm_moving) ? still : backbone.codes,
                                                       quantizer_.codebook().codes().detach()));
   const auto& cb = quantizer_.codebook();
   const int64_t r = cb.side() / cb.n();
@@ -346,7 +346,7 @@ GcqWorldModel build_world_model(const RunConfig& rc) {
   const auto data = make_dataset(rc);
   return GcqWorldModel(backbone_config_for(rc, *data), Codebook(rc.codebook), model_action_map(*data, m), rc.quantizer,
                        WorldModelOptions{m.latent_norm, m.spatial_init, m.codes, m.action_scale == "learnable",
-                                         rc.validity.joint ? rc.validity.window : 0});
+                                         rc.validity.joint ? rc.validity.window : 0, m.norm_moving});
 }
 
 torch::Tensor frame_codes(GcqWorldModel& model, const torch::Tensor& frames) {

@@ -14,6 +14,7 @@ struct ModelOptions {
   int64_t static_modules = 64;
   int64_t moving_modules = 4;
   bool latent_norm = true;
+  bool norm_moving = true;
   std::string spatial = "placed";
   int64_t patch_shift = -1;
   bool spatial_init = true;
@@ -38,6 +39,10 @@ struct ModelOptions {
       int_in(0, 4096));
     v(moving_modules, "moving_modules", "modules that move with the agent", int_in(1, 4096));
     v(latent_norm, "latent_norm", "normalise latents over the batch to the codebook's statistics before matching", true_or_false());
+    v(norm_moving, "norm_moving",
+      "with model.latent_norm: normalise the moving codes too (each neuron on its own); false: the static codes only "
+      "(placed and heat codes are never normalised)",
+      true_or_false());
     v(spatial, "spatial",
       "moving codes' read-out and write-in (vit, hybrid): 'learned' matrices, 'heat': a softmax heat map over "
       "patches taken through a learned placement (a learned vector per patch; LatentNorm leaves these codes), or "

@@ -65,6 +65,9 @@ struct WorldModelOptions {
   // > 0: the model has its own move-validity head of this window radius, trained with it
   // (validity.joint) and saved in its checkpoint.
   int64_t validity_window = 0;
+  // false: LatentNorm normalises the static codes only, for every read-out (placed and heat
+  // codes are never normalised).
+  bool norm_moving = true;
 };
 
 struct WorldModelOutput {
