@@ -97,6 +97,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/quantizers/fsq.cpp
   src/core/distributed.cpp
   src/data/maze.cpp
+  src/data/maze_metrics.cpp
   src/data/dataset.cpp
   src/data/maze_data.cpp
   src/data/photo.cpp

@@ -4,7 +4,7 @@
 #pragma once
 #include "gcq/cann/codebook.h"
 #include "gcq/core/config.h"
-#include "gcq/data/maze.h"
+#include "gcq/data/options.h"
 #include "gcq/eval/options.h"
 #include "gcq/models/options.h"
 #include "gcq/quantizers/gcq.h"
