@@ -5,8 +5,8 @@
 # first evaluation trains the FD-gcqnet feature network once, into the cache folder:
 # $GCQ_CACHE, else $XDG_CACHE_HOME/gcq, else ~/.cache/gcq), writes prediction strips, reads
 # actions back (inverse model) and plans to goals; each evaluation writes a self-contained
-# report.html. Idempotent: a finished run is evaluated again, an interrupted
-# one resumes.
+# report.html, and ends with the run's figure table (RUN/figures.json, the README's table).
+# Idempotent: a finished run is evaluated again, an interrupted one resumes.
 #
 #   ./scripts/run.sh [--quick] [gcq train options, e.g. --train.steps 200]
 #
@@ -60,5 +60,8 @@ fi
 "$gcq" inverse --run "$run" ${inverse_opts[@]+"${inverse_opts[@]}"}
 "$gcq" plan --run "$run" ${plan_opts[@]+"${plan_opts[@]}"}
 "$gcq" cann --out "$run/cann" >/dev/null
+# The run's figures, as the README's table shows them (scripts/figures.py; standard-library Python).
+python3 scripts/figures.py collect "$run" --variant "$run" --out "$run/figures.json"
+python3 scripts/figures.py summary "$run/figures.json"
 echo "reports: $run/eval/report.html $run/plan/report.html $run/inverse/report.html"
 echo "pictures: $run/samples.png $run/eval/*.png $run/predict/*.png $run/inverse/*.png $run/plan/*.png $run/cann/*.png"

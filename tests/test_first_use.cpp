@@ -4,6 +4,7 @@
 // LibTorch fails, and a resumed run that has nothing left to do.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <filesystem>
 #include <fstream>
 
@@ -64,6 +65,10 @@ TEST(FirstUse, QuickMainJobRunsFromACleanState) {
     EXPECT_TRUE(file_exists(dir + "/run/" + f)) << f;
   EXPECT_TRUE(file_exists(dir + "/cache/gcqnet-v1.pt"));
   EXPECT_NE(r.out.find("reports: " + dir + "/run/eval/report.html"), std::string::npos);
+  // It ends with the run's figure table, the README's, from the run's own files.
+  EXPECT_TRUE(file_exists(dir + "/run/figures.json"));
+  EXPECT_NE(r.out.find("| agent, strict, at H = 1 / 32 / 128 |"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("| `model` planner: goals reached (training / unseen mazes) |"), std::string::npos) << r.out;
   // The head fitted first, evaluation and the inverse model report intended actions too.
   EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")["unseen_worlds"].contains("intended"));
   EXPECT_TRUE(load_json(dir + "/run/inverse/metrics.json")["unseen_worlds"]["intended"]["blocked_reported"].is_number());
@@ -213,6 +218,30 @@ TEST(FirstUse, ThePhotoWorldAndEpisodeFoldersRunThroughTheCommands) {
   r = gcq_cli("eval --run " + dir + "/own --eval.fd false --eval.context 3 --eval.horizon 4");
   ASSERT_EQ(r.code, 0) << r.out;
   fs::remove_all(dir);
+}
+
+TEST(FirstUse, SeedsScriptTrainsEachSeedAndReportsTheSpread) {
+  // scripts/seeds.sh: one configuration (a tiny maze run, from a config file) at two seeds,
+  // each trained and evaluated, then one row of means and standard deviations.
+  const auto dir = temp_dir("seeds_script");
+  save_json(dir + "/tiny.json", test::tiny_maze_config());
+  const auto build = fs::path(GCQ_CLI_PATH).parent_path().string();
+  const auto env = "GCQ_BUILD_DIR=" + build + " GCQ_RUNS=" + dir +
+                   " GCQ_EVAL_OPTS='--eval.fd false --eval.context 3 --eval.horizon 4 --eval.episodes 3 --eval.batch 2'";
+  const auto script = std::string(GCQ_SOURCE_DIR) + "/scripts/seeds.sh";
+  auto r = test::shell(env + " " + script + " 2 tiny --config " + dir + "/tiny.json");
+  ASSERT_EQ(r.code, 0) << r.out.substr(r.out.size() > 4000 ? r.out.size() - 4000 : 0);
+  for (const char* f : {"tiny/seed-0/checkpoint.pt", "tiny/seed-1/eval/metrics.json", "tiny/seed-0.json", "tiny/seed-1.json"})
+    EXPECT_TRUE(file_exists(dir + "/" + f)) << f;
+  EXPECT_EQ(load_json(dir + "/tiny/seed-1/config.json")["train"]["seed"], 1);
+  EXPECT_NE(r.out.find("| tiny | 0, 1 | held-out |"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find(" ± "), std::string::npos) << r.out;
+  // Bad use is one line and exit 2.
+  r = test::shell(env + " " + script + " 0 tiny");
+  EXPECT_EQ(r.code, 2) << r.out;
+  EXPECT_EQ(std::count(r.out.begin(), r.out.end(), '\n'), 1) << r.out;
+  r = test::shell(env + " " + script + " 2 tiny --train.seed 3");
+  EXPECT_EQ(r.code, 2) << r.out;
 }
 
 }  // namespace
