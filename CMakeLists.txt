@@ -272,6 +272,9 @@ if(GCQ_BUILD_TESTS)
              COMMAND ${GCQ_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/tests/test_python.py
                      ${CMAKE_CURRENT_BINARY_DIR}/python $<TARGET_FILE:gcq_cli> ${CMAKE_CURRENT_BINARY_DIR}/python_tests)
     set_tests_properties(Python.Module PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 600)
+    # The docs' generated tables are the ones their committed result files give.
+    add_test(NAME Figures.DocsAreTheirResultFiles
+             COMMAND ${GCQ_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/scripts/figures.py check-all)
   endif()
 endif()
 

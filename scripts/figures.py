@@ -117,7 +117,7 @@ def table(files):
         if r["variant"] not in variants:
             variants.append(r["variant"])
     head = ["variant", "seeds", "set", "moves exact", "agent H = 1 / 32 / 128", "goal H = 32 (lowest step)",
-            "PSNRp H = 32 (repeat last)", "run s"]
+            "PSNRp H = 32 (repeat last)"]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for v in variants:
         group = sorted((r for r in runs if r["variant"] == v), key=lambda r: r["seed"])
@@ -129,9 +129,8 @@ def table(files):
             goal = spread([at(s["goal_accuracy_p"], 32) for s in sets], 100) + " (" + \
                 spread([min(s["goal_accuracy_p"]) for s in sets], 100) + ")"
             psnr = spread([at(s["psnr_p"], 32) for s in sets]) + " (" + spread([at(s["repeat_psnr_p"], 32) for s in sets]) + ")"
-            secs = spread([r["train_seconds"] for r in group], 1, 0) if all("train_seconds" in r for r in group) else "–"
             rows.append("| " + " | ".join([v if key == SETS[0][0] else "", seeds if key == SETS[0][0] else "", label,
-                                           moves, agent + "%", goal + "%", psnr + " dB", secs if key == SETS[0][0] else ""]) + " |")
+                                           moves, agent + "%", goal + "%", psnr + " dB"]) + " |")
     return "\n".join(rows) + "\n"
 
 
@@ -188,6 +187,8 @@ def summary(files):
         ratio = f", {m['mean_path_ratio']:.2f}× the shortest path" if m["mean_path_ratio"] else ""
         return f"{m['success']} of {r['plan']['pairs']}{ratio}"
     row("`model` planner: goals reached (training / unseen mazes)", plan)
+    row("training: steps, wall seconds (two cores)",
+        lambda r, s: f"{r['steps']}, {r['train_seconds']:.0f} s" if "train_seconds" in r else "–")
     head = "| | " + " | ".join(c for _, _, c in cols) + " |\n|---|" + "---|" * len(cols) + "\n"
     return head + "\n".join(rows) + "\n"
 
