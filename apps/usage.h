@@ -44,10 +44,10 @@ inline std::string nearest(const std::string& given, const std::vector<std::stri
   return best;
 }
 
-// "--name" of every long option of `app` (and its parent's, which fall through to it).
-inline std::vector<std::string> long_options(const CLI::App* app) {
+// "--name" of every long option of `app` (with_parents: and its parents', which fall through to it).
+inline std::vector<std::string> long_options(const CLI::App* app, bool with_parents = true) {
   std::vector<std::string> out;
-  for (; app; app = app->get_parent())
+  for (; app; app = with_parents ? app->get_parent() : nullptr)
     for (const CLI::Option* o : app->get_options())
       for (const auto& n : o->get_lnames()) out.push_back("--" + n);
   return out;
@@ -70,10 +70,8 @@ inline void all_commands(const CLI::App* app, std::vector<const CLI::App*>& out)
 }
 
 inline bool takes(const CLI::App* app, const std::string& option) {
-  for (const CLI::Option* o : app->get_options())
-    for (const auto& n : o->get_lnames())
-      if ("--" + n == option) return true;
-  return false;
+  const auto own = long_options(app, false);
+  return std::find(own.begin(), own.end(), option) != own.end();
 }
 
 // The command a command line names: the deepest subcommand reached by its words, and the

@@ -147,25 +147,26 @@ def summary(files):
     rows = []
 
     def row(name, cell):
-        rows.append("| " + name + " | " + " | ".join(cell(r, r["sets"][key]) for r, key, _ in cols) + " |")
+        """cell(run, its set's figures, the set's key) -> the text of one column."""
+        rows.append("| " + name + " | " + " | ".join(cell(r, r["sets"][key], key) for r, key, _ in cols) + " |")
 
-    row("PSNRr; agent / goal in context (strict)", lambda r, s: f"{s['psnr_r']:.1f} dB; "
+    row("PSNRr; agent / goal in context (strict)", lambda r, s, key: f"{s['psnr_r']:.1f} dB; "
         f"{pct(s['agent_accuracy_r'])} / {pct(s['goal_accuracy_r'])}%")
-    row("PSNRp at H = 1 / 32 / 128", lambda r, s: " / ".join(f"{at(s['psnr_p'], h):.1f}" for h in (1, 32, 128)) + " dB")
+    row("PSNRp at H = 1 / 32 / 128", lambda r, s, key: " / ".join(f"{at(s['psnr_p'], h):.1f}" for h in (1, 32, 128)) + " dB")
     row("PSNR of the MSE at H = 32: model (repeat last frame)",
-        lambda r, s: f"{at(s['psnr_of_mse_p'], 32):.1f} ({at(s['repeat_psnr_of_mse_p'], 32):.1f}) dB")
-    row("agent, strict, at H = 1 / 32 / 128", lambda r, s: " / ".join(pct(at(s["agent_accuracy_p"], h)) for h in (1, 32, 128)) + "%")
+        lambda r, s, key: f"{at(s['psnr_of_mse_p'], 32):.1f} ({at(s['repeat_psnr_of_mse_p'], 32):.1f}) dB")
+    row("agent, strict, at H = 1 / 32 / 128", lambda r, s, key: " / ".join(pct(at(s["agent_accuracy_p"], h)) for h in (1, 32, 128)) + "%")
     row("repeat last frame: agent at H = 1 / 32 / 128",
-        lambda r, s: " / ".join(pct(at(s["repeat_agent_accuracy_p"], h), 0) for h in (1, 32, 128)) + "%")
-    row("goal, strict, at H = 1 / 32 / 128 (lowest step)", lambda r, s: " / ".join(
+        lambda r, s, key: " / ".join(pct(at(s["repeat_agent_accuracy_p"], h), 0) for h in (1, 32, 128)) + "%")
+    row("goal, strict, at H = 1 / 32 / 128 (lowest step)", lambda r, s, key: " / ".join(
         pct(at(s["goal_accuracy_p"], h)) for h in (1, 32, 128)) + f"% ({pct(min(s['goal_accuracy_p']))}%)")
-    row("wall-pixel error, worst step", lambda r, s: f"{100 * max(s['wall_error_p']):.3f}%")
+    row("wall-pixel error, worst step", lambda r, s, key: f"{100 * max(s['wall_error_p']):.3f}%")
     row("moving-module readings that move exactly (moves / stays)",
-        lambda r, s: f"{pct(s['moves_exact'])} / {pct(s['stays_exact'])}%" if "moves_exact" in s else "–")
+        lambda r, s, key: f"{pct(s['moves_exact'])} / {pct(s['stays_exact'])}%" if "moves_exact" in s else "–")
     row("single-frame readings equal to the clip's codes, in context / beyond",
-        lambda r, s: f"{pct(s['clip_agreement_context'])} / {pct(s['clip_agreement_prediction'])}%" if "moves_exact" in s else "–")
+        lambda r, s, key: f"{pct(s['clip_agreement_context'])} / {pct(s['clip_agreement_prediction'])}%" if "moves_exact" in s else "–")
 
-    def fd(r, s):
+    def fd(r, s, key):
         if "fd" not in s:
             return "–"
         f = s["fd"]
@@ -173,29 +174,24 @@ def summary(files):
         return " / ".join(f"{f['fd_p'][i]:.3f}" for i in idx) + f" ({min(f['floor_p']):.2f})"
     row("FD-gcqnet of predictions at steps 1 / 8 / 32 (real-vs-real floor)", fd)
     row("intended actions: moves judged right by the validity head",
-        lambda r, s: pct(r["validity"][s_key(r, s)]["accuracy"], 2) + "%" if "validity" in r else "–")
+        lambda r, s, key: pct(r["validity"][key]["accuracy"], 2) + "%" if "validity" in r else "–")
     row("intended actions: agent at H = 32 / 128",
-        lambda r, s: " / ".join(pct(at(s["intended"]["agent_accuracy_p"], h)) for h in (32, 128)) + "%"
+        lambda r, s, key: " / ".join(pct(at(s["intended"]["agent_accuracy_p"], h)) for h in (32, 128)) + "%"
         if "intended" in s else "–")
-    row("actions recovered by the inverse model", lambda r, s: pct(r["inverse"][s_key(r, s)]) + "%" if "inverse" in r else "–")
+    row("actions recovered by the inverse model", lambda r, s, key: pct(r["inverse"][key]) + "%" if "inverse" in r else "–")
 
-    def plan(r, s):
+    def plan(r, s, key):
         if "plan" not in r:
             return "–"
-        where = "unseen_worlds" if s_key(r, s) == "unseen_worlds" else "training_worlds"
+        where = "unseen_worlds" if key == "unseen_worlds" else "training_worlds"
         m = r["plan"][where]["model"]
         ratio = f", {m['mean_path_ratio']:.2f}× the shortest path" if m["mean_path_ratio"] else ""
         return f"{m['success']} of {r['plan']['pairs']}{ratio}"
     row("`model` planner: goals reached (training / unseen mazes)", plan)
     row("training: steps, wall seconds (two cores)",
-        lambda r, s: f"{r['steps']}, {r['train_seconds']:.0f} s" if "train_seconds" in r else "–")
+        lambda r, s, key: f"{r['steps']}, {r['train_seconds']:.0f} s" if "train_seconds" in r else "–")
     head = "| | " + " | ".join(c for _, _, c in cols) + " |\n|---|" + "---|" * len(cols) + "\n"
     return head + "\n".join(rows) + "\n"
-
-
-def s_key(r, s):
-    """The set key of `s`, one of r's sets."""
-    return next(k for k, v in r["sets"].items() if v is s)
 
 
 def markers(files):
