@@ -108,6 +108,9 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/nets/backbones.cpp
   src/eval/metrics.cpp
   src/eval/features.cpp
+  src/eval/gcqnet.cpp
+  src/eval/gcqnet_train.cpp
+  src/eval/inception.cpp
   src/core/report.cpp
   src/models/world_model.cpp
   src/models/model.cpp
@@ -166,6 +169,10 @@ if(GCQ_DNNL_INCLUDE AND GCQ_DNNL_LIBRARY)
 else()
   message(STATUS "gcq: no oneDNN headers (libdnnl-dev): the linear layers use BLAS alone")
 endif()
+# The feature net's trainer: no fused multiply-adds, so that its weights are the same bits on
+# every compiler and CPU (gcqnet_train.h); a unit of its own, so that the flag reaches it alone.
+set_source_files_properties(src/eval/gcqnet_train.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off;-Wno-psabi"
+                            SKIP_UNITY_BUILD_INCLUSION ON)
 target_compile_options(gcq PUBLIC ${TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(gcq PUBLIC include/gcq/core/pch.h)
 
@@ -219,6 +226,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_planning.cpp
     tests/test_metrics.cpp
     tests/test_features.cpp
+    tests/test_gcqnet.cpp
     tests/test_report.cpp
     tests/test_first_use.cpp
     tests/test_map_metrics.cpp

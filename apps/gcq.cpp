@@ -582,8 +582,12 @@ struct FeatnetCommand : Command {
     const auto slash = out.find_last_of('/');
     if (slash != std::string::npos && slash > 0) gcq::make_dirs(out.substr(0, slash));
     const auto r = gcq::train_gcqnet(out, options);
-    std::printf("gcqnet-v1: test accuracy %.2f%% (Fashion-MNIST t10k), %.0f s, checksum %s -> %s\n", 100 * r.test_accuracy,
-                r.seconds, r.checksum.c_str(), out.c_str());
+    std::printf("%s: test accuracy %.2f%% (Fashion-MNIST t10k), %.0f s, checksum %s -> %s\n", gcq::kGcqNetName,
+                100 * r.test_accuracy, r.seconds, r.checksum.c_str(), out.c_str());
+    const bool defaults = options.epochs == gcq::GcqNetTrainOptions().epochs && options.seed == 0;
+    if (defaults && r.checksum == gcq::kGcqNetChecksum) std::printf("the documented weights (docs/metrics.md)\n");
+    if (defaults && r.checksum != gcq::kGcqNetChecksum)
+      std::printf("NOT the documented weights %s (docs/metrics.md): please report this build\n", gcq::kGcqNetChecksum);
     return 0;
   }
 };

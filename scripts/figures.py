@@ -73,9 +73,12 @@ def collect(run, variant, out):
                 s[k] = q["map"][k]
         if "intended" in q:
             s["intended"] = {k: v for k, v in q["intended"].items() if k.endswith("_p")}
-        fd = q.get("fd", {}).get("gcqnet-v1")
-        if fd:
+        # The project's feature net under its version's name (gcqnet-v1, gcqnet-v2, ...).
+        nets = sorted(k for k in q.get("fd", {}) if k.startswith("gcqnet-"))
+        if nets:
+            fd = q["fd"][nets[-1]]
             s["fd"] = {k: fd[k] for k in ("horizons", "fd_p", "floor_p")}
+            s["fd"]["net"] = nets[-1]
         kept["sets"][key] = s
     validity = os.path.join(run, "validity.json")
     if os.path.exists(validity):
@@ -171,7 +174,8 @@ def summary(files):
             return "–"
         f = s["fd"]
         idx = [f["horizons"].index(h) for h in (1, 8, 32) if h in f["horizons"]]
-        return " / ".join(f"{f['fd_p'][i]:.3f}" for i in idx) + f" ({min(f['floor_p']):.2f})"
+        return (" / ".join(f"{f['fd_p'][i]:.3f}" for i in idx) + f" ({min(f['floor_p']):.2f})"
+                + (f" [{f['net']}]" if "net" in f else ""))
     row("FD-gcqnet of predictions at steps 1 / 8 / 32 (real-vs-real floor)", fd)
     row("intended actions: moves judged right by the validity head",
         lambda r, s, key: pct(r["validity"][key]["accuracy"], 2) + "%" if "validity" in r else "–")

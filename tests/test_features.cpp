@@ -356,7 +356,7 @@ TEST(GcqNetTest, TrainSaveReloadAndSanity) {
   EXPECT_EQ(report.checksum.size(), 16u);
 
   auto fx = gcq::load_gcqnet(path);
-  EXPECT_EQ(fx->name(), "gcqnet-v1");
+  EXPECT_EQ(fx->name(), gcq::kGcqNetName);
   EXPECT_EQ(fx->fd_label(), "FD-gcqnet");
   EXPECT_EQ(gcq::weights_checksum(fx->module()), report.checksum);
   auto again = gcq::load_feature_extractor("gcqnet", path);
@@ -407,7 +407,12 @@ TEST(GcqNetTest, FileErrors) {
   torch::serialize::OutputArchive tampered;
   for (const auto& p : fx->module().named_parameters()) tampered.write(p.key(), p.value().detach() + 1);
   for (const auto& b : fx->module().named_buffers()) tampered.write(b.key(), b.value().detach(), true);
-  tampered.write("gcq.format", torch::tensor({'g', 'c', 'q', 'n', 'e', 't', '-', 'v', '1'}, torch::kUInt8));
+  auto format = [](const std::string& name) {
+    auto t = torch::empty({static_cast<int64_t>(name.size())}, torch::kUInt8);
+    std::memcpy(t.data_ptr<uint8_t>(), name.data(), name.size());
+    return t;
+  };
+  tampered.write("gcq.format", format(gcq::kGcqNetName));
   const std::string info = "{\"checksum\": \"" + gcq::weights_checksum(fx->module()) + "\"}";
   auto info_t = torch::empty({static_cast<int64_t>(info.size())}, torch::kUInt8);
   std::memcpy(info_t.data_ptr<uint8_t>(), info.data(), info.size());
@@ -415,6 +420,17 @@ TEST(GcqNetTest, FileErrors) {
   tampered.save_to(dir + "/tampered.pt");
   msg = error_of([&] { gcq::load_gcqnet(dir + "/tampered.pt"); });
   EXPECT_NE(msg.find("(corrupt file)"), std::string::npos) << msg;
+
+  // A file of the older version (gcqnet-v1, trained by LibTorch) is refused by name.
+  torch::serialize::OutputArchive older;
+  for (const auto& p : fx->module().named_parameters()) older.write(p.key(), p.value().detach());
+  older.write("gcq.format", format("gcqnet-v1"));
+  older.save_to(dir + "/v1.pt");
+  msg = error_of([&] { gcq::load_gcqnet(dir + "/v1.pt"); });
+  EXPECT_NE(msg.find(dir + "/v1.pt: format 'gcqnet-v1', expected 'gcqnet-v2' (another version of the feature net; "
+                           "remake it with `gcq featnet --out " + dir + "/v1.pt`)"),
+            std::string::npos)
+      << msg;
 
   EXPECT_NE(error_of([&] {
               gcq::GcqNetTrainOptions o;
@@ -446,18 +462,6 @@ TEST(GcqNetTest, ChecksumIsFnv1aOfNamesAndBytes) {
   auto a = gcq::make_gcqnet(0), b = gcq::make_gcqnet(0), c = gcq::make_gcqnet(1);
   EXPECT_EQ(gcq::weights_checksum(a->module()), gcq::weights_checksum(b->module()));
   EXPECT_NE(gcq::weights_checksum(a->module()), gcq::weights_checksum(c->module()));
-}
-
-// Full training with the default options: minutes, so disabled. Run by hand with
-//   gcq_tests --gtest_also_run_disabled_tests --gtest_filter=GcqNetTest.DISABLED_FullTraining
-TEST(GcqNetTest, DISABLED_FullTraining) {
-  SKIP_WITHOUT_FASHION();
-  gcq::setup_threads();  // GCQ_THREADS or all cores, as `gcq featnet` does
-  const std::string path = gcq::test::temp_dir("gcqnet_full") + "/gcqnet-v1.pt";
-  auto r = gcq::train_gcqnet(path, gcq::GcqNetTrainOptions());
-  std::printf("gcqnet-v1 default training: test accuracy %.4f, %.1f s, %d threads, checksum %s, file %s\n",
-              r.test_accuracy, r.seconds, at::get_num_threads(), r.checksum.c_str(), path.c_str());
-  EXPECT_GT(r.test_accuracy, 0.8);
 }
 
 // ---------------------------------------------------------------------------- Inception

@@ -35,7 +35,7 @@ std::string write_tiny_config(const std::string& dir) {
 }
 
 TEST(FirstUse, FeatureNetTrainsUnderTheCallersNoGradGuard) {
-  // gcq eval holds a NoGradGuard when it first needs gcqnet-v1 and trains it then.
+  // gcq eval holds a NoGradGuard when it first needs gcqnet-v2 and trains it then.
   const auto dir = temp_dir("featnet_nograd");
   torch::NoGradGuard no_grad;
   GcqNetTrainOptions o;
@@ -57,13 +57,15 @@ TEST(FirstUse, QuickMainJobRunsFromACleanState) {
                    " HOME=" + dir + "/nohome";
   const auto r = test::shell(env + " " + std::string(GCQ_SOURCE_DIR) + "/scripts/run.sh --quick");
   ASSERT_EQ(r.code, 0) << r.out.substr(r.out.size() > 4000 ? r.out.size() - 4000 : 0);
-  EXPECT_NE(r.out.find("training the FD-gcqnet feature network once into " + cache + "/gcqnet-v1.pt"), std::string::npos)
+  EXPECT_NE(r.out.find("training the FD-gcqnet feature network once into " + cache + "/gcqnet-v2.pt"), std::string::npos)
       << r.out.substr(r.out.size() > 4000 ? r.out.size() - 4000 : 0);
   EXPECT_FALSE(fs::exists(dir + "/nohome"));
   for (const char* f : {"checkpoint.pt", "eval/report.html", "eval/metrics.json", "predict/predict_heldout_intended.png",
                         "predict/predict_unseen_intended.png", "predict/predict_unseen.png", "validity.pt", "inverse/report.html", "plan/report.html", "cann/bump.png"})
     EXPECT_TRUE(file_exists(dir + "/run/" + f)) << f;
-  EXPECT_TRUE(file_exists(dir + "/cache/gcqnet-v1.pt"));
+  // The feature net trained from the empty cache is the documented one, bit for bit (docs/metrics.md).
+  ASSERT_TRUE(file_exists(dir + "/cache/gcqnet-v2.pt"));
+  EXPECT_EQ(weights_checksum(load_gcqnet(dir + "/cache/gcqnet-v2.pt")->module()), kGcqNetChecksum);
   EXPECT_NE(r.out.find("reports: " + dir + "/run/eval/report.html"), std::string::npos);
   // It ends with the run's figure table, the README's, from the run's own files.
   EXPECT_TRUE(file_exists(dir + "/run/figures.json"));
@@ -72,7 +74,7 @@ TEST(FirstUse, QuickMainJobRunsFromACleanState) {
   // The head fitted first, evaluation and the inverse model report intended actions too.
   EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")["unseen_worlds"].contains("intended"));
   EXPECT_TRUE(load_json(dir + "/run/inverse/metrics.json")["unseen_worlds"]["intended"]["blocked_reported"].is_number());
-  EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")["heldout_episodes"]["fd"].contains("gcqnet-v1"));
+  EXPECT_TRUE(load_json(dir + "/run/eval/metrics.json")["heldout_episodes"]["fd"].contains(kGcqNetName));
   // A second evaluation finds the cached network and trains nothing.
   const auto again = gcq_cli("eval --run " + dir + "/run --out " + dir + "/eval2 --eval.episodes 2 --eval.horizon 4 --eval.fd_episodes 16",
                              "GCQ_CACHE=" + cache);

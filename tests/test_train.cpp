@@ -106,7 +106,7 @@ TEST(Train, EvaluateAndPredictWriteTheirFiles) {
       EXPECT_EQ(rep["wall_error_p"][h - 1].get<double>(), 0.0) << set << " step " << h;
     }
   }
-  const auto& fd = m["unseen_worlds"]["fd"]["gcqnet-v1"];
+  const auto& fd = m["unseen_worlds"]["fd"][gcq::kGcqNetName];
   EXPECT_EQ(fd["label"], "FD-gcqnet");
   EXPECT_EQ(fd["horizons"], Json::array({1, 2, 4}));  // 64 > eval.horizon is dropped
   EXPECT_EQ(fd["fd_p"].size(), 3u);

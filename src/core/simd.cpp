@@ -34,7 +34,9 @@ bool simd_available() {
 #endif
 }
 
-bool simd_enabled() { return setting().load(std::memory_order_relaxed) && simd_available(); }
+bool simd_switched_on() { return setting().load(std::memory_order_relaxed); }
+
+bool simd_enabled() { return simd_switched_on() && simd_available(); }
 
 void set_simd(bool on) { setting() = on; }
 

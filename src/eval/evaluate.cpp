@@ -30,7 +30,7 @@ std::string default_featnet_path() {
   } else {
     dir = ".gcq-cache";
   }
-  return dir + "/gcqnet-v1.pt";
+  return dir + "/" + kGcqNetName + ".pt";
 }
 
 std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const EvalOptions& eval) {
@@ -43,7 +43,7 @@ std::vector<std::unique_ptr<FeatureExtractor>> eval_feature_extractors(const Eva
                 << " (Fashion-MNIST, a few minutes; set eval.featnet to use another file)\n";
       make_dirs(featnet.substr(0, featnet.find_last_of('/')));
       const auto rep = train_gcqnet(featnet, GcqNetTrainOptions{});
-      std::cerr << "gcq eval: gcqnet-v1 test accuracy " << fmt(100 * rep.test_accuracy, 1) << "%, checksum " << rep.checksum
+      std::cerr << "gcq eval: " << kGcqNetName << " test accuracy " << fmt(100 * rep.test_accuracy, 1) << "%, checksum " << rep.checksum
                 << "\n";
     }
   }
@@ -491,7 +491,7 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
   }
   if (fd) {
     report.heading("Feature distances");
-    report.paragraph("FD-gcqnet is the Frechet distance on the project's own gcqnet-v1 features (Fashion-MNIST-trained; "
+    report.paragraph("FD-gcqnet is the Frechet distance on the project's own gcqnet-v2 features (Fashion-MNIST-trained; "
                      "see features.h). It is not FID and must not be compared with published FIDs. The floor is the "
                      "distance between true frames and true frames of other episodes, with as many samples.");
     for (const char* name : {kHeldoutSet, kUnseenSet})

@@ -12,6 +12,7 @@
 #include "gcq/data/dataset.h"
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
+#include "gcq/eval/features.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/models/model.h"
 #include "gcq/nets/backbones.h"
@@ -103,8 +104,8 @@ Json summarize(const Json& m, const std::string& set) {
               {"agent_p_mean", mean(s["agent_accuracy_p"])},
               {"agent_p_last", s["agent_accuracy_p"].back()},
               {"codes_used", s["codes_used"]}};
-  if (s.contains("fd") && s["fd"].contains("gcqnet-v1")) {
-    const auto& f = s["fd"]["gcqnet-v1"];
+  if (s.contains("fd") && s["fd"].contains(kGcqNetName)) {
+    const auto& f = s["fd"][kGcqNetName];
     out["fd_p_mean"] = mean(f["fd_p"]);
     out["floor_p_mean"] = mean(f["floor_p"]);
     out["fd_r"] = f["fd_r"];
@@ -235,8 +236,8 @@ void pred_length_sweep(const std::string& run, const std::string& out, const Jso
         std::vector<std::string> row = {std::to_string(h), fmt(s["psnr_p"][h - 1]), fmt(s["ssim_p"][h - 1], 3),
                                         pct(s["agent_accuracy_p"][h - 1])};
         Json rec = {{"psnr_p", s["psnr_p"][h - 1]}, {"ssim_p", s["ssim_p"][h - 1]}, {"agent_p", s["agent_accuracy_p"][h - 1]}};
-        if (s.contains("fd") && s["fd"].contains("gcqnet-v1")) {
-          const auto& f = s["fd"]["gcqnet-v1"];
+        if (s.contains("fd") && s["fd"].contains(kGcqNetName)) {
+          const auto& f = s["fd"][kGcqNetName];
           const auto& fh = f["horizons"];
           for (size_t j = 0; j < fh.size(); ++j)
             if (fh[j] == h) {
@@ -500,7 +501,7 @@ Json run_experiment(const ExperimentOptions& opt, const Json& cfg) {
        << rc.data.frame_width() << "x" << rc.data.frame_height() << " px frames), "
        << rc.train.steps << " training steps per model. PSNR: mean over images of the per-image PSNR.";
   if (ex.whole != static_quantizers)
-    w.md << " FD-gcqnet: Frechet distance on the project's gcqnet-v1 features (not FID; not comparable with the paper's "
+    w.md << " FD-gcqnet: Frechet distance on the project's " << kGcqNetName << " features (not FID; not comparable with the paper's "
          << "FIDs), with the real-vs-real floor.";
   w.md << "\n\n";
   if (ex.whole) ex.whole(opt, ex, cfg, out, H, w);

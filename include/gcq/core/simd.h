@@ -39,6 +39,9 @@ inline __mmask16 tail_mask(int64_t left) {
 bool simd_available();
 // Available and not switched off.
 bool simd_enabled();
+// Not switched off (GCQ_SIMD, set_simd), whatever this CPU has: the switch for kernels of other
+// widths (the feature net's trainer picks AVX2 or AVX-512 by it).
+bool simd_switched_on();
 // Process-wide. Starts on, or off when the environment has GCQ_SIMD=off (GCQ_SIMD=on|off; any
 // other value is an error, raised at start by setup_threads).
 void set_simd(bool on);

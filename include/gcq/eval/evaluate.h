@@ -38,7 +38,7 @@ Json evaluate_set(WorldModel& model, const EvalOptions& eval, const Dataset& dat
 // (codes used of K, perplexity) and bits per image.
 Json static_scores(WorldModel& model, const Dataset& dataset, bool unseen, int64_t images);
 
-// The gcqnet-v1 weights used when eval.featnet is empty: $GCQ_CACHE/gcqnet-v1.pt, else
+// The gcqnet-v2 weights used when eval.featnet is empty: $GCQ_CACHE/gcqnet-v2.pt, else
 // $XDG_CACHE_HOME/gcq/..., else ~/.cache/gcq/... (trained there on first use).
 std::string default_featnet_path();
 // gcqnet (eval.featnet, or the default file, trained when missing), then Inception when

@@ -1,6 +1,6 @@
 // Feature-distribution metrics: Frechet distance (FD) and kernel inception distance (KID) on
 // feature matrices (N, F), and the networks that make the features from images:
-//   "gcqnet-v1"        the project's own small CNN, trained on Fashion-MNIST; its FD is
+//   "gcqnet-v2"        the project's own small CNN, trained on Fashion-MNIST; its FD is
 //                      reported as "FD-gcqnet", never as FID (other papers' FIDs are not
 //                      comparable with it).
 //   "inception-v3-fid" pytorch-fid's InceptionV3 (the TF 2015-12-05 weights), for real FID
@@ -18,7 +18,7 @@
 // as torch-fidelity). Cost: three (m, F) x (F, m) products per subset in float64; with the
 // defaults and F = 2048 about 1.2 TFLOP, a minute or more on 2 cores.
 //
-// gcqnet-v1: input (N, 3, 32, 32) scaled to [-1, 1]; four blocks conv3x3 (no bias) - BN - ReLU
+// gcqnet-v2: input (N, 3, 32, 32) scaled to [-1, 1]; four blocks conv3x3 (no bias) - BN - ReLU
 // with 16, 32, 64, 128 channels, the last three with stride 2 (32 -> 16 -> 8 -> 4), global
 // average pool -> the 128-d feature, then Linear(128, 10) for training only. (32-64-128-128
 // has 3x the multiply-adds, 12.7 M against 4.0 M per image, and trained 2-10x slower on 2
@@ -27,19 +27,20 @@
 // gray padded to 32x32 and colourised per image with a random tint (each channel of one of
 // foreground or background from U(0.6, 1), of the other from U(0, 0.4), so every image keeps
 // its contrast), random horizontal flips; Adam with the learning rate decaying from lr to 0 on
-// a cosine; defaults 2 epochs, batch 128, lr 1e-3, seed 0 (torch::manual_seed for the
-// initialisation, a seeded generator for data order, tints and flips). Test accuracy on the
-// t10k images in plain gray: 84.9% with the defaults (23.6 s on 2 idle cores, several minutes
-// when the cores are shared). Reproduce the weights with `gcq featnet --out PATH` (train_gcqnet
-// with these defaults). features() resizes images bilinearly (antialiased when shrinking) to
-// 32x32.
+// a cosine; defaults 2 epochs, batch 128, lr 1e-3, seed 0. It runs on gcqnet_train.h's own
+// arithmetic, not LibTorch's: the same weights, bit for bit, whatever the CPU, its vector
+// width, the thread count, the BLAS or the LibTorch version (gcqnet-v1, trained by LibTorch,
+// gave other bits on other machines under one name). kGcqNetChecksum is what the defaults give.
+// Reproduce the weights with `gcq featnet --out PATH`. features() runs the LibTorch module
+// (make_gcqnet's) on the weights, resizing images bilinearly (antialiased when shrinking) to
+// 32x32; features agree across builds to float rounding, not bit for bit.
 // File: a LibTorch archive (torch::serialize::OutputArchive) holding the parameters and
-// buffers under their module names, "gcq.format" = "gcqnet-v1" and "gcq.train" (JSON: options,
-// test accuracy, seconds, threads, checksum), written atomically.
+// buffers under their module names, "gcq.format" = "gcqnet-v2" and "gcq.train" (JSON: options,
+// test accuracy, seconds, threads, kernel, checksum), written atomically. A file of another
+// version is refused by name: the default cache file is named by the version (gcqnet-v2.pt).
 // Checksum (weights_checksum): 64-bit FNV-1a over every parameter and buffer in name order
 // (sorted), hashing each name's bytes and then its tensor's raw bytes (contiguous, CPU),
-// printed as 16 hex digits. It identifies a weights file; it does not promise that training
-// twice gives the same bits: float sums differ with the thread count and the BLAS/oneDNN build.
+// printed as 16 hex digits.
 //
 // inception-v3-fid: torchvision's Inception3 layout (Conv2d_1a_3x3 ... Mixed_7c, BasicConv2d =
 // conv without bias + BN(eps 0.001) + ReLU) with pytorch-fid's blocks (FIDInceptionA/C/E_1:
@@ -59,7 +60,7 @@
 // in [0, 1] (1e-3 of slack), any H and W; they run in eval mode under NoGradGuard in batches
 // (256 images for gcqnet, 32 for Inception) and return (N, dim) float32.
 // Left out: GPU execution, other Inception layers (64/192/768-d), precision/recall metrics,
-// caching statistics on disk, and bitwise-reproducible training across machines.
+// caching statistics on disk.
 #pragma once
 #include <torch/torch.h>
 
@@ -68,6 +69,7 @@
 #include <vector>
 
 #include "gcq/data/images.h"
+#include "gcq/eval/gcqnet_train.h"
 
 namespace gcq {
 
@@ -104,7 +106,7 @@ KidResult kernel_inception_distance(const torch::Tensor& a, const torch::Tensor&
 class FeatureExtractor {
  public:
   virtual ~FeatureExtractor();
-  virtual std::string name() const = 0;      // "gcqnet-v1", "inception-v3-fid"
+  virtual std::string name() const = 0;      // "gcqnet-v2", "inception-v3-fid"
   virtual std::string fd_label() const = 0;  // how reports name its FD: "FD-gcqnet", "FID"
   virtual int64_t dim() const = 0;
   // images (N, 3 or 1, H, W) float in [0, 1] -> (N, dim) float32.
@@ -133,6 +135,13 @@ std::unique_ptr<FeatureExtractor> load_feature_extractor(const std::string& name
 
 // ---------------------------------------------------------------------------- gcqnet
 
+// The feature net's name, in its files, the default cache file's name and the reports. A new
+// version whenever its default weights change.
+inline constexpr const char* kGcqNetName = "gcqnet-v2";
+// The weights' checksum that train_gcqnet with the default options gives on every build
+// (gcqnet_train.h), documented in docs/metrics.md.
+inline constexpr const char* kGcqNetChecksum = "5f97254ef47f9a7c";
+
 struct GcqNetTrainOptions {
   int64_t epochs = 2;
   int64_t batch = 128;
@@ -148,12 +157,14 @@ struct GcqNetTrainReport {
   std::string checksum;      // weights_checksum of the saved network
 };
 
-// Trains gcqnet-v1, evaluates it on t10k and writes the weights to out_path atomically.
+// Trains gcqnet-v2 (gcqnet_train.h: the same bits on every build), evaluates it on t10k and writes the weights to out_path atomically.
 GcqNetTrainReport train_gcqnet(const std::string& out_path, const GcqNetTrainOptions& options);
 // Reads a file written by train_gcqnet; errors name the file and say how to make one.
 std::unique_ptr<FeatureExtractor> load_gcqnet(const std::string& path);
 // 64-bit FNV-1a over parameters and buffers in name order, as 16 hex digits.
 std::string weights_checksum(torch::nn::Module& module);
+// The reproducible trainer's weights into a gcqnet module (make_gcqnet's), by name.
+void set_gcqnet_weights(const gcqnet::Net& net, torch::nn::Module& module);
 
 // ---------------------------------------------------------------------------- Inception
 

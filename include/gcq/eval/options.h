@@ -35,7 +35,7 @@ struct EvalOptions {
         if (!x.is_number_integer() || x.get<int64_t>() < 1) return "a non-empty list of positive integers";
       return "";
     });
-    v(featnet, "featnet", "gcqnet-v1 weights (gcq featnet); empty: the cached default, trained on first use",
+    v(featnet, "featnet", "gcqnet-v2 weights (gcq featnet); empty: the cached default, trained on first use",
       text("a file path"));
     v(inception, "inception", "pytorch-fid InceptionV3 weights for real FID (see features.h); empty: none",
       text("a file path"));
