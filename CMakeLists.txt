@@ -92,6 +92,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/cann/cann.cpp
   src/cann/codebook.cpp
   src/quantizers/gcq.cpp
+  src/quantizers/gcq_fused.cpp
   src/quantizers/quantizer.cpp
   src/quantizers/vq.cpp
   src/quantizers/fsq.cpp
@@ -130,6 +131,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/plan/evaluate.cpp
   src/plan/inverse.cpp
   src/eval/evaluate.cpp
+  src/eval/eval_report.cpp
   src/train/adam.cpp
   src/train/train.cpp
   src/experiments/experiment.cpp

@@ -23,8 +23,8 @@ const char* const kPhotoActionNames[kPhotoActions] = {"stay", "north", "south", 
 
 namespace {
 
-constexpr int64_t kRowStep[kPhotoActions] = {0, -1, 1, 0, 0, 0, 0};
-constexpr int64_t kColStep[kPhotoActions] = {0, 0, 0, 1, -1, 0, 0};
+constexpr int64_t kPhotoRowStep[kPhotoActions] = {0, -1, 1, 0, 0, 0, 0};
+constexpr int64_t kPhotoColStep[kPhotoActions] = {0, 0, 0, 1, -1, 0, 0};
 constexpr int64_t kTurn[kPhotoActions] = {0, 0, 0, 0, 0, 1, -1};
 // A frame whose nearest view differs by more than this (RMS, in [0, 1]) shows no pose.
 constexpr double kPoseReadTolerance = 0.02;
@@ -258,14 +258,14 @@ torch::Tensor PhotoWorld::render(const Pose& pose) const {
 bool PhotoWorld::open(const Pose& pose, int action) const {
   GCQ_CHECK(action >= 0 && action < kPhotoActions, "gcq::PhotoWorld",
             "action " << action << " is outside [0, " << kPhotoActions << ")");
-  const int64_t r = pose.row + kRowStep[action], c = pose.col + kColStep[action];
+  const int64_t r = pose.row + kPhotoRowStep[action], c = pose.col + kPhotoColStep[action];
   return r >= 0 && r < geometry_.positions && c >= 0 && c < geometry_.positions;
 }
 
 Pose PhotoWorld::move(const Pose& pose, int action) const {
   if (!open(pose, action)) return pose;
   const int64_t H = geometry_.headings;
-  return {pose.row + kRowStep[action], pose.col + kColStep[action], ((pose.heading + kTurn[action]) % H + H) % H};
+  return {pose.row + kPhotoRowStep[action], pose.col + kPhotoColStep[action], ((pose.heading + kTurn[action]) % H + H) % H};
 }
 
 int64_t PhotoWorld::distance(const Pose& a, const Pose& b) const {
