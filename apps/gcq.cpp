@@ -268,7 +268,8 @@ struct TrainCommand : Command {
   void setup(CLI::App& sub) override {
     flags.add_to(&sub);
     sub.add_option("--run", run_dir, "run folder (config, checkpoint, metrics)")->capture_default_str();
-    sub.add_flag("--resume", resume, "continue the run folder's checkpoint");
+    sub.add_flag("--resume", resume,
+                 "continue the run folder's checkpoint (a group that torchrun restarts does so by itself)");
     add_device(sub);
     sub.add_option("--dist-timeout", dist_timeout,
                    "data-parallel (torchrun): seconds a rank waits on the others before it ends with an error")
@@ -280,7 +281,15 @@ struct TrainCommand : Command {
     gcq::setup_device(device);
     // Launched by torchrun (or with its variables set by hand or from Slurm's): data-parallel.
     gcq::dist::init_from_environment(dist_timeout);
-    const auto r = gcq::train_world_model(cfg, run_dir, resume);
+    // A group that torchrun restarted (--max_restarts) resumes the folder's last checkpoint,
+    // with the same config check as --resume, or starts afresh when none was written yet.
+    const int restarts = gcq::dist::launch_environment().restarts;
+    const bool restarted = restarts > 0 && !resume && gcq::file_exists(run_dir + "/checkpoint.pt");
+    if (restarts > 0 && gcq::dist::rank() == 0)
+      std::cerr << "gcq train: torchrun restart " << restarts << " (TORCHELASTIC_RESTART_COUNT): "
+                << (resume || restarted ? "resuming " + run_dir + "/checkpoint.pt" : "no checkpoint yet, starting afresh")
+                << "\n";
+    const auto r = gcq::train_world_model(cfg, run_dir, resume || restarted);
     if (gcq::dist::rank() != 0) return 0;
     if (r.already_finished) {
       std::cout << "gcq train: " << run_dir << " is already trained (step " << r.step << " of train.steps = "

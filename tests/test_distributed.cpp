@@ -1,7 +1,8 @@
 // Data-parallel training on localhost: two gcq processes (ranks) joined through c10d's
 // TCPStore and Gloo train the model that one process trains with their whole batch; a rank
 // that dies ends the other with an error, not a hang; a stopped two-rank run resumes to the
-// uninterrupted one; torchrun launches it. The launch variables are checked first.
+// uninterrupted one; torchrun launches it, and restarts a group whose rank was killed from its
+// last checkpoint (--max_restarts). The launch variables are checked first.
 #include <gtest/gtest.h>
 
 #include <fcntl.h>
@@ -10,6 +11,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <csignal>
 #include <cstdlib>
@@ -17,6 +19,7 @@
 #include <fstream>
 #include <iterator>
 #include <map>
+#include <sstream>
 #include <thread>
 
 #include "gcq/core/checkpoint.h"
@@ -115,6 +118,30 @@ double loss_gap(const std::vector<Json>& la, const std::vector<Json>& lb, size_t
   return gap;
 }
 
+// The pids of the gcq ranks, by rank, that torchrun started into `run` at its `restart`
+// (TORCHELASTIC_RESTART_COUNT), read from /proc; ranks that ended are left out.
+std::map<int, pid_t> torchrun_ranks(const std::string& run, int restart) {
+  auto text = [](const fs::path& p) {
+    std::ifstream f(p);
+    return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  };
+  std::map<int, pid_t> ranks;
+  std::error_code ec;
+  for (fs::directory_iterator it("/proc", ec), end; !ec && it != end; it.increment(ec)) {
+    const std::string pid = it->path().filename();
+    if (pid.find_first_not_of("0123456789") != std::string::npos) continue;
+    const auto cmd = text(it->path() / "cmdline");  // arguments, each ended by '\0'
+    if (cmd.rfind(std::string(GCQ_CLI_PATH) + '\0', 0) != 0 || cmd.find('\0' + run + '\0') == std::string::npos) continue;
+    std::map<std::string, std::string> env;
+    std::stringstream vars(text(it->path() / "environ"));
+    for (std::string v; std::getline(vars, v, '\0');)
+      if (const auto eq = v.find('='); eq != std::string::npos) env[v.substr(0, eq)] = v.substr(eq + 1);
+    if (env.count("RANK") && env["TORCHELASTIC_RESTART_COUNT"] == std::to_string(restart))
+      ranks[std::stoi(env["RANK"])] = std::stoi(pid);
+  }
+  return ranks;
+}
+
 }  // namespace
 
 TEST(Distributed, TheLaunchVariablesAreChecked) {
@@ -142,7 +169,37 @@ TEST(Distributed, TheLaunchVariablesAreChecked) {
             std::string::npos);
   EXPECT_NE(error_of([&] { dist::launch_environment(env_of({{"WORLD_SIZE", "two"}})); }).find("WORLD_SIZE = 'two'"),
             std::string::npos);
+  EXPECT_EQ(dist::launch_environment(env_of({{"TORCHELASTIC_RESTART_COUNT", "2"}})).restarts, 2);
+  EXPECT_NE(error_of([&] { dist::launch_environment(env_of({{"TORCHELASTIC_RESTART_COUNT", "-1"}})); })
+                .find("TORCHELASTIC_RESTART_COUNT = '-1': expected an integer in [0, "),
+            std::string::npos);
   EXPECT_FALSE(dist::active());
+}
+
+TEST(Distributed, ARestartedTrainerResumesTheCheckpointOrStartsAfresh) {
+  // What torchrun's restart count (TORCHELASTIC_RESTART_COUNT) does to one process: with no
+  // checkpoint yet it starts afresh; with one it resumes (here: a finished run, nothing to do)
+  // where a first start without --resume is refused; a bad count is a one-line error.
+  const auto dir = test::temp_dir("restarted");
+  save_json(dir + "/cfg.json", distributed_config(3, 2));
+  const std::string args = "train --threads 1 --run " + dir + "/run --config " + dir + "/cfg.json";
+  const auto fresh = test::gcq_cli(args, "TORCHELASTIC_RESTART_COUNT=1");
+  ASSERT_EQ(fresh.code, 0) << fresh.out;
+  EXPECT_NE(fresh.out.find("torchrun restart 1 (TORCHELASTIC_RESTART_COUNT): no checkpoint yet, starting afresh"),
+            std::string::npos)
+      << fresh.out;
+  const auto again = test::gcq_cli(args, "TORCHELASTIC_RESTART_COUNT=2");
+  EXPECT_EQ(again.code, 0) << again.out;
+  EXPECT_NE(again.out.find("resuming " + dir + "/run/checkpoint.pt"), std::string::npos) << again.out;
+  EXPECT_NE(again.out.find("is already trained"), std::string::npos) << again.out;
+  const auto first = test::gcq_cli(args, "TORCHELASTIC_RESTART_COUNT=0");
+  EXPECT_NE(first.code, 0);
+  EXPECT_NE(first.out.find("already holds a checkpoint: pass --resume"), std::string::npos) << first.out;
+  const auto bad = test::gcq_cli(args, "TORCHELASTIC_RESTART_COUNT=one");
+  EXPECT_NE(bad.code, 0);
+  EXPECT_EQ(std::count(bad.out.begin(), bad.out.end(), '\n'), 1) << bad.out;
+  EXPECT_NE(bad.out.find("environment variable TORCHELASTIC_RESTART_COUNT = 'one'"), std::string::npos) << bad.out;
+  fs::remove_all(dir);
 }
 
 TEST(Distributed, TwoRanksTrainTheModelOneProcessTrainsWithTheirWholeBatch) {
@@ -292,5 +349,76 @@ TEST(Distributed, TorchrunLaunchesTheRanks) {
   ASSERT_EQ(manual.first, 0);
   const auto pa = parameters_of(dir + "/run", cfg), pb = parameters_of(dir + "/manual", cfg);
   for (const auto& p : pa) EXPECT_TRUE(torch::equal(p.value(), pb[p.key()])) << p.key();
+  fs::remove_all(dir);
+}
+
+TEST(Distributed, TorchrunRestartsAKilledGroupFromItsLastCheckpoint) {
+  // torchrun --max_restarts 2, and two ranks killed with SIGKILL: rank 0 (the folder's writer
+  // and lock holder) after step 4, then rank 1 of the restarted group after step 11. Each time
+  // torchrun restarts the group, which resumes the last checkpoint by itself; the run ends
+  // with the metrics log and the parameters of two ranks that ran through, bit for bit.
+  const auto found = test::shell("command -v torchrun");
+  if (found.code != 0) GTEST_SKIP() << "torchrun (Debian's python3-torch) is not installed";
+  const std::string torchrun = found.out.substr(0, found.out.find('\n'));
+  const auto dir = test::temp_dir("elastic");
+  const int64_t steps = 18;
+  const auto cfg = distributed_config(steps, 2);  // a checkpoint every 3 steps
+  save_json(dir + "/cfg.json", cfg);
+  const auto through = train_two_ranks(dir + "/through", dir + "/cfg.json", false, dir + "/through");
+  ASSERT_EQ(through.first, 0);
+  const std::string run = dir + "/run";
+  std::vector<std::string> argv = {torchrun, "--nnodes", "1", "--nproc_per_node", "2", "--max_restarts", "2",
+                                   "--monitor_interval", "1", "--master_port", std::to_string(free_port()),
+                                   "--redirects", "2", "--tee", "2", "--log_dir", dir + "/logs", "--no_python"};
+  for (const auto& a : train_argv(run, dir + "/cfg.json", false)) argv.push_back(a);
+  test::Child group(argv, dir + "/torchrun.log", {{"GLOO_SOCKET_IFNAME", "lo"}});
+  struct Kill {
+    int restart, rank;
+    int64_t after;
+  };
+  std::vector<int64_t> logged_at_kill;
+  for (const Kill k : {Kill{0, 0, 4}, Kill{1, 1, 11}}) {
+    const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(300);
+    pid_t pid = -1;
+    while (pid < 0 && group.poll() < 0 && std::chrono::steady_clock::now() < end) {
+      if (test::logged_steps(run) >= k.after) {
+        const auto ranks = torchrun_ranks(run, k.restart);
+        if (ranks.count(k.rank)) pid = ranks.at(k.rank);
+      }
+      if (pid < 0) std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    }
+    ASSERT_GT(pid, 0) << "restart " << k.restart << ": rank " << k.rank << " never passed step " << k.after << "\n"
+                      << group.output();
+    logged_at_kill.push_back(test::logged_steps(run));
+    ASSERT_EQ(::kill(pid, SIGKILL), 0);
+  }
+  ASSERT_EQ(group.wait(300), 0) << group.output();
+  const auto out = group.output();
+  // Rank 0 of each restarted group says where it resumed.
+  std::vector<int64_t> resumed;
+  for (size_t at = out.find("resuming at step "); at != std::string::npos; at = out.find("resuming at step ", at + 1))
+    resumed.push_back(std::stoll(out.substr(at + 17)));
+  EXPECT_NE(out.find("torchrun restart 1 (TORCHELASTIC_RESTART_COUNT): resuming"), std::string::npos) << out;
+  EXPECT_NE(out.find("torchrun restart 2 (TORCHELASTIC_RESTART_COUNT): resuming"), std::string::npos) << out;
+  ASSERT_EQ(resumed.size(), 2u) << out;
+  EXPECT_GE(resumed[0], 3);  // the checkpoint at step 3 was there when rank 0 died
+  EXPECT_GE(resumed[1], 9);
+  for (const int64_t r : resumed) EXPECT_EQ(r % 3, 0) << "a checkpoint step";
+  // Nothing lost, nothing twice: the log holds steps 1 to 18 once each, every figure (but the
+  // wall-clock seconds) equal to the uninterrupted run's.
+  auto la = MetricsLog(dir + "/through/metrics.jsonl").read(), lb = MetricsLog(run + "/metrics.jsonl").read();
+  ASSERT_EQ(la.size(), static_cast<size_t>(steps));
+  ASSERT_EQ(lb.size(), static_cast<size_t>(steps));
+  for (size_t i = 0; i < la.size(); ++i) {
+    la[i].erase("seconds");
+    lb[i].erase("seconds");
+    EXPECT_EQ(la[i], lb[i]) << "step " << i + 1;
+  }
+  const auto pa = parameters_of(dir + "/through", cfg), pb = parameters_of(run, cfg);
+  for (const auto& p : pa) EXPECT_TRUE(torch::equal(p.value(), pb[p.key()])) << p.key();
+  std::cout << "[ distributed ] torchrun --max_restarts 2: rank 0 killed at logged step " << logged_at_kill[0]
+            << ", resumed at " << resumed[0] << "; rank 1 killed at logged step " << logged_at_kill[1]
+            << ", resumed at " << resumed[1] << "; " << steps << " logged steps and the parameters equal the "
+            << "uninterrupted run's\n";
   fs::remove_all(dir);
 }

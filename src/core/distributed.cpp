@@ -69,6 +69,7 @@ LaunchEnvironment launch_environment(const std::function<const char*(const char*
   env.world = int_variable(get, "WORLD_SIZE", 1, 1, 1 << 20);
   env.rank = int_variable(get, "RANK", 0, 0, env.world - 1);
   env.local_rank = int_variable(get, "LOCAL_RANK", env.rank, 0, env.world - 1);
+  env.restarts = int_variable(get, "TORCHELASTIC_RESTART_COUNT", 0, 0, 1 << 20);
   if (env.world > 1) {
     const char* addr = get("MASTER_ADDR");
     GCQ_CHECK(addr && *addr, "gcq::dist",
@@ -98,7 +99,10 @@ bool init_from_environment(double timeout_seconds) {
   so.timeout = timeout;
   try {
     auto tcp = c10::make_intrusive<c10d::TCPStore>(env.addr, so);
-    auto store = c10::make_intrusive<c10d::PrefixStore>("gcq", tcp);
+    // torchrun's agent keeps its store over restarts of the group: a restarted group's keys
+    // go under their own prefix (as PyTorch's own rendezvous does), or the ranks would read
+    // the dead group's addresses.
+    auto store = c10::make_intrusive<c10d::PrefixStore>("gcq/attempt_" + std::to_string(env.restarts), tcp);
     auto options = c10d::ProcessGroupGloo::Options::create(timeout);
     if (const char* ifname = std::getenv("GLOO_SOCKET_IFNAME"); ifname && *ifname) {
       std::stringstream names(ifname);

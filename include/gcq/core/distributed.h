@@ -20,6 +20,7 @@ struct LaunchEnvironment {
   std::string addr;
   int port = 0;
   bool agent_store = false;  // torchrun's agent hosts the TCPStore (TORCHELASTIC_USE_AGENT_STORE)
+  int restarts = 0;          // torchrun's restarts of the group so far (TORCHELASTIC_RESTART_COUNT)
 };
 LaunchEnvironment launch_environment(const std::function<const char*(const char*)>& get = [](const char* k) {
   return std::getenv(k);
