@@ -223,6 +223,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_checkpoint.cpp
     tests/test_maze.cpp
     tests/test_nets.cpp
+    tests/test_nets_kernels.cpp
     tests/test_world_model.cpp
     tests/test_train.cpp
     tests/test_planning.cpp

@@ -40,7 +40,7 @@ struct Small {
   RunConfig rc;
   int64_t episodes, steps;
 };
-Small small_config(const std::string& name) {
+Small small_dataset_config(const std::string& name) {
   Json cfg = schema().defaults();
   schema().merge(cfg, {{"data", {{"name", name}, {"mazes", 3}, {"episodes_per_maze", 2}, {"steps", 6}}}}, "test");
   if (name == "photo") return {run_config(small_photo_config(3, 6)), 6, 6};
@@ -213,7 +213,7 @@ TEST(Dataset, EveryRegisteredDatasetConforms) {
     Small small;
   };
   std::vector<Case> cases;
-  for (const auto& info : dataset_registry()) cases.push_back({info.name, info.name, small_config(info.name)});
+  for (const auto& info : dataset_registry()) cases.push_back({info.name, info.name, small_dataset_config(info.name)});
   cases.push_back({"shapes", "shapes (3dshapes.h5)", small_shapes_file_config()});
   // Non-square frames (twice as wide as high, as the paper's 80 x 40 views): the photo
   // world, an episode folder it wrote, and an image folder.

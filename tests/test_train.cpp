@@ -11,6 +11,7 @@
 #include "gcq/core/checkpoint.h"
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
+#include "gcq/data/maze.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/features.h"
 #include "gcq/experiments/experiment.h"

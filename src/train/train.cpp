@@ -223,8 +223,9 @@ const std::vector<std::string>& resume_sections(const std::string& kind) {
 // Starts a run folder, or resumes its checkpoint (whose config must match): the step reached
 // into *step. Returns true when the run had already reached train.steps (nothing to train:
 // the trainer returns finished_run(step)).
-static bool open_run(const Json& cfg, const std::string& run_dir, bool resume, torch::nn::Module& model,
+static bool open_run(const RunConfig& rc, const std::string& run_dir, bool resume, torch::nn::Module& model,
               torch::optim::Optimizer& opt, MetricsLog& log, int64_t* step) {
+  const Json& cfg = rc.json;
   const char* op = "gcq train";
   const std::string ckpt = run_dir + "/checkpoint.pt";
   const bool lead = dist::rank() == 0;  // data-parallel, the other ranks only read the folder
@@ -238,14 +239,14 @@ static bool open_run(const Json& cfg, const std::string& run_dir, bool resume, t
   GCQ_CHECK(file_exists(ckpt), op, ckpt << ": no checkpoint to resume from (run without --resume to start)");
   Json saved = schema().defaults();  // options added since the checkpoint was written take their defaults
   schema().merge(saved, checkpoint_config(ckpt), ckpt);
-  auto diffs = config_differences(saved, cfg, resume_sections(run_config(cfg).model.kind));
+  auto diffs = config_differences(saved, cfg, resume_sections(rc.model.kind));
   if (!diffs.empty()) {
     std::string all;
     for (const auto& d : diffs) all += "\n  " + d;
     fail(op, ckpt + ": the checkpoint was written with another config (checkpoint vs now):" + all);
   }
   *step = load_checkpoint(ckpt, model, &opt).step;
-  if (*step >= run_config(cfg).train.steps) return true;
+  if (*step >= rc.train.steps) return true;
   if (lead) log.truncate_after(*step);
   return false;
 }
@@ -260,7 +261,7 @@ static double seconds_before(const MetricsLog& log) {
 // Stage one taken from another two-stage run (baseline.tokenizer): that run's tokenizer
 // options must be this run's and its tokenizer stage done; its tokenizer's parameters and
 // buffers are copied into `two`. Errors name the run, the checkpoint and what differs.
-static void reuse_tokenizer(const Json& cfg, const RunConfig& rc, TwoStageWorld& two) {
+static void reuse_tokenizer(const RunConfig& rc, TwoStageWorld& two) {
   const char* op = "gcq train";
   const std::string src = rc.baseline.tokenizer, ckpt = src + "/checkpoint.pt";
   GCQ_CHECK(file_exists(ckpt), op, "baseline.tokenizer = " << src << ": " << ckpt << " does not exist (train that run first)");
@@ -278,7 +279,7 @@ static void reuse_tokenizer(const Json& cfg, const RunConfig& rc, TwoStageWorld&
     return Json{{"model", m}, {"data", c["data"]}, {"vq", c["vq"]}, {"fsq", c["fsq"]},
                 {"baseline", {{"quantizer", c["baseline"]["quantizer"]}, {"codes", c["baseline"]["codes"]}}}};
   };
-  const auto diffs = config_differences(tokenizer_part(theirs), tokenizer_part(cfg),
+  const auto diffs = config_differences(tokenizer_part(theirs), tokenizer_part(rc.json),
                                         {"model", "data", "vq", "fsq", "baseline"});
   if (!diffs.empty()) {
     std::string all;
@@ -320,9 +321,8 @@ static TrainSummary finished_run(int64_t step) {
   return done;
 }
 
-static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
+static TrainSummary train_two_stage(const RunConfig& rc, const std::string& run_dir, bool resume, int64_t stop_at) {
   const char* op = "gcq train";
-  const RunConfig rc = run_config(cfg);
   const TrainOptions& tr = rc.train;
   auto world = make_world_model(rc);
   auto* two = dynamic_cast<TwoStageWorld*>(world.get());
@@ -338,9 +338,9 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
                                                         std::make_unique<torch::optim::AdamOptions>(tr.lr)));
   MetricsLog log(run_dir + "/metrics.jsonl");
   int64_t step = 0;
-  if (open_run(cfg, run_dir, resume, world->module(), opt, log, &step)) return finished_run(step);
+  if (open_run(rc, run_dir, resume, world->module(), opt, log, &step)) return finished_run(step);
   const bool reused = !rc.baseline.tokenizer.empty();
-  if (reused && step == 0) reuse_tokenizer(cfg, rc, *two);  // a resumed run has it in its checkpoint
+  if (reused && step == 0) reuse_tokenizer(rc, *two);  // a resumed run has it in its checkpoint
   const auto dataset = make_dataset(rc);
   const auto data = dataset->training();
   const int64_t steps = tr.steps, B = tr.batch, T = tr.clip, E = data.episodes(), L = data.steps();
@@ -441,7 +441,7 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
     const bool stop = (stop_at > 0 && step >= stop_at) || signal;
     if (step % tr.checkpoint_every == 0 || step == steps || step == first_stage || stop) {
       if (lead) {
-        save_checkpoint(run_dir + "/checkpoint.pt", world->module(), &opt, {step, cfg, {}});
+        save_checkpoint(run_dir + "/checkpoint.pt", world->module(), &opt, {step, rc.json, {}});
         if (tokenizing) write_samples(run_dir + "/samples.png", x, frames);
       }
       state.saved = step;
@@ -456,9 +456,12 @@ static TrainSummary train_two_stage(const Json& cfg, const std::string& run_dir,
 }
 
 TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
+  return train_world_model(run_config(cfg), run_dir, resume, stop_at);
+}
+
+TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, bool resume, int64_t stop_at) {
   const char* op = "gcq train";
   torch::AutoGradMode enable_grad(true);  // whatever guard the caller holds
-  const RunConfig rc = run_config(cfg);
   const TrainOptions& tr = rc.train;
   make_dirs(run_dir);
   // One trainer a folder, until this returns or the process ends; data-parallel, the lead
@@ -473,7 +476,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
   GCQ_CHECK(resume || !file_exists(ckpt), op,
             run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
   torch::manual_seed(tr.seed);
-  if (rc.model.kind != "gcq") return train_two_stage(cfg, run_dir, resume, stop_at);
+  if (rc.model.kind != "gcq") return train_two_stage(rc, run_dir, resume, stop_at);
   auto model = build_world_model(rc);
   const auto device = compute_device();
   const bool bf16 = bf16_training(tr, op);
@@ -490,7 +493,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
         head->parameters(), std::make_unique<torch::optim::AdamOptions>(rc.validity.lr)));
   MetricsLog log(run_dir + "/metrics.jsonl");
   int64_t step = 0;
-  if (open_run(cfg, run_dir, resume, *model, opt, log, &step)) return finished_run(step);
+  if (open_run(rc, run_dir, resume, *model, opt, log, &step)) return finished_run(step);
 
   const auto dataset = make_dataset(rc);
   const auto data = dataset->training();
@@ -636,7 +639,7 @@ TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool
       model->calibrate(calib, std::max<int64_t>(G, 2));
       model->train();
       if (lead) {
-        save_checkpoint(ckpt, *model, &opt, {step, cfg, {}});
+        save_checkpoint(ckpt, *model, &opt, {step, rc.json, {}});
         write_samples(run_dir + "/samples.png", x, out.frames.detach());
       }
       state.saved = step;

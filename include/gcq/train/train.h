@@ -48,6 +48,8 @@ struct TrainSummary {
 // Trains into run_dir. With resume, continues from run_dir/checkpoint.pt (its config must
 // match cfg); without it, a run_dir that already holds a checkpoint is an error. stop_at > 0
 // stops after that step (as an interruption would), leaving a checkpoint.
+TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, bool resume, int64_t stop_at = 0);
+// The same from a resolved config's JSON (schema().defaults() with overrides merged), read once.
 TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at = 0);
 
 }  // namespace gcq
