@@ -199,7 +199,7 @@ if(GCQ_PYTHON AND GCQ_PYTHON3 AND NOT GCQ_SANITIZE)
   find_package(pybind11 CONFIG QUIET)
   find_library(GCQ_TORCH_PYTHON_LIBRARY torch_python HINTS "${TORCH_INSTALL_PREFIX}/lib")
   if(Python3_FOUND AND pybind11_FOUND AND GCQ_TORCH_PYTHON_LIBRARY)
-    pybind11_add_module(gcq_python MODULE NO_EXTRAS python/module.cpp)
+    pybind11_add_module(gcq_python MODULE NO_EXTRAS python/module.cpp python/module_train.cpp)
     set_target_properties(gcq_python PROPERTIES OUTPUT_NAME _gcq
                           LIBRARY_OUTPUT_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/python/gcq)
     target_link_libraries(gcq_python PRIVATE gcq ${GCQ_TORCH_PYTHON_LIBRARY})

@@ -24,11 +24,12 @@
 #include "gcq/plan/planner.h"
 #include "gcq/plan/readers.h"
 #include "gcq/quantizers/gcq.h"
+#include "module.h"
 
 namespace py = pybind11;
 using namespace gcq;
 
-namespace {
+namespace gcq::python_module {
 
 // The defaults with the sections in `text` (a JSON object) merged over them; `source` names
 // the caller in errors ("gcq.GCQ").
@@ -56,6 +57,12 @@ torch::Tensor as_actions(const torch::Tensor& actions, const std::string& op) {
             "actions must be integer action ids, got " << dtype_str(actions.scalar_type()));
   return actions.to(torch::kInt64);
 }
+
+}  // namespace gcq::python_module
+
+using namespace gcq::python_module;
+
+namespace {
 
 // (B, 0) actions for clips of one frame when none are given.
 torch::Tensor actions_or_none(const std::optional<torch::Tensor>& actions, const torch::Tensor& latents,
@@ -288,6 +295,8 @@ PYBIND11_MODULE(_gcq, m) {
   py::register_exception_translator([](std::exception_ptr p) {
     try {
       if (p) std::rethrow_exception(p);
+    } catch (const Interrupted& e) {  // gcq.train stopped by Ctrl-C, its checkpoint written
+      PyErr_SetString(PyExc_KeyboardInterrupt, e.what());
     } catch (const Error& e) {
       PyErr_SetString(error.ptr(), e.what());
     } catch (const c10::Error& e) {
@@ -410,4 +419,6 @@ PYBIND11_MODULE(_gcq, m) {
           [](std::shared_ptr<PyWorld> w, const std::string& name, int64_t max_steps, int64_t context,
              const std::string& goal_read) { return PyPlanner(std::move(w), name, max_steps, context, goal_read); },
           py::arg("name") = "model", py::arg("max_steps") = 200, py::arg("context") = 1, py::arg("goal_read") = "frame");
+
+  bind_quantizers_and_training(m);
 }

@@ -343,6 +343,218 @@ class PhotoCharts(unittest.TestCase):
         self.assertEqual(len(maze.stdout.strip().splitlines()), 1, maze.stdout)
 
 
+def fsq_reference(z, levels):
+    """FSQ's rounding written out (Mentzer et al.): z bounded by h tanh(z + atanh(off / h)) - off,
+    h = (L - 1)(1 - 1e-3) / 2, off = 1/2 for even L; rounded; index sum (level + L // 2) basis."""
+    half = torch.tensor([(L - 1) * (1 - 1e-3) / 2 for L in levels])
+    off = torch.tensor([0.5 if L % 2 == 0 else 0.0 for L in levels])
+    shift = torch.atanh(off / half)
+    bounded = torch.tanh(z + shift) * half - off
+    rounded = torch.round(bounded)
+    width = torch.tensor([L // 2 for L in levels])
+    basis = torch.tensor([1] + list(torch.cumprod(torch.tensor(levels[:-1]), 0)))
+    return rounded / width, ((rounded.long() + width) * basis).sum(-1)
+
+
+class RegistryQuantizers(unittest.TestCase):
+    """gcq.VQ and gcq.FSQ: the registry's C++ quantizers ("vq", "fsq") as torch.nn.Modules,
+    against the nearest code and FSQ's rounding written out here."""
+
+    def setUp(self):
+        torch.manual_seed(0)
+
+    def test_vq_picks_the_nearest_code_and_its_loss_is_commitment_plus_codebook(self):
+        vq = gcq.VQ(dim=8, codes=32, ema=False, kmeans_init=False, beta=0.5)
+        self.assertEqual([n for n, _ in vq.named_parameters()], ["embed"])
+        x = torch.randn(3, 4, 5, 8, requires_grad=True)
+        quantized, indices, loss = vq(x)
+        book = vq.embed.detach()
+        want = torch.cdist(x.detach().reshape(-1, 8), book).argmin(1).reshape(3, 4, 5)
+        self.assertTrue(torch.equal(indices, want))
+        self.assertTrue(torch.allclose(quantized, book[want], atol=1e-6))
+        mse = (x.detach() - book[want]).pow(2).mean()
+        self.assertAlmostEqual(loss.item(), 0.5 * mse.item() + mse.item(), places=5)
+        quantized.sum().backward()  # straight through: the identity's gradient
+        self.assertTrue(torch.equal(x.grad, torch.ones_like(x)))
+        self.assertTrue(torch.allclose(vq.decode(indices), quantized.detach(), atol=1e-6))
+        # Any (..., D) latents, indices of their shape.
+        q2, i2, _ = vq(x.detach().reshape(60, 8))
+        self.assertEqual((tuple(q2.shape), tuple(i2.shape)), ((60, 8), (60,)))
+
+    def test_a_pytorch_optimizer_trains_the_cpp_codebook(self):
+        vq = gcq.VQ(dim=4, codes=8, ema=False, kmeans_init=False)
+        x = torch.randn(64, 4)
+        before = vq.embed.detach().clone()
+        opt = torch.optim.Adam(vq.parameters(), lr=0.05)
+        first = None
+        for _ in range(40):
+            _, _, loss = vq(x)
+            first = first if first is not None else loss.item()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        self.assertLess(loss.item(), 0.7 * first)
+        self.assertFalse(torch.equal(vq.embed.detach(), before))  # the tensor the C++ forward reads
+        copy = gcq.VQ(dim=4, codes=8, ema=False, kmeans_init=False)
+        copy.load_state_dict(vq.state_dict())
+        self.assertTrue(torch.equal(copy(x)[1], vq(x)[1]))
+
+    def test_vq_ema_updates_its_buffers_in_training_mode_only(self):
+        vq = gcq.VQ(dim=4, codes=6, ema=True, kmeans_init=False, decay=0.8, restart_every=0)
+        self.assertEqual([n for n, _ in vq.named_parameters()], [])
+        x = torch.randn(40, 4)
+        vq.eval()
+        start = vq.embed.clone()
+        vq(x)
+        self.assertTrue(torch.equal(vq.embed, start))
+        vq.train()
+        _, index, _ = vq(x)
+        counts = torch.bincount(index, minlength=6).float()
+        sums = torch.zeros(6, 4).index_add_(0, index, x)
+        size = 0.8 * torch.ones(6) + 0.2 * counts
+        total = size.sum()
+        smoothed = (size + 1e-5) / (total + 6 * 1e-5) * total
+        want = (0.8 * start + 0.2 * sums) / smoothed.unsqueeze(1)
+        self.assertTrue(torch.allclose(vq.embed, want, atol=1e-5), (vq.embed - want).abs().max())
+        self.assertTrue(torch.allclose(vq.cluster_size, size, atol=1e-6))
+
+    def test_fsq_is_the_rounding_written_out(self):
+        levels = [8, 5, 5, 5]
+        fsq = gcq.FSQ(dim=4, levels=levels)
+        self.assertEqual(fsq.codebook_size, 1000)
+        self.assertEqual(list(fsq.parameters()), [])
+        z = (2 * torch.randn(2, 3, 7, 4)).requires_grad_()
+        quantized, indices, loss = fsq(z)
+        want_q, want_i = fsq_reference(z.detach(), levels)
+        self.assertTrue(torch.equal(indices, want_i))
+        self.assertTrue(torch.allclose(quantized, want_q, atol=1e-6))
+        self.assertEqual(loss.item(), 0.0)
+        self.assertTrue(torch.allclose(fsq.decode(indices), want_q, atol=1e-6))
+        quantized.sum().backward()
+        self.assertGreater(z.grad.abs().sum().item(), 0)  # through the bound, past the rounding
+        # Another width: learned projections to the levels' dimensions and back.
+        wide = gcq.FSQ(dim=6, levels=levels)
+        self.assertEqual(sorted(n for n, _ in wide.named_parameters()),
+                         ["project_in.bias", "project_in.weight", "project_out.bias", "project_out.weight"])
+
+    def test_the_same_call_as_gcq(self):
+        latents = torch.randn(2, 3, 4, 16)
+        actions = torch.zeros(2, 2, dtype=torch.long)
+        for q in (gcq.GCQ(modules=4, n=4), gcq.VQ(dim=16, codes=8), gcq.FSQ(dim=16)):
+            quantized, indices, loss = q(latents, actions)
+            self.assertEqual(tuple(quantized.shape), (2, 3, 4, 16))
+            self.assertEqual(tuple(indices.shape), (2, 3, 4))
+            self.assertEqual(loss.dim(), 0)
+        self.assertEqual(gcq.quantizers(), ["gcq", "vq", "fsq"])
+
+    def test_bad_options_and_latents_are_one_line_errors(self):
+        for make, needle in ((lambda: gcq.VQ(dim=4, codes=1), "vq.codes"),
+                             (lambda: gcq.FSQ(dim=4, levels="8,x"), "fsq.levels"),
+                             (lambda: gcq.VQ(dim=4)(torch.randn(3, 5)), "expected latents (..., 4)")):
+            with self.assertRaises(gcq.Error) as e:
+                make()
+            self.assertIn(needle, str(e.exception))
+            self.assertNotIn("\n", str(e.exception).strip())
+
+
+TINY = {"cann": {"n": 4},
+        "data": {"cells": 3, "image": 16, "mazes": 2, "episodes_per_maze": 2, "steps": 10},
+        "model": {"static_modules": 2, "moving_modules": 2, "width": 16, "depth": 1, "heads": 2},
+        "train": {"batch": 2, "clip": 4, "log_every": 1, "warmup": 2, "checkpoint_every": 2}}
+
+
+def losses(run):
+    """The logged losses of a run folder, in order."""
+    with open(os.path.join(run, "metrics.jsonl")) as f:
+        return [json.loads(line)["loss"] for line in f if line.strip()]
+
+
+def with_steps(steps):
+    config = json.loads(json.dumps(TINY))
+    config["train"]["steps"] = steps
+    return config
+
+
+class TrainingAndData(unittest.TestCase):
+    """gcq.train and gcq.dataset: the program's training and data from Python."""
+
+    def test_training_from_python_is_the_programs_and_resumes_to_the_uninterrupted_run(self):
+        work = os.path.join(WORK, "train")
+        shutil.rmtree(work, ignore_errors=True)
+        os.makedirs(work)
+        whole, program, part = (os.path.join(work, name) for name in ("whole", "program", "part"))
+        r = gcq.train(with_steps(6), whole)
+        self.assertEqual((r["step"], r["resumed"], r["already_finished"]), (6, False, False))
+        path = os.path.join(work, "config.json")
+        with open(path, "w") as f:
+            json.dump(with_steps(6), f)
+        done = subprocess.run([PROGRAM, "train", "--run", program, "--config", path, "--threads",
+                               str(torch.get_num_threads())], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True)
+        self.assertEqual(done.returncode, 0, done.stdout)
+        self.assertEqual(losses(whole), losses(program))  # the program's run, bit for bit
+        # Stopped after step 3, then resumed: the uninterrupted run's losses.
+        self.assertEqual(gcq.train(with_steps(6), part, stop_at=3)["step"], 3)
+        resumed = gcq.train(with_steps(6), part, resume="auto")
+        self.assertEqual((resumed["step"], resumed["resumed"]), (6, True))
+        self.assertEqual(losses(part), losses(whole))
+        # A folder with a checkpoint is never started over; "auto" finds it finished.
+        with self.assertRaises(gcq.Error) as e:
+            gcq.train(with_steps(6), whole)
+        self.assertIn("already holds a checkpoint", str(e.exception))
+        self.assertTrue(gcq.train(with_steps(6), whole, resume="auto")["already_finished"])
+        with self.assertRaises(gcq.Error) as e:
+            gcq.train(with_steps(7), whole, resume=True)  # another config
+        self.assertIn("another config", str(e.exception))
+        with self.assertRaises(gcq.Error):
+            gcq.train(with_steps(6), whole, resume="maybe")
+
+    def test_a_datasets_episodes_are_tensors(self):
+        d = gcq.dataset(TINY)
+        self.assertEqual(d.name, "maze")
+        self.assertEqual(d.action_names, ["stay", "up", "down", "left", "right"])
+        train = d.training()
+        self.assertEqual(tuple(train["frames"].shape), (4, 10, 16, 16, 3))
+        self.assertEqual(train["frames"].dtype, torch.uint8)
+        self.assertEqual(tuple(train["actions"].shape), (4, 9))
+        unseen = d.heldout(unseen=True, steps=5, episodes=3)
+        self.assertEqual(tuple(unseen["frames"].shape), (3, 5, 16, 16, 3))
+        # The same episodes the program trains on: gcq dataset writes them to a folder.
+        folder = os.path.join(WORK, "maze_folder")
+        shutil.rmtree(folder, ignore_errors=True)
+        with open(os.path.join(WORK, "data.json"), "w") as f:
+            json.dump({"data": TINY["data"]}, f)
+        done = subprocess.run([PROGRAM, "dataset", "--config", os.path.join(WORK, "data.json"), "--out", folder],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.assertEqual(done.returncode, 0, done.stdout)
+        from_folder = gcq.dataset({"data": dict(TINY["data"], dir=folder)}).training()
+        self.assertTrue(torch.equal(from_folder["frames"], train["frames"]))
+        self.assertTrue(torch.equal(from_folder["actions"], train["actions"]))
+        with self.assertRaises(gcq.Error) as e:
+            gcq.dataset({"data": {"name": "nothing"}})
+        self.assertIn("data.name", str(e.exception))
+
+
+class DocsExample(unittest.TestCase):
+    """docs/python.md's example, run as written (in a scratch folder)."""
+
+    def test_the_example_runs(self):
+        doc = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "python.md")
+        with open(doc) as f:
+            text = f.read()
+        start = text.index("<!-- example -->")
+        block = text[text.index("```python", start) + len("```python"):text.index("```", text.index("```python", start) + 9)]
+        work = os.path.join(WORK, "example")
+        shutil.rmtree(work, ignore_errors=True)
+        os.makedirs(work)
+        here = os.getcwd()
+        os.chdir(work)
+        try:
+            exec(compile(block, "docs/python.md", "exec"), {})
+        finally:
+            os.chdir(here)
+
+
 if __name__ == "__main__":
     result = unittest.main(exit=False, verbosity=2).result
     sys.exit(0 if result.wasSuccessful() else 1)

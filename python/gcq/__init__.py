@@ -8,6 +8,12 @@
     quantized, codes, loss = q(latents, actions)   # straight-through values, per-frame codes, beta * commitment
     (quantized.square().mean() + loss).backward()  # gradients reach the latents through the C++ op
 
+    vq = gcq.VQ(dim=64, codes=512)                  # VQ-VAE and FSQ: the same call, learned or bounded codes
+    quantized, indices, loss = vq(torch.randn(4, 6, 8, 64))
+
+    gcq.train({"train": {"steps": 1200}}, "runs/maze")   # gcq train from Python; resume="auto" continues
+    episodes = gcq.dataset({"data": {"name": "maze"}}).training()   # {'frames', 'actions', ...} tensors
+
     model = gcq.load("runs/maze")                   # a run folder of `gcq train`
     frames = model.predict(context, context_actions, future_actions)
     env = model.environment(); env.reset_pair(unseen=True, index=0)
@@ -27,8 +33,8 @@ except ImportError as e:  # the source folder python/gcq on the path instead of 
         "gcq's compiled module _gcq is missing next to this file: build gcq (scripts/setup.sh) and put "
         "build/python on PYTHONPATH (" + str(e) + ")") from None
 
-__all__ = ["Error", "GCQ", "Codebook", "ActionMap", "WorldModel", "Environment", "Planner", "load", "defaults",
-           "resolve", "matchers", "recover_actions"]
+__all__ = ["Error", "GCQ", "VQ", "FSQ", "Codebook", "ActionMap", "WorldModel", "Environment", "Planner", "load",
+           "train", "dataset", "defaults", "resolve", "matchers", "quantizers", "recover_actions"]
 
 Error = _gcq.Error
 WorldModel = _gcq.WorldModel
@@ -36,6 +42,7 @@ Environment = _gcq.Environment
 Planner = _gcq.Planner
 matchers = _gcq.matchers
 recover_actions = _gcq.recover_actions
+quantizers = _gcq.quantizers
 
 
 def defaults():
@@ -142,6 +149,148 @@ class GCQ(torch.nn.Module):
     def extra_repr(self):
         return (f"modules={self.modules_count}, dim={self.dim}, codebook_size={self.codebook_size}, "
                 f"actions={self.action_map.num_actions}, matcher={self._impl.matcher!r}, beta={self.beta}")
+
+
+class _RegistryQuantizer(torch.nn.Module):
+    """A quantizer of gcq's C++ registry as a torch.nn.Module. Its parameters and buffers are
+    the C++ module's own tensors (not copies), so a PyTorch optimizer trains what the C++
+    forward reads, state_dict() and load_state_dict() see it, and .to() moves it."""
+
+    def __init__(self, name, dim, options, beta):
+        super().__init__()
+        self._impl = _gcq.RegistryQuantizer(name, _json.dumps(options), int(dim))
+        self.beta = float(beta)
+        for kind, tensors in (("_parameters", self._impl.parameters()), ("_buffers", self._impl.buffers())):
+            for path, tensor in tensors:
+                owner = self
+                *parents, leaf = path.split(".")
+                for part in parents:  # "project_in.weight": a child module "project_in"
+                    if part not in owner._modules:
+                        owner._modules[part] = torch.nn.Module()
+                    owner = owner._modules[part]
+                # Straight into the dicts: nn.Parameter(tensor) would be a new tensor that the
+                # C++ forward never reads, and its gradients would stay at zero.
+                getattr(owner, kind)[leaf] = tensor
+        self.train(True)
+
+    def train(self, mode=True):
+        super().train(mode)
+        self._impl.train(bool(mode))
+        return self
+
+    def _apply(self, fn):
+        # In place (tensor.data = ...), never new tensors: the C++ module keeps these.
+        with torch.no_grad():
+            for tensor in list(self.parameters()) + list(self.buffers()):
+                tensor.data = fn(tensor)
+                if tensor.grad is not None:
+                    tensor.grad.data = fn(tensor.grad)
+        return self
+
+    @property
+    def codebook_size(self):
+        return self._impl.codebook_size
+
+    @property
+    def dim(self):
+        return self._impl.dim
+
+    def forward(self, latents, actions=None):
+        """latents (B, T, M, D), or any (..., D) -> (quantized, indices, loss): the codes' values
+        with the straight-through gradient, the code indices (B, T, M) (or (...)), and
+        beta * commitment plus the codebook loss where the codebook learns by gradient."""
+        if latents.dim() < 2 or latents.size(-1) != self.dim:
+            raise Error(f"gcq.{self._impl.name}: expected latents (..., {self.dim}), got {tuple(latents.shape)}")
+        shape = latents.shape
+        x = latents if latents.dim() == 4 else latents.reshape(1, 1, -1, shape[-1])
+        quantized, indices, commitment, codebook_loss = self._impl.quantize(x, actions)
+        loss = self.beta * commitment + (codebook_loss if codebook_loss is not None else 0)
+        if latents.dim() != 4:
+            quantized, indices = quantized.reshape(shape), indices.reshape(shape[:-1])
+        return quantized, indices, loss
+
+    def decode(self, indices):
+        """Code indices (...) -> their values (..., D)."""
+        return self._impl.decode(indices)
+
+    def extra_repr(self):
+        return f"dim={self.dim}, codebook_size={self.codebook_size}, beta={self.beta}"
+
+
+class VQ(_RegistryQuantizer):
+    """VQ-VAE's quantizer (gcq's registry entry "vq", models/vq.h): each vector against a learned
+    codebook of `codes` entries. ema: the codebook follows exponential moving averages of its
+    latents (decay, epsilon) in training mode, else it learns from the codebook loss by gradient;
+    kmeans_init: k-means on the first training batch; restart_every/restart_below: dead codes
+    re-seeded from the batch; cosine: match on the unit sphere. vq={...}: the same keys as a dict.
+
+    forward(latents, actions=None) -> (quantized, indices, loss), as gcq.GCQ (actions unused)."""
+
+    def __init__(self, dim, codes=None, ema=None, decay=None, epsilon=None, kmeans_init=None, kmeans_iters=None,
+                 restart_every=None, restart_below=None, cosine=None, beta=0.25, vq=None):
+        keys = dict(codes=codes, ema=ema, decay=decay, epsilon=epsilon, kmeans_init=kmeans_init,
+                    kmeans_iters=kmeans_iters, restart_every=restart_every, restart_below=restart_below, cosine=cosine)
+        section = dict(vq or {}, **{k: v for k, v in keys.items() if v is not None})
+        super().__init__("vq", dim, {"vq": section}, beta)
+
+    @property
+    def codebook(self):
+        """The codebook (K, D) as matched (unit rows with cosine)."""
+        return self.decode(torch.arange(self.codebook_size))
+
+
+class FSQ(_RegistryQuantizer):
+    """FSQ (registry entry "fsq", models/fsq.h): each of len(levels) dimensions bounded and
+    rounded to its levels, K = their product, no codebook; latents of another width D are
+    projected to the levels' dimensions and back by two learned linear maps.
+
+    forward(latents, actions=None) -> (quantized, indices, loss) with loss 0, as gcq.GCQ."""
+
+    def __init__(self, dim, levels=(8, 5, 5, 5), beta=0.25):
+        text = levels if isinstance(levels, str) else ",".join(str(int(v)) for v in levels)
+        super().__init__("fsq", dim, {"fsq": {"levels": text}}, beta)
+
+
+def train(config, run_dir, resume=False, stop_at=0):
+    """Trains the world model of `config` (a dict of config sections over the defaults, as
+    gcq.resolve) into the run folder `run_dir`, as `gcq train --run run_dir` does: checkpoints,
+    metrics.jsonl, samples. resume=True continues its checkpoint (the config must match);
+    "auto" continues one when there is one, else starts. stop_at > 0 stops after that step with
+    the checkpoint written (resume later for the rest); so does Ctrl-C, at the end of a step
+    (KeyboardInterrupt). Returns a dict: step, loss, psnr, seconds, already_finished, resumed,
+    run_dir."""
+    mode = {False: "false", True: "true", "auto": "auto"}.get(resume)
+    if mode is None:
+        raise Error(f"gcq.train: resume must be False, True or 'auto', got {resume!r}")
+    return _gcq.train(_json.dumps(config or {}), str(run_dir), mode, int(stop_at))
+
+
+class _Dataset:
+    """A dataset of a config: training(), heldout(unseen=False, steps=0, episodes=0, draw=0) give
+    episodes as a dict of tensors: frames (E, L, H, W, C) uint8, actions (E, L-1) int64
+    (effective: a blocked move is a stay), state (E, L, S) (what the frame metrics read), intended
+    (E, L-1) (the actions chosen, None when unknown)."""
+
+    def __init__(self, impl):
+        self._impl = impl
+
+    def __getattr__(self, name):
+        return getattr(self._impl, name)
+
+    def training(self):
+        return self._impl.training()
+
+    def heldout(self, unseen=False, steps=0, episodes=0, draw=0):
+        return self._impl.heldout(bool(unseen), int(steps), int(episodes), int(draw))
+
+    def __repr__(self):
+        return f"gcq.dataset({self._impl.name!r}, frames {tuple(self._impl.frame_shape)}, actions {self._impl.action_names})"
+
+
+def dataset(config=None):
+    """The dataset of `config` (config sections over the defaults; data.name picks it: maze,
+    photo, shapes, mpi3d, episodes, fashion_mnist, ...), generated or read as gcq train would."""
+    return _Dataset(_gcq.Dataset(_json.dumps(config or {})))
 
 
 def load(run_dir, fitted_head=True, device="cpu"):
