@@ -560,6 +560,10 @@ struct ExperimentCommand : Command {
     sub.add_option("--dynamics-steps", ex.dynamics_steps,
                    "compare: each two-stage model's dynamics steps on its frozen codes (default: train.steps)")
         ->check(CLI::Range(int64_t(1), int64_t(100000000)));
+    sub.add_option("--seeds", ex.seeds,
+                   "codes, action-noise, scaling: seeds per variant (train.seed on); rows are mean ± sd over them")
+        ->capture_default_str()
+        ->check(CLI::Range(int64_t(1), int64_t(100)));
     add_device(sub);
   }
   int run() override {

@@ -169,6 +169,7 @@ TEST(Cli, UsageErrorsAreOneLineInGcqsVoiceWithExitStatus2) {
       {"codebook --cann.n banana", "gcq codebook: error: [gcq::config] command line: --cann.n must be an integer"},
       {"experiment nope", "gcq experiment: error: unknown experiment 'nope'"},
       {"experiment codes --preset huge", "gcq experiment: error:"},
+      {"experiment codes --seeds 0", "gcq experiment: error: --seeds: Value 0 not in range 1 to 100"},
   };
   for (const auto& [args, want] : cases) {
     const auto r = gcq_cli(args);

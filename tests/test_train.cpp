@@ -322,16 +322,28 @@ TEST(Experiment, VariantsTrainEvaluateAndResume) {
   cfg["eval"]["fd_horizons"] = {1, 4};
   cfg["eval"]["featnet"] = out + "/gcqnet.pt";
   ExperimentOptions ex{"codes", "quick", out + "/codes", ""};
+  ex.seeds = 2;
   auto r = run_experiment(ex, cfg);
   for (const char* v : {"fixed", "learnable-codes", "learnable-scale"}) {
     ASSERT_TRUE(r["variants"].contains(v)) << v;
     EXPECT_GT(r["variants"][v]["heldout_episodes"]["psnr_p_mean"].get<double>(), 0) << v;
     EXPECT_TRUE(r["variants"][v]["heldout_episodes"].contains("fd_p_mean")) << v;
+    // Two seeds a variant: two runs, their mean and spread in the row.
+    const auto& runs = r["variants"][v]["runs"];
+    ASSERT_EQ(runs.size(), 2u) << v;
+    EXPECT_EQ(runs[1]["seed"].get<int64_t>(), runs[0]["seed"].get<int64_t>() + 1);
+    const double a = runs[0]["heldout_episodes"]["psnr_p_mean"].get<double>();
+    const double b = runs[1]["heldout_episodes"]["psnr_p_mean"].get<double>();
+    EXPECT_NEAR(r["variants"][v]["heldout_episodes"]["psnr_p_mean"].get<double>(), (a + b) / 2, 1e-9) << v;
+    EXPECT_NEAR(r["variants"][v]["heldout_episodes_sd"]["psnr_p_mean"].get<double>(), std::abs(a - b) / std::sqrt(2.0), 1e-9)
+        << v;
+    EXPECT_TRUE(fs::exists(out + "/codes/" + std::string(v) + "-seed1/checkpoint.pt")) << v;
   }
   EXPECT_TRUE(r["variants"]["learnable-scale"].contains("learned_action_scale"));
   for (const char* f : {"results.md", "results.json", "report.html"}) EXPECT_TRUE(fs::exists(out + "/codes/" + f)) << f;
   const auto md = load_text(out + "/codes/results.md");
   EXPECT_NE(md.find("learnable codes (Eq. 12)"), std::string::npos);
+  EXPECT_NE(md.find(" ± "), std::string::npos) << md;
   EXPECT_NE(md.find("The paper's figures"), std::string::npos);
   EXPECT_NE(md.find("43.41"), std::string::npos);
   const auto stamp = fs::last_write_time(out + "/codes/fixed/eval/metrics.json");

@@ -104,6 +104,8 @@ Json summarize(const Json& m, const std::string& set) {
               {"agent_p_mean", mean(s["agent_accuracy_p"])},
               {"agent_p_last", s["agent_accuracy_p"].back()},
               {"codes_used", s["codes_used"]}};
+  if (s.contains("goal_accuracy_p")) out["goal_p_mean"] = mean(s["goal_accuracy_p"]);
+  if (s.contains("map")) out["moves_exact"] = s["map"]["moves_exact"];
   if (s.contains("fd") && s["fd"].contains(kGcqNetName)) {
     const auto& f = s["fd"][kGcqNetName];
     out["fd_p_mean"] = mean(f["fd_p"]);
@@ -115,17 +117,44 @@ Json summarize(const Json& m, const std::string& set) {
 }
 
 
-// A row per variant: what it is, then the summary of one evaluation set.
+// The mean and the sample standard deviation over seeds of every number of the summaries.
+Json over_seeds(const std::vector<Json>& runs, Json* sd) {
+  Json mean_of = Json::object();
+  *sd = Json::object();
+  for (const auto& [key, first] : runs.front().items()) {
+    if (!first.is_number()) continue;
+    double sum = 0, sq = 0;
+    for (const auto& r : runs) sum += r[key].get<double>();
+    const double m = sum / static_cast<double>(runs.size());
+    for (const auto& r : runs) sq += (r[key].get<double>() - m) * (r[key].get<double>() - m);
+    mean_of[key] = m;
+    (*sd)[key] = runs.size() > 1 ? std::sqrt(sq / static_cast<double>(runs.size() - 1)) : 0.0;
+  }
+  return mean_of;
+}
+
+// A row per variant: what it is, then the summary of one evaluation set; "mean ± sd" over the
+// variant's seeds when it has several.
 Table variant_table(const std::vector<Variant>& vs, const Json& results, const std::string& set, const std::string& axis,
                     int64_t H) {
-  Table t = {{axis, "params", "PSNRr (dB)", "PSNRp mean 1.." + std::to_string(H) + " (dB)", "PSNRp H=" + std::to_string(H),
-              "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)", "codes used"}};
+  Table t = {{axis, "params", "seeds", "PSNRr (dB)", "PSNRp mean 1.." + std::to_string(H) + " (dB)",
+              "PSNRp H=" + std::to_string(H), "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)", "goal acc. p (mean)",
+              "moves exact", "codes used"}};
   for (const auto& v : vs) {
     const auto& r = results["variants"][v.id];
     const auto& s = r[set];
-    t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>()), num(s, "psnr_r"), num(s, "psnr_p_mean"),
-                 num(s, "psnr_p_last"), num(s, "fd_p_mean", 3), num(s, "floor_p_mean", 3), pct(s["agent_p_mean"]),
-                 std::to_string(s["codes_used"].get<int64_t>())});
+    const Json sd = r.contains(set + "_sd") ? r[set + "_sd"] : Json::object();
+    const bool spread = r.value("seeds", 1) > 1;
+    auto cell = [&](const char* k, int digits, double scale, const char* unit) -> std::string {
+      if (!s.contains(k)) return "n/a";
+      std::string c = fmt(scale * s[k].get<double>(), digits);
+      if (spread && sd.contains(k)) c += " ± " + fmt(scale * sd[k].get<double>(), digits);
+      return c + unit;
+    };
+    t.push_back({v.label, std::to_string(r["parameters"].get<int64_t>()), std::to_string(r.value("seeds", 1)),
+                 cell("psnr_r", 2, 1, ""), cell("psnr_p_mean", 2, 1, ""), cell("psnr_p_last", 2, 1, ""),
+                 cell("fd_p_mean", 3, 1, ""), cell("floor_p_mean", 3, 1, ""), cell("agent_p_mean", 1, 100, "%"),
+                 cell("goal_p_mean", 1, 100, "%"), cell("moves_exact", 1, 100, "%"), cell("codes_used", 0, 1, "")});
   }
   return t;
 }
@@ -288,22 +317,46 @@ void per_variant_runs(const ExperimentOptions& opt, const Experiment& ex, const 
                       const std::string& out, int64_t H, Writeup& w) {
   // One trained model per variant.
   PlotSpec curves{"Training curves", "step", "training batch PSNR (dB)", {}};
+  GCQ_CHECK(opt.seeds >= 1, "gcq experiment", "--seeds " << opt.seeds << ": expected 1 or more");
   for (const auto& v : vs) {
     Json vcfg = cfg;
     schema().merge(vcfg, v.overrides, "experiment variant " + v.id);
-    const std::string dir = out + "/" + v.id;
-    train_variant(vcfg, dir);
-    auto m = eval_cached(dir, dir + "/eval", vcfg["eval"]);
-    Json r = {{"label", v.label}, {"parameters", run_parameters(dir)}, {"overrides", v.overrides}};
-    for (const char* set : {kHeldoutSet, kUnseenSet}) r[set] = summarize(m, set);
-    if (ex.after_eval) ex.after_eval(opt, dir, r);
-    const auto log = MetricsLog(dir + "/metrics.jsonl").read();
-    PlotSeries c{v.id, {}, {}};
-    for (const auto& row : log) c.x.push_back(row["step"].get<double>()), c.y.push_back(row["psnr"].get<double>());
-    curves.series.push_back(c);
-    if (m.contains(kHeldoutSet) && v.overrides.contains("model") && v.overrides["model"].contains("action_scale")) {
-      // The scale the variant learned (mean over the moving modules), from its last log line.
-      if (!log.empty() && log.back().contains("action_scale_moving")) r["learned_action_scale"] = log.back()["action_scale_moving"];
+    // Seed k trains with train.seed + k into VARIANT (k = 0) or VARIANT-seedK.
+    const int64_t first_seed = vcfg["train"]["seed"].get<int64_t>();
+    std::vector<Json> sets[2];
+    Json r = {{"label", v.label}, {"overrides", v.overrides}, {"seeds", opt.seeds}, {"runs", Json::array()}};
+    for (int64_t k = 0; k < opt.seeds; ++k) {
+      Json scfg = vcfg;
+      scfg["train"]["seed"] = first_seed + k;
+      const std::string dir = out + "/" + v.id + (k == 0 ? "" : "-seed" + std::to_string(k));
+      train_variant(scfg, dir);
+      auto m = eval_cached(dir, dir + "/eval", scfg["eval"]);
+      Json one = {{"run", dir}, {"seed", first_seed + k}};
+      one[kHeldoutSet] = summarize(m, kHeldoutSet);
+      one[kUnseenSet] = summarize(m, kUnseenSet);
+      sets[0].push_back(one[kHeldoutSet]);
+      sets[1].push_back(one[kUnseenSet]);
+      if (ex.after_eval) ex.after_eval(opt, dir, one);
+      r["runs"].push_back(one);
+      if (k > 0) continue;
+      // The first seed's training curve, parameters, plans and learned scale stand for the variant.
+      r["parameters"] = run_parameters(dir);
+      for (const auto& [key, value] : one.items())
+        if (key != kHeldoutSet && key != kUnseenSet && key != "run" && key != "seed") r[key] = value;
+      const auto log = MetricsLog(dir + "/metrics.jsonl").read();
+      PlotSeries c{v.id, {}, {}};
+      for (const auto& row : log) c.x.push_back(row["step"].get<double>()), c.y.push_back(row["psnr"].get<double>());
+      curves.series.push_back(c);
+      if (v.overrides.contains("model") && v.overrides["model"].contains("action_scale")) {
+        // The scale the variant learned (mean over the moving modules), from its last log line.
+        if (!log.empty() && log.back().contains("action_scale_moving")) r["learned_action_scale"] = log.back()["action_scale_moving"];
+      }
+    }
+    for (int i = 0; i < 2; ++i) {
+      const std::string set = i == 0 ? kHeldoutSet : kUnseenSet;
+      Json sd;
+      r[set] = over_seeds(sets[i], &sd);
+      r[set + "_sd"] = sd;
     }
     w.results["variants"][v.id] = r;
   }

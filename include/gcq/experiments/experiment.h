@@ -34,6 +34,9 @@ struct ExperimentOptions {
   std::string run_dir;
   // compare: each dynamics model's steps on its frozen codes (0: train.steps, as the others).
   int64_t dynamics_steps = 0;
+  // codes, action-noise, scaling: each variant trained and evaluated at this many seeds
+  // (train.seed, train.seed + 1, ...); its row is the mean ± sd over them.
+  int64_t seeds = 3;
 };
 
 struct Variant {
