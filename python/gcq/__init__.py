@@ -151,6 +151,16 @@ class GCQ(torch.nn.Module):
                 f"actions={self.action_map.num_actions}, matcher={self._impl.matcher!r}, beta={self.beta}")
 
 
+class _Wrapped:
+    """A compiled object with Python methods on top: what it does not define, the object does."""
+
+    def __init__(self, impl):
+        self._impl = impl
+
+    def __getattr__(self, name):
+        return getattr(self._impl, name)
+
+
 class _RegistryQuantizer(torch.nn.Module):
     """A quantizer of gcq's C++ registry as a torch.nn.Module. Its parameters and buffers are
     the C++ module's own tensors (not copies), so a PyTorch optimizer trains what the C++
@@ -265,17 +275,11 @@ def train(config, run_dir, resume=False, stop_at=0):
     return _gcq.train(_json.dumps(config or {}), str(run_dir), mode, int(stop_at))
 
 
-class _Dataset:
+class _Dataset(_Wrapped):
     """A dataset of a config: training(), heldout(unseen=False, steps=0, episodes=0, draw=0) give
     episodes as a dict of tensors: frames (E, L, H, W, C) uint8, actions (E, L-1) int64
     (effective: a blocked move is a stay), state (E, L, S) (what the frame metrics read), intended
     (E, L-1) (the actions chosen, None when unknown)."""
-
-    def __init__(self, impl):
-        self._impl = impl
-
-    def __getattr__(self, name):
-        return getattr(self._impl, name)
 
     def training(self):
         return self._impl.training()
@@ -309,14 +313,8 @@ def load(run_dir, fitted_head=True, device="cpu"):
     return _Loaded(_gcq.WorldModel(str(run_dir), bool(fitted_head), str(device)))
 
 
-class _Loaded:
+class _Loaded(_Wrapped):
     """A loaded run: the compiled WorldModel with Python defaults for the planner."""
-
-    def __init__(self, impl):
-        self._impl = impl
-
-    def __getattr__(self, name):
-        return getattr(self._impl, name)
 
     def __repr__(self):
         return f"gcq.WorldModel({self._impl.label} from {self._impl.run_dir!r})"

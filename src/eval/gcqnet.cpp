@@ -146,9 +146,8 @@ GcqNetTrainReport train_gcqnet(const std::string& out_path, const GcqNetTrainOpt
   to.lr = o.lr;
   to.seed = o.seed;
   to.kernel = gcqnet::best_kernel();
-  const int64_t n = images.size(0);
-  ProgressBar bar(o.epochs * ((n + o.batch - 1) / o.batch));
-  const int64_t per_epoch = (n + o.batch - 1) / o.batch;
+  const int64_t n = images.size(0), per_epoch = (n + o.batch - 1) / o.batch;
+  ProgressBar bar(o.epochs * per_epoch);
   const auto trained = gcqnet::train(images.data_ptr<uint8_t>(), labels.data_ptr<int64_t>(), n, to,
                                      [&](int64_t step, int64_t, double loss, int64_t batch) {
                                        char stats[64];

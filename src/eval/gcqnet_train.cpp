@@ -247,10 +247,13 @@ struct BlockCache {
   std::vector<double> invstd;     // (O,)
 };
 
-// conv -> BN -> ReLU on `in` (B, C, side, side) into cache.act. Training: batch statistics,
-// running buffers updated; eval: running statistics, nothing kept but act.
-void block_forward(const Block& s, const float* w, const float* gamma, const float* beta, float* rmean, float* rvar,
-                   const float* in, int64_t batch, bool training, BlockCache& c, Kernel kernel) {
+// conv -> BN -> ReLU on `in` (B, C, side, side) into cache.act. Training (update_mean and
+// update_var given, they may be rmean and rvar): batch statistics, the running ones' update
+// written there; eval (both null): the running statistics rmean and rvar.
+void block_forward(const Block& s, const float* w, const float* gamma, const float* beta, const float* rmean,
+                   const float* rvar, float* update_mean, float* update_var, const float* in, int64_t batch,
+                   BlockCache& c, Kernel kernel) {
+  const bool training = update_mean != nullptr;
   const int64_t k = s.k(), n = s.n(), o = s.out, in_size = s.in * s.side * s.side;
   c.col.resize(batch * k * n);
   if (training) c.col_t.resize(batch * k * n);
@@ -284,8 +287,8 @@ void block_forward(const Block& s, const float* w, const float* gamma, const flo
         const double var = sq / count;
         invstd = 1.0 / std::sqrt(var + kBnEps);
         const double unbiased = count > 1 ? sq / (count - 1) : var;
-        rmean[ch] = static_cast<float>((1 - kBnMomentum) * rmean[ch] + kBnMomentum * mean);
-        rvar[ch] = static_cast<float>((1 - kBnMomentum) * rvar[ch] + kBnMomentum * unbiased);
+        update_mean[ch] = static_cast<float>((1 - kBnMomentum) * rmean[ch] + kBnMomentum * mean);
+        update_var[ch] = static_cast<float>((1 - kBnMomentum) * rvar[ch] + kBnMomentum * unbiased);
       } else {
         mean = rmean[ch];
         invstd = 1.0 / std::sqrt(static_cast<double>(rvar[ch]) + kBnEps);
@@ -406,9 +409,9 @@ double train_step(Net& net, const float* x, const int64_t* labels, int64_t batch
   BlockCache cache[4];
   const float* in = x;
   for (int i = 0; i < 4; ++i) {
+    float *mean = net.buffers[2 * i].value.data(), *var = net.buffers[2 * i + 1].value.data();
     block_forward(kBlocks[i], net.params[3 * i].value.data(), net.params[3 * i + 1].value.data(),
-                  net.params[3 * i + 2].value.data(), net.buffers[2 * i].value.data(), net.buffers[2 * i + 1].value.data(),
-                  in, batch, /*training=*/true, cache[i], kernel);
+                  net.params[3 * i + 2].value.data(), mean, var, mean, var, in, batch, cache[i], kernel);
     in = cache[i].act.data();
   }
   ++net.batches;
@@ -464,12 +467,11 @@ double train_step(Net& net, const float* x, const int64_t* labels, int64_t batch
 
 void forward_eval(const Net& net, const float* x, int64_t batch, float* logits, float* features, Kernel kernel) {
   BlockCache cache[4];
-  Net& stats = const_cast<Net&>(net);  // eval mode reads the running buffers and never writes them
   const float* in = x;
   for (int i = 0; i < 4; ++i) {
     block_forward(kBlocks[i], net.params[3 * i].value.data(), net.params[3 * i + 1].value.data(),
-                  net.params[3 * i + 2].value.data(), stats.buffers[2 * i].value.data(),
-                  stats.buffers[2 * i + 1].value.data(), in, batch, /*training=*/false, cache[i], kernel);
+                  net.params[3 * i + 2].value.data(), net.buffers[2 * i].value.data(),
+                  net.buffers[2 * i + 1].value.data(), nullptr, nullptr, in, batch, cache[i], kernel);
     in = cache[i].act.data();
   }
   std::vector<float> own(features ? 0 : batch * kDim);
