@@ -93,6 +93,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/cann/codebook.cpp
   src/quantizers/gcq.cpp
   src/quantizers/gcq_fused.cpp
+  src/quantizers/gcq_infer.cpp
   src/quantizers/quantizer.cpp
   src/quantizers/vq.cpp
   src/quantizers/fsq.cpp
@@ -131,6 +132,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/plan/evaluate.cpp
   src/plan/inverse.cpp
   src/eval/evaluate.cpp
+  src/eval/inferred_actions.cpp
   src/eval/eval_report.cpp
   src/train/adam.cpp
   src/train/train.cpp
@@ -244,6 +246,7 @@ if(GCQ_BUILD_TESTS)
     tests/test_distributed.cpp
     tests/test_fuzz_regressions.cpp
     tests/test_export.cpp
+    tests/test_unknown_actions.cpp
   )
   target_include_directories(gcq_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   # The tests write small HDF5 and .npz files of their own.

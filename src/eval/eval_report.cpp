@@ -243,6 +243,20 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
     if (file_exists(out_dir + "/frames_horizon_" + name + ".png"))
       report.image(out_dir + "/frames_horizon_" + name + ".png",
                    name + ": the dataset's frame metrics of the predictions and of repeating the last frame");
+  if (metrics.contains("inferred_actions")) {
+    // A model trained without actions: its inferred actions, and the relabelling every
+    // figure above runs through.
+    const auto& inf = metrics["inferred_actions"];
+    report.heading("Inferred actions");
+    report.paragraph(inf["note"].get<std::string>());
+    Table t = {{"set", "inferred right", "steps"}};
+    for (const char* name : {kHeldoutSet, kUnseenSet})
+      t.push_back({name, fmt(100 * inf[name].get<double>(), 1) + "%", std::to_string(inf["steps"][name].get<int64_t>())});
+    report.table(t);
+    Table r = {{"true action", "model's action id"}};
+    for (const auto& [name, id] : inf["relabelling"].items()) r.push_back({name, std::to_string(id.get<int64_t>())});
+    report.table(r, "the relabelling");
+  }
   if (metrics.contains("bits_per_clip")) {
     report.heading("Bits per clip");
     const auto& bits = metrics["bits_per_clip"];

@@ -12,6 +12,7 @@
 #include "gcq/core/io.h"
 #include "gcq/core/report.h"
 #include "gcq/data/dataset.h"
+#include "gcq/eval/inferred_actions.h"
 #include "gcq/eval/map_metrics.h"
 #include "gcq/eval/metrics.h"
 #include "gcq/models/two_stage.h"
@@ -23,6 +24,23 @@ namespace gcq {
 using detail::training_plots;
 using detail::write_eval_plots;
 using detail::write_eval_report;
+
+namespace {
+
+// The dataset as the model speaks of it: for a model trained without actions (data.actions
+// none), the actions it infers are scored (into *inferred) and the episodes' actions are given
+// through the best relabelling of its ids, so that prediction runs from the true actions.
+std::unique_ptr<Dataset> dataset_for(WorldModel& model, const RunConfig& rc, Json* inferred) {
+  auto dataset = make_dataset(rc);
+  GcqWorldModel* gcq = model.gcq();
+  if (rc.data.actions != "none" || !gcq || dataset->is_static()) return dataset;
+  const auto scored = score_inferred_actions(*gcq, *dataset, rc.train.clip, rc.eval.context + rc.eval.horizon,
+                                             rc.eval.episodes, rc.eval.batch);
+  if (inferred) *inferred = scored.to_json(dataset->action_names());
+  return relabelled_dataset(std::move(dataset), scored.relabelling.map);
+}
+
+}  // namespace
 
 std::string default_featnet_path() {
   std::string dir;
@@ -421,7 +439,8 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
   const int64_t L = rc.eval.context, H = rc.eval.horizon;
   GCQ_CHECK(L >= 1 && H >= 1, "gcq eval", "eval.context and eval.horizon must be >= 1");
   make_dirs(out_dir);
-  const auto dataset = make_dataset(rc);
+  Json inferred;
+  const auto dataset = dataset_for(*model, rc, &inferred);
   if (dataset->is_static()) return evaluate_static(*model, rc, *dataset, run_dir, out_dir);
   Json metrics = {{"psnr", "dB, mean over images of the per-image PSNR, data range 1"},
                   {"ssim", "Gaussian 11x11, sigma 1.5, K1 0.01, K2 0.03"},
@@ -429,6 +448,7 @@ Json evaluate_world_model(const std::string& run_dir, const std::string& out_dir
                   {"horizon", H},
                   {"run", run_dir}};
   metrics["frame_metrics"] = dataset->frame_metrics();
+  if (!inferred.is_null()) metrics["inferred_actions"] = inferred;
   for (bool unseen : {false, true})
     metrics[eval_set_name(unseen)] = evaluate_set(*model, rc.eval, *dataset, unseen);
   // Feature distances per horizon, with the real-vs-real floor.
@@ -472,7 +492,7 @@ std::string predict_strips(WorldModel& model, const RunConfig& rc, const std::st
   GCQ_CHECK(context >= 1 && horizon >= 1 && episodes >= 1, op, "--context, --horizon and --episodes must be >= 1");
   GCQ_CHECK(which == "auto" || which == "intended" || which == "effective", op,
             "--actions must be auto, intended or effective, got '" << which << "'");
-  const auto dataset = make_dataset(rc);
+  const auto dataset = dataset_for(model, rc, nullptr);
   GCQ_CHECK(!dataset->is_static(), "gcq predict",
             "data.name " << rc.data.name << " holds single images: there is nothing to predict (gcq eval scores their "
                                             "reconstruction)");

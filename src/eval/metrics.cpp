@@ -2,6 +2,7 @@
 #include "gcq/eval/metrics.h"
 
 #include <cmath>
+#include <limits>
 
 #include "gcq/core/common.h"
 
@@ -46,6 +47,69 @@ torch::Tensor ssim(const torch::Tensor& x_in, const torch::Tensor& y_in) {
   auto sxx = blur(x * x) - mx * mx, syy = blur(y * y) - my * my, sxy = blur(x * y) - mx * my;
   auto map = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2));
   return map.flatten(1).mean(1);
+}
+
+Relabelling best_relabelling(const torch::Tensor& truth_in, const torch::Tensor& inferred_in, int64_t labels) {
+  const char* op = "gcq::best_relabelling";
+  GCQ_CHECK(labels >= 1, op, "labels must be at least 1, got " << labels);
+  GCQ_CHECK(truth_in.sizes() == inferred_in.sizes(), op,
+            "truth " << shape_str(truth_in.sizes()) << " and inferred " << shape_str(inferred_in.sizes()) << " differ in shape");
+  const auto truth = truth_in.to(torch::kCPU, torch::kInt64).reshape({-1});
+  const auto inferred = inferred_in.to(torch::kCPU, torch::kInt64).reshape({-1});
+  for (const auto* t : {&truth, &inferred})
+    if (t->numel() > 0)
+      GCQ_CHECK(t->min().item<int64_t>() >= 0 && t->max().item<int64_t>() < labels, op,
+                "ids must be in [0, " << labels << "), got [" << t->min().item<int64_t>() << ", " << t->max().item<int64_t>() << "]");
+  Relabelling out;
+  out.confusion = torch::zeros({labels * labels}, torch::kInt64)
+                      .index_add_(0, truth * labels + inferred, torch::ones_like(truth))
+                      .view({labels, labels});
+  // Hungarian algorithm (potentials u, v; O(n^3)) minimising cost = -count.
+  const int64_t n = labels;
+  const auto conf = out.confusion.accessor<int64_t, 2>();
+  const double inf = std::numeric_limits<double>::infinity();
+  std::vector<double> u(n + 1, 0), v(n + 1, 0);
+  std::vector<int64_t> p(n + 1, 0), way(n + 1, 0);  // p[j]: the row assigned to column j (1-based)
+  for (int64_t i = 1; i <= n; ++i) {
+    p[0] = i;
+    int64_t j0 = 0;
+    std::vector<double> minv(n + 1, inf);
+    std::vector<char> used(n + 1, 0);
+    do {
+      used[j0] = 1;
+      const int64_t i0 = p[j0];
+      double delta = inf;
+      int64_t j1 = 0;
+      for (int64_t j = 1; j <= n; ++j) {
+        if (used[j]) continue;
+        const double cur = -static_cast<double>(conf[i0 - 1][j - 1]) - u[i0] - v[j];
+        if (cur < minv[j]) minv[j] = cur, way[j] = j0;
+        if (minv[j] < delta) delta = minv[j], j1 = j;
+      }
+      for (int64_t j = 0; j <= n; ++j) {
+        if (used[j]) {
+          u[p[j]] += delta;
+          v[j] -= delta;
+        } else {
+          minv[j] -= delta;
+        }
+      }
+      j0 = j1;
+    } while (p[j0] != 0);
+    do {
+      const int64_t j1 = way[j0];
+      p[j0] = p[j1];
+      j0 = j1;
+    } while (j0 != 0);
+  }
+  out.map.assign(static_cast<size_t>(n), 0);
+  int64_t agree = 0;
+  for (int64_t j = 1; j <= n; ++j) {
+    out.map[static_cast<size_t>(p[j] - 1)] = j - 1;
+    agree += conf[p[j] - 1][j - 1];
+  }
+  out.accuracy = truth.numel() > 0 ? static_cast<double>(agree) / static_cast<double>(truth.numel()) : 0.0;
+  return out;
 }
 
 }  // namespace gcq

@@ -66,6 +66,7 @@ WorldModelOutput WorldModelOutput::to(const torch::Device& device) const {
   out.quant.codes = moved(quant.codes, device);
   out.quant.commitment = moved(quant.commitment, device);
   out.quant.codebook_loss = moved(quant.codebook_loss, device);
+  out.actions = moved(actions, device);
   return out;
 }
 
@@ -164,6 +165,18 @@ torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
 
 WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context) {
   WorldModelOutput out;
+  if (!actions.defined()) {
+    // Unknown actions: the clip's own latents say which moves of the action map explain it.
+    GCQ_CHECK(!scale_.defined(), "gcq::GcqWorldModel::forward",
+              "inferring actions is not available with a learnable action scale (model.action_scale)");
+    GCQ_CHECK(frames.dim() == 5, "gcq::GcqWorldModel::forward", "frames must be (B, T, C, H, W), got " << shape_str(frames.sizes()));
+    if (frames.device() != device()) return forward(frames.to(device()), actions, context).to(frames.device());
+    refresh_codebook();
+    out.latents = encode(frames);
+    out.actions = infer_actions(quantizer_.codebook(), quantizer_.action_map(), out.latents, infer_centre_);
+    auto shifts = quantizer_.shifts(out.actions).to(frames.device());
+    return quantize_and_decode(std::move(out), shifts, context);
+  }
   GCQ_CHECK(frames.dim() == 5 && actions.dim() == 2 && actions.size(0) == frames.size(0) &&
                 actions.size(1) == frames.size(1) - 1,
             "gcq::GcqWorldModel::forward",
@@ -191,8 +204,12 @@ WorldModelOutput GcqWorldModelImpl::forward_shifts(const torch::Tensor& frames, 
   WorldModelOutput out;
   refresh_codebook();
   out.latents = encode(frames);
-  out.quant = quantizer_.forward_shifts(out.latents, shifts.to(frames.device()), context);
-  const int64_t B = frames.size(0), T = frames.size(1);
+  return quantize_and_decode(std::move(out), shifts.to(frames.device()), context);
+}
+
+WorldModelOutput GcqWorldModelImpl::quantize_and_decode(WorldModelOutput out, const torch::Tensor& shifts, int64_t context) {
+  out.quant = quantizer_.forward_shifts(out.latents, shifts, context);
+  const int64_t B = out.latents.size(0), T = out.latents.size(1);
   auto x = decoder_->forward(out.quant.quantized.flatten(0, 1));  // (B*T, C, H, W)
   out.frames = x.view({B, T, x.size(1), x.size(2), x.size(3)});
   return out;
@@ -214,7 +231,7 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
   GCQ_CHECK(context_frames.dim() == 5 && context_frames.size(1) >= 1, op,
             "context frames must be (B, L, C, H, W) with L >= 1, got " << shape_str(context_frames.sizes()));
   const int64_t B = context_frames.size(0), L = context_frames.size(1);
-  GCQ_CHECK(context_actions.dim() == 2 && context_actions.size(0) == B && context_actions.size(1) == L - 1, op,
+  GCQ_CHECK(!context_actions.defined() || (context_actions.dim() == 2 && context_actions.size(0) == B && context_actions.size(1) == L - 1), op,
             "context actions must be (B, L-1) = (" << B << ", " << L - 1 << "), got " << shape_str(context_actions.sizes()));
   GCQ_CHECK(future_actions.dim() == 2 && future_actions.size(0) == B && future_actions.size(1) >= 1, op,
             "future actions must be (B, H) with H >= 1, got " << shape_str(future_actions.sizes()));
@@ -226,6 +243,8 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
     return predict(context_frames.to(device()), context_actions, future_actions, intended).to(context_frames.device());
   const int64_t H = future_actions.size(1);
   refresh_codebook();
+  GCQ_CHECK(context_actions.defined() || !scale_.defined(), op,
+            "inferring the context's actions is not available with a learnable action scale");
   if (scale_.defined()) {
     // Fractional shifts have no code index: shift the matched bumps and decode them directly.
     auto all_actions = torch::cat({context_actions.to(torch::kInt64), future_actions.to(torch::kInt64)}, 1);
@@ -238,13 +257,15 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
   const auto& cb = quantizer_.codebook();
   const auto& matcher = quantizer_.options().matcher;
   auto latents = encode(context_frames);
-  auto ctx = context_actions.to(torch::kInt64);
+  // Unknown context actions: the effective moves that explain the context frames.
+  const bool inferred = !context_actions.defined();
+  auto ctx = inferred ? infer_actions(cb, quantizer_.action_map(), latents) : context_actions.to(torch::kInt64);
   torch::Tensor own;  // intended: each context frame's codes, matched alone (B, L, M)
   if (intended) {
     torch::NoGradGuard no_grad;
     own = match_frames(cb, latents, matcher);
     // Each context move judged from the codes of the frame it starts from.
-    if (L > 1)
+    if (L > 1 && !inferred)
       ctx = judge_open_loop(own.narrow(1, 0, L - 1).flatten(0, 1), ctx.reshape({-1, 1}).to(own.device())).view({B, L - 1}).cpu();
   }
   auto ctx_shifts = quantizer_.shifts(ctx);  // (B, L, M, 2)

@@ -348,6 +348,9 @@ static TrainSummary train_two_stage(const RunConfig& rc, const std::string& run_
   const int64_t G = dist::world() * B, share = dist::rank() * B;  // the whole batch; this rank's first row
   GCQ_CHECK(T >= 1 && T <= L, op, "train.clip = " << T << " must be in [1, data.steps = " << L << "]");
   GCQ_CHECK(tr.clip_span == 0 || tr.clip_span == T, op, "the two-stage models train on consecutive clips (train.clip_span 0)");
+  GCQ_CHECK(rc.data.actions == "given", op,
+            "data.actions none: model.kind " << rc.model.kind << " learns from the episodes' actions; only GCQ (model.kind gcq) "
+            "infers them");
   const bool intended = rc.baseline.actions == "intended";
   GCQ_CHECK(!intended || data.intended.defined(), op,
             "baseline.actions intended: the training episodes have no intended actions (a dataset folder written "
@@ -510,6 +513,15 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
             "validity.joint: the head learns from intended against effective actions, and the training episodes have "
             "no intended actions (a dataset folder written without intended.npy)");
   GCQ_CHECK(!head || span == T, op, "validity.joint needs consecutive clips (train.clip_span 0)");
+  // Unknown actions (data.actions none): every clip's actions are inferred from its frames.
+  const bool infer = rc.data.actions == "none";
+  GCQ_CHECK(!infer || !head, op,
+            "data.actions none with validity.joint: the head learns from intended against effective actions, and "
+            "training without actions has neither");
+  GCQ_CHECK(!infer || tr.action_noise == 0, op, "data.actions none with train.action_noise > 0: there are no labels to corrupt");
+  GCQ_CHECK(!infer || span == T, op, "data.actions none needs consecutive clips (train.clip_span 0): actions are inferred step by step");
+  GCQ_CHECK(!infer || rc.model.action_scale == "fixed", op,
+            "data.actions none needs the fixed action scale (model.action_scale learnable moves by the given actions)");
   const int64_t stay = stay_action(model->quantizer().action_map().displacements());
   const double action_noise = tr.action_noise;
   const auto moving = torch::tensor(model->quantizer().action_map().moving_modules(), torch::kInt64);
@@ -536,6 +548,7 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
   TrainSummary summary;
   ProgressBar bar(steps, step);
   std::vector<torch::Tensor> window_codes;
+  std::vector<std::pair<torch::Tensor, torch::Tensor>> window_actions;  // (true, inferred) since the last line
   const auto t0 = std::chrono::steady_clock::now();
   const double before = step > 0 ? seconds_before(log) : 0.0;
   RunState state{run_dir, step > 0 ? step : -1, steps};
@@ -578,8 +591,11 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
       shifts = shifts.gather(1, offsets.view({B, T, 1, 1}).expand({B, T, shifts.size(2), 2}));
       out = model->forward_shifts(x, shifts, context);
     } else {
-      out = model->forward(x, a, context);
+      if (infer)
+        model->set_infer_centre(tr.infer_centre_steps > 0 ? std::max(0.0, 1.0 - static_cast<double>(step) / tr.infer_centre_steps) : 0.0);
+      out = model->forward(x, infer ? torch::Tensor() : a, context);
     }
+    if (infer) window_actions.push_back({effective.cpu(), out.actions.cpu()});
     window_codes.push_back(out.quant.indices.detach().cpu());
     const auto terms = gcq_loss(model, x, out, tr, moving);
     auto loss = terms.loss;
@@ -618,6 +634,13 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
                    {"codes_used", usage.used}, {"code_perplexity", usage.perplexity}, {"seconds", secs}};
       if (out.quant.codebook_loss.defined()) line["codebook_loss"] = out.quant.codebook_loss.item<double>();
       if (tie.defined()) line["frame_tie"] = tie.item<double>();
+      if (infer) {
+        // How often the inferred actions are the true ones, up to the best relabelling.
+        std::vector<torch::Tensor> truth, inferred;
+        for (const auto& [t, i] : window_actions) truth.push_back(t), inferred.push_back(i);
+        window_actions.clear();
+        line["inferred_actions"] = best_relabelling(torch::cat(truth), torch::cat(inferred), num_actions).accuracy;
+      }
       if (judged.loss.defined()) {
         line["validity_loss"] = judged.loss.item<double>();
         line["validity_accuracy"] = judged.accuracy;

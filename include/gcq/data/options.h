@@ -26,6 +26,9 @@ struct DataOptions : MazeOptions, PhotoOptions, FactorFileOptions {
   int64_t heldout_worlds = 4;
   int64_t episodes_per_world = 96;
   int64_t limit = 0;  // single images: the most images read of each split (0: all)
+  // "none": training never reads the episodes' actions; the model infers each step's
+  // (docs/unknown_actions.md). The actions stay with the episodes for scoring.
+  std::string actions = "given";
 
   int64_t frame_height() const { return image; }
   int64_t frame_width() const { return image_width > 0 ? image_width : image; }
@@ -64,6 +67,10 @@ struct DataOptions : MazeOptions, PhotoOptions, FactorFileOptions {
       int_in(1, 100000));
     v(limit, "limit", "fashion_mnist, cifar10, image_folder: the most images read of each split (0: all)",
       int_in(0, 100000000));
+    v(actions, "actions",
+      "'given': train on the episodes' actions; 'none': train without them, the model infers each step's action "
+      "from the frames (a folder without actions.npy needs it)",
+      one_of({"given", "none"}));
   }
 };
 

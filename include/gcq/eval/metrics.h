@@ -4,6 +4,8 @@
 #pragma once
 #include <torch/torch.h>
 
+#include <vector>
+
 namespace gcq {
 
 // x, y (N, C, H, W) in [0, 1] -> (N,) PSNR in dB of each image; identical images give +inf
@@ -17,5 +19,16 @@ torch::Tensor ssim(const torch::Tensor& x, const torch::Tensor& y);
 // base index per module (modules * log2 K); per-frame VQ with the same M codes of K entries
 // per frame needs frames * modules * log2 K.
 double bits_per_clip(int64_t modules, int64_t codebook_size, int64_t frames, bool per_frame);
+
+// Labels a model made up (inferred actions) scored against the true ones up to the best
+// relabelling: the one-to-one map of true ids to inferred ids under which they agree most
+// often (the assignment problem on the confusion matrix, solved exactly by the Hungarian
+// algorithm). truth, inferred: int64 of one shape, ids in [0, labels).
+struct Relabelling {
+  std::vector<int64_t> map;  // (labels,) true id -> inferred id
+  torch::Tensor confusion;   // (labels, labels) int64 counts, [true][inferred]
+  double accuracy = 0;       // fraction of ids equal after relabelling (0 for no ids)
+};
+Relabelling best_relabelling(const torch::Tensor& truth, const torch::Tensor& inferred, int64_t labels);
 
 }  // namespace gcq

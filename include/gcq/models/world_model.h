@@ -74,6 +74,7 @@ struct WorldModelOutput {
   torch::Tensor frames;     // (B, T, C, H, W) decoded, in [0, 1]
   torch::Tensor latents;    // (B, T, M, D) the latents s the quantizer matched (after LatentNorm)
   QuantizerOutput quant;    // quantized (B, T, M, D), indices (B, M), codes (B, T, M), commitment
+  torch::Tensor actions;    // (B, T-1) the actions inferred from the clip (forward without actions); else undefined
   WorldModelOutput to(const torch::Device& device) const;  // every tensor on `device`
 };
 
@@ -88,7 +89,9 @@ class GcqWorldModelImpl : public torch::nn::Module {
                     WorldModelOptions model_options = {});
 
   // frames (B, T, C, H, W) in [0, 1], actions (B, T-1). context > 0 matches only the first
-  // `context` frames and predicts the rest by shifting.
+  // `context` frames and predicts the rest by shifting. Undefined actions: the clip's actions
+  // are inferred from its latents (infer_actions, docs/unknown_actions.md) and returned in
+  // the output.
   WorldModelOutput forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context = 0);
   // The same with the clip's cumulative shifts (B, T, M, 2) given instead of its actions: for
   // clips whose frames are not consecutive (the shifts then sum the actions between them).
@@ -99,6 +102,7 @@ class GcqWorldModelImpl : public torch::nn::Module {
   // Frames of per-frame code indices (B, T, M) -> (B, T, C, H, W).
   torch::Tensor decode_codes(const torch::Tensor& codes);
   // From L context frames and their L-1 actions, the H frames after `future` actions (B, H).
+  // Undefined context actions: inferred from the context frames (a model trained without actions).
   // Call it in eval mode: in training mode LatentNorm normalises over this batch.
   // intended: the actions are the agent's intended ones, and the model decides whether each
   // move moves the agent, with its move-validity head: in the context from each frame's own
@@ -121,6 +125,9 @@ class GcqWorldModelImpl : public torch::nn::Module {
   void calibrate(const torch::Tensor& frames, int64_t batch);
 
   const GcqQuantizer& quantizer() const { return quantizer_; }
+  // How centred the scores are that forward infers actions on (infer_actions' centre; 0, Eq. 8's
+  // scores, unless training says otherwise).
+  void set_infer_centre(double centre) { infer_centre_ = centre; }
   torch::Device device() const;  // its parameters' device
   // The learned action scale (M,), or an undefined tensor when the scale is fixed.
   const torch::Tensor& action_scale() const { return scale_; }
@@ -135,10 +142,13 @@ class GcqWorldModelImpl : public torch::nn::Module {
   torch::Tensor codes_, scale_;  // ablation parameters (undefined for the method)
   ValidityHead validity_{nullptr};
   bool owns_validity_ = false;
+  double infer_centre_ = 0;
 
   // Rebuilds the quantizer's codebook around the learnable codes, so its cached norms
   // follow the optimizer's updates.
   void refresh_codebook();
+  // out.latents (B, T, M, D) -> out with its quantizer output and decoded frames.
+  WorldModelOutput quantize_and_decode(WorldModelOutput out, const torch::Tensor& shifts, int64_t context);
 };
 TORCH_MODULE(GcqWorldModel);
 

@@ -56,6 +56,23 @@ torch::Tensor trajectory_indices(const Codebook& codebook, const torch::Tensor& 
 torch::Tensor shift_sum(const torch::Tensor& x, const torch::Tensor& shifts);         // CPU kernel
 torch::Tensor shift_sum_gather(const torch::Tensor& x, const torch::Tensor& shifts);  // tensor ops
 
+// Actions the data does not name (src/quantizers/gcq_infer.cpp, docs/unknown_actions.md).
+// inference_scores: c_t,m(k) = <s_t,m - centre mean_t s_m, e_k> - (1 - centre) |e_k|^2 / 2 of latents
+// (B, T, M, D) -> (B, T, M, K) float32 on the CPU: Eq. 8's matching scores at centre 0, those of
+// the latents centred over the clip at centre 1 (gcq_infer.cpp says why both).
+torch::Tensor inference_scores(const Codebook& codebook, const torch::Tensor& latents, double centre = 0);
+// Given each clip's base codes (B, M), the actions (B, T-1) of `map` whose cumulative shifts
+// maximise sum_t sum_m c_t,m(base_m + D_t) over the moving modules: Viterbi over the groups'
+// displacements, exact while at most `beam` displacements are reachable at a step (else the
+// best `beam` are kept). Ties go to the state reached first (lower action ids first).
+torch::Tensor best_actions(const Codebook& codebook, const ActionMap& map, const torch::Tensor& scores,
+                           const torch::Tensor& base, int64_t beam = 256);
+// The actions (B, T-1) that best explain latents (B, T, M, D), on their inference_scores: base
+// codes from frame 0 alone, then `rounds` times the best actions given the codes
+// (best_actions), with the best codes given the actions between rounds. No gradient.
+torch::Tensor infer_actions(const Codebook& codebook, const ActionMap& map, const torch::Tensor& latents,
+                            double centre = 0, int64_t rounds = 2, int64_t beam = 256);
+
 struct CodeUsage {
   torch::Tensor counts;    // (K,) int64 base-index counts
   int64_t used = 0;        // codes chosen at least once

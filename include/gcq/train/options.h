@@ -21,6 +21,7 @@ struct TrainOptions {
   double frame_tie = 0.01;
   double gamma = 1.0;
   double action_noise = 0.0;
+  int64_t infer_centre_steps = 300;
   bool prefix = true;
   int64_t seed = 0;
   int64_t log_every = 10;
@@ -52,6 +53,10 @@ struct TrainOptions {
       number_in(0, inf));
     v(gamma, "gamma", "weight of the codebook term of Eq. 12 (learnable codes / action scale only)", number_in(0, inf));
     v(action_noise, "action_noise", "fraction of training action labels replaced by another random action", number_in(0, 1));
+    v(infer_centre_steps, "infer_centre_steps",
+      "data.actions none: steps over which the scores actions are inferred on go from the clip-centred latents' "
+      "to Eq. 8's (linearly; 0: Eq. 8's from the start)",
+      int_in(0, 100000000));
     v(prefix, "prefix", "match on a random prefix of each clip, reconstruct all frames", true_or_false());
     v(seed, "seed", "seed of initialisation and clip sampling", int_in(0, 1 << 30));
     v(log_every, "log_every", "steps between metrics lines", int_in(1, 1000000));
