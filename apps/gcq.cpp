@@ -366,8 +366,13 @@ struct EvalCommand : Command {
       if (s.contains("map"))  // the GCQ codes' figures
         std::cout << " | map: moves exact " << gcq::fmt(100 * s["map"]["moves_exact"].get<double>(), 1) << "%, stays exact "
                   << gcq::fmt(100 * s["map"]["stays_exact"].get<double>(), 1) << "%";
+      if (m.contains("inferred_actions") && m["inferred_actions"].contains(set))  // trained without actions
+        std::cout << " | actions inferred " << gcq::fmt(100 * m["inferred_actions"][set].get<double>(), 1)
+                  << "% (true actions through the best relabelling)";
       std::cout << "\n";
     }
+    if (m.contains("inferred_actions") && !m["inferred_actions"].contains(gcq::kHeldoutSet))
+      std::cout << m["inferred_actions"]["note"].get<std::string>() << "\n";
     std::fflush(stdout);
     std::cout << "(PSNR: " << m["psnr"].get<std::string>() << ") -> " << dir << "/metrics.json\n";
     return 0;

@@ -23,7 +23,8 @@ import sys
 
 SETS = (("heldout_episodes", "held-out"), ("unseen_worlds", "unseen"))
 # Each generated table: the doc it is in and the folder of its result files (repository-relative).
-DOCS = (("README.md", "docs/results/readme"), ("docs/cognitive_map.md", "docs/results/readout"))
+DOCS = (("README.md", "docs/results/readme"), ("docs/cognitive_map.md", "docs/results/readout"),
+        ("docs/unknown_actions.md", "docs/results/unknown"))
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -80,6 +81,8 @@ def collect(run, variant, out):
             s["fd"] = {k: fd[k] for k in ("horizons", "fd_p", "floor_p")}
             s["fd"]["net"] = nets[-1]
         kept["sets"][key] = s
+    if "inferred_actions" in ev:  # trained without actions (data.actions none)
+        kept["inferred_actions"] = {key: ev["inferred_actions"][key] for key, _ in SETS}
     validity = os.path.join(run, "validity.json")
     if os.path.exists(validity):
         v = load(validity)
@@ -121,6 +124,9 @@ def table(files):
             variants.append(r["variant"])
     head = ["variant", "seeds", "set", "moves exact", "agent H = 1 / 32 / 128", "goal H = 32 (lowest step)",
             "PSNRp H = 32 (repeat last)"]
+    inferred = any("inferred_actions" in r for r in runs)  # a column only where some run inferred its actions
+    if inferred:
+        head.insert(3, "actions inferred")
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for v in variants:
         group = sorted((r for r in runs if r["variant"] == v), key=lambda r: r["seed"])
@@ -132,8 +138,12 @@ def table(files):
             goal = spread([at(s["goal_accuracy_p"], 32) for s in sets], 100) + " (" + \
                 spread([min(s["goal_accuracy_p"]) for s in sets], 100) + ")"
             psnr = spread([at(s["psnr_p"], 32) for s in sets]) + " (" + spread([at(s["repeat_psnr_p"], 32) for s in sets]) + ")"
-            rows.append("| " + " | ".join([v if key == SETS[0][0] else "", seeds if key == SETS[0][0] else "", label,
-                                           moves, agent + "%", goal + "%", psnr + " dB"]) + " |")
+            cells = [v if key == SETS[0][0] else "", seeds if key == SETS[0][0] else "", label,
+                     moves, agent + "%", goal + "%", psnr + " dB"]
+            if inferred:
+                cells.insert(3, spread([r["inferred_actions"][key] for r in group], 100) + "%"
+                             if all("inferred_actions" in r for r in group) else "– (given)")
+            rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
 

@@ -8,6 +8,8 @@
 
 #include "gcq/cann/codebook.h"
 #include "gcq/core/io.h"
+#include "gcq/data/episodes.h"
+#include "gcq/eval/evaluate.h"
 #include "gcq/eval/metrics.h"
 #include "gcq/models/world_model.h"
 #include "gcq/quantizers/gcq.h"
@@ -167,4 +169,34 @@ TEST(UnknownActions, TrainsWithoutActionsAndRefusesWhatNeedsThem) {
   EXPECT_NE(refused({{"model", {{"kind", "vq-unet"}}}}).find("only GCQ"), std::string::npos);
   EXPECT_NE(error_of([] { test::tiny_maze_config({{"data", {{"actions", "some"}}}}); }).find("data.actions"),
             std::string::npos);
+}
+
+TEST(UnknownActions, AFolderWithoutActionsTrainsAndEvaluates) {
+  // The tiny maze's episodes as an episode folder, without actions.npy (nor intended.npy).
+  const auto run = test::temp_dir("unknown-actions-folder");
+  const auto maze = make_dataset(run_config(test::tiny_maze_config({{"data", {{"episodes_per_maze", 4}}}})));
+  EpisodeFolder f;
+  f.name = "maze";
+  f.actions = maze->action_names();
+  f.moves = maze->action_moves();
+  f.episodes = maze->training();
+  f.episodes.actions = torch::Tensor();
+  f.episodes.intended = torch::Tensor();
+  f.episodes.state = torch::zeros({f.episodes.episodes(), f.episodes.steps(), 0}, torch::kInt64);
+  f.worlds = torch::arange(f.episodes.episodes(), torch::kInt64).div(4, "floor");  // 2 worlds of 4 episodes: one unseen
+  save_episode_folder(run + "/data", f);
+  ASSERT_FALSE(std::filesystem::exists(run + "/data/actions.npy"));
+  const Json data = {{"name", "episodes"}, {"dir", run + "/data"}, {"heldout_worlds", 1}};
+  auto e = error_of([&] { train_world_model(test::tiny_maze_config({{"data", data}}), run + "/given", false); });
+  EXPECT_NE(e.find("actions.npy: missing; to train on episodes without actions, let the model infer them: --data.actions none"),
+            std::string::npos)
+      << e;
+  auto cfg = test::tiny_maze_config({{"data", data}});
+  cfg["data"]["actions"] = "none";
+  train_world_model(cfg, run + "/run", false);
+  EXPECT_EQ(MetricsLog(run + "/run/metrics.jsonl").read().size(), 6u);
+  const auto m = evaluate_world_model(run + "/run", run + "/run/eval", {{"eval", {{"fd", false}, {"episodes", 1}}}});
+  ASSERT_TRUE(m.contains("inferred_actions"));
+  EXPECT_NE(m["inferred_actions"]["note"].get<std::string>().find("the episodes have no actions"), std::string::npos);
+  EXPECT_TRUE(m["heldout_episodes"].contains("psnr_p"));
 }

@@ -18,7 +18,8 @@
 namespace gcq {
 
 Episodes Episodes::slice(int64_t first, int64_t count) const {
-  return {frames.narrow(0, first, count), actions.narrow(0, first, count), state.narrow(0, first, count),
+  return {frames.narrow(0, first, count), actions.defined() ? actions.narrow(0, first, count) : torch::Tensor(),
+          state.narrow(0, first, count),
           intended.defined() ? intended.narrow(0, first, count) : torch::Tensor()};
 }
 
@@ -47,9 +48,9 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
   save_png(png_path, tile(images, frames, 2, 255));
   // How often an episode's step is a move (not the dataset's stay).
   const auto moves = ds.action_moves();
-  auto actions = data.actions.narrow(0, 0, n);
+  auto actions = data.actions.defined() ? data.actions.narrow(0, 0, n) : torch::zeros({0}, torch::kInt64);
   int64_t moving = 0;
-  for (int64_t a = 0; a < static_cast<int64_t>(moves.size()); ++a)
+  for (int64_t a = 0; a < static_cast<int64_t>(moves.size()) && data.actions.defined(); ++a)
     if (std::any_of(moves[a].begin(), moves[a].end(), [](const std::string& m) { return m != "stay"; }))
       moving += actions.eq(a).sum().item<int64_t>();
   std::ostringstream os;
@@ -61,8 +62,10 @@ std::string write_preview(const Dataset& ds, const std::string& png_path, int64_
   }
   os << "preview: " << n << " episodes x " << frames << " frames of " << ds.name() << " ("
      << (unseen ? "unseen worlds" : "training worlds, held-out episodes") << ") at " << ds.image_width() << "x" << ds.image()
-     << " px, shown x" << factor << "; a move on " << (100 * moving) / std::max<int64_t>(1, actions.numel())
-     << "% of steps -> " << png_path;
+     << " px, shown x" << factor
+     << (data.actions.defined() ? "; a move on " + std::to_string((100 * moving) / std::max<int64_t>(1, actions.numel())) + "% of steps"
+                                : std::string("; no actions"))
+     << " -> " << png_path;
   return os.str();
 }
 
@@ -113,7 +116,8 @@ std::string describe_dataset(const Dataset& ds) {
        << (ds.is_static() ? std::to_string(e.episodes()) + " images" : "episodes of " + std::to_string(e.steps()) + " frames")
        << "\n";
   }
-  if (train.actions.numel() > 0) {
+  if (!train.actions.defined()) os << "steps: no actions (the model infers them: data.actions none)\n";
+  if (train.actions.defined() && train.actions.numel() > 0) {
     int64_t stays = 0;
     for (size_t a = 0; a < moves.size(); ++a)
       if (std::all_of(moves[a].begin(), moves[a].end(), [](const std::string& m) { return m == "stay"; }))

@@ -98,7 +98,7 @@ void save_episode_folder(const std::string& dir, const EpisodeFolder& f, const s
       for (int64_t t = 0; t < L; ++t) save_png(frame_file(dir, e, t, "png"), ep.frames[e][t]);
     }
   }
-  save_npy(dir + "/actions.npy", ep.actions.contiguous());
+  if (ep.actions.defined()) save_npy(dir + "/actions.npy", ep.actions.contiguous());
   if (ep.intended.defined()) save_npy(dir + "/intended.npy", ep.intended.contiguous());
   if (f.worlds.defined()) save_npy(dir + "/worlds.npy", f.worlds.contiguous());
   if (S > 0) save_npy(dir + "/state.npy", ep.state.contiguous());
@@ -150,7 +150,7 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
   auto array = [&](const std::string& file, bool required) {
     const auto path = dir + "/" + file;
     if (!file_exists(path)) {
-      GCQ_CHECK(!required, op, path << ": missing; an episode folder has frames.npy and actions.npy");
+      GCQ_CHECK(!required, op, path << ": missing; an episode folder has frames.npy (and actions.npy, unless it trains with data.actions none)");
       return torch::Tensor();
     }
     return load_npy(path);
@@ -179,8 +179,9 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
       }
     ep.frames = torch::stack(frames).view({E, L, H, W, 3});
   }
-  ep.actions = array("actions.npy", true);
-  check_array(op, dir + "/actions.npy", ep.actions, torch::kInt64, {E, L - 1}, why_p);
+  // Without actions.npy the folder's episodes have no actions: training infers them (data.actions none).
+  ep.actions = array("actions.npy", false);
+  if (ep.actions.defined()) check_array(op, dir + "/actions.npy", ep.actions, torch::kInt64, {E, L - 1}, why_p);
   auto in_range = [&](const torch::Tensor& a, const std::string& path) {
     const auto bad = (a < 0) | (a >= A);
     if (!bad.any().item<bool>()) return;
@@ -189,8 +190,10 @@ EpisodeFolder load_episode_folder(const std::string& dir) {
                  std::to_string(a.flatten()[at].item<int64_t>()) + " is outside the " + std::to_string(A) +
                  " actions meta.json names");
   };
-  in_range(ep.actions, dir + "/actions.npy");
+  if (ep.actions.defined()) in_range(ep.actions, dir + "/actions.npy");
   ep.intended = array("intended.npy", false);
+  GCQ_CHECK(!ep.intended.defined() || ep.actions.defined(), op,
+            dir << "/intended.npy: the folder has intended actions but no actions.npy (the effective ones) beside them");
   if (ep.intended.defined()) {
     check_array(op, dir + "/intended.npy", ep.intended, torch::kInt64, {E, L - 1}, why_p);
     in_range(ep.intended, dir + "/intended.npy");
@@ -271,6 +274,9 @@ class EpisodesData : public Dataset {
  public:
   explicit EpisodesData(const DataOptions& o) : dir_(o.dir), shared_(cached_folder(o.dir)), folder_(*shared_) {
     const char* op = "gcq episodes";
+    GCQ_CHECK(folder_.episodes.actions.defined() || o.actions == "none", op,
+              dir_ << "/actions.npy: missing; to train on episodes without actions, let the model infer them: "
+                      "--data.actions none");
     const int64_t rows = folder_.episodes.frames.size(2), cols = folder_.episodes.frames.size(3);
     GCQ_CHECK(rows == o.frame_height() && cols == o.frame_width(), op,
               dir_ << ": frames are " << cols << "x" << rows << " pixels (W x H); set data.image = " << rows
@@ -332,7 +338,7 @@ class EpisodesData : public Dataset {
     const auto idx = torch::tensor(episodes, torch::kInt64);
     const auto& ep = folder_.episodes;
     return {ep.frames.index_select(0, idx).narrow(1, 0, steps).contiguous(),
-            ep.actions.index_select(0, idx).narrow(1, 0, steps - 1).contiguous(),
+            ep.actions.defined() ? ep.actions.index_select(0, idx).narrow(1, 0, steps - 1).contiguous() : torch::Tensor(),
             ep.state.index_select(0, idx).narrow(1, 0, steps).contiguous(),
             ep.intended.defined() ? ep.intended.index_select(0, idx).narrow(1, 0, steps - 1).contiguous() : torch::Tensor()};
   }

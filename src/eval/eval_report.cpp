@@ -249,13 +249,15 @@ void write_eval_report(WorldModel& model, const RunConfig& rc, const Dataset& da
     const auto& inf = metrics["inferred_actions"];
     report.heading("Inferred actions");
     report.paragraph(inf["note"].get<std::string>());
-    Table t = {{"set", "inferred right", "steps"}};
-    for (const char* name : {kHeldoutSet, kUnseenSet})
-      t.push_back({name, fmt(100 * inf[name].get<double>(), 1) + "%", std::to_string(inf["steps"][name].get<int64_t>())});
-    report.table(t);
-    Table r = {{"true action", "model's action id"}};
-    for (const auto& [name, id] : inf["relabelling"].items()) r.push_back({name, std::to_string(id.get<int64_t>())});
-    report.table(r, "the relabelling");
+    if (inf.contains("heldout_episodes")) {
+      Table t = {{"set", "inferred right", "steps"}};
+      for (const char* name : {kHeldoutSet, kUnseenSet})
+        t.push_back({name, fmt(100 * inf[name].get<double>(), 1) + "%", std::to_string(inf["steps"][name].get<int64_t>())});
+      report.table(t);
+      Table r = {{"true action", "model's action id"}};
+      for (const auto& [name, id] : inf["relabelling"].items()) r.push_back({name, std::to_string(id.get<int64_t>())});
+      report.table(r, "the relabelling");
+    }
   }
   if (metrics.contains("bits_per_clip")) {
     report.heading("Bits per clip");

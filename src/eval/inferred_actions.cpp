@@ -4,6 +4,8 @@
 #include "gcq/core/common.h"
 #include "gcq/core/io.h"
 
+#include <functional>
+
 namespace gcq {
 
 torch::Tensor infer_episode_actions(GcqWorldModel& model, const torch::Tensor& frames, int64_t clip, int64_t batch) {
@@ -71,22 +73,14 @@ InferredActions score_inferred_actions(GcqWorldModel& model, const Dataset& data
 
 namespace {
 
-class RelabelledDataset : public Dataset {
+// A dataset whose episodes' actions are given otherwise (`view` makes them); the rest is the
+// base dataset's.
+class ActionView : public Dataset {
  public:
-  RelabelledDataset(std::unique_ptr<Dataset> base, std::vector<int64_t> map)
-      : base_(std::move(base)), map_(torch::tensor(map, torch::kInt64)) {
-    const auto names = base_->action_names();
-    const auto moves = base_->action_moves();
-    GCQ_CHECK(map.size() == names.size(), "gcq::relabelled_dataset",
-              "the relabelling has " << map.size() << " ids, dataset '" << base_->name() << "' " << names.size() << " actions");
-    // Action id i of the view is the true action whose model id is i.
-    names_.resize(names.size());
-    moves_.resize(moves.size());
-    for (size_t a = 0; a < map.size(); ++a) {
-      names_[static_cast<size_t>(map[a])] = names[a];
-      moves_[static_cast<size_t>(map[a])] = moves[a];
-    }
-  }
+  using View = std::function<Episodes(Episodes)>;
+  ActionView(std::unique_ptr<Dataset> base, std::vector<std::string> names, std::vector<std::vector<std::string>> moves,
+             View view)
+      : base_(std::move(base)), names_(std::move(names)), moves_(std::move(moves)), view_(std::move(view)) {}
   std::string name() const override { return base_->name(); }
   int64_t image() const override { return base_->image(); }
   int64_t image_width() const override { return base_->image_width(); }
@@ -94,9 +88,9 @@ class RelabelledDataset : public Dataset {
   bool is_static() const override { return base_->is_static(); }
   std::vector<std::string> action_names() const override { return names_; }
   std::vector<std::vector<std::string>> action_moves() const override { return moves_; }
-  Episodes training() const override { return relabel(base_->training()); }
+  Episodes training() const override { return view_(base_->training()); }
   Episodes heldout(bool unseen, int64_t steps, int64_t episodes, int64_t draw) const override {
-    return relabel(base_->heldout(unseen, steps, episodes, draw));
+    return view_(base_->heldout(unseen, steps, episodes, draw));
   }
   std::vector<std::string> frame_metrics() const override { return base_->frame_metrics(); }
   std::map<std::string, torch::Tensor> score(const torch::Tensor& frames, const torch::Tensor& truth,
@@ -106,29 +100,48 @@ class RelabelledDataset : public Dataset {
   std::string frame_metrics_help() const override { return base_->frame_metrics_help(); }
   int64_t patch_phase(int64_t patch) const override { return base_->patch_phase(patch); }
   int64_t turn_period() const override { return base_->turn_period(); }
-  Episodes full_turn(const Episodes& from, int64_t frame) const override {
-    // `from` is in the model's ids; the base dataset reads only its frames and state.
-    return relabel(base_->full_turn(from, frame));
-  }
+  // The base dataset reads only the episodes' frames and state; the turn's own actions are viewed.
+  Episodes full_turn(const Episodes& from, int64_t frame) const override { return view_(base_->full_turn(from, frame)); }
+  // Planning acts in the dataset's own action ids: not through a view.
   std::unique_ptr<Environment> environment() const override { return nullptr; }
 
  private:
   std::unique_ptr<Dataset> base_;
-  torch::Tensor map_;
   std::vector<std::string> names_;
   std::vector<std::vector<std::string>> moves_;
-
-  Episodes relabel(Episodes e) const {
-    if (e.actions.defined()) e.actions = map_.index({e.actions});
-    if (e.intended.defined()) e.intended = map_.index({e.intended});
-    return e;
-  }
+  View view_;
 };
 
 }  // namespace
 
 std::unique_ptr<Dataset> relabelled_dataset(std::unique_ptr<Dataset> dataset, std::vector<int64_t> map) {
-  return std::make_unique<RelabelledDataset>(std::move(dataset), std::move(map));
+  const auto names = dataset->action_names();
+  const auto moves = dataset->action_moves();
+  GCQ_CHECK(map.size() == names.size(), "gcq::relabelled_dataset",
+            "the relabelling has " << map.size() << " ids, dataset '" << dataset->name() << "' " << names.size() << " actions");
+  // Action id i of the view is the true action whose model id is i.
+  std::vector<std::string> vnames(names.size());
+  std::vector<std::vector<std::string>> vmoves(moves.size());
+  for (size_t a = 0; a < map.size(); ++a) {
+    vnames[static_cast<size_t>(map[a])] = names[a];
+    vmoves[static_cast<size_t>(map[a])] = moves[a];
+  }
+  const auto ids = torch::tensor(map, torch::kInt64);
+  return std::make_unique<ActionView>(std::move(dataset), vnames, vmoves, [ids](Episodes e) {
+    if (e.actions.defined()) e.actions = ids.index({e.actions});
+    if (e.intended.defined()) e.intended = ids.index({e.intended});
+    return e;
+  });
+}
+
+std::unique_ptr<Dataset> inferring_dataset(std::unique_ptr<Dataset> dataset, GcqWorldModel model, int64_t clip,
+                                           int64_t batch) {
+  const auto names = dataset->action_names();
+  const auto moves = dataset->action_moves();
+  return std::make_unique<ActionView>(std::move(dataset), names, moves, [model, clip, batch](Episodes e) mutable {
+    if (!e.actions.defined() && e.steps() > 1) e.actions = infer_episode_actions(model, e.frames, clip, batch);
+    return e;
+  });
 }
 
 }  // namespace gcq

@@ -569,7 +569,8 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
       offsets = torch::cat({torch::zeros({G, 1}, torch::kInt64), later}, 1);  // (G, T), first 0
     }
     auto w_idx = start.unsqueeze(1) + torch::arange(span - 1, torch::kInt64).unsqueeze(0);  // (G, span-1)
-    auto a = data.actions.index({ep.unsqueeze(1), w_idx});                                // (G, span-1)
+    // Without actions (a folder without actions.npy, data.actions none) every step reads as the stay; unused.
+    auto a = data.actions.defined() ? data.actions.index({ep.unsqueeze(1), w_idx}) : torch::full({G, span - 1}, stay, torch::kInt64);
     if (action_noise > 0) {
       // Label noise (rebuttal's experiment): a corrupted label is another action, uniformly.
       auto flip = torch::rand(a.sizes()) < action_noise;
@@ -583,7 +584,7 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
     a = a.narrow(0, share, B);
     auto t_idx = start.narrow(0, share, B).unsqueeze(1) + offsets;                       // (B, T)
     auto x = to_chw(data.frames.index({ep.unsqueeze(1), t_idx}).to(device));             // (B, T, 3, H, W)
-    const auto effective = data.actions.index({ep.unsqueeze(1), w_idx});  // before label noise: what the head learns from
+    const auto effective = data.actions.defined() ? data.actions.index({ep.unsqueeze(1), w_idx}) : a;  // before label noise: what the head learns from
     WorldModelOutput out;
     std::optional<Bf16Autocast> cast(std::in_place, bf16);  // the forward pass and the loss, not the backward
     if (span > T) {
@@ -595,7 +596,7 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
         model->set_infer_centre(tr.infer_centre_steps > 0 ? std::max(0.0, 1.0 - static_cast<double>(step) / tr.infer_centre_steps) : 0.0);
       out = model->forward(x, infer ? torch::Tensor() : a, context);
     }
-    if (infer) window_actions.push_back({effective.cpu(), out.actions.cpu()});
+    if (infer && data.actions.defined()) window_actions.push_back({effective.cpu(), out.actions.cpu()});
     window_codes.push_back(out.quant.indices.detach().cpu());
     const auto terms = gcq_loss(model, x, out, tr, moving);
     auto loss = terms.loss;
@@ -634,7 +635,7 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
                    {"codes_used", usage.used}, {"code_perplexity", usage.perplexity}, {"seconds", secs}};
       if (out.quant.codebook_loss.defined()) line["codebook_loss"] = out.quant.codebook_loss.item<double>();
       if (tie.defined()) line["frame_tie"] = tie.item<double>();
-      if (infer) {
+      if (!window_actions.empty()) {
         // How often the inferred actions are the true ones, up to the best relabelling.
         std::vector<torch::Tensor> truth, inferred;
         for (const auto& [t, i] : window_actions) truth.push_back(t), inferred.push_back(i);

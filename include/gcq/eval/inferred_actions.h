@@ -29,5 +29,8 @@ InferredActions score_inferred_actions(GcqWorldModel& model, const Dataset& data
 
 // `dataset` with every action and intended action given as the model's id: map[true id].
 std::unique_ptr<Dataset> relabelled_dataset(std::unique_ptr<Dataset> dataset, std::vector<int64_t> map);
+// `dataset` (episodes without actions) with each episode's actions inferred by the model from its frames.
+std::unique_ptr<Dataset> inferring_dataset(std::unique_ptr<Dataset> dataset, GcqWorldModel model, int64_t clip,
+                                           int64_t batch);
 
 }  // namespace gcq
