@@ -119,6 +119,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/models/validity.cpp
   src/models/tokenizer.cpp
   src/models/two_stage.cpp
+  src/models/lapo.cpp
   src/models/export.cpp
   src/eval/map_metrics.cpp
   src/plan/planner.cpp
@@ -136,6 +137,7 @@ add_library(gcq ${GCQ_LOADER_SOURCES}
   src/eval/eval_report.cpp
   src/train/adam.cpp
   src/train/train.cpp
+  src/train/train_lapo.cpp
   src/experiments/experiment.cpp
   src/experiments/compare.cpp
 )

@@ -11,6 +11,7 @@
 #include "gcq/data/episodes.h"
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/metrics.h"
+#include "gcq/models/lapo.h"
 #include "gcq/models/world_model.h"
 #include "gcq/quantizers/gcq.h"
 #include "gcq/train/train.h"
@@ -166,7 +167,7 @@ TEST(UnknownActions, TrainsWithoutActionsAndRefusesWhatNeedsThem) {
   EXPECT_NE(refused({{"train", {{"action_noise", 0.1}}}}).find("data.actions none with train.action_noise"),
             std::string::npos);
   EXPECT_NE(refused({{"train", {{"clip_span", 6}}}}).find("consecutive clips"), std::string::npos);
-  EXPECT_NE(refused({{"model", {{"kind", "vq-unet"}}}}).find("only GCQ"), std::string::npos);
+  EXPECT_NE(refused({{"model", {{"kind", "vq-unet"}}}}).find("and the LAPO-style baseline (model.kind lapo) infer them"), std::string::npos);
   EXPECT_NE(error_of([] { test::tiny_maze_config({{"data", {{"actions", "some"}}}}); }).find("data.actions"),
             std::string::npos);
 }
@@ -199,4 +200,31 @@ TEST(UnknownActions, AFolderWithoutActionsTrainsAndEvaluates) {
   ASSERT_TRUE(m.contains("inferred_actions"));
   EXPECT_NE(m["inferred_actions"]["note"].get<std::string>().find("the episodes have no actions"), std::string::npos);
   EXPECT_TRUE(m["heldout_episodes"].contains("psnr_p"));
+}
+
+TEST(UnknownActions, LapoBaselineTrainsInfersAndPredicts) {
+  const auto run = test::temp_dir("unknown-actions-lapo");
+  auto cfg = test::tiny_maze_config({{"model", {{"kind", "lapo"}}}, {"baseline", {{"channels", 4}, {"action_dim", 3}}}});
+  EXPECT_NE(error_of([&] { train_world_model(cfg, run + "/given", false); }).find("train it with --data.actions none"),
+            std::string::npos);
+  cfg["data"]["actions"] = "none";
+  // At initialisation the forward model draws frame t+1 as frame t (its change starts at zero).
+  auto fresh = make_world_model(run_config(cfg));
+  auto* lapo = dynamic_cast<LapoWorld*>(fresh.get());
+  ASSERT_NE(lapo, nullptr);
+  auto clip = torch::rand({2, 3, 3, 16, 16});
+  EXPECT_TRUE(torch::allclose(lapo->net()->forward(clip).next, clip.narrow(1, 0, 2).flatten(0, 1)));
+  EXPECT_EQ(lapo->infer_actions(clip).sizes(), (std::vector<int64_t>{2, 2}));
+  EXPECT_EQ(lapo->predict(clip, {}, torch::zeros({2, 5}, torch::kInt64)).sizes(), (std::vector<int64_t>{2, 5, 3, 16, 16}));
+
+  train_world_model(cfg, run + "/run", false);
+  const auto rows = MetricsLog(run + "/run/metrics.jsonl").read();
+  ASSERT_EQ(rows.size(), 6u);
+  EXPECT_TRUE(rows.back().contains("inferred_actions"));
+  const auto m = evaluate_world_model(run + "/run", run + "/run/eval", {{"eval", {{"fd", false}}}});
+  const double held = m["inferred_actions"]["heldout_episodes"].get<double>();
+  EXPECT_GE(held, 0.0);
+  EXPECT_LE(held, 1.0);
+  EXPECT_EQ(m["inferred_actions"]["relabelling"].size(), 5u);
+  EXPECT_TRUE(m["heldout_episodes"].contains("agent_accuracy_p"));
 }

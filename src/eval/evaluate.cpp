@@ -32,17 +32,16 @@ namespace {
 // through the best relabelling of its ids, so that prediction runs from the true actions.
 std::unique_ptr<Dataset> dataset_for(WorldModel& model, const RunConfig& rc, Json* inferred) {
   auto dataset = make_dataset(rc);
-  GcqWorldModel* gcq = model.gcq();
-  if (rc.data.actions != "none" || !gcq || dataset->is_static()) return dataset;
+  if (rc.data.actions != "none" || dataset->is_static()) return dataset;
   if (!dataset->heldout(false, 2, 1).actions.defined()) {
     // Episodes without actions (a folder without actions.npy): the future's actions are those
     // the model infers from the true frames, so prediction measures its own consistency.
     if (inferred)
       *inferred = {{"note", "the episodes have no actions: every figure predicts from the actions the model infers from "
                             "the true frames"}};
-    return inferring_dataset(std::move(dataset), *gcq, rc.train.clip, rc.eval.batch);
+    return inferring_dataset(std::move(dataset), model, rc.train.clip, rc.eval.batch);
   }
-  const auto scored = score_inferred_actions(*gcq, *dataset, rc.train.clip, rc.eval.context + rc.eval.horizon,
+  const auto scored = score_inferred_actions(model, *dataset, rc.train.clip, rc.eval.context + rc.eval.horizon,
                                              rc.eval.episodes, rc.eval.batch);
   if (inferred) *inferred = scored.to_json(dataset->action_names());
   return relabelled_dataset(std::move(dataset), scored.relabelling.map);

@@ -8,12 +8,12 @@
 
 namespace gcq {
 
-torch::Tensor infer_episode_actions(GcqWorldModel& model, const torch::Tensor& frames, int64_t clip, int64_t batch) {
+torch::Tensor infer_episode_actions(WorldModel& model, const torch::Tensor& frames, int64_t clip, int64_t batch) {
   const char* op = "gcq::infer_episode_actions";
   GCQ_CHECK(frames.dim() == 5, op, "frames must be (E, L, H, W, C), got " << shape_str(frames.sizes()));
   GCQ_CHECK(clip >= 2 && batch >= 1, op, "clip must be >= 2 and batch >= 1, got " << clip << " and " << batch);
   torch::NoGradGuard no_grad;
-  model->eval();
+  model.module().eval();
   const int64_t E = frames.size(0), L = frames.size(1);
   auto out = torch::zeros({E, std::max<int64_t>(L - 1, 0)}, torch::kInt64);
   // Window w covers frames [w (clip - 1), w (clip - 1) + clip); the last one ends at frame L - 1.
@@ -26,7 +26,7 @@ torch::Tensor infer_episode_actions(GcqWorldModel& model, const torch::Tensor& f
     std::vector<torch::Tensor> clips;
     for (size_t w = w0; w < w1; ++w) clips.push_back(frames[windows[w].first].narrow(0, windows[w].second, T));
     const auto x = to_chw(torch::stack(clips));
-    const auto actions = model->forward(x, torch::Tensor()).actions.cpu();  // (n, T-1)
+    const auto actions = model.infer_actions(x).cpu();  // (n, T-1)
     for (size_t w = w0; w < w1; ++w)
       out[windows[w].first].narrow(0, windows[w].second, T - 1).copy_(actions[static_cast<int64_t>(w - w0)]);
   }
@@ -54,7 +54,7 @@ Json InferredActions::to_json(const std::vector<std::string>& action_names) cons
            "confusion: rows true, columns model's id"}};
 }
 
-InferredActions score_inferred_actions(GcqWorldModel& model, const Dataset& dataset, int64_t clip, int64_t steps,
+InferredActions score_inferred_actions(WorldModel& model, const Dataset& dataset, int64_t clip, int64_t steps,
                                        int64_t episodes, int64_t batch) {
   const int64_t A = static_cast<int64_t>(dataset.action_names().size());
   InferredActions out;
@@ -134,11 +134,11 @@ std::unique_ptr<Dataset> relabelled_dataset(std::unique_ptr<Dataset> dataset, st
   });
 }
 
-std::unique_ptr<Dataset> inferring_dataset(std::unique_ptr<Dataset> dataset, GcqWorldModel model, int64_t clip,
+std::unique_ptr<Dataset> inferring_dataset(std::unique_ptr<Dataset> dataset, WorldModel& model, int64_t clip,
                                            int64_t batch) {
   const auto names = dataset->action_names();
   const auto moves = dataset->action_moves();
-  return std::make_unique<ActionView>(std::move(dataset), names, moves, [model, clip, batch](Episodes e) mutable {
+  return std::make_unique<ActionView>(std::move(dataset), names, moves, [&model, clip, batch](Episodes e) {
     if (!e.actions.defined() && e.steps() > 1) e.actions = infer_episode_actions(model, e.frames, clip, batch);
     return e;
   });

@@ -6,6 +6,7 @@
 #include "gcq/core/config.h"
 #include "gcq/core/io.h"
 #include "gcq/eval/metrics.h"
+#include "gcq/models/lapo.h"
 #include "gcq/models/two_stage.h"
 #include "gcq/models/validity.h"
 
@@ -23,6 +24,7 @@ std::unique_ptr<WorldModel> make_vq_unet(const RunConfig& config) { return std::
 std::unique_ptr<WorldModel> make_vq_transformer(const RunConfig& config) {
   return std::make_unique<TwoStageWorld>("vq-transformer", config);
 }
+std::unique_ptr<WorldModel> make_lapo(const RunConfig& config) { return std::make_unique<LapoWorld>(config); }
 
 }  // namespace
 
@@ -32,6 +34,8 @@ const std::vector<WorldModelInfo>& world_model_registry() {
       {"vq-unet", "two-stage baseline: a per-frame tokenizer (baseline.quantizer), then a UNet on its code grid", make_vq_unet},
       {"vq-transformer", "two-stage baseline: a per-frame tokenizer, then a causal Transformer over code and action tokens",
        make_vq_transformer},
+      {"lapo", "baseline without actions (LAPO-style): inverse dynamics to a VQ latent action, forward dynamics from it",
+       make_lapo},
   };
   return registry;
 }
@@ -44,6 +48,11 @@ std::unique_ptr<WorldModel> make_world_model(const RunConfig& config) {
 
 torch::Tensor WorldModel::predict_intended(const torch::Tensor&, const torch::Tensor&, const torch::Tensor&) {
   GCQ_CHECK(false, "gcq::WorldModel::predict_intended", "a '" << name() << "' model does not judge which moves succeed");
+  return {};
+}
+
+torch::Tensor WorldModel::infer_actions(const torch::Tensor&) {
+  GCQ_CHECK(false, "gcq::WorldModel::infer_actions", "a '" << name() << "' model does not infer actions");
   return {};
 }
 

@@ -20,12 +20,11 @@
 #include "gcq/eval/metrics.h"
 #include "gcq/nets/linear.h"
 #include "gcq/train/adam.h"
+#include "trainer.h"
 
 namespace gcq {
 
-namespace {
-
-
+namespace detail {
 
 // Up to 4 clips of the last training batch: ground truth row, then reconstruction row.
 void write_samples(const std::string& path, const torch::Tensor& x_any, const torch::Tensor& y_any) {
@@ -57,26 +56,6 @@ double lr_at(const TrainOptions& t, int64_t step) {
   const double p = total > warm ? static_cast<double>(step - warm) / static_cast<double>(total - warm) : 1.0;
   return floor + 0.5 * (lr - floor) * (1 + std::cos(M_PI * std::min(1.0, p)));
 }
-
-// Where a run stands on disk, for the messages of a run that stops early.
-struct RunState {
-  std::string dir;
-  int64_t saved = -1;  // the step of the checkpoint on disk; -1 before the first one
-  int64_t steps = 0;
-  std::string kept() const {
-    return saved < 0 ? "no checkpoint was written yet" : dir + "/checkpoint.pt keeps step " + std::to_string(saved);
-  }
-};
-
-// What every rank agrees on before a step's update, in one exchange: the mean loss over the
-// ranks' shares, and whether a stop signal (SIGINT, SIGTERM) had arrived at any rank (torchrun
-// passes a signal to every rank, not at once; all stop after the same step).
-struct StepAgreement {
-  double loss = 0;
-  int signal = 0;  // data-parallel only: any rank's, as of the exchange
-  // The signal to stop for after this step's update: one process reads its own then.
-  int stop_after_update() const { return dist::active() ? signal : stop_signal(); }
-};
 
 // A loss or gradient that is not finite ends the run before the optimizer takes it, so the
 // checkpoint on disk stays the last good state; every rank stops, not the one whose share
@@ -111,7 +90,9 @@ void stop_if_signalled(const RunState& run, int sig) {
                                "/checkpoint.pt is written; --resume continues the run");
 }
 
-}  // namespace
+}  // namespace detail
+
+using namespace detail;
 
 // Per-pixel weight (B, T, 1, H, W), mean 1, that grows as a pixel's colour gets rarer in the
 // batch: 1 / sqrt(frequency) of its colour bin (4 levels a channel), as class-balanced losses
@@ -223,7 +204,7 @@ const std::vector<std::string>& resume_sections(const std::string& kind) {
 // Starts a run folder, or resumes its checkpoint (whose config must match): the step reached
 // into *step. Returns true when the run had already reached train.steps (nothing to train:
 // the trainer returns finished_run(step)).
-static bool open_run(const RunConfig& rc, const std::string& run_dir, bool resume, torch::nn::Module& model,
+bool detail::open_run(const RunConfig& rc, const std::string& run_dir, bool resume, torch::nn::Module& model,
               torch::optim::Optimizer& opt, MetricsLog& log, int64_t* step) {
   const Json& cfg = rc.json;
   const char* op = "gcq train";
@@ -253,7 +234,7 @@ static bool open_run(const RunConfig& rc, const std::string& run_dir, bool resum
 
 // The training seconds a resumed run had logged before (its last line), so that the logged
 // seconds count the whole run.
-static double seconds_before(const MetricsLog& log) {
+double detail::seconds_before(const MetricsLog& log) {
   const auto rows = log.read();
   return rows.empty() ? 0.0 : rows.back().value("seconds", 0.0);
 }
@@ -314,7 +295,7 @@ static void reuse_tokenizer(const RunConfig& rc, TwoStageWorld& two) {
 // reconstructed one by one: MSE, commitment, codebook loss), the rest the dynamics model on
 // the frozen tokenizer's codes (cross-entropy of each next frame's codes, teacher-forced).
 // Each stage has its own warm-up and cosine schedule.
-static TrainSummary finished_run(int64_t step) {
+TrainSummary detail::finished_run(int64_t step) {
   TrainSummary done;
   done.step = step;
   done.already_finished = true;
@@ -349,8 +330,8 @@ static TrainSummary train_two_stage(const RunConfig& rc, const std::string& run_
   GCQ_CHECK(T >= 1 && T <= L, op, "train.clip = " << T << " must be in [1, data.steps = " << L << "]");
   GCQ_CHECK(tr.clip_span == 0 || tr.clip_span == T, op, "the two-stage models train on consecutive clips (train.clip_span 0)");
   GCQ_CHECK(rc.data.actions == "given", op,
-            "data.actions none: model.kind " << rc.model.kind << " learns from the episodes' actions; only GCQ (model.kind gcq) "
-            "infers them");
+            "data.actions none: model.kind " << rc.model.kind << " learns from the episodes' actions; GCQ (model.kind gcq) "
+            "and the LAPO-style baseline (model.kind lapo) infer them");
   const bool intended = rc.baseline.actions == "intended";
   GCQ_CHECK(!intended || data.intended.defined(), op,
             "baseline.actions intended: the training episodes have no intended actions (a dataset folder written "
@@ -479,6 +460,7 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
   GCQ_CHECK(resume || !file_exists(ckpt), op,
             run_dir << " already holds a checkpoint: pass --resume to continue it, or choose another --run folder");
   torch::manual_seed(tr.seed);
+  if (rc.model.kind == "lapo") return train_lapo(rc, run_dir, resume, stop_at);
   if (rc.model.kind != "gcq") return train_two_stage(rc, run_dir, resume, stop_at);
   auto model = build_world_model(rc);
   const auto device = compute_device();

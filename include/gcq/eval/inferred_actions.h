@@ -9,13 +9,13 @@
 
 #include "gcq/data/dataset.h"
 #include "gcq/eval/metrics.h"
-#include "gcq/models/world_model.h"
+#include "gcq/models/model.h"
 
 namespace gcq {
 
 // The actions (E, L-1) the model infers from frames (E, L, H, W, C) uint8: in windows of
 // `clip` frames (the training clip) that share their boundary frames, `batch` windows a pass.
-torch::Tensor infer_episode_actions(GcqWorldModel& model, const torch::Tensor& frames, int64_t clip, int64_t batch);
+torch::Tensor infer_episode_actions(WorldModel& model, const torch::Tensor& frames, int64_t clip, int64_t batch);
 
 struct InferredActions {
   Relabelling relabelling;  // from the held-out episodes of the training worlds
@@ -24,13 +24,14 @@ struct InferredActions {
   Json to_json(const std::vector<std::string>& action_names) const;
 };
 // `episodes` held-out episodes of each set, of the evaluation's length.
-InferredActions score_inferred_actions(GcqWorldModel& model, const Dataset& dataset, int64_t clip, int64_t steps,
+InferredActions score_inferred_actions(WorldModel& model, const Dataset& dataset, int64_t clip, int64_t steps,
                                        int64_t episodes, int64_t batch);
 
 // `dataset` with every action and intended action given as the model's id: map[true id].
 std::unique_ptr<Dataset> relabelled_dataset(std::unique_ptr<Dataset> dataset, std::vector<int64_t> map);
 // `dataset` (episodes without actions) with each episode's actions inferred by the model from its frames.
-std::unique_ptr<Dataset> inferring_dataset(std::unique_ptr<Dataset> dataset, GcqWorldModel model, int64_t clip,
+// `model` must outlive the view.
+std::unique_ptr<Dataset> inferring_dataset(std::unique_ptr<Dataset> dataset, WorldModel& model, int64_t clip,
                                            int64_t batch);
 
 }  // namespace gcq

@@ -35,6 +35,10 @@ class WorldModel {
   virtual bool judges_moves() { return false; }
   virtual torch::Tensor predict_intended(const torch::Tensor& context_frames, const torch::Tensor& context_actions,
                                          const torch::Tensor& future_actions);
+  // Models that infer actions from frames (GCQ trained with data.actions none, LAPO): the
+  // actions (B, T-1), in the model's own ids, that frames (B, T, C, H, W) show. The others
+  // give an error.
+  virtual torch::Tensor infer_actions(const torch::Tensor& frames);
   // Bits that identify a clip of `frames` frames given its actions (the quantizer's
   // bits_per_clip: M log2 K for GCQ, T M log2 K for a per-frame tokenizer).
   virtual double bits_per_clip(int64_t frames) = 0;
@@ -88,6 +92,10 @@ class GcqWorld : public WorldModel {
     return model_->predict(context_frames, context_actions, future_actions, /*intended=*/true);
   }
   double bits_per_clip(int64_t frames) override;  // M log2 K: one base code per module
+  torch::Tensor infer_actions(const torch::Tensor& frames) override {
+    torch::NoGradGuard no_grad;
+    return model_->forward(frames, torch::Tensor()).actions;
+  }
   torch::nn::Module& module() override { return *model_; }
   GcqWorldModel* gcq() override { return &model_; }
 
