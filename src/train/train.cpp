@@ -295,6 +295,14 @@ static void reuse_tokenizer(const RunConfig& rc, TwoStageWorld& two) {
 // reconstructed one by one: MSE, commitment, codebook loss), the rest the dynamics model on
 // the frozen tokenizer's codes (cross-entropy of each next frame's codes, teacher-forced).
 // Each stage has its own warm-up and cosine schedule.
+TrainSummary detail::ended(TrainSummary summary, int64_t step, std::chrono::steady_clock::time_point t0, ProgressBar& bar,
+                           bool lead) {
+  if (lead) bar.finish();
+  summary.step = step;
+  summary.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return summary;
+}
+
 TrainSummary detail::finished_run(int64_t step) {
   TrainSummary done;
   done.step = step;
@@ -433,10 +441,7 @@ static TrainSummary train_two_stage(const RunConfig& rc, const std::string& run_
     stop_if_signalled(state, signal);
     if (stop) break;
   }
-  if (lead) bar.finish();
-  summary.step = step;
-  summary.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return summary;
+  return ended(summary, step, t0, bar, lead);
 }
 
 TrainSummary train_world_model(const Json& cfg, const std::string& run_dir, bool resume, int64_t stop_at) {
@@ -653,10 +658,7 @@ TrainSummary train_world_model(const RunConfig& rc, const std::string& run_dir, 
     stop_if_signalled(state, signal);
     if (stop) break;
   }
-  if (lead) bar.finish();
-  summary.step = step;
-  summary.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return summary;
+  return ended(summary, step, t0, bar, lead);
 }
 
 }  // namespace gcq

@@ -111,10 +111,7 @@ TrainSummary train_lapo(const RunConfig& rc, const std::string& run_dir, bool re
     stop_if_signalled(state, signal);
     if (stop) break;
   }
-  if (lead) bar.finish();
-  summary.step = step;
-  summary.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return summary;
+  return ended(summary, step, t0, bar, lead);
 }
 
 }  // namespace gcq::detail

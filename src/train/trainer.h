@@ -3,6 +3,7 @@
 #pragma once
 #include <torch/torch.h>
 
+#include <chrono>
 #include <string>
 
 #include "gcq/core/checkpoint.h"
@@ -51,6 +52,9 @@ bool open_run(const RunConfig& rc, const std::string& run_dir, bool resume, torc
 // The training seconds a resumed run had logged before (its last line).
 double seconds_before(const MetricsLog& log);
 TrainSummary finished_run(int64_t step);
+// The summary of a loop that stopped at `step`, its wall time counted from t0 (the progress
+// bar closed on the lead rank).
+TrainSummary ended(TrainSummary summary, int64_t step, std::chrono::steady_clock::time_point t0, ProgressBar& bar, bool lead);
 
 // The LAPO-style baseline's trainer (train_lapo.cpp).
 TrainSummary train_lapo(const RunConfig& rc, const std::string& run_dir, bool resume, int64_t stop_at);
