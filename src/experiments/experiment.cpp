@@ -40,6 +40,14 @@ std::vector<Variant> noise_variants(bool) {
   return v;
 }
 
+// Training without actions (docs/unknown_actions.md): GCQ with the episodes' actions, GCQ
+// inferring them, and the LAPO-style baseline.
+std::vector<Variant> actions_variants(bool) {
+  return {{"given", "GCQ, actions given", Json::object(), 0},
+          {"none", "GCQ, no actions (inferred)", {{"data", {{"actions", "none"}}}}, 1},
+          {"lapo", "LAPO-style baseline, no actions", {{"model", {{"kind", "lapo"}}}, {"data", {{"actions", "none"}}}}, 2}};
+}
+
 std::vector<Variant> scaling_variants(bool full) {
   std::vector<Variant> v = {
       {"small", "small (width 64, depth 2)", {{"model", {{"width", 64}, {"depth", 2}, {"heads", 2}}}}, 0},
@@ -102,8 +110,10 @@ Json summarize(const Json& m, const std::string& set) {
               {"psnr_p_last", s["psnr_p"].back()},
               {"ssim_p_mean", mean(s["ssim_p"])},
               {"agent_p_mean", mean(s["agent_accuracy_p"])},
-              {"agent_p_last", s["agent_accuracy_p"].back()},
-              {"codes_used", s["codes_used"]}};
+              {"agent_p_last", s["agent_accuracy_p"].back()}};
+  if (s.contains("codes_used")) out["codes_used"] = s["codes_used"];  // models with GCQ codes
+  if (m.contains("inferred_actions") && m["inferred_actions"].contains(set))  // trained without actions
+    out["inferred_actions"] = m["inferred_actions"][set];
   if (s.contains("goal_accuracy_p")) out["goal_p_mean"] = mean(s["goal_accuracy_p"]);
   if (s.contains("map")) out["moves_exact"] = s["map"]["moves_exact"];
   if (s.contains("fd") && s["fd"].contains(kGcqNetName)) {
@@ -140,6 +150,10 @@ Table variant_table(const std::vector<Variant>& vs, const Json& results, const s
   Table t = {{axis, "params", "seeds", "PSNRr (dB)", "PSNRp mean 1.." + std::to_string(H) + " (dB)",
               "PSNRp H=" + std::to_string(H), "FD-gcqnet p (mean)", "floor", "agent acc. p (mean)", "goal acc. p (mean)",
               "moves exact", "codes used"}};
+  // A column of the actions inferred where some variant trained without them.
+  bool inferred = false;
+  for (const auto& v : vs) inferred |= results["variants"][v.id][set].contains("inferred_actions");
+  if (inferred) t[0].insert(t[0].begin() + 3, "actions inferred");
   for (const auto& v : vs) {
     const auto& r = results["variants"][v.id];
     const auto& s = r[set];
@@ -155,6 +169,7 @@ Table variant_table(const std::vector<Variant>& vs, const Json& results, const s
                  cell("psnr_r", 2, 1, ""), cell("psnr_p_mean", 2, 1, ""), cell("psnr_p_last", 2, 1, ""),
                  cell("fd_p_mean", 3, 1, ""), cell("floor_p_mean", 3, 1, ""), cell("agent_p_mean", 1, 100, "%"),
                  cell("goal_p_mean", 1, 100, "%"), cell("moves_exact", 1, 100, "%"), cell("codes_used", 0, 1, "")});
+    if (inferred) t.back().insert(t.back().begin() + 3, s.contains("inferred_actions") ? cell("inferred_actions", 1, 100, "%") : "given");
   }
   return t;
 }
@@ -495,6 +510,11 @@ const std::vector<Experiment>& experiment_registry() {
        "| seen goals | 97 | 93 | 68 |\n| unseen goals | 91 | 88 | 65 |\n\n"
        "Fig. 4A/B show prediction quality improving with model size; the text gives no numbers.\n",
        200, scaling_variants, nullptr, plan_variant, write_scaling},
+      {"actions", "Training without actions: GCQ inferring them, beside GCQ with them and a LAPO-style baseline",
+       "variant",
+       "The paper leaves training without action labels to future work; LAPO (Schmidt & Jiang, 2024) reports no "
+       "figures on these worlds, so none are quoted here.\n",
+       300, actions_variants, nullptr, nullptr, nullptr},
       {"compare", "GCQ against the two-stage world models VQ+UNet and VQ+Transformer (method §7)", "model",
        "| Paper (rebuttal; Google Street View) FIDp at step | 1 | 2 | 4 | 8 | 16 | 32 |\n|---|---|---|---|---|---|---|\n"
        "| VQ+UNet (96M) | 51 | 78 | 115 | 149 | 159 | 164 |\n| VQ+Transformer (121M) | 61 | 64 | 71 | 79 | 88 | 111 |\n"
