@@ -12,6 +12,9 @@
 #include "gcq/eval/evaluate.h"
 #include "gcq/eval/metrics.h"
 #include "gcq/models/lapo.h"
+#include "gcq/models/validity.h"
+#include "gcq/plan/evaluate.h"
+#include "gcq/plan/inverse.h"
 #include "gcq/models/world_model.h"
 #include "gcq/quantizers/gcq.h"
 #include "gcq/train/train.h"
@@ -154,6 +157,14 @@ TEST(UnknownActions, TrainsWithoutActionsAndRefusesWhatNeedsThem) {
   auto frames = torch::rand({2, 3, 3, 16, 16});
   auto future = torch::zeros({2, 4}, torch::kInt64);
   EXPECT_EQ(model->predict(frames, torch::Tensor(), future).sizes(), (std::vector<int64_t>{2, 4, 3, 16, 16}));
+
+  // What reads the world's own action ids refuses such a run by name.
+  EXPECT_NE(error_of([&] { evaluate_planning(run + "/a", run + "/plan", 2, {"greedy"}, PlanOptions{"", 10}); })
+                .find("trained without actions"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { evaluate_inverse(run + "/a", run + "/inverse", 2); }).find("trained without actions"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { fit_validity(run + "/a", ValidityOptions{}); }).find("trained without actions"), std::string::npos);
 
   auto refused = [&](const Json& extra) {
     auto c = test::tiny_maze_config({{"data", {{"actions", "none"}}}});

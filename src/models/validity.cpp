@@ -110,6 +110,9 @@ Json fit_validity(const std::string& run_dir, const ValidityOptions& o) {
   if (o.window > 0) cfg["validity"]["window"] = o.window;
   if (o.lr > 0) cfg["validity"]["lr"] = o.lr;
   const auto rc = run_config(cfg);
+  GCQ_CHECK(rc.data.actions == "given", op,
+            run_dir << " was trained without actions (data.actions none): the head learns from intended against "
+                       "effective actions, which such a run has not");
   const auto dataset = make_dataset(rc);
   const int64_t S = rc.model.static_modules;
   const auto& cb = model->quantizer().codebook();

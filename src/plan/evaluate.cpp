@@ -36,6 +36,9 @@ PlanSetup plan_setup(const std::string& run_dir, const Json& data) {
   s.model = load_world_model(run_dir, &cfg);
   if (!data.empty()) schema().merge(cfg, {{"data", data}}, "gcq plan");
   s.rc = run_config(cfg);
+  GCQ_CHECK(s.rc.data.actions == "given", "gcq plan",
+            run_dir << " was trained without actions (data.actions none): its action ids are its own, and planning "
+                       "through their relabelling to the world's actions is not built yet (gcq eval scores the model)");
   const auto dataset = make_dataset(s.rc);
   s.env = dataset->environment();
   GCQ_CHECK(s.env, "gcq plan", "dataset '" << dataset->name() << "' has no environment to act in (its actions are not moves)");

@@ -36,6 +36,9 @@ Json evaluate_inverse(const std::string& run_dir, const std::string& out_dir, in
   auto model = load_world_model(run_dir, &cfg);
   torch::NoGradGuard no_grad;
   const RunConfig rc = run_config(cfg);
+  GCQ_CHECK(rc.data.actions == "given", op,
+            run_dir << " was trained without actions (data.actions none): gcq eval scores the actions it infers "
+                       "(inferred_actions in its metrics.json)");
   const auto dataset = make_dataset(rc);
   const auto map = model_action_map(*dataset, rc.model);
   const auto names = dataset->action_names();
