@@ -199,7 +199,14 @@ class PyWorld {
     d["codes"] = o.quant.codes;
     d["indices"] = o.quant.indices;
     d["commitment"] = o.quant.commitment;
+    if (o.actions.defined()) d["actions"] = o.actions;
     return d;
+  }
+  // The actions (B, T-1), in the model's own ids, that frames (B, T, C, H, W) show (GCQ: the
+  // Viterbi search on Eq. 8's scores; LAPO: its inverse model's codes).
+  torch::Tensor infer_actions(const torch::Tensor& frames) {
+    torch::NoGradGuard no_grad;
+    return model_->infer_actions(frames);
   }
   // Frames (B, T, C, H, W) drawn from per-frame codes (B, T, M).
   torch::Tensor decode(const torch::Tensor& codes) {
@@ -402,6 +409,7 @@ PYBIND11_MODULE(_gcq, m) {
            py::arg("future_actions"), py::arg("intended") = false, py::call_guard<py::gil_scoped_release>())
       .def("forward", &PyWorld::forward, py::arg("frames"), py::arg("actions"), py::arg("context") = 0)
       .def("encode", &PyWorld::encode, py::arg("frames"), py::call_guard<py::gil_scoped_release>())
+      .def("infer_actions", &PyWorld::infer_actions, py::arg("frames"), py::call_guard<py::gil_scoped_release>())
       .def("decode", &PyWorld::decode, py::arg("codes"), py::call_guard<py::gil_scoped_release>())
       .def("codes", &PyWorld::codes, py::arg("observations"), py::call_guard<py::gil_scoped_release>())
       .def("inverse", &PyWorld::inverse, py::arg("codes"))

@@ -226,6 +226,52 @@ class WorldModel(unittest.TestCase):
         self.assertLess((out["frames"][:, L:] - predicted).abs().max().item(), 1e-5)
         self.assertLess((m.decode(out["codes"]) - out["frames"]).abs().max().item(), 1e-5)
 
+    def test_inferred_actions_are_the_viterbi_search_written_out(self):
+        # GCQ infers a clip's actions (data.actions none) by a Viterbi search over the moving
+        # group's displacement on Eq. 8's scores, from frame 0's codes, one round of base codes
+        # between two searches: written out here on the model's own latents.
+        m = self.model
+        frames, actions = self.clips()
+        got = m.infer_actions(frames)
+        self.assertEqual(tuple(got.shape), tuple(actions.shape))
+        lat = m.encode(frames)
+        codes, norms, side = self.ref.codes, self.ref.norms, self.ref.side
+        c = lat @ codes.T - 0.5 * norms                          # (B, T, M, K)
+        disp = self.ref.displacements                            # (A, M, 2)
+        moving = [j for j in range(disp.shape[1]) if bool((disp[:, j] != 0).any())]
+        moves = [tuple(int(v) for v in disp[a, moving[0]]) for a in range(disp.shape[0])]
+        B, T = c.shape[:2]
+
+        def at(k, d):  # code k shifted by d on the side x side lattice
+            return ((k // side + d[0]) % side) * side + (k % side + d[1]) % side
+
+        def frame(b, t, base, d):
+            return sum(float(c[b, t, j, at(int(base[j]), d)]) for j in moving)
+
+        def search(b, base):
+            layer = {(0, 0): (frame(b, 0, base, (0, 0)), [])}
+            for t in range(1, T):
+                nxt = {}
+                for d, (score, path) in layer.items():
+                    for a, mv in enumerate(moves):
+                        e = ((d[0] + mv[0]) % side, (d[1] + mv[1]) % side)
+                        if e not in nxt or score > nxt[e][0]:
+                            nxt[e] = (score, path + [a])
+                layer = {e: (score + frame(b, t, base, e), path) for e, (score, path) in nxt.items()}
+            return max(layer.values(), key=lambda v: v[0])[1]
+
+        for b in range(B):
+            base = c[b, 0].argmax(-1)
+            path = search(b, base)
+            d, ds = (0, 0), [(0, 0)]
+            for a in path:
+                d = ((d[0] + moves[a][0]) % side, (d[1] + moves[a][1]) % side)
+                ds.append(d)
+            base = base.clone()
+            for j in moving:
+                base[j] = max(range(side * side), key=lambda k: sum(float(c[b, t, j, at(k, ds[t])]) for t in range(T)))
+            self.assertEqual(got[b].tolist(), search(b, base), f"clip {b}")
+
     def model_codes(self, frames, actions, context):
         return self.model.forward(frames, actions, context=context)["indices"]
 
