@@ -208,7 +208,7 @@ TEST(Evaluation, KnownAnswersOfAPerfectAndARepeatingModel) {
   EXPECT_GE(g["codes_used"].get<int64_t>(), 1);
   RunConfig bad = rc;
   bad.model.kind = "none";
-  EXPECT_NE(error_of([&] { make_world_model(bad); }).find("model.kind must be one of 'gcq', 'vq-unet', 'vq-transformer', got 'none'"), std::string::npos);
+  EXPECT_NE(error_of([&] { make_world_model(bad); }).find("model.kind must be one of 'gcq', 'vq-unet', 'vq-transformer', 'lapo', got 'none'"), std::string::npos);
 }
 
 // The two-stage baselines train through train_world_model: the tokenizer first, then the
