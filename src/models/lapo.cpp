@@ -14,10 +14,17 @@ namespace {
 namespace nn = torch::nn;
 
 // 3 x H x W -> 2C x H/4 x W/4.
+// (Built by push_back, as nets/backbones.cpp does: Sequential's variadic constructor needs a
+// construction vtable LibTorch keeps hidden, which the fuzz targets' link cannot resolve.)
 nn::Sequential frame_encoder(int64_t in, int64_t C) {
-  return nn::Sequential(nn::Conv2d(nn::Conv2dOptions(in, C, 3).padding(1)), nn::ReLU(),
-                        nn::Conv2d(nn::Conv2dOptions(C, C, 4).stride(2).padding(1)), nn::ReLU(),
-                        nn::Conv2d(nn::Conv2dOptions(C, 2 * C, 4).stride(2).padding(1)), nn::ReLU());
+  nn::Sequential seq;
+  seq->push_back(nn::Conv2d(nn::Conv2dOptions(in, C, 3).padding(1)));
+  seq->push_back(nn::ReLU());
+  seq->push_back(nn::Conv2d(nn::Conv2dOptions(C, C, 4).stride(2).padding(1)));
+  seq->push_back(nn::ReLU());
+  seq->push_back(nn::Conv2d(nn::Conv2dOptions(C, 2 * C, 4).stride(2).padding(1)));
+  seq->push_back(nn::ReLU());
+  return seq;
 }
 
 // x2 nearest-neighbour upsampling (then a convolution: LibTorch's CPU transposed convolution
@@ -42,10 +49,16 @@ LapoNetImpl::LapoNetImpl(int64_t height, int64_t width, int64_t actions, int64_t
   vq_ = register_module("vq", std::make_shared<VectorQuantizer>(action_dim, o));
   fdm_enc_ = register_module("fdm_enc", frame_encoder(3, C));
   fdm_action_ = register_module("fdm_action", nn::Linear(action_dim, C * h_ * w_));
-  fdm_dec_ = register_module(
-      "fdm_dec", nn::Sequential(nn::Conv2d(nn::Conv2dOptions(3 * C, 2 * C, 3).padding(1)), nn::ReLU(), up2(),
-                                nn::Conv2d(nn::Conv2dOptions(2 * C, C, 3).padding(1)), nn::ReLU(), up2(),
-                                nn::Conv2d(nn::Conv2dOptions(C, C, 3).padding(1)), nn::ReLU()));
+  nn::Sequential dec;
+  dec->push_back(nn::Conv2d(nn::Conv2dOptions(3 * C, 2 * C, 3).padding(1)));
+  dec->push_back(nn::ReLU());
+  dec->push_back(up2());
+  dec->push_back(nn::Conv2d(nn::Conv2dOptions(2 * C, C, 3).padding(1)));
+  dec->push_back(nn::ReLU());
+  dec->push_back(up2());
+  dec->push_back(nn::Conv2d(nn::Conv2dOptions(C, C, 3).padding(1)));
+  dec->push_back(nn::ReLU());
+  fdm_dec_ = register_module("fdm_dec", dec);
   // The change, from the decoded features and frame t itself; zero at initialisation.
   fdm_out_ = register_module("fdm_out", nn::Conv2d(nn::Conv2dOptions(C + 3, 3, 3).padding(1)));
   torch::NoGradGuard no_grad;
