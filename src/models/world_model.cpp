@@ -163,6 +163,11 @@ torch::Tensor GcqWorldModelImpl::encode(const torch::Tensor& frames) {
   return z.view({B, T, z.size(1), z.size(2)});
 }
 
+torch::Tensor GcqWorldModelImpl::infer_actions(const torch::Tensor& frames) {
+  torch::NoGradGuard no_grad;
+  return gcq::infer_actions(quantizer_.codebook(), quantizer_.action_map(), encode(frames), infer_centre_);
+}
+
 WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const torch::Tensor& actions, int64_t context) {
   WorldModelOutput out;
   if (!actions.defined()) {
@@ -173,7 +178,7 @@ WorldModelOutput GcqWorldModelImpl::forward(const torch::Tensor& frames, const t
     if (frames.device() != device()) return forward(frames.to(device()), actions, context).to(frames.device());
     refresh_codebook();
     out.latents = encode(frames);
-    out.actions = infer_actions(quantizer_.codebook(), quantizer_.action_map(), out.latents, infer_centre_);
+    out.actions = gcq::infer_actions(quantizer_.codebook(), quantizer_.action_map(), out.latents, infer_centre_);
     auto shifts = quantizer_.shifts(out.actions).to(frames.device());
     return quantize_and_decode(std::move(out), shifts, context);
   }
@@ -259,7 +264,7 @@ torch::Tensor GcqWorldModelImpl::predict(const torch::Tensor& context_frames, co
   auto latents = encode(context_frames);
   // Unknown context actions: the effective moves that explain the context frames.
   const bool inferred = !context_actions.defined();
-  auto ctx = inferred ? infer_actions(cb, quantizer_.action_map(), latents) : context_actions.to(torch::kInt64);
+  auto ctx = inferred ? gcq::infer_actions(cb, quantizer_.action_map(), latents) : context_actions.to(torch::kInt64);
   torch::Tensor own;  // intended: each context frame's codes, matched alone (B, L, M)
   if (intended) {
     torch::NoGradGuard no_grad;

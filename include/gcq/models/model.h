@@ -92,10 +92,7 @@ class GcqWorld : public WorldModel {
     return model_->predict(context_frames, context_actions, future_actions, /*intended=*/true);
   }
   double bits_per_clip(int64_t frames) override;  // M log2 K: one base code per module
-  torch::Tensor infer_actions(const torch::Tensor& frames) override {
-    torch::NoGradGuard no_grad;
-    return model_->forward(frames, torch::Tensor()).actions;
-  }
+  torch::Tensor infer_actions(const torch::Tensor& frames) override { return model_->infer_actions(frames); }
   torch::nn::Module& module() override { return *model_; }
   GcqWorldModel* gcq() override { return &model_; }
 

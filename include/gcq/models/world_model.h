@@ -97,6 +97,9 @@ class GcqWorldModelImpl : public torch::nn::Module {
   // clips whose frames are not consecutive (the shifts then sum the actions between them).
   // Not for the learnable-action-scale ablation, which needs the actions.
   WorldModelOutput forward_shifts(const torch::Tensor& frames, const torch::Tensor& shifts, int64_t context = 0);
+  // The actions (B, T-1) frames (B, T, C, H, W) show: infer_actions on their latents at the
+  // current centre, without decoding (no gradient).
+  torch::Tensor infer_actions(const torch::Tensor& frames);
   // Latents of frames (B, T, C, H, W) -> (B, T, M, D), as the quantizer sees them.
   torch::Tensor encode(const torch::Tensor& frames);
   // Frames of per-frame code indices (B, T, M) -> (B, T, C, H, W).
